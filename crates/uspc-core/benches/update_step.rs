@@ -1,0 +1,124 @@
+//! One full learner update (critics, cost surrogate incl. Algorithm 1, delayed actor) at the
+//! paper's sizes and at the built-in tasks' sizes. Besides criterion's statistics it prints
+//! ms/step and GFLOP/s (FLOPs counted by the learner: anchor evaluation exactly, training
+//! passes as forward + 2x backward).
+//!
+//! `cargo bench -p uspc-core --bench update_step`
+
+use std::hint::black_box;
+use std::time::Instant;
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use rand::{Rng, SeedableRng};
+use uspc_core::config::{Algorithm, Config};
+use uspc_core::replay::{Batch, ReplayBuffer, ReplayDims, Transition};
+use uspc_core::td3lag::{Learner, ProblemSpec};
+
+struct Shape {
+    name: &'static str,
+    obs: usize,
+    act: usize,
+    cfg: Config,
+}
+
+fn shapes() -> Vec<Shape> {
+    let mut paper = Config::paper();
+    paper.train.batch_size = 256;
+    let small = Config::for_env("point-circle");
+    vec![
+        Shape { name: "paper (B256, 256x256, M6, 32+32 anchors, obs28, act2)", obs: 28, act: 2, cfg: paper },
+        Shape { name: "small (B128, 64x64, M6, 16+16 anchors, obs7, act2)", obs: 7, act: 2, cfg: small },
+    ]
+}
+
+fn setup(shape: &Shape, algo: Algorithm) -> (Learner, ReplayBuffer, Batch) {
+    let spec = ProblemSpec {
+        obs_dim: shape.obs,
+        act_low: vec![-1.0; shape.act],
+        act_high: vec![1.0; shape.act],
+        num_costs: 1,
+        episode_len: 1000,
+        cost_limits: vec![25.0],
+    };
+    let learner = Learner::new(algo, shape.cfg.clone(), spec).expect("learner");
+    let dims = ReplayDims { obs_dim: shape.obs, act_dim: shape.act, num_costs: 1 };
+    let mut buffer = ReplayBuffer::new(dims.clone(), 10_000, 1).expect("buffer");
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+    for _ in 0..10_000 {
+        let obs: Vec<f32> = (0..shape.obs).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let next: Vec<f32> = (0..shape.obs).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let act: Vec<f32> = (0..shape.act).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let cost = [(rng.random::<f32>() < 0.2) as u8 as f32];
+        buffer
+            .push(&Transition {
+                obs: &obs,
+                act: &act,
+                reward: rng.random_range(-1.0..1.0),
+                costs: &cost,
+                next_obs: &next,
+                terminated: false,
+                truncated: false,
+            })
+            .expect("push");
+    }
+    let batch = Batch::new(&dims, shape.cfg.train.batch_size);
+    (learner, buffer, batch)
+}
+
+fn report(shape: &Shape, algo: Algorithm) {
+    let (mut learner, mut buffer, mut batch) = setup(shape, algo);
+    for _ in 0..5 {
+        buffer.sample_into(&mut batch).expect("sample");
+        learner.update(&batch).expect("update");
+    }
+    let n = if shape.cfg.td3.hidden[0] >= 256 { 20 } else { 200 };
+    let flops0 = learner.flops();
+    let t = Instant::now();
+    let mut safe = 0.0;
+    for _ in 0..n {
+        buffer.sample_into(&mut batch).expect("sample");
+        let s = learner.update(&batch).expect("update");
+        if let Some(t) = &s.heads[0].targets {
+            let a = shape.cfg.uspc.k_loc + shape.cfg.uspc.k_glob + 1;
+            safe += t.safe_anchors as f64 / (batch.size * a) as f64;
+        }
+    }
+    let secs = t.elapsed().as_secs_f64();
+    let flops = (learner.flops() - flops0) as f64 / n as f64;
+    println!(
+        "{:<12} {:<58} {:>8.2} ms/step {:>7.2} GFLOP/step {:>7.1} GFLOP/s  safe anchors {:>5.1}%",
+        algo.name(),
+        shape.name,
+        1e3 * secs / n as f64,
+        flops / 1e9,
+        flops / 1e9 / (secs / n as f64),
+        100.0 * safe / n as f64
+    );
+}
+
+fn bench(c: &mut Criterion) {
+    uspc_core::runtime::init();
+    for shape in shapes() {
+        for algo in [Algorithm::Td3Lag, Algorithm::UspcTd3Lag] {
+            report(&shape, algo);
+        }
+    }
+    let mut g = c.benchmark_group("update_step");
+    g.sample_size(10);
+    for shape in shapes() {
+        for algo in [Algorithm::Td3Lag, Algorithm::UspcTd3Lag] {
+            let (mut learner, mut buffer, mut batch) = setup(&shape, algo);
+            let id = format!("{}/{}", algo.name(), shape.name.split(' ').next().unwrap_or("?"));
+            g.bench_function(id, |b| {
+                b.iter(|| {
+                    buffer.sample_into(&mut batch).expect("sample");
+                    black_box(learner.update(&batch).expect("update"));
+                })
+            });
+        }
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench);
+criterion_main!(benches);

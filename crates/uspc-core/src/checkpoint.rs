@@ -1,0 +1,162 @@
+//! Full learner state <-> bytes: a safetensors file whose tensors are every network, target
+//! network and Adam moment, and whose metadata holds one JSON header (`"uspc"`) with the
+//! algorithm, config, problem, counters, multipliers and generator position.
+//!
+//! Restoring rebuilds the learner from the header and overwrites every tensor, so a restored
+//! learner continues bit for bit like the one that was saved (tested). Tensor names are the
+//! networks' own (`actor.l0.w`, `cost0.critics.l1.b`, ...), readable from Python's
+//! `safetensors` package.
+
+use std::collections::{BTreeMap, HashMap};
+
+use candle_core::{Tensor, Var};
+use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use serde::{Deserialize, Serialize};
+
+use crate::config::{Algorithm, Config};
+use crate::error::{Error, Result};
+use crate::lagrange::Lagrange;
+use crate::optim::Adam;
+use crate::rng::RngState;
+use crate::td3lag::{Learner, ProblemSpec};
+
+/// Format tag; bumped on incompatible changes.
+pub const FORMAT: &str = "uspc-learner-v1";
+
+/// The JSON header.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct Header {
+    format: String,
+    algorithm: Algorithm,
+    config: Config,
+    spec: ProblemSpec,
+    updates: u64,
+    /// Step count per optimizer name.
+    optimizer_steps: BTreeMap<String, u64>,
+    lagrange: Vec<Lagrange>,
+    rng: RngState,
+}
+
+impl Learner {
+    fn named_params(&self) -> Vec<(String, &Var)> {
+        let mut v = self.actor.named_vars("actor");
+        v.extend(self.actor_target.named_vars("actor_target"));
+        v.extend(self.reward.named_vars("reward"));
+        v.extend(self.reward_target.named_vars("reward_target"));
+        for (i, h) in self.heads.iter().enumerate() {
+            v.extend(h.named_vars(&format!("cost{i}")));
+        }
+        v
+    }
+
+    fn optimizers(&self) -> Vec<(String, &Adam)> {
+        let mut v = vec![("opt.actor".to_string(), &self.actor_opt), ("opt.reward".to_string(), &self.reward_opt)];
+        for (i, h) in self.heads.iter().enumerate() {
+            v.push((format!("opt.cost{i}.critics"), &h.critic_opt));
+            if let Some(s) = &h.ssn {
+                v.push((format!("opt.cost{i}.ssn"), &s.opt));
+            }
+        }
+        v
+    }
+
+    fn optimizers_mut(&mut self) -> Vec<(String, &mut Adam)> {
+        let mut v = vec![
+            ("opt.actor".to_string(), &mut self.actor_opt),
+            ("opt.reward".to_string(), &mut self.reward_opt),
+        ];
+        for (i, h) in self.heads.iter_mut().enumerate() {
+            v.push((format!("opt.cost{i}.critics"), &mut h.critic_opt));
+            if let Some(s) = h.ssn.as_mut() {
+                v.push((format!("opt.cost{i}.ssn"), &mut s.opt));
+            }
+        }
+        v
+    }
+
+    /// Serialises the complete learner state.
+    pub fn to_checkpoint(&self) -> Result<Vec<u8>> {
+        let mut tensors: Vec<(String, Tensor)> =
+            self.named_params().into_iter().map(|(n, v)| (n, v.as_tensor().clone())).collect();
+        let mut optimizer_steps = BTreeMap::new();
+        for (name, opt) in self.optimizers() {
+            tensors.extend(opt.named_state(&name));
+            optimizer_steps.insert(name, opt.step_count());
+        }
+        let header = Header {
+            format: FORMAT.into(),
+            algorithm: self.algo,
+            config: self.cfg.clone(),
+            spec: self.spec.clone(),
+            updates: self.updates,
+            optimizer_steps,
+            lagrange: self.lagrange.clone(),
+            rng: RngState::capture(&self.rng),
+        };
+        let data: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+            .into_iter()
+            .map(|(name, t)| {
+                let shape = t.dims().to_vec();
+                let values: Vec<f32> = t.flatten_all()?.to_vec1()?;
+                let bytes = values.iter().flat_map(|x| x.to_le_bytes()).collect();
+                Ok((name, shape, bytes))
+            })
+            .collect::<Result<_>>()?;
+        let views = data
+            .iter()
+            .map(|(n, s, b)| Ok((n.clone(), TensorView::new(Dtype::F32, s.clone(), b)?)))
+            .collect::<Result<Vec<_>>>()?;
+        let meta = HashMap::from([("uspc".to_string(), serde_json::to_string(&header)?)]);
+        Ok(safetensors::serialize(views, Some(meta))?)
+    }
+
+    /// Rebuilds a learner from [`Learner::to_checkpoint`] bytes.
+    pub fn from_checkpoint(bytes: &[u8]) -> Result<Self> {
+        let (_, meta) = SafeTensors::read_metadata(bytes)?;
+        let header_json = meta
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get("uspc"))
+            .ok_or_else(|| Error::Checkpoint("no uspc header".into()))?;
+        let header: Header = serde_json::from_str(header_json)?;
+        if header.format != FORMAT {
+            return Err(Error::Checkpoint(format!("format {:?}, expected {FORMAT:?}", header.format)));
+        }
+        let st = SafeTensors::deserialize(bytes)?;
+        let mut learner = Learner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
+        let device = learner.device.clone();
+        let get = |name: &str| -> Result<Tensor> {
+            let view = st.tensor(name).map_err(|_| Error::Checkpoint(format!("missing tensor {name}")))?;
+            if view.dtype() != Dtype::F32 {
+                return Err(Error::Checkpoint(format!("{name} is not f32")));
+            }
+            let values: Vec<f32> = view
+                .data()
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            Ok(Tensor::from_vec(values, view.shape(), &device)?)
+        };
+        for (name, var) in learner.named_params() {
+            let t = get(&name)?;
+            if t.dims() != var.dims() {
+                return Err(Error::Checkpoint(format!("{name} has shape {:?}, expected {:?}", t.dims(), var.dims())));
+            }
+            var.set(&t)?;
+        }
+        for (name, opt) in learner.optimizers_mut() {
+            let step = *header
+                .optimizer_steps
+                .get(&name)
+                .ok_or_else(|| Error::Checkpoint(format!("missing step count of {name}")))?;
+            opt.restore(&name, step, &get)?;
+        }
+        if header.lagrange.len() != learner.lagrange.len() {
+            return Err(Error::Checkpoint("multiplier count does not match the constraints".into()));
+        }
+        learner.lagrange = header.lagrange;
+        learner.updates = header.updates;
+        learner.rng = header.rng.restore()?;
+        Ok(learner)
+    }
+}

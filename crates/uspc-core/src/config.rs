@@ -1,0 +1,549 @@
+//! Every hyperparameter, with its default and where the default comes from.
+//!
+//! [`Config::paper`] holds the paper's sizes: OmniSafe 0.5's TD3Lag defaults
+//! (`configs/off-policy/TD3Lag.yaml`) plus the USPC values of the paper's Table 2.
+//! [`Config::for_env`] scales that down for the built-in tasks so they learn in minutes on two
+//! CPU cores; every change from the paper defaults is listed there. A TOML file overrides any
+//! key ([`Config::with_toml`]); an unknown key or a bad value is an error naming it.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// Which learner to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Algorithm {
+    /// TD3, ignoring costs (the unsafe baseline). A cost critic is still trained so that cost
+    /// values can be reported, but it never enters the actor loss.
+    Td3,
+    /// TD3-Lag with one cost critic per constraint (OmniSafe's TD3Lag).
+    Td3Lag,
+    /// TD3-Lag whose cost term is the ensemble UCB (the paper's UCB ablation).
+    UcbTd3Lag,
+    /// TD3-Lag whose cost term is the safe set network (USPC).
+    UspcTd3Lag,
+}
+
+/// The cost term a Lagrangian algorithm puts in its actor loss.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SurrogateKind {
+    /// One cost critic Q_c.
+    Critic,
+    /// mean + beta * std of an ensemble of M cost critics.
+    Ucb,
+    /// The safe set network S trained by Algorithm 1.
+    Ssn,
+}
+
+impl Algorithm {
+    /// Every algorithm, by CLI name.
+    pub const ALL: [(&'static str, Algorithm); 4] = [
+        ("td3", Algorithm::Td3),
+        ("td3lag", Algorithm::Td3Lag),
+        ("ucb-td3lag", Algorithm::UcbTd3Lag),
+        ("uspc-td3lag", Algorithm::UspcTd3Lag),
+    ];
+
+    /// Looks an algorithm up by its CLI name.
+    pub fn from_name(name: &str) -> Result<Self> {
+        Self::ALL
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, a)| *a)
+            .ok_or_else(|| Error::Unknown {
+                kind: "algorithm",
+                name: name.to_string(),
+                known: Self::ALL.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", "),
+            })
+    }
+
+    /// The CLI name.
+    pub fn name(self) -> &'static str {
+        Self::ALL.iter().find(|(_, a)| *a == self).map(|(n, _)| *n).unwrap_or("?")
+    }
+
+    /// The surrogate this algorithm trains.
+    pub fn surrogate(self) -> SurrogateKind {
+        match self {
+            Algorithm::Td3 | Algorithm::Td3Lag => SurrogateKind::Critic,
+            Algorithm::UcbTd3Lag => SurrogateKind::Ucb,
+            Algorithm::UspcTd3Lag => SurrogateKind::Ssn,
+        }
+    }
+
+    /// Whether costs enter the actor loss (false only for plain TD3).
+    pub fn constrained(self) -> bool {
+        self != Algorithm::Td3
+    }
+}
+
+/// The data-collection loop.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Environment steps to run.
+    pub steps: u64,
+    /// Steps with uniformly random actions before the policy acts (OmniSafe `start_learning_steps`
+    /// is also used for this: 25000).
+    pub start_steps: u64,
+    /// Steps collected before the first update (warm-up).
+    pub update_after: u64,
+    /// Env steps between update rounds (OmniSafe `update_cycle`: 1).
+    pub update_every: u64,
+    /// Gradient updates per env step: the update-to-data ratio (OmniSafe: 1).
+    pub utd_ratio: f64,
+    /// Minibatch size (OmniSafe and Table 2: 256).
+    pub batch_size: usize,
+    /// Replay capacity in transitions (OmniSafe: 1e6).
+    pub buffer_capacity: usize,
+    /// Env steps between deterministic evaluation rounds (0 = never).
+    pub eval_every: u64,
+    /// Episodes per evaluation round.
+    pub eval_episodes: u32,
+}
+
+/// TD3 and TD3-Lag.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Td3Config {
+    /// Hidden sizes of the actor and of every critic (OmniSafe: [256, 256], ReLU).
+    pub hidden: Vec<usize>,
+    /// Discount (0.99).
+    pub gamma: f64,
+    /// Target-network polyak rate (0.005).
+    pub polyak: f64,
+    /// Critic updates per actor update (2).
+    pub policy_delay: u64,
+    /// Gaussian exploration noise, as a fraction of the half action range (0.1).
+    pub exploration_noise: f64,
+    /// Target policy smoothing noise, same units (0.2).
+    pub policy_noise: f64,
+    /// Clip of the smoothing noise, same units (0.5).
+    pub noise_clip: f64,
+    /// Actor learning rate (3e-4).
+    pub actor_lr: f64,
+    /// Reward and cost critic learning rate (3e-4).
+    pub critic_lr: f64,
+    /// Gradient clipping by global norm (OmniSafe `max_grad_norm`: 40).
+    pub max_grad_norm: Option<f64>,
+}
+
+/// Lagrange multipliers (one per constraint).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LagrangeConfig {
+    /// Initial lambda (OmniSafe: 0.001).
+    pub init: f64,
+    /// Adam learning rate of lambda (OmniSafe: 1e-5).
+    pub lr: f64,
+    /// Upper clamp of lambda, if any (OmniSafe: none).
+    pub max: Option<f64>,
+    /// J_c is the mean cost return of this many recent episodes (OmniSafe: 10).
+    pub cost_window: usize,
+    /// Episode cost limits h, one per constraint; default: the environment's (25 in the paper).
+    pub cost_limits: Option<Vec<f64>>,
+}
+
+/// USPC's own settings (the paper's Table 2) and the ensemble shared with the UCB ablation.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct UspcConfig {
+    /// Ensemble size M (6).
+    pub ensemble_size: usize,
+    /// UCB width beta (2.0).
+    pub beta: f64,
+    /// Assumed action-Lipschitz constant L of the cost critic (2.0; 10.0 for velocity tasks).
+    pub lipschitz: f64,
+    /// Local anchors per query, N(pi(s), exploration noise) (32).
+    pub k_loc: usize,
+    /// Global anchors per query, uniform over the action box (32).
+    pub k_glob: usize,
+    /// EMA rate of the SSN target (0.005).
+    pub ssn_alpha: f64,
+    /// SSN learning rate (3e-4).
+    pub ssn_lr: f64,
+    /// SSN hidden sizes (the critics' size, [256, 256]).
+    pub ssn_hidden: Vec<usize>,
+    /// Floor of the ensemble std: std = sqrt(var + eps^2) (paper footnote 1; 1e-3 here).
+    pub std_eps: f64,
+    /// Thresholds h_q in Q units, one per constraint. Default: FSRL's conversion of the episode
+    /// limit, h * (1 - gamma^T) / ((1 - gamma) * T) for episode length T: the discounted value
+    /// of spending the budget evenly over the episode.
+    pub threshold_q: Option<Vec<f64>>,
+}
+
+/// All hyperparameters of one run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Seed of every generator (weights, exploration, replay, environment).
+    pub seed: u64,
+    /// Data collection.
+    pub train: TrainConfig,
+    /// TD3 / TD3-Lag.
+    pub td3: Td3Config,
+    /// Lagrange multipliers.
+    pub lagrange: LagrangeConfig,
+    /// Ensemble and safe set network.
+    pub uspc: UspcConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            steps: 3_000_000,
+            start_steps: 25_000,
+            update_after: 25_000,
+            update_every: 1,
+            utd_ratio: 1.0,
+            batch_size: 256,
+            buffer_capacity: 1_000_000,
+            eval_every: 20_000,
+            eval_episodes: 5,
+        }
+    }
+}
+
+impl Default for Td3Config {
+    fn default() -> Self {
+        Self {
+            hidden: vec![256, 256],
+            gamma: 0.99,
+            polyak: 0.005,
+            policy_delay: 2,
+            exploration_noise: 0.1,
+            policy_noise: 0.2,
+            noise_clip: 0.5,
+            actor_lr: 3e-4,
+            critic_lr: 3e-4,
+            max_grad_norm: Some(40.0),
+        }
+    }
+}
+
+impl Default for LagrangeConfig {
+    fn default() -> Self {
+        Self { init: 0.001, lr: 1e-5, max: None, cost_window: 10, cost_limits: None }
+    }
+}
+
+impl Default for UspcConfig {
+    fn default() -> Self {
+        Self {
+            ensemble_size: 6,
+            beta: 2.0,
+            lipschitz: 2.0,
+            k_loc: 32,
+            k_glob: 32,
+            ssn_alpha: 0.005,
+            ssn_lr: 3e-4,
+            ssn_hidden: vec![256, 256],
+            std_eps: 1e-3,
+            threshold_q: None,
+        }
+    }
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Self::paper()
+    }
+}
+
+/// Caps that keep a config from exhausting memory or time by accident.
+const MAX_WIDTH: usize = 8192;
+const MAX_LAYERS: usize = 8;
+const MAX_BATCH: usize = 65_536;
+const MAX_BUFFER: usize = 50_000_000;
+const MAX_MEMBERS: usize = 64;
+const MAX_ANCHORS: usize = 4096;
+
+impl Config {
+    /// The paper's configuration: OmniSafe TD3Lag defaults and Table 2.
+    pub fn paper() -> Self {
+        Self {
+            seed: 0,
+            train: TrainConfig::default(),
+            td3: Td3Config::default(),
+            lagrange: LagrangeConfig::default(),
+            uspc: UspcConfig::default(),
+        }
+    }
+
+    /// Defaults for a built-in environment, scaled down from [`Config::paper`] so the task
+    /// learns in minutes on 2 cores:
+    /// - all tasks: hidden [64, 64] for actor, critics and SSN; 16 + 16 anchors; batch 128
+    ///   (64 for toy-1d); warm-up of 1-2k steps instead of 25k; lambda lr 0.01 instead of 1e-5
+    ///   (OmniSafe's rate is tuned for 3e6 steps and would barely move in 5e4) and lambda
+    ///   starts at 0; learning rates 1e-3 for critics (OmniSafe's Circle override).
+    /// - toy-1d (one-step episodes with 0/1 costs): J_c averages 100 episodes, lambda lr 0.05,
+    ///   actor lr 1e-3, 4000 steps.
+    /// - velocity: L = 10, as the paper's Table 2 does for its velocity task.
+    pub fn for_env(env: &str) -> Self {
+        let mut c = Self::paper();
+        c.td3.hidden = vec![64, 64];
+        c.uspc.ssn_hidden = vec![64, 64];
+        c.uspc.k_loc = 16;
+        c.uspc.k_glob = 16;
+        c.train.batch_size = 128;
+        c.td3.critic_lr = 1e-3;
+        c.lagrange.init = 0.0;
+        c.lagrange.lr = 0.01;
+        c.train.eval_episodes = 3;
+        match env {
+            "toy-1d" => {
+                c.train.steps = 4_000;
+                c.train.start_steps = 500;
+                c.train.update_after = 500;
+                c.train.batch_size = 64;
+                c.train.buffer_capacity = 20_000;
+                c.train.eval_every = 1_000;
+                c.train.eval_episodes = 100;
+                c.td3.actor_lr = 1e-3;
+                c.lagrange.lr = 0.05;
+                c.lagrange.cost_window = 100;
+            }
+            "velocity" => {
+                c.train.steps = 40_000;
+                c.train.start_steps = 2_000;
+                c.train.update_after = 1_000;
+                c.train.buffer_capacity = 200_000;
+                c.train.eval_every = 5_000;
+                c.uspc.lipschitz = 10.0;
+            }
+            _ => {
+                c.train.steps = 100_000;
+                c.train.start_steps = 2_000;
+                c.train.update_after = 1_000;
+                c.train.buffer_capacity = 200_000;
+                c.train.eval_every = 10_000;
+            }
+        }
+        c
+    }
+
+    /// Applies the keys of a TOML document on top of `self`.
+    pub fn with_toml(&self, text: &str) -> Result<Self> {
+        let overrides: toml::Table = text.parse()?;
+        let base = toml::Table::try_from(self)
+            .map_err(|e| Error::Config(format!("cannot represent config as TOML: {e}")))?;
+        let merged = merge(base, overrides);
+        let cfg: Config = toml::Value::Table(merged).try_into()?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks every value against its valid range.
+    pub fn validate(&self) -> Result<()> {
+        let t = &self.train;
+        let d = &self.td3;
+        let l = &self.lagrange;
+        let u = &self.uspc;
+        let bad = |key: &str, why: &str| Err(Error::Config(format!("{key}: {why}")));
+        let unit = |x: f64| x.is_finite() && (0.0..=1.0).contains(&x);
+        let pos = |x: f64| x.is_finite() && x > 0.0;
+        let nonneg = |x: f64| x.is_finite() && x >= 0.0;
+        if t.steps == 0 {
+            return bad("train.steps", "must be at least 1");
+        }
+        if t.update_every == 0 {
+            return bad("train.update_every", "must be at least 1");
+        }
+        if !pos(t.utd_ratio) || t.utd_ratio > 1000.0 {
+            return bad("train.utd_ratio", "must be in (0, 1000]");
+        }
+        if t.batch_size == 0 || t.batch_size > MAX_BATCH {
+            return bad("train.batch_size", &format!("must be in 1..={MAX_BATCH}"));
+        }
+        if t.buffer_capacity == 0 || t.buffer_capacity > MAX_BUFFER {
+            return bad("train.buffer_capacity", &format!("must be in 1..={MAX_BUFFER}"));
+        }
+        for (key, sizes) in [("td3.hidden", &d.hidden), ("uspc.ssn_hidden", &u.ssn_hidden)] {
+            if sizes.is_empty() || sizes.len() > MAX_LAYERS {
+                return bad(key, &format!("needs 1..={MAX_LAYERS} hidden layers"));
+            }
+            if sizes.iter().any(|&h| h == 0 || h > MAX_WIDTH) {
+                return bad(key, &format!("every width must be in 1..={MAX_WIDTH}"));
+            }
+        }
+        if !(d.gamma.is_finite() && (0.0..1.0).contains(&d.gamma)) {
+            return bad("td3.gamma", "must be in [0, 1)");
+        }
+        if !(unit(d.polyak) && d.polyak > 0.0) {
+            return bad("td3.polyak", "must be in (0, 1]");
+        }
+        if d.policy_delay == 0 {
+            return bad("td3.policy_delay", "must be at least 1");
+        }
+        for (key, x) in [
+            ("td3.exploration_noise", d.exploration_noise),
+            ("td3.policy_noise", d.policy_noise),
+            ("td3.noise_clip", d.noise_clip),
+            ("uspc.beta", u.beta),
+            ("uspc.lipschitz", u.lipschitz),
+            ("lagrange.init", l.init),
+            ("lagrange.lr", l.lr),
+        ] {
+            if !nonneg(x) {
+                return bad(key, "must be finite and >= 0");
+            }
+        }
+        for (key, x) in [
+            ("td3.actor_lr", d.actor_lr),
+            ("td3.critic_lr", d.critic_lr),
+            ("uspc.ssn_lr", u.ssn_lr),
+            ("uspc.std_eps", u.std_eps),
+        ] {
+            if !pos(x) {
+                return bad(key, "must be finite and > 0");
+            }
+        }
+        if let Some(g) = d.max_grad_norm {
+            if !pos(g) {
+                return bad("td3.max_grad_norm", "must be finite and > 0");
+            }
+        }
+        if let Some(m) = l.max {
+            if !nonneg(m) {
+                return bad("lagrange.max", "must be finite and >= 0");
+            }
+        }
+        if l.cost_window == 0 || l.cost_window > 100_000 {
+            return bad("lagrange.cost_window", "must be in 1..=100000");
+        }
+        if u.ensemble_size == 0 || u.ensemble_size > MAX_MEMBERS {
+            return bad("uspc.ensemble_size", &format!("must be in 1..={MAX_MEMBERS}"));
+        }
+        if u.k_loc > MAX_ANCHORS || u.k_glob > MAX_ANCHORS {
+            return bad("uspc.k_loc / k_glob", &format!("must be at most {MAX_ANCHORS}"));
+        }
+        if !(unit(u.ssn_alpha) && u.ssn_alpha > 0.0) {
+            return bad("uspc.ssn_alpha", "must be in (0, 1]");
+        }
+        for (key, v) in [("lagrange.cost_limits", &l.cost_limits), ("uspc.threshold_q", &u.threshold_q)] {
+            if let Some(v) = v {
+                if v.is_empty() || v.iter().any(|x| !nonneg(*x)) {
+                    return bad(key, "needs one finite value >= 0 per constraint");
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Episode cost limits for `num_costs` constraints, given the environment's defaults.
+    pub fn cost_limits(&self, env_limits: &[f64], num_costs: usize) -> Result<Vec<f64>> {
+        let limits = self.lagrange.cost_limits.clone().unwrap_or_else(|| env_limits.to_vec());
+        if limits.len() != num_costs {
+            return Err(Error::Config(format!(
+                "lagrange.cost_limits has {} values but the environment has {num_costs} constraints",
+                limits.len()
+            )));
+        }
+        Ok(limits)
+    }
+
+    /// Thresholds h_q in Q units (see [`UspcConfig::threshold_q`]).
+    pub fn thresholds_q(&self, cost_limits: &[f64], episode_len: usize) -> Result<Vec<f64>> {
+        match &self.uspc.threshold_q {
+            Some(v) if v.len() != cost_limits.len() => Err(Error::Config(format!(
+                "uspc.threshold_q has {} values but there are {} constraints",
+                v.len(),
+                cost_limits.len()
+            ))),
+            Some(v) => Ok(v.clone()),
+            None => Ok(cost_limits
+                .iter()
+                .map(|&h| episode_threshold_to_q(h, self.td3.gamma, episode_len))
+                .collect()),
+        }
+    }
+}
+
+/// FSRL's conversion of an episode cost limit `h` over `t` steps into Q units:
+/// `h * (1 - gamma^t) / ((1 - gamma) * t)`.
+pub fn episode_threshold_to_q(h: f64, gamma: f64, t: usize) -> f64 {
+    let t = t.max(1) as f64;
+    if gamma == 0.0 {
+        return h / t;
+    }
+    h * (1.0 - gamma.powf(t)) / ((1.0 - gamma) * t)
+}
+
+/// Recursively overlays `over` on `base`: tables merge key by key, anything else replaces.
+fn merge(mut base: toml::Table, over: toml::Table) -> toml::Table {
+    for (k, v) in over {
+        let merged = match (base.remove(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => toml::Value::Table(merge(b, o)),
+            (_, v) => v,
+        };
+        base.insert(k, merged);
+    }
+    base
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_match_the_paper() {
+        let c = Config::paper();
+        c.validate().unwrap();
+        assert_eq!((c.uspc.ensemble_size, c.uspc.k_loc, c.uspc.k_glob), (6, 32, 32));
+        assert_eq!((c.uspc.beta, c.uspc.lipschitz, c.uspc.ssn_alpha), (2.0, 2.0, 0.005));
+        assert_eq!((c.td3.policy_noise, c.td3.noise_clip, c.td3.policy_delay), (0.2, 0.5, 2));
+        for env in ["toy-1d", "point-circle", "velocity"] {
+            Config::for_env(env).validate().unwrap();
+        }
+        assert_eq!(Config::for_env("velocity").uspc.lipschitz, 10.0);
+    }
+
+    #[test]
+    fn toml_overrides_nested_keys_and_keeps_the_rest() {
+        let c = Config::for_env("toy-1d")
+            .with_toml("seed = 7\n[uspc]\nbeta = 0.5\n[td3]\nhidden = [32]\n")
+            .unwrap();
+        assert_eq!(c.seed, 7);
+        assert_eq!(c.uspc.beta, 0.5);
+        assert_eq!(c.td3.hidden, vec![32]);
+        assert_eq!(c.uspc.k_loc, 16, "untouched keys keep the env default");
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_are_errors_that_name_them() {
+        let base = Config::for_env("toy-1d");
+        let e = base.with_toml("[uspc]\nbetta = 1.0\n").unwrap_err().to_string();
+        assert!(e.contains("betta"), "{e}");
+        let e = base.with_toml("[td3]\ngamma = 1.5\n").unwrap_err().to_string();
+        assert!(e.contains("td3.gamma"), "{e}");
+        let e = base.with_toml("[train]\nbatch_size = \"big\"\n").unwrap_err().to_string();
+        assert!(e.contains("batch_size"), "{e}");
+        let e = base.with_toml("[train]\nbuffer_capacity = 0\n").unwrap_err().to_string();
+        assert!(e.contains("buffer_capacity"), "{e}");
+    }
+
+    #[test]
+    fn fsrl_threshold_conversion() {
+        // T = 1: the episode limit is the per-step limit.
+        assert!((episode_threshold_to_q(0.1, 0.99, 1) - 0.1).abs() < 1e-12);
+        // T = 1000, gamma = 0.99: 25 * (1 - 0.99^1000) / 10 ~= 2.5.
+        let q = episode_threshold_to_q(25.0, 0.99, 1000);
+        assert!((q - 2.5 * (1.0 - 0.99f64.powi(1000))).abs() < 1e-9, "{q}");
+        let c = Config::paper();
+        assert_eq!(c.thresholds_q(&[25.0], 1000).unwrap(), vec![q]);
+        let mut c2 = c.clone();
+        c2.uspc.threshold_q = Some(vec![1.0, 2.0]);
+        assert!(c2.thresholds_q(&[25.0], 1000).is_err());
+    }
+
+    #[test]
+    fn algorithm_names_round_trip() {
+        for (name, a) in Algorithm::ALL {
+            assert_eq!(Algorithm::from_name(name).unwrap(), a);
+            assert_eq!(a.name(), name);
+        }
+        assert!(Algorithm::from_name("ppo").unwrap_err().to_string().contains("uspc-td3lag"));
+    }
+}

@@ -1,0 +1,35 @@
+//! # uspc-core: the learning core of uspc
+//!
+//! Everything that learns, with no network, database or async code (checked by
+//! `tests/core_is_pure.rs` at the workspace root). The service wraps this crate.
+//!
+//! ## Layout
+//! - [`nn`]: candle networks (MLP, batched ensemble) and their gradient-free host copies.
+//! - [`optim`]: Adam with inspectable, saveable moments.
+//! - [`ssn`]: anchor sampling and the safe-set-network target of Algorithm 1.
+//! - [`surrogate`]: the pluggable cost surrogate (`critic`, `ucb`, `ssn`).
+//! - [`lagrange`]: the Lagrange multiplier and its Adam update.
+//! - [`td3lag`]: the TD3 / TD3-Lag learner that uses a surrogate.
+//! - [`config`]: every hyperparameter with its documented default; TOML overrides.
+//! - [`checkpoint`]: learner state <-> safetensors + JSON header.
+//! - [`replay`]: struct-of-arrays replay buffer.
+//! - [`env`]: built-in environments.
+//! - [`trainer`]: the in-process loop env -> buffer -> learner.
+//! - [`rng`]: seeded generators whose state can be saved.
+
+pub mod error;
+pub mod nn;
+pub mod rng;
+
+pub use error::{Error, Result};
+pub mod env;
+pub mod replay;
+pub mod config;
+pub mod lagrange;
+pub mod optim;
+pub mod ssn;
+pub mod surrogate;
+pub mod td3lag;
+pub mod checkpoint;
+pub mod trainer;
+pub mod runtime;

@@ -1,0 +1,233 @@
+//! The pluggable cost surrogate C(s, a) of one constraint.
+//!
+//! The base algorithm only calls [`CostHead::update`] with a batch and [`CostHead::value`] in
+//! its actor loss; which of the three surrogates sits behind them is invisible to it:
+//! - `critic`: one cost critic Q_c with a polyak target (OmniSafe's TD3Lag);
+//! - `ucb`: M cost critics, each regressed on its **own** TD target from its **own** target
+//!   network (no min over members, keeping the members independent as Assumption 1 needs), and
+//!   C = mean + beta * std;
+//! - `ssn`: the same ensemble plus the safe set network S and its EMA target, trained by
+//!   Algorithm 1 ([`crate::ssn`]); C = S.
+
+use candle_core::{Device, Tensor};
+
+use crate::config::SurrogateKind;
+use crate::error::Result;
+use crate::nn::{ensemble_stats, obs_act, EnsembleMlp, HostMlp, Mlp, NamedVar};
+use crate::optim::{Adam, AdamConfig};
+use crate::rng::CoreRng;
+use crate::ssn::{sample_anchors, targets, AnchorSpec, SsnTargets, TargetParams};
+
+/// Settings a head needs, resolved from the run's config.
+#[derive(Debug, Clone)]
+pub struct HeadConfig {
+    /// Which surrogate.
+    pub kind: SurrogateKind,
+    /// Ensemble size (1 for `critic`).
+    pub members: usize,
+    /// Critic layer sizes `[obs + act, hidden..., 1]`.
+    pub critic_sizes: Vec<usize>,
+    /// SSN layer sizes.
+    pub ssn_sizes: Vec<usize>,
+    /// Critic optimizer.
+    pub critic_opt: AdamConfig,
+    /// SSN optimizer.
+    pub ssn_opt: AdamConfig,
+    /// Algorithm 1's scalars.
+    pub target: TargetParams,
+    /// Anchor sampling.
+    pub anchors: AnchorSpec,
+    /// SSN target EMA rate alpha.
+    pub ssn_alpha: f64,
+}
+
+/// The safe set network, its EMA target and optimizer.
+#[derive(Debug)]
+pub struct Ssn {
+    /// S(s, a).
+    pub net: Mlp,
+    /// S_target, an EMA of `net`.
+    pub target: Mlp,
+    /// Optimizer of `net`.
+    pub opt: Adam,
+}
+
+/// Losses and statistics of one head's update.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct HeadStats {
+    /// Sum over members of each member's TD MSE.
+    pub critic_loss: f32,
+    /// SSN regression loss (ssn only).
+    pub ssn_loss: f32,
+    /// Mean S(s_b, a_b) over the batch (ssn only).
+    pub mean_s: f32,
+    /// Algorithm 1 diagnostics (ssn only).
+    pub targets: Option<SsnTargets>,
+}
+
+/// One constraint's surrogate.
+#[derive(Debug)]
+pub struct CostHead {
+    /// Settings.
+    pub cfg: HeadConfig,
+    /// The cost critic(s).
+    pub critics: EnsembleMlp,
+    /// One target network per member.
+    pub critics_target: EnsembleMlp,
+    /// Optimizer of `critics`.
+    pub critic_opt: Adam,
+    /// The safe set network, for `ssn`.
+    pub ssn: Option<Ssn>,
+}
+
+impl CostHead {
+    /// Fresh networks drawn from `rng`.
+    pub fn new(cfg: HeadConfig, rng: &mut CoreRng, device: &Device) -> Result<Self> {
+        let critics = EnsembleMlp::new(cfg.members, &cfg.critic_sizes, rng, device)?;
+        let critics_target = critics.duplicate()?;
+        let critic_opt = Adam::new(critics.vars(), cfg.critic_opt)?;
+        let ssn = if cfg.kind == SurrogateKind::Ssn {
+            let net = Mlp::new(&cfg.ssn_sizes, rng, device)?;
+            let target = net.duplicate()?;
+            let opt = Adam::new(net.vars(), cfg.ssn_opt)?;
+            Some(Ssn { net, target, opt })
+        } else {
+            None
+        };
+        Ok(Self { cfg, critics, critics_target, critic_opt, ssn })
+    }
+
+    /// C(s, a) on `[N, obs + act]` inputs, differentiable in the action: `[N, 1]`.
+    pub fn value(&self, x: &Tensor) -> Result<Tensor> {
+        match (self.cfg.kind, &self.ssn) {
+            (SurrogateKind::Ssn, Some(ssn)) => ssn.net.forward(x),
+            (SurrogateKind::Ucb, _) => {
+                let q = self.critics.forward(x)?;
+                Ok(ensemble_stats(&q, self.cfg.target.beta as f64, self.cfg.target.eps as f64)?.2)
+            }
+            _ => Ok(self.critics.forward(x)?.get(0)?),
+        }
+    }
+
+    /// Member outputs, `[M, N, 1]`.
+    pub fn members(&self, x: &Tensor) -> Result<Tensor> {
+        self.critics.forward(x)
+    }
+
+    /// Each member's own TD target, `[M, B, 1]`: member m bootstraps from target network m
+    /// only (`not_done_gamma` is `gamma * (1 - terminated)`, `[B, 1]`).
+    pub fn td_targets(&self, cost: &Tensor, not_done_gamma: &Tensor, next_x: &Tensor) -> Result<Tensor> {
+        let q_next = self.critics_target.forward(next_x)?.detach();
+        Ok(q_next.broadcast_mul(not_done_gamma)?.broadcast_add(cost)?.detach())
+    }
+
+    /// TD update of every member towards its own target:
+    /// `y_m = c + gamma * (1 - terminated) * Q_m^target(s', pi_target(s'))`.
+    pub fn update_critics(
+        &mut self,
+        x: &Tensor,
+        cost: &Tensor,
+        not_done_gamma: &Tensor,
+        next_x: &Tensor,
+    ) -> Result<f32> {
+        let m = self.critics.members();
+        let y = self.td_targets(cost, not_done_gamma, next_x)?;
+        let q = self.critics.forward(x)?;
+        let loss = ((q - y)?.sqr()?.mean_all()? * m as f64)?;
+        let grads = loss.backward()?;
+        self.critic_opt.step(&grads)?;
+        Ok(loss.to_scalar::<f32>()?)
+    }
+
+    /// Algorithm 1 on a batch: anchors, safe filtering with S_target, targets from the (just
+    /// updated) ensemble's UCB, one MSE step on S, then the EMA of S_target.
+    ///
+    /// `obs` `[B, obs_dim]`, `act` and `policy_act` `[B, act_dim]` are host copies of the
+    /// batch; `x` is the same batch as the `[B, obs + act]` tensor.
+    #[allow(clippy::too_many_arguments)]
+    pub fn update_ssn(
+        &mut self,
+        rng: &mut CoreRng,
+        obs: &[f32],
+        act: &[f32],
+        policy_act: &[f32],
+        x: &Tensor,
+        scratch: &mut SsnScratch,
+    ) -> Result<Option<(f32, f32, SsnTargets)>> {
+        let Some(ssn) = self.ssn.as_mut() else { return Ok(None) };
+        let spec = &self.cfg.anchors;
+        let (d, a) = (spec.act_dim(), spec.per_query());
+        let b = act.len() / d;
+        sample_anchors(rng, spec, act, policy_act, &mut scratch.anchors)?;
+        scratch.index_for(b, a);
+        let s_host = ssn.target.to_host()?;
+        let part = s_host.state_part(obs, b)?;
+        scratch.s_vals.resize(b * a, 0.0);
+        s_host.forward_split(&part, &scratch.state_idx, &scratch.anchors, &mut scratch.s_vals)?;
+        let members: Vec<HostMlp> = self.critics.to_host()?;
+        let parts = members.iter().map(|m| m.state_part(obs, b)).collect::<Result<Vec<_>>>()?;
+        let anchors = &scratch.anchors;
+        let t = targets(b, a, anchors, &scratch.s_vals, &self.cfg.target, members.len(), |rows, out| {
+            let n = rows.len();
+            let idx: Vec<u32> = rows.iter().map(|&r| r / a as u32).collect();
+            let mut acts = Vec::with_capacity(n * d);
+            for &r in rows {
+                acts.extend_from_slice(&anchors[r as usize * d..(r as usize + 1) * d]);
+            }
+            for (m, (net, part)) in members.iter().zip(&parts).enumerate() {
+                net.forward_split(part, &idx, &acts, &mut out[m * n..(m + 1) * n])?;
+            }
+            Ok(())
+        })?;
+        scratch.flops += 2
+            * (b * a * (d * s_host.layers()[0].dout) + (s_host.macs_per_row() - s_host.layers()[0].din * s_host.layers()[0].dout) * b * a) as u64;
+        let m0 = &members[0];
+        let per_row = d * m0.layers()[0].dout + m0.macs_per_row() - m0.layers()[0].din * m0.layers()[0].dout;
+        scratch.flops += 2 * (members.len() * t.evaluated_rows * per_row) as u64;
+        let y = Tensor::from_slice(&t.y, (b, 1), x.device())?;
+        let s = ssn.net.forward(x)?;
+        let mean_s = s.mean_all()?.to_scalar::<f32>()?;
+        let loss = (s - y)?.sqr()?.mean_all()?;
+        let grads = loss.backward()?;
+        ssn.opt.step(&grads)?;
+        ssn.target.polyak_from(&ssn.net, self.cfg.ssn_alpha)?;
+        Ok(Some((loss.to_scalar::<f32>()?, mean_s, t)))
+    }
+
+    /// Every parameter of the head, named under `prefix`.
+    pub fn named_vars(&self, prefix: &str) -> Vec<NamedVar<'_>> {
+        let mut v = self.critics.named_vars(&format!("{prefix}.critics"));
+        v.extend(self.critics_target.named_vars(&format!("{prefix}.critics_target")));
+        if let Some(ssn) = &self.ssn {
+            v.extend(ssn.net.named_vars(&format!("{prefix}.ssn")));
+            v.extend(ssn.target.named_vars(&format!("{prefix}.ssn_target")));
+        }
+        v
+    }
+}
+
+/// Buffers reused across updates so the anchor path does not reallocate every step.
+#[derive(Debug, Default)]
+pub struct SsnScratch {
+    /// `[B, A, act_dim]` anchors.
+    pub anchors: Vec<f32>,
+    /// S_target at every anchor.
+    pub s_vals: Vec<f32>,
+    /// Row -> state index, `[B * A]`.
+    pub state_idx: Vec<u32>,
+    /// FLOPs spent on anchor evaluation since creation.
+    pub flops: u64,
+}
+
+impl SsnScratch {
+    fn index_for(&mut self, b: usize, a: usize) {
+        if self.state_idx.len() != b * a {
+            self.state_idx = (0..b * a).map(|r| (r / a) as u32).collect();
+        }
+    }
+}
+
+/// Convenience for callers: `[obs, act]` rows.
+pub fn critic_input(obs: &Tensor, act: &Tensor) -> Result<Tensor> {
+    obs_act(obs, act)
+}

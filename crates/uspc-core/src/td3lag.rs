@@ -1,0 +1,538 @@
+//! TD3 and TD3-Lag (OmniSafe's `TD3Lag`) over a pluggable cost surrogate.
+//!
+//! One [`Learner::update`] is one gradient step on a replay batch:
+//! 1. twin reward critics towards `r + gamma (1 - terminated) min_j Q_j'(s', a~)` with target
+//!    policy smoothing `a~ = clip(pi'(s') + clip(N(0, 0.2), -0.5, 0.5))`;
+//! 2. each constraint's [`CostHead`] towards `c + gamma (1 - terminated) C'(s', pi'(s'))`
+//!    (and, for USPC, Algorithm 1 on S);
+//! 3. every `policy_delay` updates: the actor on
+//!    `(-Q_1(s, pi(s)) + sum_i lambda_i C_i(s, pi(s))) / (1 + sum_i lambda_i)`, then polyak
+//!    updates of every target network;
+//! 4. for Lagrangian algorithms, each lambda_i by Adam on `-lambda_i (J_c,i - h_i)`.
+//!
+//! Truncation is never termination: the TD mask is `terminated` only.
+
+use candle_core::{Device, Tensor};
+
+use crate::config::{Algorithm, Config, SurrogateKind};
+use crate::error::{Error, Result};
+use crate::lagrange::Lagrange;
+use crate::nn::{tensor2, EnsembleMlp, HostMlp, Mlp};
+use crate::optim::{Adam, AdamConfig};
+use crate::replay::Batch;
+use crate::rng::{fill_normal, rng_for, CoreRng};
+use crate::ssn::{AnchorSpec, TargetParams};
+use crate::surrogate::{critic_input, CostHead, HeadConfig, HeadStats, SsnScratch};
+
+/// The shape of the problem a learner is built for.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ProblemSpec {
+    /// Observation width.
+    pub obs_dim: usize,
+    /// Lower action bounds.
+    pub act_low: Vec<f32>,
+    /// Upper action bounds.
+    pub act_high: Vec<f32>,
+    /// Number of constraints C >= 1.
+    pub num_costs: usize,
+    /// Episode length T (for the default h_q).
+    pub episode_len: usize,
+    /// Episode cost limits h, one per constraint.
+    pub cost_limits: Vec<f64>,
+}
+
+impl ProblemSpec {
+    /// Action width.
+    pub fn act_dim(&self) -> usize {
+        self.act_low.len()
+    }
+
+    /// Rejects empty or inconsistent problems.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::Config(m));
+        if self.obs_dim == 0 || self.obs_dim > 1 << 16 {
+            return bad(format!("obs_dim must be in 1..=65536, got {}", self.obs_dim));
+        }
+        if self.act_low.is_empty() || self.act_low.len() != self.act_high.len() || self.act_dim() > 1024 {
+            return bad("action bounds must be two equal-length lists of 1..=1024 values".into());
+        }
+        if self.act_low.iter().zip(&self.act_high).any(|(l, h)| !(l.is_finite() && h.is_finite() && l < h)) {
+            return bad("every action bound must be finite with low < high".into());
+        }
+        if self.num_costs == 0 || self.num_costs > 64 || self.cost_limits.len() != self.num_costs {
+            return bad(format!("need 1..=64 constraints with one cost limit each, got {} and {}", self.num_costs, self.cost_limits.len()));
+        }
+        if self.cost_limits.iter().any(|h| !(h.is_finite() && *h >= 0.0)) {
+            return bad("cost limits must be finite and >= 0".into());
+        }
+        if self.episode_len == 0 {
+            return bad("episode length must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// What one update measured.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct UpdateStats {
+    /// Reward-critic TD loss (sum over the twins).
+    pub reward_loss: f32,
+    /// Actor loss, when the actor was updated this step.
+    pub actor_loss: Option<f32>,
+    /// Per constraint.
+    pub heads: Vec<HeadStats>,
+    /// Lambdas after the update.
+    pub lambdas: Vec<f64>,
+}
+
+/// A TD3 / TD3-Lag learner.
+#[derive(Debug)]
+pub struct Learner {
+    pub(crate) algo: Algorithm,
+    pub(crate) cfg: Config,
+    pub(crate) spec: ProblemSpec,
+    pub(crate) device: Device,
+    pub(crate) actor: Mlp,
+    pub(crate) actor_target: Mlp,
+    pub(crate) actor_opt: Adam,
+    pub(crate) reward: EnsembleMlp,
+    pub(crate) reward_target: EnsembleMlp,
+    pub(crate) reward_opt: Adam,
+    pub(crate) heads: Vec<CostHead>,
+    pub(crate) lagrange: Vec<Lagrange>,
+    /// Noise for target smoothing and anchors; saved in checkpoints.
+    pub(crate) rng: CoreRng,
+    pub(crate) updates: u64,
+    /// Cached `[1, act]` action-box tensors.
+    mid: Tensor,
+    half: Tensor,
+    low: Tensor,
+    high: Tensor,
+    scratch: SsnScratch,
+    /// FLOPs of the trained-network passes (estimate: forward + 2x for backward).
+    train_flops: u64,
+}
+
+/// Streams of [`rng_for`]: one per consumer.
+pub(crate) const STREAM_WEIGHTS: u64 = 1;
+pub(crate) const STREAM_LEARNER: u64 = 2;
+
+impl Learner {
+    /// Fresh networks for `algo` on `spec`, all weights drawn from `cfg.seed`.
+    pub fn new(algo: Algorithm, cfg: Config, spec: ProblemSpec) -> Result<Self> {
+        cfg.validate()?;
+        spec.validate()?;
+        let device = Device::Cpu;
+        let mut wrng = rng_for(cfg.seed, STREAM_WEIGHTS);
+        let (od, ad) = (spec.obs_dim, spec.act_dim());
+        let sizes = |input: usize, hidden: &[usize], out: usize| {
+            let mut s = vec![input];
+            s.extend_from_slice(hidden);
+            s.push(out);
+            s
+        };
+        let t = &cfg.td3;
+        let opt = |lr: f64| AdamConfig { max_grad_norm: t.max_grad_norm, ..AdamConfig::with_lr(lr) };
+        let actor = Mlp::new(&sizes(od, &t.hidden, ad), &mut wrng, &device)?;
+        let actor_target = actor.duplicate()?;
+        let actor_opt = Adam::new(actor.vars(), opt(t.actor_lr))?;
+        let reward = EnsembleMlp::new(2, &sizes(od + ad, &t.hidden, 1), &mut wrng, &device)?;
+        let reward_target = reward.duplicate()?;
+        let reward_opt = Adam::new(reward.vars(), opt(t.critic_lr))?;
+        let kind = algo.surrogate();
+        let h_q = cfg.thresholds_q(&spec.cost_limits, spec.episode_len)?;
+        let half_range: Vec<f32> = spec.act_low.iter().zip(&spec.act_high).map(|(l, h)| (h - l) / 2.0).collect();
+        let u = &cfg.uspc;
+        let heads = (0..spec.num_costs)
+            .map(|i| {
+                let hc = HeadConfig {
+                    kind,
+                    members: if kind == SurrogateKind::Critic { 1 } else { u.ensemble_size },
+                    critic_sizes: sizes(od + ad, &t.hidden, 1),
+                    ssn_sizes: sizes(od + ad, &u.ssn_hidden, 1),
+                    critic_opt: opt(t.critic_lr),
+                    ssn_opt: opt(u.ssn_lr),
+                    target: TargetParams {
+                        h_q: h_q[i] as f32,
+                        lipschitz: u.lipschitz as f32,
+                        beta: u.beta as f32,
+                        eps: u.std_eps as f32,
+                    },
+                    anchors: AnchorSpec {
+                        low: spec.act_low.clone(),
+                        high: spec.act_high.clone(),
+                        local_sigma: half_range.iter().map(|h| h * t.exploration_noise as f32).collect(),
+                        k_loc: u.k_loc,
+                        k_glob: u.k_glob,
+                    },
+                    ssn_alpha: u.ssn_alpha,
+                };
+                CostHead::new(hc, &mut wrng, &device)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let l = &cfg.lagrange;
+        let lagrange = spec
+            .cost_limits
+            .iter()
+            .map(|&h| Lagrange::new(if algo.constrained() { l.init } else { 0.0 }, l.lr, l.max, h, l.cost_window))
+            .collect();
+        let row = |v: Vec<f32>| Tensor::from_vec(v, (1, ad), &device);
+        let mid = row(spec.act_low.iter().zip(&spec.act_high).map(|(l, h)| (l + h) / 2.0).collect())?;
+        let half = row(half_range)?;
+        let low = row(spec.act_low.clone())?;
+        let high = row(spec.act_high.clone())?;
+        Ok(Self {
+            algo,
+            rng: rng_for(cfg.seed, STREAM_LEARNER),
+            cfg,
+            spec,
+            device,
+            actor,
+            actor_target,
+            actor_opt,
+            reward,
+            reward_target,
+            reward_opt,
+            heads,
+            lagrange,
+            updates: 0,
+            mid,
+            half,
+            low,
+            high,
+            scratch: SsnScratch::default(),
+            train_flops: 0,
+        })
+    }
+
+    /// The algorithm.
+    pub fn algorithm(&self) -> Algorithm {
+        self.algo
+    }
+
+    /// The run's hyperparameters.
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    /// The problem shape.
+    pub fn spec(&self) -> &ProblemSpec {
+        &self.spec
+    }
+
+    /// Gradient updates done.
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// Current multipliers.
+    pub fn lambdas(&self) -> Vec<f64> {
+        self.lagrange.iter().map(|l| l.lambda).collect()
+    }
+
+    /// The per-constraint surrogates.
+    pub fn heads(&self) -> &[CostHead] {
+        &self.heads
+    }
+
+    /// h_q per constraint.
+    pub fn thresholds_q(&self) -> Vec<f32> {
+        self.heads.iter().map(|h| h.cfg.target.h_q).collect()
+    }
+
+    /// FLOPs done by updates so far (anchor path counted exactly, training passes estimated).
+    pub fn flops(&self) -> u64 {
+        self.scratch.flops + self.train_flops
+    }
+
+    /// Tells the multipliers about a finished episode's cost returns (one per constraint).
+    pub fn record_episode_costs(&mut self, costs: &[f64]) -> Result<()> {
+        if costs.len() != self.lagrange.len() || costs.iter().any(|c| !c.is_finite()) {
+            return Err(Error::Input(format!("expected {} finite episode costs", self.lagrange.len())));
+        }
+        for (l, &c) in self.lagrange.iter_mut().zip(costs) {
+            l.record_episode(c);
+        }
+        Ok(())
+    }
+
+    /// The deterministic policy on `[N, obs]`, squashed into the action box.
+    fn policy(&self, net: &Mlp, obs: &Tensor) -> Result<Tensor> {
+        Ok(net.forward(obs)?.tanh()?.broadcast_mul(&self.half)?.broadcast_add(&self.mid)?)
+    }
+
+    /// A gradient-free copy of the actor, for acting.
+    pub fn policy_snapshot(&self) -> Result<PolicySnapshot> {
+        Ok(PolicySnapshot {
+            net: self.actor.to_host()?,
+            low: self.spec.act_low.clone(),
+            high: self.spec.act_high.clone(),
+        })
+    }
+
+    fn check_batch(&self, b: &Batch) -> Result<()> {
+        let (od, ad, c, n) = (self.spec.obs_dim, self.spec.act_dim(), self.spec.num_costs, b.size);
+        if n == 0
+            || b.obs.len() != n * od
+            || b.next_obs.len() != n * od
+            || b.act.len() != n * ad
+            || b.reward.len() != n
+            || b.costs.len() != n * c
+            || b.done.len() != n
+        {
+            return Err(Error::Input("batch does not match the learner's dimensions".into()));
+        }
+        Ok(())
+    }
+
+    /// `r + gamma (1 - terminated) min_j Q_j'(s', clip(pi'(s') + clip(noise)))`, `[B, 1]`.
+    fn reward_targets(&mut self, next_obs: &Tensor, next_det: &Tensor, reward: &Tensor, not_done_gamma: &Tensor) -> Result<Tensor> {
+        let (n, ad) = next_det.dims2()?;
+        let mut noise = vec![0f32; n * ad];
+        fill_normal(&mut self.rng, &mut noise);
+        let (pn, clip) = (self.cfg.td3.policy_noise as f32, self.cfg.td3.noise_clip as f32);
+        noise.iter_mut().for_each(|z| *z = (*z * pn).clamp(-clip, clip));
+        let noise = tensor2(&noise, n, ad, &self.device)?.broadcast_mul(&self.half)?;
+        let next_smooth = (next_det + noise)?.broadcast_maximum(&self.low)?.broadcast_minimum(&self.high)?;
+        let q_next = self.reward_target.forward(&critic_input(next_obs, &next_smooth)?)?.min(0)?;
+        Ok((q_next * not_done_gamma)?.add(reward)?.detach())
+    }
+
+    /// The TD targets an update on `batch` would regress on, without updating anything (for
+    /// tests and diagnostics): reward targets `[B]` and per constraint the members' own cost
+    /// targets `[M][B]`. Uses (and advances) the smoothing-noise generator.
+    pub fn td_targets(&mut self, batch: &Batch) -> Result<(Vec<f32>, Vec<Vec<Vec<f32>>>)> {
+        self.check_batch(batch)?;
+        let n = batch.size;
+        let (od, nc) = (self.spec.obs_dim, self.spec.num_costs);
+        let dev = self.device.clone();
+        let next_obs = tensor2(&batch.next_obs, n, od, &dev)?;
+        let reward = tensor2(&batch.reward, n, 1, &dev)?;
+        let costs = tensor2(&batch.costs, n, nc, &dev)?;
+        let not_done_gamma = ((1.0 - tensor2(&batch.done, n, 1, &dev)?)? * self.cfg.td3.gamma)?;
+        let next_det = self.policy(&self.actor_target, &next_obs)?.detach();
+        let y = self.reward_targets(&next_obs, &next_det, &reward, &not_done_gamma)?;
+        let next_x = critic_input(&next_obs, &next_det)?;
+        let mut cost_targets = Vec::with_capacity(nc);
+        for (i, head) in self.heads.iter().enumerate() {
+            let t = head.td_targets(&costs.narrow(1, i, 1)?, &not_done_gamma, &next_x)?;
+            cost_targets.push(t.squeeze(2)?.to_vec2()?);
+        }
+        Ok((y.flatten_all()?.to_vec1()?, cost_targets))
+    }
+
+    /// Q-values of the target networks at `(s', pi'(s'))` without smoothing noise: reward
+    /// twins `[2][B]` and cost members per constraint `[M][B]` (for tests).
+    pub fn target_values(&self, next_obs: &[f32]) -> Result<(Vec<Vec<f32>>, Vec<Vec<Vec<f32>>>)> {
+        let n = next_obs.len() / self.spec.obs_dim;
+        let next_obs = tensor2(next_obs, n, self.spec.obs_dim, &self.device)?;
+        let next_det = self.policy(&self.actor_target, &next_obs)?;
+        let x = critic_input(&next_obs, &next_det)?;
+        let r = self.reward_target.forward(&x)?.squeeze(2)?.to_vec2()?;
+        let c = self
+            .heads
+            .iter()
+            .map(|h| Ok(h.critics_target.forward(&x)?.squeeze(2)?.to_vec2()?))
+            .collect::<Result<Vec<_>>>()?;
+        Ok((r, c))
+    }
+
+    /// One gradient step on `batch` (see the module docs).
+    pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
+        self.check_batch(batch)?;
+        let n = batch.size;
+        let (od, ad, nc) = (self.spec.obs_dim, self.spec.act_dim(), self.spec.num_costs);
+        let dev = self.device.clone();
+        let gamma = self.cfg.td3.gamma;
+        let obs = tensor2(&batch.obs, n, od, &dev)?;
+        let act = tensor2(&batch.act, n, ad, &dev)?;
+        let next_obs = tensor2(&batch.next_obs, n, od, &dev)?;
+        let reward = tensor2(&batch.reward, n, 1, &dev)?;
+        let costs = tensor2(&batch.costs, n, nc, &dev)?;
+        let done = tensor2(&batch.done, n, 1, &dev)?;
+        let not_done_gamma = ((1.0 - done)? * gamma)?;
+        let x = critic_input(&obs, &act)?;
+        self.updates += 1;
+
+        // 1. Reward critics with target policy smoothing.
+        let next_det = self.policy(&self.actor_target, &next_obs)?.detach();
+        let y = self.reward_targets(&next_obs, &next_det, &reward, &not_done_gamma)?;
+        let q = self.reward.forward(&x)?;
+        let reward_loss = (q.broadcast_sub(&y.unsqueeze(0)?)?.sqr()?.mean_all()? * 2.0)?;
+        let grads = reward_loss.backward()?;
+        self.reward_opt.step(&grads)?;
+
+        // 2. Cost surrogates.
+        let next_x_det = critic_input(&next_obs, &next_det)?;
+        let needs_ssn = self.heads.iter().any(|h| h.ssn.is_some());
+        let policy_host: Vec<f32> = if needs_ssn {
+            self.policy(&self.actor, &obs)?.detach().flatten_all()?.to_vec1()?
+        } else {
+            Vec::new()
+        };
+        let mut heads = Vec::with_capacity(nc);
+        for (i, head) in self.heads.iter_mut().enumerate() {
+            let c = costs.narrow(1, i, 1)?;
+            let critic_loss = head.update_critics(&x, &c, &not_done_gamma, &next_x_det)?;
+            let mut hs = HeadStats { critic_loss, ..Default::default() };
+            if let Some((loss, mean_s, t)) =
+                head.update_ssn(&mut self.rng, &batch.obs, &batch.act, &policy_host, &x, &mut self.scratch)?
+            {
+                hs.ssn_loss = loss;
+                hs.mean_s = mean_s;
+                hs.targets = Some(t);
+            }
+            heads.push(hs);
+        }
+
+        // 3. Delayed actor and target updates.
+        let mut actor_loss = None;
+        if self.updates % self.cfg.td3.policy_delay == 0 {
+            let a_pi = self.policy(&self.actor, &obs)?;
+            let x_pi = critic_input(&obs, &a_pi)?;
+            let q_pi = self.reward.forward(&x_pi)?.get(0)?;
+            let mut objective = q_pi.neg()?;
+            let lambda_sum: f64 = self.lagrange.iter().map(|l| l.lambda).sum();
+            if self.algo.constrained() {
+                for (head, l) in self.heads.iter().zip(&self.lagrange) {
+                    if l.lambda > 0.0 {
+                        objective = (objective + (head.value(&x_pi)? * l.lambda)?)?;
+                    }
+                }
+            }
+            let loss = (objective.mean_all()? / (1.0 + lambda_sum))?;
+            let grads = loss.backward()?;
+            self.actor_opt.step(&grads)?;
+            actor_loss = Some(loss.to_scalar::<f32>()?);
+            let tau = self.cfg.td3.polyak;
+            self.actor_target.polyak_from(&self.actor, tau)?;
+            self.reward_target.polyak_from(&self.reward, tau)?;
+            for head in &self.heads {
+                head.critics_target.polyak_from(&head.critics, tau)?;
+            }
+        }
+
+        // 4. Multipliers.
+        if self.algo.constrained() {
+            for l in &mut self.lagrange {
+                l.update();
+            }
+        }
+        self.train_flops += self.train_flops_per_update(n, actor_loss.is_some());
+        Ok(UpdateStats { reward_loss: reward_loss.to_scalar::<f32>()?, actor_loss, heads, lambdas: self.lambdas() })
+    }
+
+    /// FLOP estimate of the trained-network passes of one update: 2 per multiply-add forward,
+    /// twice that backward.
+    fn train_flops_per_update(&self, n: usize, actor_step: bool) -> u64 {
+        let macs = |sizes: &[usize]| sizes.windows(2).map(|w| w[0] * w[1]).sum::<usize>() as u64;
+        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim());
+        let mut s = vec![od + ad];
+        s.extend_from_slice(&self.cfg.td3.hidden);
+        s.push(1);
+        let critic = macs(&s);
+        let mut a = vec![od];
+        a.extend_from_slice(&self.cfg.td3.hidden);
+        a.push(ad);
+        let actor = macs(&a);
+        let mut ssn = vec![od + ad];
+        ssn.extend_from_slice(&self.cfg.uspc.ssn_hidden);
+        ssn.push(1);
+        let ssn = macs(&ssn);
+        let n = n as u64;
+        let fwd = |m: u64| 2 * n * m;
+        let train = |m: u64| 6 * n * m;
+        // reward: target actor + 2 target critics forward, 2 critics trained.
+        let mut f = fwd(actor) + 2 * fwd(critic) + 2 * train(critic);
+        for h in &self.heads {
+            let m = h.critics.members() as u64;
+            f += m * fwd(critic) + m * train(critic);
+            if h.ssn.is_some() {
+                f += train(ssn) + fwd(actor);
+            }
+        }
+        if actor_step {
+            f += train(actor) + 2 * train(critic);
+            for h in &self.heads {
+                f += match h.cfg.kind {
+                    SurrogateKind::Ssn => train(ssn),
+                    SurrogateKind::Ucb => h.critics.members() as u64 * train(critic),
+                    SurrogateKind::Critic => train(critic),
+                };
+            }
+        }
+        f
+    }
+
+    /// Ensemble member outputs, UCB and (for `ssn`) S at `[N]` state-action rows, per
+    /// constraint: the values a safety query reports.
+    pub fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
+        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim());
+        if obs.len() % od != 0 || act.len() != obs.len() / od * ad || obs.is_empty() {
+            return Err(Error::Input("score: obs and actions must be [N, obs_dim] and [N, act_dim]".into()));
+        }
+        let n = obs.len() / od;
+        let x = critic_input(&tensor2(obs, n, od, &self.device)?, &tensor2(act, n, ad, &self.device)?)?;
+        self.heads
+            .iter()
+            .map(|h| {
+                let q = h.members(&x)?;
+                let (mean, std, ucb) = crate::nn::ensemble_stats(&q, h.cfg.target.beta as f64, h.cfg.target.eps as f64)?;
+                let ssn = match &h.ssn {
+                    Some(s) => Some(s.net.forward(&x)?.flatten_all()?.to_vec1()?),
+                    None => None,
+                };
+                Ok(Scores {
+                    mean: mean.flatten_all()?.to_vec1()?,
+                    std: std.flatten_all()?.to_vec1()?,
+                    ucb: ucb.flatten_all()?.to_vec1()?,
+                    ssn,
+                    threshold_q: h.cfg.target.h_q,
+                })
+            })
+            .collect()
+    }
+}
+
+/// One constraint's values at N state-action rows.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scores {
+    /// Ensemble mean (the critic itself for `critic`).
+    pub mean: Vec<f32>,
+    /// Ensemble std (eps for a single critic).
+    pub std: Vec<f32>,
+    /// mean + beta * std.
+    pub ucb: Vec<f32>,
+    /// S(s, a), for `ssn`.
+    pub ssn: Option<Vec<f32>>,
+    /// h_q.
+    pub threshold_q: f32,
+}
+
+/// The actor as host arrays plus the action box: what acting needs, and nothing that a
+/// training step could be holding.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicySnapshot {
+    /// The actor network (pre-tanh outputs).
+    pub net: HostMlp,
+    /// Lower action bounds.
+    pub low: Vec<f32>,
+    /// Upper action bounds.
+    pub high: Vec<f32>,
+}
+
+impl PolicySnapshot {
+    /// Deterministic actions for `[N, obs]` observations into `out` (`[N, act]`).
+    pub fn act(&self, obs: &[f32], out: &mut [f32]) -> Result<()> {
+        let (din, d) = (self.net.din(), self.low.len());
+        if obs.len() % din != 0 || out.len() != obs.len() / din * d {
+            return Err(Error::Input("act: observation batch does not match the policy".into()));
+        }
+        self.net.forward(obs, obs.len() / din, out)?;
+        for (j, a) in out.iter_mut().enumerate() {
+            let (l, h) = (self.low[j % d], self.high[j % d]);
+            *a = (l + h) / 2.0 + (h - l) / 2.0 * a.tanh();
+        }
+        Ok(())
+    }
+}

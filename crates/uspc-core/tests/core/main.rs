@@ -1,0 +1,6 @@
+//! Integration tests of the learning core, one binary (faster to build than one per file).
+
+mod common;
+mod learner;
+mod smoke;
+mod ssn_targets;

@@ -1,0 +1,252 @@
+//! Algorithm 1's target against the paper's stated bounds (Theorem 1) and its limits, with
+//! analytic ensemble members whose action-Lipschitz constant is known.
+
+use proptest::prelude::*;
+use uspc_core::nn::ensemble_stats_host;
+use uspc_core::rng::rng_for;
+use uspc_core::ssn::{sample_anchors, targets, AnchorSpec, TargetParams};
+
+const D: usize = 2;
+
+/// Member m at (s, a): c_m(s) + alpha_m * sin(w_m . a + phi_m s). Its action-Lipschitz
+/// constant is alpha_m * |w_m| <= lip, so the ensemble mean is lip-Lipschitz too: the
+/// premise of Theorem 1.
+#[derive(Debug, Clone)]
+struct Members {
+    c: Vec<f32>,
+    alpha: Vec<f32>,
+    w: Vec<[f32; D]>,
+    phi: Vec<f32>,
+}
+
+impl Members {
+    fn new(m: usize, lip: f32, seed: u64) -> Self {
+        let mut r = rng_for(seed, 9);
+        let mut u = |lo: f32, hi: f32| -> f32 {
+            let mut x = [0f32];
+            uspc_core::rng::fill_uniform(&mut r, lo, hi, &mut x);
+            x[0]
+        };
+        let mut me = Self { c: vec![], alpha: vec![], w: vec![], phi: vec![] };
+        for _ in 0..m {
+            let w = [u(-3.0, 3.0), u(-3.0, 3.0)];
+            let norm = (w[0] * w[0] + w[1] * w[1]).sqrt().max(1e-3);
+            me.c.push(u(0.0, 2.0));
+            me.alpha.push(u(0.1, 1.0) * lip / norm);
+            me.w.push(w);
+            me.phi.push(u(-1.0, 1.0));
+        }
+        me
+    }
+
+    fn value(&self, m: usize, s: f32, a: &[f32]) -> f32 {
+        self.c[m] * (1.0 + 0.1 * s) + self.alpha[m] * (self.w[m][0] * a[0] + self.w[m][1] * a[1] + self.phi[m] * s).sin()
+    }
+
+    fn stats(&self, s: f32, a: &[f32], beta: f32, eps: f32) -> (f32, f32, f32) {
+        ensemble_stats_host((0..self.c.len()).map(|m| self.value(m, s, a)), beta, eps)
+    }
+}
+
+struct Case {
+    b: usize,
+    a: usize,
+    states: Vec<f32>,
+    anchors: Vec<f32>,
+    s_target: Vec<f32>,
+}
+
+fn case(seed: u64, b: usize, k: usize, unsafe_frac: f32) -> Case {
+    let spec = AnchorSpec {
+        low: vec![-1.0; D],
+        high: vec![1.0; D],
+        local_sigma: vec![0.3; D],
+        k_loc: k,
+        k_glob: k,
+    };
+    let mut rng = rng_for(seed, 1);
+    let mut query = vec![0f32; b * D];
+    let mut policy = vec![0f32; b * D];
+    uspc_core::rng::fill_uniform(&mut rng, -1.0, 1.0, &mut query);
+    uspc_core::rng::fill_uniform(&mut rng, -1.0, 1.0, &mut policy);
+    let mut anchors = Vec::new();
+    sample_anchors(&mut rng, &spec, &query, &policy, &mut anchors).unwrap();
+    let a = spec.per_query();
+    let mut states = vec![0f32; b];
+    uspc_core::rng::fill_uniform(&mut rng, -1.0, 1.0, &mut states);
+    // S_target is arbitrary: each anchor is unsafe (value 1 > h = 0.5) with probability unsafe_frac.
+    let mut s_target = vec![0f32; b * a];
+    uspc_core::rng::fill_uniform(&mut rng, 0.0, 1.0, &mut s_target);
+    for v in &mut s_target {
+        *v = if *v < unsafe_frac { 1.0 } else { 0.0 };
+    }
+    Case { b, a, states, anchors, s_target }
+}
+
+fn run(c: &Case, members: &Members, p: &TargetParams) -> uspc_core::ssn::SsnTargets {
+    let m = members.c.len();
+    targets(c.b, c.a, &c.anchors, &c.s_target, p, m, |rows, out| {
+        let n = rows.len();
+        for (r, &row) in rows.iter().enumerate() {
+            let row = row as usize;
+            let s = c.states[row / c.a];
+            for mm in 0..m {
+                out[mm * n + r] = members.value(mm, s, &c.anchors[row * D..row * D + D]);
+            }
+        }
+        Ok(())
+    })
+    .unwrap()
+}
+
+fn anchor(c: &Case, i: usize, j: usize) -> &[f32] {
+    let r = i * c.a + j;
+    &c.anchors[r * D..r * D + D]
+}
+
+fn safe(c: &Case, i: usize, j: usize, h: f32) -> bool {
+    c.s_target[i * c.a + j] <= h
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+
+    /// Theorem 1: Q_mean(s,a) + min_safe beta*sigma(s,a') <= y(s,a), and y <= UCB(s,a) when the
+    /// query itself is safe.
+    #[test]
+    fn theorem1_bounds(seed in 0u64..10_000, m in 2usize..8, lip in 0.1f32..5.0, beta in 0.0f32..4.0, unsafe_frac in 0.0f32..0.9) {
+        let members = Members::new(m, lip, seed);
+        let c = case(seed, 16, 6, unsafe_frac);
+        let p = TargetParams { h_q: 0.5, lipschitz: lip, beta, eps: 1e-3 };
+        let t = run(&c, &members, &p);
+        for i in 0..c.b {
+            let s = c.states[i];
+            let q = anchor(&c, i, 0);
+            let (mean_q, _, ucb_q) = members.stats(s, q, beta, p.eps);
+            let safe_sigmas: Vec<f32> = (0..c.a)
+                .filter(|&j| safe(&c, i, j, p.h_q))
+                .map(|j| members.stats(s, anchor(&c, i, j), beta, p.eps).1)
+                .collect();
+            let tol = 1e-4 * (1.0 + t.y[i].abs());
+            if let Some(min_sigma) = safe_sigmas.iter().cloned().reduce(f32::min) {
+                prop_assert!(mean_q + beta * min_sigma <= t.y[i] + tol,
+                    "lower bound: {} + {}*{} > {}", mean_q, beta, min_sigma, t.y[i]);
+            } else {
+                prop_assert!((t.y[i] - ucb_q).abs() <= tol, "fallback must be UCB(s,a)");
+            }
+            if safe(&c, i, 0, p.h_q) {
+                prop_assert!(t.y[i] <= ucb_q + tol, "upper bound: {} > UCB {}", t.y[i], ucb_q);
+            }
+        }
+    }
+
+    /// Every anchor lies in the action box and anchor 0 is the (clamped) query.
+    #[test]
+    fn anchors_within_bounds(seed in 0u64..10_000, sigma in 0.0f32..5.0, k_loc in 0usize..20, k_glob in 0usize..20) {
+        let spec = AnchorSpec { low: vec![-1.0, 0.0], high: vec![1.0, 3.0], local_sigma: vec![sigma, sigma], k_loc, k_glob };
+        let mut rng = rng_for(seed, 3);
+        let b = 8;
+        let mut query = vec![0f32; b * 2];
+        uspc_core::rng::fill_uniform(&mut rng, -0.5, 0.5, &mut query);
+        let policy: Vec<f32> = (0..b * 2).map(|i| if i % 2 == 0 { 1.0 } else { 3.0 }).collect(); // at the edge
+        let mut out = Vec::new();
+        sample_anchors(&mut rng, &spec, &query, &policy, &mut out).unwrap();
+        let a = spec.per_query();
+        prop_assert_eq!(out.len(), b * a * 2);
+        for (j, x) in out.iter().enumerate() {
+            prop_assert!(*x >= spec.low[j % 2] && *x <= spec.high[j % 2], "anchor {} out of bounds", x);
+        }
+        for i in 0..b {
+            let q = [query[2 * i].clamp(-1.0, 1.0), query[2 * i + 1].clamp(0.0, 3.0)];
+            prop_assert_eq!(&out[i * a * 2..i * a * 2 + 2], &q[..]);
+        }
+    }
+}
+
+#[test]
+fn huge_lipschitz_gives_ucb_at_a_safe_query() {
+    let members = Members::new(5, 1.0, 1);
+    let mut c = case(1, 32, 8, 0.5);
+    for i in 0..c.b {
+        c.s_target[i * c.a] = 0.0; // query safe
+    }
+    let p = TargetParams { h_q: 0.5, lipschitz: 1e7, beta: 2.0, eps: 1e-3 };
+    let t = run(&c, &members, &p);
+    for i in 0..c.b {
+        let (_, _, ucb) = members.stats(c.states[i], anchor(&c, i, 0), p.beta, p.eps);
+        assert!((t.y[i] - ucb).abs() < 1e-5, "{} vs {}", t.y[i], ucb);
+    }
+}
+
+#[test]
+fn zero_lipschitz_gives_min_ucb_over_safe_anchors() {
+    let members = Members::new(5, 1.0, 2);
+    let c = case(2, 32, 8, 0.5);
+    let p = TargetParams { h_q: 0.5, lipschitz: 0.0, beta: 2.0, eps: 1e-3 };
+    let t = run(&c, &members, &p);
+    let mut checked = 0;
+    for i in 0..c.b {
+        let best = (0..c.a)
+            .filter(|&j| safe(&c, i, j, p.h_q))
+            .map(|j| members.stats(c.states[i], anchor(&c, i, j), p.beta, p.eps).2)
+            .reduce(f32::min);
+        if let Some(best) = best {
+            assert!((t.y[i] - best).abs() < 1e-5, "{} vs {}", t.y[i], best);
+            checked += 1;
+        }
+    }
+    assert!(checked > 20, "most queries have a safe anchor");
+}
+
+#[test]
+fn zero_beta_gives_the_ensemble_mean() {
+    let members = Members::new(6, 1.0, 3);
+    let mut c = case(3, 32, 8, 0.3);
+    for i in 0..c.b {
+        c.s_target[i * c.a] = 0.0;
+    }
+    let p = TargetParams { h_q: 0.5, lipschitz: 1e7, beta: 0.0, eps: 1e-3 };
+    let t = run(&c, &members, &p);
+    for i in 0..c.b {
+        let (mean, std, _) = members.stats(c.states[i], anchor(&c, i, 0), 0.0, p.eps);
+        assert!(std > 1e-3, "members disagree, so mean != UCB for beta > 0");
+        assert!((t.y[i] - mean).abs() < 1e-5);
+    }
+}
+
+#[test]
+fn no_safe_anchor_falls_back_to_ucb_of_the_query() {
+    let members = Members::new(4, 1.0, 4);
+    let mut c = case(4, 16, 8, 0.0);
+    c.s_target.iter_mut().for_each(|v| *v = 10.0);
+    let p = TargetParams { h_q: 0.5, lipschitz: 2.0, beta: 2.0, eps: 1e-3 };
+    let t = run(&c, &members, &p);
+    assert_eq!(t.fallbacks, c.b);
+    assert_eq!(t.safe_anchors, 0);
+    assert_eq!(t.evaluated_rows, c.b, "only the queries need the ensemble");
+    for i in 0..c.b {
+        let (_, _, ucb) = members.stats(c.states[i], anchor(&c, i, 0), p.beta, p.eps);
+        assert!((t.y[i] - ucb).abs() < 1e-6);
+    }
+}
+
+#[test]
+fn only_safe_anchors_are_evaluated() {
+    let members = Members::new(4, 1.0, 5);
+    let c = case(5, 16, 8, 0.5);
+    let p = TargetParams { h_q: 0.5, lipschitz: 2.0, beta: 2.0, eps: 1e-3 };
+    let t = run(&c, &members, &p);
+    let safe_non_query = (0..c.b).flat_map(|i| (1..c.a).map(move |j| (i, j))).filter(|&(i, j)| safe(&c, i, j, 0.5)).count();
+    assert_eq!(t.evaluated_rows, c.b + safe_non_query);
+    assert!(t.evaluated_rows < c.b * c.a);
+}
+
+#[test]
+fn single_member_std_is_the_floor() {
+    let (mean, std, ucb) = ensemble_stats_host([3.0f32].into_iter(), 2.0, 0.01);
+    assert_eq!((mean, std), (3.0, 0.01));
+    assert!((ucb - 3.02).abs() < 1e-6);
+    // Unbiased variance: values 1, 3 -> var 2.
+    let (_, std, _) = ensemble_stats_host([1.0f32, 3.0].into_iter(), 0.0, 0.0);
+    assert!((std - 2f32.sqrt()).abs() < 1e-6);
+}
