@@ -62,9 +62,9 @@ impl Linear {
         })
     }
 
-    /// `act(x w + b)` as one fused op, `act` a ReLU if `relu` else the identity.
     fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
-        Ok(fused::linear(x, self.w.as_tensor(), self.b.as_tensor(), relu)?)
+        let y = x.matmul(self.w.as_tensor())?.broadcast_add(self.b.as_tensor())?;
+        Ok(if relu { y.relu()? } else { y })
     }
 }
 
@@ -192,10 +192,16 @@ impl EnsembleMlp {
     /// The same input for every member: `[N, in] -> [M, N, out]`. The first layer reads the
     /// shared `[N, in]` input directly (no per-member copy); each layer is one fused op.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        x.dims2()?;
-        let mut h = x.clone();
+        let (n, din) = x.dims2()?;
+        let mut h = x
+            .unsqueeze(0)?
+            .broadcast_as((self.members, n, din))?
+            .contiguous()?;
         for (i, (w, b)) in self.ws.iter().zip(&self.bs).enumerate() {
-            h = fused::linear(&h, w.as_tensor(), b.as_tensor(), i + 1 < self.ws.len())?;
+            h = h.matmul(w.as_tensor())?.broadcast_add(b.as_tensor())?;
+            if i + 1 < self.ws.len() {
+                h = h.relu()?;
+            }
         }
         Ok(h)
     }
