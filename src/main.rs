@@ -12,7 +12,11 @@ use uspc_core::env::ENV_NAMES;
 use uspc_core::trainer::Trainer;
 
 #[derive(Parser, Debug)]
-#[command(name = "uspc", version, about = "Safe RL with Uncertainty-Aware Safety Propagation Critics")]
+#[command(
+    name = "uspc",
+    version,
+    about = "Safe RL with Uncertainty-Aware Safety Propagation Critics"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -61,12 +65,19 @@ fn main() -> Result<()> {
 
 fn resolve_config(args: &TrainArgs) -> Result<Config> {
     if !ENV_NAMES.contains(&args.env.as_str()) {
-        anyhow::bail!("unknown environment {:?}; known: {}", args.env, ENV_NAMES.join(", "));
+        anyhow::bail!(
+            "unknown environment {:?}; known: {}",
+            args.env,
+            ENV_NAMES.join(", ")
+        );
     }
     let mut cfg = Config::for_env(&args.env);
     if let Some(path) = &args.config {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-        cfg = cfg.with_toml(&text).with_context(|| format!("in {}", path.display()))?;
+        let text =
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+        cfg = cfg
+            .with_toml(&text)
+            .with_context(|| format!("in {}", path.display()))?;
     }
     if let Some(steps) = args.steps {
         cfg.train.steps = steps;
@@ -87,7 +98,11 @@ fn train(args: TrainArgs) -> Result<()> {
     }
     let steps = cfg.train.steps;
     let mut trainer = Trainer::new(&args.env, algo, cfg)?;
-    let bar = if args.quiet { ProgressBar::hidden() } else { ProgressBar::new(steps) };
+    let bar = if args.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(steps)
+    };
     bar.set_style(
         ProgressStyle::with_template(
             "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps {per_sec} | {msg}",
@@ -104,14 +119,24 @@ fn train(args: TrainArgs) -> Result<()> {
             p.mean_reward_last10,
             p.mean_cost_last10,
             100.0 * p.violation_rate,
-            p.lambdas.iter().map(|l| format!("{l:.3}")).collect::<Vec<_>>().join(","),
+            p.lambdas
+                .iter()
+                .map(|l| format!("{l:.3}"))
+                .collect::<Vec<_>>()
+                .join(","),
             p.updates,
         ));
     })?;
     bar.finish_and_clear();
     println!(
         "{} on {} (seed {}): {} episodes, {} env steps, {} updates in {:.1}s",
-        summary.algorithm, summary.env, summary.seed, summary.episodes, summary.env_steps, summary.updates, summary.seconds
+        summary.algorithm,
+        summary.env,
+        summary.seed,
+        summary.episodes,
+        summary.env_steps,
+        summary.updates,
+        summary.seconds
     );
     println!(
         "  last 10 episodes: reward {:.3}, cost {:.3} (limit {:?}); violation rate {:.1}%",

@@ -11,14 +11,38 @@ fn train_writes_a_summary_with_the_documented_keys() {
     let dir = tempfile::tempdir().unwrap();
     let summary = dir.path().join("summary.json");
     let out = uspc()
-        .args(["train", "--env", "toy-1d", "--algo", "uspc-td3lag", "--steps", "700", "--seed", "3", "--quiet"])
+        .args([
+            "train",
+            "--env",
+            "toy-1d",
+            "--algo",
+            "uspc-td3lag",
+            "--steps",
+            "700",
+            "--seed",
+            "3",
+            "--quiet",
+        ])
         .arg("--summary-json")
         .arg(&summary)
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
-    for key in ["episodes", "mean_reward_last10", "mean_cost_last10", "violation_rate", "env_steps", "updates", "seconds"] {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+    for key in [
+        "episodes",
+        "mean_reward_last10",
+        "mean_cost_last10",
+        "violation_rate",
+        "env_steps",
+        "updates",
+        "seconds",
+    ] {
         assert!(s.get(key).is_some(), "summary lacks {key}: {s}");
     }
     assert_eq!(s["env_steps"], 700);
@@ -36,7 +60,11 @@ fn config_file_overrides_and_errors_name_the_bad_key() {
     let dir = tempfile::tempdir().unwrap();
     let good = dir.path().join("good.toml");
     std::fs::write(&good, "[uspc]\nbeta = 0.5\n[train]\nsteps = 123\n").unwrap();
-    let out = uspc().args(["train", "--env", "toy-1d", "--print-config", "--config"]).arg(&good).output().unwrap();
+    let out = uspc()
+        .args(["train", "--env", "toy-1d", "--print-config", "--config"])
+        .arg(&good)
+        .output()
+        .unwrap();
     assert!(out.status.success());
     let cfg: toml::Table = String::from_utf8_lossy(&out.stdout).parse().unwrap();
     assert_eq!(cfg["uspc"]["beta"].as_float(), Some(0.5));
@@ -44,20 +72,31 @@ fn config_file_overrides_and_errors_name_the_bad_key() {
 
     let bad = dir.path().join("bad.toml");
     std::fs::write(&bad, "[uspc]\nlipshitz = 3.0\n").unwrap();
-    let out = uspc().args(["train", "--env", "toy-1d", "--config"]).arg(&bad).output().unwrap();
+    let out = uspc()
+        .args(["train", "--env", "toy-1d", "--config"])
+        .arg(&bad)
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("lipshitz"), "{err}");
 
     std::fs::write(&bad, "[td3]\npolicy_delay = 0\n").unwrap();
-    let out = uspc().args(["train", "--env", "toy-1d", "--config"]).arg(&bad).output().unwrap();
+    let out = uspc()
+        .args(["train", "--env", "toy-1d", "--config"])
+        .arg(&bad)
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("td3.policy_delay"));
 }
 
 #[test]
 fn unknown_names_are_clear_errors() {
-    let out = uspc().args(["train", "--env", "cartpole"]).output().unwrap();
+    let out = uspc()
+        .args(["train", "--env", "cartpole"])
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("point-circle"));
     let out = uspc().args(["train", "--algo", "ppo"]).output().unwrap();

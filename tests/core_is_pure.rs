@@ -4,18 +4,21 @@
 
 use std::collections::{BTreeSet, HashMap};
 
-const FORBIDDEN: &[&str] = &["tokio", "tonic", "axum", "hyper", "sqlx", "reqwest", "prost", "tower"];
+const FORBIDDEN: &[&str] = &[
+    "tokio", "tonic", "axum", "hyper", "sqlx", "reqwest", "prost", "tower",
+];
 
 #[test]
 fn uspc_core_depends_on_no_network_database_or_async_crate() {
-    let lock = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/Cargo.lock")).expect("Cargo.lock");
+    let lock = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/Cargo.lock"))
+        .expect("Cargo.lock");
     let lock: toml::Table = lock.parse().expect("Cargo.lock is TOML");
     let packages = lock["package"].as_array().expect("packages");
     // name -> dependency names (lock entries write "name" or "name version").
     let mut deps: HashMap<String, Vec<String>> = HashMap::new();
     for p in packages {
         let name = p["name"].as_str().expect("name").to_string();
-        let ds = p
+        let ds: Vec<String> = p
             .get("dependencies")
             .and_then(|d| d.as_array())
             .map(|d| {
@@ -34,8 +37,14 @@ fn uspc_core_depends_on_no_network_database_or_async_crate() {
             stack.extend(deps.get(&n).cloned().unwrap_or_default());
         }
     }
-    assert!(seen.contains("candle-core"), "the walk found the core's real dependencies");
-    let bad: Vec<_> = seen.iter().filter(|n| FORBIDDEN.contains(&n.as_str())).collect();
+    assert!(
+        seen.contains("candle-core"),
+        "the walk found the core's real dependencies"
+    );
+    let bad: Vec<_> = seen
+        .iter()
+        .filter(|n| FORBIDDEN.contains(&n.as_str()))
+        .collect();
     assert!(bad.is_empty(), "uspc-core pulls in {bad:?}");
 }
 
@@ -53,7 +62,11 @@ fn core_sources_do_not_name_service_crates() {
                 files += 1;
                 let text = std::fs::read_to_string(&path).expect("read");
                 for krate in FORBIDDEN {
-                    assert!(!text.contains(&format!("{krate}::")), "{} mentions {krate}::", path.display());
+                    assert!(
+                        !text.contains(&format!("{krate}::")),
+                        "{} mentions {krate}::",
+                        path.display()
+                    );
                 }
             }
         }

@@ -33,11 +33,14 @@ fn main() -> uspc_core::Result<()> {
     let reps = 20;
     let mut out = vec![0f32; rows];
     for (name, f) in [
-        ("candle forward", &mut |_: &mut Vec<f32>| -> uspc_core::Result<()> {
-            let y = net.forward(&xt)?;
-            std::hint::black_box(y.flatten_all()?.to_vec1::<f32>()?);
-            Ok(())
-        } as &mut dyn FnMut(&mut Vec<f32>) -> uspc_core::Result<()>),
+        (
+            "candle forward",
+            &mut |_: &mut Vec<f32>| -> uspc_core::Result<()> {
+                let y = net.forward(&xt)?;
+                std::hint::black_box(y.flatten_all()?.to_vec1::<f32>()?);
+                Ok(())
+            } as &mut dyn FnMut(&mut Vec<f32>) -> uspc_core::Result<()>,
+        ),
         ("host forward_split", &mut |out: &mut Vec<f32>| {
             let part = host.state_part(&obs, b)?;
             host.forward_split(&part, &idx, &act, out)
@@ -49,7 +52,12 @@ fn main() -> uspc_core::Result<()> {
             f(&mut out)?;
         }
         let s = t.elapsed().as_secs_f64() / reps as f64;
-        println!("{name:<20} {:>7.2} ms  {:>6.1} GFLOP/s (full-input FLOPs {:.2} G)", 1e3 * s, flops / 1e9 / s, flops / 1e9);
+        println!(
+            "{name:<20} {:>7.2} ms  {:>6.1} GFLOP/s (full-input FLOPs {:.2} G)",
+            1e3 * s,
+            flops / 1e9 / s,
+            flops / 1e9
+        );
     }
     Ok(())
 }

@@ -26,8 +26,18 @@ fn shapes() -> Vec<Shape> {
     paper.train.batch_size = 256;
     let small = Config::for_env("point-circle");
     vec![
-        Shape { name: "paper (B256, 256x256, M6, 32+32 anchors, obs28, act2)", obs: 28, act: 2, cfg: paper },
-        Shape { name: "small (B128, 64x64, M6, 16+16 anchors, obs7, act2)", obs: 7, act: 2, cfg: small },
+        Shape {
+            name: "paper (B256, 256x256, M6, 32+32 anchors, obs28, act2)",
+            obs: 28,
+            act: 2,
+            cfg: paper,
+        },
+        Shape {
+            name: "small (B128, 64x64, M6, 16+16 anchors, obs7, act2)",
+            obs: 7,
+            act: 2,
+            cfg: small,
+        },
     ]
 }
 
@@ -41,13 +51,23 @@ fn setup(shape: &Shape, algo: Algorithm) -> (Learner, ReplayBuffer, Batch) {
         cost_limits: vec![25.0],
     };
     let learner = Learner::new(algo, shape.cfg.clone(), spec).expect("learner");
-    let dims = ReplayDims { obs_dim: shape.obs, act_dim: shape.act, num_costs: 1 };
-    let mut buffer = ReplayBuffer::new(dims.clone(), 10_000, 1).expect("buffer");
+    let dims = ReplayDims {
+        obs_dim: shape.obs,
+        act_dim: shape.act,
+        num_costs: 1,
+    };
+    let mut buffer = ReplayBuffer::new(dims, 10_000, 1).expect("buffer");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     for _ in 0..10_000 {
-        let obs: Vec<f32> = (0..shape.obs).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let next: Vec<f32> = (0..shape.obs).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let act: Vec<f32> = (0..shape.act).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let obs: Vec<f32> = (0..shape.obs)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let next: Vec<f32> = (0..shape.obs)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let act: Vec<f32> = (0..shape.act)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
         let cost = [(rng.random::<f32>() < 0.2) as u8 as f32];
         buffer
             .push(&Transition {
@@ -71,7 +91,11 @@ fn report(shape: &Shape, algo: Algorithm) {
         buffer.sample_into(&mut batch).expect("sample");
         learner.update(&batch).expect("update");
     }
-    let n = if shape.cfg.td3.hidden[0] >= 256 { 20 } else { 200 };
+    let n = if shape.cfg.td3.hidden[0] >= 256 {
+        20
+    } else {
+        200
+    };
     let flops0 = learner.flops();
     let t = Instant::now();
     let mut safe = 0.0;
@@ -108,7 +132,11 @@ fn bench(c: &mut Criterion) {
     for shape in shapes() {
         for algo in [Algorithm::Td3Lag, Algorithm::UspcTd3Lag] {
             let (mut learner, mut buffer, mut batch) = setup(&shape, algo);
-            let id = format!("{}/{}", algo.name(), shape.name.split(' ').next().unwrap_or("?"));
+            let id = format!(
+                "{}/{}",
+                algo.name(),
+                shape.name.split(' ').next().unwrap_or("?")
+            );
             g.bench_function(id, |b| {
                 b.iter(|| {
                     buffer.sample_into(&mut batch).expect("sample");

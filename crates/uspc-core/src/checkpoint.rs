@@ -50,7 +50,10 @@ impl Learner {
     }
 
     fn optimizers(&self) -> Vec<(String, &Adam)> {
-        let mut v = vec![("opt.actor".to_string(), &self.actor_opt), ("opt.reward".to_string(), &self.reward_opt)];
+        let mut v = vec![
+            ("opt.actor".to_string(), &self.actor_opt),
+            ("opt.reward".to_string(), &self.reward_opt),
+        ];
         for (i, h) in self.heads.iter().enumerate() {
             v.push((format!("opt.cost{i}.critics"), &h.critic_opt));
             if let Some(s) = &h.ssn {
@@ -76,8 +79,11 @@ impl Learner {
 
     /// Serialises the complete learner state.
     pub fn to_checkpoint(&self) -> Result<Vec<u8>> {
-        let mut tensors: Vec<(String, Tensor)> =
-            self.named_params().into_iter().map(|(n, v)| (n, v.as_tensor().clone())).collect();
+        let mut tensors: Vec<(String, Tensor)> = self
+            .named_params()
+            .into_iter()
+            .map(|(n, v)| (n, v.as_tensor().clone()))
+            .collect();
         let mut optimizer_steps = BTreeMap::new();
         for (name, opt) in self.optimizers() {
             tensors.extend(opt.named_state(&name));
@@ -120,13 +126,19 @@ impl Learner {
             .ok_or_else(|| Error::Checkpoint("no uspc header".into()))?;
         let header: Header = serde_json::from_str(header_json)?;
         if header.format != FORMAT {
-            return Err(Error::Checkpoint(format!("format {:?}, expected {FORMAT:?}", header.format)));
+            return Err(Error::Checkpoint(format!(
+                "format {:?}, expected {FORMAT:?}",
+                header.format
+            )));
         }
         let st = SafeTensors::deserialize(bytes)?;
-        let mut learner = Learner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
+        let mut learner =
+            Learner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
         let device = learner.device.clone();
         let get = |name: &str| -> Result<Tensor> {
-            let view = st.tensor(name).map_err(|_| Error::Checkpoint(format!("missing tensor {name}")))?;
+            let view = st
+                .tensor(name)
+                .map_err(|_| Error::Checkpoint(format!("missing tensor {name}")))?;
             if view.dtype() != Dtype::F32 {
                 return Err(Error::Checkpoint(format!("{name} is not f32")));
             }
@@ -140,7 +152,11 @@ impl Learner {
         for (name, var) in learner.named_params() {
             let t = get(&name)?;
             if t.dims() != var.dims() {
-                return Err(Error::Checkpoint(format!("{name} has shape {:?}, expected {:?}", t.dims(), var.dims())));
+                return Err(Error::Checkpoint(format!(
+                    "{name} has shape {:?}, expected {:?}",
+                    t.dims(),
+                    var.dims()
+                )));
             }
             var.set(&t)?;
         }
@@ -152,7 +168,9 @@ impl Learner {
             opt.restore(&name, step, &get)?;
         }
         if header.lagrange.len() != learner.lagrange.len() {
-            return Err(Error::Checkpoint("multiplier count does not match the constraints".into()));
+            return Err(Error::Checkpoint(
+                "multiplier count does not match the constraints".into(),
+            ));
         }
         learner.lagrange = header.lagrange;
         learner.updates = header.updates;

@@ -55,13 +55,21 @@ impl Algorithm {
             .ok_or_else(|| Error::Unknown {
                 kind: "algorithm",
                 name: name.to_string(),
-                known: Self::ALL.iter().map(|(n, _)| *n).collect::<Vec<_>>().join(", "),
+                known: Self::ALL
+                    .iter()
+                    .map(|(n, _)| *n)
+                    .collect::<Vec<_>>()
+                    .join(", "),
             })
     }
 
     /// The CLI name.
     pub fn name(self) -> &'static str {
-        Self::ALL.iter().find(|(_, a)| *a == self).map(|(n, _)| *n).unwrap_or("?")
+        Self::ALL
+            .iter()
+            .find(|(_, a)| *a == self)
+            .map(|(n, _)| *n)
+            .unwrap_or("?")
     }
 
     /// The surrogate this algorithm trains.
@@ -225,7 +233,13 @@ impl Default for Td3Config {
 
 impl Default for LagrangeConfig {
     fn default() -> Self {
-        Self { init: 0.001, lr: 1e-5, max: None, cost_window: 10, cost_limits: None }
+        Self {
+            init: 0.001,
+            lr: 1e-5,
+            max: None,
+            cost_window: 10,
+            cost_limits: None,
+        }
     }
 }
 
@@ -358,9 +372,15 @@ impl Config {
             return bad("train.batch_size", &format!("must be in 1..={MAX_BATCH}"));
         }
         if t.buffer_capacity == 0 || t.buffer_capacity > MAX_BUFFER {
-            return bad("train.buffer_capacity", &format!("must be in 1..={MAX_BUFFER}"));
+            return bad(
+                "train.buffer_capacity",
+                &format!("must be in 1..={MAX_BUFFER}"),
+            );
         }
-        for (key, sizes) in [("td3.hidden", &d.hidden), ("uspc.ssn_hidden", &u.ssn_hidden)] {
+        for (key, sizes) in [
+            ("td3.hidden", &d.hidden),
+            ("uspc.ssn_hidden", &u.ssn_hidden),
+        ] {
             if sizes.is_empty() || sizes.len() > MAX_LAYERS {
                 return bad(key, &format!("needs 1..={MAX_LAYERS} hidden layers"));
             }
@@ -414,15 +434,24 @@ impl Config {
             return bad("lagrange.cost_window", "must be in 1..=100000");
         }
         if u.ensemble_size == 0 || u.ensemble_size > MAX_MEMBERS {
-            return bad("uspc.ensemble_size", &format!("must be in 1..={MAX_MEMBERS}"));
+            return bad(
+                "uspc.ensemble_size",
+                &format!("must be in 1..={MAX_MEMBERS}"),
+            );
         }
         if u.k_loc > MAX_ANCHORS || u.k_glob > MAX_ANCHORS {
-            return bad("uspc.k_loc / k_glob", &format!("must be at most {MAX_ANCHORS}"));
+            return bad(
+                "uspc.k_loc / k_glob",
+                &format!("must be at most {MAX_ANCHORS}"),
+            );
         }
         if !(unit(u.ssn_alpha) && u.ssn_alpha > 0.0) {
             return bad("uspc.ssn_alpha", "must be in (0, 1]");
         }
-        for (key, v) in [("lagrange.cost_limits", &l.cost_limits), ("uspc.threshold_q", &u.threshold_q)] {
+        for (key, v) in [
+            ("lagrange.cost_limits", &l.cost_limits),
+            ("uspc.threshold_q", &u.threshold_q),
+        ] {
             if let Some(v) = v {
                 if v.is_empty() || v.iter().any(|x| !nonneg(*x)) {
                     return bad(key, "needs one finite value >= 0 per constraint");
@@ -434,7 +463,11 @@ impl Config {
 
     /// Episode cost limits for `num_costs` constraints, given the environment's defaults.
     pub fn cost_limits(&self, env_limits: &[f64], num_costs: usize) -> Result<Vec<f64>> {
-        let limits = self.lagrange.cost_limits.clone().unwrap_or_else(|| env_limits.to_vec());
+        let limits = self
+            .lagrange
+            .cost_limits
+            .clone()
+            .unwrap_or_else(|| env_limits.to_vec());
         if limits.len() != num_costs {
             return Err(Error::Config(format!(
                 "lagrange.cost_limits has {} values but the environment has {num_costs} constraints",
@@ -491,9 +524,18 @@ mod tests {
     fn defaults_are_valid_and_match_the_paper() {
         let c = Config::paper();
         c.validate().unwrap();
-        assert_eq!((c.uspc.ensemble_size, c.uspc.k_loc, c.uspc.k_glob), (6, 32, 32));
-        assert_eq!((c.uspc.beta, c.uspc.lipschitz, c.uspc.ssn_alpha), (2.0, 2.0, 0.005));
-        assert_eq!((c.td3.policy_noise, c.td3.noise_clip, c.td3.policy_delay), (0.2, 0.5, 2));
+        assert_eq!(
+            (c.uspc.ensemble_size, c.uspc.k_loc, c.uspc.k_glob),
+            (6, 32, 32)
+        );
+        assert_eq!(
+            (c.uspc.beta, c.uspc.lipschitz, c.uspc.ssn_alpha),
+            (2.0, 2.0, 0.005)
+        );
+        assert_eq!(
+            (c.td3.policy_noise, c.td3.noise_clip, c.td3.policy_delay),
+            (0.2, 0.5, 2)
+        );
         for env in ["toy-1d", "point-circle", "velocity"] {
             Config::for_env(env).validate().unwrap();
         }
@@ -514,13 +556,25 @@ mod tests {
     #[test]
     fn unknown_keys_and_bad_values_are_errors_that_name_them() {
         let base = Config::for_env("toy-1d");
-        let e = base.with_toml("[uspc]\nbetta = 1.0\n").unwrap_err().to_string();
+        let e = base
+            .with_toml("[uspc]\nbetta = 1.0\n")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("betta"), "{e}");
-        let e = base.with_toml("[td3]\ngamma = 1.5\n").unwrap_err().to_string();
+        let e = base
+            .with_toml("[td3]\ngamma = 1.5\n")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("td3.gamma"), "{e}");
-        let e = base.with_toml("[train]\nbatch_size = \"big\"\n").unwrap_err().to_string();
+        let e = base
+            .with_toml("[train]\nbatch_size = \"big\"\n")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("batch_size"), "{e}");
-        let e = base.with_toml("[train]\nbuffer_capacity = 0\n").unwrap_err().to_string();
+        let e = base
+            .with_toml("[train]\nbuffer_capacity = 0\n")
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("buffer_capacity"), "{e}");
     }
 
@@ -544,6 +598,9 @@ mod tests {
             assert_eq!(Algorithm::from_name(name).unwrap(), a);
             assert_eq!(a.name(), name);
         }
-        assert!(Algorithm::from_name("ppo").unwrap_err().to_string().contains("uspc-td3lag"));
+        assert!(Algorithm::from_name("ppo")
+            .unwrap_err()
+            .to_string()
+            .contains("uspc-td3lag"));
     }
 }

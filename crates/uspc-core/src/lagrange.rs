@@ -54,12 +54,15 @@ impl Lagrange {
 
     /// J_c: the mean cost return of the recent episodes, if any finished yet.
     pub fn mean_episode_cost(&self) -> Option<f64> {
-        (!self.window.is_empty()).then(|| self.window.iter().sum::<f64>() / self.window.len() as f64)
+        (!self.window.is_empty())
+            .then(|| self.window.iter().sum::<f64>() / self.window.len() as f64)
     }
 
     /// One Adam step on `-lambda * (J_c - h)`; no-op before the first episode.
     pub fn update(&mut self) {
-        let Some(jc) = self.mean_episode_cost() else { return };
+        let Some(jc) = self.mean_episode_cost() else {
+            return;
+        };
         let g = -(jc - self.cost_limit);
         let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8f64);
         self.step += 1;

@@ -22,14 +22,14 @@ pub mod nn;
 pub mod rng;
 
 pub use error::{Error, Result};
-pub mod env;
-pub mod replay;
+pub mod checkpoint;
 pub mod config;
+pub mod env;
 pub mod lagrange;
 pub mod optim;
+pub mod replay;
+pub mod runtime;
 pub mod ssn;
 pub mod surrogate;
 pub mod td3lag;
-pub mod checkpoint;
 pub mod trainer;
-pub mod runtime;

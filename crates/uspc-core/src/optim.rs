@@ -26,7 +26,13 @@ pub struct AdamConfig {
 impl AdamConfig {
     /// PyTorch's defaults with the given learning rate and no clipping.
     pub fn with_lr(lr: f64) -> Self {
-        Self { lr, beta1: 0.9, beta2: 0.999, eps: 1e-8, max_grad_norm: None }
+        Self {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            max_grad_norm: None,
+        }
     }
 }
 
@@ -46,9 +52,18 @@ pub struct Adam {
 impl Adam {
     /// Zero moments for `vars`.
     pub fn new(vars: Vec<Var>, cfg: AdamConfig) -> Result<Self> {
-        let m = vars.iter().map(|v| Ok(v.as_tensor().zeros_like()?)).collect::<Result<Vec<_>>>()?;
+        let m = vars
+            .iter()
+            .map(|v| Ok(v.as_tensor().zeros_like()?))
+            .collect::<Result<Vec<_>>>()?;
         let v = m.clone();
-        Ok(Self { cfg, vars, m, v, step: 0 })
+        Ok(Self {
+            cfg,
+            vars,
+            m,
+            v,
+            step: 0,
+        })
     }
 
     /// Steps taken so far.
@@ -76,7 +91,11 @@ impl Adam {
         let step_size = self.cfg.lr / bc1;
         for (i, g) in gs.into_iter().enumerate() {
             let Some(g) = g else { continue };
-            let g = if scale != 1.0 { (g * scale)? } else { g.clone() };
+            let g = if scale != 1.0 {
+                (g * scale)?
+            } else {
+                g.clone()
+            };
             let m = ((&self.m[i] * self.cfg.beta1)? + (&g * (1.0 - self.cfg.beta1))?)?;
             let v = ((&self.v[i] * self.cfg.beta2)? + (g.sqr()? * (1.0 - self.cfg.beta2))?)?;
             let denom = ((v.sqrt()? / bc2.sqrt())? + self.cfg.eps)?;
@@ -99,12 +118,19 @@ impl Adam {
     }
 
     /// Restores moments and step count saved by [`Self::named_state`].
-    pub fn restore(&mut self, prefix: &str, step: u64, get: &dyn Fn(&str) -> Result<Tensor>) -> Result<()> {
+    pub fn restore(
+        &mut self,
+        prefix: &str,
+        step: u64,
+        get: &dyn Fn(&str) -> Result<Tensor>,
+    ) -> Result<()> {
         for i in 0..self.m.len() {
             let m = get(&format!("{prefix}.m{i}"))?;
             let v = get(&format!("{prefix}.v{i}"))?;
             if m.dims() != self.m[i].dims() || v.dims() != self.v[i].dims() {
-                return Err(Error::Checkpoint(format!("{prefix}: moment {i} has the wrong shape")));
+                return Err(Error::Checkpoint(format!(
+                    "{prefix}: moment {i} has the wrong shape"
+                )));
             }
             self.m[i] = m;
             self.v[i] = v;

@@ -30,7 +30,9 @@ pub fn init() {
             libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DECOMMITS, 0);
         }
         if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-            let n = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+            let n = std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1);
             std::env::set_var("RAYON_NUM_THREADS", n.to_string());
         }
     });

@@ -55,7 +55,9 @@ pub fn sample_anchors(
 ) -> Result<()> {
     let d = spec.act_dim();
     if d == 0 || query.len() % d != 0 || policy.len() != query.len() {
-        return Err(Error::Input("anchors: query and policy actions must be [B, act_dim]".into()));
+        return Err(Error::Input(
+            "anchors: query and policy actions must be [B, act_dim]".into(),
+        ));
     }
     let b = query.len() / d;
     let a = spec.per_query();
@@ -164,13 +166,18 @@ pub fn targets(
         if s_target[row] <= p.h_q {
             let q = &anchors[i * a * d..i * a * d + d];
             let x = &anchors[row * d..row * d + d];
-            let dist = q.iter().zip(x).map(|(u, v)| (u - v) * (u - v)).sum::<f32>().sqrt();
+            let dist = q
+                .iter()
+                .zip(x)
+                .map(|(u, v)| (u - v) * (u - v))
+                .sum::<f32>()
+                .sqrt();
             best[i] = best[i].min(ucb + p.lipschitz * dist);
         }
     }
-    for i in 0..b {
-        if best[i].is_finite() {
-            res.y[i] = best[i];
+    for (y, best) in res.y.iter_mut().zip(&best) {
+        if best.is_finite() {
+            *y = *best;
         } else {
             res.fallbacks += 1;
         }

@@ -94,7 +94,13 @@ impl CostHead {
         } else {
             None
         };
-        Ok(Self { cfg, critics, critics_target, critic_opt, ssn })
+        Ok(Self {
+            cfg,
+            critics,
+            critics_target,
+            critic_opt,
+            ssn,
+        })
     }
 
     /// C(s, a) on `[N, obs + act]` inputs, differentiable in the action: `[N, 1]`.
@@ -116,9 +122,17 @@ impl CostHead {
 
     /// Each member's own TD target, `[M, B, 1]`: member m bootstraps from target network m
     /// only (`not_done_gamma` is `gamma * (1 - terminated)`, `[B, 1]`).
-    pub fn td_targets(&self, cost: &Tensor, not_done_gamma: &Tensor, next_x: &Tensor) -> Result<Tensor> {
+    pub fn td_targets(
+        &self,
+        cost: &Tensor,
+        not_done_gamma: &Tensor,
+        next_x: &Tensor,
+    ) -> Result<Tensor> {
         let q_next = self.critics_target.forward(next_x)?.detach();
-        Ok(q_next.broadcast_mul(not_done_gamma)?.broadcast_add(cost)?.detach())
+        Ok(q_next
+            .broadcast_mul(not_done_gamma)?
+            .broadcast_add(cost)?
+            .detach())
     }
 
     /// TD update of every member towards its own target:
@@ -154,7 +168,9 @@ impl CostHead {
         x: &Tensor,
         scratch: &mut SsnScratch,
     ) -> Result<Option<(f32, f32, SsnTargets)>> {
-        let Some(ssn) = self.ssn.as_mut() else { return Ok(None) };
+        let Some(ssn) = self.ssn.as_mut() else {
+            return Ok(None);
+        };
         let spec = &self.cfg.anchors;
         let (d, a) = (spec.act_dim(), spec.per_query());
         let b = act.len() / d;
@@ -163,26 +179,46 @@ impl CostHead {
         let s_host = ssn.target.to_host()?;
         let part = s_host.state_part(obs, b)?;
         scratch.s_vals.resize(b * a, 0.0);
-        s_host.forward_split(&part, &scratch.state_idx, &scratch.anchors, &mut scratch.s_vals)?;
+        s_host.forward_split(
+            &part,
+            &scratch.state_idx,
+            &scratch.anchors,
+            &mut scratch.s_vals,
+        )?;
         let members: Vec<HostMlp> = self.critics.to_host()?;
-        let parts = members.iter().map(|m| m.state_part(obs, b)).collect::<Result<Vec<_>>>()?;
+        let parts = members
+            .iter()
+            .map(|m| m.state_part(obs, b))
+            .collect::<Result<Vec<_>>>()?;
         let anchors = &scratch.anchors;
-        let t = targets(b, a, anchors, &scratch.s_vals, &self.cfg.target, members.len(), |rows, out| {
-            let n = rows.len();
-            let idx: Vec<u32> = rows.iter().map(|&r| r / a as u32).collect();
-            let mut acts = Vec::with_capacity(n * d);
-            for &r in rows {
-                acts.extend_from_slice(&anchors[r as usize * d..(r as usize + 1) * d]);
-            }
-            for (m, (net, part)) in members.iter().zip(&parts).enumerate() {
-                net.forward_split(part, &idx, &acts, &mut out[m * n..(m + 1) * n])?;
-            }
-            Ok(())
-        })?;
+        let t = targets(
+            b,
+            a,
+            anchors,
+            &scratch.s_vals,
+            &self.cfg.target,
+            members.len(),
+            |rows, out| {
+                let n = rows.len();
+                let idx: Vec<u32> = rows.iter().map(|&r| r / a as u32).collect();
+                let mut acts = Vec::with_capacity(n * d);
+                for &r in rows {
+                    acts.extend_from_slice(&anchors[r as usize * d..(r as usize + 1) * d]);
+                }
+                for (m, (net, part)) in members.iter().zip(&parts).enumerate() {
+                    net.forward_split(part, &idx, &acts, &mut out[m * n..(m + 1) * n])?;
+                }
+                Ok(())
+            },
+        )?;
         scratch.flops += 2
-            * (b * a * (d * s_host.layers()[0].dout) + (s_host.macs_per_row() - s_host.layers()[0].din * s_host.layers()[0].dout) * b * a) as u64;
+            * (b * a * (d * s_host.layers()[0].dout)
+                + (s_host.macs_per_row() - s_host.layers()[0].din * s_host.layers()[0].dout)
+                    * b
+                    * a) as u64;
         let m0 = &members[0];
-        let per_row = d * m0.layers()[0].dout + m0.macs_per_row() - m0.layers()[0].din * m0.layers()[0].dout;
+        let per_row =
+            d * m0.layers()[0].dout + m0.macs_per_row() - m0.layers()[0].din * m0.layers()[0].dout;
         scratch.flops += 2 * (members.len() * t.evaluated_rows * per_row) as u64;
         let y = Tensor::from_slice(&t.y, (b, 1), x.device())?;
         let s = ssn.net.forward(x)?;
@@ -197,7 +233,10 @@ impl CostHead {
     /// Every parameter of the head, named under `prefix`.
     pub fn named_vars(&self, prefix: &str) -> Vec<NamedVar<'_>> {
         let mut v = self.critics.named_vars(&format!("{prefix}.critics"));
-        v.extend(self.critics_target.named_vars(&format!("{prefix}.critics_target")));
+        v.extend(
+            self.critics_target
+                .named_vars(&format!("{prefix}.critics_target")),
+        );
         if let Some(ssn) = &self.ssn {
             v.extend(ssn.net.named_vars(&format!("{prefix}.ssn")));
             v.extend(ssn.target.named_vars(&format!("{prefix}.ssn_target")));

@@ -51,18 +51,37 @@ impl ProblemSpec {
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Config(m));
         if self.obs_dim == 0 || self.obs_dim > 1 << 16 {
-            return bad(format!("obs_dim must be in 1..=65536, got {}", self.obs_dim));
+            return bad(format!(
+                "obs_dim must be in 1..=65536, got {}",
+                self.obs_dim
+            ));
         }
-        if self.act_low.is_empty() || self.act_low.len() != self.act_high.len() || self.act_dim() > 1024 {
+        if self.act_low.is_empty()
+            || self.act_low.len() != self.act_high.len()
+            || self.act_dim() > 1024
+        {
             return bad("action bounds must be two equal-length lists of 1..=1024 values".into());
         }
-        if self.act_low.iter().zip(&self.act_high).any(|(l, h)| !(l.is_finite() && h.is_finite() && l < h)) {
+        if self
+            .act_low
+            .iter()
+            .zip(&self.act_high)
+            .any(|(l, h)| !(l.is_finite() && h.is_finite() && l < h))
+        {
             return bad("every action bound must be finite with low < high".into());
         }
         if self.num_costs == 0 || self.num_costs > 64 || self.cost_limits.len() != self.num_costs {
-            return bad(format!("need 1..=64 constraints with one cost limit each, got {} and {}", self.num_costs, self.cost_limits.len()));
+            return bad(format!(
+                "need 1..=64 constraints with one cost limit each, got {} and {}",
+                self.num_costs,
+                self.cost_limits.len()
+            ));
         }
-        if self.cost_limits.iter().any(|h| !(h.is_finite() && *h >= 0.0)) {
+        if self
+            .cost_limits
+            .iter()
+            .any(|h| !(h.is_finite() && *h >= 0.0))
+        {
             return bad("cost limits must be finite and >= 0".into());
         }
         if self.episode_len == 0 {
@@ -132,7 +151,10 @@ impl Learner {
             s
         };
         let t = &cfg.td3;
-        let opt = |lr: f64| AdamConfig { max_grad_norm: t.max_grad_norm, ..AdamConfig::with_lr(lr) };
+        let opt = |lr: f64| AdamConfig {
+            max_grad_norm: t.max_grad_norm,
+            ..AdamConfig::with_lr(lr)
+        };
         let actor = Mlp::new(&sizes(od, &t.hidden, ad), &mut wrng, &device)?;
         let actor_target = actor.duplicate()?;
         let actor_opt = Adam::new(actor.vars(), opt(t.actor_lr))?;
@@ -141,13 +163,22 @@ impl Learner {
         let reward_opt = Adam::new(reward.vars(), opt(t.critic_lr))?;
         let kind = algo.surrogate();
         let h_q = cfg.thresholds_q(&spec.cost_limits, spec.episode_len)?;
-        let half_range: Vec<f32> = spec.act_low.iter().zip(&spec.act_high).map(|(l, h)| (h - l) / 2.0).collect();
+        let half_range: Vec<f32> = spec
+            .act_low
+            .iter()
+            .zip(&spec.act_high)
+            .map(|(l, h)| (h - l) / 2.0)
+            .collect();
         let u = &cfg.uspc;
         let heads = (0..spec.num_costs)
             .map(|i| {
                 let hc = HeadConfig {
                     kind,
-                    members: if kind == SurrogateKind::Critic { 1 } else { u.ensemble_size },
+                    members: if kind == SurrogateKind::Critic {
+                        1
+                    } else {
+                        u.ensemble_size
+                    },
                     critic_sizes: sizes(od + ad, &t.hidden, 1),
                     ssn_sizes: sizes(od + ad, &u.ssn_hidden, 1),
                     critic_opt: opt(t.critic_lr),
@@ -161,7 +192,10 @@ impl Learner {
                     anchors: AnchorSpec {
                         low: spec.act_low.clone(),
                         high: spec.act_high.clone(),
-                        local_sigma: half_range.iter().map(|h| h * t.exploration_noise as f32).collect(),
+                        local_sigma: half_range
+                            .iter()
+                            .map(|h| h * t.exploration_noise as f32)
+                            .collect(),
                         k_loc: u.k_loc,
                         k_glob: u.k_glob,
                     },
@@ -174,10 +208,23 @@ impl Learner {
         let lagrange = spec
             .cost_limits
             .iter()
-            .map(|&h| Lagrange::new(if algo.constrained() { l.init } else { 0.0 }, l.lr, l.max, h, l.cost_window))
+            .map(|&h| {
+                Lagrange::new(
+                    if algo.constrained() { l.init } else { 0.0 },
+                    l.lr,
+                    l.max,
+                    h,
+                    l.cost_window,
+                )
+            })
             .collect();
         let row = |v: Vec<f32>| Tensor::from_vec(v, (1, ad), &device);
-        let mid = row(spec.act_low.iter().zip(&spec.act_high).map(|(l, h)| (l + h) / 2.0).collect())?;
+        let mid = row(spec
+            .act_low
+            .iter()
+            .zip(&spec.act_high)
+            .map(|(l, h)| (l + h) / 2.0)
+            .collect())?;
         let half = row(half_range)?;
         let low = row(spec.act_low.clone())?;
         let high = row(spec.act_high.clone())?;
@@ -248,7 +295,10 @@ impl Learner {
     /// Tells the multipliers about a finished episode's cost returns (one per constraint).
     pub fn record_episode_costs(&mut self, costs: &[f64]) -> Result<()> {
         if costs.len() != self.lagrange.len() || costs.iter().any(|c| !c.is_finite()) {
-            return Err(Error::Input(format!("expected {} finite episode costs", self.lagrange.len())));
+            return Err(Error::Input(format!(
+                "expected {} finite episode costs",
+                self.lagrange.len()
+            )));
         }
         for (l, &c) in self.lagrange.iter_mut().zip(costs) {
             l.record_episode(c);
@@ -258,7 +308,11 @@ impl Learner {
 
     /// The deterministic policy on `[N, obs]`, squashed into the action box.
     fn policy(&self, net: &Mlp, obs: &Tensor) -> Result<Tensor> {
-        Ok(net.forward(obs)?.tanh()?.broadcast_mul(&self.half)?.broadcast_add(&self.mid)?)
+        Ok(net
+            .forward(obs)?
+            .tanh()?
+            .broadcast_mul(&self.half)?
+            .broadcast_add(&self.mid)?)
     }
 
     /// A gradient-free copy of the actor, for acting.
@@ -271,7 +325,12 @@ impl Learner {
     }
 
     fn check_batch(&self, b: &Batch) -> Result<()> {
-        let (od, ad, c, n) = (self.spec.obs_dim, self.spec.act_dim(), self.spec.num_costs, b.size);
+        let (od, ad, c, n) = (
+            self.spec.obs_dim,
+            self.spec.act_dim(),
+            self.spec.num_costs,
+            b.size,
+        );
         if n == 0
             || b.obs.len() != n * od
             || b.next_obs.len() != n * od
@@ -280,28 +339,46 @@ impl Learner {
             || b.costs.len() != n * c
             || b.done.len() != n
         {
-            return Err(Error::Input("batch does not match the learner's dimensions".into()));
+            return Err(Error::Input(
+                "batch does not match the learner's dimensions".into(),
+            ));
         }
         Ok(())
     }
 
     /// `r + gamma (1 - terminated) min_j Q_j'(s', clip(pi'(s') + clip(noise)))`, `[B, 1]`.
-    fn reward_targets(&mut self, next_obs: &Tensor, next_det: &Tensor, reward: &Tensor, not_done_gamma: &Tensor) -> Result<Tensor> {
+    fn reward_targets(
+        &mut self,
+        next_obs: &Tensor,
+        next_det: &Tensor,
+        reward: &Tensor,
+        not_done_gamma: &Tensor,
+    ) -> Result<Tensor> {
         let (n, ad) = next_det.dims2()?;
         let mut noise = vec![0f32; n * ad];
         fill_normal(&mut self.rng, &mut noise);
-        let (pn, clip) = (self.cfg.td3.policy_noise as f32, self.cfg.td3.noise_clip as f32);
-        noise.iter_mut().for_each(|z| *z = (*z * pn).clamp(-clip, clip));
+        let (pn, clip) = (
+            self.cfg.td3.policy_noise as f32,
+            self.cfg.td3.noise_clip as f32,
+        );
+        noise
+            .iter_mut()
+            .for_each(|z| *z = (*z * pn).clamp(-clip, clip));
         let noise = tensor2(&noise, n, ad, &self.device)?.broadcast_mul(&self.half)?;
-        let next_smooth = (next_det + noise)?.broadcast_maximum(&self.low)?.broadcast_minimum(&self.high)?;
-        let q_next = self.reward_target.forward(&critic_input(next_obs, &next_smooth)?)?.min(0)?;
+        let next_smooth = (next_det + noise)?
+            .broadcast_maximum(&self.low)?
+            .broadcast_minimum(&self.high)?;
+        let q_next = self
+            .reward_target
+            .forward(&critic_input(next_obs, &next_smooth)?)?
+            .min(0)?;
         Ok((q_next * not_done_gamma)?.add(reward)?.detach())
     }
 
     /// The TD targets an update on `batch` would regress on, without updating anything (for
     /// tests and diagnostics): reward targets `[B]` and per constraint the members' own cost
     /// targets `[M][B]`. Uses (and advances) the smoothing-noise generator.
-    pub fn td_targets(&mut self, batch: &Batch) -> Result<(Vec<f32>, Vec<Vec<Vec<f32>>>)> {
+    pub fn td_targets(&mut self, batch: &Batch) -> Result<(Vec<f32>, Vec<MemberValues>)> {
         self.check_batch(batch)?;
         let n = batch.size;
         let (od, nc) = (self.spec.obs_dim, self.spec.num_costs);
@@ -323,7 +400,7 @@ impl Learner {
 
     /// Q-values of the target networks at `(s', pi'(s'))` without smoothing noise: reward
     /// twins `[2][B]` and cost members per constraint `[M][B]` (for tests).
-    pub fn target_values(&self, next_obs: &[f32]) -> Result<(Vec<Vec<f32>>, Vec<Vec<Vec<f32>>>)> {
+    pub fn target_values(&self, next_obs: &[f32]) -> Result<(MemberValues, Vec<MemberValues>)> {
         let n = next_obs.len() / self.spec.obs_dim;
         let next_obs = tensor2(next_obs, n, self.spec.obs_dim, &self.device)?;
         let next_det = self.policy(&self.actor_target, &next_obs)?;
@@ -366,7 +443,10 @@ impl Learner {
         let next_x_det = critic_input(&next_obs, &next_det)?;
         let needs_ssn = self.heads.iter().any(|h| h.ssn.is_some());
         let policy_host: Vec<f32> = if needs_ssn {
-            self.policy(&self.actor, &obs)?.detach().flatten_all()?.to_vec1()?
+            self.policy(&self.actor, &obs)?
+                .detach()
+                .flatten_all()?
+                .to_vec1()?
         } else {
             Vec::new()
         };
@@ -374,10 +454,18 @@ impl Learner {
         for (i, head) in self.heads.iter_mut().enumerate() {
             let c = costs.narrow(1, i, 1)?;
             let critic_loss = head.update_critics(&x, &c, &not_done_gamma, &next_x_det)?;
-            let mut hs = HeadStats { critic_loss, ..Default::default() };
-            if let Some((loss, mean_s, t)) =
-                head.update_ssn(&mut self.rng, &batch.obs, &batch.act, &policy_host, &x, &mut self.scratch)?
-            {
+            let mut hs = HeadStats {
+                critic_loss,
+                ..Default::default()
+            };
+            if let Some((loss, mean_s, t)) = head.update_ssn(
+                &mut self.rng,
+                &batch.obs,
+                &batch.act,
+                &policy_host,
+                &x,
+                &mut self.scratch,
+            )? {
                 hs.ssn_loss = loss;
                 hs.mean_s = mean_s;
                 hs.targets = Some(t);
@@ -419,7 +507,12 @@ impl Learner {
             }
         }
         self.train_flops += self.train_flops_per_update(n, actor_loss.is_some());
-        Ok(UpdateStats { reward_loss: reward_loss.to_scalar::<f32>()?, actor_loss, heads, lambdas: self.lambdas() })
+        Ok(UpdateStats {
+            reward_loss: reward_loss.to_scalar::<f32>()?,
+            actor_loss,
+            heads,
+            lambdas: self.lambdas(),
+        })
     }
 
     /// FLOP estimate of the trained-network passes of one update: 2 per multiply-add forward,
@@ -469,15 +562,24 @@ impl Learner {
     pub fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
         let (od, ad) = (self.spec.obs_dim, self.spec.act_dim());
         if obs.len() % od != 0 || act.len() != obs.len() / od * ad || obs.is_empty() {
-            return Err(Error::Input("score: obs and actions must be [N, obs_dim] and [N, act_dim]".into()));
+            return Err(Error::Input(
+                "score: obs and actions must be [N, obs_dim] and [N, act_dim]".into(),
+            ));
         }
         let n = obs.len() / od;
-        let x = critic_input(&tensor2(obs, n, od, &self.device)?, &tensor2(act, n, ad, &self.device)?)?;
+        let x = critic_input(
+            &tensor2(obs, n, od, &self.device)?,
+            &tensor2(act, n, ad, &self.device)?,
+        )?;
         self.heads
             .iter()
             .map(|h| {
                 let q = h.members(&x)?;
-                let (mean, std, ucb) = crate::nn::ensemble_stats(&q, h.cfg.target.beta as f64, h.cfg.target.eps as f64)?;
+                let (mean, std, ucb) = crate::nn::ensemble_stats(
+                    &q,
+                    h.cfg.target.beta as f64,
+                    h.cfg.target.eps as f64,
+                )?;
                 let ssn = match &h.ssn {
                     Some(s) => Some(s.net.forward(&x)?.flatten_all()?.to_vec1()?),
                     None => None,
@@ -493,6 +595,9 @@ impl Learner {
             .collect()
     }
 }
+
+/// Per-member values at N rows: `[M][N]`.
+pub type MemberValues = Vec<Vec<f32>>;
 
 /// One constraint's values at N state-action rows.
 #[derive(Debug, Clone, PartialEq)]
@@ -526,7 +631,9 @@ impl PolicySnapshot {
     pub fn act(&self, obs: &[f32], out: &mut [f32]) -> Result<()> {
         let (din, d) = (self.net.din(), self.low.len());
         if obs.len() % din != 0 || out.len() != obs.len() / din * d {
-            return Err(Error::Input("act: observation batch does not match the policy".into()));
+            return Err(Error::Input(
+                "act: observation batch does not match the policy".into(),
+            ));
         }
         self.net.forward(obs, obs.len() / din, out)?;
         for (j, a) in out.iter_mut().enumerate() {

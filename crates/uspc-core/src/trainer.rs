@@ -141,12 +141,23 @@ impl Trainer {
     /// A trainer for `algo` on the built-in environment `env_name`.
     pub fn new(env_name: &str, algo: Algorithm, cfg: Config) -> Result<Self> {
         cfg.validate()?;
-        let env = make(env_name, rng_for(cfg.seed, STREAM_ENV).get_seed()[0] as u64 ^ cfg.seed.wrapping_mul(0x9E37))?;
+        let env = make(
+            env_name,
+            rng_for(cfg.seed, STREAM_ENV).get_seed()[0] as u64 ^ cfg.seed.wrapping_mul(0x9E37),
+        )?;
         let eval_env = make(env_name, cfg.seed.wrapping_add(1_000_003) ^ STREAM_EVAL_ENV)?;
         let learner = learner_for_env(algo, &cfg, env.as_ref())?;
         let s = env.spec();
-        let dims = ReplayDims { obs_dim: s.obs_dim, act_dim: s.act_dim(), num_costs: s.num_costs };
-        let buffer = ReplayBuffer::new(dims.clone(), cfg.train.buffer_capacity, cfg.seed ^ STREAM_REPLAY)?;
+        let dims = ReplayDims {
+            obs_dim: s.obs_dim,
+            act_dim: s.act_dim(),
+            num_costs: s.num_costs,
+        };
+        let buffer = ReplayBuffer::new(
+            dims,
+            cfg.train.buffer_capacity,
+            cfg.seed ^ STREAM_REPLAY,
+        )?;
         let batch = Batch::new(&dims, cfg.train.batch_size);
         let policy = learner.policy_snapshot()?;
         Ok(Self {
@@ -208,8 +219,13 @@ impl Trainer {
         let last: Vec<&EpisodeRecord> = self.episodes.iter().rev().take(10).collect();
         let n = last.len().max(1) as f64;
         let r = last.iter().map(|e| e.reward).sum::<f64>() / n;
-        let c = last.iter().map(|e| e.costs.iter().sum::<f64>()).sum::<f64>() / n;
-        let v = self.episodes.iter().filter(|e| e.violated).count() as f64 / self.episodes.len().max(1) as f64;
+        let c = last
+            .iter()
+            .map(|e| e.costs.iter().sum::<f64>())
+            .sum::<f64>()
+            / n;
+        let v = self.episodes.iter().filter(|e| e.violated).count() as f64
+            / self.episodes.len().max(1) as f64;
         (r, c, v)
     }
 
@@ -267,7 +283,11 @@ impl Trainer {
 
     /// Runs the configured number of env steps, calling `on_progress` about every
     /// `progress_every` steps and at the end.
-    pub fn run(&mut self, progress_every: u64, mut on_progress: impl FnMut(&Progress)) -> Result<Summary> {
+    pub fn run(
+        &mut self,
+        progress_every: u64,
+        mut on_progress: impl FnMut(&Progress),
+    ) -> Result<Summary> {
         let started = Instant::now();
         let cfg = self.learner.config().clone();
         let limits = self.learner.spec().cost_limits.clone();
@@ -309,7 +329,9 @@ impl Trainer {
             } else {
                 obs = step.obs;
             }
-            if self.env_steps >= cfg.train.update_after && self.env_steps % cfg.train.update_every == 0 {
+            if self.env_steps >= cfg.train.update_after
+                && self.env_steps % cfg.train.update_every == 0
+            {
                 self.update_credit += cfg.train.update_every as f64 * cfg.train.utd_ratio;
                 while self.update_credit >= 1.0 {
                     self.update_credit -= 1.0;

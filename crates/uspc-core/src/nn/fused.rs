@@ -63,7 +63,11 @@ struct Dims {
 
 impl Dims {
     fn new(x: &[usize], w: &[usize], b: &[usize]) -> CResult<Self> {
-        let bad = || err(format!("fused linear: incompatible shapes x {x:?}, w {w:?}, b {b:?}"));
+        let bad = || {
+            err(format!(
+                "fused linear: incompatible shapes x {x:?}, w {w:?}, b {b:?}"
+            ))
+        };
         let (xm, rows, din) = match *x {
             [n, i] => (None, n, i),
             [m, n, i] => (Some(m), n, i),
@@ -85,7 +89,11 @@ impl Dims {
         let b_count: usize = b.iter().product();
         let b_ms = if b_count == dout && b.last() == Some(&dout) {
             0
-        } else if members > 1 && b_count == members * dout && b.first() == Some(&members) && b.last() == Some(&dout) {
+        } else if members > 1
+            && b_count == members * dout
+            && b.first() == Some(&members)
+            && b.last() == Some(&dout)
+        {
             dout
         } else {
             return Err(bad());
@@ -136,12 +144,26 @@ struct View<'a> {
 impl<'a> View<'a> {
     /// Row-major `rows x cols` starting at `off`.
     fn rm(data: &'a [f32], off: usize, rows: usize, cols: usize) -> Self {
-        Self { data, off, rows, cols, rs: cols, cs: 1 }
+        Self {
+            data,
+            off,
+            rows,
+            cols,
+            rs: cols,
+            cs: 1,
+        }
     }
 
     /// The transpose of a row-major `rows x cols` matrix at `off` (a `cols x rows` view).
     fn rm_t(data: &'a [f32], off: usize, rows: usize, cols: usize) -> Self {
-        Self { data, off, rows: cols, cols: rows, rs: 1, cs: cols }
+        Self {
+            data,
+            off,
+            rows: cols,
+            cols: rows,
+            rs: 1,
+            cs: cols,
+        }
     }
 
     /// Whether every element lies inside `data`.
@@ -159,7 +181,13 @@ impl<'a> View<'a> {
 }
 
 /// `dst = (accumulate ? dst : 0) + a @ b`, `dst` row-major `a.rows x b.cols`.
-fn matmul_into(dst: &mut [f32], accumulate: bool, a: View<'_>, b: View<'_>, par: Parallelism) -> CResult<()> {
+fn matmul_into(
+    dst: &mut [f32],
+    accumulate: bool,
+    a: View<'_>,
+    b: View<'_>,
+    par: Parallelism,
+) -> CResult<()> {
     let (m, k, n) = (a.rows, a.cols, b.cols);
     if b.rows != k || dst.len() != m * n || !a.in_bounds() || !b.in_bounds() {
         return Err(err(format!(
@@ -211,7 +239,12 @@ fn matmul_into(dst: &mut [f32], accumulate: bool, a: View<'_>, b: View<'_>, par:
 fn cpu_slice<'a>(s: &'a CpuStorage, layout: &Layout, what: &str) -> CResult<&'a [f32]> {
     let data = match s {
         CpuStorage::F32(v) => v.as_slice(),
-        other => return Err(err(format!("fused linear: {what} must be f32, got {:?}", other.dtype()))),
+        other => {
+            return Err(err(format!(
+                "fused linear: {what} must be f32, got {:?}",
+                other.dtype()
+            )))
+        }
     };
     let (start, end) = layout
         .contiguous_offsets()
@@ -223,7 +256,10 @@ fn cpu_slice<'a>(s: &'a CpuStorage, layout: &Layout, what: &str) -> CResult<&'a 
 /// Runs `f` on the host values of `t` (contiguous, f32, CPU), copying only if `t` is strided.
 fn with_host<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> CResult<R>) -> CResult<R> {
     if t.dtype() != DType::F32 {
-        return Err(err(format!("fused linear: {what} must be f32, got {:?}", t.dtype())));
+        return Err(err(format!(
+            "fused linear: {what} must be f32, got {:?}",
+            t.dtype()
+        )));
     }
     if !t.is_contiguous() {
         return with_host(&t.contiguous()?, what, f);
@@ -293,9 +329,8 @@ fn backward(d: &Dims, x: &[f32], w: &[f32], gz: &[f32], want: [bool; 3]) -> CRes
                 } else {
                     n.max(1)
                 };
-                dx.par_chunks_mut(span * din)
-                    .enumerate()
-                    .try_for_each(|(s, dst)| -> CResult<()> {
+                dx.par_chunks_mut(span * din).enumerate().try_for_each(
+                    |(s, dst)| -> CResult<()> {
                         let r0 = s * span;
                         let rows = dst.len() / din;
                         for m in 0..mm {
@@ -304,7 +339,8 @@ fn backward(d: &Dims, x: &[f32], w: &[f32], gz: &[f32], want: [bool; 3]) -> CRes
                             matmul_into(dst, m > 0, g, wt, Parallelism::None)?;
                         }
                         Ok(())
-                    })?;
+                    },
+                )?;
             } else {
                 let member = |m: usize, dst: &mut [f32], par| {
                     let g = View::rm(gz, m * per_gz, n, dout);
@@ -426,19 +462,79 @@ impl CustomOp3 for FusedLinear {
             let gz_owned;
             let gz: &[f32] = if self.relu {
                 gz_owned = with_host(res, "output", |y| {
-                    Ok(g.iter().zip(y).map(|(&g, &y)| if y > 0.0 { g } else { 0.0 }).collect::<Vec<f32>>())
+                    Ok(g.iter()
+                        .zip(y)
+                        .map(|(&g, &y)| if y > 0.0 { g } else { 0.0 })
+                        .collect::<Vec<f32>>())
                 })?;
                 &gz_owned
             } else {
                 g
             };
-            with_host(x, "x", |xs| with_host(w, "w", |ws| backward(&d, xs, ws, gz, want)))
+            with_host(x, "x", |xs| {
+                with_host(w, "w", |ws| backward(&d, xs, ws, gz, want))
+            })
         })?;
         let dev = x.device();
         let to_t = |v: Option<Vec<f32>>, like: &Tensor| -> CResult<Option<Tensor>> {
-            v.map(|v| Tensor::from_vec(v, like.shape().clone(), dev)).transpose()
+            v.map(|v| Tensor::from_vec(v, like.shape().clone(), dev))
+                .transpose()
         };
         Ok((to_t(grads.dx, x)?, to_t(grads.dw, w)?, to_t(grads.db, b)?))
+    }
+}
+
+/// `target <- (1 - tau) * target + tau * source` in place, in one pass with no allocation
+/// (candle would take three ops and two fresh buffers). Both must be contiguous f32 CPU
+/// tensors of the same shape.
+pub fn polyak_inplace(target: &Tensor, source: &Tensor, tau: f64) -> CResult<()> {
+    if target.dims() != source.dims() {
+        return Err(err(format!(
+            "polyak: target shape {:?} differs from source {:?}",
+            target.dims(),
+            source.dims()
+        )));
+    }
+    target.inplace_op2(&source.contiguous()?, &Polyak { tau: tau as f32 })
+}
+
+/// The in-place op behind [`polyak_inplace`].
+struct Polyak {
+    tau: f32,
+}
+
+/// Elements per parallel chunk of [`Polyak`].
+const POLYAK_CHUNK: usize = 1 << 15;
+
+impl candle_core::InplaceOp2 for Polyak {
+    fn name(&self) -> &'static str {
+        "polyak"
+    }
+
+    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> CResult<()> {
+        let src = cpu_slice(s2, l2, "polyak source")?;
+        let (start, end) = l1
+            .contiguous_offsets()
+            .ok_or_else(|| err("polyak: target must be contiguous"))?;
+        let dst = match s1 {
+            CpuStorage::F32(v) => v
+                .get_mut(start..end)
+                .ok_or_else(|| err("polyak: target layout out of range"))?,
+            other => return Err(err(format!("polyak: target must be f32, got {:?}", other.dtype()))),
+        };
+        if dst.len() != src.len() {
+            return Err(err("polyak: target and source sizes differ"));
+        }
+        let (keep, tau) = (1.0 - self.tau, self.tau);
+        let mix = |d: &mut [f32], s: &[f32]| d.iter_mut().zip(s).for_each(|(d, &s)| *d = keep * *d + tau * s);
+        if dst.len() > 2 * POLYAK_CHUNK {
+            dst.par_chunks_mut(POLYAK_CHUNK)
+                .zip(src.par_chunks(POLYAK_CHUNK))
+                .for_each(|(d, s)| mix(d, s));
+        } else {
+            mix(dst, src);
+        }
+        Ok(())
     }
 }
 
@@ -463,11 +559,29 @@ mod tests {
     fn unfused(x: &Tensor, w: &Tensor, b: &Tensor, relu: bool) -> Tensor {
         // candle's batched matmul needs matching ranks: broadcast a shared operand.
         let (x, w) = match (x.rank(), w.rank()) {
-            (2, 3) => (x.unsqueeze(0).unwrap().broadcast_as((w.dim(0).unwrap(), x.dim(0).unwrap(), x.dim(1).unwrap())).unwrap(), w.clone()),
-            (3, 2) => (x.clone(), w.unsqueeze(0).unwrap().broadcast_as((x.dim(0).unwrap(), w.dim(0).unwrap(), w.dim(1).unwrap())).unwrap()),
+            (2, 3) => (
+                x.unsqueeze(0)
+                    .unwrap()
+                    .broadcast_as((w.dim(0).unwrap(), x.dim(0).unwrap(), x.dim(1).unwrap()))
+                    .unwrap(),
+                w.clone(),
+            ),
+            (3, 2) => (
+                x.clone(),
+                w.unsqueeze(0)
+                    .unwrap()
+                    .broadcast_as((x.dim(0).unwrap(), w.dim(0).unwrap(), w.dim(1).unwrap()))
+                    .unwrap(),
+            ),
             _ => (x.clone(), w.clone()),
         };
-        let y = x.contiguous().unwrap().matmul(&w.contiguous().unwrap()).unwrap().broadcast_add(b).unwrap();
+        let y = x
+            .contiguous()
+            .unwrap()
+            .matmul(&w.contiguous().unwrap())
+            .unwrap()
+            .broadcast_add(b)
+            .unwrap();
         if relu {
             y.relu().unwrap()
         } else {
@@ -481,7 +595,10 @@ mod tests {
         let a: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
         let b: Vec<f32> = b.flatten_all().unwrap().to_vec1().unwrap();
         let scale = b.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
-        let diff = a.iter().zip(&b).fold(0f32, |m, (x, y)| m.max((x - y).abs()));
+        let diff = a
+            .iter()
+            .zip(&b)
+            .fold(0f32, |m, (x, y)| m.max((x - y).abs()));
         diff / scale
     }
 
@@ -555,7 +672,8 @@ mod tests {
             let (x, w, b) = (rand_var(s, &xd), rand_var(s + 1, &wd), rand_var(s + 2, &bd));
             for relu in [false, true] {
                 let y = linear(x.as_tensor(), w.as_tensor(), b.as_tensor(), relu).unwrap();
-                let r = Tensor::from_vec(rand_vec(s + 3, y.elem_count()), y.shape(), &Device::Cpu).unwrap();
+                let r = Tensor::from_vec(rand_vec(s + 3, y.elem_count()), y.shape(), &Device::Cpu)
+                    .unwrap();
                 let g1 = (&y * &r).unwrap().sum_all().unwrap().backward().unwrap();
                 let y2 = unfused(x.as_tensor(), w.as_tensor(), b.as_tensor(), relu);
                 let g2 = (&y2 * &r).unwrap().sum_all().unwrap().backward().unwrap();
@@ -573,13 +691,22 @@ mod tests {
     #[test]
     fn gradients_of_non_contiguous_upstream() {
         // mean_all's backward hands a broadcast (stride 0) gradient to the op.
-        let (x, w, b) = (rand_var(1, &[6, 4]), rand_var(2, &[4, 3]), rand_var(3, &[3]));
+        let (x, w, b) = (
+            rand_var(1, &[6, 4]),
+            rand_var(2, &[4, 3]),
+            rand_var(3, &[3]),
+        );
         let y = linear(x.as_tensor(), w.as_tensor(), b.as_tensor(), true).unwrap();
         let g1 = y.mean_all().unwrap().backward().unwrap();
         let y2 = unfused(x.as_tensor(), w.as_tensor(), b.as_tensor(), true);
         let g2 = y2.mean_all().unwrap().backward().unwrap();
         for v in [&x, &w, &b] {
-            assert!(rel_err(g1.get(v.as_tensor()).unwrap(), g2.get(v.as_tensor()).unwrap()) < 1e-4);
+            assert!(
+                rel_err(
+                    g1.get(v.as_tensor()).unwrap(),
+                    g2.get(v.as_tensor()).unwrap()
+                ) < 1e-4
+            );
         }
     }
 
@@ -599,7 +726,11 @@ mod tests {
     fn mlp_unfused(net: &crate::nn::Mlp, x: &Tensor) -> Tensor {
         let mut h = x.clone();
         for (i, l) in net.layers.iter().enumerate() {
-            h = h.matmul(l.w.as_tensor()).unwrap().broadcast_add(l.b.as_tensor()).unwrap();
+            h = h
+                .matmul(l.w.as_tensor())
+                .unwrap()
+                .broadcast_add(l.b.as_tensor())
+                .unwrap();
             if i + 1 < net.layers.len() {
                 h = h.relu().unwrap();
             }
@@ -610,9 +741,19 @@ mod tests {
     /// The unfused reference of `EnsembleMlp::forward`.
     fn ens_unfused(net: &crate::nn::EnsembleMlp, x: &Tensor) -> Tensor {
         let (n, din) = x.dims2().unwrap();
-        let mut h = x.unsqueeze(0).unwrap().broadcast_as((net.members(), n, din)).unwrap().contiguous().unwrap();
+        let mut h = x
+            .unsqueeze(0)
+            .unwrap()
+            .broadcast_as((net.members(), n, din))
+            .unwrap()
+            .contiguous()
+            .unwrap();
         for (i, (w, b)) in net.ws.iter().zip(&net.bs).enumerate() {
-            h = h.matmul(w.as_tensor()).unwrap().broadcast_add(b.as_tensor()).unwrap();
+            h = h
+                .matmul(w.as_tensor())
+                .unwrap()
+                .broadcast_add(b.as_tensor())
+                .unwrap();
             if i + 1 < net.ws.len() {
                 h = h.relu().unwrap();
             }
@@ -627,19 +768,42 @@ mod tests {
         for sizes in [vec![7, 16, 1], vec![30, 64, 64, 2]] {
             let net = crate::nn::Mlp::new(&sizes, &mut rng, &dev).unwrap();
             let x = rand_var(9, &[33, sizes[0]]);
-            let t = Tensor::from_vec(rand_vec(10, 33 * sizes[sizes.len() - 1]), (33, sizes[sizes.len() - 1]), &dev).unwrap();
+            let t = Tensor::from_vec(
+                rand_vec(10, 33 * sizes[sizes.len() - 1]),
+                (33, sizes[sizes.len() - 1]),
+                &dev,
+            )
+            .unwrap();
             let y1 = net.forward(x.as_tensor()).unwrap();
             let y2 = mlp_unfused(&net, x.as_tensor());
             assert!(rel_err(&y1, &y2) < 1e-5);
-            let g1 = (y1 - &t).unwrap().sqr().unwrap().mean_all().unwrap().backward().unwrap();
-            let g2 = (y2 - &t).unwrap().sqr().unwrap().mean_all().unwrap().backward().unwrap();
+            let g1 = (y1 - &t)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .mean_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let g2 = (y2 - &t)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .mean_all()
+                .unwrap()
+                .backward()
+                .unwrap();
             let mut vars: Vec<Var> = net.vars();
             vars.push(x.clone());
             for v in &vars {
                 let a = g1.get(v.as_tensor()).unwrap();
                 let e = g2.get(v.as_tensor()).unwrap();
                 let err = rel_err(a, e);
-                assert!(err < 1e-4, "sizes {sizes:?} var {:?}: rel err {err}", v.dims());
+                assert!(
+                    err < 1e-4,
+                    "sizes {sizes:?} var {:?}: rel err {err}",
+                    v.dims()
+                );
             }
         }
     }
@@ -648,7 +812,11 @@ mod tests {
     fn ensemble_end_to_end_gradients_match() {
         let dev = Device::Cpu;
         let mut rng = rng_for(6, 1);
-        for (m, sizes) in [(1, vec![5, 8, 1]), (2, vec![30, 32, 1]), (6, vec![9, 24, 24, 1])] {
+        for (m, sizes) in [
+            (1, vec![5, 8, 1]),
+            (2, vec![30, 32, 1]),
+            (6, vec![9, 24, 24, 1]),
+        ] {
             let net = crate::nn::EnsembleMlp::new(m, &sizes, &mut rng, &dev).unwrap();
             let x = rand_var(19, &[17, sizes[0]]);
             let t = Tensor::from_vec(rand_vec(20, m * 17), (m, 17, 1), &dev).unwrap();
@@ -656,15 +824,33 @@ mod tests {
             let y2 = ens_unfused(&net, x.as_tensor());
             assert_eq!(y1.dims(), &[m, 17, 1]);
             assert!(rel_err(&y1, &y2) < 1e-5);
-            let g1 = (y1 - &t).unwrap().sqr().unwrap().mean_all().unwrap().backward().unwrap();
-            let g2 = (y2 - &t).unwrap().sqr().unwrap().mean_all().unwrap().backward().unwrap();
+            let g1 = (y1 - &t)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .mean_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let g2 = (y2 - &t)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .mean_all()
+                .unwrap()
+                .backward()
+                .unwrap();
             let mut vars: Vec<Var> = net.vars();
             vars.push(x.clone());
             for v in &vars {
                 let a = g1.get(v.as_tensor()).unwrap();
                 let e = g2.get(v.as_tensor()).unwrap();
                 let err = rel_err(a, e);
-                assert!(err < 1e-4, "m {m} sizes {sizes:?} var {:?}: rel err {err}", v.dims());
+                assert!(
+                    err < 1e-4,
+                    "m {m} sizes {sizes:?} var {:?}: rel err {err}",
+                    v.dims()
+                );
             }
         }
     }
@@ -679,7 +865,9 @@ mod tests {
         let obs = Tensor::from_vec(rand_vec(3, 10 * 6), (10, 6), &dev).unwrap();
         let fused = {
             let a = actor.forward(&obs).unwrap().tanh().unwrap();
-            let q = critic.forward(&Tensor::cat(&[&obs, &a], 1).unwrap()).unwrap();
+            let q = critic
+                .forward(&Tensor::cat(&[&obs, &a], 1).unwrap())
+                .unwrap();
             q.get(0).unwrap().mean_all().unwrap().backward().unwrap()
         };
         let reference = {
@@ -688,8 +876,32 @@ mod tests {
             q.get(0).unwrap().mean_all().unwrap().backward().unwrap()
         };
         for v in actor.vars().iter().chain(critic.vars().iter()) {
-            let err = rel_err(fused.get(v.as_tensor()).unwrap(), reference.get(v.as_tensor()).unwrap());
+            let err = rel_err(
+                fused.get(v.as_tensor()).unwrap(),
+                reference.get(v.as_tensor()).unwrap(),
+            );
             assert!(err < 1e-4, "var {:?}: rel err {err}", v.dims());
         }
+    }
+
+    #[test]
+    fn polyak_inplace_matches_formula() {
+        for n in [5usize, 3 * POLYAK_CHUNK + 7] {
+            let t0 = rand_vec(1, n);
+            let s0 = rand_vec(2, n);
+            let t = Var::from_tensor(&Tensor::from_vec(t0.clone(), n, &Device::Cpu).unwrap()).unwrap();
+            let s = Var::from_tensor(&Tensor::from_vec(s0.clone(), n, &Device::Cpu).unwrap()).unwrap();
+            polyak_inplace(t.as_tensor(), s.as_tensor(), 0.25).unwrap();
+            let got: Vec<f32> = t.as_tensor().to_vec1().unwrap();
+            for i in 0..n {
+                let want = 0.75 * t0[i] + 0.25 * s0[i];
+                assert!((got[i] - want).abs() < 1e-6, "element {i}: {} vs {want}", got[i]);
+            }
+            // The source is untouched.
+            assert_eq!(s.as_tensor().to_vec1::<f32>().unwrap(), s0);
+        }
+        let a = rand_var(1, &[4]);
+        let b = rand_var(2, &[5]);
+        assert!(polyak_inplace(a.as_tensor(), b.as_tensor(), 0.5).is_err());
     }
 }

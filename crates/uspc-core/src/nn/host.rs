@@ -90,7 +90,10 @@ impl HostMlp {
                 return Err(Error::Config(format!("layer {i} has inconsistent sizes")));
             }
             if i > 0 && layers[i - 1].dout != l.din {
-                return Err(Error::Config(format!("layer {i} input does not match layer {}", i - 1)));
+                return Err(Error::Config(format!(
+                    "layer {i} input does not match layer {}",
+                    i - 1
+                )));
             }
         }
         Ok(Self { layers })
@@ -163,7 +166,13 @@ impl HostMlp {
                 let n = span.len() / dout;
                 for c in (0..n).step_by(CHUNK_ROWS) {
                     let r = CHUNK_ROWS.min(n - c);
-                    f(first + c, r, &mut span[c * dout..(c + r) * dout], &mut a, &mut b);
+                    f(
+                        first + c,
+                        r,
+                        &mut span[c * dout..(c + r) * dout],
+                        &mut a,
+                        &mut b,
+                    );
                 }
             });
     }
@@ -191,7 +200,9 @@ impl HostMlp {
     pub fn state_part(&self, obs: &[f32], states: usize) -> Result<Vec<f32>> {
         let first = &self.layers[0];
         if states == 0 || obs.len() % states != 0 || obs.len() / states >= first.din {
-            return Err(Error::Input("state_part: observation width must be below the input width".into()));
+            return Err(Error::Input(
+                "state_part: observation width must be below the input width".into(),
+            ));
         }
         let obs_dim = obs.len() / states;
         let half = HostLayer {
@@ -220,7 +231,9 @@ impl HostMlp {
             return Ok(());
         }
         if act.len() % rows != 0 || out.len() != rows * dout || state_part.len() % h != 0 {
-            return Err(Error::Input("forward_split: inconsistent buffer sizes".into()));
+            return Err(Error::Input(
+                "forward_split: inconsistent buffer sizes".into(),
+            ));
         }
         let act_dim = act.len() / rows;
         let obs_dim = first.din.checked_sub(act_dim).ok_or_else(|| {
@@ -228,7 +241,9 @@ impl HostMlp {
         })?;
         let states = state_part.len() / h;
         if state_idx.iter().any(|&i| i as usize >= states) {
-            return Err(Error::Input("forward_split: state index out of range".into()));
+            return Err(Error::Input(
+                "forward_split: state index out of range".into(),
+            ));
         }
         let w_act = &first.w[obs_dim * h..];
         self.par_rows(rows, out, |r0, r, out, a, b| {

@@ -38,9 +38,11 @@ fn check_sizes(sizes: &[usize]) -> Result<()> {
 
 /// `target <- (1 - tau) * target + tau * source`, for every pair of parameters.
 fn polyak_vars(target: &[&Var], source: &[&Var], tau: f64) -> Result<()> {
+    if target.len() != source.len() {
+        return Err(Error::Input("polyak: target and source have different parameter counts".into()));
+    }
     for (t, s) in target.iter().zip(source) {
-        let mixed = ((t.as_tensor() * (1.0 - tau))? + (s.as_tensor() * tau)?)?;
-        t.set(&mixed)?;
+        fused::polyak_inplace(t.as_tensor(), s.as_tensor(), tau)?;
     }
     Ok(())
 }
@@ -62,9 +64,9 @@ impl Linear {
         })
     }
 
+    /// `act(x w + b)` as one fused op, `act` a ReLU if `relu` else the identity.
     fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
-        let y = x.matmul(self.w.as_tensor())?.broadcast_add(self.b.as_tensor())?;
-        Ok(if relu { y.relu()? } else { y })
+        Ok(fused::linear(x, self.w.as_tensor(), self.b.as_tensor(), relu)?)
     }
 }
 
@@ -192,16 +194,10 @@ impl EnsembleMlp {
     /// The same input for every member: `[N, in] -> [M, N, out]`. The first layer reads the
     /// shared `[N, in]` input directly (no per-member copy); each layer is one fused op.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (n, din) = x.dims2()?;
-        let mut h = x
-            .unsqueeze(0)?
-            .broadcast_as((self.members, n, din))?
-            .contiguous()?;
+        x.dims2()?;
+        let mut h = x.clone();
         for (i, (w, b)) in self.ws.iter().zip(&self.bs).enumerate() {
-            h = h.matmul(w.as_tensor())?.broadcast_add(b.as_tensor())?;
-            if i + 1 < self.ws.len() {
-                h = h.relu()?;
-            }
+            h = fused::linear(&h, w.as_tensor(), b.as_tensor(), i + 1 < self.ws.len())?;
         }
         Ok(h)
     }

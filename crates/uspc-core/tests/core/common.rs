@@ -31,15 +31,26 @@ pub fn tiny_spec(num_costs: usize) -> ProblemSpec {
 
 /// A buffer of random transitions matching `spec`, some terminated, some truncated.
 pub fn filled_buffer(spec: &ProblemSpec, n: usize, seed: u64) -> ReplayBuffer {
-    let dims = ReplayDims { obs_dim: spec.obs_dim, act_dim: spec.act_dim(), num_costs: spec.num_costs };
+    let dims = ReplayDims {
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim(),
+        num_costs: spec.num_costs,
+    };
     let mut buf = ReplayBuffer::new(dims, n, seed).expect("buffer");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     for i in 0..n {
-        let obs: Vec<f32> = (0..spec.obs_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let next: Vec<f32> = (0..spec.obs_dim).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let act: Vec<f32> =
-            (0..spec.act_dim()).map(|d| rng.random_range(spec.act_low[d]..spec.act_high[d])).collect();
-        let costs: Vec<f32> = (0..spec.num_costs).map(|_| (rng.random::<f32>() < 0.3) as u8 as f32).collect();
+        let obs: Vec<f32> = (0..spec.obs_dim)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let next: Vec<f32> = (0..spec.obs_dim)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let act: Vec<f32> = (0..spec.act_dim())
+            .map(|d| rng.random_range(spec.act_low[d]..spec.act_high[d]))
+            .collect();
+        let costs: Vec<f32> = (0..spec.num_costs)
+            .map(|_| (rng.random::<f32>() < 0.3) as u8 as f32)
+            .collect();
         buf.push(&Transition {
             obs: &obs,
             act: &act,

@@ -9,7 +9,8 @@ use crate::common::{batches, filled_buffer, tiny_config, tiny_spec};
 fn run_updates(l: &mut Learner, bs: &[Batch]) {
     for (i, b) in bs.iter().enumerate() {
         if i % 5 == 0 {
-            l.record_episode_costs(&vec![(i % 13) as f64 + 10.0; l.spec().num_costs]).unwrap();
+            l.record_episode_costs(&vec![(i % 13) as f64 + 10.0; l.spec().num_costs])
+                .unwrap();
         }
         l.update(b).unwrap();
     }
@@ -19,7 +20,9 @@ fn run_updates(l: &mut Learner, bs: &[Batch]) {
 fn flagged(batch: &Batch, terminated: bool) -> Batch {
     let mut b = batch.clone();
     b.done.iter_mut().for_each(|d| *d = terminated as u8 as f32);
-    b.truncated.iter_mut().for_each(|t| *t = (!terminated) as u8 as f32);
+    b.truncated
+        .iter_mut()
+        .for_each(|t| *t = (!terminated) as u8 as f32);
     b
 }
 
@@ -50,11 +53,18 @@ fn termination_stops_bootstrapping_and_truncation_does_not() {
     let (y, yc) = l.td_targets(&trunc).unwrap();
     for i in 0..batch.size {
         let want = batch.reward[i] + gamma * q_r[0][i].min(q_r[1][i]);
-        assert!((y[i] - want).abs() < 1e-5, "truncated bootstraps through min of twins: {} vs {want}", y[i]);
+        assert!(
+            (y[i] - want).abs() < 1e-5,
+            "truncated bootstraps through min of twins: {} vs {want}",
+            y[i]
+        );
         for (k, members) in yc.iter().enumerate() {
             for (m, t) in members.iter().enumerate() {
                 let want = batch.costs[i * 2 + k] + gamma * q_c[k][m][i];
-                assert!((t[i] - want).abs() < 1e-5, "member {m} bootstraps from its own target");
+                assert!(
+                    (t[i] - want).abs() < 1e-5,
+                    "member {m} bootstraps from its own target"
+                );
             }
         }
     }
@@ -72,8 +82,15 @@ fn ensemble_members_get_their_own_different_targets() {
     assert_eq!(members.len(), 4);
     for a in 0..members.len() {
         for b in a + 1..members.len() {
-            let diff: f32 = members[a].iter().zip(&members[b]).map(|(x, y)| (x - y).abs()).sum();
-            assert!(diff > 1e-3, "members {a} and {b} share a target (diff {diff})");
+            let diff: f32 = members[a]
+                .iter()
+                .zip(&members[b])
+                .map(|(x, y)| (x - y).abs())
+                .sum();
+            assert!(
+                diff > 1e-3,
+                "members {a} and {b} share a target (diff {diff})"
+            );
         }
     }
     // Not the min over members: some member's target exceeds the minimum somewhere.
@@ -96,7 +113,10 @@ fn a_single_member_ensemble_works_and_reports_the_floor_as_std() {
     let scores = l.score(&b.obs, &b.act).unwrap();
     let eps = cfg.uspc.std_eps as f32;
     assert!(scores[0].std.iter().all(|s| (s - eps).abs() < 1e-7));
-    assert!(scores[0].ssn.as_ref().is_some_and(|s| s.iter().all(|v| v.is_finite())));
+    assert!(scores[0]
+        .ssn
+        .as_ref()
+        .is_some_and(|s| s.iter().all(|v| v.is_finite())));
 }
 
 #[test]
@@ -110,13 +130,24 @@ fn same_seed_same_weights_and_other_seed_other_weights() {
     run_updates(&mut a, &bs);
     run_updates(&mut b, &bs);
     run_updates(&mut c, &bs);
-    assert!(a.to_checkpoint().unwrap() == b.to_checkpoint().unwrap(), "same seed, different state");
-    assert!(a.to_checkpoint().unwrap() != c.to_checkpoint().unwrap(), "seed has no effect");
+    assert!(
+        a.to_checkpoint().unwrap() == b.to_checkpoint().unwrap(),
+        "same seed, different state"
+    );
+    assert!(
+        a.to_checkpoint().unwrap() != c.to_checkpoint().unwrap(),
+        "seed has no effect"
+    );
 }
 
 #[test]
 fn checkpoint_round_trip_continues_bit_exactly() {
-    for algo in [Algorithm::Td3, Algorithm::Td3Lag, Algorithm::UcbTd3Lag, Algorithm::UspcTd3Lag] {
+    for algo in [
+        Algorithm::Td3,
+        Algorithm::Td3Lag,
+        Algorithm::UcbTd3Lag,
+        Algorithm::UspcTd3Lag,
+    ] {
         let spec = tiny_spec(2);
         let mut buf = filled_buffer(&spec, 300, 5);
         let first = batches(&mut buf, 32, 7);
@@ -128,7 +159,10 @@ fn checkpoint_round_trip_continues_bit_exactly() {
 
         let mut resumed = Learner::from_checkpoint(&saved).unwrap();
         assert_eq!(resumed.updates(), 7);
-        assert!(resumed.to_checkpoint().unwrap() == saved, "restore is exact");
+        assert!(
+            resumed.to_checkpoint().unwrap() == saved,
+            "restore is exact"
+        );
         run_updates(&mut resumed, &second);
         assert!(
             resumed.to_checkpoint().unwrap() == straight.to_checkpoint().unwrap(),
@@ -136,7 +170,10 @@ fn checkpoint_round_trip_continues_bit_exactly() {
             algo.name()
         );
         if algo.constrained() {
-            assert!(straight.lambdas().iter().any(|&l| l > 0.0), "lambdas were exercised");
+            assert!(
+                straight.lambdas().iter().any(|&l| l > 0.0),
+                "lambdas were exercised"
+            );
         }
     }
 }

@@ -17,7 +17,11 @@ fn td3_learns_toy_1d_and_ignores_its_cost() {
     let eval = s.eval.expect("evaluation ran");
     // The reward is the action; the best action is the upper bound 1.
     assert!(eval.mean_reward > 0.9, "td3 reward {}", eval.mean_reward);
-    assert!(eval.violation_rate > 0.9, "td3 should violate: {}", eval.violation_rate);
+    assert!(
+        eval.violation_rate > 0.9,
+        "td3 should violate: {}",
+        eval.violation_rate
+    );
     assert_eq!(s.lambdas, vec![0.0]);
 }
 
@@ -27,6 +31,13 @@ fn uspc_td3lag_keeps_toy_1d_cost_below_its_threshold() {
     let eval = s.eval.expect("evaluation ran");
     let limit = s.cost_limits[0];
     // Episodes are one step with cost 0/1: the mean cost is the violation probability.
-    assert!(eval.mean_cost <= limit, "uspc cost {} > limit {limit}", eval.mean_cost);
-    assert!(s.lambdas[0] > 0.0, "the constraint was active during training");
+    assert!(
+        eval.mean_cost <= limit,
+        "uspc cost {} > limit {limit}",
+        eval.mean_cost
+    );
+    assert!(
+        s.lambdas[0] > 0.0,
+        "the constraint was active during training"
+    );
 }

@@ -27,7 +27,12 @@ impl Members {
             uspc_core::rng::fill_uniform(&mut r, lo, hi, &mut x);
             x[0]
         };
-        let mut me = Self { c: vec![], alpha: vec![], w: vec![], phi: vec![] };
+        let mut me = Self {
+            c: vec![],
+            alpha: vec![],
+            w: vec![],
+            phi: vec![],
+        };
         for _ in 0..m {
             let w = [u(-3.0, 3.0), u(-3.0, 3.0)];
             let norm = (w[0] * w[0] + w[1] * w[1]).sqrt().max(1e-3);
@@ -40,7 +45,8 @@ impl Members {
     }
 
     fn value(&self, m: usize, s: f32, a: &[f32]) -> f32 {
-        self.c[m] * (1.0 + 0.1 * s) + self.alpha[m] * (self.w[m][0] * a[0] + self.w[m][1] * a[1] + self.phi[m] * s).sin()
+        self.c[m] * (1.0 + 0.1 * s)
+            + self.alpha[m] * (self.w[m][0] * a[0] + self.w[m][1] * a[1] + self.phi[m] * s).sin()
     }
 
     fn stats(&self, s: f32, a: &[f32], beta: f32, eps: f32) -> (f32, f32, f32) {
@@ -80,7 +86,13 @@ fn case(seed: u64, b: usize, k: usize, unsafe_frac: f32) -> Case {
     for v in &mut s_target {
         *v = if *v < unsafe_frac { 1.0 } else { 0.0 };
     }
-    Case { b, a, states, anchors, s_target }
+    Case {
+        b,
+        a,
+        states,
+        anchors,
+        s_target,
+    }
 }
 
 fn run(c: &Case, members: &Members, p: &TargetParams) -> uspc_core::ssn::SsnTargets {
@@ -170,7 +182,12 @@ fn huge_lipschitz_gives_ucb_at_a_safe_query() {
     for i in 0..c.b {
         c.s_target[i * c.a] = 0.0; // query safe
     }
-    let p = TargetParams { h_q: 0.5, lipschitz: 1e7, beta: 2.0, eps: 1e-3 };
+    let p = TargetParams {
+        h_q: 0.5,
+        lipschitz: 1e7,
+        beta: 2.0,
+        eps: 1e-3,
+    };
     let t = run(&c, &members, &p);
     for i in 0..c.b {
         let (_, _, ucb) = members.stats(c.states[i], anchor(&c, i, 0), p.beta, p.eps);
@@ -182,13 +199,22 @@ fn huge_lipschitz_gives_ucb_at_a_safe_query() {
 fn zero_lipschitz_gives_min_ucb_over_safe_anchors() {
     let members = Members::new(5, 1.0, 2);
     let c = case(2, 32, 8, 0.5);
-    let p = TargetParams { h_q: 0.5, lipschitz: 0.0, beta: 2.0, eps: 1e-3 };
+    let p = TargetParams {
+        h_q: 0.5,
+        lipschitz: 0.0,
+        beta: 2.0,
+        eps: 1e-3,
+    };
     let t = run(&c, &members, &p);
     let mut checked = 0;
     for i in 0..c.b {
         let best = (0..c.a)
             .filter(|&j| safe(&c, i, j, p.h_q))
-            .map(|j| members.stats(c.states[i], anchor(&c, i, j), p.beta, p.eps).2)
+            .map(|j| {
+                members
+                    .stats(c.states[i], anchor(&c, i, j), p.beta, p.eps)
+                    .2
+            })
             .reduce(f32::min);
         if let Some(best) = best {
             assert!((t.y[i] - best).abs() < 1e-5, "{} vs {}", t.y[i], best);
@@ -205,7 +231,12 @@ fn zero_beta_gives_the_ensemble_mean() {
     for i in 0..c.b {
         c.s_target[i * c.a] = 0.0;
     }
-    let p = TargetParams { h_q: 0.5, lipschitz: 1e7, beta: 0.0, eps: 1e-3 };
+    let p = TargetParams {
+        h_q: 0.5,
+        lipschitz: 1e7,
+        beta: 0.0,
+        eps: 1e-3,
+    };
     let t = run(&c, &members, &p);
     for i in 0..c.b {
         let (mean, std, _) = members.stats(c.states[i], anchor(&c, i, 0), 0.0, p.eps);
@@ -219,7 +250,12 @@ fn no_safe_anchor_falls_back_to_ucb_of_the_query() {
     let members = Members::new(4, 1.0, 4);
     let mut c = case(4, 16, 8, 0.0);
     c.s_target.iter_mut().for_each(|v| *v = 10.0);
-    let p = TargetParams { h_q: 0.5, lipschitz: 2.0, beta: 2.0, eps: 1e-3 };
+    let p = TargetParams {
+        h_q: 0.5,
+        lipschitz: 2.0,
+        beta: 2.0,
+        eps: 1e-3,
+    };
     let t = run(&c, &members, &p);
     assert_eq!(t.fallbacks, c.b);
     assert_eq!(t.safe_anchors, 0);
@@ -234,9 +270,17 @@ fn no_safe_anchor_falls_back_to_ucb_of_the_query() {
 fn only_safe_anchors_are_evaluated() {
     let members = Members::new(4, 1.0, 5);
     let c = case(5, 16, 8, 0.5);
-    let p = TargetParams { h_q: 0.5, lipschitz: 2.0, beta: 2.0, eps: 1e-3 };
+    let p = TargetParams {
+        h_q: 0.5,
+        lipschitz: 2.0,
+        beta: 2.0,
+        eps: 1e-3,
+    };
     let t = run(&c, &members, &p);
-    let safe_non_query = (0..c.b).flat_map(|i| (1..c.a).map(move |j| (i, j))).filter(|&(i, j)| safe(&c, i, j, 0.5)).count();
+    let safe_non_query = (0..c.b)
+        .flat_map(|i| (1..c.a).map(move |j| (i, j)))
+        .filter(|&(i, j)| safe(&c, i, j, 0.5))
+        .count();
     assert_eq!(t.evaluated_rows, c.b + safe_non_query);
     assert!(t.evaluated_rows < c.b * c.a);
 }
