@@ -293,7 +293,10 @@ impl Config {
     ///   (OmniSafe's rate is tuned for 3e6 steps and would barely move in 5e4) and lambda
     ///   starts at 0; learning rates 1e-3 for critics (OmniSafe's Circle override).
     /// - toy-1d (one-step episodes with 0/1 costs): J_c averages 100 episodes, lambda lr 0.05,
-    ///   actor lr 1e-3, 4000 steps.
+    ///   actor lr 1e-3, 4000 steps, and L = 1: its Q_c lies in [0, 1] over an action range of
+    ///   2, and with L = 2 the certified safe set collapsed onto the policy's own actions (S
+    ///   grew as 2 x the distance from them even where the true cost is 0; eval reward -0.90
+    ///   against -0.08 with L = 1, both at zero eval cost: `examples/toy1d_probe.rs`).
     /// - velocity: L = 10, as the paper's Table 2 does for its velocity task.
     pub fn for_env(env: &str) -> Self {
         let mut c = Self::paper();
@@ -318,6 +321,7 @@ impl Config {
                 c.td3.actor_lr = 1e-3;
                 c.lagrange.lr = 0.05;
                 c.lagrange.cost_window = 100;
+                c.uspc.lipschitz = 1.0;
             }
             "velocity" => {
                 c.train.steps = 40_000;

@@ -153,11 +153,7 @@ impl Trainer {
             act_dim: s.act_dim(),
             num_costs: s.num_costs,
         };
-        let buffer = ReplayBuffer::new(
-            dims,
-            cfg.train.buffer_capacity,
-            cfg.seed ^ STREAM_REPLAY,
-        )?;
+        let buffer = ReplayBuffer::new(dims, cfg.train.buffer_capacity, cfg.seed ^ STREAM_REPLAY)?;
         let batch = Batch::new(&dims, cfg.train.batch_size);
         let policy = learner.policy_snapshot()?;
         Ok(Self {

@@ -13,8 +13,11 @@
 //! - `b`: `[out]` / `[1, out]` (shared) or `[M, 1, out]` / `[M, out]`,
 //! - `y`: `[M, N, out]` when `x` or `w` is 3-D, else `[N, out]`.
 //!
-//! Members run in parallel on rayon with single-threaded GEMMs; a single large product uses
-//! gemm's own rayon parallelism. f32 on CPU only.
+//! Members run in parallel on rayon with single-threaded GEMMs; a single large product (M = 1)
+//! is split into row spans (forward, `dx`) or left to gemm's own rayon parallelism (`dw`); small
+//! ops stay on the calling thread. f32 on CPU only.
+//!
+//! [`polyak_inplace`] is the target-network EMA as one in-place pass.
 
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp3, DType, Layout, Shape, Storage, Tensor};
@@ -23,8 +26,14 @@ use rayon::prelude::*;
 
 type CResult<T> = candle_core::Result<T>;
 
-/// Above this many multiply-adds a single (M = 1) product is split across threads by gemm.
+/// Above this many multiply-adds a single (M = 1) product is split across threads.
 const PAR_MACS: usize = 1 << 21;
+
+/// Below this many multiply-adds an op runs on the calling thread (waking workers costs more).
+const PAR_MIN_MACS: usize = 1 << 18;
+
+/// Fewest rows a parallel row span of a single product gets (keeps each GEMM efficient).
+const MIN_SPAN_ROWS: usize = 64;
 
 fn err(msg: impl Into<String>) -> candle_core::Error {
     candle_core::Error::Msg(msg.into()).bt()
@@ -118,15 +127,51 @@ impl Dims {
         }
     }
 
-    /// Parallelism for one product of `macs` multiply-adds that runs alone (not inside a
-    /// parallel loop over members).
-    fn solo_par(macs: usize) -> Parallelism {
+    /// Multiply-adds of the whole forward product.
+    fn macs(&self) -> usize {
+        self.members * self.rows * self.din * self.dout
+    }
+
+    /// Whether the op is worth spreading over threads at all.
+    fn parallel(&self) -> bool {
+        rayon::current_num_threads() > 1 && self.macs() > PAR_MIN_MACS
+    }
+
+    /// Whether a single-member product is large enough to split its rows across threads.
+    fn solo_split(&self) -> bool {
+        self.members == 1
+            && rayon::current_num_threads() > 1
+            && self.macs() > PAR_MACS
+            && self.rows >= 2 * MIN_SPAN_ROWS
+    }
+
+    /// gemm's own parallelism for a single-member product.
+    fn solo_par(&self) -> Parallelism {
         let threads = rayon::current_num_threads();
-        if macs > PAR_MACS && threads > 1 {
+        if self.members == 1 && threads > 1 && self.macs() > PAR_MACS {
             Parallelism::Rayon(threads)
         } else {
             Parallelism::None
         }
+    }
+}
+
+/// Runs `f(index, chunk)` over `size`-element chunks of `buf`, on rayon if `parallel`.
+fn each_chunk<F>(buf: &mut [f32], size: usize, parallel: bool, f: F) -> CResult<()>
+where
+    F: Fn(usize, &mut [f32]) -> CResult<()> + Sync + Send,
+{
+    if size == 0 {
+        return Err(err("fused linear: empty chunk"));
+    }
+    if parallel {
+        buf.par_chunks_mut(size)
+            .enumerate()
+            .try_for_each(|(i, c)| f(i, c))
+    } else {
+        buf.chunks_mut(size)
+            .enumerate()
+            .try_for_each(|(i, c)| f(i, c))
     }
 }
 
@@ -274,31 +319,46 @@ fn with_host<R>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> CResult<R>) ->
 /// The forward product on host slices: `[members, rows, dout]` (or `[rows, dout]`) values.
 fn forward(d: &Dims, x: &[f32], w: &[f32], b: &[f32], relu: bool) -> CResult<Vec<f32>> {
     let per = d.rows * d.dout;
-    let mut out = vec![0f32; d.members * per];
-    let member = |m: usize, dst: &mut [f32], par: Parallelism| -> CResult<()> {
+    // The output starts as the bias, row after row (one write pass, no zeroing).
+    let mut out = Vec::with_capacity(d.members * per);
+    for m in 0..d.members {
         let bias = b
             .get(m * d.b_ms..m * d.b_ms + d.dout)
             .ok_or_else(|| err("fused linear: bias too short"))?;
-        for row in dst.chunks_exact_mut(d.dout) {
-            row.copy_from_slice(bias);
+        for _ in 0..d.rows {
+            out.extend_from_slice(bias);
         }
-        let xv = View::rm(x, m * d.x_ms, d.rows, d.din);
+    }
+    if per == 0 || d.din == 0 {
+        if relu {
+            out.iter_mut().for_each(|v| *v = v.max(0.0));
+        }
+        return Ok(out);
+    }
+    // `dst` is rows `r0..` of member `m`; GEMM accumulates onto the bias, then the ReLU.
+    let unit = |m: usize, r0: usize, dst: &mut [f32]| -> CResult<()> {
+        let rows = dst.len() / d.dout;
+        let xv = View::rm(x, m * d.x_ms + r0 * d.din, rows, d.din);
         let wv = View::rm(w, m * d.w_ms, d.din, d.dout);
-        matmul_into(dst, true, xv, wv, par)?;
+        matmul_into(dst, true, xv, wv, Parallelism::None)?;
         if relu {
             dst.iter_mut().for_each(|v| *v = v.max(0.0));
         }
         Ok(())
     };
-    if per == 0 {
-        return Ok(out);
-    }
     if d.members > 1 {
-        out.par_chunks_mut(per)
-            .enumerate()
-            .try_for_each(|(m, dst)| member(m, dst, Parallelism::None))?;
+        each_chunk(&mut out, per, d.parallel(), |m, dst| unit(m, 0, dst))?;
+    } else if d.solo_split() {
+        // One large product: row spans in parallel, each with its bias and ReLU in cache.
+        let span = d
+            .rows
+            .div_ceil(rayon::current_num_threads())
+            .max(MIN_SPAN_ROWS);
+        each_chunk(&mut out, span * d.dout, true, |s, dst| {
+            unit(0, s * span, dst)
+        })?;
     } else {
-        member(0, &mut out, Dims::solo_par(d.rows * d.din * d.dout))?;
+        unit(0, 0, &mut out)?;
     }
     Ok(out)
 }
@@ -314,7 +374,7 @@ struct Grads {
 fn backward(d: &Dims, x: &[f32], w: &[f32], gz: &[f32], want: [bool; 3]) -> CResult<Grads> {
     let (mm, n, din, dout) = (d.members, d.rows, d.din, d.dout);
     let per_gz = n * dout;
-    let threads = rayon::current_num_threads().max(1);
+    let parallel = d.parallel();
 
     // dx = gz @ w^T.
     let dx = if want[0] {
@@ -324,36 +384,32 @@ fn backward(d: &Dims, x: &[f32], w: &[f32], gz: &[f32], want: [bool; 3]) -> CRes
             if d.x_ms == 0 {
                 // Shared input: dx = sum_m gz_m @ w_m^T. Rows are independent, so threads take
                 // row spans and each accumulates over members.
-                let span = if mm > 1 || n * din * dout > PAR_MACS {
-                    n.div_ceil(threads).max(1)
+                let split = (mm > 1 && parallel) || d.solo_split();
+                let span = if split {
+                    n.div_ceil(rayon::current_num_threads())
                 } else {
-                    n.max(1)
+                    n
                 };
-                dx.par_chunks_mut(span * din).enumerate().try_for_each(
-                    |(s, dst)| -> CResult<()> {
-                        let r0 = s * span;
-                        let rows = dst.len() / din;
-                        for m in 0..mm {
-                            let g = View::rm(gz, m * per_gz + r0 * dout, rows, dout);
-                            let wt = View::rm_t(w, m * d.w_ms, din, dout);
-                            matmul_into(dst, m > 0, g, wt, Parallelism::None)?;
-                        }
-                        Ok(())
-                    },
-                )?;
+                each_chunk(&mut dx, span.max(1) * din, split, |s, dst| {
+                    let (r0, rows) = (s * span, dst.len() / din);
+                    for m in 0..mm {
+                        let g = View::rm(gz, m * per_gz + r0 * dout, rows, dout);
+                        let wt = View::rm_t(w, m * d.w_ms, din, dout);
+                        matmul_into(dst, m > 0, g, wt, Parallelism::None)?;
+                    }
+                    Ok(())
+                })?;
             } else {
-                let member = |m: usize, dst: &mut [f32], par| {
+                let par = if mm > 1 {
+                    Parallelism::None
+                } else {
+                    d.solo_par()
+                };
+                each_chunk(&mut dx, per_dx, parallel && mm > 1, |m, dst| {
                     let g = View::rm(gz, m * per_gz, n, dout);
                     let wt = View::rm_t(w, m * d.w_ms, din, dout);
                     matmul_into(dst, false, g, wt, par)
-                };
-                if mm > 1 {
-                    dx.par_chunks_mut(per_dx)
-                        .enumerate()
-                        .try_for_each(|(m, dst)| member(m, dst, Parallelism::None))?;
-                } else {
-                    member(0, &mut dx, Dims::solo_par(n * din * dout))?;
-                }
+                })?;
             }
         }
         Some(dx)
@@ -367,25 +423,28 @@ fn backward(d: &Dims, x: &[f32], w: &[f32], gz: &[f32], want: [bool; 3]) -> CRes
         let mut dw = vec![0f32; if d.w_ms == 0 { per_dw } else { mm * per_dw }];
         if per_dw > 0 {
             if d.w_ms == 0 {
-                // Shared weight: members >1 only come from a 3-D x, whose members stack into
+                // Shared weight: members > 1 only come from a 3-D x, whose members stack into
                 // one product over mm * n rows (mm is 1 when x is shared too).
                 let k = mm * n;
                 let xt = View::rm_t(x, 0, k, din);
                 let g = View::rm(gz, 0, k, dout);
-                matmul_into(&mut dw, false, xt, g, Dims::solo_par(k * din * dout))?;
+                let par = if parallel && k * din * dout > PAR_MACS {
+                    Parallelism::Rayon(rayon::current_num_threads())
+                } else {
+                    Parallelism::None
+                };
+                matmul_into(&mut dw, false, xt, g, par)?;
             } else {
-                let member = |m: usize, dst: &mut [f32], par| {
+                let par = if mm > 1 {
+                    Parallelism::None
+                } else {
+                    d.solo_par()
+                };
+                each_chunk(&mut dw, per_dw, parallel && mm > 1, |m, dst| {
                     let xt = View::rm_t(x, m * d.x_ms, n, din);
                     let g = View::rm(gz, m * per_gz, n, dout);
                     matmul_into(dst, false, xt, g, par)
-                };
-                if mm > 1 {
-                    dw.par_chunks_mut(per_dw)
-                        .enumerate()
-                        .try_for_each(|(m, dst)| member(m, dst, Parallelism::None))?;
-                } else {
-                    member(0, &mut dw, Dims::solo_par(n * din * dout))?;
-                }
+                })?;
             }
         }
         Some(dw)
@@ -495,6 +554,10 @@ pub fn polyak_inplace(target: &Tensor, source: &Tensor, tau: f64) -> CResult<()>
             source.dims()
         )));
     }
+    if target.id() == source.id() {
+        // Mixing a tensor with itself leaves it unchanged (and cannot be done in place).
+        return Ok(());
+    }
     target.inplace_op2(&source.contiguous()?, &Polyak { tau: tau as f32 })
 }
 
@@ -511,7 +574,13 @@ impl candle_core::InplaceOp2 for Polyak {
         "polyak"
     }
 
-    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> CResult<()> {
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> CResult<()> {
         let src = cpu_slice(s2, l2, "polyak source")?;
         let (start, end) = l1
             .contiguous_offsets()
@@ -520,13 +589,22 @@ impl candle_core::InplaceOp2 for Polyak {
             CpuStorage::F32(v) => v
                 .get_mut(start..end)
                 .ok_or_else(|| err("polyak: target layout out of range"))?,
-            other => return Err(err(format!("polyak: target must be f32, got {:?}", other.dtype()))),
+            other => {
+                return Err(err(format!(
+                    "polyak: target must be f32, got {:?}",
+                    other.dtype()
+                )))
+            }
         };
         if dst.len() != src.len() {
             return Err(err("polyak: target and source sizes differ"));
         }
         let (keep, tau) = (1.0 - self.tau, self.tau);
-        let mix = |d: &mut [f32], s: &[f32]| d.iter_mut().zip(s).for_each(|(d, &s)| *d = keep * *d + tau * s);
+        let mix = |d: &mut [f32], s: &[f32]| {
+            d.iter_mut()
+                .zip(s)
+                .for_each(|(d, &s)| *d = keep * *d + tau * s)
+        };
         if dst.len() > 2 * POLYAK_CHUNK {
             dst.par_chunks_mut(POLYAK_CHUNK)
                 .zip(src.par_chunks(POLYAK_CHUNK))
@@ -611,6 +689,7 @@ mod tests {
             (vec![1, 8], vec![8, 5], vec![5]),
             (vec![64, 40], vec![40, 70], vec![70]),
             (vec![256, 256], vec![256, 256], vec![256]),
+            (vec![301, 128], vec![128, 64], vec![64]),
             (vec![3, 5, 4], vec![3, 4, 6], vec![3, 1, 6]),
             (vec![2, 1, 4], vec![2, 4, 1], vec![2, 1, 1]),
             (vec![6, 33, 20], vec![6, 20, 1], vec![6, 1, 1]),
@@ -889,13 +968,19 @@ mod tests {
         for n in [5usize, 3 * POLYAK_CHUNK + 7] {
             let t0 = rand_vec(1, n);
             let s0 = rand_vec(2, n);
-            let t = Var::from_tensor(&Tensor::from_vec(t0.clone(), n, &Device::Cpu).unwrap()).unwrap();
-            let s = Var::from_tensor(&Tensor::from_vec(s0.clone(), n, &Device::Cpu).unwrap()).unwrap();
+            let t =
+                Var::from_tensor(&Tensor::from_vec(t0.clone(), n, &Device::Cpu).unwrap()).unwrap();
+            let s =
+                Var::from_tensor(&Tensor::from_vec(s0.clone(), n, &Device::Cpu).unwrap()).unwrap();
             polyak_inplace(t.as_tensor(), s.as_tensor(), 0.25).unwrap();
             let got: Vec<f32> = t.as_tensor().to_vec1().unwrap();
             for i in 0..n {
                 let want = 0.75 * t0[i] + 0.25 * s0[i];
-                assert!((got[i] - want).abs() < 1e-6, "element {i}: {} vs {want}", got[i]);
+                assert!(
+                    (got[i] - want).abs() < 1e-6,
+                    "element {i}: {} vs {want}",
+                    got[i]
+                );
             }
             // The source is untouched.
             assert_eq!(s.as_tensor().to_vec1::<f32>().unwrap(), s0);

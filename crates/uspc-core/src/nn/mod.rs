@@ -39,7 +39,9 @@ fn check_sizes(sizes: &[usize]) -> Result<()> {
 /// `target <- (1 - tau) * target + tau * source`, for every pair of parameters.
 fn polyak_vars(target: &[&Var], source: &[&Var], tau: f64) -> Result<()> {
     if target.len() != source.len() {
-        return Err(Error::Input("polyak: target and source have different parameter counts".into()));
+        return Err(Error::Input(
+            "polyak: target and source have different parameter counts".into(),
+        ));
     }
     for (t, s) in target.iter().zip(source) {
         fused::polyak_inplace(t.as_tensor(), s.as_tensor(), tau)?;
@@ -66,7 +68,12 @@ impl Linear {
 
     /// `act(x w + b)` as one fused op, `act` a ReLU if `relu` else the identity.
     fn forward(&self, x: &Tensor, relu: bool) -> Result<Tensor> {
-        Ok(fused::linear(x, self.w.as_tensor(), self.b.as_tensor(), relu)?)
+        Ok(fused::linear(
+            x,
+            self.w.as_tensor(),
+            self.b.as_tensor(),
+            relu,
+        )?)
     }
 }
 
@@ -113,7 +120,10 @@ impl Mlp {
 
     /// All parameters, for an optimizer.
     pub fn vars(&self) -> Vec<Var> {
-        self.named_vars("").into_iter().map(|(_, v)| v.clone()).collect()
+        self.named_vars("")
+            .into_iter()
+            .map(|(_, v)| v.clone())
+            .collect()
     }
 
     /// A new network with the same weights (a target network at initialisation).
@@ -171,10 +181,17 @@ pub struct EnsembleMlp {
 impl EnsembleMlp {
     /// `members` networks with `sizes = [in, hidden..., out]`, each initialised independently
     /// (member after member from the same generator: independent draws).
-    pub fn new(members: usize, sizes: &[usize], rng: &mut CoreRng, device: &Device) -> Result<Self> {
+    pub fn new(
+        members: usize,
+        sizes: &[usize],
+        rng: &mut CoreRng,
+        device: &Device,
+    ) -> Result<Self> {
         check_sizes(sizes)?;
         if members == 0 {
-            return Err(Error::Config("an ensemble needs at least one member".into()));
+            return Err(Error::Config(
+                "an ensemble needs at least one member".into(),
+            ));
         }
         let mut ws = Vec::new();
         let mut bs = Vec::new();
@@ -208,13 +225,21 @@ impl EnsembleMlp {
             .iter()
             .zip(&self.bs)
             .enumerate()
-            .flat_map(|(i, (w, b))| [(format!("{prefix}.l{i}.w"), w), (format!("{prefix}.l{i}.b"), b)])
+            .flat_map(|(i, (w, b))| {
+                [
+                    (format!("{prefix}.l{i}.w"), w),
+                    (format!("{prefix}.l{i}.b"), b),
+                ]
+            })
             .collect()
     }
 
     /// All parameters, for an optimizer.
     pub fn vars(&self) -> Vec<Var> {
-        self.named_vars("").into_iter().map(|(_, v)| v.clone()).collect()
+        self.named_vars("")
+            .into_iter()
+            .map(|(_, v)| v.clone())
+            .collect()
     }
 
     /// A new ensemble with the same weights (target networks: one per member).
@@ -285,7 +310,11 @@ pub fn ensemble_stats(q: &Tensor, beta: f64, eps: f64) -> Result<(Tensor, Tensor
 
 /// Scalar ensemble statistics of M member values, matching [`ensemble_stats`]; returns
 /// `(mean, std, ucb)`.
-pub fn ensemble_stats_host(values: impl Iterator<Item = f32> + Clone, beta: f32, eps: f32) -> (f32, f32, f32) {
+pub fn ensemble_stats_host(
+    values: impl Iterator<Item = f32> + Clone,
+    beta: f32,
+    eps: f32,
+) -> (f32, f32, f32) {
     let (mut n, mut sum) = (0usize, 0f32);
     for v in values.clone() {
         n += 1;
