@@ -54,6 +54,11 @@ pub fn sample_anchors(
     out: &mut Vec<f32>,
 ) -> Result<()> {
     let d = spec.act_dim();
+    if spec.high.len() != d || spec.local_sigma.len() != d {
+        return Err(Error::Input(
+            "anchors: bounds and sigma must have one value per action dimension".into(),
+        ));
+    }
     if d == 0 || query.len() % d != 0 || policy.len() != query.len() {
         return Err(Error::Input(
             "anchors: query and policy actions must be [B, act_dim]".into(),
