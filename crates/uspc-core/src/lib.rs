@@ -24,6 +24,7 @@ pub mod rng;
 pub use error::{Error, Result};
 pub mod checkpoint;
 pub mod config;
+pub mod cvpo;
 pub mod env;
 pub mod lagrange;
 pub mod optim;

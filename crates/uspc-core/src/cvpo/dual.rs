@@ -1,0 +1,1326 @@
+//! The convex dual of CVPO's E-step, in f64.
+//!
+//! For B states with K sampled actions each, reward values `q[b*K + k]` and C constraint
+//! values `c[i][b*K + k]`, the E-step target is, per state, `w_bk ∝ exp(z_bk / eta)` with
+//! `z = q - sum_i lambda_i c_i`, where `(eta, lambda)` minimise over `eta > 0, lambda >= 0`
+//!
+//! ```text
+//! g(eta, lambda) = eta*eps + sum_i lambda_i*h_i + eta * mean_b[ LSE_k(z_bk / eta) - ln K ].
+//! ```
+//!
+//! `g` is convex, smooth and has only 1 + C variables, so [`solve`] minimises it by projected
+//! Newton in a box rather than by the L-BFGS-B call FSRL makes through SciPy. Every sum is
+//! max-shifted so that tiny temperatures neither overflow nor lose the dominant action.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// One E-step dual: the sampled values and the bounds they must respect.
+#[derive(Debug, Clone)]
+pub struct DualProblem<'a> {
+    /// Reward values, `states * samples` long, state-major (`q[b*K + k]`).
+    pub q: &'a [f32],
+    /// One slice per constraint, laid out like `q`.
+    pub c: Vec<&'a [f32]>,
+    /// Number of states B.
+    pub states: usize,
+    /// Sampled actions per state K.
+    pub samples: usize,
+    /// Bound on the mean KL from the sampling distribution to the target, > 0.
+    pub eps: f64,
+    /// Threshold h_i of each constraint, as many as `c`.
+    pub thresholds: Vec<f64>,
+}
+
+impl DualProblem<'_> {
+    /// Number of constraints C.
+    pub fn constraints(&self) -> usize {
+        self.c.len()
+    }
+
+    /// Checks sizes, finiteness and `eps > 0`; every public entry point calls this.
+    pub fn validate(&self) -> Result<()> {
+        if self.states == 0 || self.samples == 0 {
+            return Err(Error::Input(format!(
+                "dual needs states >= 1 and samples >= 1, got {} x {}",
+                self.states, self.samples
+            )));
+        }
+        let n = self
+            .states
+            .checked_mul(self.samples)
+            .ok_or_else(|| Error::Input("states * samples overflows".into()))?;
+        if self.q.len() != n {
+            return Err(Error::Input(format!(
+                "q has {} values, expected states * samples = {n}",
+                self.q.len()
+            )));
+        }
+        if self.c.len() != self.thresholds.len() {
+            return Err(Error::Input(format!(
+                "{} constraint value slices but {} thresholds",
+                self.c.len(),
+                self.thresholds.len()
+            )));
+        }
+        for (i, ci) in self.c.iter().enumerate() {
+            if ci.len() != n {
+                return Err(Error::Input(format!(
+                    "constraint {i} has {} values, expected {n}",
+                    ci.len()
+                )));
+            }
+            if ci.iter().any(|v| !v.is_finite()) {
+                return Err(Error::Input(format!(
+                    "constraint {i} has a non-finite value"
+                )));
+            }
+        }
+        if self.q.iter().any(|v| !v.is_finite()) {
+            return Err(Error::Input("q has a non-finite value".into()));
+        }
+        if !(self.eps.is_finite() && self.eps > 0.0) {
+            return Err(Error::Input(format!(
+                "KL bound eps must be finite and > 0, got {}",
+                self.eps
+            )));
+        }
+        if let Some(i) = self.thresholds.iter().position(|h| !h.is_finite()) {
+            return Err(Error::Input(format!("threshold {i} is not finite")));
+        }
+        Ok(())
+    }
+
+    /// Checks a point `(eta, lambdas)` at which the dual is evaluated.
+    fn check_point(&self, eta: f64, lambdas: &[f64]) -> Result<()> {
+        if !(eta.is_finite() && eta > 0.0) {
+            return Err(Error::Input(format!(
+                "temperature eta must be finite and > 0, got {eta}"
+            )));
+        }
+        if lambdas.len() != self.c.len() {
+            return Err(Error::Input(format!(
+                "{} multipliers for {} constraints",
+                lambdas.len(),
+                self.c.len()
+            )));
+        }
+        if lambdas.iter().any(|l| !l.is_finite()) {
+            return Err(Error::Input("a multiplier is not finite".into()));
+        }
+        Ok(())
+    }
+}
+
+/// Stopping rule and box of [`solve`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DualSettings {
+    /// Stop when the projected-gradient inf-norm is <= `tol * (1 + |g|)`.
+    pub tol: f64,
+    /// Newton iterations at most.
+    pub max_iters: usize,
+    /// Lower bound of eta (> 0: the dual is undefined at 0).
+    pub eta_min: f64,
+    /// Upper bound of eta.
+    pub eta_max: f64,
+    /// Upper bound of every lambda (an infeasible threshold drives lambda here).
+    pub lambda_max: f64,
+}
+
+impl Default for DualSettings {
+    fn default() -> Self {
+        Self {
+            tol: 1e-6,
+            max_iters: 50,
+            eta_min: 1e-6,
+            eta_max: 1e6,
+            lambda_max: 1e6,
+        }
+    }
+}
+
+impl DualSettings {
+    /// Checks that the box is non-empty and the tolerance usable.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.tol.is_finite() && self.tol >= 0.0) {
+            return Err(Error::Config(format!(
+                "dual tol must be finite and >= 0, got {}",
+                self.tol
+            )));
+        }
+        if !(self.eta_min.is_finite()
+            && self.eta_max.is_finite()
+            && self.eta_min > 0.0
+            && self.eta_min <= self.eta_max)
+        {
+            return Err(Error::Config(format!(
+                "dual needs 0 < eta_min <= eta_max < inf, got [{}, {}]",
+                self.eta_min, self.eta_max
+            )));
+        }
+        if !(self.lambda_max.is_finite() && self.lambda_max >= 0.0) {
+            return Err(Error::Config(format!(
+                "dual lambda_max must be finite and >= 0, got {}",
+                self.lambda_max
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// What [`solve`] found.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DualSolution {
+    /// Temperature.
+    pub eta: f64,
+    /// One multiplier per constraint.
+    pub lambdas: Vec<f64>,
+    /// Dual value g at `(eta, lambdas)`.
+    pub value: f64,
+    /// Newton steps taken.
+    pub iterations: usize,
+    /// Whether the projected-gradient test passed (else `max_iters` or a stalled line search).
+    pub converged: bool,
+    /// Projected-gradient inf-norm at the returned point.
+    pub grad_norm: f64,
+}
+
+/// The dual value g at `(eta, lambdas)`; `lambdas` may be any finite values.
+pub fn dual_value(p: &DualProblem, eta: f64, lambdas: &[f64]) -> Result<f64> {
+    p.validate()?;
+    p.check_point(eta, lambdas)?;
+    let v = evaluate(p, eta, lambdas, false).value;
+    finite_or_err(v)
+}
+
+/// Value, gradient (1 + C: eta first) and Hessian ((1 + C)^2, row-major by variable) of g.
+pub fn dual_grad_hess(
+    p: &DualProblem,
+    eta: f64,
+    lambdas: &[f64],
+) -> Result<(f64, Vec<f64>, Vec<Vec<f64>>)> {
+    p.validate()?;
+    p.check_point(eta, lambdas)?;
+    let e = evaluate(p, eta, lambdas, true);
+    finite_or_err(e.value)?;
+    if e.grad
+        .iter()
+        .chain(e.hess.iter().flatten())
+        .any(|v| !v.is_finite())
+    {
+        return Err(Error::Input(
+            "dual derivatives overflow at this point".into(),
+        ));
+    }
+    Ok((e.value, e.grad, e.hess))
+}
+
+/// The E-step target weights `softmax_k((q - sum_i lambda_i c_i) / eta)` per state into `out`
+/// (`states * samples` long); each state's weights sum to 1.
+pub fn weights(p: &DualProblem, eta: f64, lambdas: &[f64], out: &mut [f32]) -> Result<()> {
+    p.validate()?;
+    p.check_point(eta, lambdas)?;
+    if out.len() != p.q.len() {
+        return Err(Error::Input(format!(
+            "weights output has {} slots, expected {}",
+            out.len(),
+            p.q.len()
+        )));
+    }
+    let k = p.samples;
+    let mut z = vec![0.0; k];
+    let mut w = vec![0.0; k];
+    for b in 0..p.states {
+        fill_z(p, lambdas, b, &mut z);
+        let (_, s) = shifted_exp(&z, eta, &mut w);
+        // s >= 1 because the max term is exp(0), so the division is safe.
+        for (o, &wk) in out[b * k..(b + 1) * k].iter_mut().zip(&w) {
+            *o = (wk / s) as f32;
+        }
+    }
+    Ok(())
+}
+
+/// Minimises g over `[eta_min, eta_max] x [0, lambda_max]^C` by projected Newton.
+///
+/// `warm` (clamped into the box) is the previous step's solution; without it the start is
+/// `eta = 1, lambda = 0`.
+pub fn solve(
+    p: &DualProblem,
+    warm: Option<(f64, &[f64])>,
+    s: &DualSettings,
+) -> Result<DualSolution> {
+    p.validate()?;
+    s.validate()?;
+    let nc = p.constraints();
+    let n = 1 + nc;
+    let mut lo = vec![0.0; n];
+    let mut hi = vec![s.lambda_max; n];
+    lo[0] = s.eta_min;
+    hi[0] = s.eta_max;
+    let mut x = vec![0.0; n];
+    match warm {
+        Some((eta, lambdas)) => {
+            if lambdas.len() != nc {
+                return Err(Error::Input(format!(
+                    "warm start has {} multipliers for {nc} constraints",
+                    lambdas.len()
+                )));
+            }
+            if !eta.is_finite() || lambdas.iter().any(|l| !l.is_finite()) {
+                return Err(Error::Input("warm start is not finite".into()));
+            }
+            x[0] = eta;
+            x[1..].copy_from_slice(lambdas);
+        }
+        None => x[0] = 1.0,
+    }
+    project(&mut x, &lo, &hi);
+
+    let mut ev = evaluate(p, x[0], &x[1..], true);
+    finite_or_err(ev.value)?;
+    let mut iterations = 0;
+    let mut converged = false;
+    let mut pg = projected_grad_norm(&x, &ev.grad, &lo, &hi);
+    loop {
+        if pg <= s.tol * (1.0 + ev.value.abs()) {
+            converged = true;
+            break;
+        }
+        if iterations >= s.max_iters {
+            break;
+        }
+        let newton = newton_direction(&x, &ev, &lo, &hi);
+        let step = newton
+            .and_then(|d| line_search(p, &x, &ev, pg, &d, &lo, &hi))
+            .or_else(|| {
+                let d = scaled_gradient_direction(&x, &ev, &lo, &hi);
+                line_search(p, &x, &ev, pg, &d, &lo, &hi)
+            });
+        let Some((xn, evn)) = step else {
+            // No descent left at f64 resolution: report the point as not converged.
+            break;
+        };
+        x = xn;
+        ev = evn;
+        iterations += 1;
+        pg = projected_grad_norm(&x, &ev.grad, &lo, &hi);
+    }
+    Ok(DualSolution {
+        eta: x[0],
+        lambdas: x[1..].to_vec(),
+        value: ev.value,
+        iterations,
+        converged,
+        grad_norm: pg,
+    })
+}
+
+/// Value and (optionally) derivatives of g at one point.
+struct Eval {
+    value: f64,
+    grad: Vec<f64>,
+    hess: Vec<Vec<f64>>,
+}
+
+fn finite_or_err(v: f64) -> Result<f64> {
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(Error::Input("dual value overflows at this point".into()))
+    }
+}
+
+/// `z_k = q_bk - sum_i lambda_i c_ibk` for state `b`.
+fn fill_z(p: &DualProblem, lambdas: &[f64], b: usize, z: &mut [f64]) {
+    let r = b * p.samples..(b + 1) * p.samples;
+    for (zk, &qk) in z.iter_mut().zip(&p.q[r.clone()]) {
+        *zk = f64::from(qk);
+    }
+    for (ci, &li) in p.c.iter().zip(lambdas) {
+        if li != 0.0 {
+            for (zk, &cik) in z.iter_mut().zip(&ci[r.clone()]) {
+                *zk -= li * f64::from(cik);
+            }
+        }
+    }
+}
+
+/// Writes `exp((z_k - max z) / eta)` into `e`; returns `(max z, sum)`. The sum is >= 1.
+fn shifted_exp(z: &[f64], eta: f64, e: &mut [f64]) -> (f64, f64) {
+    let mz = z.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    let mut s = 0.0;
+    for (ek, &zk) in e.iter_mut().zip(z) {
+        *ek = ((zk - mz) / eta).exp();
+        s += *ek;
+    }
+    (mz, s)
+}
+
+/// g and, if `derivs`, its gradient and Hessian. Inputs must already be validated.
+fn evaluate(p: &DualProblem, eta: f64, lambdas: &[f64], derivs: bool) -> Eval {
+    let k = p.samples;
+    let nc = p.constraints();
+    let n = 1 + nc;
+    let ln_k = (k as f64).ln();
+    let mut z = vec![0.0; k];
+    let mut w = vec![0.0; k];
+    let mut ec = vec![0.0; nc];
+    let mut dc = vec![0.0; nc];
+    let mut sum_val = 0.0;
+    let mut sum_ent = 0.0;
+    let mut sum_ec = vec![0.0; nc];
+    // Accumulated per-state weighted (co)variances of (z, c_1..c_C); scaled by eta at the end.
+    let mut cov = vec![vec![0.0; n]; n];
+    for b in 0..p.states {
+        fill_z(p, lambdas, b, &mut z);
+        let (mz, s) = shifted_exp(&z, eta, &mut w);
+        let ln_s = s.ln();
+        // eta * LSE(z/eta) = max z + eta * ln(sum): no huge LSE is formed for tiny eta.
+        sum_val += mz + eta * (ln_s - ln_k);
+        if !derivs {
+            continue;
+        }
+        let inv_s = 1.0 / s;
+        let mut ez = 0.0;
+        let mut gap = 0.0;
+        for (wk, &zk) in w.iter_mut().zip(&z) {
+            *wk *= inv_s;
+            ez += *wk * zk;
+            gap += *wk * (mz - zk);
+        }
+        // LSE(u) - E_w[u] is the entropy of w; written this way it never subtracts two
+        // huge numbers.
+        sum_ent += ln_s + gap / eta;
+        let base = b * k;
+        for (i, ci) in p.c.iter().enumerate() {
+            ec[i] = w
+                .iter()
+                .zip(&ci[base..base + k])
+                .map(|(&wk, &v)| wk * f64::from(v))
+                .sum();
+            sum_ec[i] += ec[i];
+        }
+        // Centred second moments: two passes keep the variances accurate when the means are
+        // large compared with the spread.
+        for kk in 0..k {
+            let wk = w[kk];
+            if wk == 0.0 {
+                continue;
+            }
+            let dz = z[kk] - ez;
+            cov[0][0] += wk * dz * dz;
+            for i in 0..nc {
+                dc[i] = f64::from(p.c[i][base + kk]) - ec[i];
+                cov[0][1 + i] += wk * dz * dc[i];
+                for j in 0..=i {
+                    cov[1 + i][1 + j] += wk * dc[i] * dc[j];
+                }
+            }
+        }
+    }
+    let inv_b = 1.0 / p.states as f64;
+    let lin: f64 = lambdas.iter().zip(&p.thresholds).map(|(l, h)| l * h).sum();
+    let value = eta * p.eps + lin + sum_val * inv_b;
+    if !derivs {
+        return Eval {
+            value,
+            grad: Vec::new(),
+            hess: Vec::new(),
+        };
+    }
+    let mut grad = vec![0.0; n];
+    grad[0] = p.eps + sum_ent * inv_b - ln_k;
+    for i in 0..nc {
+        grad[1 + i] = p.thresholds[i] - sum_ec[i] * inv_b;
+    }
+    // u = z / eta: Var(u)/eta = Var(z)/eta^3, Cov(c, u)/eta = Cov(c, z)/eta^2.
+    let mut hess = vec![vec![0.0; n]; n];
+    hess[0][0] = cov[0][0] * inv_b / (eta * eta * eta);
+    for i in 0..nc {
+        let v = cov[0][1 + i] * inv_b / (eta * eta);
+        hess[0][1 + i] = v;
+        hess[1 + i][0] = v;
+        for j in 0..=i {
+            let v = cov[1 + i][1 + j] * inv_b / eta;
+            hess[1 + i][1 + j] = v;
+            hess[1 + j][1 + i] = v;
+        }
+    }
+    Eval { value, grad, hess }
+}
+
+fn project(x: &mut [f64], lo: &[f64], hi: &[f64]) {
+    for ((xj, &l), &h) in x.iter_mut().zip(lo).zip(hi) {
+        *xj = xj.clamp(l, h);
+    }
+}
+
+/// Inf-norm of the gradient with the components that push out of the box at a bound zeroed.
+fn projected_grad_norm(x: &[f64], g: &[f64], lo: &[f64], hi: &[f64]) -> f64 {
+    let mut m = 0.0_f64;
+    for j in 0..x.len() {
+        let pj = if x[j] <= lo[j] {
+            g[j].min(0.0)
+        } else if x[j] >= hi[j] {
+            g[j].max(0.0)
+        } else {
+            g[j]
+        };
+        m = m.max(pj.abs());
+    }
+    m
+}
+
+/// Which variables sit (within a small band) at a bound with the gradient pushing outward.
+///
+/// The band (Bertsekas 1982) lets a variable that is numerically next to its bound be snapped
+/// onto it instead of crawling there one Newton step at a time.
+fn active_set(x: &[f64], g: &[f64], lo: &[f64], hi: &[f64]) -> Vec<bool> {
+    let mut w = 0.0_f64;
+    for j in 0..x.len() {
+        w = w.max((x[j] - (x[j] - g[j]).clamp(lo[j], hi[j])).abs());
+    }
+    (0..x.len())
+        .map(|j| {
+            let band_lo = w.min(1e-9 * (1.0 + lo[j].abs()));
+            let band_hi = w.min(1e-9 * (1.0 + hi[j].abs()));
+            (x[j] <= lo[j] + band_lo && g[j] > 0.0) || (x[j] >= hi[j] - band_hi && g[j] < 0.0)
+        })
+        .collect()
+}
+
+/// Direction for an active variable: straight onto the bound it is pushed against.
+fn snap(x: f64, g: f64, lo: f64, hi: f64) -> f64 {
+    if g > 0.0 {
+        lo - x
+    } else {
+        hi - x
+    }
+}
+
+/// Damped Newton direction on the free variables; `None` if no damping made the reduced
+/// Hessian positive definite or the result is not a descent direction.
+fn newton_direction(x: &[f64], ev: &Eval, lo: &[f64], hi: &[f64]) -> Option<Vec<f64>> {
+    let n = x.len();
+    let active = active_set(x, &ev.grad, lo, hi);
+    let free: Vec<usize> = (0..n).filter(|&j| !active[j]).collect();
+    let mut d = vec![0.0; n];
+    for j in 0..n {
+        if active[j] {
+            d[j] = snap(x[j], ev.grad[j], lo[j], hi[j]);
+        }
+    }
+    if !free.is_empty() {
+        let m = free.len();
+        let scale = free
+            .iter()
+            .map(|&j| ev.hess[j][j].abs())
+            .fold(0.0_f64, f64::max)
+            .max(1.0);
+        let rhs: Vec<f64> = free.iter().map(|&j| -ev.grad[j]).collect();
+        // Levenberg damping: none first (pure Newton near the optimum), then growing.
+        let mut solved = None;
+        for t in 0..8 {
+            let mu = if t == 0 {
+                0.0
+            } else {
+                scale * 1e-12 * 100f64.powi(t - 1)
+            };
+            let mut a = vec![vec![0.0; m]; m];
+            for (r, &jr) in free.iter().enumerate() {
+                for (c, &jc) in free.iter().enumerate() {
+                    a[r][c] = ev.hess[jr][jc];
+                }
+                a[r][r] += mu;
+            }
+            if let Some(sol) = cholesky_solve(&mut a, &rhs) {
+                solved = Some(sol);
+                break;
+            }
+        }
+        let sol = solved?;
+        for (&j, v) in free.iter().zip(sol) {
+            d[j] = v;
+        }
+    }
+    let slope: f64 = d.iter().zip(&ev.grad).map(|(a, b)| a * b).sum();
+    (slope < 0.0 && d.iter().all(|v| v.is_finite())).then_some(d)
+}
+
+/// Fallback direction: the gradient scaled by the Hessian diagonal, always a descent direction.
+fn scaled_gradient_direction(x: &[f64], ev: &Eval, lo: &[f64], hi: &[f64]) -> Vec<f64> {
+    let n = x.len();
+    let active = active_set(x, &ev.grad, lo, hi);
+    let scale = (0..n)
+        .map(|j| ev.hess[j][j].abs())
+        .fold(0.0_f64, f64::max)
+        .max(1.0);
+    (0..n)
+        .map(|j| {
+            if active[j] {
+                snap(x[j], ev.grad[j], lo[j], hi[j])
+            } else {
+                -ev.grad[j] / ev.hess[j][j].max(1e-12 * scale)
+            }
+        })
+        .collect()
+}
+
+/// Solves `a y = b` for symmetric `a` by Cholesky; `None` if `a` is not clearly positive
+/// definite.
+fn cholesky_solve(a: &mut [Vec<f64>], b: &[f64]) -> Option<Vec<f64>> {
+    let m = b.len();
+    let max_diag = (0..m).map(|i| a[i][i].abs()).fold(0.0_f64, f64::max);
+    // Pivots below this are rounding noise of a singular matrix, not curvature.
+    let floor = 1e-13 * max_diag;
+    for j in 0..m {
+        let s = a[j][j] - a[j][..j].iter().map(|v| v * v).sum::<f64>();
+        if !(s > floor && s > 0.0) {
+            return None;
+        }
+        let l = s.sqrt();
+        a[j][j] = l;
+        for i in j + 1..m {
+            let t = a[i][j]
+                - a[i][..j]
+                    .iter()
+                    .zip(&a[j][..j])
+                    .map(|(x, y)| x * y)
+                    .sum::<f64>();
+            a[i][j] = t / l;
+        }
+    }
+    let mut y = b.to_vec();
+    for i in 0..m {
+        for k in 0..i {
+            y[i] -= a[i][k] * y[k];
+        }
+        y[i] /= a[i][i];
+    }
+    for i in (0..m).rev() {
+        for k in i + 1..m {
+            y[i] -= a[k][i] * y[k];
+        }
+        y[i] /= a[i][i];
+    }
+    y.iter().all(|v| v.is_finite()).then_some(y)
+}
+
+/// Backtracking Armijo search along the projected path `P(x + alpha d)`.
+///
+/// When the decrease is below what f64 can resolve in g, a step is still taken if it shrinks
+/// the projected gradient: near a sharply curved optimum (tiny eta) that is the only signal.
+fn line_search(
+    p: &DualProblem,
+    x: &[f64],
+    ev: &Eval,
+    pg: f64,
+    d: &[f64],
+    lo: &[f64],
+    hi: &[f64],
+) -> Option<(Vec<f64>, Eval)> {
+    const SIGMA: f64 = 1e-4;
+    let noise = 64.0 * f64::EPSILON * (1.0 + ev.value.abs());
+    let mut alpha = 1.0;
+    for _ in 0..64 {
+        let mut xn: Vec<f64> = x.iter().zip(d).map(|(a, b)| a + alpha * b).collect();
+        project(&mut xn, lo, hi);
+        if xn == x {
+            return None;
+        }
+        let moved: f64 = xn
+            .iter()
+            .zip(x)
+            .zip(&ev.grad)
+            .map(|((a, b), g)| (a - b) * g)
+            .sum();
+        let fv = evaluate(p, xn[0], &xn[1..], false).value;
+        if fv.is_finite() {
+            if fv <= ev.value + SIGMA * moved && moved < 0.0 {
+                let full = evaluate(p, xn[0], &xn[1..], true);
+                return Some((xn, full));
+            }
+            if fv <= ev.value + noise {
+                let full = evaluate(p, xn[0], &xn[1..], true);
+                if projected_grad_norm(&xn, &full.grad, lo, hi) < pg {
+                    return Some((xn, full));
+                }
+            }
+        }
+        alpha *= 0.5;
+    }
+    None
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::{Distribution, Normal};
+
+    /// Owned data of a synthetic problem.
+    #[derive(Debug, Clone)]
+    struct Data {
+        q: Vec<f32>,
+        c: Vec<Vec<f32>>,
+        states: usize,
+        samples: usize,
+        eps: f64,
+        h: Vec<f64>,
+    }
+
+    impl Data {
+        fn problem(&self) -> DualProblem<'_> {
+            DualProblem {
+                q: &self.q,
+                c: self.c.iter().map(|v| v.as_slice()).collect(),
+                states: self.states,
+                samples: self.samples,
+                eps: self.eps,
+                thresholds: self.h.clone(),
+            }
+        }
+    }
+
+    /// Q ~ N(0, 1); each cost is positively correlated with Q so that a large reward tilt
+    /// raises the expected cost (the constraint bites): c_i = 1 + 0.5 (rho_i q + noise).
+    fn synthetic(seed: u64, states: usize, samples: usize, nc: usize, eps: f64) -> Data {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let n01 = Normal::new(0.0, 1.0).unwrap();
+        let n = states * samples;
+        let q: Vec<f32> = (0..n).map(|_| n01.sample(&mut rng) as f32).collect();
+        let c = (0..nc)
+            .map(|i| {
+                let rho = 0.9 - 0.4 * i as f64;
+                q.iter()
+                    .map(|&qv| {
+                        let noise: f64 = n01.sample(&mut rng);
+                        (1.0 + 0.5 * (rho * f64::from(qv) + 0.5 * noise)) as f32
+                    })
+                    .collect()
+            })
+            .collect();
+        Data {
+            q,
+            c,
+            states,
+            samples,
+            eps,
+            h: vec![0.0; nc],
+        }
+    }
+
+    /// Per-constraint mean over states of the weighted expected cost, and the mean KL of the
+    /// weights from uniform, at a point.
+    fn moments(p: &DualProblem, eta: f64, l: &[f64]) -> (Vec<f64>, f64) {
+        let mut w = vec![0.0f32; p.q.len()];
+        weights(p, eta, l, &mut w).unwrap();
+        let k = p.samples;
+        let mut ec = vec![0.0; p.c.len()];
+        let mut kl = 0.0;
+        for b in 0..p.states {
+            for kk in 0..k {
+                let wk = f64::from(w[b * k + kk]);
+                for (i, ci) in p.c.iter().enumerate() {
+                    ec[i] += wk * f64::from(ci[b * k + kk]);
+                }
+                if wk > 0.0 {
+                    kl += wk * (wk * k as f64).ln();
+                }
+            }
+        }
+        let bf = p.states as f64;
+        (ec.iter().map(|v| v / bf).collect(), kl / bf)
+    }
+
+    fn value(p: &DualProblem, eta: f64, l: &[f64]) -> f64 {
+        dual_value(p, eta, l).unwrap()
+    }
+
+    #[test]
+    fn derivatives_match_finite_differences() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        for (seed, nc) in [(1u64, 0usize), (2, 1), (3, 2), (4, 2)] {
+            let mut d = synthetic(seed, 5, 12, nc, 0.1);
+            d.h = (0..nc).map(|i| 0.8 + 0.1 * i as f64).collect();
+            let p = d.problem();
+            for _ in 0..4 {
+                let eta: f64 = 10f64.powf(rng.random_range(-0.7..0.7));
+                let l: Vec<f64> = (0..nc).map(|_| rng.random_range(0.0..3.0)).collect();
+                let (v, g, h) = dual_grad_hess(&p, eta, &l).unwrap();
+                assert!((v - value(&p, eta, &l)).abs() <= 1e-12 * (1.0 + v.abs()));
+                let x: Vec<f64> = std::iter::once(eta).chain(l.iter().copied()).collect();
+                let n = x.len();
+                for j in 0..n {
+                    // Central differences with a step relative to the coordinate.
+                    let step = 1e-5 * (1.0 + x[j].abs());
+                    let mut xp = x.clone();
+                    let mut xm = x.clone();
+                    xp[j] += step;
+                    xm[j] -= step;
+                    let fd =
+                        (value(&p, xp[0], &xp[1..]) - value(&p, xm[0], &xm[1..])) / (2.0 * step);
+                    assert!(
+                        (fd - g[j]).abs() <= 1e-5 * (1.0 + g[j].abs()),
+                        "grad[{j}] {} vs fd {fd} at eta {eta} l {l:?}",
+                        g[j]
+                    );
+                    let (_, gp, _) = dual_grad_hess(&p, xp[0], &xp[1..]).unwrap();
+                    let (_, gm, _) = dual_grad_hess(&p, xm[0], &xm[1..]).unwrap();
+                    for i in 0..n {
+                        let fd = (gp[i] - gm[i]) / (2.0 * step);
+                        assert!(
+                            (fd - h[i][j]).abs() <= 1e-5 * (1.0 + h[i][j].abs()),
+                            "hess[{i}][{j}] {} vs fd {fd} at eta {eta} l {l:?}",
+                            h[i][j]
+                        );
+                    }
+                }
+                // The Hessian is a covariance matrix (scaled by powers of 1/eta): symmetric with
+                // a non-negative diagonal.
+                for (i, row) in h.iter().enumerate() {
+                    assert!(row[i] >= 0.0);
+                    for (j, &v) in row.iter().enumerate() {
+                        assert_eq!(v, h[j][i]);
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn tiny_eta_is_stable() {
+        let mut d = synthetic(11, 3, 8, 1, 0.1);
+        d.h = vec![1.0];
+        let p = d.problem();
+        let (v, g, h) = dual_grad_hess(&p, 1e-6, &[0.5]).unwrap();
+        assert!(v.is_finite() && g.iter().all(|x| x.is_finite()));
+        assert!(h.iter().flatten().all(|x| x.is_finite()));
+        // At eta -> 0 the dual tends to eta*eps + lambda*h + mean_b max_k z_bk.
+        let mut max_mean = 0.0;
+        for b in 0..3 {
+            let m = (0..8)
+                .map(|k| f64::from(d.q[b * 8 + k]) - 0.5 * f64::from(d.c[0][b * 8 + k]))
+                .fold(f64::NEG_INFINITY, f64::max);
+            max_mean += m / 3.0;
+        }
+        let lim = 1e-6 * 0.1 + 0.5 + max_mean - 1e-6 * (8f64).ln();
+        assert!((v - lim).abs() < 1e-9, "{v} vs {lim}");
+        let mut w = vec![0.0f32; 24];
+        weights(&p, 1e-6, &[0.5], &mut w).unwrap();
+        for b in 0..3 {
+            let row = &w[b * 8..(b + 1) * 8];
+            assert!(row.iter().all(|v| v.is_finite()));
+            assert!((row.iter().map(|&v| f64::from(v)).sum::<f64>() - 1.0).abs() < 1e-6);
+        }
+    }
+
+    /// Log-spaced grid of `n` points on `[a, b]`.
+    fn log_grid(a: f64, b: f64, n: usize) -> Vec<f64> {
+        (0..n)
+            .map(|i| (a.ln() + (b.ln() - a.ln()) * i as f64 / (n - 1) as f64).exp())
+            .collect()
+    }
+
+    fn lin_grid(a: f64, b: f64, n: usize) -> Vec<f64> {
+        (0..n)
+            .map(|i| a + (b - a) * i as f64 / (n - 1) as f64)
+            .collect()
+    }
+
+    /// Best point over the product of an eta grid and per-constraint lambda grids.
+    fn grid_min(p: &DualProblem, etas: &[f64], lgrids: &[Vec<f64>]) -> (f64, f64, Vec<f64>) {
+        let nc = lgrids.len();
+        let mut best = (f64::INFINITY, 0.0, vec![0.0; nc]);
+        let mut idx = vec![0usize; nc];
+        loop {
+            let l: Vec<f64> = (0..nc).map(|i| lgrids[i][idx[i]]).collect();
+            for &eta in etas {
+                let v = value(p, eta, &l);
+                if v < best.0 {
+                    best = (v, eta, l.clone());
+                }
+            }
+            // Odometer over the lambda grids.
+            let mut i = 0;
+            loop {
+                if i == nc {
+                    return best;
+                }
+                idx[i] += 1;
+                if idx[i] < lgrids[i].len() {
+                    break;
+                }
+                idx[i] = 0;
+                i += 1;
+            }
+        }
+    }
+
+    /// Coarse grid (eta log 1e-3..1e3, lambda on [0, 20]) then a finer grid around its best.
+    /// Returns the refined best and the refined grid's resolution (eta ratio, lambda step).
+    fn brute_force(
+        p: &DualProblem,
+        n_eta: usize,
+        n_l: usize,
+        n_fine: usize,
+    ) -> ((f64, f64, Vec<f64>), f64, f64) {
+        let nc = p.constraints();
+        let etas = log_grid(1e-3, 1e3, n_eta);
+        let ratio = (1e6f64).ln() / (n_eta - 1) as f64;
+        let lstep = 20.0 / (n_l - 1) as f64;
+        let coarse = grid_min(p, &etas, &vec![lin_grid(0.0, 20.0, n_l); nc]);
+        let (_, e0, l0) = &coarse;
+        let fine_etas = log_grid(e0 * (-ratio).exp(), e0 * ratio.exp(), n_fine);
+        let fine_l: Vec<Vec<f64>> = l0
+            .iter()
+            .map(|&l| lin_grid((l - lstep).max(0.0), l + lstep, n_fine))
+            .collect();
+        let fine = grid_min(p, &fine_etas, &fine_l);
+        let fine_ratio = (2.0 * ratio / (n_fine - 1) as f64).exp();
+        let fine_lstep = 2.0 * lstep / (n_fine - 1) as f64;
+        (fine, fine_ratio, fine_lstep)
+    }
+
+    /// Checks a solution against a brute-force minimum: the solver is never worse than the
+    /// grid, at most 1e-4 relative better, and its parameters lie within `cells` refined grid
+    /// steps of the grid's argmin.
+    fn check_against_grid(
+        p: &DualProblem,
+        sol: &DualSolution,
+        grid: &(f64, f64, Vec<f64>),
+        ratio: f64,
+        lstep: f64,
+        cells: f64,
+    ) {
+        let (gv, ge, gl) = grid;
+        assert!(sol.converged, "{sol:?}");
+        assert!(
+            sol.value <= gv + 1e-12 * (1.0 + gv.abs()),
+            "{sol:?} vs grid {grid:?}"
+        );
+        assert!(
+            gv - sol.value <= 1e-4 * (1.0 + sol.value.abs()),
+            "{sol:?} vs grid {grid:?}"
+        );
+        let eta_cells = (sol.eta / ge).ln().abs() / ratio.ln();
+        assert!(
+            eta_cells <= cells,
+            "eta {} vs grid {ge}: {eta_cells} cells",
+            sol.eta
+        );
+        for (l, g) in sol.lambdas.iter().zip(gl) {
+            assert!((l - g).abs() <= cells * lstep, "lambda {l} vs grid {g}");
+        }
+        assert!((value(p, sol.eta, &sol.lambdas) - sol.value).abs() < 1e-12);
+    }
+
+    fn assert_kkt(p: &DualProblem, sol: &DualSolution, s: &DualSettings) {
+        let (v, g, _) = dual_grad_hess(p, sol.eta, &sol.lambdas).unwrap();
+        assert!(sol.grad_norm <= s.tol * (1.0 + v.abs()));
+        let (ec, kl) = moments(p, sol.eta, &sol.lambdas);
+        for (i, &l) in sol.lambdas.iter().enumerate() {
+            // dg/dlambda_i = h_i - E_w[c_i]: complementary slackness.
+            assert!((g[1 + i] - (p.thresholds[i] - ec[i])).abs() < 1e-6);
+            assert!(
+                (l * (p.thresholds[i] - ec[i])).abs() < 1e-5,
+                "lambda {l} slack {}",
+                p.thresholds[i] - ec[i]
+            );
+            assert!(ec[i] <= p.thresholds[i] + 1e-5, "constraint {i} violated");
+        }
+        if sol.eta > s.eta_min {
+            // Interior eta: the KL bound is tight.
+            assert!((kl - p.eps).abs() < 1e-5, "kl {kl} vs eps {}", p.eps);
+        }
+    }
+
+    #[test]
+    fn no_active_constraint_matches_grid() {
+        let mut d = synthetic(21, 6, 16, 1, 0.1);
+        let s = DualSettings::default();
+        // Find the tilted expected cost at the unconstrained optimum and set h above it.
+        d.h = vec![1e3];
+        let free = solve(&d.problem(), None, &s).unwrap();
+        assert_eq!(free.lambdas, vec![0.0]);
+        let (ec, _) = moments(&d.problem(), free.eta, &[0.0]);
+        d.h = vec![ec[0] + 0.05];
+        let p = d.problem();
+        let sol = solve(&p, None, &s).unwrap();
+        println!("no active constraint: {sol:?}");
+        assert_eq!(sol.lambdas, vec![0.0]);
+        // Same optimum as without the constraint, up to the gradient tolerance.
+        assert!((sol.eta - free.eta).abs() < 1e-4 * free.eta);
+        let (grid, ratio, lstep) = brute_force(&p, 400, 201, 81);
+        check_against_grid(&p, &sol, &grid, ratio, lstep, 1.0);
+        assert_eq!(grid.2, vec![0.0]);
+        assert_kkt(&p, &sol, &s);
+    }
+
+    #[test]
+    fn one_active_constraint_matches_grid() {
+        let mut d = synthetic(22, 6, 16, 1, 0.1);
+        let s = DualSettings::default();
+        d.h = vec![1e3];
+        let free = solve(&d.problem(), None, &s).unwrap();
+        let (ec_free, _) = moments(&d.problem(), free.eta, &[0.0]);
+        let uniform: f64 = d.c[0].iter().map(|&v| f64::from(v)).sum::<f64>() / 96.0;
+        // Between the uniform mean and the unconstrained tilted mean: reachable, but binding.
+        d.h = vec![0.5 * (uniform + ec_free[0])];
+        let p = d.problem();
+        let sol = solve(&p, None, &s).unwrap();
+        println!("one active constraint: {sol:?}, h {:?}", d.h);
+        assert!(sol.lambdas[0] > 0.1 && sol.lambdas[0] < 19.0, "{sol:?}");
+        let (ec, _) = moments(&p, sol.eta, &sol.lambdas);
+        assert!(
+            (ec[0] - d.h[0]).abs() < 1e-3,
+            "E_w[c] {} vs h {}",
+            ec[0],
+            d.h[0]
+        );
+        let (grid, ratio, lstep) = brute_force(&p, 400, 201, 81);
+        check_against_grid(&p, &sol, &grid, ratio, lstep, 1.0);
+        assert_kkt(&p, &sol, &s);
+    }
+
+    #[test]
+    fn two_constraints_match_grid() {
+        let mut d = synthetic(23, 4, 12, 2, 0.2);
+        let s = DualSettings::default();
+        d.h = vec![1e3, 1e3];
+        let free = solve(&d.problem(), None, &s).unwrap();
+        let (ec_free, _) = moments(&d.problem(), free.eta, &[0.0, 0.0]);
+        let uniform: Vec<f64> =
+            d.c.iter()
+                .map(|c| c.iter().map(|&v| f64::from(v)).sum::<f64>() / 48.0)
+                .collect();
+        // The first binds, the second is left slack.
+        d.h = vec![0.5 * (uniform[0] + ec_free[0]), ec_free[1] + 0.5];
+        let p = d.problem();
+        let sol = solve(&p, None, &s).unwrap();
+        println!("two constraints: {sol:?}, h {:?}", d.h);
+        assert!(sol.lambdas[0] > 0.1, "{sol:?}");
+        assert_eq!(sol.lambdas[1], 0.0);
+        let (grid, ratio, lstep) = brute_force(&p, 120, 41, 21);
+        check_against_grid(&p, &sol, &grid, ratio, lstep, 1.0);
+        assert_kkt(&p, &sol, &s);
+
+        // Both binding.
+        d.h = vec![
+            0.6 * uniform[0] + 0.4 * ec_free[0],
+            0.6 * uniform[1] + 0.4 * ec_free[1],
+        ];
+        let p = d.problem();
+        let sol = solve(&p, None, &s).unwrap();
+        println!(
+            "two constraints, both tight candidates: {sol:?}, h {:?}",
+            d.h
+        );
+        assert!(sol.lambdas.iter().any(|&l| l > 0.1), "{sol:?}");
+        let (grid, ratio, lstep) = brute_force(&p, 120, 41, 21);
+        check_against_grid(&p, &sol, &grid, ratio, lstep, 1.0);
+        assert_kkt(&p, &sol, &s);
+    }
+
+    #[test]
+    fn weights_are_distributions() {
+        let mut d = synthetic(31, 5, 10, 2, 0.1);
+        d.h = vec![1.0, 1.0];
+        let p = d.problem();
+        let mut w = vec![0.0f32; 50];
+        for (eta, l) in [(0.01, [0.0, 0.0]), (0.5, [1.0, 2.0]), (3.0, [0.3, 0.0])] {
+            weights(&p, eta, &l, &mut w).unwrap();
+            for b in 0..5 {
+                let row = &w[b * 10..(b + 1) * 10];
+                assert!(row.iter().all(|&v| v >= 0.0));
+                let sum: f64 = row.iter().map(|&v| f64::from(v)).sum();
+                assert!((sum - 1.0).abs() < 1e-6, "sum {sum}");
+            }
+        }
+        // Low temperature puts (almost) all mass on the best action.
+        weights(&p, 1e-4, &[0.0, 0.0], &mut w).unwrap();
+        for b in 0..5 {
+            let row = &d.q[b * 10..(b + 1) * 10];
+            let best = (0..10).max_by(|&i, &j| row[i].total_cmp(&row[j])).unwrap();
+            assert!(w[b * 10 + best] > 0.999);
+        }
+        // High temperature without multipliers: uniform.
+        weights(&p, 1e6, &[0.0, 0.0], &mut w).unwrap();
+        assert!(w.iter().all(|&v| (v - 0.1).abs() < 1e-5));
+        assert!(matches!(
+            weights(&p, 1.0, &[0.0, 0.0], &mut [0.0f32; 49]),
+            Err(Error::Input(_))
+        ));
+    }
+
+    #[test]
+    fn warm_start_and_iteration_counts() {
+        let s = DualSettings::default();
+        let mut counts = Vec::new();
+        let mut nearby = Vec::new();
+        for seed in 0..20u64 {
+            let nc = 1 + (seed % 2) as usize;
+            let mut d = synthetic(100 + seed, 32, 16, nc, 0.1);
+            d.h = vec![1.0; nc];
+            let p = d.problem();
+            let cold = solve(&p, None, &s).unwrap();
+            assert!(cold.converged, "{cold:?}");
+            assert!(cold.iterations <= 20, "{cold:?}");
+            counts.push(cold.iterations);
+            let warm = solve(&p, Some((cold.eta, &cold.lambdas)), &s).unwrap();
+            assert!(warm.converged && warm.iterations <= 2, "{warm:?}");
+            assert!((warm.value - cold.value).abs() <= 1e-9 * (1.0 + cold.value.abs()));
+            // A nearby problem (the next learner step) from the previous solution.
+            let mut d2 = synthetic(100 + seed, 32, 16, nc, 0.1);
+            for v in d2.q.iter_mut() {
+                *v *= 1.05;
+            }
+            d2.h = vec![1.0; nc];
+            let next = solve(&d2.problem(), Some((cold.eta, &cold.lambdas)), &s).unwrap();
+            assert!(next.converged && next.iterations <= 8, "{next:?}");
+            nearby.push(next.iterations);
+        }
+        counts.sort_unstable();
+        nearby.sort_unstable();
+        println!("cold-start iterations (sorted): {counts:?}");
+        println!("warm start on a 5%-rescaled problem (sorted): {nearby:?}");
+        // Larger reward scale: eta* far from the start of 1.
+        for scale in [0.01f32, 100.0] {
+            let mut d = synthetic(5, 16, 32, 1, 0.1);
+            for v in d.q.iter_mut().chain(d.c[0].iter_mut()) {
+                *v *= scale;
+            }
+            d.h = vec![f64::from(scale)];
+            let sol = solve(&d.problem(), None, &s).unwrap();
+            println!("reward scale {scale}: {sol:?}");
+            assert!(sol.converged && sol.iterations <= 30, "{sol:?}");
+        }
+    }
+
+    #[test]
+    fn degenerate_problems_stop_at_bounds() {
+        let s = DualSettings::default();
+        // All actions equal: no tilt is worth its KL, eta goes to its lower bound.
+        let q = vec![1.0f32; 8];
+        let c = vec![0.5f32; 8];
+        let p = DualProblem {
+            q: &q,
+            c: vec![&c],
+            states: 2,
+            samples: 4,
+            eps: 0.1,
+            thresholds: vec![1.0],
+        };
+        let sol = solve(&p, None, &s).unwrap();
+        assert!(sol.converged, "{sol:?}");
+        assert_eq!(sol.eta, s.eta_min);
+        assert_eq!(sol.lambdas, vec![0.0]);
+        // Infeasible threshold (below every cost): lambda runs to its cap.
+        let p = DualProblem {
+            thresholds: vec![0.1],
+            ..p
+        };
+        let sol = solve(&p, None, &s).unwrap();
+        assert!(sol.converged, "{sol:?}");
+        assert_eq!(sol.lambdas, vec![s.lambda_max]);
+        // One sample per state: the KL is always 0.
+        let sol = solve(
+            &DualProblem {
+                q: &q,
+                c: vec![],
+                states: 8,
+                samples: 1,
+                eps: 0.1,
+                thresholds: vec![],
+            },
+            None,
+            &s,
+        )
+        .unwrap();
+        assert!(sol.converged && sol.eta == s.eta_min, "{sol:?}");
+    }
+
+    #[test]
+    fn bad_inputs_are_rejected() {
+        let q = vec![0.0f32, 1.0, 2.0, 3.0];
+        let c = vec![0.0f32, 1.0, 0.0, 1.0];
+        let ok = DualProblem {
+            q: &q,
+            c: vec![&c],
+            states: 2,
+            samples: 2,
+            eps: 0.1,
+            thresholds: vec![0.5],
+        };
+        assert!(ok.validate().is_ok());
+        let s = DualSettings::default();
+        let nan_q = vec![0.0f32, f32::NAN, 2.0, 3.0];
+        let inf_c = vec![0.0f32, 1.0, f32::INFINITY, 1.0];
+        let short = vec![0.0f32; 3];
+        let bad: Vec<DualProblem> = vec![
+            DualProblem {
+                q: &nan_q,
+                ..ok.clone()
+            },
+            DualProblem {
+                c: vec![&inf_c],
+                ..ok.clone()
+            },
+            DualProblem {
+                q: &short,
+                ..ok.clone()
+            },
+            DualProblem {
+                c: vec![&short],
+                ..ok.clone()
+            },
+            DualProblem {
+                states: 0,
+                ..ok.clone()
+            },
+            DualProblem {
+                samples: 0,
+                ..ok.clone()
+            },
+            DualProblem {
+                states: 1,
+                ..ok.clone()
+            },
+            DualProblem {
+                eps: 0.0,
+                ..ok.clone()
+            },
+            DualProblem {
+                eps: -0.1,
+                ..ok.clone()
+            },
+            DualProblem {
+                eps: f64::NAN,
+                ..ok.clone()
+            },
+            DualProblem {
+                thresholds: vec![],
+                ..ok.clone()
+            },
+            DualProblem {
+                thresholds: vec![f64::NAN],
+                ..ok.clone()
+            },
+            DualProblem {
+                c: vec![&c, &c],
+                ..ok.clone()
+            },
+        ];
+        for p in &bad {
+            assert!(matches!(solve(p, None, &s), Err(Error::Input(_))), "{p:?}");
+            assert!(matches!(dual_value(p, 1.0, &[0.0]), Err(Error::Input(_))));
+            assert!(matches!(
+                dual_grad_hess(p, 1.0, &[0.0]),
+                Err(Error::Input(_))
+            ));
+            let mut w = vec![0.0f32; 4];
+            assert!(matches!(
+                weights(p, 1.0, &[0.0], &mut w),
+                Err(Error::Input(_))
+            ));
+        }
+        // Bad points and warm starts.
+        for (eta, l) in [(0.0, vec![0.0]), (-1.0, vec![0.0]), (f64::NAN, vec![0.0])] {
+            assert!(matches!(dual_value(&ok, eta, &l), Err(Error::Input(_))));
+        }
+        assert!(matches!(dual_value(&ok, 1.0, &[]), Err(Error::Input(_))));
+        assert!(matches!(
+            dual_value(&ok, 1.0, &[f64::NAN]),
+            Err(Error::Input(_))
+        ));
+        assert!(matches!(
+            solve(&ok, Some((1.0, &[0.0, 0.0])), &s),
+            Err(Error::Input(_))
+        ));
+        assert!(matches!(
+            solve(&ok, Some((f64::NAN, &[0.0])), &s),
+            Err(Error::Input(_))
+        ));
+        // Out-of-box warm starts are clamped, not rejected.
+        assert!(solve(&ok, Some((-5.0, &[-1.0])), &s).unwrap().converged);
+        // Bad settings are config errors.
+        for bad in [
+            DualSettings {
+                eta_min: 0.0,
+                ..s.clone()
+            },
+            DualSettings {
+                eta_min: 2.0,
+                eta_max: 1.0,
+                ..s.clone()
+            },
+            DualSettings {
+                lambda_max: -1.0,
+                ..s.clone()
+            },
+            DualSettings {
+                tol: f64::NAN,
+                ..s.clone()
+            },
+        ] {
+            assert!(matches!(solve(&ok, None, &bad), Err(Error::Config(_))));
+        }
+    }
+
+    /// A random small problem: B 1..8, K 2..32, C 1..2, thresholds anywhere from below the
+    /// cheapest to above the dearest action (so infeasible and slack cases both occur).
+    fn small_problem() -> impl Strategy<Value = Data> {
+        (
+            1usize..8,
+            2usize..32,
+            1usize..=2,
+            any::<u64>(),
+            0.01f64..1.0,
+        )
+            .prop_map(|(states, samples, nc, seed, eps)| {
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                let n = states * samples;
+                let qs: f64 = 10f64.powf(rng.random_range(-1.0..1.0));
+                let q = (0..n)
+                    .map(|_| (qs * rng.random_range(-1.0..1.0)) as f32)
+                    .collect();
+                let c: Vec<Vec<f32>> = (0..nc)
+                    .map(|_| (0..n).map(|_| rng.random_range(0.0f32..2.0)).collect())
+                    .collect();
+                let h = (0..nc).map(|_| rng.random_range(0.0..2.0)).collect();
+                Data {
+                    q,
+                    c,
+                    states,
+                    samples,
+                    eps,
+                    h,
+                }
+            })
+    }
+
+    proptest! {
+        #[test]
+        fn solve_beats_random_feasible_points(d in small_problem(), seed in any::<u64>()) {
+            let p = d.problem();
+            let s = DualSettings::default();
+            let sol = solve(&p, None, &s).unwrap();
+            prop_assert!(sol.converged, "{:?}", sol);
+            prop_assert!(sol.iterations < s.max_iters);
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let slack = 1e-9 * (1.0 + sol.value.abs());
+            for _ in 0..200 {
+                let eta = 10f64.powf(rng.random_range(-3.0..3.0));
+                let l: Vec<f64> = (0..p.constraints())
+                    .map(|_| 10f64.powf(rng.random_range(-3.0..2.0)) - 1e-3)
+                    .collect();
+                let v = value(&p, eta, &l);
+                prop_assert!(sol.value <= v + slack, "{:?} vs {} at {} {:?}", sol, v, eta, l);
+            }
+        }
+    }
+}
