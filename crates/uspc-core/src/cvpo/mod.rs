@@ -5,8 +5,12 @@
 //! reward subject to a KL bound to the current policy and to cost thresholds. Its Lagrangian
 //! dual in the temperature `eta` and the multipliers `lambda` is convex and small (1 + C
 //! variables), so it is solved exactly here, in f64, by [`dual::solve`]; [`dual::weights`] then
-//! gives the target weights. The M-step (fitting the parametric policy to those weights under
-//! its own KL trust region) and the learner that drives both steps will live in this module
-//! tree too; they are not written yet.
+//! gives the target weights. [`gaussian`] is the stochastic actor and [`mstep`] fits it to those
+//! weights under decoupled KL bounds (mean and std), with FSRL's clipped multipliers; its std
+//! bound is not yet held tightly (see its tests). The learner that drives both steps (critics
+//! with n-step returns, the surrogate in the E-step) is not written yet: `cvpo`, `ucb-cvpo`
+//! and `uspc-cvpo` are not selectable until it is.
 
 pub mod dual;
+pub mod gaussian;
+pub mod mstep;

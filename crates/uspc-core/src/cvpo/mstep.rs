@@ -1,0 +1,508 @@
+//! CVPO's M-step: fit the parametric actor to the E-step's weighted samples under a decoupled
+//! KL trust region, as FSRL does.
+//!
+//! With states `[B, obs]`, actions `a_bk` sampled from the old policy (`[B, K, act]`) and E-step
+//! weights `q_bk` (each row sums to 1), the policy is decoupled into a mean part (new mean, old
+//! std) and a std part (old mean, new std) and trained on
+//!
+//! ```text
+//! loss_p = -mean_b sum_k q_bk [ log N(a_bk; mean, old_std) + log N(a_bk; old_mean, std) ]
+//! loss   = loss_p + alpha_mean * (kl_mean - eps_mean) + alpha_std * (kl_std - eps_std)
+//! ```
+//!
+//! with the multipliers held constant in the actor gradient. The penalty has this sign (FSRL's
+//! `loss_kl`) so that a positive multiplier pulls the KL *down*; written as `alpha * (eps - kl)`
+//! it would reward moving away from the old policy. The likelihood is summed over the K samples
+//! (MPO's form); FSRL's `torch.mean` over `(K, B)` is the same loss divided by K, which weakens
+//! its likelihood relative to the KL penalty by that factor.
+//!
+//! Multipliers follow FSRL exactly: each is a raw scalar trained by Adam (PyTorch defaults,
+//! lr `alpha_lr`) on `alpha * (eps - kl)` with the KL taken as a constant, i.e. the raw value
+//! steps by `-adam(eps - kl)` and so grows while the KL exceeds its bound; the value used in the
+//! actor loss is `clip(raw, 0, alpha_max)`, the raw value itself is not projected. Adam rather
+//! than a plain gradient step matters: `eps - kl` is of order 1e-3, so a plain step of lr 0.1
+//! would barely move the multipliers, while Adam's normalised step moves them by about `alpha_lr`
+//! per iteration. As in FSRL the dual step of each iteration comes first, from the KL of the
+//! current actor, and its clipped result weighs that iteration's actor step. FSRL zeroes the
+//! multipliers and their Adam state once per data collection (`pre_update_fn`); [`MStep::reset`]
+//! is that hook, and the state otherwise persists across [`MStep::run`] calls.
+
+use candle_core::{Device, Tensor};
+
+use crate::cvpo::gaussian::{kl_mean, kl_std, log_prob, GaussianActor};
+use crate::error::{Error, Result};
+use crate::optim::Adam;
+
+/// M-step hyperparameters (FSRL's `mstep_*`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MStepConfig {
+    /// Bound on the mean part of the KL, > 0.
+    pub eps_mean: f64,
+    /// Bound on the std part of the KL, > 0.
+    pub eps_std: f64,
+    /// Adam learning rate of the multipliers, > 0.
+    pub alpha_lr: f64,
+    /// Upper clip of the multipliers used in the actor loss, >= 0.
+    pub alpha_max: f64,
+    /// Actor (and dual) steps per M-step, >= 1.
+    pub iterations: usize,
+}
+
+impl Default for MStepConfig {
+    /// FSRL's bounds and dual settings, with 5 iterations per M-step.
+    fn default() -> Self {
+        Self {
+            eps_mean: 0.005,
+            eps_std: 0.0005,
+            alpha_lr: 0.1,
+            alpha_max: 0.5,
+            iterations: 5,
+        }
+    }
+}
+
+impl MStepConfig {
+    /// Checks every field's range.
+    pub fn validate(&self) -> Result<()> {
+        let pos = |v: f64| v.is_finite() && v > 0.0;
+        if !pos(self.eps_mean) || !pos(self.eps_std) || !pos(self.alpha_lr) {
+            return Err(Error::Config(format!(
+                "M-step eps_mean, eps_std and alpha_lr must be finite and > 0, got {}, {}, {}",
+                self.eps_mean, self.eps_std, self.alpha_lr
+            )));
+        }
+        if !self.alpha_max.is_finite() || self.alpha_max < 0.0 {
+            return Err(Error::Config(format!(
+                "M-step alpha_max must be finite and >= 0, got {}",
+                self.alpha_max
+            )));
+        }
+        if self.iterations == 0 {
+            return Err(Error::Config("M-step iterations must be >= 1".into()));
+        }
+        Ok(())
+    }
+}
+
+/// What one M-step did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MStepStats {
+    /// Total actor loss of the last iteration (before its step).
+    pub loss: f64,
+    /// Mean part of the KL from the old policy to the actor after the last step.
+    pub kl_mean: f64,
+    /// Std part of the KL from the old policy to the actor after the last step.
+    pub kl_std: f64,
+    /// Clipped mean multiplier used in the last iteration.
+    pub alpha_mean: f64,
+    /// Clipped std multiplier used in the last iteration.
+    pub alpha_std: f64,
+}
+
+/// PyTorch-default Adam moments of one scalar.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+struct ScalarAdam {
+    m: f64,
+    v: f64,
+}
+
+const BETA1: f64 = 0.9;
+const BETA2: f64 = 0.999;
+const ADAM_EPS: f64 = 1e-8;
+
+impl ScalarAdam {
+    /// The Adam update (to subtract) for gradient `g` at step `t` (1-based).
+    fn delta(&mut self, g: f64, t: u64, lr: f64) -> f64 {
+        self.m = BETA1 * self.m + (1.0 - BETA1) * g;
+        self.v = BETA2 * self.v + (1.0 - BETA2) * g * g;
+        let t = t.min(i32::MAX as u64) as i32;
+        let bc1 = 1.0 - BETA1.powi(t);
+        let bc2 = 1.0 - BETA2.powi(t);
+        lr / bc1 * self.m / ((self.v / bc2).sqrt() + ADAM_EPS)
+    }
+}
+
+/// The M-step with its two KL multipliers.
+#[derive(Debug, Clone)]
+pub struct MStep {
+    /// Hyperparameters.
+    pub cfg: MStepConfig,
+    /// Raw (unclipped) multiplier of the mean KL; the loss uses `clip(alpha_mean, 0, alpha_max)`.
+    pub alpha_mean: f64,
+    /// Raw (unclipped) multiplier of the std KL; the loss uses `clip(alpha_std, 0, alpha_max)`.
+    pub alpha_std: f64,
+    adam_mean: ScalarAdam,
+    adam_std: ScalarAdam,
+    dual_steps: u64,
+}
+
+impl MStep {
+    /// An M-step with zero multipliers; fails on an invalid config.
+    pub fn new(cfg: MStepConfig) -> Result<Self> {
+        cfg.validate()?;
+        Ok(Self {
+            cfg,
+            alpha_mean: 0.0,
+            alpha_std: 0.0,
+            adam_mean: ScalarAdam::default(),
+            adam_std: ScalarAdam::default(),
+            dual_steps: 0,
+        })
+    }
+
+    /// Zeroes the multipliers and their Adam state (FSRL's `pre_update_fn`, once per data
+    /// collection).
+    pub fn reset(&mut self) {
+        self.alpha_mean = 0.0;
+        self.alpha_std = 0.0;
+        self.adam_mean = ScalarAdam::default();
+        self.adam_std = ScalarAdam::default();
+        self.dual_steps = 0;
+    }
+
+    /// The multipliers as the actor loss uses them, `(mean, std)`, clipped to `[0, alpha_max]`.
+    pub fn multipliers(&self) -> (f64, f64) {
+        let clip = |a: f64| a.clamp(0.0, self.cfg.alpha_max);
+        (clip(self.alpha_mean), clip(self.alpha_std))
+    }
+
+    /// Runs `cfg.iterations` dual-then-actor steps. `obs` is `[B, obs]`; `actions` the `[B, k,
+    /// act]` samples drawn from `old`; `weights` the `[B, k]` E-step weights (non-negative,
+    /// rows summing to 1). `opt` must hold `actor`'s variables; `old` is only read.
+    #[allow(clippy::too_many_arguments)]
+    pub fn run(
+        &mut self,
+        actor: &GaussianActor,
+        old: &GaussianActor,
+        opt: &mut Adam,
+        obs: &Tensor,
+        actions: &[f32],
+        weights: &[f32],
+        k: usize,
+    ) -> Result<MStepStats> {
+        self.cfg.validate()?;
+        let (b, od) = obs.dims2()?;
+        let a = actor.act_dim();
+        if b == 0 || k == 0 {
+            return Err(Error::Input(format!(
+                "M-step needs B >= 1 states and k >= 1 samples, got {b} x {k}"
+            )));
+        }
+        if od != actor.obs_dim() || old.obs_dim() != od || old.act_dim() != a {
+            return Err(Error::Input(format!(
+                "M-step: observations have {od} features; actor expects {} -> {a}, old policy \
+                 {} -> {}",
+                actor.obs_dim(),
+                old.obs_dim(),
+                old.act_dim()
+            )));
+        }
+        if actions.len() != b * k * a {
+            return Err(Error::Input(format!(
+                "M-step: {} action values, expected B * k * act = {}",
+                actions.len(),
+                b * k * a
+            )));
+        }
+        if weights.len() != b * k {
+            return Err(Error::Input(format!(
+                "M-step: {} weights, expected B * k = {}",
+                weights.len(),
+                b * k
+            )));
+        }
+        if actions.iter().any(|v| !v.is_finite()) {
+            return Err(Error::Input("M-step: non-finite action".into()));
+        }
+        if weights.iter().any(|w| !w.is_finite() || *w < 0.0) {
+            return Err(Error::Input(
+                "M-step: weights must be finite and non-negative".into(),
+            ));
+        }
+        for (i, row) in weights.chunks(k).enumerate() {
+            let s: f64 = row.iter().map(|&w| w as f64).sum();
+            // f32 softmax rows sum to 1 within a few ulps per entry; 1e-3 catches real mistakes.
+            if (s - 1.0).abs() > 1e-3 {
+                return Err(Error::Input(format!(
+                    "M-step: weights of state {i} sum to {s}, not 1"
+                )));
+            }
+        }
+
+        let dev = obs.device();
+        let acts = Tensor::from_slice(actions, (b, k, a), dev)?;
+        let w = Tensor::from_slice(weights, (b, k), dev)?;
+        let (old_mean, old_std) = old.dist(obs)?;
+        let (old_mean, old_std) = (old_mean.detach(), old_std.detach());
+        let (eps_m, eps_s) = (self.cfg.eps_mean, self.cfg.eps_std);
+
+        let mut loss_last = 0f64;
+        let (mut am, mut as_) = self.multipliers();
+        for _ in 0..self.cfg.iterations {
+            let (mean, std) = actor.dist(obs)?;
+            let lp = (log_prob(&mean, &old_std, &acts)? + log_prob(&old_mean, &std, &acts)?)?;
+            let loss_p = ((lp * &w)?.sum_all()? * (-1.0 / b as f64))?;
+            let kl_m = kl_mean(&old_mean, &mean, &old_std)?;
+            let kl_s = kl_std(&old_std, &std)?;
+            let (km, ks) = (scalar(&kl_m)?, scalar(&kl_s)?);
+            if !km.is_finite() || !ks.is_finite() {
+                return Err(Error::Input(format!(
+                    "M-step: non-finite KL (mean {km}, std {ks})"
+                )));
+            }
+
+            // Dual step first, from the current KL (FSRL's order).
+            self.dual_steps += 1;
+            let lr = self.cfg.alpha_lr;
+            self.alpha_mean -= self.adam_mean.delta(eps_m - km, self.dual_steps, lr);
+            self.alpha_std -= self.adam_std.delta(eps_s - ks, self.dual_steps, lr);
+            (am, as_) = self.multipliers();
+
+            let loss = ((loss_p + ((kl_m - eps_m)? * am)?)? + ((kl_s - eps_s)? * as_)?)?;
+            loss_last = scalar(&loss)?;
+            if !loss_last.is_finite() {
+                return Err(Error::Input("M-step: non-finite loss".into()));
+            }
+            let grads = loss.backward()?;
+            opt.step(&grads)?;
+        }
+
+        // The KL of the policy actually handed on, after the last step.
+        let (mean, std) = actor.dist(obs)?;
+        let kl_mean_after = scalar(&kl_mean(&old_mean, &mean.detach(), &old_std)?)?;
+        let kl_std_after = scalar(&kl_std(&old_std, &std.detach())?)?;
+        Ok(MStepStats {
+            loss: loss_last,
+            kl_mean: kl_mean_after,
+            kl_std: kl_std_after,
+            alpha_mean: am,
+            alpha_std: as_,
+        })
+    }
+}
+
+fn scalar(t: &Tensor) -> Result<f64> {
+    Ok(t.to_device(&Device::Cpu)?.to_scalar::<f32>()? as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::tensor2;
+    use crate::optim::AdamConfig;
+    use crate::rng::{fill_uniform, rng_for};
+
+    const OD: usize = 3;
+    const AD: usize = 2;
+
+    fn setup(seed: u64) -> (GaussianActor, GaussianActor, Adam) {
+        let mut r = rng_for(seed, 0);
+        let actor = GaussianActor::new(OD, &[32, 32], vec![-1.0; AD], vec![1.0; AD], &mut r)
+            .expect("actor");
+        let old = actor.duplicate().expect("dup");
+        let opt = Adam::new(actor.vars(), AdamConfig::with_lr(5e-4)).expect("adam");
+        (actor, old, opt)
+    }
+
+    fn obs_batch(b: usize, seed: u64) -> Vec<f32> {
+        let mut v = vec![0f32; b * OD];
+        fill_uniform(&mut rng_for(seed, 9), -1.0, 1.0, &mut v);
+        v
+    }
+
+    /// Per-state softmax of `-|a - target|^2 / 0.01` over the k samples (max-shifted).
+    fn target_weights(acts: &[f32], b: usize, k: usize, target: &[f32]) -> Vec<f32> {
+        let mut w = vec![0f32; b * k];
+        for s in 0..b {
+            let logits: Vec<f64> = (0..k)
+                .map(|j| {
+                    let o = (s * k + j) * AD;
+                    -(0..AD)
+                        .map(|d| ((acts[o + d] - target[d]) as f64).powi(2))
+                        .sum::<f64>()
+                        / 0.01
+                })
+                .collect();
+            let mx = logits.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let z: f64 = logits.iter().map(|l| (l - mx).exp()).sum();
+            for j in 0..k {
+                w[s * k + j] = ((logits[j] - mx).exp() / z) as f32;
+            }
+        }
+        w
+    }
+
+    fn mean_dist_to(actor: &GaussianActor, obs: &Tensor, target: &[f32]) -> f64 {
+        let (m, _) = actor.dist(obs).expect("dist");
+        let m = m.to_vec2::<f32>().expect("vec");
+        m.iter()
+            .map(|row| {
+                row.iter()
+                    .zip(target)
+                    .map(|(x, t)| ((x - t) as f64).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            })
+            .sum::<f64>()
+            / m.len() as f64
+    }
+
+    /// Outcome of [`synthetic`]: start/end distance of the mean to the target, worst KL / eps
+    /// ratios over the M-steps, and the largest multipliers used.
+    #[derive(Debug)]
+    struct Run {
+        d0: f64,
+        d1: f64,
+        worst_m: f64,
+        worst_s: f64,
+        max_am: f64,
+        max_as: f64,
+    }
+
+    /// 30 updates of a target 0.8 away (per dimension) from the initial mean, each with the old
+    /// policy synced to the previous actor and fresh samples from it.
+    fn synthetic(lr: f64, cfg: MStepConfig, updates: usize, sync_every: usize) -> Run {
+        let (b, k) = (32, 16);
+        let (actor, old, _) = setup(11);
+        let mut opt = Adam::new(actor.vars(), AdamConfig::with_lr(lr)).expect("adam");
+        let obs_h = obs_batch(b, 11);
+        let obs = tensor2(&obs_h, b, OD, &Device::Cpu).expect("obs");
+        let mut ms = MStep::new(cfg).expect("mstep");
+        let (m0, _) = actor.dist(&obs).expect("dist");
+        let m0 = m0.mean(0).expect("m").to_vec1::<f32>().expect("v");
+        let target: Vec<f32> = m0.iter().map(|m| m + 0.8).collect();
+        let d0 = mean_dist_to(&actor, &obs, &target);
+        let mut rng = rng_for(12, 3);
+        let mut acts = Vec::new();
+        let mut r = Run {
+            d0,
+            d1: d0,
+            worst_m: 0.0,
+            worst_s: 0.0,
+            max_am: 0.0,
+            max_as: 0.0,
+        };
+        for u in 0..updates {
+            if u % sync_every == 0 {
+                old.sync_from(&actor).expect("sync");
+            }
+            old.sample(&obs_h, k, &mut rng, &mut acts).expect("sample");
+            let w = target_weights(&acts, b, k, &target);
+            let st = ms
+                .run(&actor, &old, &mut opt, &obs, &acts, &w, k)
+                .expect("run");
+            r.worst_m = r.worst_m.max(st.kl_mean / cfg.eps_mean);
+            r.worst_s = r.worst_s.max(st.kl_std / cfg.eps_std);
+            r.max_am = r.max_am.max(st.alpha_mean);
+            r.max_as = r.max_as.max(st.alpha_std);
+        }
+        r.d1 = mean_dist_to(&actor, &obs, &target);
+        r
+    }
+
+    #[test]
+    fn moves_toward_target_within_the_mean_bound_and_the_std_multiplier_reacts() {
+        let cfg = MStepConfig::default();
+        let r = synthetic(5e-4, cfg, 30, 1);
+        // Measured (seeded): d 1.137 -> 0.076, worst KL_mean 1.25 x eps. KNOWN GAP, why the
+        // CVPO issue stays open: the worst KL_std is ~87 x eps_std with alpha_std pinned at
+        // alpha_max = 0.5, so FSRL's clipped multiplier does not hold the std bound at this
+        // actor lr; the M-step needs a stronger enforcement before the learner uses it.
+        assert!(r.d1 < r.d0 - 0.5, "mean did not move toward target: {r:?}");
+        assert!(r.worst_m <= 1.5, "KL_mean exceeded 1.5 x eps: {r:?}");
+        assert!(
+            r.max_as > 0.0,
+            "alpha_std must rise while the std bound binds: {r:?}"
+        );
+    }
+
+    #[test]
+    fn uniform_weights_barely_move() {
+        let (b, k) = (64, 16);
+        let (actor, old, mut opt) = setup(21);
+        let obs_h = obs_batch(b, 21);
+        let obs = tensor2(&obs_h, b, OD, &Device::Cpu).expect("obs");
+        let mut acts = Vec::new();
+        old.sample(&obs_h, k, &mut rng_for(22, 0), &mut acts)
+            .expect("sample");
+        let w = vec![1.0 / k as f32; b * k];
+        let mut ms = MStep::new(MStepConfig::default()).expect("mstep");
+        let st = ms
+            .run(&actor, &old, &mut opt, &obs, &acts, &w, k)
+            .expect("run");
+        eprintln!("{st:?}");
+        assert!(st.kl_mean <= ms.cfg.eps_mean, "{st:?}");
+        // Five Adam steps of lr 5e-4 move the std by more than eps_std allows (measured 2.5 x)
+        // before any multiplier can react: the bound is soft within one M-step.
+        assert!(st.kl_std <= 3.0 * ms.cfg.eps_std, "{st:?}");
+        assert!(
+            st.kl_mean > 0.0 || st.kl_std > 0.0,
+            "policy did not change at all"
+        );
+        let (am, as_) = ms.multipliers();
+        assert!(am <= 1e-9 && as_ <= 1e-9, "{am} {as_}");
+    }
+
+    #[test]
+    fn dual_rule_is_fsrl_adam() {
+        // A hand-run of two Adam steps on a raw multiplier from 0 with gradient eps - kl.
+        let mut s = ScalarAdam::default();
+        let d1 = s.delta(-0.01, 1, 0.1);
+        // First Adam step is lr * sign(g) (up to eps): raw goes 0 -> +0.1.
+        assert!((d1 + 0.1).abs() < 1e-6, "{d1}");
+        let d2 = s.delta(-0.02, 2, 0.1);
+        let m = 0.9 * (0.1 * -0.01) + 0.1 * -0.02;
+        let v = 0.999 * (0.001 * 1e-4) + 0.001 * 4e-4;
+        let want = 0.1 / (1.0 - 0.81) * m / ((v / (1.0 - 0.999f64.powi(2))).sqrt() + 1e-8);
+        assert!((d2 - want).abs() < 1e-9, "{d2} vs {want}");
+        let mut ms = MStep::new(MStepConfig::default()).expect("mstep");
+        ms.alpha_mean = 3.0;
+        ms.alpha_std = -2.0;
+        assert_eq!(ms.multipliers(), (0.5, 0.0));
+        ms.reset();
+        assert_eq!((ms.alpha_mean, ms.alpha_std), (0.0, 0.0));
+    }
+
+    #[test]
+    fn bad_inputs_are_errors() {
+        let (b, k) = (4, 3);
+        let (actor, old, mut opt) = setup(31);
+        let obs_h = obs_batch(b, 31);
+        let obs = tensor2(&obs_h, b, OD, &Device::Cpu).expect("obs");
+        let acts = vec![0.1f32; b * k * AD];
+        let w = vec![1.0 / k as f32; b * k];
+        let mut ms = MStep::new(MStepConfig::default()).expect("mstep");
+        let bad = |r: Result<MStepStats>| matches!(r, Err(Error::Input(_)));
+        assert!(bad(ms.run(&actor, &old, &mut opt, &obs, &acts, &w[1..], k)));
+        assert!(bad(ms.run(&actor, &old, &mut opt, &obs, &acts[1..], &w, k)));
+        let mut wn = w.clone();
+        wn[2] = f32::NAN;
+        assert!(bad(ms.run(&actor, &old, &mut opt, &obs, &acts, &wn, k)));
+        let mut an = acts.clone();
+        an[0] = f32::INFINITY;
+        assert!(bad(ms.run(&actor, &old, &mut opt, &obs, &an, &w, k)));
+        let mut wu = w.clone();
+        wu[0] = 0.9;
+        assert!(bad(ms.run(&actor, &old, &mut opt, &obs, &acts, &wu, k)));
+        let mut wneg = w.clone();
+        wneg[0] = -0.1;
+        wneg[1] += 0.1;
+        wneg[2] += 0.0;
+        assert!(bad(ms.run(&actor, &old, &mut opt, &obs, &acts, &wneg, k)));
+        assert!(bad(ms.run(&actor, &old, &mut opt, &obs, &acts, &w, 0)));
+        let obs_bad = tensor2(&obs_h[..b * 2], b, 2, &Device::Cpu).expect("obs");
+        assert!(bad(ms.run(&actor, &old, &mut opt, &obs_bad, &acts, &w, k)));
+        // Nothing was stepped by the rejected calls.
+        assert_eq!(opt.step_count(), 0);
+        let cfg = MStepConfig {
+            iterations: 0,
+            ..MStepConfig::default()
+        };
+        assert!(matches!(MStep::new(cfg), Err(Error::Config(_))));
+        let cfg = MStepConfig {
+            eps_std: -1.0,
+            ..MStepConfig::default()
+        };
+        assert!(matches!(MStep::new(cfg), Err(Error::Config(_))));
+    }
+}
