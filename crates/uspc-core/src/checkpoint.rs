@@ -9,11 +9,13 @@
 
 use std::collections::{BTreeMap, HashMap};
 
-use candle_core::{Tensor, Var};
+use candle_core::{Device, Tensor, Var};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Algorithm, Config};
+use crate::cvpo::learner::CvpoLearner;
+use crate::cvpo::mstep::MStep;
 use crate::error::{Error, Result};
 use crate::lagrange::Lagrange;
 use crate::optim::Adam;
@@ -35,6 +37,104 @@ struct Header {
     optimizer_steps: BTreeMap<String, u64>,
     lagrange: Vec<Lagrange>,
     rng: RngState,
+    /// CVPO's dual warm start and M-step multiplier state (CVPO variants only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    cvpo: Option<CvpoState>,
+}
+
+/// The non-tensor state of a CVPO learner.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct CvpoState {
+    eta: f64,
+    lambdas: Vec<f64>,
+    mstep: MStep,
+}
+
+/// Serialises named tensors and a header into safetensors bytes.
+fn encode(tensors: Vec<(String, Tensor)>, header: &Header) -> Result<Vec<u8>> {
+    let data: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
+        .into_iter()
+        .map(|(name, t)| {
+            let shape = t.dims().to_vec();
+            let values: Vec<f32> = t.flatten_all()?.to_vec1()?;
+            let bytes = values.iter().flat_map(|x| x.to_le_bytes()).collect();
+            Ok((name, shape, bytes))
+        })
+        .collect::<Result<_>>()?;
+    let views = data
+        .iter()
+        .map(|(n, s, b)| Ok((n.clone(), TensorView::new(Dtype::F32, s.clone(), b)?)))
+        .collect::<Result<Vec<_>>>()?;
+    let meta = HashMap::from([("uspc".to_string(), serde_json::to_string(header)?)]);
+    Ok(safetensors::serialize(views, Some(meta))?)
+}
+
+/// The header of checkpoint bytes, checked for the format tag.
+fn read_header(bytes: &[u8]) -> Result<Header> {
+    let (_, meta) = SafeTensors::read_metadata(bytes)?;
+    let header_json = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get("uspc"))
+        .ok_or_else(|| Error::Checkpoint("no uspc header".into()))?;
+    let header: Header = serde_json::from_str(header_json)?;
+    if header.format != FORMAT {
+        return Err(Error::Checkpoint(format!(
+            "format {:?}, expected {FORMAT:?}",
+            header.format
+        )));
+    }
+    Ok(header)
+}
+
+/// The algorithm a checkpoint was saved by.
+pub fn algorithm_of(bytes: &[u8]) -> Result<Algorithm> {
+    Ok(read_header(bytes)?.algorithm)
+}
+
+/// One stored f32 tensor.
+fn get_tensor(st: &SafeTensors, name: &str, device: &Device) -> Result<Tensor> {
+    let view = st
+        .tensor(name)
+        .map_err(|_| Error::Checkpoint(format!("missing tensor {name}")))?;
+    if view.dtype() != Dtype::F32 {
+        return Err(Error::Checkpoint(format!("{name} is not f32")));
+    }
+    let values: Vec<f32> = view
+        .data()
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+        .collect();
+    Ok(Tensor::from_vec(values, view.shape(), device)?)
+}
+
+/// Overwrites every named var (shapes must match) and every optimizer's state.
+fn restore(
+    st: &SafeTensors,
+    device: &Device,
+    params: Vec<(String, &Var)>,
+    optimizers: Vec<(String, &mut Adam)>,
+    steps: &BTreeMap<String, u64>,
+) -> Result<()> {
+    for (name, var) in params {
+        let t = get_tensor(st, &name, device)?;
+        if t.dims() != var.dims() {
+            return Err(Error::Checkpoint(format!(
+                "{name} has shape {:?}, expected {:?}",
+                t.dims(),
+                var.dims()
+            )));
+        }
+        var.set(&t)?;
+    }
+    let get = |name: &str| get_tensor(st, name, device);
+    for (name, opt) in optimizers {
+        let step = *steps
+            .get(&name)
+            .ok_or_else(|| Error::Checkpoint(format!("missing step count of {name}")))?;
+        opt.restore(&name, step, &get)?;
+    }
+    Ok(())
 }
 
 impl Learner {
@@ -98,81 +198,145 @@ impl Learner {
             optimizer_steps,
             lagrange: self.lagrange.clone(),
             rng: RngState::capture(&self.rng),
+            cvpo: None,
         };
-        let data: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
-            .into_iter()
-            .map(|(name, t)| {
-                let shape = t.dims().to_vec();
-                let values: Vec<f32> = t.flatten_all()?.to_vec1()?;
-                let bytes = values.iter().flat_map(|x| x.to_le_bytes()).collect();
-                Ok((name, shape, bytes))
-            })
-            .collect::<Result<_>>()?;
-        let views = data
-            .iter()
-            .map(|(n, s, b)| Ok((n.clone(), TensorView::new(Dtype::F32, s.clone(), b)?)))
-            .collect::<Result<Vec<_>>>()?;
-        let meta = HashMap::from([("uspc".to_string(), serde_json::to_string(&header)?)]);
-        Ok(safetensors::serialize(views, Some(meta))?)
+        encode(tensors, &header)
     }
 
     /// Rebuilds a learner from [`Learner::to_checkpoint`] bytes.
     pub fn from_checkpoint(bytes: &[u8]) -> Result<Self> {
-        let (_, meta) = SafeTensors::read_metadata(bytes)?;
-        let header_json = meta
-            .metadata()
-            .as_ref()
-            .and_then(|m| m.get("uspc"))
-            .ok_or_else(|| Error::Checkpoint("no uspc header".into()))?;
-        let header: Header = serde_json::from_str(header_json)?;
-        if header.format != FORMAT {
-            return Err(Error::Checkpoint(format!(
-                "format {:?}, expected {FORMAT:?}",
-                header.format
-            )));
+        let header = read_header(bytes)?;
+        if header.algorithm.is_cvpo() {
+            return Err(Error::Checkpoint(
+                "a CVPO checkpoint; use Agent::from_checkpoint".into(),
+            ));
         }
         let st = SafeTensors::deserialize(bytes)?;
         let mut learner =
             Learner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
         let device = learner.device.clone();
-        let get = |name: &str| -> Result<Tensor> {
-            let view = st
-                .tensor(name)
-                .map_err(|_| Error::Checkpoint(format!("missing tensor {name}")))?;
-            if view.dtype() != Dtype::F32 {
-                return Err(Error::Checkpoint(format!("{name} is not f32")));
-            }
-            let values: Vec<f32> = view
-                .data()
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect();
-            Ok(Tensor::from_vec(values, view.shape(), &device)?)
-        };
-        for (name, var) in learner.named_params() {
-            let t = get(&name)?;
-            if t.dims() != var.dims() {
-                return Err(Error::Checkpoint(format!(
-                    "{name} has shape {:?}, expected {:?}",
-                    t.dims(),
-                    var.dims()
-                )));
-            }
-            var.set(&t)?;
-        }
-        for (name, opt) in learner.optimizers_mut() {
-            let step = *header
-                .optimizer_steps
-                .get(&name)
-                .ok_or_else(|| Error::Checkpoint(format!("missing step count of {name}")))?;
-            opt.restore(&name, step, &get)?;
-        }
+        let params: Vec<(String, Var)> = learner
+            .named_params()
+            .into_iter()
+            .map(|(n, v)| (n, v.clone()))
+            .collect();
+        restore(
+            &st,
+            &device,
+            params.iter().map(|(n, v)| (n.clone(), v)).collect(),
+            learner.optimizers_mut(),
+            &header.optimizer_steps,
+        )?;
         if header.lagrange.len() != learner.lagrange.len() {
             return Err(Error::Checkpoint(
                 "multiplier count does not match the constraints".into(),
             ));
         }
         learner.lagrange = header.lagrange;
+        learner.updates = header.updates;
+        learner.rng = header.rng.restore()?;
+        Ok(learner)
+    }
+}
+
+impl CvpoLearner {
+    fn named_params(&self) -> Vec<(String, &Var)> {
+        let mut v = self.actor.named_vars("actor");
+        v.extend(self.actor_old.named_vars("actor_old"));
+        v.extend(self.reward.named_vars("reward"));
+        v.extend(self.reward_target.named_vars("reward_target"));
+        for (i, h) in self.heads.iter().enumerate() {
+            v.extend(h.named_vars(&format!("cost{i}")));
+        }
+        v
+    }
+
+    fn optimizers_mut(&mut self) -> Vec<(String, &mut Adam)> {
+        let mut v = vec![
+            ("opt.actor".to_string(), &mut self.actor_opt),
+            ("opt.reward".to_string(), &mut self.reward_opt),
+        ];
+        for (i, h) in self.heads.iter_mut().enumerate() {
+            v.push((format!("opt.cost{i}.critics"), &mut h.critic_opt));
+            if let Some(s) = h.ssn.as_mut() {
+                v.push((format!("opt.cost{i}.ssn"), &mut s.opt));
+            }
+        }
+        v
+    }
+
+    /// Serialises the complete learner state (networks, old policy, targets, Adam moments,
+    /// dual warm start, M-step multipliers, generator position, counters).
+    pub fn to_checkpoint(&self) -> Result<Vec<u8>> {
+        let mut tensors: Vec<(String, Tensor)> = self
+            .named_params()
+            .into_iter()
+            .map(|(n, v)| (n, v.as_tensor().clone()))
+            .collect();
+        let mut optimizer_steps = BTreeMap::new();
+        let mut opts = vec![
+            ("opt.actor".to_string(), &self.actor_opt),
+            ("opt.reward".to_string(), &self.reward_opt),
+        ];
+        for (i, h) in self.heads.iter().enumerate() {
+            opts.push((format!("opt.cost{i}.critics"), &h.critic_opt));
+            if let Some(s) = &h.ssn {
+                opts.push((format!("opt.cost{i}.ssn"), &s.opt));
+            }
+        }
+        for (name, opt) in opts {
+            tensors.extend(opt.named_state(&name));
+            optimizer_steps.insert(name, opt.step_count());
+        }
+        let header = Header {
+            format: FORMAT.into(),
+            algorithm: self.algo,
+            config: self.cfg.clone(),
+            spec: self.spec.clone(),
+            updates: self.updates,
+            optimizer_steps,
+            lagrange: Vec::new(),
+            rng: RngState::capture(&self.rng),
+            cvpo: Some(CvpoState {
+                eta: self.eta,
+                lambdas: self.lambdas.clone(),
+                mstep: self.mstep.clone(),
+            }),
+        };
+        encode(tensors, &header)
+    }
+
+    /// Rebuilds a CVPO learner from [`CvpoLearner::to_checkpoint`] bytes.
+    pub fn from_checkpoint(bytes: &[u8]) -> Result<Self> {
+        let header = read_header(bytes)?;
+        let state = header
+            .cvpo
+            .clone()
+            .ok_or_else(|| Error::Checkpoint("not a CVPO checkpoint".into()))?;
+        let st = SafeTensors::deserialize(bytes)?;
+        let mut learner =
+            CvpoLearner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
+        let device = learner.device.clone();
+        let params: Vec<(String, Var)> = learner
+            .named_params()
+            .into_iter()
+            .map(|(n, v)| (n, v.clone()))
+            .collect();
+        restore(
+            &st,
+            &device,
+            params.iter().map(|(n, v)| (n.clone(), v)).collect(),
+            learner.optimizers_mut(),
+            &header.optimizer_steps,
+        )?;
+        if state.lambdas.len() != learner.spec.num_costs {
+            return Err(Error::Checkpoint(
+                "multiplier count does not match the constraints".into(),
+            ));
+        }
+        learner.eta = state.eta;
+        learner.lambdas = state.lambdas;
+        learner.mstep = state.mstep;
         learner.updates = header.updates;
         learner.rng = header.rng.restore()?;
         Ok(learner)

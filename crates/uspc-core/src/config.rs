@@ -23,6 +23,12 @@ pub enum Algorithm {
     UcbTd3Lag,
     /// TD3-Lag whose cost term is the safe set network (USPC).
     UspcTd3Lag,
+    /// CVPO (Liu et al. 2022) with one cost critic per constraint.
+    Cvpo,
+    /// CVPO whose E-step uses the ensemble UCB (the paper's UCB-CVPO ablation).
+    UcbCvpo,
+    /// CVPO whose E-step uses the safe set network (USPC-CVPO).
+    UspcCvpo,
 }
 
 /// The cost term a Lagrangian algorithm puts in its actor loss.
@@ -39,11 +45,14 @@ pub enum SurrogateKind {
 
 impl Algorithm {
     /// Every algorithm, by CLI name.
-    pub const ALL: [(&'static str, Algorithm); 4] = [
+    pub const ALL: [(&'static str, Algorithm); 7] = [
         ("td3", Algorithm::Td3),
         ("td3lag", Algorithm::Td3Lag),
         ("ucb-td3lag", Algorithm::UcbTd3Lag),
         ("uspc-td3lag", Algorithm::UspcTd3Lag),
+        ("cvpo", Algorithm::Cvpo),
+        ("ucb-cvpo", Algorithm::UcbCvpo),
+        ("uspc-cvpo", Algorithm::UspcCvpo),
     ];
 
     /// Looks an algorithm up by its CLI name.
@@ -75,10 +84,18 @@ impl Algorithm {
     /// The surrogate this algorithm trains.
     pub fn surrogate(self) -> SurrogateKind {
         match self {
-            Algorithm::Td3 | Algorithm::Td3Lag => SurrogateKind::Critic,
-            Algorithm::UcbTd3Lag => SurrogateKind::Ucb,
-            Algorithm::UspcTd3Lag => SurrogateKind::Ssn,
+            Algorithm::Td3 | Algorithm::Td3Lag | Algorithm::Cvpo => SurrogateKind::Critic,
+            Algorithm::UcbTd3Lag | Algorithm::UcbCvpo => SurrogateKind::Ucb,
+            Algorithm::UspcTd3Lag | Algorithm::UspcCvpo => SurrogateKind::Ssn,
         }
+    }
+
+    /// Whether this is a CVPO variant (stochastic actor, E-step / M-step).
+    pub fn is_cvpo(self) -> bool {
+        matches!(
+            self,
+            Algorithm::Cvpo | Algorithm::UcbCvpo | Algorithm::UspcCvpo
+        )
     }
 
     /// Whether costs enter the actor loss (false only for plain TD3).
@@ -182,6 +199,55 @@ pub struct UspcConfig {
     pub threshold_q: Option<Vec<f64>>,
 }
 
+/// CVPO (FSRL's `CVPOAgent` defaults; `fsrl/agent/cvpo_agent.py`, `fsrl/policy/cvpo.py`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CvpoConfig {
+    /// Actions sampled per state in the E-step (16; 32 or 64 for large budgets).
+    pub samples: usize,
+    /// KL bound of the E-step's variational distribution (`dual_constraint`: 0.1).
+    pub estep_kl: f64,
+    /// Mean KL bound of the M-step (0.005).
+    pub mstep_kl_mean: f64,
+    /// Std KL bound of the M-step (0.0005).
+    pub mstep_kl_std: f64,
+    /// Learning rate of the M-step's KL multipliers (0.1, clipped to [0, 0.5]).
+    pub mstep_alpha_lr: f64,
+    /// Clip of the M-step's KL multipliers (0.5).
+    pub mstep_alpha_max: f64,
+    /// Actor gradient steps per M-step (FSRL `mstep_iter_num`: 5).
+    pub mstep_iterations: usize,
+    /// n of the critics' n-step returns (2; FSRL's Safety-Gymnasium configs use 3).
+    pub n_step: usize,
+    /// Polyak rate of the critics' targets (0.05).
+    pub tau: f64,
+    /// Actor learning rate (5e-4).
+    pub actor_lr: f64,
+    /// Critic learning rate (1e-3).
+    pub critic_lr: f64,
+    /// Hidden sizes of actor and critics ([128, 128]).
+    pub hidden: Vec<usize>,
+}
+
+impl Default for CvpoConfig {
+    fn default() -> Self {
+        Self {
+            samples: 16,
+            estep_kl: 0.1,
+            mstep_kl_mean: 0.005,
+            mstep_kl_std: 0.0005,
+            mstep_alpha_lr: 0.1,
+            mstep_alpha_max: 0.5,
+            mstep_iterations: 5,
+            n_step: 2,
+            tau: 0.05,
+            actor_lr: 5e-4,
+            critic_lr: 1e-3,
+            hidden: vec![128, 128],
+        }
+    }
+}
+
 /// All hyperparameters of one run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -196,6 +262,8 @@ pub struct Config {
     pub lagrange: LagrangeConfig,
     /// Ensemble and safe set network.
     pub uspc: UspcConfig,
+    /// CVPO (used by the `*cvpo` algorithms only).
+    pub cvpo: CvpoConfig,
 }
 
 impl Default for TrainConfig {
@@ -283,12 +351,13 @@ impl Config {
             td3: Td3Config::default(),
             lagrange: LagrangeConfig::default(),
             uspc: UspcConfig::default(),
+            cvpo: CvpoConfig::default(),
         }
     }
 
     /// Defaults for a built-in environment, scaled down from [`Config::paper`] so the task
     /// learns in minutes on 2 cores:
-    /// - all tasks: hidden [64, 64] for actor, critics and SSN; 16 + 16 anchors; batch 128
+    /// - all tasks: hidden [64, 64] for actor, critics and SSN (TD3 and CVPO); 16 + 16 anchors; batch 128
     ///   (64 for toy-1d); warm-up of 1-2k steps instead of 25k; lambda lr 0.01 instead of 1e-5
     ///   (OmniSafe's rate is tuned for 3e6 steps and would barely move in 5e4) and lambda
     ///   starts at 0; learning rates 1e-3 for critics (OmniSafe's Circle override).
@@ -301,6 +370,7 @@ impl Config {
     pub fn for_env(env: &str) -> Self {
         let mut c = Self::paper();
         c.td3.hidden = vec![64, 64];
+        c.cvpo.hidden = vec![64, 64];
         c.uspc.ssn_hidden = vec![64, 64];
         c.uspc.k_loc = 16;
         c.uspc.k_glob = 16;
@@ -436,6 +506,43 @@ impl Config {
         }
         if l.cost_window == 0 || l.cost_window > 100_000 {
             return bad("lagrange.cost_window", "must be in 1..=100000");
+        }
+        let cv = &self.cvpo;
+        if cv.samples == 0 || cv.samples > MAX_ANCHORS {
+            return bad("cvpo.samples", &format!("must be in 1..={MAX_ANCHORS}"));
+        }
+        if cv.n_step == 0 || cv.n_step > 64 {
+            return bad("cvpo.n_step", "must be in 1..=64");
+        }
+        if cv.mstep_iterations == 0 || cv.mstep_iterations > 1000 {
+            return bad("cvpo.mstep_iterations", "must be in 1..=1000");
+        }
+        if !(unit(cv.tau) && cv.tau > 0.0) {
+            return bad("cvpo.tau", "must be in (0, 1]");
+        }
+        for (key, x) in [
+            ("cvpo.estep_kl", cv.estep_kl),
+            ("cvpo.mstep_kl_mean", cv.mstep_kl_mean),
+            ("cvpo.mstep_kl_std", cv.mstep_kl_std),
+            ("cvpo.mstep_alpha_lr", cv.mstep_alpha_lr),
+            ("cvpo.actor_lr", cv.actor_lr),
+            ("cvpo.critic_lr", cv.critic_lr),
+        ] {
+            if !pos(x) {
+                return bad(key, "must be finite and > 0");
+            }
+        }
+        if !nonneg(cv.mstep_alpha_max) {
+            return bad("cvpo.mstep_alpha_max", "must be finite and >= 0");
+        }
+        if cv.hidden.is_empty()
+            || cv.hidden.len() > MAX_LAYERS
+            || cv.hidden.iter().any(|&h| h == 0 || h > MAX_WIDTH)
+        {
+            return bad(
+                "cvpo.hidden",
+                &format!("needs 1..={MAX_LAYERS} layers of width 1..={MAX_WIDTH}"),
+            );
         }
         if u.ensemble_size == 0 || u.ensemble_size > MAX_MEMBERS {
             return bad(

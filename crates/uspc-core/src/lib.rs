@@ -22,6 +22,7 @@ pub mod nn;
 pub mod rng;
 
 pub use error::{Error, Result};
+pub mod agent;
 pub mod checkpoint;
 pub mod config;
 pub mod cvpo;

@@ -45,7 +45,8 @@ impl AnchorSpec {
 
 /// Fills `out` (`[B, 1 + K_loc + K_glob, act_dim]`) with the anchor sets of B queries.
 ///
-/// `query` and `policy` are `[B, act_dim]`: the batch actions and pi(s_b).
+/// `query` and `policy` are `[B, act_dim]`: the batch actions and pi(s_b). Local anchors use
+/// the spec's fixed `local_sigma` (a deterministic actor's exploration noise).
 pub fn sample_anchors(
     rng: &mut CoreRng,
     spec: &AnchorSpec,
@@ -53,10 +54,45 @@ pub fn sample_anchors(
     policy: &[f32],
     out: &mut Vec<f32>,
 ) -> Result<()> {
-    let d = spec.act_dim();
-    if spec.high.len() != d || spec.local_sigma.len() != d {
+    if spec.local_sigma.len() != spec.act_dim() {
         return Err(Error::Input(
-            "anchors: bounds and sigma must have one value per action dimension".into(),
+            "anchors: sigma must have one value per action dimension".into(),
+        ));
+    }
+    fill_anchors(rng, spec, query, policy, |_, j| spec.local_sigma[j], out)
+}
+
+/// As [`sample_anchors`], with local anchors drawn from a stochastic policy's own per-state
+/// Gaussian N(mean_b, std_b^2) (section 4.3 of the paper); `std` is `[B, act_dim]`.
+pub fn sample_anchors_from_policy(
+    rng: &mut CoreRng,
+    spec: &AnchorSpec,
+    query: &[f32],
+    mean: &[f32],
+    std: &[f32],
+    out: &mut Vec<f32>,
+) -> Result<()> {
+    if std.len() != mean.len() {
+        return Err(Error::Input(
+            "anchors: policy mean and std must both be [B, act_dim]".into(),
+        ));
+    }
+    let d = spec.act_dim().max(1);
+    fill_anchors(rng, spec, query, mean, |i, j| std[i * d + j], out)
+}
+
+fn fill_anchors(
+    rng: &mut CoreRng,
+    spec: &AnchorSpec,
+    query: &[f32],
+    policy: &[f32],
+    sigma: impl Fn(usize, usize) -> f32,
+    out: &mut Vec<f32>,
+) -> Result<()> {
+    let d = spec.act_dim();
+    if spec.high.len() != d {
+        return Err(Error::Input(
+            "anchors: bounds must have one value per action dimension".into(),
         ));
     }
     if d == 0 || query.len() % d != 0 || policy.len() != query.len() {
@@ -75,7 +111,7 @@ pub fn sample_anchors(
         fill_normal(rng, &mut noise);
         let local = &mut set[d..(1 + spec.k_loc) * d];
         for (j, x) in local.iter_mut().enumerate() {
-            *x = policy[i * d + j % d] + spec.local_sigma[j % d] * noise[j];
+            *x = policy[i * d + j % d] + sigma(i, j % d) * noise[j];
         }
         fill_uniform_box(rng, &spec.low, &spec.high, &mut set[(1 + spec.k_loc) * d..]);
         for (j, x) in set.iter_mut().enumerate() {

@@ -13,10 +13,14 @@ use candle_core::{Device, Tensor};
 
 use crate::config::SurrogateKind;
 use crate::error::Result;
-use crate::nn::{ensemble_stats, obs_act, EnsembleMlp, HostMlp, Mlp, NamedVar};
+use crate::nn::{
+    ensemble_stats, ensemble_stats_host, obs_act, EnsembleMlp, HostMlp, Mlp, NamedVar,
+};
 use crate::optim::{Adam, AdamConfig};
 use crate::rng::CoreRng;
-use crate::ssn::{sample_anchors, targets, AnchorSpec, SsnTargets, TargetParams};
+use crate::ssn::{
+    sample_anchors, sample_anchors_from_policy, targets, AnchorSpec, SsnTargets, TargetParams,
+};
 
 /// Settings a head needs, resolved from the run's config.
 #[derive(Debug, Clone)]
@@ -157,7 +161,8 @@ impl CostHead {
     /// updated) ensemble's UCB, one MSE step on S, then the EMA of S_target.
     ///
     /// `obs` `[B, obs_dim]`, `act` and `policy_act` `[B, act_dim]` are host copies of the
-    /// batch; `x` is the same batch as the `[B, obs + act]` tensor.
+    /// batch; `policy_std` (`[B, act_dim]`), for a stochastic policy, draws the local anchors
+    /// from the policy's own Gaussian instead of the fixed exploration noise; `x` is the same batch as the `[B, obs + act]` tensor.
     #[allow(clippy::too_many_arguments)]
     pub fn update_ssn(
         &mut self,
@@ -165,6 +170,7 @@ impl CostHead {
         obs: &[f32],
         act: &[f32],
         policy_act: &[f32],
+        policy_std: Option<&[f32]>,
         x: &Tensor,
         scratch: &mut SsnScratch,
     ) -> Result<Option<(f32, f32, SsnTargets)>> {
@@ -174,7 +180,12 @@ impl CostHead {
         let spec = &self.cfg.anchors;
         let (d, a) = (spec.act_dim(), spec.per_query());
         let b = act.len() / d;
-        sample_anchors(rng, spec, act, policy_act, &mut scratch.anchors)?;
+        match policy_std {
+            Some(std) => {
+                sample_anchors_from_policy(rng, spec, act, policy_act, std, &mut scratch.anchors)?
+            }
+            None => sample_anchors(rng, spec, act, policy_act, &mut scratch.anchors)?,
+        }
         scratch.index_for(b, a);
         let s_host = ssn.target.to_host()?;
         let part = s_host.state_part(obs, b)?;
@@ -228,6 +239,36 @@ impl CostHead {
         ssn.opt.step(&grads)?;
         ssn.target.polyak_from(&ssn.net, self.cfg.ssn_alpha)?;
         Ok(Some((loss.to_scalar::<f32>()?, mean_s, t)))
+    }
+
+    /// C(s, a) without gradients on the fast host path, for `k` actions per state:
+    /// `obs` `[B, obs]`, `acts` `[B * k, act]` -> `[B * k]` (the E-step of CVPO).
+    pub fn value_host(&self, obs: &[f32], b: usize, acts: &[f32], k: usize) -> Result<Vec<f32>> {
+        let idx: Vec<u32> = (0..b * k).map(|r| (r / k) as u32).collect();
+        let mut out = vec![0f32; b * k];
+        if let (SurrogateKind::Ssn, Some(ssn)) = (self.cfg.kind, &self.ssn) {
+            let net = ssn.net.to_host()?;
+            net.forward_split(&net.state_part(obs, b)?, &idx, acts, &mut out)?;
+            return Ok(out);
+        }
+        let members = self.critics.to_host()?;
+        let mut vals = vec![0f32; members.len() * b * k];
+        for (m, net) in members.iter().enumerate() {
+            let dst = &mut vals[m * b * k..(m + 1) * b * k];
+            net.forward_split(&net.state_part(obs, b)?, &idx, acts, dst)?;
+        }
+        let n = b * k;
+        for (r, o) in out.iter_mut().enumerate() {
+            *o = match self.cfg.kind {
+                SurrogateKind::Ucb => {
+                    let t = &self.cfg.target;
+                    ensemble_stats_host((0..members.len()).map(|m| vals[m * n + r]), t.beta, t.eps)
+                        .2
+                }
+                _ => vals[r],
+            };
+        }
+        Ok(out)
     }
 
     /// Every parameter of the head, named under `prefix`.

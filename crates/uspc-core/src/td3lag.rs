@@ -463,6 +463,7 @@ impl Learner {
                 &batch.obs,
                 &batch.act,
                 &policy_host,
+                None,
                 &x,
                 &mut self.scratch,
             )? {
@@ -560,40 +561,45 @@ impl Learner {
     /// Ensemble member outputs, UCB and (for `ssn`) S at `[N]` state-action rows, per
     /// constraint: the values a safety query reports.
     pub fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
-        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim());
-        if obs.len() % od != 0 || act.len() != obs.len() / od * ad || obs.is_empty() {
-            return Err(Error::Input(
-                "score: obs and actions must be [N, obs_dim] and [N, act_dim]".into(),
-            ));
-        }
-        let n = obs.len() / od;
-        let x = critic_input(
-            &tensor2(obs, n, od, &self.device)?,
-            &tensor2(act, n, ad, &self.device)?,
-        )?;
-        self.heads
-            .iter()
-            .map(|h| {
-                let q = h.members(&x)?;
-                let (mean, std, ucb) = crate::nn::ensemble_stats(
-                    &q,
-                    h.cfg.target.beta as f64,
-                    h.cfg.target.eps as f64,
-                )?;
-                let ssn = match &h.ssn {
-                    Some(s) => Some(s.net.forward(&x)?.flatten_all()?.to_vec1()?),
-                    None => None,
-                };
-                Ok(Scores {
-                    mean: mean.flatten_all()?.to_vec1()?,
-                    std: std.flatten_all()?.to_vec1()?,
-                    ucb: ucb.flatten_all()?.to_vec1()?,
-                    ssn,
-                    threshold_q: h.cfg.target.h_q,
-                })
-            })
-            .collect()
+        score_heads(&self.heads, &self.spec, &self.device, obs, act)
     }
+}
+
+/// Ensemble member outputs, UCB and (for `ssn`) S of every head at `[N]` state-action rows.
+pub(crate) fn score_heads(
+    heads: &[CostHead],
+    spec: &ProblemSpec,
+    device: &Device,
+    obs: &[f32],
+    act: &[f32],
+) -> Result<Vec<Scores>> {
+    let (od, ad) = (spec.obs_dim, spec.act_dim());
+    if obs.len() % od != 0 || act.len() != obs.len() / od * ad || obs.is_empty() {
+        return Err(Error::Input(
+            "score: obs and actions must be [N, obs_dim] and [N, act_dim]".into(),
+        ));
+    }
+    let n = obs.len() / od;
+    let x = critic_input(&tensor2(obs, n, od, device)?, &tensor2(act, n, ad, device)?)?;
+    heads
+        .iter()
+        .map(|h| {
+            let q = h.members(&x)?;
+            let (mean, std, ucb) =
+                crate::nn::ensemble_stats(&q, h.cfg.target.beta as f64, h.cfg.target.eps as f64)?;
+            let ssn = match &h.ssn {
+                Some(s) => Some(s.net.forward(&x)?.flatten_all()?.to_vec1()?),
+                None => None,
+            };
+            Ok(Scores {
+                mean: mean.flatten_all()?.to_vec1()?,
+                std: std.flatten_all()?.to_vec1()?,
+                ucb: ucb.flatten_all()?.to_vec1()?,
+                ssn,
+                threshold_q: h.cfg.target.h_q,
+            })
+        })
+        .collect()
 }
 
 /// Per-member values at N rows: `[M][N]`.
@@ -616,9 +622,12 @@ pub struct Scores {
 
 /// The actor as host arrays plus the action box: what acting needs, and nothing that a
 /// training step could be holding.
+///
+/// A deterministic actor (TD3) outputs `act` pre-tanh means; a Gaussian actor (CVPO) outputs
+/// `2 * act` values, pre-tanh means then raw log-stds (see `cvpo::gaussian`).
 #[derive(Debug, Clone, PartialEq)]
 pub struct PolicySnapshot {
-    /// The actor network (pre-tanh outputs).
+    /// The actor network.
     pub net: HostMlp,
     /// Lower action bounds.
     pub low: Vec<f32>,
@@ -627,18 +636,80 @@ pub struct PolicySnapshot {
 }
 
 impl PolicySnapshot {
-    /// Deterministic actions for `[N, obs]` observations into `out` (`[N, act]`).
-    pub fn act(&self, obs: &[f32], out: &mut [f32]) -> Result<()> {
+    fn dims(&self, obs: &[f32]) -> Result<(usize, usize, usize)> {
         let (din, d) = (self.net.din(), self.low.len());
-        if obs.len() % din != 0 || out.len() != obs.len() / din * d {
+        let width = self.net.dout();
+        if din == 0 || obs.len() % din != 0 || !(width == d || width == 2 * d) {
             return Err(Error::Input(
                 "act: observation batch does not match the policy".into(),
             ));
         }
-        self.net.forward(obs, obs.len() / din, out)?;
-        for (j, a) in out.iter_mut().enumerate() {
-            let (l, h) = (self.low[j % d], self.high[j % d]);
-            *a = (l + h) / 2.0 + (h - l) / 2.0 * a.tanh();
+        Ok((obs.len() / din, d, width))
+    }
+
+    /// Whether the policy is a Gaussian with its own std (CVPO) rather than deterministic.
+    pub fn is_stochastic(&self) -> bool {
+        self.net.dout() == 2 * self.low.len()
+    }
+
+    /// Raw network outputs, `[N, width]`.
+    fn raw(&self, obs: &[f32]) -> Result<(Vec<f32>, usize, usize, usize)> {
+        let (n, d, width) = self.dims(obs)?;
+        let mut raw = vec![0f32; n * width];
+        self.net.forward(obs, n, &mut raw)?;
+        Ok((raw, n, d, width))
+    }
+
+    /// Deterministic actions (the policy mean) for `[N, obs]` observations into `out`
+    /// (`[N, act]`).
+    pub fn act(&self, obs: &[f32], out: &mut [f32]) -> Result<()> {
+        let (raw, n, d, width) = self.raw(obs)?;
+        if out.len() != n * d {
+            return Err(Error::Input("act: output buffer has the wrong size".into()));
+        }
+        for i in 0..n {
+            for j in 0..d {
+                let (l, h) = (self.low[j], self.high[j]);
+                out[i * d + j] = (l + h) / 2.0 + (h - l) / 2.0 * raw[i * width + j].tanh();
+            }
+        }
+        Ok(())
+    }
+
+    /// Exploration actions: a Gaussian policy samples its own distribution; a deterministic
+    /// one adds N(0, (sigma * half range)^2). Clipped to the box.
+    pub fn explore(
+        &self,
+        obs: &[f32],
+        sigma: f32,
+        rng: &mut CoreRng,
+        out: &mut [f32],
+    ) -> Result<()> {
+        let (raw, n, d, width) = self.raw(obs)?;
+        if out.len() != n * d {
+            return Err(Error::Input(
+                "explore: output buffer has the wrong size".into(),
+            ));
+        }
+        let mut noise = vec![0f32; n * d];
+        fill_normal(rng, &mut noise);
+        for i in 0..n {
+            for j in 0..d {
+                let (l, h) = (self.low[j], self.high[j]);
+                let mean = (l + h) / 2.0 + (h - l) / 2.0 * raw[i * width + j].tanh();
+                let z = noise[i * d + j];
+                let a = if width == 2 * d {
+                    let ls = raw[i * width + d + j].clamp(
+                        crate::cvpo::gaussian::LOG_STD_MIN,
+                        crate::cvpo::gaussian::LOG_STD_MAX,
+                    );
+                    mean + (h - l) / 2.0 * ls.exp() * z
+                } else {
+                    // Same arithmetic as before Gaussian policies existed: runs stay comparable.
+                    mean + z * sigma * (h - l) / 2.0
+                };
+                out[i * d + j] = a.clamp(l, h);
+            }
         }
         Ok(())
     }

@@ -10,12 +10,13 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
+use crate::agent::Agent;
 use crate::config::{Algorithm, Config};
 use crate::env::{make, Env};
 use crate::error::Result;
 use crate::replay::{Batch, ReplayBuffer, ReplayDims, Transition};
-use crate::rng::{fill_normal, fill_uniform_box, rng_for, CoreRng};
-use crate::td3lag::{Learner, PolicySnapshot, ProblemSpec, UpdateStats};
+use crate::rng::{fill_uniform_box, rng_for, CoreRng};
+use crate::td3lag::{PolicySnapshot, ProblemSpec, UpdateStats};
 
 const STREAM_EXPLORE: u64 = 3;
 const STREAM_REPLAY: u64 = 4;
@@ -105,7 +106,7 @@ pub struct EvalResult {
 }
 
 /// Builds a learner for a built-in environment.
-pub fn learner_for_env(algo: Algorithm, cfg: &Config, env: &dyn Env) -> Result<Learner> {
+pub fn learner_for_env(algo: Algorithm, cfg: &Config, env: &dyn Env) -> Result<Agent> {
     let s = env.spec();
     let env_limits: Vec<f64> = s.cost_limits.iter().map(|&x| x as f64).collect();
     let spec = ProblemSpec {
@@ -116,7 +117,7 @@ pub fn learner_for_env(algo: Algorithm, cfg: &Config, env: &dyn Env) -> Result<L
         episode_len: s.max_episode_steps,
         cost_limits: cfg.cost_limits(&env_limits, s.num_costs)?,
     };
-    Learner::new(algo, cfg.clone(), spec)
+    Agent::new(algo, cfg.clone(), spec)
 }
 
 /// An env, a buffer and a learner, stepped together.
@@ -124,7 +125,7 @@ pub struct Trainer {
     env_name: String,
     env: Box<dyn Env>,
     eval_env: Box<dyn Env>,
-    learner: Learner,
+    learner: Agent,
     buffer: ReplayBuffer,
     batch: Batch,
     rng: CoreRng,
@@ -174,7 +175,7 @@ impl Trainer {
     }
 
     /// The learner.
-    pub fn learner(&self) -> &Learner {
+    pub fn learner(&self) -> &Agent {
         &self.learner
     }
 
@@ -201,14 +202,7 @@ impl Trainer {
             return Ok(());
         }
         let sigma = cfg.td3.exploration_noise as f32;
-        self.policy.act(obs, out)?;
-        let mut noise = vec![0f32; out.len()];
-        fill_normal(&mut self.rng, &mut noise);
-        for (j, a) in out.iter_mut().enumerate() {
-            let (l, h) = (s.act_low[j], s.act_high[j]);
-            *a = (*a + noise[j] * sigma * (h - l) / 2.0).clamp(l, h);
-        }
-        Ok(())
+        self.policy.explore(obs, sigma, &mut self.rng, out)
     }
 
     fn summary_stats(&self) -> (f64, f64, f64) {
@@ -331,7 +325,7 @@ impl Trainer {
                 self.update_credit += cfg.train.update_every as f64 * cfg.train.utd_ratio;
                 while self.update_credit >= 1.0 {
                     self.update_credit -= 1.0;
-                    self.buffer.sample_into(&mut self.batch)?;
+                    self.learner.sample(&mut self.buffer, &mut self.batch)?;
                     self.last_update = Some(self.learner.update(&self.batch)?);
                 }
                 self.policy = self.learner.policy_snapshot()?;

@@ -6,11 +6,13 @@
 //! dual in the temperature `eta` and the multipliers `lambda` is convex and small (1 + C
 //! variables), so it is solved exactly here, in f64, by [`dual::solve`]; [`dual::weights`] then
 //! gives the target weights. [`gaussian`] is the stochastic actor and [`mstep`] fits it to those
-//! weights under decoupled KL bounds (mean and std), with FSRL's clipped multipliers; its std
-//! bound is not yet held tightly (see its tests). The learner that drives both steps (critics
-//! with n-step returns, the surrogate in the E-step) is not written yet: `cvpo`, `ucb-cvpo`
-//! and `uspc-cvpo` are not selectable until it is.
+//! weights under decoupled KL bounds (mean and std): FSRL's clipped multipliers plus a
+//! trust-region safeguard that halves the step back towards the old policy while a bound is
+//! exceeded by more than 1.5x (FSRL's multipliers alone let the std KL reach ~38x its bound).
+//! [`learner`] ties it together: n-step critics, the pluggable cost surrogate in the E-step
+//! (`cvpo`: one critic, `ucb-cvpo`: ensemble UCB, `uspc-cvpo`: the safe set network).
 
 pub mod dual;
 pub mod gaussian;
+pub mod learner;
 pub mod mstep;

@@ -6,15 +6,24 @@
 //! std) and a std part (old mean, new std) and trained on
 //!
 //! ```text
-//! loss_p = -mean_b sum_k q_bk [ log N(a_bk; mean, old_std) + log N(a_bk; old_mean, std) ]
+//! loss_p = -1/(B K) sum_b sum_k q_bk [log N(a_bk; mean, old_std) + log N(a_bk; old_mean, std)]
 //! loss   = loss_p + alpha_mean * (kl_mean - eps_mean) + alpha_std * (kl_std - eps_std)
 //! ```
 //!
 //! with the multipliers held constant in the actor gradient. The penalty has this sign (FSRL's
 //! `loss_kl`) so that a positive multiplier pulls the KL *down*; written as `alpha * (eps - kl)`
-//! it would reward moving away from the old policy. The likelihood is summed over the K samples
-//! (MPO's form); FSRL's `torch.mean` over `(K, B)` is the same loss divided by K, which weakens
-//! its likelihood relative to the KL penalty by that factor.
+//! it would reward moving away from the old policy. The likelihood is normalised as FSRL's
+//! `torch.mean(weights * (log_prob_mean + log_prob_std))` over the `[K, B]` weight matrix: an
+//! average over both samples and states, although each state's weights already sum to 1. That
+//! is MPO's "sum over k, mean over b" divided by K, so the likelihood pulls K times weaker
+//! against the KL penalties (which are means over states) than in MPO's form.
+//!
+//! Beyond FSRL, a trust-region safeguard ends each M-step: if either KL of the resulting actor
+//! exceeds `kl_tolerance` (default 1.5) times its bound, the actor's parameters are halved back
+//! toward the old policy's until both hold (see [`MStep::run`]). FSRL's multipliers, clipped to
+//! `alpha_max = 0.5`, do not hold the tight std bound by themselves: on the synthetic test of
+//! this module the std KL reaches ~38 x `eps_std` without the safeguard (~87 x with MPO's
+//! normalisation), with `alpha_std` pinned at its clip.
 //!
 //! Multipliers follow FSRL exactly: each is a raw scalar trained by Adam (PyTorch defaults,
 //! lr `alpha_lr`) on `alpha * (eps - kl)` with the KL taken as a constant, i.e. the raw value
@@ -34,7 +43,7 @@ use crate::error::{Error, Result};
 use crate::optim::Adam;
 
 /// M-step hyperparameters (FSRL's `mstep_*`).
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct MStepConfig {
     /// Bound on the mean part of the KL, > 0.
     pub eps_mean: f64,
@@ -46,10 +55,16 @@ pub struct MStepConfig {
     pub alpha_max: f64,
     /// Actor (and dual) steps per M-step, >= 1.
     pub iterations: usize,
+    /// Trust-region safeguard (beyond FSRL), >= 1: if after the last step `kl_mean >
+    /// kl_tolerance * eps_mean` or `kl_std > kl_tolerance * eps_std`, the actor is pulled back
+    /// toward the old policy until both hold (see [`MStep::run`]). `f64::INFINITY` turns it off
+    /// and leaves FSRL's soft bounds alone.
+    pub kl_tolerance: f64,
 }
 
 impl Default for MStepConfig {
-    /// FSRL's bounds and dual settings, with 5 iterations per M-step.
+    /// FSRL's bounds and dual settings, with 5 iterations per M-step and the KL safeguard at
+    /// 1.5 times the bounds.
     fn default() -> Self {
         Self {
             eps_mean: 0.005,
@@ -57,6 +72,7 @@ impl Default for MStepConfig {
             alpha_lr: 0.1,
             alpha_max: 0.5,
             iterations: 5,
+            kl_tolerance: 1.5,
         }
     }
 }
@@ -75,6 +91,13 @@ impl MStepConfig {
             return Err(Error::Config(format!(
                 "M-step alpha_max must be finite and >= 0, got {}",
                 self.alpha_max
+            )));
+        }
+        // +inf (safeguard off) passes.
+        if self.kl_tolerance.is_nan() || self.kl_tolerance < 1.0 {
+            return Err(Error::Config(format!(
+                "M-step kl_tolerance must be >= 1 (or +inf), got {}",
+                self.kl_tolerance
             )));
         }
         if self.iterations == 0 {
@@ -97,14 +120,20 @@ pub struct MStepStats {
     pub alpha_mean: f64,
     /// Clipped std multiplier used in the last iteration.
     pub alpha_std: f64,
+    /// Fraction of the M-step's parameter change that was kept: 1 when the safeguard did not
+    /// act, `2^-n` after `n` halvings, 0 when the actor was reset to the old policy.
+    pub step_kept: f64,
 }
 
 /// PyTorch-default Adam moments of one scalar.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 struct ScalarAdam {
     m: f64,
     v: f64,
 }
+
+/// Halvings the trust-region safeguard tries before resetting the actor to the old policy.
+const MAX_BACKTRACKS: usize = 12;
 
 const BETA1: f64 = 0.9;
 const BETA2: f64 = 0.999;
@@ -123,7 +152,7 @@ impl ScalarAdam {
 }
 
 /// The M-step with its two KL multipliers.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct MStep {
     /// Hyperparameters.
     pub cfg: MStepConfig,
@@ -166,9 +195,14 @@ impl MStep {
         (clip(self.alpha_mean), clip(self.alpha_std))
     }
 
-    /// Runs `cfg.iterations` dual-then-actor steps. `obs` is `[B, obs]`; `actions` the `[B, k,
-    /// act]` samples drawn from `old`; `weights` the `[B, k]` E-step weights (non-negative,
-    /// rows summing to 1). `opt` must hold `actor`'s variables; `old` is only read.
+    /// Runs `cfg.iterations` dual-then-actor steps, then the trust-region safeguard: while the
+    /// decoupled KLs of `actor` exceed `cfg.kl_tolerance` times their bounds, `actor`'s
+    /// parameters move halfway back to `old`'s (at most `MAX_BACKTRACKS` = 12 halvings, then
+    /// `actor` becomes a copy of `old`), so the returned KLs are within tolerance. `obs` is `[B,
+    /// obs]`; `actions` the `[B, k, act]` samples drawn from `old`; `weights` the `[B, k]` E-step
+    /// weights (non-negative, rows summing to 1). `opt` must hold `actor`'s variables (its
+    /// moments are left as the steps made them); `old` is only read and must have `actor`'s
+    /// architecture.
     #[allow(clippy::too_many_arguments)]
     pub fn run(
         &mut self,
@@ -241,7 +275,7 @@ impl MStep {
         for _ in 0..self.cfg.iterations {
             let (mean, std) = actor.dist(obs)?;
             let lp = (log_prob(&mean, &old_std, &acts)? + log_prob(&old_mean, &std, &acts)?)?;
-            let loss_p = ((lp * &w)?.sum_all()? * (-1.0 / b as f64))?;
+            let loss_p = ((lp * &w)?.sum_all()? * (-1.0 / (b * k) as f64))?;
             let kl_m = kl_mean(&old_mean, &mean, &old_std)?;
             let kl_s = kl_std(&old_std, &std)?;
             let (km, ks) = (scalar(&kl_m)?, scalar(&kl_s)?);
@@ -268,15 +302,43 @@ impl MStep {
         }
 
         // The KL of the policy actually handed on, after the last step.
-        let (mean, std) = actor.dist(obs)?;
-        let kl_mean_after = scalar(&kl_mean(&old_mean, &mean.detach(), &old_std)?)?;
-        let kl_std_after = scalar(&kl_std(&old_std, &std.detach())?)?;
+        let measure = |actor: &GaussianActor| -> Result<(f64, f64)> {
+            let (mean, std) = actor.dist(obs)?;
+            let km = scalar(&kl_mean(&old_mean, &mean.detach(), &old_std)?)?;
+            let ks = scalar(&kl_std(&old_std, &std.detach())?)?;
+            Ok((km, ks))
+        };
+        let tol = self.cfg.kl_tolerance;
+        // `!(a <= b)` so that a NaN KL also triggers the pull-back.
+        let outside = |(km, ks): (f64, f64)| !(km <= tol * eps_m && ks <= tol * eps_s);
+        let mut kl = measure(actor)?;
+        let mut step_kept = 1.0;
+        if outside(kl) {
+            // Trust-region safeguard, beyond FSRL: halve the parameter change relative to the
+            // old policy (theta <- (theta + theta_old) / 2, i.e. theta_old + 2^-n (theta_new -
+            // theta_old)) until both KLs are within tolerance. The KLs vanish at the old
+            // parameters, so this ends; after MAX_BACKTRACKS halvings the actor is the old policy.
+            for _ in 0..MAX_BACKTRACKS {
+                actor.net.polyak_from(&old.net, 0.5)?;
+                step_kept *= 0.5;
+                kl = measure(actor)?;
+                if !outside(kl) {
+                    break;
+                }
+            }
+            if outside(kl) {
+                actor.sync_from(old)?;
+                step_kept = 0.0;
+                kl = measure(actor)?;
+            }
+        }
         Ok(MStepStats {
             loss: loss_last,
-            kl_mean: kl_mean_after,
-            kl_std: kl_std_after,
+            kl_mean: kl.0,
+            kl_std: kl.1,
             alpha_mean: am,
             alpha_std: as_,
+            step_kept,
         })
     }
 }
@@ -357,6 +419,8 @@ mod tests {
         worst_s: f64,
         max_am: f64,
         max_as: f64,
+        min_kept: f64,
+        backtracked: usize,
     }
 
     /// 30 updates of a target 0.8 away (per dimension) from the initial mean, each with the old
@@ -381,6 +445,8 @@ mod tests {
             worst_s: 0.0,
             max_am: 0.0,
             max_as: 0.0,
+            min_kept: 1.0,
+            backtracked: 0,
         };
         for u in 0..updates {
             if u % sync_every == 0 {
@@ -395,25 +461,51 @@ mod tests {
             r.worst_s = r.worst_s.max(st.kl_std / cfg.eps_std);
             r.max_am = r.max_am.max(st.alpha_mean);
             r.max_as = r.max_as.max(st.alpha_std);
+            r.min_kept = r.min_kept.min(st.step_kept);
+            r.backtracked += usize::from(st.step_kept < 1.0);
         }
         r.d1 = mean_dist_to(&actor, &obs, &target);
         r
     }
 
     #[test]
-    fn moves_toward_target_within_the_mean_bound_and_the_std_multiplier_reacts() {
+    fn moves_toward_target_within_both_kl_bounds() {
         let cfg = MStepConfig::default();
         let r = synthetic(5e-4, cfg, 30, 1);
-        // Measured (seeded): d 1.137 -> 0.076, worst KL_mean 1.25 x eps. KNOWN GAP, why the
-        // CVPO issue stays open: the worst KL_std is ~87 x eps_std with alpha_std pinned at
-        // alpha_max = 0.5, so FSRL's clipped multiplier does not hold the std bound at this
-        // actor lr; the M-step needs a stronger enforcement before the learner uses it.
-        assert!(r.d1 < r.d0 - 0.5, "mean did not move toward target: {r:?}");
-        assert!(r.worst_m <= 1.5, "KL_mean exceeded 1.5 x eps: {r:?}");
+        eprintln!("SYN {r:?}");
+        // Measured (seeded, FSRL's 1/(B K) likelihood, safeguard at 1.5): d 1.137 -> 0.553,
+        // worst KL_mean 0.18 x eps_mean, worst KL_std 1.43 x eps_std; the safeguard acted in
+        // 29 of 30 M-steps, keeping at least 1/4 of the step. The std bound is the one that
+        // binds: the mean and std share the network, so pulling the std back slows the mean.
+        // With the safeguard holding the KLs, the clipped multipliers of the last iteration
+        // stay at 0 here (the raw values, not reset between these M-steps, are <= 0).
+        assert!(r.d1 < r.d0 - 0.4, "mean did not move toward target: {r:?}");
+        assert!(r.worst_m <= 1.5, "KL_mean exceeded 1.5 x eps_mean: {r:?}");
+        assert!(r.worst_s <= 1.5, "KL_std exceeded 1.5 x eps_std: {r:?}");
+        assert!(
+            r.min_kept > 0.0,
+            "the safeguard fell back to the old policy: {r:?}"
+        );
+    }
+
+    #[test]
+    fn fsrl_multipliers_alone_do_not_hold_the_std_bound() {
+        // The reason for the safeguard. Measured without it: d 1.137 -> 0.068, worst KL_mean
+        // 1.19 x eps_mean but worst KL_std 37.7 x eps_std with alpha_std at its clip 0.5 (and
+        // 87 x with MPO's sum-over-k likelihood instead of FSRL's mean).
+        let cfg = MStepConfig {
+            kl_tolerance: f64::INFINITY,
+            ..MStepConfig::default()
+        };
+        let r = synthetic(5e-4, cfg, 30, 1);
+        eprintln!("OFF {r:?}");
+        assert!(r.d1 < r.d0 - 0.9, "{r:?}");
+        assert!(r.worst_s > 10.0, "{r:?}");
         assert!(
             r.max_as > 0.0,
             "alpha_std must rise while the std bound binds: {r:?}"
         );
+        assert_eq!((r.min_kept, r.backtracked), (1.0, 0), "{r:?}");
     }
 
     #[test]
@@ -431,16 +523,65 @@ mod tests {
             .run(&actor, &old, &mut opt, &obs, &acts, &w, k)
             .expect("run");
         eprintln!("{st:?}");
+        // Five Adam steps of lr 5e-4 move the std to 2.5 x eps_std before any multiplier can
+        // react; the safeguard halves the step once, leaving (measured) KL_mean 0.006 x
+        // eps_mean and KL_std 0.62 x eps_std.
+        assert_eq!(st.step_kept, 0.5, "{st:?}");
         assert!(st.kl_mean <= ms.cfg.eps_mean, "{st:?}");
-        // Five Adam steps of lr 5e-4 move the std by more than eps_std allows (measured 2.5 x)
-        // before any multiplier can react: the bound is soft within one M-step.
-        assert!(st.kl_std <= 3.0 * ms.cfg.eps_std, "{st:?}");
+        assert!(st.kl_std <= ms.cfg.eps_std, "{st:?}");
         assert!(
-            st.kl_mean > 0.0 || st.kl_std > 0.0,
-            "policy did not change at all"
+            st.kl_mean > 0.0 && st.kl_std > 0.0,
+            "policy did not change: {st:?}"
         );
+        // The returned KLs are those of the actor handed on.
+        let (m_old, s_old) = old.dist(&obs).expect("dist");
+        let (m, sd) = actor.dist(&obs).expect("dist");
+        let km = scalar(&kl_mean(&m_old, &m, &s_old).expect("kl")).expect("s");
+        let ks = scalar(&kl_std(&s_old, &sd).expect("kl")).expect("s");
+        assert!((km - st.kl_mean).abs() <= 1e-12 && (ks - st.kl_std).abs() <= 1e-12);
         let (am, as_) = ms.multipliers();
         assert!(am <= 1e-9 && as_ <= 1e-9, "{am} {as_}");
+    }
+
+    #[test]
+    fn safeguard_falls_back_to_the_old_policy() {
+        // A bound no 2^-12 fraction of the step meets: the actor becomes the old policy.
+        let (b, k) = (16, 8);
+        let (actor, old, mut opt) = setup(41);
+        let obs_h = obs_batch(b, 41);
+        let obs = tensor2(&obs_h, b, OD, &Device::Cpu).expect("obs");
+        let mut acts = Vec::new();
+        old.sample(&obs_h, k, &mut rng_for(42, 0), &mut acts)
+            .expect("sample");
+        let mut w = vec![0f32; b * k];
+        for row in w.chunks_mut(k) {
+            row[0] = 1.0;
+        }
+        let cfg = MStepConfig {
+            eps_mean: 1e-30,
+            eps_std: 1e-30,
+            kl_tolerance: 1.0,
+            ..MStepConfig::default()
+        };
+        let mut ms = MStep::new(cfg).expect("mstep");
+        let st = ms
+            .run(&actor, &old, &mut opt, &obs, &acts, &w, k)
+            .expect("run");
+        assert_eq!(
+            (st.step_kept, st.kl_mean, st.kl_std),
+            (0.0, 0.0, 0.0),
+            "{st:?}"
+        );
+        assert!(opt.step_count() > 0);
+        let (m_old, _) = old.dist(&obs).expect("dist");
+        let (m, _) = actor.dist(&obs).expect("dist");
+        let diff = (m - m_old)
+            .expect("d")
+            .abs()
+            .expect("a")
+            .max_all()
+            .expect("m");
+        assert_eq!(diff.to_scalar::<f32>().expect("s"), 0.0);
     }
 
     #[test]
@@ -504,5 +645,17 @@ mod tests {
             ..MStepConfig::default()
         };
         assert!(matches!(MStep::new(cfg), Err(Error::Config(_))));
+        for tol in [0.5, f64::NAN] {
+            let cfg = MStepConfig {
+                kl_tolerance: tol,
+                ..MStepConfig::default()
+            };
+            assert!(matches!(MStep::new(cfg), Err(Error::Config(_))));
+        }
+        let cfg = MStepConfig {
+            kl_tolerance: f64::INFINITY,
+            ..MStepConfig::default()
+        };
+        assert!(MStep::new(cfg).is_ok());
     }
 }

@@ -1,0 +1,402 @@
+//! The CVPO learner (and its USPC / UCB variants): one [`CvpoLearner::update`] per batch.
+//!
+//! 1. Twin reward critics and each constraint's [`CostHead`] regress on n-step targets
+//!    `R^(n) + gamma^n (1 - terminated) Q'(s_{t+n}, a')` with `a' ~ pi(s_{t+n})` (the batch's
+//!    `discount` carries `gamma^n`, shortened at episode ends); USPC heads also run
+//!    Algorithm 1, with local anchors from the policy's own Gaussian (paper, section 4.3).
+//! 2. E-step: K actions per state from the old policy; `Q_r` (min of the twins) and the
+//!    surrogate `C_i` at each; the dual over (eta, lambda) solved to tolerance, warm-started
+//!    from the previous update ([`super::dual`]); weights `softmax_k((Q_r - lambda.C)/eta)`.
+//!    The surrogate replaces `Q_c` here and only here.
+//! 3. M-step: weighted maximum likelihood under the decoupled KL bounds ([`super::mstep`]);
+//!    the old policy then catches up with the actor.
+//! 4. Polyak updates of the critics' targets (tau 0.05).
+
+use candle_core::Device;
+
+use super::dual::{self, DualProblem, DualSettings};
+use super::gaussian::GaussianActor;
+use super::mstep::{MStep, MStepConfig};
+use crate::config::{Algorithm, Config, SurrogateKind};
+use crate::error::{Error, Result};
+use crate::nn::{obs_act, tensor2, EnsembleMlp, HostMlp};
+use crate::optim::{Adam, AdamConfig};
+use crate::replay::Batch;
+use crate::rng::{rng_for, CoreRng};
+use crate::ssn::{AnchorSpec, TargetParams};
+use crate::surrogate::{CostHead, HeadConfig, HeadStats, SsnScratch};
+use crate::td3lag::{PolicySnapshot, ProblemSpec, Scores, UpdateStats};
+
+/// Streams of [`rng_for`] (distinct from TD3's, which use 1 and 2).
+pub(crate) const STREAM_WEIGHTS: u64 = 11;
+pub(crate) const STREAM_LEARNER: u64 = 12;
+
+/// A CVPO learner.
+#[derive(Debug)]
+pub struct CvpoLearner {
+    pub(crate) algo: Algorithm,
+    pub(crate) cfg: Config,
+    pub(crate) spec: ProblemSpec,
+    pub(crate) device: Device,
+    pub(crate) actor: GaussianActor,
+    pub(crate) actor_old: GaussianActor,
+    pub(crate) actor_opt: Adam,
+    pub(crate) reward: EnsembleMlp,
+    pub(crate) reward_target: EnsembleMlp,
+    pub(crate) reward_opt: Adam,
+    pub(crate) heads: Vec<CostHead>,
+    pub(crate) mstep: MStep,
+    /// Last dual solution, the next warm start.
+    pub(crate) eta: f64,
+    pub(crate) lambdas: Vec<f64>,
+    pub(crate) rng: CoreRng,
+    pub(crate) updates: u64,
+    dual_settings: DualSettings,
+    scratch: SsnScratch,
+    /// Dual iterations of the last update (diagnostics).
+    last_dual_iterations: usize,
+}
+
+impl CvpoLearner {
+    /// Fresh networks for a CVPO variant on `spec`, weights drawn from `cfg.seed`.
+    pub fn new(algo: Algorithm, cfg: Config, spec: ProblemSpec) -> Result<Self> {
+        if !algo.is_cvpo() {
+            return Err(Error::Config(format!(
+                "{} is not a CVPO algorithm",
+                algo.name()
+            )));
+        }
+        cfg.validate()?;
+        spec.validate()?;
+        let device = Device::Cpu;
+        let mut wrng = rng_for(cfg.seed, STREAM_WEIGHTS);
+        let (od, ad) = (spec.obs_dim, spec.act_dim());
+        let c = &cfg.cvpo;
+        let sizes = |input: usize, hidden: &[usize], out: usize| {
+            let mut s = vec![input];
+            s.extend_from_slice(hidden);
+            s.push(out);
+            s
+        };
+        let clip = cfg.td3.max_grad_norm;
+        let opt = |lr: f64| AdamConfig {
+            max_grad_norm: clip,
+            ..AdamConfig::with_lr(lr)
+        };
+        let actor = GaussianActor::new(
+            od,
+            &c.hidden,
+            spec.act_low.clone(),
+            spec.act_high.clone(),
+            &mut wrng,
+        )?;
+        let actor_old = actor.duplicate()?;
+        let actor_opt = Adam::new(actor.vars(), opt(c.actor_lr))?;
+        let reward = EnsembleMlp::new(2, &sizes(od + ad, &c.hidden, 1), &mut wrng, &device)?;
+        let reward_target = reward.duplicate()?;
+        let reward_opt = Adam::new(reward.vars(), opt(c.critic_lr))?;
+        let kind = algo.surrogate();
+        let h_q = cfg.thresholds_q(&spec.cost_limits, spec.episode_len)?;
+        let u = &cfg.uspc;
+        let heads = (0..spec.num_costs)
+            .map(|i| {
+                let hc = HeadConfig {
+                    kind,
+                    members: if kind == SurrogateKind::Critic {
+                        1
+                    } else {
+                        u.ensemble_size
+                    },
+                    critic_sizes: sizes(od + ad, &c.hidden, 1),
+                    ssn_sizes: sizes(od + ad, &u.ssn_hidden, 1),
+                    critic_opt: opt(c.critic_lr),
+                    ssn_opt: opt(u.ssn_lr),
+                    target: TargetParams {
+                        h_q: h_q[i] as f32,
+                        lipschitz: u.lipschitz as f32,
+                        beta: u.beta as f32,
+                        eps: u.std_eps as f32,
+                    },
+                    anchors: AnchorSpec {
+                        low: spec.act_low.clone(),
+                        high: spec.act_high.clone(),
+                        // Unused: local anchors come from the policy's own std.
+                        local_sigma: vec![0.0; ad],
+                        k_loc: u.k_loc,
+                        k_glob: u.k_glob,
+                    },
+                    ssn_alpha: u.ssn_alpha,
+                };
+                CostHead::new(hc, &mut wrng, &device)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let mstep = MStep::new(MStepConfig {
+            eps_mean: c.mstep_kl_mean,
+            eps_std: c.mstep_kl_std,
+            alpha_lr: c.mstep_alpha_lr,
+            alpha_max: c.mstep_alpha_max,
+            iterations: c.mstep_iterations,
+            ..MStepConfig::default()
+        })?;
+        Ok(Self {
+            algo,
+            rng: rng_for(cfg.seed, STREAM_LEARNER),
+            lambdas: vec![0.0; spec.num_costs],
+            eta: 1.0,
+            cfg,
+            spec,
+            device,
+            actor,
+            actor_old,
+            actor_opt,
+            reward,
+            reward_target,
+            reward_opt,
+            heads,
+            mstep,
+            updates: 0,
+            dual_settings: DualSettings::default(),
+            scratch: SsnScratch::default(),
+            last_dual_iterations: 0,
+        })
+    }
+
+    /// The algorithm.
+    pub fn algorithm(&self) -> Algorithm {
+        self.algo
+    }
+
+    /// The run's hyperparameters.
+    pub fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    /// The problem shape.
+    pub fn spec(&self) -> &ProblemSpec {
+        &self.spec
+    }
+
+    /// Gradient updates done.
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// The E-step's multipliers of the last update.
+    pub fn lambdas(&self) -> Vec<f64> {
+        self.lambdas.clone()
+    }
+
+    /// The E-step's temperature of the last update.
+    pub fn eta(&self) -> f64 {
+        self.eta
+    }
+
+    /// Dual-solver iterations of the last update.
+    pub fn last_dual_iterations(&self) -> usize {
+        self.last_dual_iterations
+    }
+
+    /// The per-constraint surrogates.
+    pub fn heads(&self) -> &[CostHead] {
+        &self.heads
+    }
+
+    /// FLOPs of the anchor path so far (the E-step and training passes are not counted).
+    pub fn flops(&self) -> u64 {
+        self.scratch.flops
+    }
+
+    /// CVPO's multipliers come from each batch's dual, not from episode costs; the costs are
+    /// only validated.
+    pub fn record_episode_costs(&mut self, costs: &[f64]) -> Result<()> {
+        if costs.len() != self.spec.num_costs || costs.iter().any(|c| !c.is_finite()) {
+            return Err(Error::Input(format!(
+                "expected {} finite episode costs",
+                self.spec.num_costs
+            )));
+        }
+        Ok(())
+    }
+
+    /// The Gaussian actor for acting (mean for evaluation, samples for exploration).
+    pub fn policy_snapshot(&self) -> Result<PolicySnapshot> {
+        Ok(PolicySnapshot {
+            net: self.actor.net.to_host()?,
+            low: self.spec.act_low.clone(),
+            high: self.spec.act_high.clone(),
+        })
+    }
+
+    /// Safety-query values, as [`crate::td3lag::Learner::score`].
+    pub fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
+        crate::td3lag::score_heads(&self.heads, &self.spec, &self.device, obs, act)
+    }
+
+    fn check_batch(&self, b: &Batch) -> Result<()> {
+        let (od, ad, c, n) = (
+            self.spec.obs_dim,
+            self.spec.act_dim(),
+            self.spec.num_costs,
+            b.size,
+        );
+        if n == 0
+            || b.obs.len() != n * od
+            || b.next_obs.len() != n * od
+            || b.act.len() != n * ad
+            || b.reward.len() != n
+            || b.costs.len() != n * c
+            || b.done.len() != n
+            || b.discount.len() != n
+            || b.discount
+                .iter()
+                .any(|d| !(d.is_finite() && *d >= 0.0 && *d <= 1.0))
+        {
+            return Err(Error::Input(
+                "batch does not match the learner's dimensions or lacks n-step discounts".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// One update (see the module docs). The batch must come from
+    /// `ReplayBuffer::sample_nstep_into` (its `discount` is the bootstrap multiplier).
+    pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
+        self.check_batch(batch)?;
+        let n = batch.size;
+        let (od, ad, nc) = (self.spec.obs_dim, self.spec.act_dim(), self.spec.num_costs);
+        let dev = self.device.clone();
+        let obs = tensor2(&batch.obs, n, od, &dev)?;
+        let act = tensor2(&batch.act, n, ad, &dev)?;
+        let next_obs = tensor2(&batch.next_obs, n, od, &dev)?;
+        let reward = tensor2(&batch.reward, n, 1, &dev)?;
+        let costs = tensor2(&batch.costs, n, nc, &dev)?;
+        let done = tensor2(&batch.done, n, 1, &dev)?;
+        let discount = tensor2(&batch.discount, n, 1, &dev)?;
+        let bootstrap = ((1.0 - done)? * discount)?;
+        let x = obs_act(&obs, &act)?;
+
+        // 1. Critics on n-step targets, next actions sampled from the policy.
+        let mut next_act = Vec::new();
+        self.actor
+            .sample(&batch.next_obs, 1, &mut self.rng, &mut next_act)?;
+        let next_x = obs_act(&next_obs, &tensor2(&next_act, n, ad, &dev)?)?;
+        let q_next = self.reward_target.forward(&next_x)?.min(0)?;
+        let y = (q_next * &bootstrap)?.add(&reward)?.detach();
+        let q = self.reward.forward(&x)?;
+        let reward_loss = (q.broadcast_sub(&y.unsqueeze(0)?)?.sqr()?.mean_all()? * 2.0)?;
+        let grads = reward_loss.backward()?;
+        self.reward_opt.step(&grads)?;
+
+        let needs_ssn = self.heads.iter().any(|h| h.ssn.is_some());
+        let (mean_host, std_host) = if needs_ssn {
+            let (m, s) = self.actor.dist(&obs)?;
+            (
+                m.detach().flatten_all()?.to_vec1()?,
+                s.detach().flatten_all()?.to_vec1()?,
+            )
+        } else {
+            (Vec::new(), Vec::new())
+        };
+        let mut heads = Vec::with_capacity(nc);
+        for (i, head) in self.heads.iter_mut().enumerate() {
+            let c = costs.narrow(1, i, 1)?;
+            let critic_loss = head.update_critics(&x, &c, &bootstrap, &next_x)?;
+            let mut hs = HeadStats {
+                critic_loss,
+                ..Default::default()
+            };
+            if let Some((loss, mean_s, t)) = head.update_ssn(
+                &mut self.rng,
+                &batch.obs,
+                &batch.act,
+                &mean_host,
+                Some(&std_host),
+                &x,
+                &mut self.scratch,
+            )? {
+                hs.ssn_loss = loss;
+                hs.mean_s = mean_s;
+                hs.targets = Some(t);
+            }
+            heads.push(hs);
+        }
+
+        // 2. E-step on the old policy's samples.
+        let k = self.cfg.cvpo.samples;
+        let mut samples = Vec::new();
+        self.actor_old
+            .sample(&batch.obs, k, &mut self.rng, &mut samples)?;
+        let q_r = min_twin_host(&self.reward, &batch.obs, n, &samples, k)?;
+        let c_vals = self
+            .heads
+            .iter()
+            .map(|h| h.value_host(&batch.obs, n, &samples, k))
+            .collect::<Result<Vec<_>>>()?;
+        let thresholds: Vec<f64> = self.heads.iter().map(|h| h.cfg.target.h_q as f64).collect();
+        let problem = DualProblem {
+            q: &q_r,
+            c: c_vals.iter().map(|v| v.as_slice()).collect(),
+            states: n,
+            samples: k,
+            eps: self.cfg.cvpo.estep_kl,
+            thresholds,
+        };
+        let sol = dual::solve(
+            &problem,
+            Some((self.eta, &self.lambdas)),
+            &self.dual_settings,
+        )?;
+        let mut w = vec![0f32; n * k];
+        dual::weights(&problem, sol.eta, &sol.lambdas, &mut w)?;
+        self.eta = sol.eta;
+        self.lambdas = sol.lambdas;
+        self.last_dual_iterations = sol.iterations;
+
+        // 3. M-step, then the old policy catches up.
+        let m = self.mstep.run(
+            &self.actor,
+            &self.actor_old,
+            &mut self.actor_opt,
+            &obs,
+            &samples,
+            &w,
+            k,
+        )?;
+        self.actor_old.sync_from(&self.actor)?;
+
+        // 4. Critic targets.
+        let tau = self.cfg.cvpo.tau;
+        self.reward_target.polyak_from(&self.reward, tau)?;
+        for head in &self.heads {
+            head.critics_target.polyak_from(&head.critics, tau)?;
+        }
+        self.updates += 1;
+        Ok(UpdateStats {
+            reward_loss: reward_loss.to_scalar::<f32>()?,
+            actor_loss: Some(m.loss as f32),
+            heads,
+            lambdas: self.lambdas.clone(),
+        })
+    }
+}
+
+/// `min(Q_1, Q_2)` of the reward twins at `k` actions per state, on the host path.
+fn min_twin_host(
+    reward: &EnsembleMlp,
+    obs: &[f32],
+    b: usize,
+    acts: &[f32],
+    k: usize,
+) -> Result<Vec<f32>> {
+    let idx: Vec<u32> = (0..b * k).map(|r| (r / k) as u32).collect();
+    let members: Vec<HostMlp> = reward.to_host()?;
+    let mut out = vec![f32::INFINITY; b * k];
+    let mut tmp = vec![0f32; b * k];
+    for net in &members {
+        net.forward_split(&net.state_part(obs, b)?, &idx, acts, &mut tmp)?;
+        for (o, t) in out.iter_mut().zip(&tmp) {
+            *o = o.min(*t);
+        }
+    }
+    Ok(out)
+}
