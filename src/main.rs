@@ -33,7 +33,7 @@ struct TrainArgs {
     /// Built-in environment: toy-1d, point-circle or velocity.
     #[arg(long, default_value = "toy-1d")]
     env: String,
-    /// Algorithm: td3, td3lag, ucb-td3lag or uspc-td3lag.
+    /// Algorithm: td3, td3lag, ucb-td3lag, uspc-td3lag, cvpo, ucb-cvpo or uspc-cvpo.
     #[arg(long, default_value = "uspc-td3lag")]
     algo: String,
     /// Environment steps (overrides the config's train.steps).

@@ -1,7 +1,9 @@
-//! One full learner update (critics, cost surrogate incl. Algorithm 1, delayed actor) at the
-//! paper's sizes and at the built-in tasks' sizes. Besides criterion's statistics it prints
-//! ms/step and GFLOP/s (FLOPs counted by the learner: anchor evaluation exactly, training
-//! passes as forward + 2x backward).
+//! One full learner update (critics, cost surrogate incl. Algorithm 1, actor) of td3lag and
+//! uspc-td3lag at the paper's sizes and at the built-in tasks' sizes, and of cvpo and uspc-cvpo
+//! at FSRL's CVPO sizes and its large-budget ones. Besides criterion's statistics it prints
+//! ms/step and GFLOP/s (FLOPs counted by the learner: anchor evaluation exactly; TD3's training
+//! passes as forward + 2x backward; CVPO's E-step and training passes are not counted, so its
+//! GFLOP/s is a lower bound).
 //!
 //! `cargo bench -p uspc-core --bench update_step`
 
@@ -10,38 +12,65 @@ use std::time::Instant;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use rand::{Rng, SeedableRng};
+use uspc_core::agent::Agent;
 use uspc_core::config::{Algorithm, Config};
 use uspc_core::replay::{Batch, ReplayBuffer, ReplayDims, Transition};
-use uspc_core::td3lag::{Learner, ProblemSpec};
+use uspc_core::td3lag::ProblemSpec;
 
 struct Shape {
     name: &'static str,
     obs: usize,
     act: usize,
     cfg: Config,
+    algos: Vec<Algorithm>,
 }
 
 fn shapes() -> Vec<Shape> {
+    let td3 = vec![Algorithm::Td3Lag, Algorithm::UspcTd3Lag];
+    let cvpo = vec![Algorithm::Cvpo, Algorithm::UspcCvpo];
     let mut paper = Config::paper();
     paper.train.batch_size = 256;
     let small = Config::for_env("point-circle");
+    // FSRL's CVPO sizes ((128, 128), K = 16) and the large-budget ones ((256, 256), K = 32),
+    // with the paper's USPC settings (M = 6, 32 + 32 anchors, batch 256).
+    let mut cvpo128 = Config::paper();
+    cvpo128.train.batch_size = 256;
+    let mut cvpo256 = cvpo128.clone();
+    cvpo256.cvpo.hidden = vec![256, 256];
+    cvpo256.cvpo.samples = 32;
     vec![
         Shape {
             name: "paper (B256, 256x256, M6, 32+32 anchors, obs28, act2)",
             obs: 28,
             act: 2,
             cfg: paper,
+            algos: td3.clone(),
         },
         Shape {
             name: "small (B128, 64x64, M6, 16+16 anchors, obs7, act2)",
             obs: 7,
             act: 2,
             cfg: small,
+            algos: td3,
+        },
+        Shape {
+            name: "fsrl (B256, 128x128, K16, SSN 256x256, M6, 32+32, obs28)",
+            obs: 28,
+            act: 2,
+            cfg: cvpo128,
+            algos: cvpo.clone(),
+        },
+        Shape {
+            name: "large (B256, 256x256, K32, SSN 256x256, M6, 32+32, obs28)",
+            obs: 28,
+            act: 2,
+            cfg: cvpo256,
+            algos: cvpo,
         },
     ]
 }
 
-fn setup(shape: &Shape, algo: Algorithm) -> (Learner, ReplayBuffer, Batch) {
+fn setup(shape: &Shape, algo: Algorithm) -> (Agent, ReplayBuffer, Batch) {
     let spec = ProblemSpec {
         obs_dim: shape.obs,
         act_low: vec![-1.0; shape.act],
@@ -50,7 +79,7 @@ fn setup(shape: &Shape, algo: Algorithm) -> (Learner, ReplayBuffer, Batch) {
         episode_len: 1000,
         cost_limits: vec![25.0],
     };
-    let learner = Learner::new(algo, shape.cfg.clone(), spec).expect("learner");
+    let learner = Agent::new(algo, shape.cfg.clone(), spec).expect("learner");
     let dims = ReplayDims {
         obs_dim: shape.obs,
         act_dim: shape.act,
@@ -100,7 +129,7 @@ fn report(shape: &Shape, algo: Algorithm) {
     let t = Instant::now();
     let mut safe = 0.0;
     for _ in 0..n {
-        buffer.sample_into(&mut batch).expect("sample");
+        learner.sample(&mut buffer, &mut batch).expect("sample");
         let s = learner.update(&batch).expect("update");
         if let Some(t) = &s.heads[0].targets {
             let a = shape.cfg.uspc.k_loc + shape.cfg.uspc.k_glob + 1;
@@ -123,14 +152,14 @@ fn report(shape: &Shape, algo: Algorithm) {
 fn bench(c: &mut Criterion) {
     uspc_core::runtime::init();
     for shape in shapes() {
-        for algo in [Algorithm::Td3Lag, Algorithm::UspcTd3Lag] {
+        for &algo in &shape.algos {
             report(&shape, algo);
         }
     }
     let mut g = c.benchmark_group("update_step");
     g.sample_size(10);
     for shape in shapes() {
-        for algo in [Algorithm::Td3Lag, Algorithm::UspcTd3Lag] {
+        for &algo in &shape.algos {
             let (mut learner, mut buffer, mut batch) = setup(&shape, algo);
             let id = format!(
                 "{}/{}",
@@ -139,7 +168,7 @@ fn bench(c: &mut Criterion) {
             );
             g.bench_function(id, |b| {
                 b.iter(|| {
-                    buffer.sample_into(&mut batch).expect("sample");
+                    learner.sample(&mut buffer, &mut batch).expect("sample");
                     black_box(learner.update(&batch).expect("update"));
                 })
             });
