@@ -155,7 +155,13 @@ impl CvpoLearner {
             heads,
             mstep,
             updates: 0,
-            dual_settings: DualSettings::default(),
+            // FSRL clamps both duals to [1e-6, 20]; an infeasible batch then saturates lambda
+            // at 20 rather than 1e6, keeping some reward signal in the weights.
+            dual_settings: DualSettings {
+                eta_max: 20.0,
+                lambda_max: 20.0,
+                ..DualSettings::default()
+            },
             scratch: SsnScratch::default(),
             last_dual_iterations: 0,
         })
