@@ -69,6 +69,23 @@ fn encode(tensors: Vec<(String, Tensor)>, header: &Header) -> Result<Vec<u8>> {
     Ok(safetensors::serialize(views, Some(meta))?)
 }
 
+/// Every parameter and optimizer tensor, plus each optimizer's step count.
+fn collect_state(
+    params: Vec<(String, &Var)>,
+    optimizers: Vec<(String, &Adam)>,
+) -> (Vec<(String, Tensor)>, BTreeMap<String, u64>) {
+    let mut tensors: Vec<(String, Tensor)> = params
+        .into_iter()
+        .map(|(n, v)| (n, v.as_tensor().clone()))
+        .collect();
+    let mut steps = BTreeMap::new();
+    for (name, opt) in optimizers {
+        tensors.extend(opt.named_state(&name));
+        steps.insert(name, opt.step_count());
+    }
+    (tensors, steps)
+}
+
 /// The header of checkpoint bytes, checked for the format tag.
 fn read_header(bytes: &[u8]) -> Result<Header> {
     let (_, meta) = SafeTensors::read_metadata(bytes)?;
@@ -179,16 +196,7 @@ impl Learner {
 
     /// Serialises the complete learner state.
     pub fn to_checkpoint(&self) -> Result<Vec<u8>> {
-        let mut tensors: Vec<(String, Tensor)> = self
-            .named_params()
-            .into_iter()
-            .map(|(n, v)| (n, v.as_tensor().clone()))
-            .collect();
-        let mut optimizer_steps = BTreeMap::new();
-        for (name, opt) in self.optimizers() {
-            tensors.extend(opt.named_state(&name));
-            optimizer_steps.insert(name, opt.step_count());
-        }
+        let (tensors, optimizer_steps) = collect_state(self.named_params(), self.optimizers());
         let header = Header {
             format: FORMAT.into(),
             algorithm: self.algo,
@@ -251,6 +259,20 @@ impl CvpoLearner {
         v
     }
 
+    fn optimizers(&self) -> Vec<(String, &Adam)> {
+        let mut v = vec![
+            ("opt.actor".to_string(), &self.actor_opt),
+            ("opt.reward".to_string(), &self.reward_opt),
+        ];
+        for (i, h) in self.heads.iter().enumerate() {
+            v.push((format!("opt.cost{i}.critics"), &h.critic_opt));
+            if let Some(s) = &h.ssn {
+                v.push((format!("opt.cost{i}.ssn"), &s.opt));
+            }
+        }
+        v
+    }
+
     fn optimizers_mut(&mut self) -> Vec<(String, &mut Adam)> {
         let mut v = vec![
             ("opt.actor".to_string(), &mut self.actor_opt),
@@ -268,26 +290,7 @@ impl CvpoLearner {
     /// Serialises the complete learner state (networks, old policy, targets, Adam moments,
     /// dual warm start, M-step multipliers, generator position, counters).
     pub fn to_checkpoint(&self) -> Result<Vec<u8>> {
-        let mut tensors: Vec<(String, Tensor)> = self
-            .named_params()
-            .into_iter()
-            .map(|(n, v)| (n, v.as_tensor().clone()))
-            .collect();
-        let mut optimizer_steps = BTreeMap::new();
-        let mut opts = vec![
-            ("opt.actor".to_string(), &self.actor_opt),
-            ("opt.reward".to_string(), &self.reward_opt),
-        ];
-        for (i, h) in self.heads.iter().enumerate() {
-            opts.push((format!("opt.cost{i}.critics"), &h.critic_opt));
-            if let Some(s) = &h.ssn {
-                opts.push((format!("opt.cost{i}.ssn"), &s.opt));
-            }
-        }
-        for (name, opt) in opts {
-            tensors.extend(opt.named_state(&name));
-            optimizer_steps.insert(name, opt.step_count());
-        }
+        let (tensors, optimizer_steps) = collect_state(self.named_params(), self.optimizers());
         let header = Header {
             format: FORMAT.into(),
             algorithm: self.algo,

@@ -91,6 +91,66 @@ impl ProblemSpec {
     }
 }
 
+/// One [`CostHead`] per constraint for either learner family: `hidden` sizes the critics,
+/// `critic_opt` trains them, `local_sigma` is the fixed local-anchor std (unused by
+/// stochastic policies, whose anchors use their own std).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn build_heads(
+    kind: SurrogateKind,
+    cfg: &Config,
+    spec: &ProblemSpec,
+    hidden: &[usize],
+    critic_opt: AdamConfig,
+    local_sigma: Vec<f32>,
+    rng: &mut CoreRng,
+    device: &Device,
+) -> Result<Vec<CostHead>> {
+    let input = spec.obs_dim + spec.act_dim();
+    let sizes = |hidden: &[usize]| {
+        let mut s = vec![input];
+        s.extend_from_slice(hidden);
+        s.push(1);
+        s
+    };
+    let h_q = cfg.thresholds_q(&spec.cost_limits, spec.episode_len)?;
+    let u = &cfg.uspc;
+    let ssn_opt = AdamConfig {
+        lr: u.ssn_lr,
+        ..critic_opt
+    };
+    (0..spec.num_costs)
+        .map(|i| {
+            let hc = HeadConfig {
+                kind,
+                members: if kind == SurrogateKind::Critic {
+                    1
+                } else {
+                    u.ensemble_size
+                },
+                critic_sizes: sizes(hidden),
+                ssn_sizes: sizes(&u.ssn_hidden),
+                critic_opt,
+                ssn_opt,
+                target: TargetParams {
+                    h_q: h_q[i] as f32,
+                    lipschitz: u.lipschitz as f32,
+                    beta: u.beta as f32,
+                    eps: u.std_eps as f32,
+                },
+                anchors: AnchorSpec {
+                    low: spec.act_low.clone(),
+                    high: spec.act_high.clone(),
+                    local_sigma: local_sigma.clone(),
+                    k_loc: u.k_loc,
+                    k_glob: u.k_glob,
+                },
+                ssn_alpha: u.ssn_alpha,
+            };
+            CostHead::new(hc, rng, device)
+        })
+        .collect()
+}
+
 /// What one update measured.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct UpdateStats {
@@ -161,49 +221,26 @@ impl Learner {
         let reward = EnsembleMlp::new(2, &sizes(od + ad, &t.hidden, 1), &mut wrng, &device)?;
         let reward_target = reward.duplicate()?;
         let reward_opt = Adam::new(reward.vars(), opt(t.critic_lr))?;
-        let kind = algo.surrogate();
-        let h_q = cfg.thresholds_q(&spec.cost_limits, spec.episode_len)?;
         let half_range: Vec<f32> = spec
             .act_low
             .iter()
             .zip(&spec.act_high)
             .map(|(l, h)| (h - l) / 2.0)
             .collect();
-        let u = &cfg.uspc;
-        let heads = (0..spec.num_costs)
-            .map(|i| {
-                let hc = HeadConfig {
-                    kind,
-                    members: if kind == SurrogateKind::Critic {
-                        1
-                    } else {
-                        u.ensemble_size
-                    },
-                    critic_sizes: sizes(od + ad, &t.hidden, 1),
-                    ssn_sizes: sizes(od + ad, &u.ssn_hidden, 1),
-                    critic_opt: opt(t.critic_lr),
-                    ssn_opt: opt(u.ssn_lr),
-                    target: TargetParams {
-                        h_q: h_q[i] as f32,
-                        lipschitz: u.lipschitz as f32,
-                        beta: u.beta as f32,
-                        eps: u.std_eps as f32,
-                    },
-                    anchors: AnchorSpec {
-                        low: spec.act_low.clone(),
-                        high: spec.act_high.clone(),
-                        local_sigma: half_range
-                            .iter()
-                            .map(|h| h * t.exploration_noise as f32)
-                            .collect(),
-                        k_loc: u.k_loc,
-                        k_glob: u.k_glob,
-                    },
-                    ssn_alpha: u.ssn_alpha,
-                };
-                CostHead::new(hc, &mut wrng, &device)
-            })
-            .collect::<Result<Vec<_>>>()?;
+        let local_sigma = half_range
+            .iter()
+            .map(|h| h * t.exploration_noise as f32)
+            .collect();
+        let heads = build_heads(
+            algo.surrogate(),
+            &cfg,
+            &spec,
+            &t.hidden,
+            opt(t.critic_lr),
+            local_sigma,
+            &mut wrng,
+            &device,
+        )?;
         let l = &cfg.lagrange;
         let lagrange = spec
             .cost_limits

@@ -17,15 +17,14 @@ use candle_core::Device;
 use super::dual::{self, DualProblem, DualSettings};
 use super::gaussian::GaussianActor;
 use super::mstep::{MStep, MStepConfig};
-use crate::config::{Algorithm, Config, SurrogateKind};
+use crate::config::{Algorithm, Config};
 use crate::error::{Error, Result};
 use crate::nn::{obs_act, tensor2, EnsembleMlp, HostMlp};
 use crate::optim::{Adam, AdamConfig};
 use crate::replay::Batch;
 use crate::rng::{rng_for, CoreRng};
-use crate::ssn::{AnchorSpec, TargetParams};
-use crate::surrogate::{CostHead, HeadConfig, HeadStats, SsnScratch};
-use crate::td3lag::{PolicySnapshot, ProblemSpec, Scores, UpdateStats};
+use crate::surrogate::{CostHead, HeadStats, SsnScratch};
+use crate::td3lag::{build_heads, PolicySnapshot, ProblemSpec, Scores, UpdateStats};
 
 /// Streams of [`rng_for`] (distinct from TD3's, which use 1 and 2).
 pub(crate) const STREAM_WEIGHTS: u64 = 11;
@@ -95,41 +94,17 @@ impl CvpoLearner {
         let reward = EnsembleMlp::new(2, &sizes(od + ad, &c.hidden, 1), &mut wrng, &device)?;
         let reward_target = reward.duplicate()?;
         let reward_opt = Adam::new(reward.vars(), opt(c.critic_lr))?;
-        let kind = algo.surrogate();
-        let h_q = cfg.thresholds_q(&spec.cost_limits, spec.episode_len)?;
-        let u = &cfg.uspc;
-        let heads = (0..spec.num_costs)
-            .map(|i| {
-                let hc = HeadConfig {
-                    kind,
-                    members: if kind == SurrogateKind::Critic {
-                        1
-                    } else {
-                        u.ensemble_size
-                    },
-                    critic_sizes: sizes(od + ad, &c.hidden, 1),
-                    ssn_sizes: sizes(od + ad, &u.ssn_hidden, 1),
-                    critic_opt: opt(c.critic_lr),
-                    ssn_opt: opt(u.ssn_lr),
-                    target: TargetParams {
-                        h_q: h_q[i] as f32,
-                        lipschitz: u.lipschitz as f32,
-                        beta: u.beta as f32,
-                        eps: u.std_eps as f32,
-                    },
-                    anchors: AnchorSpec {
-                        low: spec.act_low.clone(),
-                        high: spec.act_high.clone(),
-                        // Unused: local anchors come from the policy's own std.
-                        local_sigma: vec![0.0; ad],
-                        k_loc: u.k_loc,
-                        k_glob: u.k_glob,
-                    },
-                    ssn_alpha: u.ssn_alpha,
-                };
-                CostHead::new(hc, &mut wrng, &device)
-            })
-            .collect::<Result<Vec<_>>>()?;
+        // Local anchors come from the policy's own std, so no fixed sigma.
+        let heads = build_heads(
+            algo.surrogate(),
+            &cfg,
+            &spec,
+            &c.hidden,
+            opt(c.critic_lr),
+            vec![0.0; ad],
+            &mut wrng,
+            &device,
+        )?;
         let mstep = MStep::new(MStepConfig {
             eps_mean: c.mstep_kl_mean,
             eps_std: c.mstep_kl_std,
