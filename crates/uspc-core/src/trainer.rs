@@ -108,7 +108,7 @@ pub struct EvalResult {
 /// Builds a learner for a built-in environment.
 pub fn learner_for_env(algo: Algorithm, cfg: &Config, env: &dyn Env) -> Result<Agent> {
     let s = env.spec();
-    let env_limits: Vec<f64> = s.cost_limits.iter().map(|&x| x as f64).collect();
+    let env_limits = s.cost_limits.clone();
     let spec = ProblemSpec {
         obs_dim: s.obs_dim,
         act_low: s.act_low.clone(),

@@ -38,7 +38,7 @@ pub struct EnvSpec {
     /// Steps after which an episode ends (terminated or truncated, see the env's doc).
     pub max_episode_steps: usize,
     /// Default per-episode cost limit, one per constraint (length `num_costs`).
-    pub cost_limits: Vec<f32>,
+    pub cost_limits: Vec<f64>,
 }
 
 impl EnvSpec {
