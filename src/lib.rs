@@ -1,0 +1,2 @@
+//! The uspc service layers around uspc-core: store (SQLite), later the gRPC service and dashboard.
+pub mod store;
