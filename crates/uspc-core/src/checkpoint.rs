@@ -20,6 +20,7 @@ use crate::error::{Error, Result};
 use crate::lagrange::Lagrange;
 use crate::optim::Adam;
 use crate::rng::RngState;
+use crate::surrogate::CostHead;
 use crate::td3lag::{Learner, ProblemSpec};
 
 /// Format tag; bumped on incompatible changes.
@@ -129,7 +130,7 @@ fn get_tensor(st: &SafeTensors, name: &str, device: &Device) -> Result<Tensor> {
 fn restore(
     st: &SafeTensors,
     device: &Device,
-    params: Vec<(String, &Var)>,
+    params: Vec<(String, Var)>,
     optimizers: Vec<(String, &mut Adam)>,
     steps: &BTreeMap<String, u64>,
 ) -> Result<()> {
@@ -154,15 +155,76 @@ fn restore(
     Ok(())
 }
 
+/// Every cost head's parameters, named `cost{i}.*`.
+fn head_params(heads: &[CostHead]) -> Vec<(String, &Var)> {
+    heads
+        .iter()
+        .enumerate()
+        .flat_map(|(i, h)| h.named_vars(&format!("cost{i}")))
+        .collect()
+}
+
+/// Every cost head's optimizers, named `opt.cost{i}.critics` / `.ssn`.
+fn head_optimizers(heads: &[CostHead]) -> Vec<(String, &Adam)> {
+    let mut v = Vec::new();
+    for (i, h) in heads.iter().enumerate() {
+        v.push((format!("opt.cost{i}.critics"), &h.critic_opt));
+        if let Some(s) = &h.ssn {
+            v.push((format!("opt.cost{i}.ssn"), &s.opt));
+        }
+    }
+    v
+}
+
+/// [`head_optimizers`], mutable, for restoring.
+fn head_optimizers_mut(heads: &mut [CostHead]) -> Vec<(String, &mut Adam)> {
+    let mut v = Vec::new();
+    for (i, h) in heads.iter_mut().enumerate() {
+        v.push((format!("opt.cost{i}.critics"), &mut h.critic_opt));
+        if let Some(s) = h.ssn.as_mut() {
+            v.push((format!("opt.cost{i}.ssn"), &mut s.opt));
+        }
+    }
+    v
+}
+
+/// Owned handles to named vars (a `Var` clone shares its storage), so the learner can be
+/// borrowed mutably for its optimizers while its vars are overwritten.
+fn owned(params: Vec<(String, &Var)>) -> Vec<(String, Var)> {
+    params.into_iter().map(|(n, v)| (n, v.clone())).collect()
+}
+
+impl Header {
+    /// The fields both learner families share; `lagrange` and `cvpo` are filled by the caller.
+    fn base(
+        algorithm: Algorithm,
+        config: &Config,
+        spec: &ProblemSpec,
+        updates: u64,
+        optimizer_steps: BTreeMap<String, u64>,
+        rng: &crate::rng::CoreRng,
+    ) -> Self {
+        Self {
+            format: FORMAT.into(),
+            algorithm,
+            config: config.clone(),
+            spec: spec.clone(),
+            updates,
+            optimizer_steps,
+            lagrange: Vec::new(),
+            rng: RngState::capture(rng),
+            cvpo: None,
+        }
+    }
+}
+
 impl Learner {
     fn named_params(&self) -> Vec<(String, &Var)> {
         let mut v = self.actor.named_vars("actor");
         v.extend(self.actor_target.named_vars("actor_target"));
         v.extend(self.reward.named_vars("reward"));
         v.extend(self.reward_target.named_vars("reward_target"));
-        for (i, h) in self.heads.iter().enumerate() {
-            v.extend(h.named_vars(&format!("cost{i}")));
-        }
+        v.extend(head_params(&self.heads));
         v
     }
 
@@ -171,12 +233,7 @@ impl Learner {
             ("opt.actor".to_string(), &self.actor_opt),
             ("opt.reward".to_string(), &self.reward_opt),
         ];
-        for (i, h) in self.heads.iter().enumerate() {
-            v.push((format!("opt.cost{i}.critics"), &h.critic_opt));
-            if let Some(s) = &h.ssn {
-                v.push((format!("opt.cost{i}.ssn"), &s.opt));
-            }
-        }
+        v.extend(head_optimizers(&self.heads));
         v
     }
 
@@ -185,12 +242,7 @@ impl Learner {
             ("opt.actor".to_string(), &mut self.actor_opt),
             ("opt.reward".to_string(), &mut self.reward_opt),
         ];
-        for (i, h) in self.heads.iter_mut().enumerate() {
-            v.push((format!("opt.cost{i}.critics"), &mut h.critic_opt));
-            if let Some(s) = h.ssn.as_mut() {
-                v.push((format!("opt.cost{i}.ssn"), &mut s.opt));
-            }
-        }
+        v.extend(head_optimizers_mut(&mut self.heads));
         v
     }
 
@@ -198,15 +250,15 @@ impl Learner {
     pub fn to_checkpoint(&self) -> Result<Vec<u8>> {
         let (tensors, optimizer_steps) = collect_state(self.named_params(), self.optimizers());
         let header = Header {
-            format: FORMAT.into(),
-            algorithm: self.algo,
-            config: self.cfg.clone(),
-            spec: self.spec.clone(),
-            updates: self.updates,
-            optimizer_steps,
             lagrange: self.lagrange.clone(),
-            rng: RngState::capture(&self.rng),
-            cvpo: None,
+            ..Header::base(
+                self.algo,
+                &self.cfg,
+                &self.spec,
+                self.updates,
+                optimizer_steps,
+                &self.rng,
+            )
         };
         encode(tensors, &header)
     }
@@ -223,15 +275,11 @@ impl Learner {
         let mut learner =
             Learner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
         let device = learner.device.clone();
-        let params: Vec<(String, Var)> = learner
-            .named_params()
-            .into_iter()
-            .map(|(n, v)| (n, v.clone()))
-            .collect();
+        let params = owned(learner.named_params());
         restore(
             &st,
             &device,
-            params.iter().map(|(n, v)| (n.clone(), v)).collect(),
+            params,
             learner.optimizers_mut(),
             &header.optimizer_steps,
         )?;
@@ -253,9 +301,7 @@ impl CvpoLearner {
         v.extend(self.actor_old.named_vars("actor_old"));
         v.extend(self.reward.named_vars("reward"));
         v.extend(self.reward_target.named_vars("reward_target"));
-        for (i, h) in self.heads.iter().enumerate() {
-            v.extend(h.named_vars(&format!("cost{i}")));
-        }
+        v.extend(head_params(&self.heads));
         v
     }
 
@@ -264,12 +310,7 @@ impl CvpoLearner {
             ("opt.actor".to_string(), &self.actor_opt),
             ("opt.reward".to_string(), &self.reward_opt),
         ];
-        for (i, h) in self.heads.iter().enumerate() {
-            v.push((format!("opt.cost{i}.critics"), &h.critic_opt));
-            if let Some(s) = &h.ssn {
-                v.push((format!("opt.cost{i}.ssn"), &s.opt));
-            }
-        }
+        v.extend(head_optimizers(&self.heads));
         v
     }
 
@@ -278,12 +319,7 @@ impl CvpoLearner {
             ("opt.actor".to_string(), &mut self.actor_opt),
             ("opt.reward".to_string(), &mut self.reward_opt),
         ];
-        for (i, h) in self.heads.iter_mut().enumerate() {
-            v.push((format!("opt.cost{i}.critics"), &mut h.critic_opt));
-            if let Some(s) = h.ssn.as_mut() {
-                v.push((format!("opt.cost{i}.ssn"), &mut s.opt));
-            }
-        }
+        v.extend(head_optimizers_mut(&mut self.heads));
         v
     }
 
@@ -292,19 +328,19 @@ impl CvpoLearner {
     pub fn to_checkpoint(&self) -> Result<Vec<u8>> {
         let (tensors, optimizer_steps) = collect_state(self.named_params(), self.optimizers());
         let header = Header {
-            format: FORMAT.into(),
-            algorithm: self.algo,
-            config: self.cfg.clone(),
-            spec: self.spec.clone(),
-            updates: self.updates,
-            optimizer_steps,
-            lagrange: Vec::new(),
-            rng: RngState::capture(&self.rng),
             cvpo: Some(CvpoState {
                 eta: self.eta,
                 lambdas: self.lambdas.clone(),
                 mstep: self.mstep.clone(),
             }),
+            ..Header::base(
+                self.algo,
+                &self.cfg,
+                &self.spec,
+                self.updates,
+                optimizer_steps,
+                &self.rng,
+            )
         };
         encode(tensors, &header)
     }
@@ -320,15 +356,11 @@ impl CvpoLearner {
         let mut learner =
             CvpoLearner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
         let device = learner.device.clone();
-        let params: Vec<(String, Var)> = learner
-            .named_params()
-            .into_iter()
-            .map(|(n, v)| (n, v.clone()))
-            .collect();
+        let params = owned(learner.named_params());
         restore(
             &st,
             &device,
-            params.iter().map(|(n, v)| (n.clone(), v)).collect(),
+            params,
             learner.optimizers_mut(),
             &header.optimizer_steps,
         )?;

@@ -47,6 +47,24 @@ impl ProblemSpec {
         self.act_low.len()
     }
 
+    /// Rejects a batch whose arrays do not match these dimensions.
+    pub fn check_batch(&self, b: &Batch) -> Result<()> {
+        let (od, ad, c, n) = (self.obs_dim, self.act_dim(), self.num_costs, b.size);
+        if n == 0
+            || b.obs.len() != n * od
+            || b.next_obs.len() != n * od
+            || b.act.len() != n * ad
+            || b.reward.len() != n
+            || b.costs.len() != n * c
+            || b.done.len() != n
+        {
+            return Err(Error::Input(
+                "batch does not match the learner's dimensions".into(),
+            ));
+        }
+        Ok(())
+    }
+
     /// Rejects empty or inconsistent problems.
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::Config(m));
@@ -362,25 +380,7 @@ impl Learner {
     }
 
     fn check_batch(&self, b: &Batch) -> Result<()> {
-        let (od, ad, c, n) = (
-            self.spec.obs_dim,
-            self.spec.act_dim(),
-            self.spec.num_costs,
-            b.size,
-        );
-        if n == 0
-            || b.obs.len() != n * od
-            || b.next_obs.len() != n * od
-            || b.act.len() != n * ad
-            || b.reward.len() != n
-            || b.costs.len() != n * c
-            || b.done.len() != n
-        {
-            return Err(Error::Input(
-                "batch does not match the learner's dimensions".into(),
-            ));
-        }
-        Ok(())
+        self.spec.check_batch(b)
     }
 
     /// `r + gamma (1 - terminated) min_j Q_j'(s', clip(pi'(s') + clip(noise)))`, `[B, 1]`.

@@ -214,26 +214,14 @@ impl CvpoLearner {
     }
 
     fn check_batch(&self, b: &Batch) -> Result<()> {
-        let (od, ad, c, n) = (
-            self.spec.obs_dim,
-            self.spec.act_dim(),
-            self.spec.num_costs,
-            b.size,
-        );
-        if n == 0
-            || b.obs.len() != n * od
-            || b.next_obs.len() != n * od
-            || b.act.len() != n * ad
-            || b.reward.len() != n
-            || b.costs.len() != n * c
-            || b.done.len() != n
-            || b.discount.len() != n
+        self.spec.check_batch(b)?;
+        if b.discount.len() != b.size
             || b.discount
                 .iter()
-                .any(|d| !(d.is_finite() && *d >= 0.0 && *d <= 1.0))
+                .any(|d| !(d.is_finite() && (0.0..=1.0).contains(d)))
         {
             return Err(Error::Input(
-                "batch does not match the learner's dimensions or lacks n-step discounts".into(),
+                "batch lacks valid n-step discounts (use sample_nstep_into)".into(),
             ));
         }
         Ok(())
