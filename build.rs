@@ -1,6 +1,26 @@
-//! Build script of the `uspc` package: rebuild when a migration is added, since
-//! `sqlx::migrate!` embeds the `migrations/` folder at compile time.
+//! Build script of the `uspc` package.
+//!
+//! - Compiles `proto/` with protox (pure Rust, so no system `protoc`) and generates the tonic
+//!   server and client, plus the encoded descriptor set the reflection service serves.
+//! - Reruns when a migration is added, since `sqlx::migrate!` embeds `migrations/`.
 
-fn main() {
+use std::path::PathBuf;
+
+fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("cargo:rerun-if-changed=migrations");
+    println!("cargo:rerun-if-changed=proto");
+    let mut compiler = protox::Compiler::new(["proto"])?;
+    compiler
+        .include_source_info(true)
+        .include_imports(true)
+        .open_file("uspc/v1/uspc.proto")?;
+    let out = PathBuf::from(std::env::var("OUT_DIR")?);
+    std::fs::write(
+        out.join("uspc_descriptor.bin"),
+        compiler.encode_file_descriptor_set(),
+    )?;
+    tonic_prost_build::configure()
+        .skip_protoc_run()
+        .compile_fds(compiler.file_descriptor_set())?;
+    Ok(())
 }

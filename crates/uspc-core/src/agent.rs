@@ -5,6 +5,7 @@ use crate::config::{Algorithm, Config};
 use crate::cvpo::learner::CvpoLearner;
 use crate::error::Result;
 use crate::replay::{Batch, ReplayBuffer};
+use crate::snapshot::{HeadSnapshot, InferenceSnapshot};
 use crate::td3lag::{Learner, PolicySnapshot, ProblemSpec, Scores, UpdateStats};
 
 /// A learner of either family.
@@ -84,6 +85,20 @@ impl Agent {
     /// The policy for acting.
     pub fn policy_snapshot(&self) -> Result<PolicySnapshot> {
         both!(self, l => l.policy_snapshot())
+    }
+
+    /// A gradient-free copy of the actor and every head, stamped with the update count.
+    pub fn inference_snapshot(&self) -> Result<InferenceSnapshot> {
+        let heads = both!(self, l => l.heads())
+            .iter()
+            .map(HeadSnapshot::of)
+            .collect::<Result<Vec<_>>>()?;
+        Ok(InferenceSnapshot {
+            version: self.updates(),
+            obs_dim: self.spec().obs_dim,
+            policy: self.policy_snapshot()?,
+            heads,
+        })
     }
 
     /// Safety-query values at state-action rows.

@@ -31,6 +31,7 @@ pub mod lagrange;
 pub mod optim;
 pub mod replay;
 pub mod runtime;
+pub mod snapshot;
 pub mod ssn;
 pub mod surrogate;
 pub mod td3lag;

@@ -4,4 +4,5 @@ mod common;
 mod cvpo;
 mod learner;
 mod smoke;
+mod snapshot;
 mod ssn_targets;
