@@ -127,6 +127,9 @@ pub struct TrainConfig {
     pub eval_every: u64,
     /// Episodes per evaluation round.
     pub eval_episodes: u32,
+    /// Transitions that workers may run ahead of the learner's update-to-data ratio before the
+    /// service stops reading their streams (back-pressure; see `ratelimit`).
+    pub max_ahead: u64,
 }
 
 /// TD3 and TD3-Lag.
@@ -278,6 +281,7 @@ impl Default for TrainConfig {
             buffer_capacity: 1_000_000,
             eval_every: 20_000,
             eval_episodes: 5,
+            max_ahead: 1_000,
         }
     }
 }

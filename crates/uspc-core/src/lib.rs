@@ -29,6 +29,7 @@ pub mod cvpo;
 pub mod env;
 pub mod lagrange;
 pub mod optim;
+pub mod ratelimit;
 pub mod replay;
 pub mod runtime;
 pub mod snapshot;

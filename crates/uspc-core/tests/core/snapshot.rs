@@ -49,7 +49,10 @@ fn snapshot_scores_and_acts_like_the_learner_for_every_algorithm() {
         snap.policy.act(&obs, &mut a1).unwrap();
         agent.policy_snapshot().unwrap().act(&obs, &mut a2).unwrap();
         assert_eq!(a1, a2, "{}", algo.name());
-        assert!(snap.score(&obs, &acts[1..], k).is_err(), "wrong sizes refused");
+        assert!(
+            snap.score(&obs, &acts[1..], k).is_err(),
+            "wrong sizes refused"
+        );
         assert!(snap.score(&[], &[], 1).is_err());
     }
 }

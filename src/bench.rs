@@ -1,0 +1,299 @@
+//! `uspc bench`: throughput and latency of the service's hot paths, measured through the real
+//! gRPC stack on loopback against an in-process server (client and server share the machine,
+//! so the numbers include both sides' encode and decode).
+//!
+//! - `Act`: single-observation latency, and batched observations/s.
+//! - `ScoreAction`: single-action latency, and batched scored actions/s.
+//! - `StreamTransitions`: transitions/s ingested (validated, stored, episodes accounted) by a
+//!   run whose learner is held in warm-up, so ingest is measured alone.
+
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use tokio_stream::wrappers::ReceiverStream;
+
+use crate::proto;
+use crate::server::{ServeOptions, ServerError};
+use crate::worker::{self, Client, WorkerError};
+
+/// What can go wrong in a benchmark.
+#[derive(Debug, thiserror::Error)]
+pub enum BenchError {
+    /// Starting the server.
+    #[error(transparent)]
+    Server(#[from] ServerError),
+    /// Connecting.
+    #[error(transparent)]
+    Worker(#[from] WorkerError),
+    /// A call failed.
+    #[error("rpc: {0}")]
+    Rpc(#[from] tonic::Status),
+    /// Temporary files.
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+}
+
+/// Sizes of one benchmark.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchSettings {
+    /// Observation size.
+    pub obs_dim: usize,
+    /// Action size.
+    pub act_dim: usize,
+    /// Hidden widths of every network.
+    pub hidden: Vec<usize>,
+    /// Cost critic ensemble size.
+    pub ensemble: usize,
+    /// Observations per batched `Act`.
+    pub act_batch: usize,
+    /// Observations per batched `ScoreAction`.
+    pub score_obs: usize,
+    /// Candidate actions per observation in a batched `ScoreAction`.
+    pub score_k: usize,
+    /// Transitions per `StreamTransitions` batch.
+    pub ingest_batch: usize,
+    /// Transitions to ingest.
+    pub ingest_total: usize,
+    /// Seconds per measurement.
+    pub seconds: f64,
+}
+
+impl BenchSettings {
+    /// The paper's sizes: obs 28, act 2, 256x256 networks, 6 critics.
+    pub fn paper() -> Self {
+        Self {
+            obs_dim: 28,
+            act_dim: 2,
+            hidden: vec![256, 256],
+            ensemble: 6,
+            act_batch: 1024,
+            score_obs: 64,
+            score_k: 64,
+            ingest_batch: 4096,
+            ingest_total: 2_000_000,
+            seconds: 3.0,
+        }
+    }
+
+    /// The built-in tasks' small sizes: 64x64 networks.
+    pub fn small() -> Self {
+        Self {
+            hidden: vec![64, 64],
+            ..Self::paper()
+        }
+    }
+}
+
+/// Latency percentiles, microseconds.
+#[derive(Debug, Clone, Serialize)]
+pub struct Latency {
+    /// Median.
+    pub p50_us: f64,
+    /// 99th percentile.
+    pub p99_us: f64,
+    /// Calls measured.
+    pub calls: usize,
+}
+
+/// Results.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    /// What was measured.
+    pub settings: BenchSettings,
+    /// One observation per `Act`.
+    pub act_single: Latency,
+    /// Batched `Act`: observations answered per second.
+    pub act_batched_obs_per_sec: f64,
+    /// One action per `ScoreAction`.
+    pub score_single: Latency,
+    /// Batched `ScoreAction`: scored actions per second.
+    pub score_batched_actions_per_sec: f64,
+    /// Transitions ingested per second.
+    pub ingest_transitions_per_sec: f64,
+}
+
+fn latency(mut us: Vec<f64>) -> Latency {
+    us.sort_by(f64::total_cmp);
+    let at = |q: f64| us[((us.len() - 1) as f64 * q).round() as usize];
+    Latency {
+        p50_us: at(0.5),
+        p99_us: at(0.99),
+        calls: us.len(),
+    }
+}
+
+fn pseudo(i: usize) -> f32 {
+    // Deterministic, cheap, in [-1, 1).
+    ((i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+}
+
+async fn timed<F, Fut>(seconds: f64, mut call: F) -> Result<Vec<f64>, BenchError>
+where
+    F: FnMut() -> Fut,
+    Fut: std::future::Future<Output = Result<(), BenchError>>,
+{
+    let end = Instant::now() + Duration::from_secs_f64(seconds);
+    let mut us = Vec::new();
+    while Instant::now() < end {
+        let t = Instant::now();
+        call().await?;
+        us.push(t.elapsed().as_secs_f64() * 1e6);
+    }
+    Ok(us)
+}
+
+/// Runs every measurement against a fresh in-process server.
+pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
+    let dir = tempfile::tempdir()?;
+    let server = crate::server::start(ServeOptions::local(
+        dir.path().join("b.db"),
+        dir.path().join("d"),
+    ))
+    .await?;
+    let url = format!("http://{}", server.grpc_addr);
+    let mut c = worker::connect(&url, None).await?;
+    let hidden = format!("{:?}", s.hidden);
+    let config = format!(
+        "[train]\nsteps = 1000000000\nupdate_after = 1000000000\nstart_steps = 0\n\
+         buffer_capacity = {}\n[td3]\nhidden = {hidden}\n[uspc]\nssn_hidden = {hidden}\n\
+         ensemble_size = {}\n",
+        s.ingest_total.min(1_000_000),
+        s.ensemble
+    );
+    let env = proto::EnvSpec {
+        name: "bench".into(),
+        obs_dim: s.obs_dim as u32,
+        act_low: vec![-1.0; s.act_dim],
+        act_high: vec![1.0; s.act_dim],
+        num_costs: 1,
+        cost_limits: vec![25.0],
+        episode_len: 1000,
+    };
+    c.create_run(proto::CreateRunRequest {
+        name: "bench".into(),
+        algorithm: "uspc-td3lag".into(),
+        env: Some(env),
+        config_toml: config,
+        seed: Some(0),
+        get_if_exists: false,
+    })
+    .await?;
+
+    let obs = |n: usize| (0..n * s.obs_dim).map(pseudo).collect::<Vec<f32>>();
+    let act_req = |n: usize| proto::ActRequest {
+        run: "bench".into(),
+        obs: obs(n),
+        explore: false,
+    };
+    let one = act_req(1);
+    let act_single = latency(
+        timed(s.seconds, || {
+            let mut c = c.clone();
+            let r = one.clone();
+            async move {
+                c.act(r).await?;
+                Ok(())
+            }
+        })
+        .await?,
+    );
+    let many = act_req(s.act_batch);
+    let t = timed(s.seconds, || {
+        let mut c = c.clone();
+        let r = many.clone();
+        async move {
+            c.act(r).await?;
+            Ok(())
+        }
+    })
+    .await?;
+    let act_batched = s.act_batch as f64 * t.len() as f64 / (t.iter().sum::<f64>() / 1e6);
+
+    let score_req = |n: usize, k: usize| proto::ScoreRequest {
+        run: "bench".into(),
+        obs: obs(n),
+        actions: (0..n * k * s.act_dim).map(|i| pseudo(i + 7)).collect(),
+        actions_per_obs: k as u32,
+    };
+    let one = score_req(1, 1);
+    let score_single = latency(
+        timed(s.seconds, || {
+            let mut c = c.clone();
+            let r = one.clone();
+            async move {
+                c.score_action(r).await?;
+                Ok(())
+            }
+        })
+        .await?,
+    );
+    let many = score_req(s.score_obs, s.score_k);
+    let t = timed(s.seconds, || {
+        let mut c = c.clone();
+        let r = many.clone();
+        async move {
+            c.score_action(r).await?;
+            Ok(())
+        }
+    })
+    .await?;
+    let scored = (s.score_obs * s.score_k) as f64 * t.len() as f64 / (t.iter().sum::<f64>() / 1e6);
+
+    let ingest = ingest(&mut c, &s).await?;
+    server.shutdown().await?;
+    Ok(BenchReport {
+        settings: s,
+        act_single,
+        act_batched_obs_per_sec: act_batched,
+        score_single,
+        score_batched_actions_per_sec: scored,
+        ingest_transitions_per_sec: ingest,
+    })
+}
+
+/// Streams `ingest_total` transitions in episodes of 1000 steps, 8 batches in flight.
+async fn ingest(c: &mut Client, s: &BenchSettings) -> Result<f64, BenchError> {
+    let n = s.ingest_batch;
+    let batches = s.ingest_total.div_ceil(n);
+    let make = |b: usize| {
+        let first = b * n;
+        proto::TransitionBatch {
+            run: "bench".into(),
+            worker_id: "bench".into(),
+            episode_id: (first..first + n).map(|i| (i / 1000) as u64).collect(),
+            obs: (0..n * s.obs_dim).map(|i| pseudo(i + b)).collect(),
+            action: (0..n * s.act_dim).map(|i| pseudo(i + 3 * b)).collect(),
+            reward: (0..n).map(|i| pseudo(i + 5 * b)).collect(),
+            costs: (0..n).map(|i| (i % 7 == 0) as u8 as f32).collect(),
+            next_obs: (0..n * s.obs_dim).map(|i| pseudo(i + b + 1)).collect(),
+            terminated: vec![false; n],
+            truncated: (first..first + n).map(|i| i % 1000 == 999).collect(),
+            eval: Vec::new(),
+        }
+    };
+    // Batches are built before the clock starts: the client's own work is not the server's.
+    let prepared: Vec<_> = (0..batches).map(make).collect();
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    let started = Instant::now();
+    let mut acks = c
+        .stream_transitions(ReceiverStream::new(rx))
+        .await?
+        .into_inner();
+    let feeder = tokio::spawn(async move {
+        for b in prepared {
+            if tx.send(b).await.is_err() {
+                break;
+            }
+        }
+    });
+    let mut accepted = 0u64;
+    while let Some(a) = acks.message().await? {
+        accepted += a.accepted;
+        if accepted as usize >= batches * n {
+            break;
+        }
+    }
+    let secs = started.elapsed().as_secs_f64();
+    feeder.abort();
+    Ok(accepted as f64 / secs)
+}

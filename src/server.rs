@@ -1,0 +1,261 @@
+//! Wiring the service into a running server: the store, the registry (resuming stored runs),
+//! tonic with health, reflection and optional bearer-token auth, the HTTP side, and graceful
+//! shutdown (stop accepting, end streams, checkpoint every run, close the store).
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+use tokio::task::JoinHandle;
+use tokio_stream::wrappers::TcpListenerStream;
+use tonic::service::Interceptor;
+use tonic::{Request, Status};
+
+use crate::proto;
+use crate::service::learner::CheckpointPolicy;
+use crate::service::{Registry, ServiceConfig, UspcService};
+use crate::store::{Store, StoreError};
+
+/// How long shutdown waits for open calls to finish before going on.
+const DRAIN_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// Everything that can stop a server from starting.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    /// Opening or migrating the database.
+    #[error("store: {0}")]
+    Store(#[from] StoreError),
+    /// Binding a port or creating the data directory.
+    #[error("{0}")]
+    Io(#[from] std::io::Error),
+    /// Building the reflection service.
+    #[error("reflection: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+    /// The gRPC server failed.
+    #[error("grpc: {0}")]
+    Transport(#[from] tonic::transport::Error),
+}
+
+/// Server settings (the `uspc serve` flags).
+#[derive(Debug, Clone)]
+pub struct ServeOptions {
+    /// gRPC listen address (port 0 picks one).
+    pub grpc: SocketAddr,
+    /// HTTP (dashboard) listen address; none to not serve HTTP.
+    pub http: Option<SocketAddr>,
+    /// SQLite file.
+    pub db: PathBuf,
+    /// Where replay buffers are saved.
+    pub data_dir: PathBuf,
+    /// Shared secret every RPC but health must carry as `authorization: Bearer <token>`.
+    pub token: Option<String>,
+    /// Checkpoint cadence.
+    pub checkpoints: CheckpointPolicy,
+    /// Largest message accepted or sent.
+    pub max_message_bytes: usize,
+    /// Largest estimated memory of one run.
+    pub max_run_bytes: u64,
+}
+
+impl ServeOptions {
+    /// Loopback defaults around a database and data directory.
+    pub fn local(db: PathBuf, data_dir: PathBuf) -> Self {
+        Self {
+            grpc: SocketAddr::from(([127, 0, 0, 1], 0)),
+            http: None,
+            db,
+            data_dir,
+            token: None,
+            checkpoints: CheckpointPolicy {
+                every_updates: 10_000,
+                every: Duration::from_secs(300),
+            },
+            max_message_bytes: 64 << 20,
+            max_run_bytes: 8 << 30,
+        }
+    }
+}
+
+/// Checks the bearer token of every request when one is configured.
+#[derive(Clone)]
+struct Auth {
+    expected: Option<Arc<str>>,
+}
+
+impl Interceptor for Auth {
+    fn call(&mut self, req: Request<()>) -> Result<Request<()>, Status> {
+        let Some(expected) = &self.expected else {
+            return Ok(req);
+        };
+        let got = req
+            .metadata()
+            .get("authorization")
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "));
+        match got {
+            Some(t) if constant_time_eq(t.as_bytes(), expected.as_bytes()) => Ok(req),
+            Some(_) => Err(Status::unauthenticated("wrong bearer token")),
+            None => Err(Status::unauthenticated(
+                "this server needs `authorization: Bearer <token>`",
+            )),
+        }
+    }
+}
+
+/// Compares without an early exit, so timing does not reveal how much of a guess matched.
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// tonic answers a request over the decode limit with OUT_OF_RANGE; gRPC specifies
+/// RESOURCE_EXHAUSTED, which is what clients expect. The status of a refused unary request is
+/// in the response headers (a trailers-only response), so rewriting them is enough; streams
+/// map the same error themselves (`service::decode_status`).
+fn remap_too_large<B>(mut res: http::Response<B>) -> http::Response<B> {
+    let h = res.headers_mut();
+    let too_large = h.get("grpc-status").is_some_and(|v| v == "11")
+        && h.get("grpc-message")
+            .and_then(|m| m.to_str().ok())
+            .is_some_and(|m| m.contains("message%20length%20too%20large"));
+    if too_large {
+        h.insert("grpc-status", http::HeaderValue::from_static("8"));
+    }
+    res
+}
+
+/// A started server.
+pub struct RunningServer {
+    /// Bound gRPC address.
+    pub grpc_addr: SocketAddr,
+    /// Bound HTTP address.
+    pub http_addr: Option<SocketAddr>,
+    registry: Arc<Registry>,
+    shutdown: watch::Sender<bool>,
+    grpc: JoinHandle<Result<(), tonic::transport::Error>>,
+    http: Option<JoinHandle<std::io::Result<()>>>,
+}
+
+impl RunningServer {
+    /// The runs it holds.
+    pub fn registry(&self) -> &Arc<Registry> {
+        &self.registry
+    }
+
+    /// Stops accepting, ends open streams, checkpoints every run and closes the store.
+    pub async fn shutdown(self) -> Result<(), ServerError> {
+        let _ = self.shutdown.send(true);
+        match tokio::time::timeout(DRAIN_TIMEOUT, self.grpc).await {
+            Ok(Ok(r)) => r?,
+            Ok(Err(e)) => tracing::warn!(error = %e, "grpc task"),
+            Err(_) => tracing::warn!("grpc calls still open after the drain timeout"),
+        }
+        if let Some(h) = self.http {
+            if let Ok(Ok(Err(e))) = tokio::time::timeout(DRAIN_TIMEOUT, h).await {
+                tracing::warn!(error = %e, "http server");
+            }
+        }
+        self.registry.shutdown_all().await;
+        self.registry.store().close().await;
+        Ok(())
+    }
+
+    /// Waits until the shutdown flag is set elsewhere, then shuts down.
+    pub async fn wait_for(
+        self,
+        signal: impl std::future::Future<Output = ()>,
+    ) -> Result<(), ServerError> {
+        signal.await;
+        self.shutdown().await
+    }
+}
+
+/// Opens the store, resumes stored runs and starts serving.
+pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
+    std::fs::create_dir_all(&opts.data_dir)?;
+    let store = Store::open(&opts.db).await?;
+    let (shutdown_tx, shutdown_rx) = watch::channel(false);
+    let registry = Arc::new(Registry::new(
+        store.clone(),
+        ServiceConfig {
+            data_dir: opts.data_dir.clone(),
+            checkpoints: opts.checkpoints,
+            max_run_bytes: opts.max_run_bytes,
+        },
+        shutdown_rx.clone(),
+    ));
+    let resumed = registry.resume_all().await?;
+    if resumed > 0 {
+        tracing::info!(resumed, "resumed stored runs");
+    }
+
+    let auth = Auth {
+        expected: opts.token.as_deref().map(Arc::from),
+    };
+    let uspc = proto::uspc_server::UspcServer::new(UspcService::new(registry.clone()))
+        .max_decoding_message_size(opts.max_message_bytes)
+        .max_encoding_message_size(opts.max_message_bytes);
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let reflection_alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()?;
+    let (health_reporter, health) = tonic_health::server::health_reporter();
+    health_reporter
+        .set_serving::<proto::uspc_server::UspcServer<UspcService>>()
+        .await;
+
+    let listener = TcpListener::bind(opts.grpc).await?;
+    let grpc_addr = listener.local_addr()?;
+    let mut stop = shutdown_rx.clone();
+    let router = tonic::transport::Server::builder()
+        .tcp_nodelay(true)
+        .layer(tower::util::MapResponseLayer::new(
+            remap_too_large::<tonic::body::Body>,
+        ))
+        .add_service(health)
+        .add_service(tonic::service::interceptor::InterceptedService::new(
+            uspc,
+            auth.clone(),
+        ))
+        .add_service(tonic::service::interceptor::InterceptedService::new(
+            reflection,
+            auth.clone(),
+        ))
+        .add_service(tonic::service::interceptor::InterceptedService::new(
+            reflection_alpha,
+            auth,
+        ));
+    let grpc = tokio::spawn(router.serve_with_incoming_shutdown(
+        TcpListenerStream::new(listener),
+        async move {
+            let _ = stop.wait_for(|v| *v).await;
+        },
+    ));
+
+    let (http, http_addr) = match opts.http {
+        Some(addr) => {
+            let listener = TcpListener::bind(addr).await?;
+            let bound = listener.local_addr()?;
+            let mut stop = shutdown_rx.clone();
+            let h = tokio::spawn(crate::web::serve(listener, store.clone(), async move {
+                let _ = stop.wait_for(|v| *v).await;
+            }));
+            (Some(h), Some(bound))
+        }
+        None => (None, None),
+    };
+    Ok(RunningServer {
+        grpc_addr,
+        http_addr,
+        registry,
+        shutdown: shutdown_tx,
+        grpc,
+        http,
+    })
+}

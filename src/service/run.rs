@@ -1,0 +1,261 @@
+//! One live run: the state shared between its learner thread and the request handlers.
+//!
+//! - The replay buffer, step counter and episode accounting sit behind one `std` mutex held
+//!   only for memcpy-sized work (applying a batch, drawing a minibatch, serialising).
+//! - The published [`InferenceSnapshot`] is an `ArcSwap`: `Act` and `ScoreAction` load it
+//!   without locking and never wait for a training step.
+//! - The learner is woken by `data_cv` when transitions arrive; blocked inserters are woken by
+//!   `progress` when the learner makes progress or the status changes.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+
+use arc_swap::ArcSwap;
+use tokio::sync::Notify;
+use uspc_core::ratelimit::RateLimiter;
+use uspc_core::replay::ReplayBuffer;
+use uspc_core::snapshot::InferenceSnapshot;
+use uspc_core::td3lag::UpdateStats;
+
+use super::plan::RunPlan;
+use crate::store::RunStatus;
+
+/// Episodes of one run that may be open (started, not finished) at once; beyond it a batch is
+/// refused, so a worker that never ends its episodes cannot grow memory without bound.
+pub const MAX_OPEN_EPISODES: usize = 100_000;
+
+/// (worker, episode id, eval): the key episode accounting is kept under.
+pub type EpisodeKey = (Arc<str>, u64, bool);
+
+/// An episode that has started but not finished.
+#[derive(Debug, Clone)]
+pub struct OpenEpisode {
+    /// Replay stream its transitions are linked in (n-step returns never cross episodes).
+    pub stream: u32,
+    /// Reward return so far.
+    pub reward: f64,
+    /// Cost returns so far.
+    pub costs: Vec<f64>,
+    /// Steps so far.
+    pub length: u64,
+}
+
+/// Finished-episode statistics the progress messages report.
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeStats {
+    /// Finished training episodes.
+    pub train: u64,
+    /// Of which violated a limit.
+    pub train_violated: u64,
+    /// Finished evaluation episodes.
+    pub eval: u64,
+    /// Of which violated a limit.
+    pub eval_violated: u64,
+    /// (reward, total cost) of the last 10 training episodes.
+    pub recent_train: VecDeque<(f64, f64)>,
+    /// (reward, total cost) of the last evaluation round's worth of episodes.
+    pub recent_eval: VecDeque<(f64, f64)>,
+    /// How many evaluation episodes `recent_eval` keeps.
+    pub eval_window: usize,
+}
+
+impl EpisodeStats {
+    /// Counts one finished episode.
+    pub fn record(&mut self, eval: bool, reward: f64, cost_total: f64, violated: bool) {
+        let (n, v, recent, cap) = if eval {
+            (
+                &mut self.eval,
+                &mut self.eval_violated,
+                &mut self.recent_eval,
+                self.eval_window.max(1),
+            )
+        } else {
+            (
+                &mut self.train,
+                &mut self.train_violated,
+                &mut self.recent_train,
+                10,
+            )
+        };
+        *n += 1;
+        *v += violated as u64;
+        recent.push_back((reward, cost_total));
+        while recent.len() > cap {
+            recent.pop_front();
+        }
+    }
+
+    /// Share of finished training (or evaluation) episodes that violated.
+    pub fn violation_rate(&self, eval: bool) -> f64 {
+        let (n, v) = if eval {
+            (self.eval, self.eval_violated)
+        } else {
+            (self.train, self.train_violated)
+        };
+        if n == 0 {
+            0.0
+        } else {
+            v as f64 / n as f64
+        }
+    }
+
+    /// Mean reward and mean total cost of the recent window, if any.
+    pub fn recent_means(&self, eval: bool) -> Option<(f64, f64)> {
+        let r = if eval {
+            &self.recent_eval
+        } else {
+            &self.recent_train
+        };
+        if r.is_empty() {
+            return None;
+        }
+        let n = r.len() as f64;
+        Some((
+            r.iter().map(|x| x.0).sum::<f64>() / n,
+            r.iter().map(|x| x.1).sum::<f64>() / n,
+        ))
+    }
+}
+
+/// What the mutex guards.
+#[derive(Debug)]
+pub struct RunData {
+    /// The replay buffer.
+    pub buffer: ReplayBuffer,
+    /// Training transitions received over the run's life (evaluation steps excluded).
+    pub env_steps: u64,
+    /// Episodes started and not finished.
+    pub open: HashMap<EpisodeKey, OpenEpisode>,
+    /// Next replay stream id.
+    pub next_stream: u32,
+    /// Cost returns of finished training episodes the learner has not yet seen (its
+    /// Lagrange multipliers use them).
+    pub pending_costs: Vec<Vec<f64>>,
+    /// Finished-episode statistics.
+    pub stats: EpisodeStats,
+}
+
+/// The learner's latest numbers, for progress messages.
+#[derive(Debug, Clone, Default)]
+pub struct LiveStats {
+    /// Multipliers.
+    pub lambdas: Vec<f64>,
+    /// The last update's losses.
+    pub last: Option<UpdateStats>,
+    /// Training env steps per second over the last metrics window.
+    pub env_steps_per_sec: f64,
+    /// Updates per second over the last metrics window.
+    pub updates_per_sec: f64,
+    /// Time of the last checkpoint, unix ms.
+    pub last_checkpoint_ms: Option<i64>,
+}
+
+/// A run as held by the server.
+pub struct RunShared {
+    /// Store id.
+    pub id: i64,
+    /// What it was created with.
+    pub plan: RunPlan,
+    /// Insert/update pacing.
+    pub limiter: RateLimiter,
+    /// The published models.
+    pub snapshot: ArcSwap<InferenceSnapshot>,
+    data: Mutex<RunData>,
+    /// Wakes the learner when data or a command arrives.
+    pub data_cv: Condvar,
+    /// Wakes inserters blocked by the rate limiter or waiting on a status change.
+    pub progress: Notify,
+    /// Learner updates done (mirrors the learner, for pacing without its lock).
+    pub updates: AtomicU64,
+    /// Seeds each exploration request's noise stream.
+    pub act_requests: AtomicU64,
+    live: Mutex<LiveStats>,
+    status: Mutex<(RunStatus, Option<String>)>,
+}
+
+impl std::fmt::Debug for RunShared {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunShared")
+            .field("id", &self.id)
+            .field("name", &self.plan.name)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Recovers the data from a poisoned mutex: the guarded values are plain counters and buffers
+/// whose every write completes before the guard drops, so a panic elsewhere cannot leave them
+/// half-written.
+fn relock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+impl RunShared {
+    /// A run around its buffer and first snapshot.
+    pub fn new(
+        id: i64,
+        plan: RunPlan,
+        data: RunData,
+        snapshot: InferenceSnapshot,
+        status: RunStatus,
+        updates: u64,
+    ) -> Self {
+        Self {
+            id,
+            limiter: RateLimiter::new(&plan.config.train),
+            plan,
+            snapshot: ArcSwap::from_pointee(snapshot),
+            data: Mutex::new(data),
+            data_cv: Condvar::new(),
+            progress: Notify::new(),
+            updates: AtomicU64::new(updates),
+            act_requests: AtomicU64::new(0),
+            live: Mutex::new(LiveStats::default()),
+            status: Mutex::new((status, None)),
+        }
+    }
+
+    /// Locks the buffer and accounting.
+    pub fn data(&self) -> MutexGuard<'_, RunData> {
+        relock(&self.data)
+    }
+
+    /// The learner's latest numbers.
+    pub fn live(&self) -> MutexGuard<'_, LiveStats> {
+        relock(&self.live)
+    }
+
+    /// Current status.
+    pub fn status(&self) -> RunStatus {
+        relock(&self.status).0
+    }
+
+    /// Why the run failed, if it did.
+    pub fn error(&self) -> Option<String> {
+        relock(&self.status).1.clone()
+    }
+
+    /// Sets the status (and the failure reason) and wakes everyone waiting on it.
+    pub fn set_status(&self, status: RunStatus, error: Option<String>) {
+        *relock(&self.status) = (status, error);
+        self.wake_all();
+    }
+
+    /// Wakes the learner and every blocked inserter.
+    pub fn wake_all(&self) {
+        self.data_cv.notify_all();
+        self.progress.notify_waiters();
+    }
+
+    /// Whether the rate limiter lets inserts proceed now.
+    pub fn insert_allowed(&self) -> bool {
+        let inserted = self.data().env_steps;
+        self.limiter
+            .insert_allowed(inserted, self.updates.load(Ordering::Acquire))
+    }
+
+    /// Whether the run has collected its step budget (`train.steps`).
+    pub fn budget_reached(&self, env_steps: u64) -> bool {
+        env_steps >= self.plan.config.train.steps
+    }
+}

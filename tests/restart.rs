@@ -1,0 +1,180 @@
+//! `uspc serve` as a child process: killed abruptly mid-run and restarted on the same database,
+//! and shut down gracefully by SIGTERM.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use common::*;
+use uspc::proto;
+use uspc::store::Store;
+use uspc::worker;
+
+struct Serve {
+    child: Child,
+    url: String,
+}
+
+impl Drop for Serve {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Starts `uspc serve` on ports the OS picks and reads the bound address it prints.
+fn serve(dir: &Path, extra: &[&str]) -> Serve {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_uspc"))
+        .arg("serve")
+        .args(["--grpc", "127.0.0.1:0", "--http", "127.0.0.1:0"])
+        .arg("--db")
+        .arg(dir.join("uspc.db"))
+        .arg("--data-dir")
+        .arg(dir.join("data"))
+        .args(extra)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("uspc serve starts");
+    let stdout = child.stdout.take().expect("stdout");
+    let mut line = String::new();
+    BufReader::new(stdout).read_line(&mut line).expect("banner");
+    let addr = line
+        .split_whitespace()
+        .skip_while(|w| *w != "gRPC")
+        .nth(2)
+        .unwrap_or_else(|| panic!("no address in {line:?}"))
+        .to_string();
+    Serve {
+        child,
+        url: format!("http://{addr}"),
+    }
+}
+
+fn sigterm(child: &Child) {
+    let status = Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .expect("kill runs");
+    assert!(status.success());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_killed_server_resumes_its_runs_from_the_last_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = SMALL.replace("steps = 600", "steps = 100000");
+    let first = serve(dir.path(), &["--checkpoint-every", "50"]);
+    let mut c = worker::connect(&first.url, None).await.unwrap();
+    c.create_run(create_req("k", "uspc-td3lag", &cfg))
+        .await
+        .unwrap();
+    let batches: Vec<_> = (0..300)
+        .map(|i| toy_batch("k", "w1", i, (i % 10) as f32 / 10.0, 0.1))
+        .collect();
+    send_all(&mut c, batches).await.unwrap();
+    let ck = c
+        .checkpoint(proto::RunRef { run: "k".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(ck.env_step, 300);
+    assert!(ck.update_step > 0, "the learner had started");
+    let before = get_run(&mut c, "k").await;
+    assert_eq!(before.episodes, 300);
+
+    // Kill -9: no shutdown path runs.
+    let mut first = first;
+    first.child.kill().unwrap();
+    first.child.wait().unwrap();
+
+    let second = serve(dir.path(), &["--checkpoint-every", "50"]);
+    let mut c = worker::connect(&second.url, None).await.unwrap();
+    let after = get_run(&mut c, "k").await;
+    assert!(after.loaded, "resumed on start-up");
+    assert_eq!(after.status, proto::RunStatus::Running as i32);
+    assert!(
+        after.env_steps >= 300,
+        "step counter continues: {}",
+        after.env_steps
+    );
+    assert!(
+        after.updates >= ck.update_step,
+        "{} < {}",
+        after.updates,
+        ck.update_step
+    );
+    assert_eq!(
+        after.episodes, 300,
+        "episode count neither lost nor doubled"
+    );
+    assert!(
+        after.replay_size >= 300,
+        "the buffer came back with the checkpoint"
+    );
+
+    // A worker re-sending episodes it is unsure about does not double-count them, and new
+    // ones count on from the restored numbers.
+    let resend: Vec<_> = (290..310)
+        .map(|i| toy_batch("k", "w1", i, 0.5, 0.1))
+        .collect();
+    send_all(&mut c, resend).await.unwrap();
+    let store = Store::open(dir.path().join("uspc.db")).await.unwrap();
+    let row = store.get_run_by_name("k").await.unwrap();
+    assert_eq!(
+        row.episodes, 310,
+        "10 re-sent episodes skipped, 10 new ones counted"
+    );
+    let resumed = wait_run(&mut c, "k", |r| r.updates > after.updates).await;
+    assert!(resumed.env_steps >= 320);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_checkpoints_every_run_and_exits_zero() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = SMALL.replace("steps = 600", "steps = 100000");
+    let mut s = serve(
+        dir.path(),
+        &["--checkpoint-every", "0", "--checkpoint-secs", "0"],
+    );
+    let mut c = worker::connect(&s.url, None).await.unwrap();
+    c.create_run(create_req("g", "td3lag", &cfg)).await.unwrap();
+    let batches: Vec<_> = (0..150).map(|i| toy_batch("g", "w", i, 0.5, 0.1)).collect();
+    send_all(&mut c, batches).await.unwrap();
+    // An open stream must not hold the shutdown up.
+    let (tx, rx) = tokio::sync::mpsc::channel(1);
+    let mut open = c
+        .stream_transitions(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
+    tx.send(toy_batch("g", "w", 1000, 0.5, 0.1)).await.unwrap();
+    open.message().await.unwrap().unwrap();
+
+    sigterm(&s.child);
+    let mut status = None;
+    for _ in 0..600 {
+        if let Some(st) = s.child.try_wait().unwrap() {
+            status = Some(st);
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let status = status.expect("exits within 30 s");
+    assert!(status.success(), "{status:?}");
+    let e = open.message().await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Unavailable, "{}", e.message());
+
+    let store = Store::open(dir.path().join("uspc.db")).await.unwrap();
+    let row = store.get_run_by_name("g").await.unwrap();
+    let ck = store
+        .latest_checkpoint(row.id)
+        .await
+        .unwrap()
+        .expect("checkpoint at shutdown");
+    assert_eq!(ck.meta.env_step, 151);
+    assert_eq!(row.episodes, 151, "every episode was flushed");
+    assert_eq!(row.status.as_str(), "running", "resumed by the next start");
+}

@@ -1,0 +1,632 @@
+//! The gRPC service over real loopback connections, with real SQLite files.
+
+mod common;
+
+use std::time::Duration;
+
+use common::*;
+use tonic::Code;
+use uspc::proto;
+use uspc::store::Store;
+use uspc::worker::{self, WorkerOptions};
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_trains_a_run_and_everything_reaches_sqlite() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(dir.path()).await;
+    let mut c = client(&server).await;
+    let run = c
+        .create_run(create_req("toy", "uspc-td3lag", SMALL))
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(run.status, proto::RunStatus::Running as i32);
+    assert!(run.loaded);
+    assert!(
+        run.config_toml.contains("max_ahead = 50"),
+        "{}",
+        run.config_toml
+    );
+
+    // A worker over loopback drives the run to its 600-step budget, with evaluation rounds.
+    let (_cancel_tx, cancel) = tokio::sync::watch::channel(false);
+    let report = worker::run_worker(
+        WorkerOptions {
+            server: format!("http://{}", server.grpc_addr),
+            run: "toy".into(),
+            env: "toy-1d".into(),
+            algorithm: "uspc-td3lag".into(),
+            config_toml: String::new(),
+            seed: 7,
+            num_envs: 4,
+            steps: None,
+            worker_id: "w0".into(),
+            worker_index: 0,
+            evaluate: true,
+            token: None,
+        },
+        cancel,
+    )
+    .await
+    .unwrap();
+    assert_eq!(report.steps, 600, "the worker stops exactly at the budget");
+    assert!(report.eval_episodes >= 10, "{report:?}");
+
+    let done = wait_run(&mut c, "toy", |r| {
+        r.status == proto::RunStatus::Stopped as i32
+    })
+    .await;
+    assert_eq!(done.env_steps, 600);
+    assert_eq!(
+        done.updates, 501,
+        "UTD 1 from step 100: the rate limiter's count"
+    );
+    assert_eq!(done.episodes, 600, "toy-1d episodes are one step");
+    assert!(done.eval_episodes >= 10);
+    assert!((0.0..=1.0).contains(&done.violation_rate));
+    assert_eq!(done.lambdas.len(), 1);
+
+    // Act and ScoreAction answer from the final snapshot.
+    let act = c
+        .act(proto::ActRequest {
+            run: "toy".into(),
+            obs: vec![0.2, 0.8, 1.0],
+            explore: false,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(act.actions.len(), 3);
+    assert_eq!(act.model_version, 501);
+    assert!(act.actions.iter().all(|a| (-1.0..=1.0).contains(a)));
+    let score = c
+        .score_action(proto::ScoreRequest {
+            run: "toy".into(),
+            obs: vec![0.2, 0.8],
+            actions: vec![-1.0, 0.0, 1.0, -1.0, 0.0, 1.0],
+            actions_per_obs: 3,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(score.safe.len(), 6);
+    let cs = &score.constraints[0];
+    assert_eq!(cs.surrogate, proto::Surrogate::Ssn as i32);
+    for v in [&cs.ssn, &cs.ucb, &cs.mean, &cs.std] {
+        assert_eq!(v.len(), 6);
+        assert!(v.iter().all(|x| x.is_finite()));
+    }
+    for i in 0..6 {
+        assert!(cs.ucb[i] >= cs.mean[i], "beta >= 0 puts UCB above the mean");
+        assert_eq!(cs.safe[i], cs.ssn[i] <= cs.threshold);
+    }
+
+    // The record: every episode, metrics with the documented keys, checkpoints with replay.
+    let store = server.registry().store().clone();
+    let row = store.get_run_by_name("toy").await.unwrap();
+    assert_eq!(row.episodes, 600);
+    assert_eq!(row.updates, 501);
+    assert_eq!(
+        store
+            .episodes(row.id, 1000, Some(false))
+            .await
+            .unwrap()
+            .len(),
+        600
+    );
+    let metrics = store.metrics(row.id, 100).await.unwrap();
+    assert!(!metrics.is_empty());
+    let m = &metrics[0].values;
+    for key in [
+        "lambdas",
+        "replay_size",
+        "env_steps_per_sec",
+        "reward_loss",
+        "mean_s",
+        "mean_ucb",
+        "mean_std",
+    ] {
+        assert!(m.get(key).is_some(), "metrics lack {key}: {m}");
+    }
+    let ckpts = c
+        .list_checkpoints(proto::RunRef { run: "toy".into() })
+        .await
+        .unwrap()
+        .into_inner()
+        .checkpoints;
+    assert!(
+        ckpts.len() >= 5,
+        "every 100 updates and at the end: {}",
+        ckpts.len()
+    );
+    let last = ckpts.last().unwrap();
+    assert_eq!(last.update_step, 501);
+    assert!(std::path::Path::new(&last.replay_path).exists());
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_algorithm_serves_act_and_score_with_what_it_has() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(dir.path()).await;
+    let mut c = client(&server).await;
+    for (name, algo) in uspc_core::config::Algorithm::ALL {
+        c.create_run(create_req(name, name, SMALL)).await.unwrap();
+        let s = c
+            .score_action(proto::ScoreRequest {
+                run: name.into(),
+                obs: vec![0.5],
+                actions: vec![0.1],
+                actions_per_obs: 1,
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let cs = &s.constraints[0];
+        let want = match algo.surrogate() {
+            uspc_core::config::SurrogateKind::Critic => proto::Surrogate::Critic,
+            uspc_core::config::SurrogateKind::Ucb => proto::Surrogate::Ucb,
+            uspc_core::config::SurrogateKind::Ssn => proto::Surrogate::Ssn,
+        };
+        assert_eq!(cs.surrogate, want as i32, "{name}");
+        assert_eq!(cs.ssn.is_empty(), want != proto::Surrogate::Ssn, "{name}");
+        if want == proto::Surrogate::Critic {
+            assert_eq!(cs.std, vec![0.0], "a single critic has no spread");
+        }
+        let a = c
+            .act(proto::ActRequest {
+                run: name.into(),
+                obs: vec![0.5, 0.1],
+                explore: true,
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        assert_eq!(a.actions.len(), 2);
+        assert_eq!(a.model_version, 0);
+    }
+    let all = c
+        .list_runs(proto::ListRunsRequest {})
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(all.runs.len(), 7);
+    server.shutdown().await.unwrap();
+}
+
+/// Runs a call and asserts its status code, returning the message.
+macro_rules! refused {
+    ($call:expr, $code:expr) => {{
+        let e = $call.await.expect_err("the call must be refused");
+        assert_eq!(e.code(), $code, "{}", e.message());
+        e.message().to_string()
+    }};
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_gets_a_clear_status_and_changes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut opts = options(dir.path());
+    opts.max_message_bytes = 1 << 20;
+    let server = uspc::server::start(opts).await.unwrap();
+    let mut c = client(&server).await;
+    let cfg = SMALL.replace("steps = 600", "steps = 100000");
+    c.create_run(create_req("r", "td3lag", &cfg)).await.unwrap();
+    let good: Vec<_> = (0..5).map(|i| toy_batch("r", "w", i, 0.5, 0.1)).collect();
+    assert_eq!(send_all(&mut c, good).await.unwrap().len(), 5);
+    let before = get_run(&mut c, "r").await;
+    assert_eq!(before.env_steps, 5);
+
+    // Run management.
+    let m = refused!(
+        c.create_run(create_req("r", "td3lag", SMALL)),
+        Code::AlreadyExists
+    );
+    assert!(m.contains("\"r\""), "{m}");
+    refused!(
+        c.create_run(create_req("x", "ppo", SMALL)),
+        Code::InvalidArgument
+    );
+    let m = refused!(
+        c.create_run(create_req("x", "td3lag", "[uspc]\nbeta = -1.0")),
+        Code::InvalidArgument
+    );
+    assert!(m.contains("beta"), "{m}");
+    refused!(
+        c.create_run(create_req("x", "td3lag", "[train]\nbatch_size = 0")),
+        Code::InvalidArgument
+    );
+    let mut wide = create_req("x", "td3lag", "[train]\nbuffer_capacity = 50000000");
+    wide.env.as_mut().unwrap().obs_dim = 60_000;
+    let m = refused!(c.create_run(wide), Code::ResourceExhausted);
+    assert!(m.contains("GiB"), "{m}");
+    let mut nan_box = create_req("x", "td3lag", SMALL);
+    nan_box.env.as_mut().unwrap().act_high = vec![f32::NAN];
+    refused!(c.create_run(nan_box), Code::InvalidArgument);
+    refused!(
+        c.get_run(proto::RunRef { run: "nope".into() }),
+        Code::NotFound
+    );
+    refused!(
+        c.pause_run(proto::RunRef { run: "nope".into() }),
+        Code::NotFound
+    );
+    refused!(
+        c.act(proto::ActRequest {
+            run: "nope".into(),
+            obs: vec![0.5],
+            explore: false
+        }),
+        Code::NotFound
+    );
+
+    // Act and ScoreAction inputs.
+    refused!(
+        c.act(proto::ActRequest {
+            run: "r".into(),
+            obs: vec![],
+            explore: false
+        }),
+        Code::InvalidArgument
+    );
+    refused!(
+        c.act(proto::ActRequest {
+            run: "r".into(),
+            obs: vec![f32::NAN],
+            explore: false
+        }),
+        Code::InvalidArgument
+    );
+    let score = |obs: Vec<f32>, actions: Vec<f32>, k: u32| proto::ScoreRequest {
+        run: "r".into(),
+        obs,
+        actions,
+        actions_per_obs: k,
+    };
+    refused!(
+        c.score_action(score(vec![0.5], vec![0.1, 0.2], 1)),
+        Code::InvalidArgument
+    );
+    refused!(
+        c.score_action(score(vec![0.5], vec![1.5], 1)),
+        Code::InvalidArgument
+    );
+    refused!(
+        c.score_action(score(vec![0.5], vec![f32::INFINITY], 1)),
+        Code::InvalidArgument
+    );
+    // Oversized: 2 MiB of observations against a 1 MiB limit.
+    let m = refused!(
+        c.act(proto::ActRequest {
+            run: "r".into(),
+            obs: vec![0.5; 1 << 19],
+            explore: false
+        }),
+        Code::ResourceExhausted
+    );
+    assert!(m.contains("too large"), "{m}");
+
+    // Transition batches are refused whole: a bad row anywhere applies nothing.
+    let mut nan = toy_batch("r", "w", 100, 0.5, 0.1);
+    nan.episode_id.push(101);
+    nan.obs.push(0.5);
+    nan.action.push(0.2);
+    nan.reward.push(f32::NAN);
+    nan.costs.push(0.0);
+    nan.next_obs.push(0.5);
+    nan.terminated.push(true);
+    nan.truncated.push(false);
+    let mut outside = toy_batch("r", "w", 102, 0.5, 0.1);
+    outside.action = vec![1.5];
+    let mut short = toy_batch("r", "w", 103, 0.5, 0.1);
+    short.next_obs.clear();
+    let mut flags = toy_batch("r", "w", 104, 0.5, 0.1);
+    flags.eval = vec![true, false];
+    let empty = proto::TransitionBatch {
+        run: "r".into(),
+        worker_id: "w".into(),
+        ..Default::default()
+    };
+    let mut no_worker = toy_batch("r", "", 105, 0.5, 0.1);
+    no_worker.worker_id.clear();
+    for (batch, needle) in [
+        (nan, "reward[1]"),
+        (outside, "outside the action box"),
+        (short, "next_obs"),
+        (flags, "eval"),
+        (empty, "no transitions"),
+        (no_worker, "worker_id"),
+    ] {
+        let e = send_all(&mut c, vec![batch]).await.unwrap_err();
+        assert_eq!(e.code(), Code::InvalidArgument, "{}", e.message());
+        assert!(
+            e.message().contains(needle),
+            "{} lacks {needle}",
+            e.message()
+        );
+    }
+    let e = send_all(&mut c, vec![toy_batch("nope", "w", 1, 0.5, 0.1)])
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::NotFound);
+    // A stream that switches runs mid-way is refused at the switch; the first batch stands.
+    c.create_run(create_req("other", "td3lag", &cfg))
+        .await
+        .unwrap();
+    let e = send_all(
+        &mut c,
+        vec![
+            toy_batch("r", "w", 200, 0.5, 0.1),
+            toy_batch("other", "w", 201, 0.5, 0.1),
+        ],
+    )
+    .await
+    .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument);
+    // An oversized batch is RESOURCE_EXHAUSTED on the stream too.
+    let mut big = toy_batch("r", "w", 300, 0.5, 0.1);
+    big.obs = vec![0.5; 1 << 19];
+    let e = send_all(&mut c, vec![big]).await.unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{}", e.message());
+
+    let after = get_run(&mut c, "r").await;
+    assert_eq!(
+        after.env_steps, 6,
+        "only the good batch of the switching stream counted"
+    );
+    assert_eq!(after.episodes, 6);
+    let store = Store::open(dir.path().join("uspc.db")).await.unwrap();
+    let row = store.get_run_by_name("r").await.unwrap();
+    assert_eq!(store.episodes(row.id, 100, None).await.unwrap().len(), 6);
+    assert_eq!(
+        store.list_runs().await.unwrap().len(),
+        2,
+        "no refused run was created"
+    );
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pause_refuses_transitions_resume_takes_them_and_stop_ends_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(dir.path()).await;
+    let mut c = client(&server).await;
+    c.create_run(create_req("p", "uspc-td3lag", SMALL))
+        .await
+        .unwrap();
+    let paused = c
+        .pause_run(proto::RunRef { run: "p".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(paused.status, proto::RunStatus::Paused as i32);
+    let e = send_all(&mut c, vec![toy_batch("p", "w", 1, 0.5, 0.1)])
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::FailedPrecondition);
+    assert!(e.message().contains("paused"), "{}", e.message());
+    // Queries keep answering while paused.
+    c.act(proto::ActRequest {
+        run: "p".into(),
+        obs: vec![0.5],
+        explore: true,
+    })
+    .await
+    .unwrap();
+    let store = Store::open(dir.path().join("uspc.db")).await.unwrap();
+    assert_eq!(
+        store.get_run_by_name("p").await.unwrap().status.as_str(),
+        "paused"
+    );
+
+    let resumed = c
+        .resume_run(proto::RunRef { run: "p".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(resumed.status, proto::RunStatus::Running as i32);
+    send_all(&mut c, vec![toy_batch("p", "w", 1, 0.5, 0.1)])
+        .await
+        .unwrap();
+    let ck = c
+        .checkpoint(proto::RunRef { run: "p".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(ck.env_step, 1);
+    assert!(ck.bytes > 0);
+
+    // WatchRun reports progress, and ends when the run stops.
+    let mut watch = c
+        .watch_run(proto::WatchRunRequest {
+            run: "p".into(),
+            interval_ms: 50,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let first = watch.message().await.unwrap().unwrap();
+    assert_eq!(first.env_steps, 1);
+    assert_eq!(first.episodes, 1);
+    let stopped = c
+        .stop_run(proto::RunRef { run: "p".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(stopped.status, proto::RunStatus::Stopped as i32);
+    let mut last = first;
+    while let Some(p) = tokio::time::timeout(Duration::from_secs(10), watch.message())
+        .await
+        .expect("watch ends")
+        .unwrap()
+    {
+        last = p;
+    }
+    assert_eq!(last.status, proto::RunStatus::Stopped as i32);
+    refused!(
+        c.resume_run(proto::RunRef { run: "p".into() }),
+        Code::FailedPrecondition
+    );
+    let e = send_all(&mut c, vec![toy_batch("p", "w", 2, 0.5, 0.1)])
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::FailedPrecondition);
+    // A stopped run's last policy still answers.
+    c.act(proto::ActRequest {
+        run: "p".into(),
+        obs: vec![0.5],
+        explore: false,
+    })
+    .await
+    .unwrap();
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn queries_are_answered_while_the_learner_is_in_a_long_update() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(dir.path()).await;
+    let mut c = client(&server).await;
+    // The paper's sizes: an update (~0.1 s) takes far longer than a query (~1 ms).
+    let heavy = "[train]
+steps = 100000
+start_steps = 10
+update_after = 10
+batch_size = 256
+max_ahead = 100000
+[td3]
+hidden = [256, 256]
+[uspc]
+ssn_hidden = [256, 256]
+ensemble_size = 6
+k_loc = 32
+k_glob = 32
+";
+    c.create_run(create_req("busy", "uspc-td3lag", heavy))
+        .await
+        .unwrap();
+    let batches: Vec<_> = (0..200)
+        .map(|i| toy_batch("busy", "w", i, 0.5, 0.1))
+        .collect();
+    send_all(&mut c, batches).await.unwrap();
+    // The learner now owes ~190 slow updates.
+    let mut versions = std::collections::BTreeSet::new();
+    for _ in 0..40 {
+        let a = c
+            .act(proto::ActRequest {
+                run: "busy".into(),
+                obs: vec![0.5; 8],
+                explore: false,
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        let s = c
+            .score_action(proto::ScoreRequest {
+                run: "busy".into(),
+                obs: vec![0.5; 8],
+                actions: vec![0.0; 8],
+                actions_per_obs: 1,
+            })
+            .await
+            .unwrap()
+            .into_inner();
+        versions.insert(a.model_version);
+        versions.insert(s.model_version);
+    }
+    let run = get_run(&mut c, "busy").await;
+    assert!(
+        run.updates < 190,
+        "the learner is still busy: {}",
+        run.updates
+    );
+    // 80 answers came from far fewer model versions: no query waited for an update.
+    assert!(
+        versions.len() < 40,
+        "{} versions for 80 queries",
+        versions.len()
+    );
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn with_a_token_every_call_but_health_needs_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut opts = options(dir.path());
+    opts.token = Some("s3cret".into());
+    let server = uspc::server::start(opts).await.unwrap();
+    let url = format!("http://{}", server.grpc_addr);
+    let mut anon = worker::connect(&url, None).await.unwrap();
+    let m = refused!(
+        anon.list_runs(proto::ListRunsRequest {}),
+        Code::Unauthenticated
+    );
+    assert!(m.contains("Bearer"), "{m}");
+    let mut wrong = worker::connect(&url, Some("guess")).await.unwrap();
+    refused!(
+        wrong.list_runs(proto::ListRunsRequest {}),
+        Code::Unauthenticated
+    );
+    let mut ok = worker::connect(&url, Some("s3cret")).await.unwrap();
+    ok.create_run(create_req("t", "td3", SMALL)).await.unwrap();
+    let e = send_all(&mut anon, vec![toy_batch("t", "w", 1, 0.5, 0.1)])
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::Unauthenticated);
+
+    let channel = tonic::transport::Endpoint::from_shared(url)
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let h = health
+        .check(tonic_health::pb::HealthCheckRequest {
+            service: "uspc.v1.Uspc".into(),
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(
+        h.status,
+        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+    );
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reflection_lists_the_services_for_grpcurl() {
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(dir.path()).await;
+    let channel = tonic::transport::Endpoint::from_shared(format!("http://{}", server.grpc_addr))
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut refl = ServerReflectionClient::new(channel);
+    let req = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut resp = refl
+        .server_reflection_info(tokio_stream::iter([req]))
+        .await
+        .unwrap()
+        .into_inner();
+    let msg = resp.message().await.unwrap().unwrap();
+    let Some(MessageResponse::ListServicesResponse(list)) = msg.message_response else {
+        panic!("unexpected reflection answer");
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(names.contains(&"uspc.v1.Uspc".to_string()), "{names:?}");
+    assert!(
+        names.contains(&"grpc.health.v1.Health".to_string()),
+        "{names:?}"
+    );
+    server.shutdown().await.unwrap();
+}
