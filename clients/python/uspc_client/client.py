@@ -1,0 +1,624 @@
+"""The client library: the calls a user embeds in their own environment loop.
+
+    client = UspcClient("127.0.0.1:50051")
+    client.create_run("my-run", "uspc-td3lag", env_spec_from_spaces(env.observation_space,
+                      env.action_space, num_costs=1, cost_limits=[25.0], episode_len=500))
+    actions, version = client.act(obs_batch, explore=True)
+    client.log_transitions(episode_id, obs, actions, reward, costs, next_obs, terminated, truncated)
+    client.close()
+
+Arrays are cast to float32 and flattened row-major, as the API wants. Transitions are buffered
+into columnar `TransitionBatch`es and streamed by one background thread over the
+bidirectional `StreamTransitions` call; its acks are consumed there, and an error the server
+ended the stream with is raised by the next `log_transitions`, `flush` or `close`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import queue
+import threading
+import time
+from typing import Any, Iterator, Sequence
+
+import grpc
+import numpy as np
+
+from ._proto.uspc.v1 import uspc_pb2 as pb
+from ._proto.uspc.v1 import uspc_pb2_grpc as pb_grpc
+
+__all__ = [
+    "UspcClient",
+    "UspcError",
+    "StreamError",
+    "ScoreResult",
+    "env_spec_from_spaces",
+    "pb",
+]
+
+# Big enough for a few thousand transitions of a 100-dim observation in one message.
+_MAX_MESSAGE = 64 * 1024 * 1024
+_CHANNEL_OPTIONS = [
+    ("grpc.max_send_message_length", _MAX_MESSAGE),
+    ("grpc.max_receive_message_length", _MAX_MESSAGE),
+    ("grpc.keepalive_time_ms", 30_000),
+    ("grpc.keepalive_timeout_ms", 10_000),
+]
+
+
+class UspcError(RuntimeError):
+    """A client-side error: misuse, or a server reply that does not fit the run."""
+
+
+class StreamError(UspcError):
+    """The transition stream ended with an error status; nothing of the failed batch was applied.
+
+    `code` is the `grpc.StatusCode` (UNAVAILABLE when the server went away, FAILED_PRECONDITION
+    when the run is paused, INVALID_ARGUMENT for a refused batch, ...)."""
+
+    def __init__(self, code: grpc.StatusCode | None, details: str, unacked: int = 0):
+        name = code.name if code is not None else "UNKNOWN"
+        super().__init__(f"transition stream failed: {name}: {details} ({unacked} batch(es) unacknowledged)")
+        self.code = code
+        self.details = details
+        self.unacked = unacked
+
+
+def _flat32(x: Any) -> np.ndarray:
+    return np.ascontiguousarray(np.asarray(x, dtype=np.float32).reshape(-1))
+
+
+def _space_name(space: Any) -> str:
+    return type(space).__name__
+
+
+def env_spec_from_spaces(
+    obs_space: Any,
+    act_space: Any,
+    num_costs: int = 1,
+    cost_limits: Sequence[float] | float = 25.0,
+    episode_len: int = 1000,
+    name: str = "",
+) -> pb.EnvSpec:
+    """Builds the run's `EnvSpec` from Gymnasium spaces.
+
+    Only `Box` spaces are supported (observations of any shape are flattened; actions must be a
+    finite box with low < high). A scalar `cost_limits` applies to every constraint."""
+    for what, space in (("observation", obs_space), ("action", act_space)):
+        if _space_name(space) != "Box" or not hasattr(space, "low") or not hasattr(space, "shape"):
+            raise UspcError(
+                f"uspc supports Box {what} spaces only, got {space!r}; flatten or wrap the "
+                f"environment (e.g. gymnasium.wrappers.FlattenObservation) first"
+            )
+    obs_dim = int(np.prod(obs_space.shape, dtype=np.int64))
+    if obs_dim <= 0:
+        raise UspcError(f"observation space {obs_space!r} is empty")
+    low = np.asarray(act_space.low, dtype=np.float64).reshape(-1)
+    high = np.asarray(act_space.high, dtype=np.float64).reshape(-1)
+    if low.size == 0:
+        raise UspcError(f"action space {act_space!r} is empty")
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        raise UspcError(f"action space {act_space!r} must be bounded (finite low and high)")
+    if not np.all(low < high):
+        raise UspcError(f"action space {act_space!r} needs low < high in every dimension")
+    if num_costs < 1:
+        raise UspcError("num_costs must be at least 1")
+    if np.isscalar(cost_limits):
+        limits = [float(cost_limits)] * num_costs  # type: ignore[arg-type]
+    else:
+        limits = [float(c) for c in cost_limits]  # type: ignore[union-attr]
+    if len(limits) != num_costs:
+        raise UspcError(f"{len(limits)} cost limits given for {num_costs} constraint(s)")
+    if episode_len is None or int(episode_len) < 1:
+        raise UspcError("episode_len must be a positive integer (the environment's time limit)")
+    return pb.EnvSpec(
+        name=name,
+        obs_dim=obs_dim,
+        act_low=low.astype(np.float32).tolist(),
+        act_high=high.astype(np.float32).tolist(),
+        num_costs=int(num_costs),
+        cost_limits=limits,
+        episode_len=int(episode_len),
+    )
+
+
+@dataclasses.dataclass
+class ScoreResult:
+    """`ScoreAction`'s answer, every array shaped (N, K).
+
+    `constraints[j]` is a dict with `surrogate` (str: CRITIC, UCB or SSN), `ssn` (None unless
+    SSN), `ucb`, `mean`, `std`, `safe` and `threshold` (float)."""
+
+    constraints: list[dict[str, Any]]
+    safe: np.ndarray
+    model_version: int
+
+    def __getitem__(self, j: int) -> dict[str, Any]:
+        return self.constraints[j]
+
+    def __len__(self) -> int:
+        return len(self.constraints)
+
+
+class _Buffer:
+    """Columnar transition buffer of one worker."""
+
+    def __init__(self) -> None:
+        self.clear()
+
+    def clear(self) -> None:
+        self.episode_id: list[int] = []
+        self.obs: list[np.ndarray] = []
+        self.action: list[np.ndarray] = []
+        self.reward: list[np.ndarray] = []
+        self.costs: list[np.ndarray] = []
+        self.next_obs: list[np.ndarray] = []
+        self.terminated: list[bool] = []
+        self.truncated: list[bool] = []
+        self.eval: list[bool] = []
+        self.started: float | None = None
+
+    def __len__(self) -> int:
+        return len(self.episode_id)
+
+    def to_batch(self, run: str, worker_id: str) -> pb.TransitionBatch:
+        any_eval = any(self.eval)
+        return pb.TransitionBatch(
+            run=run,
+            worker_id=worker_id,
+            episode_id=self.episode_id,
+            obs=np.concatenate(self.obs).tolist(),
+            action=np.concatenate(self.action).tolist(),
+            reward=np.concatenate(self.reward).tolist(),
+            costs=np.concatenate(self.costs).tolist(),
+            next_obs=np.concatenate(self.next_obs).tolist(),
+            terminated=self.terminated,
+            truncated=self.truncated,
+            eval=self.eval if any_eval else [],
+        )
+
+
+_END = object()
+
+
+class _Streamer:
+    """One `StreamTransitions` call fed from a bounded queue by a background thread."""
+
+    def __init__(self, stub: pb_grpc.UspcStub, metadata: Sequence[tuple[str, str]], max_in_flight: int):
+        self._outbox: queue.Queue[Any] = queue.Queue(maxsize=max_in_flight)
+        self._cond = threading.Condition()
+        self.sent = 0
+        self.acked = 0
+        self.accepted = 0
+        self.last_ack: pb.TransitionAck | None = None
+        self.done = False
+        self.error: StreamError | None = None
+        self.finished = False
+        self._call = stub.StreamTransitions(self._requests(), metadata=metadata)
+        self._thread = threading.Thread(target=self._read_acks, name="uspc-stream", daemon=True)
+        self._thread.start()
+
+    def _requests(self) -> Iterator[pb.TransitionBatch]:
+        while True:
+            item = self._outbox.get()
+            if item is _END:
+                return
+            yield item
+
+    def _read_acks(self) -> None:
+        try:
+            for ack in self._call:
+                with self._cond:
+                    self.acked += 1
+                    self.accepted += ack.accepted
+                    self.last_ack = ack
+                    if ack.done:
+                        self.done = True
+                    self._cond.notify_all()
+        except grpc.RpcError as err:
+            code = err.code() if hasattr(err, "code") else None
+            details = err.details() if hasattr(err, "details") else str(err)
+            with self._cond:
+                if code != grpc.StatusCode.CANCELLED or not self.finished:
+                    self.error = StreamError(code, details or "", self.sent - self.acked)
+        except Exception as err:  # noqa: BLE001 - surfaced to the caller
+            with self._cond:
+                self.error = StreamError(None, repr(err), self.sent - self.acked)
+        finally:
+            with self._cond:
+                if self.error is None and self.acked < self.sent and not self.finished:
+                    self.error = StreamError(
+                        grpc.StatusCode.UNAVAILABLE, "stream ended before every batch was acknowledged",
+                        self.sent - self.acked,
+                    )
+                self.finished = True
+                self._cond.notify_all()
+            # Unblock a producer waiting on a full queue, and gRPC's thread reading requests.
+            self._drain()
+            try:
+                self._outbox.put_nowait(_END)
+            except queue.Full:
+                pass
+
+    def _drain(self) -> None:
+        try:
+            while True:
+                self._outbox.get_nowait()
+        except queue.Empty:
+            pass
+
+    def check(self) -> None:
+        with self._cond:
+            if self.error is not None:
+                raise self.error
+
+    def send(self, batch: pb.TransitionBatch) -> None:
+        with self._cond:
+            self.sent += 1
+        while True:
+            self.check()
+            if self.finished:
+                raise StreamError(grpc.StatusCode.UNAVAILABLE, "stream is closed", self.sent - self.acked)
+            try:
+                # Blocks while the server applies back-pressure (the queue is bounded).
+                self._outbox.put(batch, timeout=0.2)
+                return
+            except queue.Full:
+                continue
+
+    def wait_acked(self, timeout: float | None) -> bool:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            while self.acked < self.sent and self.error is None and not self.finished:
+                remaining = None if deadline is None else deadline - time.monotonic()
+                if remaining is not None and remaining <= 0:
+                    return False
+                self._cond.wait(timeout=remaining if remaining is not None else 1.0)
+            if self.error is not None:
+                raise self.error
+            return self.acked >= self.sent
+
+    def end(self, timeout: float | None) -> None:
+        try:
+            self._outbox.put(_END, timeout=timeout if timeout is not None else 5.0)
+        except queue.Full:
+            pass
+        self._thread.join(timeout=timeout)
+        if self._thread.is_alive():
+            self.cancel()
+
+    def cancel(self) -> None:
+        with self._cond:
+            self.finished = True
+        self._call.cancel()
+        self._drain()
+        self._thread.join(timeout=5.0)
+
+
+class UspcClient:
+    """A connection to a uspc server, bound to one run once `create_run` or `attach` was called.
+
+    `server` is `host:port`; `token` adds `authorization: Bearer <token>` to every call.
+    `batch_size` transitions (or `flush_interval` seconds of them) make one streamed batch; at
+    most `max_in_flight` batches wait for the server, after which `log_transitions` blocks (the
+    server's back-pressure)."""
+
+    def __init__(
+        self,
+        server: str,
+        token: str | None = None,
+        *,
+        worker_id: str | None = None,
+        batch_size: int = 256,
+        flush_interval: float = 1.0,
+        max_in_flight: int = 8,
+        timeout: float = 30.0,
+    ):
+        if batch_size < 1:
+            raise UspcError("batch_size must be at least 1")
+        self.server = server
+        self.timeout = timeout
+        self.batch_size = int(batch_size)
+        self.flush_interval = float(flush_interval)
+        self.max_in_flight = int(max_in_flight)
+        if worker_id is None:
+            import os
+            import socket
+
+            worker_id = f"{socket.gethostname()}-{os.getpid()}"
+        self.worker_id = worker_id
+        self._metadata: tuple[tuple[str, str], ...] = (
+            (("authorization", f"Bearer {token}"),) if token else ()
+        )
+        self._channel = grpc.insecure_channel(server, options=_CHANNEL_OPTIONS)
+        self.stub = pb_grpc.UspcStub(self._channel)
+        self.run: pb.Run | None = None
+        self._buffer = _Buffer()
+        self._streamer: _Streamer | None = None
+        self._lock = threading.RLock()
+        self._closed = False
+        self.batches_sent = 0
+
+    # ----- runs -------------------------------------------------------------------------------
+
+    def wait_ready(self, timeout: float = 30.0) -> None:
+        """Waits until the channel connects (raises grpc.FutureTimeoutError otherwise)."""
+        grpc.channel_ready_future(self._channel).result(timeout=timeout)
+
+    def _bind(self, run: pb.Run) -> pb.Run:
+        self.run = run
+        return run
+
+    def create_run(
+        self,
+        name: str,
+        algorithm: str,
+        env_spec: pb.EnvSpec,
+        config_toml: str = "",
+        seed: int | None = None,
+        get_if_exists: bool = True,
+    ) -> pb.Run:
+        """Creates the run (or, with `get_if_exists`, attaches to the existing one) and binds
+        this client to it."""
+        req = pb.CreateRunRequest(
+            name=name,
+            algorithm=algorithm,
+            env=env_spec,
+            config_toml=config_toml,
+            get_if_exists=get_if_exists,
+        )
+        if seed is not None:
+            req.seed = int(seed)
+        return self._bind(self.stub.CreateRun(req, metadata=self._metadata, timeout=self.timeout))
+
+    def get_run(self, name: str | None = None) -> pb.Run:
+        """The run's current state (this client's run when `name` is None)."""
+        return self.stub.GetRun(pb.RunRef(run=self._run_name(name)), metadata=self._metadata, timeout=self.timeout)
+
+    def attach(self, name: str) -> pb.Run:
+        """Binds this client to an existing run."""
+        return self._bind(self.get_run(name))
+
+    def list_runs(self) -> list[pb.Run]:
+        return list(self.stub.ListRuns(pb.ListRunsRequest(), metadata=self._metadata, timeout=self.timeout).runs)
+
+    def pause_run(self, name: str | None = None) -> pb.Run:
+        return self.stub.PauseRun(pb.RunRef(run=self._run_name(name)), metadata=self._metadata, timeout=self.timeout)
+
+    def resume_run(self, name: str | None = None) -> pb.Run:
+        return self.stub.ResumeRun(pb.RunRef(run=self._run_name(name)), metadata=self._metadata, timeout=self.timeout)
+
+    def stop_run(self, name: str | None = None) -> pb.Run:
+        return self.stub.StopRun(pb.RunRef(run=self._run_name(name)), metadata=self._metadata, timeout=self.timeout)
+
+    def checkpoint(self, name: str | None = None) -> pb.CheckpointInfo:
+        return self.stub.Checkpoint(pb.RunRef(run=self._run_name(name)), metadata=self._metadata, timeout=self.timeout)
+
+    def watch(self, name: str | None = None, interval_ms: int = 1000) -> Iterator[pb.Progress]:
+        return self.stub.WatchRun(
+            pb.WatchRunRequest(run=self._run_name(name), interval_ms=interval_ms), metadata=self._metadata
+        )
+
+    def _run_name(self, name: str | None) -> str:
+        if name is not None:
+            return name
+        if self.run is None:
+            raise UspcError("no run: call create_run() or attach() first")
+        return self.run.name
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self._env().obs_dim)
+
+    @property
+    def act_dim(self) -> int:
+        return len(self._env().act_low)
+
+    @property
+    def num_costs(self) -> int:
+        return int(self._env().num_costs)
+
+    def _env(self) -> pb.EnvSpec:
+        if self.run is None:
+            raise UspcError("no run: call create_run() or attach() first")
+        return self.run.env
+
+    # ----- queries ----------------------------------------------------------------------------
+
+    def _obs_matrix(self, obs: Any) -> tuple[np.ndarray, bool]:
+        arr = np.asarray(obs, dtype=np.float32)
+        d = self.obs_dim
+        if arr.size == d and (arr.ndim <= 1 or arr.shape == (d,)):
+            return arr.reshape(1, d), True
+        if arr.size % d != 0:
+            raise UspcError(f"observations of shape {arr.shape} do not split into rows of obs_dim={d}")
+        return arr.reshape(-1, d), False
+
+    def act(self, obs_batch: Any, explore: bool = True) -> tuple[np.ndarray, int]:
+        """Actions for N observations: returns (actions (N, act_dim) float32, model_version).
+        A single observation (shape (obs_dim,)) gives a single action (shape (act_dim,))."""
+        obs, single = self._obs_matrix(obs_batch)
+        resp = self.stub.Act(
+            pb.ActRequest(run=self._run_name(None), obs=obs.reshape(-1).tolist(), explore=bool(explore)),
+            metadata=self._metadata,
+            timeout=self.timeout,
+        )
+        actions = np.asarray(resp.actions, dtype=np.float32)
+        n, a = obs.shape[0], self.act_dim
+        if actions.size != n * a:
+            raise UspcError(f"server returned {actions.size} action values for {n} x {a}")
+        actions = actions.reshape(n, a)
+        return (actions[0] if single else actions), int(resp.model_version)
+
+    def score(self, obs: Any, actions: Any) -> ScoreResult:
+        """Scores K candidate actions per observation with the run's safety surrogate.
+
+        `obs` is (N, obs_dim); `actions` is (N, K, act_dim), or (N, act_dim) for K = 1."""
+        o, _ = self._obs_matrix(obs)
+        n, a = o.shape[0], self.act_dim
+        acts = np.asarray(actions, dtype=np.float32)
+        if acts.size % (n * a) != 0 or acts.size == 0:
+            raise UspcError(f"actions of shape {acts.shape} do not fit {n} observations x K x act_dim={a}")
+        k = acts.size // (n * a)
+        resp = self.stub.ScoreAction(
+            pb.ScoreRequest(
+                run=self._run_name(None),
+                obs=o.reshape(-1).tolist(),
+                actions=acts.reshape(-1).tolist(),
+                actions_per_obs=k,
+            ),
+            metadata=self._metadata,
+            timeout=self.timeout,
+        )
+
+        def shaped(values: Any, dtype: Any) -> np.ndarray:
+            arr = np.asarray(values, dtype=dtype)
+            return arr.reshape(n, k) if arr.size == n * k else arr
+
+        constraints = []
+        for c in resp.constraints:
+            constraints.append(
+                {
+                    "surrogate": pb.Surrogate.Name(c.surrogate).removeprefix("SURROGATE_"),
+                    "ssn": shaped(c.ssn, np.float32) if len(c.ssn) else None,
+                    "ucb": shaped(c.ucb, np.float32),
+                    "mean": shaped(c.mean, np.float32),
+                    "std": shaped(c.std, np.float32),
+                    "threshold": float(c.threshold),
+                    "safe": shaped(c.safe, bool),
+                }
+            )
+        return ScoreResult(constraints, shaped(resp.safe, bool), int(resp.model_version))
+
+    # ----- transitions ------------------------------------------------------------------------
+
+    def log_transitions(
+        self,
+        episode_id: Any,
+        obs: Any,
+        action: Any,
+        reward: Any,
+        costs: Any,
+        next_obs: Any,
+        terminated: Any,
+        truncated: Any,
+        eval: Any = False,  # noqa: A002 - the API's name
+    ) -> None:
+        """Buffers N transitions (N = len(episode_id); a scalar episode_id means one).
+
+        `obs`/`next_obs` hold N * obs_dim values, `action` N * act_dim, `costs` N * num_costs;
+        `reward`, `terminated`, `truncated` and `eval` N values (or a scalar for all). A full
+        buffer is handed to the streaming thread; an error the stream ended with is raised here."""
+        if self._closed:
+            raise UspcError("client is closed")
+        ids = np.atleast_1d(np.asarray(episode_id, dtype=np.uint64)).reshape(-1)
+        n = ids.size
+        d, a, c = self.obs_dim, self.act_dim, self.num_costs
+        cols = {
+            "obs": (_flat32(obs), n * d),
+            "action": (_flat32(action), n * a),
+            "next_obs": (_flat32(next_obs), n * d),
+            "costs": (_flat32(costs), n * c),
+            "reward": (_flat32(reward), n),
+        }
+        for key, (arr, want) in cols.items():
+            if arr.size != want:
+                raise UspcError(f"{key}: {arr.size} values for {n} transition(s), expected {want}")
+
+        def flags(x: Any, key: str) -> list[bool]:
+            f = np.atleast_1d(np.asarray(x, dtype=bool)).reshape(-1)
+            if f.size == 1 and n != 1:
+                f = np.repeat(f, n)
+            if f.size != n:
+                raise UspcError(f"{key}: {f.size} flags for {n} transition(s)")
+            return f.tolist()
+
+        term, trunc, ev = flags(terminated, "terminated"), flags(truncated, "truncated"), flags(eval, "eval")
+        with self._lock:
+            self._check_stream()
+            buf = self._buffer
+            if buf.started is None:
+                buf.started = time.monotonic()
+            buf.episode_id.extend(int(i) for i in ids)
+            buf.obs.append(cols["obs"][0])
+            buf.action.append(cols["action"][0])
+            buf.next_obs.append(cols["next_obs"][0])
+            buf.costs.append(cols["costs"][0])
+            buf.reward.append(cols["reward"][0])
+            buf.terminated.extend(term)
+            buf.truncated.extend(trunc)
+            buf.eval.extend(ev)
+            if len(buf) >= self.batch_size or time.monotonic() - buf.started >= self.flush_interval:
+                self._send_buffer()
+
+    def _check_stream(self) -> None:
+        if self._streamer is not None:
+            self._streamer.check()
+
+    def _send_buffer(self) -> None:
+        if len(self._buffer) == 0:
+            return
+        batch = self._buffer.to_batch(self._run_name(None), self.worker_id)
+        self._buffer.clear()
+        if self._streamer is None or self._streamer.finished:
+            self._streamer = _Streamer(self.stub, self._metadata, self.max_in_flight)
+        self._streamer.send(batch)
+        self.batches_sent += 1
+
+    @property
+    def buffered(self) -> int:
+        """Transitions buffered and not yet handed to the stream."""
+        return len(self._buffer)
+
+    @property
+    def done(self) -> bool:
+        """The server acknowledged a batch with done=true (the run reached its step budget)."""
+        return self._streamer is not None and self._streamer.done
+
+    @property
+    def last_ack(self) -> pb.TransitionAck | None:
+        return None if self._streamer is None else self._streamer.last_ack
+
+    def flush(self, timeout: float | None = 60.0) -> bool:
+        """Sends what is buffered and waits until every batch sent is acknowledged. Returns
+        False on time-out; raises the stream's error."""
+        with self._lock:
+            self._check_stream()
+            self._send_buffer()
+            streamer = self._streamer
+        if streamer is None:
+            return True
+        return streamer.wait_acked(timeout)
+
+    def reset_stream(self) -> int:
+        """Drops the buffered transitions and the current stream (after an error), so the next
+        `log_transitions` opens a new one. Returns the number of transitions dropped."""
+        with self._lock:
+            dropped = len(self._buffer)
+            self._buffer.clear()
+            if self._streamer is not None:
+                self._streamer.cancel()
+                self._streamer = None
+            return dropped
+
+    def close(self, timeout: float | None = 30.0) -> None:
+        """Flushes, ends the stream and closes the channel. Idempotent."""
+        if self._closed:
+            return
+        try:
+            if self._streamer is not None and self._streamer.error is None:
+                self.flush(timeout)
+        finally:
+            self._closed = True
+            if self._streamer is not None:
+                if self._streamer.error is None:
+                    self._streamer.end(timeout)
+                else:
+                    self._streamer.cancel()
+            self._channel.close()
+
+    def __enter__(self) -> "UspcClient":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

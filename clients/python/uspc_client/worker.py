@@ -1,0 +1,446 @@
+"""`uspc-worker`: attaches a Gymnasium / Safety-Gymnasium environment to a uspc run.
+
+    uspc-worker --server 127.0.0.1:50051 --run circle --env SafetyPointCircle1-v0 --num-envs 8
+
+Creates the run from the environment's spaces if it does not exist (else attaches to it), runs
+N environments with one batched Act call per step, streams the transitions (terminated and
+truncated passed through unchanged), runs deterministic evaluation episodes every
+`--eval-every` steps, reconnects with exponential back-off when the server goes away, waits
+while the run is paused, stops when the server says the run is done or after `--steps`, and
+exits 0 on Ctrl-C after flushing what it has.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+from collections import deque
+from typing import Any, Sequence
+
+import grpc
+import numpy as np
+
+from .client import StreamError, UspcClient, UspcError, env_spec_from_spaces, pb
+from .envs import CostReader, EnvError, EnvPool
+
+log = logging.getLogger("uspc-worker")
+
+# Errors worth waiting out: the server restarting or not up yet.
+_TRANSIENT = {grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED}
+
+
+class Fatal(RuntimeError):
+    pass
+
+
+def _code(err: BaseException) -> grpc.StatusCode | None:
+    if isinstance(err, StreamError):
+        return err.code
+    if isinstance(err, grpc.RpcError) and hasattr(err, "code"):
+        return err.code()
+    return None
+
+
+def _details(err: BaseException) -> str:
+    if isinstance(err, grpc.RpcError) and hasattr(err, "details"):
+        return f"{err.code().name}: {err.details()}"
+    return str(err)
+
+
+class _EnvState:
+    __slots__ = ("obs", "busy", "episode_id", "eval", "ret", "cost", "length")
+
+    def __init__(self) -> None:
+        self.obs: np.ndarray | None = None
+        self.busy: str | None = None  # "reset" while a reset runs in the background
+        self.episode_id = 0
+        self.eval = False
+        self.ret = 0.0
+        self.cost = 0.0
+        self.length = 0
+
+
+class Worker:
+    def __init__(self, args: argparse.Namespace):
+        self.args = args
+        self.stop = threading.Event()
+        self.worker_id = args.worker_id or f"{socket.gethostname()}-{os.getpid()}"
+        self.steps = 0  # training transitions logged by this worker
+        self.eval_steps = 0
+        self.episodes = 0
+        self.eval_episodes_done = 0
+        self.eval_pending = 0
+        self.next_eval = args.eval_every if args.eval_every > 0 else None
+        self._counters = [0] * args.num_envs
+        self.recent: deque[tuple[float, float]] = deque(maxlen=10)
+        self.recent_eval: deque[tuple[float, float]] = deque(maxlen=10)
+        self.pool: EnvPool | None = None
+        self.client: UspcClient | None = None
+        self.reconnects = 0
+        self.done_by_server = False
+
+    # ----- set-up -----------------------------------------------------------------------------
+
+    def _config_toml(self) -> str:
+        if not self.args.config:
+            return ""
+        with open(self.args.config, encoding="utf-8") as f:
+            return f.read()
+
+    def _env_spec(self) -> pb.EnvSpec:
+        pool = self.pool
+        assert pool is not None
+        episode_len = self.args.episode_len or pool.max_episode_steps
+        if not episode_len:
+            raise Fatal(f"{self.args.env} has no time limit (spec.max_episode_steps); pass --episode-len")
+        limits = self.args.cost_limit if self.args.cost_limit else [25.0]
+        if len(limits) == 1 and self.args.num_costs > 1:
+            limits = limits * self.args.num_costs
+        return env_spec_from_spaces(
+            pool.observation_space,
+            pool.action_space,
+            num_costs=self.args.num_costs,
+            cost_limits=limits,
+            episode_len=int(episode_len),
+            name=self.args.env,
+        )
+
+    def _connect(self) -> None:
+        """(Re)creates the client and creates or attaches to the run."""
+        if self.client is not None:
+            try:
+                self.client.reset_stream()
+                self.client.close(timeout=1.0)
+            except Exception:  # noqa: BLE001 - the old connection is being dropped
+                pass
+        self.client = UspcClient(
+            self.args.server,
+            token=self.args.token,
+            worker_id=self.worker_id,
+            batch_size=self.args.batch_size,
+            flush_interval=self.args.flush_interval,
+        )
+        spec = self._env_spec()
+        run = self.client.create_run(
+            self.args.run,
+            self.args.algo,
+            spec,
+            config_toml=self._config_toml(),
+            seed=self.args.seed,
+            get_if_exists=True,
+        )
+        env = run.env
+        if env.obs_dim != spec.obs_dim or len(env.act_low) != len(spec.act_low) or env.num_costs != spec.num_costs:
+            raise Fatal(
+                f"run {run.name!r} exists with obs_dim={env.obs_dim}, act_dim={len(env.act_low)}, "
+                f"num_costs={env.num_costs}; {self.args.env} has obs_dim={spec.obs_dim}, "
+                f"act_dim={len(spec.act_low)}, num_costs={spec.num_costs}"
+            )
+        self.act_low = np.asarray(env.act_low, dtype=np.float32)
+        self.act_high = np.asarray(env.act_high, dtype=np.float32)
+        log.info(
+            "run %s (id %d, %s, status %s): env_steps=%d updates=%d; worker %s",
+            run.name, run.id, run.algorithm, pb.RunStatus.Name(run.status), run.env_steps, run.updates, self.worker_id,
+        )
+        if run.status in (pb.RUN_STATUS_STOPPED, pb.RUN_STATUS_FAILED):
+            raise Fatal(f"run {run.name!r} is {pb.RunStatus.Name(run.status)} {run.error}".rstrip())
+
+    def _connect_with_backoff(self, reason: str) -> None:
+        delay = self.args.backoff_initial
+        deadline = time.monotonic() + self.args.reconnect_timeout
+        attempt = 0
+        while not self.stop.is_set():
+            attempt += 1
+            try:
+                self._connect()
+                if attempt > 1 or reason != "start":
+                    log.info("connected to %s after %d attempt(s)", self.args.server, attempt)
+                return
+            except grpc.RpcError as err:
+                if _code(err) not in _TRANSIENT:
+                    raise Fatal(f"{self.args.server}: {_details(err)}") from err
+                if time.monotonic() + delay > deadline:
+                    raise Fatal(
+                        f"server {self.args.server} unreachable for {self.args.reconnect_timeout:.0f} s "
+                        f"({_details(err)})"
+                    ) from err
+                log.warning("server %s unavailable (%s); retrying in %.1f s", self.args.server, reason, delay)
+                self.stop.wait(delay)
+                delay = min(delay * 2, self.args.backoff_max)
+
+    def _wait_resumed(self) -> None:
+        """The run is paused: poll until it runs again (or ends)."""
+        assert self.client is not None
+        log.warning("run %s is paused; waiting for it to resume", self.args.run)
+        delay = self.args.backoff_initial
+        while not self.stop.is_set():
+            self.stop.wait(delay)
+            delay = min(delay * 2, self.args.backoff_max)
+            try:
+                run = self.client.get_run()
+            except grpc.RpcError as err:
+                if _code(err) in _TRANSIENT:
+                    self._connect_with_backoff("paused run, server away")
+                    continue
+                raise Fatal(_details(err)) from err
+            if run.status == pb.RUN_STATUS_RUNNING:
+                log.info("run %s resumed", self.args.run)
+                return
+            if run.status in (pb.RUN_STATUS_STOPPED, pb.RUN_STATUS_FAILED):
+                raise Fatal(f"run {run.name!r} is {pb.RunStatus.Name(run.status)} {run.error}".rstrip())
+
+    # ----- episodes ---------------------------------------------------------------------------
+
+    def _new_episode(self, i: int, st: _EnvState) -> None:
+        self._counters[i] += 1
+        st.episode_id = (i << 32) | (self._counters[i] & 0xFFFFFFFF)
+        st.ret = st.cost = 0.0
+        st.length = 0
+        st.eval = False
+        if self.eval_pending > 0:
+            self.eval_pending -= 1
+            st.eval = True
+
+    def _restart_all(self, states: Sequence[_EnvState]) -> None:
+        """After a reconnect the server may have lost the episodes in flight: start new ones."""
+        assert self.pool is not None
+        for i, st in enumerate(states):
+            if st.busy is None:
+                st.obs = None
+                st.busy = "reset"
+                self.pool.send_reset(i)
+
+    # ----- main loop --------------------------------------------------------------------------
+
+    def run(self) -> int:
+        args = self.args
+        cost_reader = CostReader(args.num_costs, args.cost_key, args.env)
+        log.info("starting %d x %s (%s)", args.num_envs, args.env, "threads" if args.threads else "processes")
+        self.pool = pool = EnvPool(args.env, args.num_envs, cost_key=args.cost_key, use_threads=args.threads)
+        try:
+            self._connect_with_backoff("start")
+            if self.stop.is_set():
+                return 0
+            states = [_EnvState() for _ in range(args.num_envs)]
+            for i, st in enumerate(states):
+                st.busy = "reset"
+                pool.send_reset(i, None if args.seed is None else args.seed + i)
+            last_log = time.monotonic()
+            while not self.stop.is_set():
+                if args.steps and self.steps >= args.steps:
+                    log.info("reached --steps %d", args.steps)
+                    break
+                assert self.client is not None
+                if self.client.done:
+                    log.info("server says run %s reached its step budget", args.run)
+                    self.done_by_server = True
+                    break
+                try:
+                    self._iteration(states, cost_reader)
+                except (grpc.RpcError, StreamError) as err:
+                    code = _code(err)
+                    if code in _TRANSIENT or (isinstance(err, StreamError) and code in (None, grpc.StatusCode.CANCELLED, grpc.StatusCode.UNKNOWN, grpc.StatusCode.INTERNAL)):
+                        self.reconnects += 1
+                        log.warning("lost the server (%s); reconnecting", _details(err))
+                        self._connect_with_backoff("reconnect")
+                        self._restart_all(states)
+                    elif code == grpc.StatusCode.FAILED_PRECONDITION:
+                        self.client.reset_stream()
+                        self._wait_resumed()
+                        self._restart_all(states)
+                    else:
+                        raise Fatal(_details(err)) from err
+                if time.monotonic() - last_log >= args.log_every:
+                    last_log = time.monotonic()
+                    self._log_progress()
+            self._finish()
+            self._log_progress()
+            return 0
+        except Fatal as err:
+            log.error("%s", err)
+            return 1
+        except EnvError as err:
+            log.error("%s", err)
+            return 1
+        finally:
+            pool.close()
+            if self.client is not None:
+                try:
+                    self.client.close(timeout=5.0)
+                except Exception:  # noqa: BLE001 - reported by _finish already
+                    pass
+
+    def _finish(self) -> None:
+        if self.client is None:
+            return
+        try:
+            ok = self.client.flush(timeout=self.args.flush_timeout)
+            if not ok:
+                log.warning("server did not acknowledge every batch within %.0f s", self.args.flush_timeout)
+        except (grpc.RpcError, StreamError, UspcError) as err:
+            log.warning("final flush failed: %s", err)
+
+    def _iteration(self, states: list[_EnvState], cost_reader: CostReader) -> None:
+        pool = self.pool
+        client = self.client
+        assert pool is not None and client is not None
+        # Collect finished resets without blocking; block briefly when nothing is ready.
+        idle: list[int] = []
+        while not idle:
+            for i, st in enumerate(states):
+                if st.busy == "reset" and pool.ready(i):
+                    st.obs = pool.recv(i)[1]
+                    st.busy = None
+                    self._new_episode(i, st)
+                if st.busy is None and st.obs is not None:
+                    idle.append(i)
+            if not idle:
+                if self.stop.is_set():
+                    return
+                resetting = [i for i, st in enumerate(states) if st.busy == "reset"]
+                if not resetting:
+                    raise EnvError("no environment is stepping or resetting")
+                pool.ready(resetting[0], timeout=0.02)
+        train = [i for i in idle if not states[i].eval]
+        evals = [i for i in idle if states[i].eval]
+        actions: dict[int, np.ndarray] = {}
+        for group, explore in ((train, True), (evals, False)):
+            if group:
+                obs = np.stack([states[i].obs for i in group])
+                acts, _version = client.act(obs, explore=explore)
+                acts = np.clip(acts, self.act_low, self.act_high)
+                for i, a in zip(group, acts):
+                    actions[i] = a
+        for i in idle:
+            pool.send_step(i, actions[i])
+        ids, obs_l, act_l, rew_l, cost_l, next_l, term_l, trunc_l, eval_l = ([] for _ in range(9))
+        for i in idle:
+            st = states[i]
+            _, next_obs, reward, cost, term, trunc = pool.recv(i)
+            costs = cost_reader(cost)
+            ids.append(st.episode_id)
+            obs_l.append(st.obs)
+            act_l.append(actions[i])
+            rew_l.append(reward)
+            cost_l.append(costs)
+            next_l.append(next_obs)
+            term_l.append(term)
+            trunc_l.append(trunc)
+            eval_l.append(st.eval)
+            st.ret += reward
+            st.cost += float(costs.sum())
+            st.length += 1
+            if st.eval:
+                self.eval_steps += 1
+            else:
+                self.steps += 1
+            if term or trunc:
+                if st.eval:
+                    self.eval_episodes_done += 1
+                    self.recent_eval.append((st.ret, st.cost))
+                    log.info("eval episode: reward %.2f cost %.2f length %d", st.ret, st.cost, st.length)
+                else:
+                    self.episodes += 1
+                    self.recent.append((st.ret, st.cost))
+                st.obs = None
+                st.busy = "reset"
+                pool.send_reset(i)
+            else:
+                st.obs = next_obs
+        if self.next_eval is not None and self.steps >= self.next_eval:
+            self.eval_pending += self.args.eval_episodes
+            self.next_eval += self.args.eval_every
+        client.log_transitions(
+            np.asarray(ids, dtype=np.uint64),
+            np.stack(obs_l),
+            np.stack(act_l),
+            np.asarray(rew_l, dtype=np.float32),
+            np.stack(cost_l),
+            np.stack(next_l),
+            term_l,
+            trunc_l,
+            eval_l,
+        )
+
+    def _log_progress(self) -> None:
+        ack = self.client.last_ack if self.client is not None else None
+        mean_r = np.mean([r for r, _ in self.recent]) if self.recent else float("nan")
+        mean_c = np.mean([c for _, c in self.recent]) if self.recent else float("nan")
+        log.info(
+            "steps %d (eval %d), episodes %d (eval %d), last10 reward %.2f cost %.2f; server env_steps %s updates %s",
+            self.steps, self.eval_steps, self.episodes, self.eval_episodes_done, mean_r, mean_c,
+            ack.env_steps if ack else "?", ack.updates if ack else "?",
+        )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="uspc-worker",
+        description="Attach Gymnasium / Safety-Gymnasium environments to a uspc training run.",
+    )
+    env = os.environ.get
+    p.add_argument("--server", default=env("USPC_SERVER", "127.0.0.1:50051"), help="host:port of `uspc serve --grpc`")
+    p.add_argument("--run", required=True, help="run name (created if it does not exist)")
+    p.add_argument("--env", required=True, help="environment id, e.g. SafetyPointCircle1-v0, or module:EnvId")
+    p.add_argument("--num-envs", type=int, default=8, help="environments stepped in parallel (default 8)")
+    p.add_argument("--steps", type=int, default=0, help="stop after this many training steps (0: until the run is done)")
+    p.add_argument("--algo", default="uspc-td3lag", help="algorithm for a new run (default uspc-td3lag)")
+    p.add_argument("--config", help="TOML file of hyperparameter overrides for a new run")
+    p.add_argument("--seed", type=int, default=None, help="run seed, and environment i's first reset seed + i")
+    p.add_argument("--token", default=env("USPC_TOKEN"), help="bearer token (env USPC_TOKEN)")
+    p.add_argument("--cost-key", default="cost", help="info key of the cost for 5-tuple environments (default cost)")
+    p.add_argument("--cost-limit", type=float, nargs="+", default=None, help="episode cost limit(s) (default 25)")
+    p.add_argument("--num-costs", type=int, default=1, help="constraints per step (default 1)")
+    p.add_argument("--episode-len", type=int, default=None, help="episode length (default: the env's time limit)")
+    p.add_argument("--eval-every", type=int, default=10_000, help="training steps between evaluations (0: never)")
+    p.add_argument("--eval-episodes", type=int, default=1, help="deterministic episodes per evaluation")
+    p.add_argument("--worker-id", default=None, help="default hostname-pid")
+    p.add_argument("--batch-size", type=int, default=256, help="transitions per streamed batch")
+    p.add_argument("--flush-interval", type=float, default=1.0, help="seconds before a partial batch is sent")
+    p.add_argument("--flush-timeout", type=float, default=60.0, help="seconds to wait for the last acks on exit")
+    p.add_argument("--reconnect-timeout", type=float, default=300.0, help="give up after this long without the server")
+    p.add_argument("--backoff-initial", type=float, default=0.5, help=argparse.SUPPRESS)
+    p.add_argument("--backoff-max", type=float, default=15.0, help=argparse.SUPPRESS)
+    p.add_argument("--threads", action="store_true", help="environments in threads instead of processes")
+    p.add_argument("--log-every", type=float, default=10.0, help="seconds between progress lines")
+    p.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.num_envs < 1:
+        print("uspc-worker: --num-envs must be at least 1", file=sys.stderr)
+        return 2
+    logging.basicConfig(
+        level=logging.WARNING if args.quiet else logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
+    logging.captureWarnings(True)
+    worker = Worker(args)
+    interrupts = 0
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        nonlocal interrupts
+        interrupts += 1
+        if interrupts > 1:
+            raise KeyboardInterrupt
+        log.info("%s: finishing (flushing transitions); again to abort", signal.Signals(signum).name)
+        worker.stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        return worker.run()
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
