@@ -161,21 +161,33 @@ class _Buffer:
     def __len__(self) -> int:
         return len(self.episode_id)
 
-    def to_batch(self, run: str, worker_id: str) -> pb.TransitionBatch:
-        any_eval = any(self.eval)
-        return pb.TransitionBatch(
-            run=run,
-            worker_id=worker_id,
-            episode_id=self.episode_id,
-            obs=np.concatenate(self.obs).tolist(),
-            action=np.concatenate(self.action).tolist(),
-            reward=np.concatenate(self.reward).tolist(),
-            costs=np.concatenate(self.costs).tolist(),
-            next_obs=np.concatenate(self.next_obs).tolist(),
-            terminated=self.terminated,
-            truncated=self.truncated,
-            eval=self.eval if any_eval else [],
-        )
+    def to_batches(self, run: str, worker_id: str, batch_size: int) -> list[pb.TransitionBatch]:
+        """The buffer as batches of at most `batch_size` transitions."""
+        n = len(self)
+        cols = {
+            "obs": np.concatenate(self.obs),
+            "action": np.concatenate(self.action),
+            "reward": np.concatenate(self.reward),
+            "costs": np.concatenate(self.costs),
+            "next_obs": np.concatenate(self.next_obs),
+        }
+        per = {k: v.size // n for k, v in cols.items()}
+        out = []
+        for lo in range(0, n, batch_size):
+            hi = min(n, lo + batch_size)
+            ev = self.eval[lo:hi]
+            out.append(
+                pb.TransitionBatch(
+                    run=run,
+                    worker_id=worker_id,
+                    episode_id=self.episode_id[lo:hi],
+                    terminated=self.terminated[lo:hi],
+                    truncated=self.truncated[lo:hi],
+                    eval=ev if any(ev) else [],
+                    **{k: v[lo * per[k] : hi * per[k]].tolist() for k, v in cols.items()},
+                )
+            )
+        return out
 
 
 _END = object()
@@ -558,12 +570,13 @@ class UspcClient:
     def _send_buffer(self) -> None:
         if len(self._buffer) == 0:
             return
-        batch = self._buffer.to_batch(self._run_name(None), self.worker_id)
+        batches = self._buffer.to_batches(self._run_name(None), self.worker_id, self.batch_size)
         self._buffer.clear()
-        if self._streamer is None or self._streamer.finished:
-            self._streamer = _Streamer(self.stub, self._metadata, self.max_in_flight)
-        self._streamer.send(batch)
-        self.batches_sent += 1
+        for batch in batches:
+            if self._streamer is None or self._streamer.finished:
+                self._streamer = _Streamer(self.stub, self._metadata, self.max_in_flight)
+            self._streamer.send(batch)
+            self.batches_sent += 1
 
     @property
     def buffered(self) -> int:
@@ -606,7 +619,7 @@ class UspcClient:
         if self._closed:
             return
         try:
-            if self._streamer is not None and self._streamer.error is None:
+            if self._streamer is None or self._streamer.error is None:
                 self.flush(timeout)
         finally:
             self._closed = True

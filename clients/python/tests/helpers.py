@@ -1,0 +1,40 @@
+import os
+import socket
+import subprocess
+import sys
+import time
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def worker_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "uspc_client.worker", *args]
+
+
+def start_worker(*args: str, env: dict | None = None) -> subprocess.Popen:
+    e = dict(os.environ)
+    e.update(env or {})
+    return subprocess.Popen(worker_cmd(*args), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=e)
+
+
+def finish(proc: subprocess.Popen, timeout: float) -> tuple[int, str]:
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+        raise AssertionError(f"worker did not finish in {timeout} s; output:\n{out}")
+    return proc.returncode, out
+
+
+def wait_for(cond, timeout: float, what: str, interval: float = 0.1) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return
+        time.sleep(interval)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")

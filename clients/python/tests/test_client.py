@@ -1,0 +1,213 @@
+"""The client library against the in-process fake server."""
+
+import grpc
+import gymnasium
+import numpy as np
+import pytest
+
+from fake_server import FakeServer
+from uspc_client import StreamError, UspcClient, UspcError, env_spec_from_spaces, pb
+
+Box = gymnasium.spaces.Box
+OBS_DIM, ACT_DIM = 3, 2
+
+
+def spec(num_costs=1):
+    return env_spec_from_spaces(
+        Box(-1, 1, (OBS_DIM,)), Box(-1, 1, (ACT_DIM,)), num_costs=num_costs, cost_limits=1.0, episode_len=5, name="t"
+    )
+
+
+@pytest.fixture
+def server():
+    with FakeServer() as s:
+        yield s
+
+
+def transitions(n, episode_id=1, done_at=None):
+    obs = np.arange(n * OBS_DIM, dtype=np.float64).reshape(n, OBS_DIM)
+    act = np.full((n, ACT_DIM), 0.5)
+    term = np.zeros(n, dtype=bool)
+    if done_at is not None:
+        term[done_at] = True
+    return dict(
+        episode_id=np.full(n, episode_id, dtype=np.uint64),
+        obs=obs,
+        action=act,
+        reward=np.ones(n),
+        costs=np.zeros((n, 1)),
+        next_obs=obs + 1,
+        terminated=term,
+        truncated=np.zeros(n, dtype=bool),
+    )
+
+
+def test_create_attach_and_get_run(server):
+    c = UspcClient(server.address)
+    run = c.create_run("r1", "uspc-td3lag", spec(), config_toml="[train]\nsteps = 10\n", seed=3)
+    assert run.name == "r1" and run.seed == 3 and run.env.obs_dim == OBS_DIM
+    again = UspcClient(server.address).create_run("r1", "td3", spec())
+    assert again.id == run.id and again.algorithm == "uspc-td3lag"
+    with pytest.raises(grpc.RpcError) as err:
+        UspcClient(server.address).create_run("r1", "td3", spec(), get_if_exists=False)
+    assert err.value.code() == grpc.StatusCode.ALREADY_EXISTS
+    other = UspcClient(server.address)
+    assert other.attach("r1").id == run.id
+    assert c.get_run().name == "r1"
+    c.close()
+
+
+def test_calls_need_a_run(server):
+    c = UspcClient(server.address)
+    with pytest.raises(UspcError, match="create_run"):
+        c.act(np.zeros(OBS_DIM))
+
+
+def test_act_shapes(server):
+    c = UspcClient(server.address)
+    c.create_run("r", "uspc-td3lag", spec())
+    acts, version = c.act(np.zeros((4, OBS_DIM), dtype=np.float64), explore=True)
+    assert acts.shape == (4, ACT_DIM) and acts.dtype == np.float32 and version == 0
+    single, _ = c.act(np.zeros(OBS_DIM), explore=False)
+    assert single.shape == (ACT_DIM,)
+    assert server.servicer.explore_flags == [True, False]
+    with pytest.raises(UspcError, match="obs_dim"):
+        c.act(np.zeros(OBS_DIM + 1))
+
+
+def test_score_shapes(server):
+    c = UspcClient(server.address)
+    c.create_run("r", "uspc-td3lag", spec(num_costs=2))
+    obs = np.zeros((3, OBS_DIM))
+    cands = np.zeros((3, 4, ACT_DIM))
+    cands[:, 0] = 1.0  # |a| sum 2 > threshold 1 -> unsafe
+    res = c.score(obs, cands)
+    assert len(res) == 2 and res.model_version == 7
+    for con in res.constraints:
+        assert con["surrogate"] == "SSN" and con["threshold"] == 1.0
+        for key in ("ssn", "ucb", "mean", "std", "safe"):
+            assert con[key].shape == (3, 4), key
+    assert res.safe.shape == (3, 4)
+    assert not res.safe[:, 0].any() and res.safe[:, 1:].all()
+    k1 = c.score(obs, np.zeros((3, ACT_DIM)))
+    assert k1.safe.shape == (3, 1)
+
+
+def test_log_transitions_batches_columns(server):
+    c = UspcClient(server.address, batch_size=10, flush_interval=1e9)
+    c.create_run("r", "uspc-td3lag", spec())
+    t = transitions(25, done_at=24)
+    # Mixed granularity: one transition at a time, then the rest in one call.
+    for j in range(5):
+        c.log_transitions(**{k: v[j] for k, v in t.items()})
+    c.log_transitions(**{k: v[5:] for k, v in t.items()})
+    assert c.flush(timeout=10)
+    batches = server.servicer.batches
+    assert [len(b.episode_id) for b in batches] == [10, 10, 5]
+    b = batches[0]
+    assert b.run == "r" and b.worker_id == c.worker_id
+    assert list(b.obs) == list(np.arange(10 * OBS_DIM, dtype=np.float32))
+    assert len(b.action) == 10 * ACT_DIM and len(b.costs) == 10 and len(b.next_obs) == 10 * OBS_DIM
+    assert list(b.eval) == []  # all false -> empty
+    assert c.last_ack.env_steps == 25 and c.last_ack.accepted == 5
+    assert list(batches[1].obs) == list(np.arange(10 * OBS_DIM, 20 * OBS_DIM, dtype=np.float32))
+    assert server.servicer.episodes[0][3] == 25.0  # reward return of the finished episode
+    c.close()
+
+
+def test_flush_sends_partial_batch_and_close_is_idempotent(server):
+    c = UspcClient(server.address, batch_size=100)
+    c.create_run("r", "uspc-td3lag", spec())
+    c.log_transitions(**transitions(3))
+    assert c.buffered == 3
+    c.close()
+    c.close()
+    assert [len(b.episode_id) for b in server.servicer.batches] == [3]
+
+
+def test_eval_flags_are_sent(server):
+    c = UspcClient(server.address, batch_size=4)
+    c.create_run("r", "uspc-td3lag", spec())
+    t = transitions(4, done_at=3)
+    c.log_transitions(**t, eval=[True] * 4)
+    c.flush(timeout=10)
+    assert list(server.servicer.batches[0].eval) == [True] * 4
+    assert server.servicer.runs["r"].eval_episodes == 1 and server.servicer.runs["r"].env_steps == 0
+
+
+def test_wrong_sizes_are_refused_client_side(server):
+    c = UspcClient(server.address)
+    c.create_run("r", "uspc-td3lag", spec())
+    t = transitions(2)
+    t["action"] = np.zeros((2, ACT_DIM + 1))
+    with pytest.raises(UspcError, match="action"):
+        c.log_transitions(**t)
+
+
+def test_refused_batch_surfaces_invalid_argument(server):
+    c = UspcClient(server.address, batch_size=2)
+    c.create_run("r", "uspc-td3lag", spec())
+    t = transitions(2)
+    t["action"] = np.full((2, ACT_DIM), 5.0)  # outside the box: the server refuses the batch
+    c.log_transitions(**t)
+    with pytest.raises(StreamError) as err:
+        c.flush(timeout=10)
+    assert err.value.code == grpc.StatusCode.INVALID_ARGUMENT
+    with pytest.raises(StreamError):
+        c.log_transitions(**transitions(1))
+    # After reset_stream a new stream works again.
+    c.reset_stream()
+    c.log_transitions(**transitions(2))
+    assert c.flush(timeout=10)
+    c.close()
+
+
+def test_paused_run_surfaces_failed_precondition(server):
+    c = UspcClient(server.address, batch_size=1)
+    c.create_run("r", "uspc-td3lag", spec())
+    c.pause_run()
+    c.log_transitions(**transitions(1))
+    with pytest.raises(StreamError) as err:
+        c.flush(timeout=10)
+    assert err.value.code == grpc.StatusCode.FAILED_PRECONDITION
+    c.resume_run()
+    c.reset_stream()
+    c.log_transitions(**transitions(1))
+    assert c.flush(timeout=10)
+
+
+def test_done_ack_is_seen():
+    with FakeServer(steps_budget=5) as s:
+        c = UspcClient(s.address, batch_size=5)
+        c.create_run("r", "uspc-td3lag", spec())
+        c.log_transitions(**transitions(5))
+        c.flush(timeout=10)
+        assert c.done
+
+
+def test_server_gone_surfaces_unavailable():
+    s = FakeServer()
+    c = UspcClient(s.address, batch_size=1, timeout=5)
+    c.create_run("r", "uspc-td3lag", spec())
+    c.log_transitions(**transitions(1))
+    assert c.flush(timeout=10)
+    s.stop()
+    with pytest.raises((StreamError, grpc.RpcError)) as err:
+        for _ in range(50):
+            c.log_transitions(**transitions(1))
+            c.flush(timeout=5)
+    code = err.value.code if isinstance(err.value, StreamError) else err.value.code()
+    assert code in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.CANCELLED, grpc.StatusCode.UNKNOWN)
+
+
+def test_token_is_sent():
+    with FakeServer(token="s3cret") as s:
+        bad = UspcClient(s.address)
+        with pytest.raises(grpc.RpcError) as err:
+            bad.create_run("r", "uspc-td3lag", spec())
+        assert err.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        good = UspcClient(s.address, token="s3cret", batch_size=1)
+        good.create_run("r", "uspc-td3lag", spec())
+        good.act(np.zeros(OBS_DIM))
+        good.log_transitions(**transitions(1))
+        assert good.flush(timeout=10)

@@ -1,0 +1,123 @@
+"""`uspc-worker` end to end against the in-process fake server (no Rust server needed)."""
+
+import signal
+import time
+
+from fake_server import FakeServer
+from helpers import finish, free_port, start_worker, wait_for
+
+PENDULUM = "uspc_client.cost_envs:PendulumCost-v1"
+
+
+def common(address, run="w", steps=1000, num_envs=2, *extra):
+    return ["--server", address, "--run", run, "--env", PENDULUM, "--num-envs", str(num_envs),
+            "--steps", str(steps), "--batch-size", "64", "--log-every", "1", *extra]
+
+
+def check_episodes(servicer, num_envs):
+    eps = servicer.episodes
+    assert eps, "no episode finished"
+    ids = [(w, e) for w, e, *_ in eps]
+    assert len(ids) == len(set(ids)), "episode ids repeat"
+    for w, e, ev, ret, costs, length in eps:
+        assert e >> 32 < num_envs
+        assert length == 200  # Pendulum is cut by its TimeLimit only
+    for b in servicer.batches:
+        assert not any(b.terminated)
+    return eps
+
+
+def test_worker_processes_with_eval():
+    with FakeServer() as s:
+        proc = start_worker(*common(s.address, "w", 1000, 2, "--eval-every", "300", "--eval-episodes", "1", "--seed", "1"))
+        rc, out = finish(proc, 180)
+        assert rc == 0, out
+        run = s.servicer.runs["w"]
+        assert run.env.obs_dim == 3 and list(run.env.act_low) == [-2.0] and run.env.episode_len == 200
+        assert list(run.env.cost_limits) == [25.0] and run.env.name == PENDULUM and run.seed == 1
+        eps = check_episodes(s.servicer, 2)
+        train = [e for e in eps if not e[2]]
+        evals = [e for e in eps if e[2]]
+        assert len(train) >= 4 and len(evals) >= 1, out
+        assert sum(e[4][0] for e in train) > 0, "costs from info never reached the server"
+        assert False in s.servicer.explore_flags
+        assert run.env_steps >= 1000
+        # Every truncated step ends an episode; eval steps are flagged in whole episodes.
+        assert sum(sum(b.truncated) for b in s.servicer.batches) == len(eps)
+
+
+def test_worker_threads_plain_env_without_cost_warns_once():
+    with FakeServer() as s:
+        args = ["--server", s.address, "--run", "p", "--env", "Pendulum-v1", "--num-envs", "3",
+                "--steps", "450", "--threads", "--eval-every", "0"]
+        rc, out = finish(start_worker(*args), 120)
+        assert rc == 0, out
+        assert out.count("reports no cost") == 1, out
+        assert all(c == 0.0 for b in s.servicer.batches for c in b.costs)
+        assert s.servicer.runs["p"].env_steps >= 450
+        assert all(s.servicer.explore_flags)
+
+
+def test_worker_stops_when_server_says_done():
+    with FakeServer(steps_budget=300) as s:
+        rc, out = finish(start_worker(*common(s.address, "d", 0, 2, "--threads")), 120)
+        assert rc == 0, out
+        assert "step budget" in out
+        assert 300 <= s.servicer.runs["d"].env_steps < 2000
+
+
+def test_worker_reconnects_after_server_restart():
+    port = free_port()
+    addr = f"127.0.0.1:{port}"
+    s = FakeServer(port)
+    proc = start_worker(*common(addr, "rc", 1500, 2, "--threads", "--flush-interval", "0.2"))
+    try:
+        wait_for(lambda: s.servicer.runs.get("rc") is not None and s.servicer.runs["rc"].env_steps >= 200, 60, "first steps")
+        s.stop()
+        time.sleep(2.0)
+        s = FakeServer(port)  # a fresh server: the worker must create the run again
+        rc, out = finish(proc, 180)
+        assert rc == 0, out
+        assert "reconnect" in out, out
+        run = s.servicer.runs["rc"]
+        assert run.env_steps > 0, out
+        ids = [(w, e) for w, e, *_ in s.servicer.episodes]
+        assert len(ids) == len(set(ids))
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        s.stop()
+
+
+def test_worker_ctrl_c_flushes_and_exits_zero():
+    with FakeServer() as s:
+        proc = start_worker(*common(s.address, "c", 0, 2, "--flush-interval", "0.2", "--batch-size", "100000"))
+        try:
+            wait_for(lambda: s.servicer.runs.get("c") is not None and s.servicer.runs["c"].env_steps >= 100, 90, "steps")
+            proc.send_signal(signal.SIGINT)
+            rc, out = finish(proc, 60)
+            assert rc == 0, out
+            logged = sum(len(b.episode_id) for b in s.servicer.batches)
+            # what the worker counted was all flushed
+            assert f"steps {logged} " in out or f"steps {logged - sum(len(b.episode_id) for b in s.servicer.batches if any(b.eval))} " in out, out
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+
+
+def test_worker_safety_gymnasium_six_tuple():
+    import pytest
+
+    pytest.importorskip("safety_gymnasium", reason="safety-gymnasium 1.0.0 is installed on the Python 3.10 stack only")
+    with FakeServer() as s:
+        args = ["--server", s.address, "--run", "sg", "--env", "SafetyPointCircle1-v0", "--num-envs", "2",
+                "--steps", "1200", "--eval-every", "600", "--eval-episodes", "1", "--log-every", "2"]
+        rc, out = finish(start_worker(*args), 300)
+        assert rc == 0, out
+        run = s.servicer.runs["sg"]
+        assert run.env.obs_dim == 28 and len(run.env.act_low) == 2 and run.env.episode_len == 500
+        assert list(run.env.cost_limits) == [25.0]
+        eps = s.servicer.episodes
+        assert len([e for e in eps if not e[2]]) >= 2, out
+        assert all(e[5] == 500 for e in eps)
+        assert "reports no cost" not in out
