@@ -1,0 +1,282 @@
+"""End to end against the real server: `uspc serve` on free loopback ports with a fresh
+database, the worker for a bounded number of steps, then what reached SQLite.
+
+Needs the server binary in USPC_BIN (scripts/ci/python.sh passes it)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import time
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+
+from helpers import finish, free_port, start_worker, wait_for
+from uspc_client import StreamError, UspcClient, env_spec_from_spaces, pb
+
+USPC_BIN = os.environ.get("USPC_BIN")
+pytestmark = pytest.mark.skipif(
+    not USPC_BIN,
+    reason="USPC_BIN is not set: the integration tests need the uspc server binary "
+    "(scripts/ci/python.sh PATH/TO/uspc, or USPC_BIN=PATH/TO/uspc)",
+)
+
+SMALL_CONFIG = """\
+[train]
+update_after = 500
+start_steps = 500
+batch_size = 64
+[td3]
+hidden = [64, 64]
+[uspc]
+ssn_hidden = [64, 64]
+k_loc = 8
+k_glob = 8
+"""
+
+
+class Server:
+    def __init__(self, tmp: Path, token: str | None = None):
+        self.tmp = tmp
+        self.db = tmp / "uspc.db"
+        self.data = tmp / "data"
+        self.data.mkdir(exist_ok=True)
+        self.grpc_port, self.http_port = free_port(), free_port()
+        while self.http_port == self.grpc_port:
+            self.http_port = free_port()
+        self.address = f"127.0.0.1:{self.grpc_port}"
+        self.log_path = tmp / "server.log"
+        self.token = token
+        self.proc: subprocess.Popen | None = None
+
+    def start(self, ready_timeout: float = 60.0) -> None:
+        cmd = [
+            USPC_BIN, "serve",
+            "--grpc", self.address,
+            "--http", f"127.0.0.1:{self.http_port}",
+            "--db", str(self.db),
+            "--data-dir", str(self.data),
+        ]
+        if self.token:
+            cmd += ["--token", self.token]
+        self._log = open(self.log_path, "ab")
+        self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + ready_timeout
+        client = UspcClient(self.address, token=self.token, timeout=2.0)
+        try:
+            while True:
+                if self.proc.poll() is not None:
+                    raise AssertionError(f"uspc serve exited with {self.proc.returncode}\n{self.log()}")
+                try:
+                    client.list_runs()
+                    return
+                except grpc.RpcError as err:
+                    if time.monotonic() > deadline:
+                        raise AssertionError(f"uspc serve not ready in {ready_timeout} s ({err.code()})\n{self.log()}")
+                    time.sleep(0.2)
+        finally:
+            client.close()
+
+    def log(self, tail: int = 8000) -> str:
+        try:
+            text = self.log_path.read_text(errors="replace")
+        except OSError:
+            return "(no server log)"
+        return "---- server log (tail) ----\n" + text[-tail:]
+
+    def stop(self) -> None:
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+        self._log.close()
+
+    def sql(self, query: str, *params):
+        con = sqlite3.connect(f"file:{self.db}?mode=ro", uri=True, timeout=10)
+        try:
+            return con.execute(query, params).fetchall()
+        finally:
+            con.close()
+
+
+@pytest.fixture
+def server(tmp_path):
+    s = Server(tmp_path)
+    s.start()
+    yield s
+    s.stop()
+
+
+def _run_worker_and_check(server: Server, tmp_path: Path, env_id: str, run: str, steps: int, num_envs: int,
+                          eval_every: int, timeout: float):
+    config = tmp_path / "small.toml"
+    config.write_text(SMALL_CONFIG)
+    args = [
+        "--server", server.address, "--run", run, "--env", env_id, "--num-envs", str(num_envs),
+        "--steps", str(steps), "--config", str(config), "--seed", "7",
+        "--eval-every", str(eval_every), "--eval-episodes", "1", "--log-every", "5",
+    ]
+    t0 = time.monotonic()
+    rc, out = finish(start_worker(*args), timeout)
+    elapsed = time.monotonic() - t0
+    assert rc == 0, f"worker exited {rc}\n{out}\n{server.log()}"
+    print(out[-3000:])
+
+    client = UspcClient(server.address)
+    live = client.get_run(run)
+    assert live.env_steps >= steps, f"server counted {live.env_steps} steps\n{out}\n{server.log()}"
+    assert live.updates > 0, f"the learner made no updates\n{server.log()}"
+
+    rows = server.sql("SELECT id, env_steps, updates, episodes, eval_episodes FROM runs WHERE name = ?", run)
+    assert rows, f"run {run} is not in SQLite\n{server.log()}"
+    run_id = rows[0][0]
+    # Counters reach SQLite asynchronously: wait for the learner's updates to show (bounded).
+    wait_for(lambda: server.sql("SELECT updates FROM runs WHERE id = ?", run_id)[0][0] > 0, 60,
+             f"runs.updates > 0 in SQLite\n{server.log()}", interval=0.5)
+    episodes = server.sql(
+        "SELECT worker_id, episode_id, eval, reward, costs, length, violated FROM episodes WHERE run_id = ?", run_id
+    )
+    train = [e for e in episodes if e[2] == 0]
+    evals = [e for e in episodes if e[2] == 1]
+    assert train, f"no training episode in SQLite\n{out}\n{server.log()}"
+    for e in episodes:
+        costs = json.loads(e[4])
+        assert isinstance(costs, list) and len(costs) == 1, e
+        assert e[5] > 0
+    _, env_steps, updates, n_eps, n_eval = server.sql(
+        "SELECT id, env_steps, updates, episodes, eval_episodes FROM runs WHERE id = ?", run_id
+    )[0]
+    summary = dict(
+        env=env_id, worker_seconds=round(elapsed, 1), server_env_steps=live.env_steps, server_updates=live.updates,
+        sqlite_env_steps=env_steps, sqlite_updates=updates, sqlite_episodes=n_eps, sqlite_eval_episodes=n_eval,
+        train_rows=len(train), eval_rows=len(evals),
+        mean_cost=float(np.mean([json.loads(e[4])[0] for e in train])),
+        mean_reward=float(np.mean([e[3] for e in train])),
+    )
+    print("INTEGRATION", json.dumps(summary))
+    client.close()
+    return summary, train, evals
+
+
+def test_safety_gymnasium_circle_worker(server, tmp_path):
+    pytest.importorskip("safety_gymnasium", reason="safety-gymnasium 1.0.0 is on the Python 3.10 stack only")
+    summary, train, evals = _run_worker_and_check(
+        server, tmp_path, "SafetyPointCircle1-v0", "circle", steps=2500, num_envs=4, eval_every=1000, timeout=540
+    )
+    assert all(e[5] == 500 for e in train), train
+    assert evals, f"no evaluation episode reached SQLite: {summary}\n{server.log()}"
+
+
+def test_gymnasium_pendulum_cost_worker(server, tmp_path):
+    summary, train, _ = _run_worker_and_check(
+        server, tmp_path, "uspc_client.cost_envs:PendulumCost-v1", "pendulum", steps=1500, num_envs=2,
+        eval_every=600, timeout=400,
+    )
+    assert all(e[5] == 200 for e in train), train
+    assert sum(json.loads(e[4])[0] for e in train) > 0, "Pendulum's speed cost never reached SQLite"
+
+
+def test_client_api_against_server(server):
+    import gymnasium
+
+    Box = gymnasium.spaces.Box
+    spec = env_spec_from_spaces(Box(-1, 1, (3,)), Box(-2, 2, (1,)), num_costs=1, cost_limits=[25.0],
+                                episode_len=200, name="api")
+    c = UspcClient(server.address, batch_size=8)
+    run = c.create_run("api", "uspc-td3lag", spec, config_toml=SMALL_CONFIG, seed=1)
+    assert run.name == "api" and run.env.obs_dim == 3 and run.status == pb.RUN_STATUS_RUNNING
+    assert UspcClient(server.address).create_run("api", "uspc-td3lag", spec).id == run.id  # get_if_exists
+    with pytest.raises(grpc.RpcError) as err:
+        UspcClient(server.address).create_run("api", "uspc-td3lag", spec, get_if_exists=False)
+    assert err.value.code() == grpc.StatusCode.ALREADY_EXISTS
+
+    acts, version = c.act(np.zeros((5, 3)), explore=True)
+    assert acts.shape == (5, 1) and np.all(np.abs(acts) <= 2.0)
+    det, _ = c.act(np.zeros(3), explore=False)
+    assert det.shape == (1,)
+    scores = c.score(np.zeros((2, 3)), np.zeros((2, 4, 1)))
+    assert len(scores) == 1 and scores.safe.shape == (2, 4)
+    assert scores[0]["ucb"].shape == (2, 4)
+
+    n = 8
+    c.log_transitions(
+        np.full(n, 1, dtype=np.uint64), np.zeros((n, 3)), np.zeros((n, 1)), np.ones(n), np.zeros((n, 1)),
+        np.zeros((n, 3)), [False] * (n - 1) + [True], [False] * n,
+    )
+    assert c.flush(timeout=30)
+    assert c.last_ack.accepted == n and c.last_ack.episodes_finished == 1
+
+    # A batch with an action outside the box is refused whole.
+    c.log_transitions(
+        np.full(n, 2, dtype=np.uint64), np.zeros((n, 3)), np.full((n, 1), 5.0), np.ones(n), np.zeros((n, 1)),
+        np.zeros((n, 3)), [False] * n, [False] * n,
+    )
+    with pytest.raises(StreamError) as serr:
+        c.flush(timeout=30)
+    assert serr.value.code == grpc.StatusCode.INVALID_ARGUMENT, serr.value
+    c.reset_stream()
+
+    paused = c.pause_run()
+    assert paused.status == pb.RUN_STATUS_PAUSED
+    c.log_transitions(
+        np.full(n, 3, dtype=np.uint64), np.zeros((n, 3)), np.zeros((n, 1)), np.ones(n), np.zeros((n, 1)),
+        np.zeros((n, 3)), [False] * n, [False] * n,
+    )
+    with pytest.raises(StreamError) as perr:
+        c.flush(timeout=30)
+    assert perr.value.code == grpc.StatusCode.FAILED_PRECONDITION, perr.value
+    c.reset_stream()
+    c.resume_run()
+    assert c.get_run().status == pb.RUN_STATUS_RUNNING
+    c.close()
+
+
+def test_token_is_required_when_set(tmp_path):
+    s = Server(tmp_path, token="t0ken")
+    s.start()
+    try:
+        with pytest.raises(grpc.RpcError) as err:
+            UspcClient(s.address).list_runs()
+        assert err.value.code() == grpc.StatusCode.UNAUTHENTICATED
+        assert UspcClient(s.address, token="t0ken").list_runs() == []
+    finally:
+        s.stop()
+
+
+def test_worker_survives_server_restart(tmp_path):
+    s = Server(tmp_path)
+    s.start()
+    config = tmp_path / "small.toml"
+    config.write_text(SMALL_CONFIG)
+    proc = start_worker(
+        "--server", s.address, "--run", "restart", "--env", "uspc_client.cost_envs:PendulumCost-v1",
+        "--num-envs", "2", "--steps", "1200", "--config", str(config), "--eval-every", "0",
+        "--flush-interval", "0.2", "--log-every", "2",
+    )
+    try:
+        c = UspcClient(s.address)
+        wait_for(lambda: any(r.name == "restart" and r.env_steps >= 300 for r in c.list_runs()), 120,
+                 f"worker's first steps\n{s.log()}", interval=0.5)
+        c.close()
+        s.stop()
+        time.sleep(1.0)
+        s.start()
+        rc, out = finish(proc, 300)
+        assert rc == 0, f"{out}\n{s.log()}"
+        assert "reconnect" in out, out
+        rows = s.sql("SELECT env_steps FROM runs WHERE name = 'restart'")
+        assert rows and rows[0][0] > 300, f"{rows}\n{out}\n{s.log()}"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        s.stop()

@@ -1,0 +1,84 @@
+#!/usr/bin/env bash
+# Python client tests on both supported stacks:
+#   .cache/python/.venv-py311  the machine's python3 (3.11) + the latest gymnasium
+#   .cache/python/.venv-py310  pyenv's 3.10.13 + safety-gymnasium 1.0.0 (gymnasium 0.28.1,
+#                              mujoco 2.3.3, numpy < 1.24), which does not import on 3.11
+#
+#   scripts/ci/python.sh [PATH/TO/uspc]     # or USPC_BIN=PATH/TO/uspc scripts/ci/python.sh
+#
+# The server binary (first argument, else $USPC_BIN) enables the integration tests, which start
+# `uspc serve` on free loopback ports; without it they are skipped (and say so). Idempotent:
+# a venv whose requirements are unchanged only gets the package itself reinstalled.
+# PY311 / PY310 override the interpreters; USPC_PY_STACKS="311" (or "310") runs one stack.
+set -euo pipefail
+ROOT="$(cd "$(dirname "$0")/../.." && pwd)"
+PKG="$ROOT/clients/python"
+CACHE="$ROOT/.cache/python"
+mkdir -p "$CACHE"
+
+if [[ $# -ge 1 && -n "$1" ]]; then
+  USPC_BIN="$1"
+fi
+if [[ -n "${USPC_BIN:-}" ]]; then
+  [[ -x "$USPC_BIN" ]] || { echo "python.sh: USPC_BIN=$USPC_BIN is not an executable" >&2; exit 2; }
+  USPC_BIN="$(cd "$(dirname "$USPC_BIN")" && pwd)/$(basename "$USPC_BIN")"
+  export USPC_BIN
+else
+  echo "python.sh: no server binary (argument or USPC_BIN): integration tests will be skipped" >&2
+fi
+
+GRPC_TOOLS="grpcio-tools==1.85.1"
+REQ_311=("gymnasium" "pytest" "$GRPC_TOOLS")
+REQ_310=("safety-gymnasium==1.0.0" "pytest" "$GRPC_TOOLS")
+
+find_py310() {
+  if [[ -n "${PY310:-}" ]]; then echo "$PY310"; return; fi
+  if command -v pyenv >/dev/null 2>&1 && [[ -x "$(pyenv root)/versions/3.10.13/bin/python" ]]; then
+    echo "$(pyenv root)/versions/3.10.13/bin/python"; return
+  fi
+  command -v python3.10 || { echo "python.sh: no Python 3.10 (pyenv 3.10.13 or python3.10)" >&2; exit 2; }
+}
+
+# setup_venv NAME PYTHON REQUIREMENTS...
+setup_venv() {
+  local name="$1" py="$2"; shift 2
+  local venv="$CACHE/.venv-$name" stamp want
+  want="$("$py" -c 'import sys; print(sys.version)')|$*|$(sha256sum "$PKG/pyproject.toml" | cut -d' ' -f1)"
+  stamp="$venv/.uspc-stamp"
+  if [[ ! -f "$stamp" || "$(cat "$stamp")" != "$want" ]]; then
+    echo "== $name: creating $venv with $("$py" --version 2>&1)"
+    rm -rf "$venv"
+    "$py" -m venv "$venv"
+    "$venv/bin/python" -m pip install -q --disable-pip-version-check --upgrade pip setuptools wheel
+    "$venv/bin/python" -m pip install -q --disable-pip-version-check "$PKG" "$@"
+    echo "$want" > "$stamp"
+  fi
+  # The package itself, always (its code changes without its requirements changing).
+  "$venv/bin/python" -m pip install -q --disable-pip-version-check --no-deps --no-build-isolation \
+    --force-reinstall "$PKG"
+  rm -rf "$PKG/build" "$PKG"/*.egg-info
+  "$venv/bin/python" -m pip freeze --disable-pip-version-check 2>/dev/null \
+    | grep -iE '^(grpcio|grpcio-tools|protobuf|numpy|gymnasium|safety-gymnasium|mujoco|pytest|uspc-client)[=@ ]' \
+    | sed "s/^/   $name: /"
+}
+
+run_tests() {
+  local name="$1" venv="$CACHE/.venv-$1"
+  echo "== $name: pytest clients/python/tests"
+  # From the tests folder, so `uspc_client` is the installed package, not the source tree.
+  (cd "$PKG/tests" && "$venv/bin/python" -m pytest -p no:cacheprovider -q -rs .)
+}
+
+STACKS="${USPC_PY_STACKS:-311 310}"
+status=0
+for s in $STACKS; do
+  case "$s" in
+    311) setup_venv py311 "${PY311:-python3}" "${REQ_311[@]}" ;;
+    310) setup_venv py310 "$(find_py310)" "${REQ_310[@]}" ;;
+    *) echo "python.sh: unknown stack $s" >&2; exit 2 ;;
+  esac
+done
+for s in $STACKS; do
+  run_tests "py$s" || status=1
+done
+exit "$status"
