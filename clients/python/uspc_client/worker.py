@@ -84,6 +84,8 @@ class Worker:
         self.client: UspcClient | None = None
         self.reconnects = 0
         self.done_by_server = False
+        # After --steps: no more training steps, but evaluation episodes under way finish.
+        self.draining = False
 
     # ----- set-up -----------------------------------------------------------------------------
 
@@ -234,8 +236,13 @@ class Worker:
             last_log = time.monotonic()
             while not self.stop.is_set():
                 if args.steps and self.steps >= args.steps:
-                    log.info("reached --steps %d", args.steps)
-                    break
+                    if not self.draining:
+                        log.info("reached --steps %d", args.steps)
+                        self.draining = True
+                        self.eval_pending = 0
+                    if not any(st.eval and st.busy is None and st.obs is not None for st in states):
+                        break
+                    log.debug("finishing the evaluation episodes under way")
                 assert self.client is not None
                 if self.client.done:
                     log.info("server says run %s reached its step budget", args.run)
@@ -298,10 +305,10 @@ class Worker:
                     st.obs = pool.recv(i)[1]
                     st.busy = None
                     self._new_episode(i, st)
-                if st.busy is None and st.obs is not None:
+                if st.busy is None and st.obs is not None and (st.eval or not self.draining):
                     idle.append(i)
             if not idle:
-                if self.stop.is_set():
+                if self.stop.is_set() or self.draining:
                     return
                 resetting = [i for i, st in enumerate(states) if st.busy == "reset"]
                 if not resetting:
