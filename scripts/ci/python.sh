@@ -28,7 +28,7 @@ else
 fi
 
 GRPC_TOOLS="grpcio-tools==1.85.1"
-REQ_311=("gymnasium" "pytest" "$GRPC_TOOLS")
+REQ_311=("gymnasium" "pytest" "pyyaml" "$GRPC_TOOLS")
 REQ_310=("safety-gymnasium==1.0.0" "pytest" "$GRPC_TOOLS")
 
 find_py310() {
