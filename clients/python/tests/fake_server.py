@@ -122,8 +122,8 @@ class FakeUspc(pb_grpc.UspcServicer):
 
     def _validate(self, b: pb.TransitionBatch, context) -> pb.Run:
         run = self._run(b.run, context)
-        if run.status == pb.RUN_STATUS_PAUSED:
-            context.abort(grpc.StatusCode.FAILED_PRECONDITION, "run is paused")
+        if run.status in (pb.RUN_STATUS_PAUSED, pb.RUN_STATUS_STOPPED):
+            context.abort(grpc.StatusCode.FAILED_PRECONDITION, "run is not running")
         n = len(b.episode_id)
         d, a, c = run.env.obs_dim, len(run.env.act_low), run.env.num_costs
         want = {

@@ -121,3 +121,29 @@ def test_worker_safety_gymnasium_six_tuple():
         assert len([e for e in eps if not e[2]]) >= 2, out
         assert all(e[5] == 500 for e in eps)
         assert "reports no cost" not in out
+
+
+def test_worker_waits_while_paused_and_exits_zero_when_stopped():
+    with FakeServer() as s:
+        proc = start_worker(*common(s.address, "pz", 0, 2, "--threads", "--flush-interval", "0.1",
+                                    "--backoff-max", "0.5"))
+        try:
+            wait_for(lambda: s.servicer.runs.get("pz") is not None and s.servicer.runs["pz"].env_steps >= 100, 60, "steps")
+            with s.servicer.lock:
+                s.servicer.runs["pz"].status = 2  # RUN_STATUS_PAUSED
+            time.sleep(2.0)
+            paused_at = s.servicer.runs["pz"].env_steps
+            time.sleep(1.0)
+            assert s.servicer.runs["pz"].env_steps == paused_at  # nothing applied while paused
+            with s.servicer.lock:
+                s.servicer.runs["pz"].status = 1  # RUNNING
+            wait_for(lambda: s.servicer.runs["pz"].env_steps > paused_at + 100, 60, "steps after resume")
+            with s.servicer.lock:
+                s.servicer.runs["pz"].status = 3  # STOPPED: the fake refuses like a paused run
+                s.servicer.stopped = True
+            rc, out = finish(proc, 60)
+            assert rc == 0, out
+            assert "RUN_STATUS_PAUSED; waiting" in out and "resumed" in out and "is stopped" in out, out
+        finally:
+            if proc.poll() is None:
+                proc.kill()

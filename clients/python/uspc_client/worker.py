@@ -31,12 +31,17 @@ from .envs import CostReader, EnvError, EnvPool
 
 log = logging.getLogger("uspc-worker")
 
-# Errors worth waiting out: the server restarting or not up yet.
-_TRANSIENT = {grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED}
+# Errors worth waiting out: the server restarting (a server shutting down cancels the calls in
+# flight) or not up yet.
+_TRANSIENT = {grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.CANCELLED}
 
 
 class Fatal(RuntimeError):
     pass
+
+
+class RunEnded(Exception):
+    """The run was stopped (by an operator or its end): the worker exits cleanly."""
 
 
 def _code(err: BaseException) -> grpc.StatusCode | None:
@@ -83,6 +88,7 @@ class Worker:
         self.pool: EnvPool | None = None
         self.client: UspcClient | None = None
         self.reconnects = 0
+        self._refusals = 0
         self.done_by_server = False
         # After --steps: no more training steps, but evaluation episodes under way finish.
         self.draining = False
@@ -150,8 +156,7 @@ class Worker:
             "run %s (id %d, %s, status %s): env_steps=%d updates=%d; worker %s",
             run.name, run.id, run.algorithm, pb.RunStatus.Name(run.status), run.env_steps, run.updates, self.worker_id,
         )
-        if run.status in (pb.RUN_STATUS_STOPPED, pb.RUN_STATUS_FAILED):
-            raise Fatal(f"run {run.name!r} is {pb.RunStatus.Name(run.status)} {run.error}".rstrip())
+        self._check_ended(run)
 
     def _connect_with_backoff(self, reason: str) -> None:
         delay = self.args.backoff_initial
@@ -176,14 +181,13 @@ class Worker:
                 self.stop.wait(delay)
                 delay = min(delay * 2, self.args.backoff_max)
 
-    def _wait_resumed(self) -> None:
-        """The run is paused: poll until it runs again (or ends)."""
+    def _wait_resumed(self, details: str) -> None:
+        """Transitions were refused with FAILED_PRECONDITION: wait while the run is paused, exit
+        when it is stopped, give up when it keeps refusing while it says it runs."""
         assert self.client is not None
-        log.warning("run %s is paused; waiting for it to resume", self.args.run)
         delay = self.args.backoff_initial
+        announced = False
         while not self.stop.is_set():
-            self.stop.wait(delay)
-            delay = min(delay * 2, self.args.backoff_max)
             try:
                 run = self.client.get_run()
             except grpc.RpcError as err:
@@ -191,11 +195,29 @@ class Worker:
                     self._connect_with_backoff("paused run, server away")
                     continue
                 raise Fatal(_details(err)) from err
+            self._check_ended(run)
             if run.status == pb.RUN_STATUS_RUNNING:
-                log.info("run %s resumed", self.args.run)
+                if announced:
+                    log.info("run %s resumed", self.args.run)
+                    self._refusals = 0
+                else:
+                    self._refusals += 1
+                    if self._refusals >= 5:
+                        raise Fatal(f"run {run.name!r} keeps refusing transitions while running: {details}")
+                    self.stop.wait(delay)
                 return
-            if run.status in (pb.RUN_STATUS_STOPPED, pb.RUN_STATUS_FAILED):
-                raise Fatal(f"run {run.name!r} is {pb.RunStatus.Name(run.status)} {run.error}".rstrip())
+            if not announced:
+                log.warning("run %s is %s; waiting for it to resume", self.args.run, pb.RunStatus.Name(run.status))
+                announced = True
+            self.stop.wait(delay)
+            delay = min(delay * 2, self.args.backoff_max)
+
+    @staticmethod
+    def _check_ended(run: pb.Run) -> None:
+        if run.status == pb.RUN_STATUS_STOPPED:
+            raise RunEnded(f"run {run.name!r} is stopped")
+        if run.status == pb.RUN_STATUS_FAILED:
+            raise Fatal(f"run {run.name!r} failed: {run.error}")
 
     # ----- episodes ---------------------------------------------------------------------------
 
@@ -252,14 +274,15 @@ class Worker:
                     self._iteration(states, cost_reader)
                 except (grpc.RpcError, StreamError) as err:
                     code = _code(err)
-                    if code in _TRANSIENT or (isinstance(err, StreamError) and code in (None, grpc.StatusCode.CANCELLED, grpc.StatusCode.UNKNOWN, grpc.StatusCode.INTERNAL)):
+                    if code in _TRANSIENT or (isinstance(err, StreamError) and code in (None, grpc.StatusCode.UNKNOWN, grpc.StatusCode.INTERNAL)):
                         self.reconnects += 1
                         log.warning("lost the server (%s); reconnecting", _details(err))
                         self._connect_with_backoff("reconnect")
                         self._restart_all(states)
                     elif code == grpc.StatusCode.FAILED_PRECONDITION:
+                        # Paused (wait for it to resume) or stopped (RunEnded, exit 0).
                         self.client.reset_stream()
-                        self._wait_resumed()
+                        self._wait_resumed(_details(err))
                         self._restart_all(states)
                     else:
                         raise Fatal(_details(err)) from err
@@ -267,6 +290,10 @@ class Worker:
                     last_log = time.monotonic()
                     self._log_progress()
             self._finish()
+            self._log_progress()
+            return 0
+        except RunEnded as err:
+            log.info("%s; exiting", err)
             self._log_progress()
             return 0
         except Fatal as err:
