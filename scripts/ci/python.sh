@@ -31,12 +31,30 @@ GRPC_TOOLS="grpcio-tools==1.85.1"
 REQ_311=("gymnasium" "pytest" "pyyaml" "$GRPC_TOOLS")
 REQ_310=("safety-gymnasium==1.0.0" "pytest" "$GRPC_TOOLS")
 
+PYENV_DIR="$( (command -v pyenv >/dev/null 2>&1 && pyenv root) || echo "${PYENV_ROOT:-$HOME/.pyenv}")"
+
+# A Python of version $1 (e.g. 3.11) with a working venv module, else nothing.
+usable() {
+  "$2" -c "import sys, venv, ensurepip; sys.exit(0 if '%d.%d' % sys.version_info[:2] == '$1' else 1)" \
+    >/dev/null 2>&1
+}
+
+find_py311() {
+  if [[ -n "${PY311:-}" ]]; then echo "$PY311"; return; fi
+  local c
+  for c in python3 "$PYENV_DIR"/versions/3.11.*/bin/python python3.11; do
+    if usable 3.11 "$c"; then echo "$c"; return; fi
+  done
+  echo "python.sh: no Python 3.11 with venv (python3, pyenv 3.11.x or python3.11)" >&2; exit 2
+}
+
 find_py310() {
   if [[ -n "${PY310:-}" ]]; then echo "$PY310"; return; fi
-  if command -v pyenv >/dev/null 2>&1 && [[ -x "$(pyenv root)/versions/3.10.13/bin/python" ]]; then
-    echo "$(pyenv root)/versions/3.10.13/bin/python"; return
-  fi
-  command -v python3.10 || { echo "python.sh: no Python 3.10 (pyenv 3.10.13 or python3.10)" >&2; exit 2; }
+  local c
+  for c in "$PYENV_DIR/versions/3.10.13/bin/python" "$PYENV_DIR"/versions/3.10.*/bin/python python3.10; do
+    if usable 3.10 "$c"; then echo "$c"; return; fi
+  done
+  echo "python.sh: no Python 3.10 with venv (pyenv 3.10.13 or python3.10)" >&2; exit 2
 }
 
 # setup_venv NAME PYTHON REQUIREMENTS...
@@ -73,8 +91,8 @@ STACKS="${USPC_PY_STACKS:-311 310}"
 status=0
 for s in $STACKS; do
   case "$s" in
-    311) setup_venv py311 "${PY311:-python3}" "${REQ_311[@]}" ;;
-    310) setup_venv py310 "$(find_py310)" "${REQ_310[@]}" ;;
+    311) py="$(find_py311)"; setup_venv py311 "$py" "${REQ_311[@]}" ;;
+    310) py="$(find_py310)"; setup_venv py310 "$py" "${REQ_310[@]}" ;;
     *) echo "python.sh: unknown stack $s" >&2; exit 2 ;;
   esac
 done
