@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fake_server import FakeServer
-from uspc_client import StreamError, UspcClient, UspcError, env_spec_from_spaces, pb
+from uspc_client import StreamError, UspcClient, UspcError, env_spec_from_spaces
 
 Box = gymnasium.spaces.Box
 OBS_DIM, ACT_DIM = 3, 2

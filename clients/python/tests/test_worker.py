@@ -19,7 +19,7 @@ def check_episodes(servicer, num_envs):
     assert eps, "no episode finished"
     ids = [(w, e) for w, e, *_ in eps]
     assert len(ids) == len(set(ids)), "episode ids repeat"
-    for w, e, ev, ret, costs, length in eps:
+    for _w, e, _ev, _ret, _costs, length in eps:
         assert e >> 32 < num_envs
         assert length == 200  # Pendulum is cut by its TimeLimit only
     for b in servicer.batches:
@@ -99,7 +99,8 @@ def test_worker_ctrl_c_flushes_and_exits_zero():
             assert rc == 0, out
             logged = sum(len(b.episode_id) for b in s.servicer.batches)
             # what the worker counted was all flushed
-            assert f"steps {logged} " in out or f"steps {logged - sum(len(b.episode_id) for b in s.servicer.batches if any(b.eval))} " in out, out
+            train_logged = logged - sum(sum(b.eval) for b in s.servicer.batches)
+            assert f"steps {train_logged} " in out, out
         finally:
             if proc.poll() is None:
                 proc.kill()
@@ -147,3 +148,12 @@ def test_worker_waits_while_paused_and_exits_zero_when_stopped():
         finally:
             if proc.poll() is None:
                 proc.kill()
+
+
+def test_worker_reports_an_unknown_env_and_exits_one():
+    with FakeServer() as s:
+        rc, out = finish(start_worker("--server", s.address, "--run", "x", "--env", "NoSuchEnv-v9", "--num-envs", "1",
+                                      "--threads"), 60)
+        assert rc == 1, out
+        assert "NoSuchEnv-v9" in out and "failed to start" in out, out
+        assert "x" not in s.servicer.runs

@@ -201,7 +201,7 @@ class EnvPool:
             self._workers.append(w)
         self.observation_space = self.action_space = self.max_episode_steps = None
         deadline = time.monotonic() + start_timeout
-        for i, conn in enumerate(self._conns):
+        for i in range(len(self._conns)):
             msg = self._recv_within(i, deadline)
             if msg[0] == "error":
                 self.close()

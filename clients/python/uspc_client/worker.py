@@ -36,6 +36,10 @@ log = logging.getLogger("uspc-worker")
 _TRANSIENT = {grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED, grpc.StatusCode.CANCELLED}
 
 
+# A stream that ended without a status the server chose (connection reset and the like).
+_BROKEN_STREAM = {None, grpc.StatusCode.UNKNOWN, grpc.StatusCode.INTERNAL}
+
+
 class Fatal(RuntimeError):
     pass
 
@@ -246,7 +250,11 @@ class Worker:
         args = self.args
         cost_reader = CostReader(args.num_costs, args.cost_key, args.env)
         log.info("starting %d x %s (%s)", args.num_envs, args.env, "threads" if args.threads else "processes")
-        self.pool = pool = EnvPool(args.env, args.num_envs, cost_key=args.cost_key, use_threads=args.threads)
+        try:
+            self.pool = pool = EnvPool(args.env, args.num_envs, cost_key=args.cost_key, use_threads=args.threads)
+        except EnvError as err:
+            log.error("%s", err)
+            return 1
         try:
             self._connect_with_backoff("start")
             if self.stop.is_set():
@@ -274,7 +282,8 @@ class Worker:
                     self._iteration(states, cost_reader)
                 except (grpc.RpcError, StreamError) as err:
                     code = _code(err)
-                    if code in _TRANSIENT or (isinstance(err, StreamError) and code in (None, grpc.StatusCode.UNKNOWN, grpc.StatusCode.INTERNAL)):
+                    broken_stream = isinstance(err, StreamError) and code in _BROKEN_STREAM
+                    if code in _TRANSIENT or broken_stream:
                         self.reconnects += 1
                         log.warning("lost the server (%s); reconnecting", _details(err))
                         self._connect_with_backoff("reconnect")
