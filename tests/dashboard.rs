@@ -1,0 +1,661 @@
+//! The dashboard router against a real SQLite file: every route, its status codes, JSON shape,
+//! CSV exports, Prometheus text, sorting and filtering, and HTML escaping of user input.
+
+use axum::body::Body;
+use axum::http::{header, Request, StatusCode};
+use axum::Router;
+use http_body_util::BodyExt;
+use serde_json::{json, Value};
+use tower::ServiceExt;
+use uspc::dashboard::router;
+use uspc::store::{NewEpisode, NewRun, RunStatus, Store};
+
+const XSS_NAME: &str = "<script>alert(1)</script>";
+const XSS_ESCAPED: &str = "&lt;script&gt;alert(1)&lt;/script&gt;";
+
+struct Fixture {
+    _dir: tempfile::TempDir,
+    store: Store,
+    app: Router,
+    uspc: i64,
+    base: i64,
+    empty: i64,
+}
+
+fn env_spec() -> Value {
+    json!({"name": "toy-1d", "obs_dim": 1, "act_low": [-1.0], "act_high": [1.0],
+           "num_costs": 1, "cost_limits": [0.1], "episode_len": 1})
+}
+
+fn new_run(name: &str, algorithm: &str) -> NewRun {
+    NewRun {
+        name: name.to_string(),
+        algorithm: algorithm.to_string(),
+        env_spec: env_spec(),
+        config: json!({"seed": 1, "train": {"steps": 4000, "batch_size": 64},
+                       "lagrange": {"lr": 0.05, "init": 0.0}}),
+        seed: 1,
+    }
+}
+
+/// `n` episodes where every `every`-th (1-based) is violated.
+fn episodes(worker: &str, eval: bool, n: u64, every: u64, start_step: u64) -> Vec<NewEpisode> {
+    (0..n)
+        .map(|i| {
+            let violated = every > 0 && (i + 1) % every == 0;
+            NewEpisode {
+                worker_id: worker.to_string(),
+                episode_id: format!("ep-{i}"),
+                eval,
+                reward: -1.0 + i as f64 * 0.01,
+                costs: vec![if violated { 1.0 } else { 0.0 }],
+                length: 1,
+                violated,
+                env_step: start_step + i + 1,
+            }
+        })
+        .collect()
+}
+
+async fn fixture() -> Fixture {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(dir.path().join("uspc.db")).await.unwrap();
+    let uspc = store
+        .create_run(new_run("uspc-seed1", "uspc-td3lag"))
+        .await
+        .unwrap()
+        .id;
+    let base = store
+        .create_run(new_run("td3lag-seed1", "td3lag"))
+        .await
+        .unwrap()
+        .id;
+    let empty = store
+        .create_run(new_run("empty-run", "td3lag"))
+        .await
+        .unwrap()
+        .id;
+    // uspc: 40 training episodes, 25% violated; 10 eval episodes, 10% violated.
+    store
+        .record_episodes(uspc, &episodes("w0", false, 40, 4, 0))
+        .await
+        .unwrap();
+    store
+        .record_episodes(uspc, &episodes("w0", true, 10, 10, 0))
+        .await
+        .unwrap();
+    store.update_counters(uspc, 40, 30).await.unwrap();
+    for i in 0..5u64 {
+        let v = json!({
+            "reward_loss": 0.5 / (i + 1) as f64, "actor_loss": if i == 0 { Value::Null } else { json!(-0.1) },
+            "cost_loss": [0.2], "ssn_loss": [0.05], "mean_s": [0.01], "mean_ucb": [0.1],
+            "mean_std": [0.02], "lambdas": [0.1 * i as f64], "replay_size": 8 * i,
+            "env_steps_per_sec": 123.5, "updates_per_sec": 99.0
+        });
+        store.record_metrics(uspc, i * 6, i * 8, &v).await.unwrap();
+    }
+    store
+        .save_checkpoint(uspc, 10, 20, b"weights", None)
+        .await
+        .unwrap();
+    store
+        .save_checkpoint(uspc, 30, 40, b"weights2", Some("replay-1.bin"))
+        .await
+        .unwrap();
+    // base: 20 training episodes, 50% violated, stopped.
+    store
+        .record_episodes(base, &episodes("w0", false, 20, 2, 0))
+        .await
+        .unwrap();
+    store.update_counters(base, 20, 10).await.unwrap();
+    store.set_status(base, RunStatus::Stopped).await.unwrap();
+    store.set_status(empty, RunStatus::Paused).await.unwrap();
+    let app = router(store.clone());
+    Fixture {
+        _dir: dir,
+        store,
+        app,
+        uspc,
+        base,
+        empty,
+    }
+}
+
+struct Resp {
+    status: StatusCode,
+    content_type: String,
+    body: String,
+}
+
+async fn get_with(app: &Router, uri: &str, accept: Option<&str>) -> Resp {
+    let mut req = Request::builder().uri(uri);
+    if let Some(a) = accept {
+        req = req.header(header::ACCEPT, a);
+    }
+    let resp = app
+        .clone()
+        .oneshot(req.body(Body::empty()).unwrap())
+        .await
+        .unwrap();
+    let status = resp.status();
+    let content_type = resp
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_string();
+    let bytes = resp.into_body().collect().await.unwrap().to_bytes();
+    Resp {
+        status,
+        content_type,
+        body: String::from_utf8(bytes.to_vec()).unwrap(),
+    }
+}
+
+async fn get(app: &Router, uri: &str) -> Resp {
+    get_with(app, uri, None).await
+}
+
+/// The run names in the `/runs` table, in row order.
+fn table_names(html: &str) -> Vec<String> {
+    html.split("<tr data-run-id=")
+        .skip(1)
+        .filter_map(|row| {
+            let start = row.find("<a href=\"/runs/")?;
+            let rest = &row[start..];
+            let open = rest.find('>')? + 1;
+            let close = rest.find("</a>")?;
+            Some(rest[open..close].to_string())
+        })
+        .collect()
+}
+
+#[tokio::test]
+async fn healthz_and_root_redirect() {
+    let f = fixture().await;
+    let r = get(&f.app, "/healthz").await;
+    assert_eq!(r.status, StatusCode::OK);
+    assert_eq!(r.body.trim(), "ok");
+    let r = get(&f.app, "/").await;
+    assert!(r.status.is_redirection(), "{}", r.status);
+}
+
+#[tokio::test]
+async fn runs_page_lists_every_run_with_rates_and_refreshes_while_live() {
+    let f = fixture().await;
+    let r = get(&f.app, "/runs").await;
+    assert_eq!(r.status, StatusCode::OK);
+    assert!(
+        r.content_type.starts_with("text/html"),
+        "{}",
+        r.content_type
+    );
+    assert_eq!(
+        table_names(&r.body),
+        ["uspc-seed1", "td3lag-seed1", "empty-run"]
+    );
+    // Violation rates as displayed: 25% train and 10% eval for uspc, 50% for the base.
+    assert!(r.body.contains("25.0%"), "train rate shown");
+    assert!(r.body.contains("10.0%"), "eval rate shown");
+    assert!(r.body.contains("50.0%"), "base rate shown");
+    assert!(r.body.contains("uspc-td3lag") && r.body.contains("toy-1d"));
+    assert!(r.body.contains("http-equiv=\"refresh\""), "a run is live");
+
+    // Once nothing runs, the page stops refreshing itself.
+    f.store
+        .set_status(f.uspc, RunStatus::Stopped)
+        .await
+        .unwrap();
+    let r = get(&f.app, "/runs").await;
+    assert!(!r.body.contains("http-equiv=\"refresh\""));
+}
+
+#[tokio::test]
+async fn runs_page_filters_by_status_and_rejects_unknown_status() {
+    let f = fixture().await;
+    let r = get(&f.app, "/runs?status=stopped").await;
+    assert_eq!(r.status, StatusCode::OK);
+    assert_eq!(table_names(&r.body), ["td3lag-seed1"]);
+    // The only live run is filtered out: no refresh.
+    assert!(!r.body.contains("http-equiv=\"refresh\""));
+    let r = get(&f.app, "/runs?status=running").await;
+    assert_eq!(table_names(&r.body), ["uspc-seed1"]);
+    let r = get(&f.app, "/runs?status=zombie").await;
+    assert_eq!(r.status, StatusCode::BAD_REQUEST);
+    assert!(r.content_type.starts_with("text/html"));
+    assert!(r.body.contains("zombie"));
+}
+
+#[tokio::test]
+async fn runs_page_sorts_by_column_and_direction() {
+    let f = fixture().await;
+    let r = get(&f.app, "/runs?sort=name&dir=asc").await;
+    assert_eq!(
+        table_names(&r.body),
+        ["empty-run", "td3lag-seed1", "uspc-seed1"]
+    );
+    let r = get(&f.app, "/runs?sort=name&dir=desc").await;
+    assert_eq!(
+        table_names(&r.body),
+        ["uspc-seed1", "td3lag-seed1", "empty-run"]
+    );
+    // Highest violation rate first; the run without episodes sorts last either way.
+    let r = get(&f.app, "/runs?sort=violation_train&dir=desc").await;
+    assert_eq!(
+        table_names(&r.body),
+        ["td3lag-seed1", "uspc-seed1", "empty-run"]
+    );
+    let r = get(&f.app, "/runs?sort=violation_train&dir=asc").await;
+    assert_eq!(
+        table_names(&r.body),
+        ["uspc-seed1", "td3lag-seed1", "empty-run"]
+    );
+    // Header links carry the sort so the table works without JavaScript.
+    assert!(r
+        .body
+        .contains("href=\"/runs?sort=env_steps&amp;dir=desc\""));
+    for bad in ["/runs?sort=bogus", "/runs?dir=sideways"] {
+        assert_eq!(
+            get(&f.app, bad).await.status,
+            StatusCode::BAD_REQUEST,
+            "{bad}"
+        );
+    }
+}
+
+#[tokio::test]
+async fn runs_json_by_accept_header_and_api_route() {
+    let f = fixture().await;
+    let a = get_with(&f.app, "/runs", Some("application/json")).await;
+    assert_eq!(a.status, StatusCode::OK);
+    assert!(a.content_type.starts_with("application/json"));
+    let b = get(&f.app, "/api/runs").await;
+    assert_eq!(b.status, StatusCode::OK);
+    let a: Value = serde_json::from_str(&a.body).unwrap();
+    let b: Value = serde_json::from_str(&b.body).unwrap();
+    assert_eq!(a, b);
+    let runs = b["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 3);
+    let u = &runs[0];
+    assert_eq!(u["id"], f.uspc);
+    assert_eq!(u["name"], "uspc-seed1");
+    assert_eq!(u["algorithm"], "uspc-td3lag");
+    assert_eq!(u["env"], "toy-1d");
+    assert_eq!(u["status"], "running");
+    assert_eq!(u["updates"], 30);
+    assert_eq!(u["env_steps"], 40);
+    assert_eq!(u["episodes"], 40);
+    assert_eq!(u["eval_episodes"], 10);
+    assert_eq!(u["violation_rate_train"], 0.25);
+    assert_eq!(u["violation_rate_eval"], 0.1);
+    assert_eq!(u["lambdas"], json!([0.4]));
+    assert_eq!(u["cost_limits"], json!([0.1]));
+    assert_eq!(u["env_steps_per_sec"], 123.5);
+    assert!(u["last_checkpoint_ms"].is_i64());
+    // Last 10 training episodes: ids 30..39, of which 31, 35, 39 (1-based 32, 36, 40) violated.
+    assert!((u["mean_cost_last10"].as_f64().unwrap() - 0.3).abs() < 1e-9);
+    let e = &runs[2];
+    assert_eq!(e["name"], "empty-run");
+    assert!(e["violation_rate_train"].is_null());
+    assert!(e["mean_reward_last10"].is_null());
+    // Filters apply to the JSON too.
+    let r = get(&f.app, "/api/runs?status=paused").await;
+    let v: Value = serde_json::from_str(&r.body).unwrap();
+    assert_eq!(v["runs"].as_array().unwrap().len(), 1);
+    let r = get(&f.app, "/api/runs?status=nope").await;
+    assert_eq!(r.status, StatusCode::BAD_REQUEST);
+    let v: Value = serde_json::from_str(&r.body).unwrap();
+    assert_eq!(v["status"], 400);
+}
+
+#[tokio::test]
+async fn run_page_by_id_and_name_has_charts_checkpoints_and_links() {
+    let f = fixture().await;
+    let r = get(&f.app, &format!("/runs/{}", f.uspc)).await;
+    assert_eq!(r.status, StatusCode::OK);
+    let b = &r.body;
+    assert!(b.contains("uspc-seed1"));
+    assert!(b.matches("<svg").count() >= 5, "five charts");
+    assert!(!b.contains("NaN"));
+    assert!(b.contains("Episode cost") && b.contains("limit 0.1"));
+    assert!(b.contains("Rolling violation rate"));
+    assert!(b.contains("id=\"checkpoints\"") && b.contains("replay-1.bin"));
+    for link in ["episodes.csv", "metrics.csv", "/api/runs/"] {
+        assert!(b.contains(link), "{link}");
+    }
+    assert!(b.contains("batch_size"), "config shown");
+    assert!(
+        b.contains("http-equiv=\"refresh\""),
+        "running run refreshes"
+    );
+
+    let by_name = get(&f.app, "/runs/td3lag-seed1").await;
+    assert_eq!(by_name.status, StatusCode::OK);
+    assert!(by_name.body.contains("td3lag-seed1"));
+    assert!(!by_name.body.contains("http-equiv=\"refresh\""));
+
+    // A run with no data still renders (empty charts, no NaN).
+    let e = get(&f.app, &format!("/runs/{}", f.empty)).await;
+    assert_eq!(e.status, StatusCode::OK);
+    assert!(e.body.contains("No data yet") && !e.body.contains("NaN"));
+}
+
+#[tokio::test]
+async fn unknown_run_is_404_and_bad_id_is_400() {
+    let f = fixture().await;
+    for uri in [
+        "/runs/999",
+        "/runs/no-such-run",
+        "/runs/999/episodes.csv",
+        "/runs/999/metrics.csv",
+        "/compare?runs=1,999",
+        "/no/such/page",
+    ] {
+        let r = get(&f.app, uri).await;
+        assert_eq!(r.status, StatusCode::NOT_FOUND, "{uri}");
+        assert!(r.content_type.starts_with("text/html"), "{uri}");
+        assert!(r.body.contains("404"), "{uri}");
+    }
+    let r = get(&f.app, "/api/runs/999").await;
+    assert_eq!(r.status, StatusCode::NOT_FOUND);
+    let v: Value = serde_json::from_str(&r.body).unwrap();
+    assert_eq!(v["status"], 404);
+    let r = get(&f.app, "/runs/99999999999999999999999").await;
+    assert_eq!(r.status, StatusCode::BAD_REQUEST);
+}
+
+#[tokio::test]
+async fn run_json_has_detail_shape() {
+    let f = fixture().await;
+    for uri in [format!("/api/runs/{}", f.uspc), format!("/runs/{}", f.uspc)] {
+        let r = get_with(&f.app, &uri, Some("application/json")).await;
+        assert_eq!(r.status, StatusCode::OK, "{uri}");
+        let v: Value = serde_json::from_str(&r.body).unwrap();
+        assert_eq!(v["name"], "uspc-seed1");
+        assert_eq!(v["violation_rate_train"], 0.25);
+        assert_eq!(v["env_spec"]["name"], "toy-1d");
+        assert_eq!(v["config"]["train"]["batch_size"], 64);
+        assert_eq!(v["checkpoints"].as_array().unwrap().len(), 2);
+        assert_eq!(v["checkpoints"][1]["replay_path"], "replay-1.bin");
+        assert_eq!(
+            v["links"]["episodes_csv"],
+            format!("/runs/{}/episodes.csv", f.uspc)
+        );
+    }
+}
+
+#[tokio::test]
+async fn episodes_csv_has_header_and_one_row_per_episode() {
+    let f = fixture().await;
+    let r = get(&f.app, &format!("/runs/{}/episodes.csv", f.uspc)).await;
+    assert_eq!(r.status, StatusCode::OK);
+    assert!(r.content_type.starts_with("text/csv"));
+    let lines: Vec<&str> = r.body.lines().collect();
+    assert_eq!(
+        lines[0],
+        "id,eval,worker_id,episode_id,env_step,length,reward,violated,cost_0,ended_ms"
+    );
+    assert_eq!(lines.len(), 1 + 50);
+    let r = get(&f.app, &format!("/runs/{}/episodes.csv?eval=true", f.uspc)).await;
+    assert_eq!(r.body.lines().count(), 1 + 10);
+    let r = get(&f.app, &format!("/runs/{}/episodes.csv?limit=5", f.uspc)).await;
+    assert_eq!(r.body.lines().count(), 1 + 5);
+    for bad in ["?eval=maybe", "?limit=-1", "?limit=abc"] {
+        let r = get(&f.app, &format!("/runs/{}/episodes.csv{bad}", f.uspc)).await;
+        assert_eq!(r.status, StatusCode::BAD_REQUEST, "{bad}");
+    }
+}
+
+#[tokio::test]
+async fn metrics_csv_flattens_arrays_into_columns() {
+    let f = fixture().await;
+    let r = get(&f.app, &format!("/runs/{}/metrics.csv", f.uspc)).await;
+    assert_eq!(r.status, StatusCode::OK);
+    assert!(r.content_type.starts_with("text/csv"));
+    let lines: Vec<&str> = r.body.lines().collect();
+    let header: Vec<&str> = lines[0].split(',').collect();
+    assert_eq!(&header[..4], ["id", "update_step", "env_step", "ts_ms"]);
+    for col in [
+        "lambdas_0",
+        "cost_loss_0",
+        "reward_loss",
+        "actor_loss",
+        "replay_size",
+    ] {
+        assert!(header.contains(&col), "{col} in {header:?}");
+    }
+    assert_eq!(lines.len(), 1 + 5);
+    // Oldest first, every row as wide as the header; a null actor loss is an empty field.
+    assert!(lines[1].starts_with("1,0,0,"));
+    for l in &lines[1..] {
+        assert_eq!(l.split(',').count(), header.len());
+    }
+    let actor = header.iter().position(|c| *c == "actor_loss").unwrap();
+    assert_eq!(lines[1].split(',').nth(actor), Some(""));
+}
+
+#[tokio::test]
+async fn compare_overlays_runs_and_rejects_empty_lists() {
+    let f = fixture().await;
+    let r = get(&f.app, &format!("/compare?runs={},{}", f.uspc, f.base)).await;
+    assert_eq!(r.status, StatusCode::OK);
+    assert!(r.body.contains("uspc-seed1") && r.body.contains("td3lag-seed1"));
+    assert_eq!(r.body.matches("<svg").count(), 3);
+    assert!(!r.body.contains("NaN"));
+    // Names work too, and so does the checkbox form's repeated parameter.
+    let r = get(&f.app, "/compare?runs=uspc-seed1&runs=td3lag-seed1").await;
+    assert_eq!(r.status, StatusCode::OK);
+    assert!(r.body.contains("td3lag-seed1"));
+    for bad in ["/compare", "/compare?runs=", "/compare?runs=,,"] {
+        let r = get(&f.app, bad).await;
+        assert_eq!(r.status, StatusCode::BAD_REQUEST, "{bad}");
+        assert!(r.content_type.starts_with("text/html"));
+    }
+    let many: Vec<String> = (0..20).map(|i| i.to_string()).collect();
+    let r = get(&f.app, &format!("/compare?runs={}", many.join(","))).await;
+    assert_eq!(r.status, StatusCode::BAD_REQUEST);
+}
+
+/// One parsed sample line of the text exposition.
+#[derive(Debug)]
+struct Sample {
+    name: String,
+    labels: Vec<(String, String)>,
+    value: f64,
+}
+
+/// Parses the Prometheus/OpenMetrics text format strictly enough to catch malformed lines.
+fn parse_exposition(text: &str) -> Vec<Sample> {
+    let mut out = Vec::new();
+    for line in text.lines() {
+        if line.is_empty() {
+            continue;
+        }
+        if let Some(rest) = line.strip_prefix('#') {
+            let rest = rest.trim_start();
+            assert!(
+                rest == "EOF"
+                    || rest.starts_with("HELP ")
+                    || rest.starts_with("TYPE ")
+                    || rest.starts_with("UNIT "),
+                "bad comment line {line:?}"
+            );
+            continue;
+        }
+        let name_end = line
+            .find(|c: char| c == '{' || c == ' ')
+            .unwrap_or_else(|| panic!("no value in {line:?}"));
+        let name = &line[..name_end];
+        assert!(
+            !name.is_empty()
+                && name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == ':')
+                && !name.starts_with(|c: char| c.is_ascii_digit()),
+            "bad metric name in {line:?}"
+        );
+        let mut rest = &line[name_end..];
+        let mut labels = Vec::new();
+        if let Some(r) = rest.strip_prefix('{') {
+            let mut r = r;
+            loop {
+                if let Some(after) = r.strip_prefix('}') {
+                    r = after;
+                    break;
+                }
+                let eq = r
+                    .find("=\"")
+                    .unwrap_or_else(|| panic!("bad label in {line:?}"));
+                let key = r[..eq].to_string();
+                let mut value = String::new();
+                let mut chars = r[eq + 2..].char_indices();
+                let mut end = None;
+                while let Some((i, c)) = chars.next() {
+                    match c {
+                        '\\' => match chars.next() {
+                            Some((_, 'n')) => value.push('\n'),
+                            Some((_, c)) => value.push(c),
+                            None => panic!("dangling escape in {line:?}"),
+                        },
+                        '"' => {
+                            end = Some(i);
+                            break;
+                        }
+                        c => value.push(c),
+                    }
+                }
+                let end = end.unwrap_or_else(|| panic!("unterminated label in {line:?}"));
+                labels.push((key, value));
+                r = &r[eq + 2 + end + 1..];
+                r = r.strip_prefix(',').unwrap_or(r);
+            }
+            rest = r;
+        }
+        let value_text = rest.trim().split(' ').next().unwrap();
+        let value: f64 = value_text
+            .parse()
+            .unwrap_or_else(|_| panic!("bad value {value_text:?} in {line:?}"));
+        out.push(Sample {
+            name: name.to_string(),
+            labels,
+            value,
+        });
+    }
+    out
+}
+
+fn find<'a>(samples: &'a [Sample], name: &str, labels: &[(&str, &str)]) -> Option<&'a Sample> {
+    samples.iter().find(|s| {
+        s.name == name
+            && labels
+                .iter()
+                .all(|(k, v)| s.labels.iter().any(|(sk, sv)| sk == k && sv == v))
+    })
+}
+
+#[tokio::test]
+async fn prometheus_metrics_parse_and_have_per_run_series() {
+    let f = fixture().await;
+    // One request first, so the request counter has a sample.
+    assert_eq!(get(&f.app, "/runs").await.status, StatusCode::OK);
+    let r = get(&f.app, "/metrics").await;
+    assert_eq!(r.status, StatusCode::OK);
+    assert!(
+        r.content_type.starts_with("application/openmetrics-text"),
+        "{}",
+        r.content_type
+    );
+    assert!(r.body.trim_end().ends_with("# EOF"));
+    let s = parse_exposition(&r.body);
+    let run = [("run", "uspc-seed1"), ("algorithm", "uspc-td3lag")];
+    assert_eq!(find(&s, "uspc_run_env_steps", &run).unwrap().value, 40.0);
+    assert_eq!(find(&s, "uspc_run_updates", &run).unwrap().value, 30.0);
+    let v = |split| {
+        let mut l = run.to_vec();
+        l.push(("split", split));
+        find(&s, "uspc_run_violation_rate", &l).unwrap().value
+    };
+    assert_eq!(v("train"), 0.25);
+    assert_eq!(v("eval"), 0.1);
+    let mut l = run.to_vec();
+    l.push(("constraint", "0"));
+    assert!((find(&s, "uspc_run_lambda", &l).unwrap().value - 0.4).abs() < 1e-12);
+    assert_eq!(
+        find(&s, "uspc_run_env_steps_per_second", &run)
+            .unwrap()
+            .value,
+        123.5
+    );
+    assert_eq!(
+        find(
+            &s,
+            "uspc_run_episodes",
+            &[("run", "td3lag-seed1"), ("kind", "train")]
+        )
+        .unwrap()
+        .value,
+        20.0
+    );
+    // No series for an unknown violation rate (no NaN in the output).
+    assert!(find(&s, "uspc_run_violation_rate", &[("run", "empty-run")]).is_none());
+    assert!(s.iter().all(|x| x.value.is_finite()));
+    let req = find(
+        &s,
+        "uspc_dashboard_requests_total",
+        &[("route", "/runs"), ("code", "200")],
+    )
+    .unwrap();
+    assert!(req.value >= 1.0);
+}
+
+#[tokio::test]
+async fn user_supplied_text_is_html_escaped() {
+    let f = fixture().await;
+    let mut run = new_run(XSS_NAME, "td3lag\"><img src=x onerror=alert(2)>");
+    run.config = json!({"note": "<img src=x onerror=alert(3)>", "train": {"tag": "</td><script>x</script>"}});
+    let id = f.store.create_run(run).await.unwrap().id;
+    f.store
+        .record_episodes(id, &episodes("<w>", false, 5, 2, 0))
+        .await
+        .unwrap();
+    let pages = [
+        "/runs".to_string(),
+        format!("/runs/{id}"),
+        format!("/compare?runs={id},{}", f.uspc),
+    ];
+    for uri in &pages {
+        let r = get(&f.app, uri).await;
+        assert_eq!(r.status, StatusCode::OK, "{uri}");
+        assert!(!r.body.contains(XSS_NAME), "raw tag in {uri}");
+        assert!(r.body.contains(XSS_ESCAPED), "escaped name in {uri}");
+        assert!(!r.body.contains("<img"), "raw img in {uri}");
+        assert!(!r.body.contains("<script>x"), "raw config in {uri}");
+    }
+    // The name also reaches error pages and CSV/JSON without becoming markup.
+    let r = get(&f.app, "/runs/%3Cb%3Enope%3C%2Fb%3E").await;
+    assert_eq!(r.status, StatusCode::NOT_FOUND);
+    assert!(!r.body.contains("<b>nope</b>") && r.body.contains("&lt;b&gt;nope"));
+    // By name, percent-encoded, the run resolves.
+    let r = get(&f.app, "/runs/%3Cscript%3Ealert(1)%3C%2Fscript%3E").await;
+    assert_eq!(r.status, StatusCode::OK);
+    assert!(!r.body.contains(XSS_NAME));
+}
+
+#[tokio::test]
+async fn store_failure_is_a_generic_500() {
+    let f = fixture().await;
+    f.store.close().await;
+    for uri in ["/runs", "/runs/1", "/compare?runs=1", "/metrics"] {
+        let r = get(&f.app, uri).await;
+        assert_eq!(r.status, StatusCode::INTERNAL_SERVER_ERROR, "{uri}");
+        assert!(r.body.contains("could not read the run store"), "{uri}");
+        assert!(
+            !r.body.to_lowercase().contains("pool"),
+            "no internals: {uri}"
+        );
+    }
+    assert_eq!(
+        get(&f.app, "/healthz").await.status,
+        StatusCode::SERVICE_UNAVAILABLE
+    );
+}
