@@ -16,7 +16,11 @@ const WIDTH: f64 = 640.0;
 const HEIGHT: f64 = 260.0;
 const LEFT: f64 = 64.0;
 const RIGHT: f64 = 16.0;
-const TOP: f64 = 34.0;
+/// Plot top without legend rows; each legend row adds [`LEGEND_ROW`].
+const TOP_BASE: f64 = 12.0;
+const LEGEND_ROW: f64 = 16.0;
+/// Approximate width of one legend character at 11 px (labels are measured, not rendered).
+const LEGEND_CHAR: f64 = 6.4;
 const BOTTOM: f64 = 40.0;
 
 /// One line of a chart.
@@ -182,13 +186,13 @@ pub fn tick_label(v: f64) -> String {
 
 /// Renders the chart as an inline `<svg>` (responsive width, fixed aspect ratio).
 pub fn render(chart: &Chart) -> Markup {
-    let series: Vec<(usize, &Series, Vec<(f64, f64)>)> = chart
+    // Downsampled points of each series, in series (colour) order.
+    let series: Vec<Vec<(f64, f64)>> = chart
         .series
         .iter()
-        .enumerate()
-        .map(|(i, s)| (i, s, downsample(&s.points, MAX_POINTS)))
+        .map(|s| downsample(&s.points, MAX_POINTS))
         .collect();
-    let all = series.iter().flat_map(|(_, _, p)| p.iter());
+    let all = series.iter().flatten();
     let (mut x_lo, mut x_hi, mut y_lo, mut y_hi) = (
         f64::INFINITY,
         f64::NEG_INFINITY,
@@ -230,66 +234,110 @@ pub fn render(chart: &Chart) -> Markup {
         nice_axis(y_lo, y_hi, 5.0)
     };
     let plot_w = WIDTH - LEFT - RIGHT;
-    let plot_h = HEIGHT - TOP - BOTTOM;
+    let legend = legend_layout(&legend_items(chart), LEFT, LEFT + plot_w);
+    let rows = legend.iter().map(|l| l.row + 1).max().unwrap_or(0);
+    let top = TOP_BASE + rows as f64 * LEGEND_ROW;
+    let plot_h = HEIGHT - top - BOTTOM;
     let sx = move |x: f64| LEFT + (x - x_lo) / (x_hi - x_lo) * plot_w;
-    let sy = move |y: f64| TOP + plot_h - (y - y_lo) / (y_hi - y_lo) * plot_h;
-    let legend: Vec<(String, String, bool)> = series
-        .iter()
-        .map(|(i, s, _)| (s.label.clone(), color(*i).to_string(), false))
-        .chain(
-            chart
-                .hlines
-                .iter()
-                .map(|h| (h.label.clone(), "#c62828".to_string(), true)),
-        )
-        .collect();
+    let sy = move |y: f64| top + plot_h - (y - y_lo) / (y_hi - y_lo) * plot_h;
     html! {
         figure.chart {
             figcaption { (chart.title) }
             svg xmlns="http://www.w3.org/2000/svg" viewBox={"0 0 " (WIDTH) " " (HEIGHT)}
                 role="img" aria-label=(chart.title) preserveAspectRatio="xMidYMid meet" {
-                rect x=(LEFT) y=(TOP) width=(plot_w) height=(plot_h) fill="#fbfbfd" stroke="#d0d4dc" {}
+                rect x=(LEFT) y=(top) width=(plot_w) height=(plot_h) fill="#fbfbfd" stroke="#d0d4dc" {}
                 @for t in &y_ticks {
                     line x1=(LEFT) x2=(LEFT + plot_w) y1=(fmt(sy(*t))) y2=(fmt(sy(*t))) stroke="#e6e8ee" {}
                     text x=(LEFT - 6.0) y=(fmt(sy(*t) + 4.0)) text-anchor="end" class="tick" { (tick_label(*t)) }
                 }
                 @for t in &x_ticks {
-                    line x1=(fmt(sx(*t))) x2=(fmt(sx(*t))) y1=(TOP) y2=(TOP + plot_h) stroke="#eef0f4" {}
-                    text x=(fmt(sx(*t))) y=(TOP + plot_h + 16.0) text-anchor="middle" class="tick" { (tick_label(*t)) }
+                    line x1=(fmt(sx(*t))) x2=(fmt(sx(*t))) y1=(top) y2=(top + plot_h) stroke="#eef0f4" {}
+                    text x=(fmt(sx(*t))) y=(top + plot_h + 16.0) text-anchor="middle" class="tick" { (tick_label(*t)) }
                 }
                 text x=(LEFT + plot_w / 2.0) y=(HEIGHT - 6.0) text-anchor="middle" class="axis" { (chart.x_label) }
-                text x="14" y=(TOP + plot_h / 2.0) text-anchor="middle" class="axis"
-                    transform={"rotate(-90 14 " (fmt(TOP + plot_h / 2.0)) ")"} { (chart.y_label) }
+                text x="14" y=(top + plot_h / 2.0) text-anchor="middle" class="axis"
+                    transform={"rotate(-90 14 " (fmt(top + plot_h / 2.0)) ")"} { (chart.y_label) }
                 @for h in chart.hlines.iter().filter(|h| h.y.is_finite()) {
                     line x1=(LEFT) x2=(LEFT + plot_w) y1=(fmt(sy(h.y))) y2=(fmt(sy(h.y)))
                         stroke="#c62828" stroke-width="1.5" stroke-dasharray="6 4" {}
                 }
-                @for (i, _, pts) in &series {
+                @for (i, pts) in series.iter().enumerate() {
                     @if pts.len() == 1 {
                         @if let Some((x, y)) = pts.first() {
-                            circle cx=(fmt(sx(*x))) cy=(fmt(sy(*y))) r="3" fill=(color(*i)) {}
+                            circle cx=(fmt(sx(*x))) cy=(fmt(sy(*y))) r="3" fill=(color(i)) {}
                         }
                     } @else if pts.len() > 1 {
-                        polyline fill="none" stroke=(color(*i)) stroke-width="1.6" stroke-linejoin="round"
+                        polyline fill="none" stroke=(color(i)) stroke-width="1.6" stroke-linejoin="round"
                             points=(polyline(pts, sx, sy)) {}
                     }
                 }
                 @if !has_data {
-                    text x=(LEFT + plot_w / 2.0) y=(TOP + plot_h / 2.0) text-anchor="middle" class="empty" { "No data yet" }
+                    text x=(LEFT + plot_w / 2.0) y=(top + plot_h / 2.0) text-anchor="middle" class="empty" { "No data yet" }
                 }
-                // Legend: one row across the top, right of the title area.
-                @for (k, (label, col, dashed)) in legend.iter().enumerate() {
-                    @let x = LEFT + (k as f64) * (plot_w / legend.len().max(1) as f64).min(150.0);
-                    @if *dashed {
-                        line x1=(fmt(x)) x2=(fmt(x + 18.0)) y1="16" y2="16" stroke=(col) stroke-width="2" stroke-dasharray="5 3" {}
+                // Legend above the plot, wrapped into rows that fit its width.
+                @for l in &legend {
+                    @let y = 8.0 + l.row as f64 * LEGEND_ROW;
+                    @if l.dashed {
+                        line x1=(fmt(l.x)) x2=(fmt(l.x + 18.0)) y1=(fmt(y)) y2=(fmt(y)) stroke=(l.color) stroke-width="2" stroke-dasharray="5 3" {}
                     } @else {
-                        line x1=(fmt(x)) x2=(fmt(x + 18.0)) y1="16" y2="16" stroke=(col) stroke-width="3" {}
+                        line x1=(fmt(l.x)) x2=(fmt(l.x + 18.0)) y1=(fmt(y)) y2=(fmt(y)) stroke=(l.color) stroke-width="3" {}
                     }
-                    text x=(fmt(x + 22.0)) y="20" class="legend" { (truncate(label, 22)) }
+                    text x=(fmt(l.x + 22.0)) y=(fmt(y + 4.0)) class="legend" { (l.label) }
                 }
             }
         }
     }
+}
+
+/// One legend entry and where it goes.
+struct LegendItem {
+    label: String,
+    color: &'static str,
+    dashed: bool,
+    x: f64,
+    row: usize,
+}
+
+/// Legend entries: one per series, then one per reference line.
+fn legend_items(chart: &Chart) -> Vec<LegendItem> {
+    let item = |label: &str, color, dashed| LegendItem {
+        label: truncate(label, 40),
+        color,
+        dashed,
+        x: 0.0,
+        row: 0,
+    };
+    chart
+        .series
+        .iter()
+        .enumerate()
+        .map(|(i, s)| item(&s.label, color(i), false))
+        .chain(chart.hlines.iter().map(|h| item(&h.label, "#c62828", true)))
+        .collect()
+}
+
+/// Places entries left to right from `left`, starting a new row where one would pass `right`.
+fn legend_layout(items: &[LegendItem], left: f64, right: f64) -> Vec<LegendItem> {
+    let (mut x, mut row) = (left, 0usize);
+    items
+        .iter()
+        .map(|it| {
+            let w = 22.0 + it.label.chars().count() as f64 * LEGEND_CHAR + 16.0;
+            if x > left && x + w > right {
+                x = left;
+                row += 1;
+            }
+            let placed = LegendItem {
+                label: it.label.clone(),
+                color: it.color,
+                dashed: it.dashed,
+                x,
+                row,
+            };
+            x += w;
+            placed
+        })
+        .collect()
 }
 
 /// The colour of series `i`.

@@ -33,7 +33,8 @@ a { color:var(--accent); }
 .card { background:var(--card); border:1px solid var(--line); border-radius:8px; }
 table.data { border-collapse:collapse; width:100%; background:var(--card); border:1px solid var(--line); border-radius:8px; overflow:hidden; }
 table.data th, table.data td { padding:7px 10px; border-bottom:1px solid var(--line); text-align:left; white-space:nowrap; }
-table.data th { background:#eef1f6; font-weight:600; font-size:12px; text-transform:uppercase; letter-spacing:.3px; color:#4a5368; }
+table.data th { background:#eef1f6; font-weight:600; font-size:12px; letter-spacing:.2px; color:#4a5368; white-space:normal; vertical-align:bottom; }
+.scroll { overflow-x:auto; }
 table.data th a { color:inherit; text-decoration:none; }
 table.data th a.on { color:var(--accent); }
 table.data td.num, table.data th.num { text-align:right; font-variant-numeric:tabular-nums; }
@@ -54,7 +55,7 @@ table.data tbody tr:hover { background:#f0f5ff; }
 .filters a.on { background:var(--accent); border-color:var(--accent); color:#fff; }
 .toolbar { display:flex; justify-content:space-between; align-items:center; margin-bottom:8px; }
 button { background:var(--accent); color:#fff; border:0; border-radius:6px; padding:6px 12px; font-size:13px; cursor:pointer; }
-.stats { display:grid; grid-template-columns:repeat(auto-fill, minmax(160px, 1fr)); gap:10px; }
+.stats { display:grid; grid-template-columns:repeat(auto-fill, minmax(132px, 1fr)); gap:10px; }
 .stat { padding:10px 12px; }
 .stat .k { color:var(--muted); font-size:12px; }
 .stat .v { font-size:18px; font-weight:600; margin-top:2px; }
@@ -174,6 +175,7 @@ fn sort_th(q: &ListQuery, key: SortKey, label: &str, num: bool) -> Markup {
 /// `/runs`: the table of runs with filters, sort links and a compare form.
 pub fn runs_page(runs: &[RunSummary], all: &[RunSummary], q: &ListQuery) -> Markup {
     let refresh = runs.iter().any(RunSummary::is_running);
+    let now = now_ms();
     let count = |s: RunStatus| all.iter().filter(|r| r.status == s.as_str()).count();
     let statuses = [
         RunStatus::Running,
@@ -201,7 +203,7 @@ pub fn runs_page(runs: &[RunSummary], all: &[RunSummary], q: &ListQuery) -> Mark
                 div.sub { "Tick runs and compare their curves (e.g. a USPC run against its base)." }
                 button type="submit" { "Compare selected" }
             }
-            table.data id="runs" {
+            div.scroll { table.data id="runs" {
                 thead { tr {
                     th { "" }
                     (sort_th(q, SortKey::Name, "Run", false))
@@ -211,10 +213,10 @@ pub fn runs_page(runs: &[RunSummary], all: &[RunSummary], q: &ListQuery) -> Mark
                     (sort_th(q, SortKey::Updates, "Update step", true))
                     (sort_th(q, SortKey::EnvSteps, "Env steps", true))
                     (sort_th(q, SortKey::Episodes, "Episodes", true))
-                    (sort_th(q, SortKey::ViolationTrain, "Viol. train", true))
-                    (sort_th(q, SortKey::ViolationEval, "Viol. eval", true))
-                    (sort_th(q, SortKey::Reward, "Reward (last 10)", true))
-                    (sort_th(q, SortKey::Cost, "Cost (last 10)", true))
+                    (sort_th(q, SortKey::ViolationTrain, "Viol. rate train", true))
+                    (sort_th(q, SortKey::ViolationEval, "Viol. rate eval", true))
+                    (sort_th(q, SortKey::Reward, "Reward last 10", true))
+                    (sort_th(q, SortKey::Cost, "Cost last 10", true))
                     (sort_th(q, SortKey::Lambda, "λ", true))
                     (sort_th(q, SortKey::Checkpoint, "Last checkpoint", true))
                     (sort_th(q, SortKey::StepsPerSec, "Steps/s", true))
@@ -235,7 +237,11 @@ pub fn runs_page(runs: &[RunSummary], all: &[RunSummary], q: &ListQuery) -> Mark
                             td.num { (format_num(r.mean_reward_last10)) }
                             td.num { (format_num(r.mean_cost_last10)) }
                             td.num { (lambdas_text(&r.lambdas)) }
-                            td { (r.last_checkpoint_ms.map(format_time).unwrap_or_else(|| "—".into())) }
+                            td {
+                                @if let Some(ms) = r.last_checkpoint_ms {
+                                    span title=(format_time(ms)) { (format_ago(now, ms)) }
+                                } @else { "—" }
+                            }
                             td.num {
                                 // A stopped run's last rate is history, not a speed.
                                 @if r.is_running() { (format_num(r.env_steps_per_sec)) } @else { "—" }
@@ -243,13 +249,32 @@ pub fn runs_page(runs: &[RunSummary], all: &[RunSummary], q: &ListQuery) -> Mark
                         }
                     }
                 }
-            }
+            } }
             @if runs.is_empty() {
                 div.empty-note { "No runs" @if let Some(s) = q.status { " with status " (s.as_str()) } "." }
             }
         }
     };
     layout("Runs", refresh, body)
+}
+
+/// Milliseconds since the unix epoch (0 if the clock is before 1970).
+fn now_ms() -> i64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| i64::try_from(d.as_millis()).unwrap_or(i64::MAX))
+        .unwrap_or(0)
+}
+
+/// How long before `now` the time `ms` was, coarsely ("12 s ago", "3 h ago").
+pub fn format_ago(now: i64, ms: i64) -> String {
+    let s = now.saturating_sub(ms).max(0) / 1000;
+    match s {
+        0..=59 => format!("{s} s ago"),
+        60..=3599 => format!("{} min ago", s / 60),
+        3600..=86_399 => format!("{} h ago", s / 3600),
+        _ => format!("{} d ago", s / 86_400),
+    }
 }
 
 fn stat(k: &str, v: Markup) -> Markup {
@@ -269,14 +294,16 @@ fn kv_table(v: &Value) -> Markup {
     html! {
         table.kv {
             @if let Value::Object(map) = v {
+                // Top-level values first, so none reads as part of the section above it.
+                @for (k, val) in map.iter().filter(|(_, v)| !v.is_object()) {
+                    tr { td.k { (k) } td.mono { (json_text(val)) } }
+                }
                 @for (k, val) in map {
                     @if let Value::Object(inner) = val {
                         tr { td.section colspan="2" { (k) } }
                         @for (ik, iv) in inner {
                             tr { td.k { (ik) } td.mono { (json_text(iv)) } }
                         }
-                    } @else {
-                        tr { td.k { (k) } td.mono { (json_text(val)) } }
                     }
                 }
             } @else {
@@ -508,7 +535,7 @@ pub fn compare_page(runs: &[(RunSummary, Curves)]) -> Markup {
         table.data id="compare" {
             thead { tr {
                 th { "Run" } th { "Algorithm" } th { "Status" } th.num { "Env steps" }
-                th.num { "Viol. train" } th.num { "Viol. eval" } th.num { "Reward (last 10)" } th.num { "Cost (last 10)" }
+                th.num { "Viol. rate train" } th.num { "Viol. rate eval" } th.num { "Reward last 10" } th.num { "Cost last 10" }
             } }
             tbody {
                 @for (s, _) in runs {
