@@ -123,6 +123,7 @@ async fn fixture() -> Fixture {
 
 struct Resp {
     status: StatusCode,
+    headers: axum::http::HeaderMap,
     content_type: String,
     body: String,
 }
@@ -138,6 +139,7 @@ async fn get_with(app: &Router, uri: &str, accept: Option<&str>) -> Resp {
         .await
         .unwrap();
     let status = resp.status();
+    let headers = resp.headers().clone();
     let content_type = resp
         .headers()
         .get(header::CONTENT_TYPE)
@@ -147,6 +149,7 @@ async fn get_with(app: &Router, uri: &str, accept: Option<&str>) -> Resp {
     let bytes = resp.into_body().collect().await.unwrap().to_bytes();
     Resp {
         status,
+        headers,
         content_type,
         body: String::from_utf8(bytes.to_vec()).unwrap(),
     }
@@ -599,6 +602,12 @@ async fn prometheus_metrics_parse_and_have_per_run_series() {
     // No series for an unknown violation rate (no NaN in the output).
     assert!(find(&s, "uspc_run_violation_rate", &[("run", "empty-run")]).is_none());
     assert!(s.iter().all(|x| x.value.is_finite()));
+    // Label values are escaped: a name with quotes, a backslash and a newline still parses.
+    let odd = "odd \"name\" \\ with\nnewline";
+    f.store.create_run(new_run(odd, "td3lag")).await.unwrap();
+    let r = get(&f.app, "/metrics").await;
+    let s = parse_exposition(&r.body);
+    assert!(find(&s, "uspc_run_env_steps", &[("run", odd)]).is_some());
     let req = find(
         &s,
         "uspc_dashboard_requests_total",
@@ -630,6 +639,10 @@ async fn user_supplied_text_is_html_escaped() {
         assert!(r.body.contains(XSS_ESCAPED), "escaped name in {uri}");
         assert!(!r.body.contains("<img"), "raw img in {uri}");
         assert!(!r.body.contains("<script>x"), "raw config in {uri}");
+        // Defence in depth: pages forbid scripts outright.
+        let csp = r.headers[header::CONTENT_SECURITY_POLICY].to_str().unwrap();
+        assert!(csp.contains("default-src 'none'"), "{csp}");
+        assert_eq!(r.headers[header::X_CONTENT_TYPE_OPTIONS], "nosniff");
     }
     // The name also reaches error pages and CSV/JSON without becoming markup.
     let r = get(&f.app, "/runs/%3Cb%3Enope%3C%2Fb%3E").await;

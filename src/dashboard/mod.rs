@@ -185,15 +185,30 @@ pub async fn serve(
         .await
 }
 
-/// Counts every request by route template and status for `/metrics`.
+/// Pages need no script, no remote asset and no framing; forbidding them means even a markup
+/// injection that slipped past the templates' escaping could not run code.
+const CONTENT_SECURITY_POLICY: &str = "default-src 'none'; style-src 'unsafe-inline'; \
+     img-src 'self' data:; form-action 'self'; base-uri 'none'; frame-ancestors 'none'";
+
+/// Counts every request by route template and status for `/metrics`, and adds the security
+/// headers to every response.
 async fn count_requests(State(state): State<AppState>, req: Request, next: Next) -> Response {
     let route = req
         .extensions()
         .get::<MatchedPath>()
         .map(|p| p.as_str().to_string())
         .unwrap_or_else(|| "unmatched".to_string());
-    let resp = next.run(req).await;
+    let mut resp = next.run(req).await;
     state.requests.inc(&route, resp.status().as_u16());
+    let h = resp.headers_mut();
+    h.insert(
+        header::CONTENT_SECURITY_POLICY,
+        HeaderValue::from_static(CONTENT_SECURITY_POLICY),
+    );
+    h.insert(
+        header::X_CONTENT_TYPE_OPTIONS,
+        HeaderValue::from_static("nosniff"),
+    );
     resp
 }
 
