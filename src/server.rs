@@ -243,9 +243,13 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
             let listener = TcpListener::bind(addr).await?;
             let bound = listener.local_addr()?;
             let mut stop = shutdown_rx.clone();
-            let h = tokio::spawn(crate::web::serve(listener, store.clone(), async move {
-                let _ = stop.wait_for(|v| *v).await;
-            }));
+            let h = tokio::spawn(crate::dashboard::serve(
+                listener,
+                store.clone(),
+                async move {
+                    let _ = stop.wait_for(|v| *v).await;
+                },
+            ));
             (Some(h), Some(bound))
         }
         None => (None, None),
