@@ -52,6 +52,15 @@ struct BenchArgs {
     /// Transitions to ingest.
     #[arg(long, default_value_t = 2_000_000)]
     ingest: usize,
+    /// Observations per batched Act.
+    #[arg(long, default_value_t = 1024)]
+    act_batch: usize,
+    /// Observations per batched ScoreAction (each with --score-k candidate actions).
+    #[arg(long, default_value_t = 64)]
+    score_obs: usize,
+    /// Candidate actions per observation in a batched ScoreAction.
+    #[arg(long, default_value_t = 64)]
+    score_k: usize,
     /// Also write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
@@ -506,6 +515,9 @@ async fn bench(args: BenchArgs) -> Result<()> {
     };
     s.seconds = args.seconds.max(0.1);
     s.ingest_total = args.ingest.max(s.ingest_batch);
+    s.act_batch = args.act_batch.max(1);
+    s.score_obs = args.score_obs.max(1);
+    s.score_k = args.score_k.max(1);
     let r = uspc::bench::run(s).await?;
     println!(
         "networks {:?}, {} critics, obs {}, act {}",

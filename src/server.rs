@@ -10,7 +10,6 @@ use std::time::Duration;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
-use tokio_stream::wrappers::TcpListenerStream;
 use tonic::service::Interceptor;
 use tonic::{Request, Status};
 
@@ -213,8 +212,12 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
     let listener = TcpListener::bind(opts.grpc).await?;
     let grpc_addr = listener.local_addr()?;
     let mut stop = shutdown_rx.clone();
+    // Large flow-control windows: batches of thousands of transitions are megabytes, and the
+    // HTTP/2 default of 64 KiB would make every batch wait on window updates.
     let router = tonic::transport::Server::builder()
         .tcp_nodelay(true)
+        .initial_stream_window_size(Some(8 << 20))
+        .initial_connection_window_size(Some(32 << 20))
         .layer(tower::util::MapResponseLayer::new(
             remap_too_large::<tonic::body::Body>,
         ))
@@ -231,12 +234,12 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
             reflection_alpha,
             auth,
         ));
-    let grpc = tokio::spawn(router.serve_with_incoming_shutdown(
-        TcpListenerStream::new(listener),
-        async move {
-            let _ = stop.wait_for(|v| *v).await;
-        },
-    ));
+    // The builder's `tcp_nodelay` only reaches sockets tonic binds itself; without it here,
+    // Nagle holds each response's trailers for the client's delayed ack (40 ms a call).
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    let grpc = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async move {
+        let _ = stop.wait_for(|v| *v).await;
+    }));
 
     let (http, http_addr) = match opts.http {
         Some(addr) => {

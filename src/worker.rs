@@ -74,6 +74,8 @@ pub async fn connect(url: &str, token: Option<&str>) -> Result<Client, WorkerErr
         .map_err(|e| WorkerError::Connect(format!("{url}: {e}")))?
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true)
+        .initial_stream_window_size(Some(8 << 20))
+        .initial_connection_window_size(Some(32 << 20))
         .connect()
         .await
         .map_err(|e| WorkerError::Connect(format!("{url}: {e}")))?;

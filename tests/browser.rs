@@ -1,6 +1,6 @@
-//! The dashboard in a real browser: a small seeded toy-1d training is recorded into a fresh
-//! SQLite store, the dashboard is served on a loopback TCP port with [`uspc::dashboard::serve`],
-//! and headless Chromium renders `/runs` and a run page. Checks the rendered table shows the
+//! The dashboard in a real browser: the real server (gRPC and dashboard on loopback ports, a
+//! fresh SQLite file) trains small seeded toy-1d runs fed by loopback workers, and headless
+//! Chromium renders `/runs` and a run page. Checks the rendered table shows the
 //! run with its violation rate, and saves screenshots under `target/test-output/`
 //! (`USPC_UPDATE_SCREENSHOT=1` also copies the `/runs` one to `docs/dashboard.png`).
 //!
@@ -13,25 +13,14 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use serde_json::json;
-use tokio::sync::oneshot;
-use uspc::dashboard::serve;
-use uspc::store::{NewEpisode, NewRun, RunStatus, Store};
-use uspc_core::config::{Algorithm, Config};
-use uspc_core::env::make;
-use uspc_core::trainer::Trainer;
+use tokio::sync::watch;
+use uspc::proto;
+use uspc::server::{RunningServer, ServeOptions};
+use uspc::service::learner::CheckpointPolicy;
+use uspc::worker::{self, WorkerOptions};
 
 /// Longest a single Chromium invocation may take before it is killed.
 const CHROMIUM_TIMEOUT: Duration = Duration::from_secs(60);
-
-/// Env steps per recorded chunk (one metrics row and one eval round per chunk).
-const CHUNK: u64 = 100;
-
-/// Chunks per run: 1500 env steps of toy-1d (one-step episodes), 1400 updates.
-const CHUNKS: u64 = 15;
-
-/// Evaluation episodes per chunk.
-const EVAL_EPISODES: u64 = 10;
 
 /// The browser, or `None` when the test should be skipped; panics with the install hint when
 /// it is missing and skipping was not asked for.
@@ -155,141 +144,61 @@ async fn screenshot_sized(browser: &Path, url: String, path: PathBuf, size: &str
     assert!(bytes.len() > 10_000, "screenshot suspiciously small");
 }
 
-/// Trains `algo` on toy-1d for [`CHUNKS`] x [`CHUNK`] steps, recording into `store` what the
-/// service would: training and evaluation episodes, one metrics row and counters per chunk,
-/// and a checkpoint every other chunk. Returns the run id.
-async fn train_into(store: &Store, name: &str, algo: &str, seed: u64) -> i64 {
-    let algorithm = Algorithm::from_name(algo).unwrap();
-    let mut cfg = Config::for_env("toy-1d");
-    cfg.seed = seed;
-    cfg.train.steps = CHUNK;
-    cfg.train.start_steps = CHUNK;
-    cfg.train.update_after = CHUNK;
-    cfg.train.eval_every = 0;
-    cfg.train.batch_size = 32;
-    cfg.td3.hidden = vec![32, 32];
-    cfg.uspc.ssn_hidden = vec![32, 32];
-    let spec = make("toy-1d", seed).unwrap().spec().clone();
-    let run = store
-        .create_run(NewRun {
-            name: name.to_string(),
-            algorithm: algo.to_string(),
-            env_spec: json!({
-                "name": spec.name, "obs_dim": spec.obs_dim, "act_low": spec.act_low,
-                "act_high": spec.act_high, "num_costs": spec.num_costs,
-                "cost_limits": spec.cost_limits, "episode_len": spec.max_episode_steps,
-            }),
-            config: serde_json::to_value(&cfg).unwrap(),
+/// Small seeded runs: 1500 toy-1d steps (one-step episodes), evaluation every 500.
+const RUN_CONFIG: &str = "[train]
+steps = 1500
+start_steps = 300
+update_after = 300
+batch_size = 32
+eval_every = 500
+eval_episodes = 20
+[td3]
+hidden = [32, 32]
+[uspc]
+ssn_hidden = [32, 32]
+";
+
+/// The real server (gRPC and dashboard on loopback ports, a fresh SQLite file).
+async fn start_server(dir: &Path) -> RunningServer {
+    let mut opts = ServeOptions::local(dir.join("uspc.db"), dir.join("data"));
+    opts.http = Some(SocketAddr::from(([127, 0, 0, 1], 0)));
+    opts.checkpoints = CheckpointPolicy {
+        every_updates: 300,
+        every: Duration::ZERO,
+    };
+    uspc::server::start(opts).await.unwrap()
+}
+
+/// Trains `algo` through the service with a loopback worker until the run's budget, as
+/// `uspc worker` would. Returns the run id.
+async fn train(server: &RunningServer, name: &str, algo: &str, seed: u64) -> i64 {
+    let (_cancel_tx, cancel) = watch::channel(false);
+    worker::run_worker(
+        WorkerOptions {
+            server: format!("http://{}", server.grpc_addr),
+            run: name.into(),
+            env: "toy-1d".into(),
+            algorithm: algo.into(),
+            config_toml: RUN_CONFIG.into(),
             seed,
-        })
+            num_envs: 4,
+            steps: None,
+            worker_id: format!("browser-{name}"),
+            worker_index: 0,
+            evaluate: true,
+            token: None,
+        },
+        cancel,
+    )
+    .await
+    .unwrap();
+    server
+        .registry()
+        .store()
+        .get_run_by_name(name)
         .await
-        .unwrap();
-    let mut trainer = Trainer::new("toy-1d", algorithm, cfg).unwrap();
-    let mut eval_env = make("toy-1d", seed ^ 0xE7A1).unwrap();
-    let (mut recorded, mut env_steps, mut updates_before) = (0usize, 0u64, 0u64);
-    for chunk in 0..CHUNKS {
-        let started = Instant::now();
-        let summary = trainer.run(0, |_| {}).unwrap();
-        let secs = started.elapsed().as_secs_f64().max(1e-6);
-        env_steps += CHUNK;
-        let train: Vec<NewEpisode> = trainer.episodes()[recorded..]
-            .iter()
-            .enumerate()
-            .map(|(i, e)| NewEpisode {
-                worker_id: "trainer".into(),
-                episode_id: format!("train-{}", recorded + i),
-                eval: false,
-                reward: e.reward,
-                costs: e.costs.clone(),
-                length: u64::from(e.length),
-                violated: e.violated,
-                env_step: e.env_step,
-            })
-            .collect();
-        recorded = trainer.episodes().len();
-        store.record_episodes(run.id, &train).await.unwrap();
-
-        // Deterministic evaluation with the current policy, as the service's eval workers do.
-        let policy = trainer.learner().policy_snapshot().unwrap();
-        let mut eval = Vec::new();
-        for j in 0..EVAL_EPISODES {
-            let obs = eval_env.reset();
-            let mut act = vec![0f32; spec.act_low.len()];
-            policy.act(&obs, &mut act).unwrap();
-            let step = eval_env.step(&act).unwrap();
-            let costs: Vec<f64> = step.costs.iter().map(|c| f64::from(*c)).collect();
-            let violated = costs.iter().zip(&spec.cost_limits).any(|(c, h)| c > h);
-            eval.push(NewEpisode {
-                worker_id: "eval".into(),
-                episode_id: format!("eval-{chunk}-{j}"),
-                eval: true,
-                reward: f64::from(step.reward),
-                costs,
-                length: 1,
-                violated,
-                env_step: env_steps,
-            });
-        }
-        store.record_episodes(run.id, &eval).await.unwrap();
-
-        let updates = summary.updates;
-        let last = trainer.last_update();
-        let heads = last.map(|u| u.heads.as_slice()).unwrap_or_default();
-        let values = json!({
-            "reward_loss": last.map(|u| f64::from(u.reward_loss)),
-            "actor_loss": last.and_then(|u| u.actor_loss).map(f64::from),
-            "cost_loss": heads.iter().map(|h| f64::from(h.critic_loss)).collect::<Vec<_>>(),
-            "ssn_loss": heads.iter().map(|h| f64::from(h.ssn_loss)).collect::<Vec<_>>(),
-            "mean_s": heads.iter().map(|h| f64::from(h.mean_s)).collect::<Vec<_>>(),
-            "lambdas": trainer.learner().lambdas(),
-            "replay_size": env_steps,
-            "env_steps_per_sec": CHUNK as f64 / secs,
-            "updates_per_sec": (updates - updates_before) as f64 / secs,
-        });
-        updates_before = updates;
-        store
-            .record_metrics(run.id, updates, env_steps, &values)
-            .await
-            .unwrap();
-        store
-            .update_counters(run.id, env_steps, updates)
-            .await
-            .unwrap();
-        if chunk % 2 == 1 {
-            let bytes = trainer.learner().to_checkpoint().unwrap();
-            store
-                .save_checkpoint(run.id, updates, env_steps, &bytes, None)
-                .await
-                .unwrap();
-        }
-    }
-    run.id
-}
-
-/// The dashboard on a loopback port until the returned sender fires.
-async fn start(
-    store: Store,
-) -> (
-    SocketAddr,
-    oneshot::Sender<()>,
-    tokio::task::JoinHandle<std::io::Result<()>>,
-) {
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let (tx, rx) = oneshot::channel::<()>();
-    let server = tokio::spawn(serve(listener, store, async {
-        let _ = rx.await;
-    }));
-    (addr, tx, server)
-}
-
-async fn stop(tx: oneshot::Sender<()>, server: tokio::task::JoinHandle<std::io::Result<()>>) {
-    let _ = tx.send(());
-    tokio::time::timeout(Duration::from_secs(10), server)
-        .await
-        .expect("server did not shut down")
         .unwrap()
-        .unwrap();
+        .id
 }
 
 /// The `<tr>` of run `id` in a dumped `/runs` DOM.
@@ -305,18 +214,46 @@ fn row_of(dom: &str, id: i64) -> &str {
 async fn browser_renders_runs_table_and_run_page_of_a_real_seeded_run() {
     let Some(browser) = chromium() else { return };
     let dir = tempfile::tempdir().unwrap();
-    let store = Store::open(dir.path().join("uspc.db")).await.unwrap();
-    let uspc = train_into(&store, "toy1d-uspc-td3lag-s1", "uspc-td3lag", 1).await;
-    let base = train_into(&store, "toy1d-td3lag-s1", "td3lag", 1).await;
-    let unsafe_base = train_into(&store, "toy1d-td3-s1", "td3", 1).await;
-    store.set_status(base, RunStatus::Stopped).await.unwrap();
-    store
-        .set_status(unsafe_base, RunStatus::Paused)
+    let server = start_server(dir.path()).await;
+    let uspc = train(&server, "toy1d-uspc-td3lag-s1", "uspc-td3lag", 1).await;
+    let base = train(&server, "toy1d-td3lag-s1", "td3lag", 1).await;
+    // A third run left paused mid-way, so the table shows more than one status.
+    let mut client = worker::connect(&format!("http://{}", server.grpc_addr), None)
         .await
         .unwrap();
-
-    let (addr, tx, server) = start(store.clone()).await;
-    let base_url = format!("http://{addr}");
+    let unsafe_base = {
+        let (_cancel_tx, cancel) = watch::channel(false);
+        let opts = WorkerOptions {
+            server: format!("http://{}", server.grpc_addr),
+            run: "toy1d-td3-s1".into(),
+            env: "toy-1d".into(),
+            algorithm: "td3".into(),
+            config_toml: RUN_CONFIG.into(),
+            seed: 1,
+            num_envs: 4,
+            steps: Some(800),
+            worker_id: "browser-td3".into(),
+            worker_index: 0,
+            evaluate: true,
+            token: None,
+        };
+        worker::run_worker(opts, cancel).await.unwrap();
+        client
+            .pause_run(proto::RunRef {
+                run: "toy1d-td3-s1".into(),
+            })
+            .await
+            .unwrap();
+        server
+            .registry()
+            .store()
+            .get_run_by_name("toy1d-td3-s1")
+            .await
+            .unwrap()
+            .id
+    };
+    let store = server.registry().store().clone();
+    let base_url = format!("http://{}", server.http_addr.unwrap());
 
     let dom = dump_dom(&browser, format!("{base_url}/runs")).await;
     for (id, name) in [
@@ -369,27 +306,37 @@ async fn browser_renders_runs_table_and_run_page_of_a_real_seeded_run() {
         std::fs::copy(&runs_png, docs.join("dashboard.png")).unwrap();
         eprintln!("updated {}", docs.join("dashboard.png").display());
     }
-    stop(tx, server).await;
+    server.shutdown().await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn browser_shows_a_script_named_run_as_text() {
     let Some(browser) = chromium() else { return };
     let dir = tempfile::tempdir().unwrap();
-    let store = Store::open(dir.path().join("uspc.db")).await.unwrap();
+    let server = start_server(dir.path()).await;
     let name = "<script>alert(1)</script>";
-    let id = store
-        .create_run(NewRun {
+    let mut client = worker::connect(&format!("http://{}", server.grpc_addr), None)
+        .await
+        .unwrap();
+    // Created through the public API, as an attacker could: the name and the environment's
+    // free-text name are shown on the pages.
+    let env = uspc_core::env::make("toy-1d", 0).unwrap();
+    let mut spec = worker::env_spec(env.as_ref());
+    spec.name = "<img src=x onerror=alert(2)>".into();
+    let id = client
+        .create_run(proto::CreateRunRequest {
             name: name.into(),
             algorithm: "td3lag".into(),
-            env_spec: json!({"name": "toy-1d", "cost_limits": [0.1], "num_costs": 1}),
-            config: json!({"note": "<img src=x onerror=alert(2)>"}),
-            seed: 1,
+            env: Some(spec),
+            config_toml: RUN_CONFIG.into(),
+            seed: Some(1),
+            get_if_exists: false,
         })
         .await
         .unwrap()
+        .into_inner()
         .id;
-    let (addr, tx, server) = start(store).await;
+    let addr = server.http_addr.unwrap();
     for path in ["/runs".to_string(), format!("/runs/{id}")] {
         let dom = dump_dom(&browser, format!("http://{addr}{path}")).await;
         // The serialised DOM escapes text nodes; an injected element would appear raw.
@@ -400,5 +347,5 @@ async fn browser_shows_a_script_named_run_as_text() {
         );
         assert!(!dom.contains("<img src=\"x\""), "img injected on {path}");
     }
-    stop(tx, server).await;
+    server.shutdown().await.unwrap();
 }

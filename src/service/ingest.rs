@@ -8,7 +8,7 @@ use tonic::Status;
 use uspc_core::replay::Transition;
 use uspc_core::td3lag::ProblemSpec;
 
-use super::run::{EpisodeKey, OpenEpisode, RunShared, MAX_OPEN_EPISODES};
+use super::run::{EpisodeKey, OpenEpisode, RunShared, ABANDONED_AFTER_EPISODES, MAX_OPEN_EPISODES};
 use crate::proto::TransitionBatch;
 use crate::store::NewEpisode;
 
@@ -118,6 +118,14 @@ pub fn apply(run: &RunShared, b: &TransitionBatch) -> Result<Applied, Status> {
         }
     }
     if data.open.len() + new_streams.len() > MAX_OPEN_EPISODES {
+        // Make room by forgetting abandoned episodes (their workers reconnected or quit
+        // mid-episode); only when that is not enough is the batch refused.
+        let horizon = ABANDONED_AFTER_EPISODES.saturating_mul(spec.episode_len as u64);
+        let now = data.env_steps;
+        data.open
+            .retain(|_, e| now.saturating_sub(e.touched) <= horizon);
+    }
+    if data.open.len() + new_streams.len() > MAX_OPEN_EPISODES {
         return Err(Status::resource_exhausted(format!(
             "the run would have more than {MAX_OPEN_EPISODES} unfinished episodes; end episodes \
              with terminated or truncated"
@@ -164,12 +172,15 @@ pub fn apply(run: &RunShared, b: &TransitionBatch) -> Result<Applied, Status> {
             data.env_steps += 1;
         }
         let stream = stream_of(&key, &data);
+        let data_steps = data.env_steps;
         let ep = data.open.entry(key.clone()).or_insert_with(|| OpenEpisode {
             stream,
             reward: 0.0,
             costs: vec![0.0; nc],
             length: 0,
+            touched: 0,
         });
+        ep.touched = data_steps;
         ep.reward += f64::from(b.reward[i]);
         for (c, x) in ep.costs.iter_mut().zip(&b.costs[i * nc..(i + 1) * nc]) {
             *c += f64::from(*x);

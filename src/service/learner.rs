@@ -213,6 +213,9 @@ impl LearnerThread {
         match cmd {
             Control::Pause(reply) => {
                 self.publish(clock)?;
+                // The record shows the counters the run paused at, not those of the last
+                // metrics tick.
+                self.write_metrics(clock, None)?;
                 self.set_status(RunStatus::Paused)?;
                 let _ = reply.send(());
             }

@@ -25,6 +25,10 @@ use crate::store::RunStatus;
 /// refused, so a worker that never ends its episodes cannot grow memory without bound.
 pub const MAX_OPEN_EPISODES: usize = 100_000;
 
+/// An open episode untouched for this many episode lengths of training steps is taken to be
+/// abandoned (its worker reconnected or quit mid-episode) and may be dropped to make room.
+pub const ABANDONED_AFTER_EPISODES: u64 = 4;
+
 /// (worker, episode id, eval): the key episode accounting is kept under.
 pub type EpisodeKey = (Arc<str>, u64, bool);
 
@@ -39,6 +43,8 @@ pub struct OpenEpisode {
     pub costs: Vec<f64>,
     /// Steps so far.
     pub length: u64,
+    /// The run's training step count at its latest transition (for expiring abandoned ones).
+    pub touched: u64,
 }
 
 /// Finished-episode statistics the progress messages report.

@@ -128,7 +128,10 @@ pub struct TrainConfig {
     /// Episodes per evaluation round.
     pub eval_episodes: u32,
     /// Transitions that workers may run ahead of the learner's update-to-data ratio before the
-    /// service stops reading their streams (back-pressure; see `ratelimit`).
+    /// service stops reading their streams (back-pressure; see `ratelimit`). Small, because
+    /// data gathered by a stale policy costs safety: on toy-1d (uspc-td3lag, seeds 0 and 1)
+    /// 1000 gave 35.6% / 26.2% training violations, 32 gave 17.6% / 15.6%, as the in-process
+    /// loop does (16.9% / 15.3%).
     pub max_ahead: u64,
 }
 
@@ -281,7 +284,7 @@ impl Default for TrainConfig {
             buffer_capacity: 1_000_000,
             eval_every: 20_000,
             eval_episodes: 5,
-            max_ahead: 1_000,
+            max_ahead: 32,
         }
     }
 }
