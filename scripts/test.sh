@@ -4,11 +4,27 @@
 #
 # Installs what the tests need and the machine lacks: Debian's Chromium for the dashboard's
 # browser test, and the Python venvs (3.11 + gymnasium, 3.10 + safety-gymnasium) for the Python
-# client's tests, which run against the `uspc` binary `cargo test` has just built.
+# client's tests, which run against the `uspc` binary `cargo test` has just built. Both installs
+# run in the background while cargo compiles, and are waited for before their tests.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+mkdir -p .cache
+./scripts/ci/chromium.sh > .cache/chromium-install.log 2>&1 &
+chromium_pid=$!
+USPC_PY_SETUP_ONLY=1 ./scripts/ci/python.sh > .cache/python-setup.log 2>&1 &
+python_pid=$!
+wait_for() {
+  if ! wait "$1"; then
+    echo "test.sh: $2 failed:" >&2
+    cat "$3" >&2
+    exit 1
+  fi
+}
+
 cargo fmt --all -- --check
 cargo clippy --workspace --all-targets --locked -- -D warnings
-./scripts/ci/chromium.sh
+cargo test --workspace --locked --no-run
+wait_for "$chromium_pid" "installing chromium" .cache/chromium-install.log
 cargo test --workspace --locked
+wait_for "$python_pid" "setting up the Python venvs" .cache/python-setup.log
 ./scripts/ci/python.sh target/debug/uspc

@@ -9,7 +9,8 @@
 # The server binary (first argument, else $USPC_BIN) enables the integration tests, which start
 # `uspc serve` on free loopback ports; without it they are skipped (and say so). Idempotent:
 # a venv whose requirements are unchanged only gets the package itself reinstalled.
-# PY311 / PY310 override the interpreters; USPC_PY_STACKS="311" (or "310") runs one stack.
+# PY311 / PY310 override the interpreters; USPC_PY_STACKS="311" (or "310") runs one stack;
+# USPC_PY_SETUP_ONLY=1 only builds the venvs (the test script does that while cargo compiles).
 set -euo pipefail
 ROOT="$(cd "$(dirname "$0")/../.." && pwd)"
 PKG="$ROOT/clients/python"
@@ -96,6 +97,9 @@ for s in $STACKS; do
     *) echo "python.sh: unknown stack $s" >&2; exit 2 ;;
   esac
 done
+if [[ "${USPC_PY_SETUP_ONLY:-0}" == "1" ]]; then
+  exit 0
+fi
 for s in $STACKS; do
   run_tests "py$s" || status=1
 done
