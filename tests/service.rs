@@ -630,3 +630,68 @@ async fn reflection_lists_the_services_for_grpcurl() {
     );
     server.shutdown().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unfinished_episodes_are_bounded_and_abandoned_ones_make_room() {
+    const CAP: usize = uspc::service::run::MAX_OPEN_EPISODES;
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(dir.path()).await;
+    let mut c = client(&server).await;
+    // No learning (warm-up never ends), room for every transition.
+    let cfg = SMALL
+        .replace("steps = 600", "steps = 10000000")
+        .replace("update_after = 100", "update_after = 10000000")
+        .replace("buffer_capacity = 5000", "buffer_capacity = 200000");
+    // `CAP` transitions, each starting an episode that never ends.
+    let open_batch = |run: &str, first: u64, n: usize| proto::TransitionBatch {
+        run: run.into(),
+        worker_id: "w".into(),
+        episode_id: (first..first + n as u64).collect(),
+        obs: vec![0.5; n],
+        action: vec![0.1; n],
+        reward: vec![0.1; n],
+        costs: vec![0.0; n],
+        next_obs: vec![0.5; n],
+        terminated: vec![false; n],
+        truncated: vec![false; n],
+        eval: vec![],
+    };
+    // Long episodes: none of the open ones counts as abandoned, so the cap refuses the batch.
+    let mut long = create_req("long", "td3lag", &cfg);
+    long.env.as_mut().unwrap().episode_len = 1_000_000;
+    c.create_run(long).await.unwrap();
+    send_all(&mut c, vec![open_batch("long", 0, CAP)])
+        .await
+        .unwrap();
+    let e = send_all(&mut c, vec![open_batch("long", CAP as u64, 1)])
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "{}", e.message());
+    assert_eq!(
+        get_run(&mut c, "long").await.env_steps,
+        CAP as u64,
+        "nothing applied"
+    );
+
+    // toy-1d episodes last one step: ones untouched for 4 episode lengths are dropped.
+    c.create_run(create_req("short", "td3lag", &cfg))
+        .await
+        .unwrap();
+    send_all(&mut c, vec![open_batch("short", 0, CAP)])
+        .await
+        .unwrap();
+    send_all(&mut c, vec![open_batch("short", CAP as u64, 10)])
+        .await
+        .unwrap();
+    assert_eq!(get_run(&mut c, "short").await.env_steps, CAP as u64 + 10);
+    let d = server
+        .registry()
+        .loaded("short")
+        .unwrap()
+        .shared
+        .data()
+        .open
+        .len();
+    assert!(d < 100, "abandoned episodes were forgotten: {d} open");
+    server.shutdown().await.unwrap();
+}
