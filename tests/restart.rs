@@ -178,3 +178,45 @@ async fn sigterm_checkpoints_every_run_and_exits_zero() {
     assert_eq!(row.episodes, 151, "every episode was flushed");
     assert_eq!(row.status.as_str(), "running", "resumed by the next start");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_worker_binary_trains_a_run_on_the_server_binary() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = serve(dir.path(), &[]);
+    let cfg = dir.path().join("small.toml");
+    std::fs::write(&cfg, SMALL).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_uspc"))
+        .args([
+            "worker",
+            "--env",
+            "toy-1d",
+            "--run",
+            "cli",
+            "--num-envs",
+            "4",
+        ])
+        .args(["--algo", "uspc-td3lag", "--seed", "2", "--server", &s.url])
+        .arg("--config")
+        .arg(&cfg)
+        .output()
+        .expect("uspc worker runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("worker done: 600 steps"), "{stdout}");
+    let mut c = worker::connect(&s.url, None).await.unwrap();
+    let run = wait_run(&mut c, "cli", |r| {
+        r.status == proto::RunStatus::Stopped as i32
+    })
+    .await;
+    assert_eq!(run.env_steps, 600);
+    assert_eq!(run.updates, 501);
+    assert!(
+        run.eval_episodes >= 10,
+        "evaluation rounds ran: {}",
+        run.eval_episodes
+    );
+}
