@@ -219,4 +219,42 @@ async fn the_worker_binary_trains_a_run_on_the_server_binary() {
         "evaluation rounds ran: {}",
         run.eval_episodes
     );
+
+    // After a restart the finished run is not resumed, but its final policy and critics still
+    // answer queries (loaded on first use).
+    let mut s = s;
+    sigterm(&s.child);
+    assert!(s.child.wait().unwrap().success());
+    let s2 = serve(dir.path(), &[]);
+    let mut c = worker::connect(&s2.url, None).await.unwrap();
+    assert!(!get_run(&mut c, "cli").await.loaded);
+    let a = c
+        .act(proto::ActRequest {
+            run: "cli".into(),
+            obs: vec![0.3, 0.9],
+            explore: false,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(a.model_version, 501);
+    let sc = c
+        .score_action(proto::ScoreRequest {
+            run: "cli".into(),
+            obs: vec![0.3],
+            actions: vec![0.0, 0.5],
+            actions_per_obs: 2,
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(sc.safe.len(), 2);
+    let after = get_run(&mut c, "cli").await;
+    assert!(after.loaded);
+    assert_eq!(after.status, proto::RunStatus::Stopped as i32);
+    assert_eq!(after.episodes, 600);
+    let e = send_all(&mut c, vec![toy_batch("cli", "w", 1, 0.5, 0.1)])
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition);
 }

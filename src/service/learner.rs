@@ -235,6 +235,11 @@ impl LearnerThread {
                 return Ok(Flow::Exit);
             }
             Control::Shutdown(reply) => {
+                // A finished run was checkpointed when it ended; nothing has changed since.
+                if matches!(self.run.status(), RunStatus::Stopped | RunStatus::Failed) {
+                    let _ = reply.send(());
+                    return Ok(Flow::Exit);
+                }
                 let r = self.checkpoint(clock);
                 let _ = reply.send(());
                 r?;

@@ -145,8 +145,8 @@ impl Registry {
     fn loaded_or_status(&self, name: &str) -> Result<Arc<LoadedRun>, Status> {
         self.loaded(name).ok_or_else(|| {
             Status::failed_precondition(format!(
-                "run {name:?} is not loaded on this server (unknown, or stopped before the \
-                 server started)"
+                "run {name:?} is not loaded on this server (it failed before the server \
+                 started)"
             ))
         })
     }
@@ -156,10 +156,19 @@ impl Registry {
             return Ok(r);
         }
         // Tell an unknown run apart from one that exists but is not held here.
-        self.store
+        let row = self
+            .store
             .get_run_by_name(name)
             .await
             .map_err(store_status)?;
+        // A run that ended before this server started still answers queries: its final
+        // policy and critics are loaded on first use, without the replay buffer.
+        if row.status == RunStatus::Stopped {
+            let _guard = self.creating.lock().await;
+            if self.loaded(name).is_none() {
+                self.load_inner(&row, true).await?;
+            }
+        }
         self.loaded_or_status(name)
     }
 
@@ -272,6 +281,12 @@ impl Registry {
     }
 
     async fn load(&self, row: &RunRow) -> Result<(), Status> {
+        self.load_inner(row, false).await
+    }
+
+    /// Loads a stored run from its latest checkpoint; `serve_only` skips the replay buffer
+    /// (a one-slot one stands in), for finished runs that only answer queries.
+    async fn load_inner(&self, row: &RunRow, serve_only: bool) -> Result<(), Status> {
         let env: EnvSpecJson = serde_json::from_value(row.env_spec.clone())
             .map_err(|e| Status::internal(format!("stored env spec: {e}")))?;
         let config: Config = serde_json::from_value(row.config.clone())
@@ -291,6 +306,11 @@ impl Registry {
                 return Ok::<_, uspc_core::Error>((agent, new_buffer(&built)?, 0));
             };
             let agent = Agent::from_checkpoint(&ckpt.learner)?;
+            if serve_only {
+                let mut tiny = built.clone();
+                tiny.config.train.buffer_capacity = 1;
+                return Ok((agent, new_buffer(&tiny)?, ckpt.meta.env_step));
+            }
             let buffer = match ckpt.meta.replay_path.as_deref().map(std::fs::read) {
                 Some(Ok(bytes)) => ReplayBuffer::from_safetensors(&bytes)?,
                 Some(Err(e)) => {
