@@ -133,8 +133,8 @@ class UspcServicer:
         raise NotImplementedError('Method not implemented!')
 
     def StopRun(self, request, context):
-        """Checkpoints and ends the run; its last policy keeps answering Act and ScoreAction until
-        the server restarts.
+        """Checkpoints and ends the run; its last policy keeps answering Act and ScoreAction (after
+        a server restart it is loaded again on first use).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
