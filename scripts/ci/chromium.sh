@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Installs Debian's chromium for the dashboard browser test (tests/browser.rs) when it is
+# Installs Debian's chromium for the dashboard browser test (tests/it/browser.rs) when it is
 # missing, so CI images without a browser can still run that test. Idempotent.
 set -euo pipefail
 

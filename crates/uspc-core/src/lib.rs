@@ -1,7 +1,7 @@
 //! # uspc-core: the learning core of uspc
 //!
 //! Everything that learns, with no network, database or async code (checked by
-//! `tests/core_is_pure.rs` at the workspace root). The service wraps this crate.
+//! `tests/it/core_is_pure.rs` at the workspace root). The service wraps this crate.
 //!
 //! ## Layout
 //! - [`nn`]: candle networks (MLP, batched ensemble) and their gradient-free host copies.

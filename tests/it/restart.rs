@@ -1,14 +1,12 @@
 //! `uspc serve` as a child process: killed abruptly mid-run and restarted on the same database,
 //! and shut down gracefully by SIGTERM.
 
-mod common;
-
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 use uspc::proto;
 use uspc::store::Store;
 use uspc::worker;

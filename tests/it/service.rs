@@ -1,10 +1,8 @@
 //! The gRPC service over real loopback connections, with real SQLite files.
 
-mod common;
-
 use std::time::Duration;
 
-use common::*;
+use crate::common::*;
 use tonic::Code;
 use uspc::proto;
 use uspc::store::Store;

@@ -1,0 +1,17 @@
+//! The `uspc` package's integration tests, one binary: each module used to be its own test
+//! binary, and linking candle, tonic, axum and sqlx into each was most of CI's build time.
+//!
+//! - `service`: the gRPC service over loopback, real SQLite files.
+//! - `restart`: `uspc serve` child processes killed, restarted, shut down by SIGTERM.
+//! - `dashboard`: the axum router; `browser`: the dashboard in headless Chromium.
+//! - `store`: the SQLite store; `cli`: the binary as a user runs it.
+//! - `core_is_pure`: the learning core's dependency closure has no service crates.
+
+mod browser;
+mod cli;
+mod common;
+mod core_is_pure;
+mod dashboard;
+mod restart;
+mod service;
+mod store;
