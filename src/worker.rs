@@ -457,6 +457,7 @@ async fn session(
             Ok(r) => r.into_inner().actions,
             Err(s) => return outcome_of(s),
         };
+        check_actions(&acts, num_envs * ad)?;
         // Never send more than the run's remaining budget or this worker's limit.
         let mut room = budget.saturating_sub(env_steps_seen);
         if let Some(s) = opts.steps {
@@ -488,6 +489,19 @@ async fn session(
             }
             Err(s) => return outcome_of(s),
         }
+    }
+}
+
+/// A server that answers `Act` with the wrong number of actions is refused, not trusted to
+/// index by.
+fn check_actions(acts: &[f32], want: usize) -> Result<(), WorkerError> {
+    if acts.len() == want {
+        Ok(())
+    } else {
+        Err(WorkerError::Rpc(Status::internal(format!(
+            "Act answered {} action values, expected {want}",
+            acts.len()
+        ))))
     }
 }
 
@@ -552,7 +566,8 @@ async fn evaluate(
             .await?
             .into_inner()
             .actions;
-        let ad = acts.len() / live.len().max(1);
+        let ad = run.env.as_ref().map_or(0, |e| e.act_low.len());
+        check_actions(&acts, live.len() * ad).map_err(|e| Status::internal(e.to_string()))?;
         for (k, &i) in live.iter().enumerate() {
             let Some(slot) = slots[i].as_mut() else {
                 continue;
