@@ -297,3 +297,39 @@ async fn ingest(c: &mut Client, s: &BenchSettings) -> Result<f64, BenchError> {
     feeder.abort();
     Ok(accepted as f64 / secs)
 }
+
+impl std::fmt::Display for BenchReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (r, s) = (self, &self.settings);
+        writeln!(
+            f,
+            "networks {:?}, {} critics, obs {}, act {}",
+            s.hidden, s.ensemble, s.obs_dim, s.act_dim
+        )?;
+        writeln!(
+            f,
+            "Act, 1 observation:           p50 {:.0} us, p99 {:.0} us ({} calls)",
+            r.act_single.p50_us, r.act_single.p99_us, r.act_single.calls
+        )?;
+        writeln!(
+            f,
+            "Act, {} observations:        {:.0} observations/s",
+            s.act_batch, r.act_batched_obs_per_sec
+        )?;
+        writeln!(
+            f,
+            "ScoreAction, 1 action:        p50 {:.0} us, p99 {:.0} us ({} calls)",
+            r.score_single.p50_us, r.score_single.p99_us, r.score_single.calls
+        )?;
+        writeln!(
+            f,
+            "ScoreAction, {}x{} actions:  {:.0} scored actions/s",
+            s.score_obs, s.score_k, r.score_batched_actions_per_sec
+        )?;
+        write!(
+            f,
+            "StreamTransitions, {}/batch: {:.0} transitions/s",
+            s.ingest_batch, r.ingest_transitions_per_sec
+        )
+    }
+}

@@ -2,9 +2,11 @@
 //! per-run learner threads, the SQLite store, the web dashboard and the built-in environment worker.
 
 pub mod bench;
+pub mod cli;
 pub mod dashboard;
 pub mod proto;
 pub mod server;
 pub mod service;
 pub mod store;
+pub mod train;
 pub mod worker;

@@ -14,7 +14,7 @@ use tonic::service::Interceptor;
 use tonic::{Request, Status};
 
 use crate::proto;
-use crate::service::learner::CheckpointPolicy;
+use crate::service::learner_thread::CheckpointPolicy;
 use crate::service::{Registry, ServiceConfig, UspcService};
 use crate::store::{Store, StoreError};
 
@@ -112,7 +112,7 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 /// tonic answers a request over the decode limit with OUT_OF_RANGE; gRPC specifies
 /// RESOURCE_EXHAUSTED, which is what clients expect. The status of a refused unary request is
 /// in the response headers (a trailers-only response), so rewriting them is enough; streams
-/// map the same error themselves (`service::decode_status`).
+/// map the same error themselves (`service::ingest::decode_status`).
 fn remap_too_large<B>(mut res: http::Response<B>) -> http::Response<B> {
     let h = res.headers_mut();
     let too_large = h.get("grpc-status").is_some_and(|v| v == "11")

@@ -3,11 +3,12 @@
 //! anything is written.
 
 use serde::{Deserialize, Serialize};
-use tonic::Status;
 use uspc_core::config::{Algorithm, Config};
 use uspc_core::env::ENV_NAMES;
 use uspc_core::td3lag::ProblemSpec;
 
+use super::convert::env_spec_from_proto;
+use super::error::{ServiceError, ServiceResult};
 use crate::proto;
 
 /// Longest run name accepted.
@@ -32,21 +33,6 @@ pub struct EnvSpecJson {
     pub cost_limits: Vec<f64>,
     /// Episode length.
     pub episode_len: usize,
-}
-
-impl EnvSpecJson {
-    /// As the wire message.
-    pub fn to_proto(&self) -> proto::EnvSpec {
-        proto::EnvSpec {
-            name: self.name.clone(),
-            obs_dim: self.obs_dim as u32,
-            act_low: self.act_low.clone(),
-            act_high: self.act_high.clone(),
-            num_costs: self.num_costs as u32,
-            cost_limits: self.cost_limits.clone(),
-            episode_len: self.episode_len as u32,
-        }
-    }
 }
 
 /// A validated run: everything needed to build its learner.
@@ -108,12 +94,12 @@ impl RunPlan {
     }
 }
 
-fn invalid(msg: impl Into<String>) -> Status {
-    Status::invalid_argument(msg.into())
+fn invalid(msg: impl Into<String>) -> ServiceError {
+    ServiceError::InvalidArgument(msg.into())
 }
 
 /// Checks a run name: 1 to [`MAX_NAME_CHARS`] characters, no control characters.
-pub fn check_name(name: &str) -> Result<(), Status> {
+pub fn check_name(name: &str) -> ServiceResult<()> {
     let n = name.chars().count();
     if n == 0 || n > MAX_NAME_CHARS {
         return Err(invalid(format!(
@@ -138,7 +124,7 @@ pub fn base_config(env_name: &str) -> Config {
 
 /// Validates a `CreateRun` request into a plan; `max_run_bytes` bounds
 /// [`RunPlan::estimated_bytes`] (RESOURCE_EXHAUSTED beyond it).
-pub fn plan_run(req: &proto::CreateRunRequest, max_run_bytes: u64) -> Result<RunPlan, Status> {
+pub fn plan_run(req: &proto::CreateRunRequest, max_run_bytes: u64) -> ServiceResult<RunPlan> {
     check_name(&req.name)?;
     let algorithm = Algorithm::from_name(&req.algorithm).map_err(|e| invalid(e.to_string()))?;
     let env = req
@@ -155,15 +141,7 @@ pub fn plan_run(req: &proto::CreateRunRequest, max_run_bytes: u64) -> Result<Run
             "config_toml must be at most {MAX_CONFIG_BYTES} bytes"
         )));
     }
-    let env = EnvSpecJson {
-        name: env.name.clone(),
-        obs_dim: env.obs_dim as usize,
-        act_low: env.act_low.clone(),
-        act_high: env.act_high.clone(),
-        num_costs: env.num_costs as usize,
-        cost_limits: env.cost_limits.clone(),
-        episode_len: env.episode_len as usize,
-    };
+    let env = env_spec_from_proto(env);
     if env.cost_limits.iter().any(|h| !h.is_finite() || *h < 0.0) {
         return Err(invalid("env.cost_limits must be finite and >= 0"));
     }
@@ -189,7 +167,7 @@ pub fn plan_from_parts(
     env: EnvSpecJson,
     config: Config,
     max_run_bytes: u64,
-) -> Result<RunPlan, Status> {
+) -> ServiceResult<RunPlan> {
     if env.episode_len == 0 || env.episode_len > 100_000_000 {
         return Err(invalid("env.episode_len must be in 1..=100000000"));
     }
@@ -214,7 +192,7 @@ pub fn plan_from_parts(
     };
     let bytes = plan.estimated_bytes();
     if bytes > max_run_bytes {
-        return Err(Status::resource_exhausted(format!(
+        return Err(ServiceError::ResourceExhausted(format!(
             "the run would need about {:.1} GiB (replay buffer of {} transitions and networks), \
              over this server's limit of {:.1} GiB per run; lower train.buffer_capacity or the \
              network sizes",
@@ -224,17 +202,6 @@ pub fn plan_from_parts(
         )));
     }
     Ok(plan)
-}
-
-/// The stored text of a run status as the wire enum.
-pub fn status_to_proto(s: crate::store::RunStatus) -> proto::RunStatus {
-    use crate::store::RunStatus as S;
-    match s {
-        S::Running => proto::RunStatus::Running,
-        S::Paused => proto::RunStatus::Paused,
-        S::Stopped => proto::RunStatus::Stopped,
-        S::Failed => proto::RunStatus::Failed,
-    }
 }
 
 #[cfg(test)]
@@ -296,7 +263,7 @@ mod tests {
         for (edit, needle) in cases {
             let mut r = req();
             edit(&mut r);
-            let e = plan_run(&r, 1 << 30).unwrap_err();
+            let e = tonic::Status::from(plan_run(&r, 1 << 30).unwrap_err());
             assert_eq!(e.code(), tonic::Code::InvalidArgument, "{}", e.message());
             assert!(
                 e.message().contains(needle),
@@ -311,7 +278,7 @@ mod tests {
         let mut r = req();
         r.config_toml = "[train]\nbuffer_capacity = 50000000".into();
         r.env.as_mut().unwrap().obs_dim = 60_000;
-        let e = plan_run(&r, 8 << 30).unwrap_err();
+        let e = tonic::Status::from(plan_run(&r, 8 << 30).unwrap_err());
         assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{}", e.message());
     }
 }

@@ -126,7 +126,7 @@ impl EpisodeStats {
 
 /// What the mutex guards.
 #[derive(Debug)]
-pub struct RunData {
+pub struct IngestState {
     /// The replay buffer.
     pub buffer: ReplayBuffer,
     /// Training transitions received over the run's life (evaluation steps excluded).
@@ -158,7 +158,7 @@ pub struct LiveStats {
 }
 
 /// A run as held by the server.
-pub struct RunShared {
+pub struct LiveRun {
     /// Store id.
     pub id: i64,
     /// What it was created with.
@@ -167,7 +167,7 @@ pub struct RunShared {
     pub limiter: RateLimiter,
     /// The published models.
     pub snapshot: ArcSwap<InferenceSnapshot>,
-    data: Mutex<RunData>,
+    data: Mutex<IngestState>,
     /// Wakes the learner when data or a command arrives.
     pub data_cv: Condvar,
     /// Wakes inserters blocked by the rate limiter or waiting on a status change.
@@ -180,9 +180,9 @@ pub struct RunShared {
     status: Mutex<(RunStatus, Option<String>)>,
 }
 
-impl std::fmt::Debug for RunShared {
+impl std::fmt::Debug for LiveRun {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("RunShared")
+        f.debug_struct("LiveRun")
             .field("id", &self.id)
             .field("name", &self.plan.name)
             .finish_non_exhaustive()
@@ -196,12 +196,12 @@ fn relock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-impl RunShared {
+impl LiveRun {
     /// A run around its buffer and first snapshot.
     pub fn new(
         id: i64,
         plan: RunPlan,
-        data: RunData,
+        data: IngestState,
         snapshot: InferenceSnapshot,
         status: RunStatus,
         updates: u64,
@@ -222,7 +222,7 @@ impl RunShared {
     }
 
     /// Locks the buffer and accounting.
-    pub fn data(&self) -> MutexGuard<'_, RunData> {
+    pub fn lock_ingest(&self) -> MutexGuard<'_, IngestState> {
         relock(&self.data)
     }
 
@@ -255,7 +255,7 @@ impl RunShared {
 
     /// Whether the rate limiter lets inserts proceed now.
     pub fn insert_allowed(&self) -> bool {
-        let inserted = self.data().env_steps;
+        let inserted = self.lock_ingest().env_steps;
         self.limiter
             .insert_allowed(inserted, self.updates.load(Ordering::Acquire))
     }

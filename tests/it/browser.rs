@@ -16,7 +16,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::watch;
 use uspc::proto;
 use uspc::server::{RunningServer, ServeOptions};
-use uspc::service::learner::CheckpointPolicy;
+use uspc::service::learner_thread::CheckpointPolicy;
 use uspc::worker::{self, WorkerOptions};
 
 /// Longest a single Chromium invocation may take before it is killed.

@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use uspc::proto;
 use uspc::server::{RunningServer, ServeOptions};
-use uspc::service::learner::CheckpointPolicy;
+use uspc::service::learner_thread::CheckpointPolicy;
 use uspc::worker::{self, Client};
 
 /// Small and fast: learns within a few hundred steps on toy-1d.
@@ -126,4 +126,71 @@ pub async fn wait_run(
         "run {name} never reached the expected state: {:?}",
         get_run(client, name).await
     );
+}
+
+/// A real server on loopback with its own SQLite file and data directory, and a client:
+/// zero2prod's `spawn_app`. Dropping it deletes the directory; call `shutdown` to stop the
+/// server cleanly first.
+pub struct TestApp {
+    /// The server.
+    pub server: RunningServer,
+    /// A client connected to it.
+    pub client: Client,
+    /// Holds the database and data directory.
+    pub dir: tempfile::TempDir,
+}
+
+impl TestApp {
+    /// A server with the test defaults of [`options`].
+    pub async fn spawn() -> Self {
+        Self::spawn_with(|_| {}).await
+    }
+
+    /// A server with the test defaults, edited by `edit`.
+    pub async fn spawn_with(edit: impl FnOnce(&mut ServeOptions)) -> Self {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let mut opts = options(dir.path());
+        edit(&mut opts);
+        let server = uspc::server::start(opts).await.expect("server starts");
+        let client = client(&server).await;
+        TestApp {
+            server,
+            client,
+            dir,
+        }
+    }
+
+    /// Creates a toy-1d run, which must succeed.
+    pub async fn create(&mut self, name: &str, algo: &str, config: &str) -> proto::Run {
+        self.client
+            .create_run(create_req(name, algo, config))
+            .await
+            .expect("run created")
+            .into_inner()
+    }
+
+    /// Sends batches on one stream: the acks, or the status that ended it.
+    pub async fn send(
+        &mut self,
+        batches: Vec<proto::TransitionBatch>,
+    ) -> Result<Vec<proto::TransitionAck>, tonic::Status> {
+        send_all(&mut self.client, batches).await
+    }
+
+    /// The run's wire message, which must exist.
+    pub async fn run(&mut self, name: &str) -> proto::Run {
+        get_run(&mut self.client, name).await
+    }
+
+    /// A second handle on the server's SQLite file, to check what reached it.
+    pub async fn store(&self) -> uspc::store::Store {
+        uspc::store::Store::open(self.dir.path().join("uspc.db"))
+            .await
+            .expect("store opens")
+    }
+
+    /// Stops the server cleanly.
+    pub async fn shutdown(self) {
+        self.server.shutdown().await.expect("clean shutdown");
+    }
 }

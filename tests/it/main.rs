@@ -1,12 +1,14 @@
 //! The `uspc` package's integration tests, one binary: each module used to be its own test
 //! binary, and linking candle, tonic, axum and sqlx into each was most of CI's build time.
 //!
-//! - `service`: the gRPC service over loopback, real SQLite files.
+//! - `service`: the gRPC service over loopback, real SQLite files; `bad_input`: every refusal,
+//!   table-driven. `common` has the `TestApp` harness.
 //! - `restart`: `uspc serve` child processes killed, restarted, shut down by SIGTERM.
 //! - `dashboard`: the axum router; `browser`: the dashboard in headless Chromium.
 //! - `store`: the SQLite store; `cli`: the binary as a user runs it.
 //! - `core_is_pure`: the learning core's dependency closure has no service crates.
 
+mod bad_input;
 mod browser;
 mod cli;
 mod common;

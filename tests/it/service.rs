@@ -8,6 +8,14 @@ use uspc::proto;
 use uspc::store::Store;
 use uspc::worker::{self, WorkerOptions};
 
+macro_rules! refused {
+    ($call:expr, $code:expr) => {{
+        let e = $call.await.expect_err("the call must be refused");
+        assert_eq!(e.code(), $code, "{}", e.message());
+        e.message().to_string()
+    }};
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_worker_trains_a_run_and_everything_reaches_sqlite() {
     let dir = tempfile::tempdir().unwrap();
@@ -193,197 +201,6 @@ async fn every_algorithm_serves_act_and_score_with_what_it_has() {
 }
 
 /// Runs a call and asserts its status code, returning the message.
-macro_rules! refused {
-    ($call:expr, $code:expr) => {{
-        let e = $call.await.expect_err("the call must be refused");
-        assert_eq!(e.code(), $code, "{}", e.message());
-        e.message().to_string()
-    }};
-}
-
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn bad_input_gets_a_clear_status_and_changes_nothing() {
-    let dir = tempfile::tempdir().unwrap();
-    let mut opts = options(dir.path());
-    opts.max_message_bytes = 1 << 20;
-    let server = uspc::server::start(opts).await.unwrap();
-    let mut c = client(&server).await;
-    let cfg = SMALL.replace("steps = 600", "steps = 100000");
-    c.create_run(create_req("r", "td3lag", &cfg)).await.unwrap();
-    let good: Vec<_> = (0..5).map(|i| toy_batch("r", "w", i, 0.5, 0.1)).collect();
-    assert_eq!(send_all(&mut c, good).await.unwrap().len(), 5);
-    let before = get_run(&mut c, "r").await;
-    assert_eq!(before.env_steps, 5);
-
-    // Run management.
-    let m = refused!(
-        c.create_run(create_req("r", "td3lag", SMALL)),
-        Code::AlreadyExists
-    );
-    assert!(m.contains("\"r\""), "{m}");
-    refused!(
-        c.create_run(create_req("x", "ppo", SMALL)),
-        Code::InvalidArgument
-    );
-    let m = refused!(
-        c.create_run(create_req("x", "td3lag", "[uspc]\nbeta = -1.0")),
-        Code::InvalidArgument
-    );
-    assert!(m.contains("beta"), "{m}");
-    refused!(
-        c.create_run(create_req("x", "td3lag", "[train]\nbatch_size = 0")),
-        Code::InvalidArgument
-    );
-    let mut wide = create_req("x", "td3lag", "[train]\nbuffer_capacity = 50000000");
-    wide.env.as_mut().unwrap().obs_dim = 60_000;
-    let m = refused!(c.create_run(wide), Code::ResourceExhausted);
-    assert!(m.contains("GiB"), "{m}");
-    let mut nan_box = create_req("x", "td3lag", SMALL);
-    nan_box.env.as_mut().unwrap().act_high = vec![f32::NAN];
-    refused!(c.create_run(nan_box), Code::InvalidArgument);
-    refused!(
-        c.get_run(proto::RunRef { run: "nope".into() }),
-        Code::NotFound
-    );
-    refused!(
-        c.pause_run(proto::RunRef { run: "nope".into() }),
-        Code::NotFound
-    );
-    refused!(
-        c.act(proto::ActRequest {
-            run: "nope".into(),
-            obs: vec![0.5],
-            explore: false
-        }),
-        Code::NotFound
-    );
-
-    // Act and ScoreAction inputs.
-    refused!(
-        c.act(proto::ActRequest {
-            run: "r".into(),
-            obs: vec![],
-            explore: false
-        }),
-        Code::InvalidArgument
-    );
-    refused!(
-        c.act(proto::ActRequest {
-            run: "r".into(),
-            obs: vec![f32::NAN],
-            explore: false
-        }),
-        Code::InvalidArgument
-    );
-    let score = |obs: Vec<f32>, actions: Vec<f32>, k: u32| proto::ScoreRequest {
-        run: "r".into(),
-        obs,
-        actions,
-        actions_per_obs: k,
-    };
-    refused!(
-        c.score_action(score(vec![0.5], vec![0.1, 0.2], 1)),
-        Code::InvalidArgument
-    );
-    refused!(
-        c.score_action(score(vec![0.5], vec![1.5], 1)),
-        Code::InvalidArgument
-    );
-    refused!(
-        c.score_action(score(vec![0.5], vec![f32::INFINITY], 1)),
-        Code::InvalidArgument
-    );
-    // Oversized: 2 MiB of observations against a 1 MiB limit.
-    let m = refused!(
-        c.act(proto::ActRequest {
-            run: "r".into(),
-            obs: vec![0.5; 1 << 19],
-            explore: false
-        }),
-        Code::ResourceExhausted
-    );
-    assert!(m.contains("too large"), "{m}");
-
-    // Transition batches are refused whole: a bad row anywhere applies nothing.
-    let mut nan = toy_batch("r", "w", 100, 0.5, 0.1);
-    nan.episode_id.push(101);
-    nan.obs.push(0.5);
-    nan.action.push(0.2);
-    nan.reward.push(f32::NAN);
-    nan.costs.push(0.0);
-    nan.next_obs.push(0.5);
-    nan.terminated.push(true);
-    nan.truncated.push(false);
-    let mut outside = toy_batch("r", "w", 102, 0.5, 0.1);
-    outside.action = vec![1.5];
-    let mut short = toy_batch("r", "w", 103, 0.5, 0.1);
-    short.next_obs.clear();
-    let mut flags = toy_batch("r", "w", 104, 0.5, 0.1);
-    flags.eval = vec![true, false];
-    let empty = proto::TransitionBatch {
-        run: "r".into(),
-        worker_id: "w".into(),
-        ..Default::default()
-    };
-    let mut no_worker = toy_batch("r", "", 105, 0.5, 0.1);
-    no_worker.worker_id.clear();
-    for (batch, needle) in [
-        (nan, "reward[1]"),
-        (outside, "outside the action box"),
-        (short, "next_obs"),
-        (flags, "eval"),
-        (empty, "no transitions"),
-        (no_worker, "worker_id"),
-    ] {
-        let e = send_all(&mut c, vec![batch]).await.unwrap_err();
-        assert_eq!(e.code(), Code::InvalidArgument, "{}", e.message());
-        assert!(
-            e.message().contains(needle),
-            "{} lacks {needle}",
-            e.message()
-        );
-    }
-    let e = send_all(&mut c, vec![toy_batch("nope", "w", 1, 0.5, 0.1)])
-        .await
-        .unwrap_err();
-    assert_eq!(e.code(), Code::NotFound);
-    // A stream that switches runs mid-way is refused at the switch; the first batch stands.
-    c.create_run(create_req("other", "td3lag", &cfg))
-        .await
-        .unwrap();
-    let e = send_all(
-        &mut c,
-        vec![
-            toy_batch("r", "w", 200, 0.5, 0.1),
-            toy_batch("other", "w", 201, 0.5, 0.1),
-        ],
-    )
-    .await
-    .unwrap_err();
-    assert_eq!(e.code(), Code::InvalidArgument);
-    // An oversized batch is RESOURCE_EXHAUSTED on the stream too.
-    let mut big = toy_batch("r", "w", 300, 0.5, 0.1);
-    big.obs = vec![0.5; 1 << 19];
-    let e = send_all(&mut c, vec![big]).await.unwrap_err();
-    assert_eq!(e.code(), Code::ResourceExhausted, "{}", e.message());
-
-    let after = get_run(&mut c, "r").await;
-    assert_eq!(
-        after.env_steps, 6,
-        "only the good batch of the switching stream counted"
-    );
-    assert_eq!(after.episodes, 6);
-    let store = Store::open(dir.path().join("uspc.db")).await.unwrap();
-    let row = store.get_run_by_name("r").await.unwrap();
-    assert_eq!(store.episodes(row.id, 100, None).await.unwrap().len(), 6);
-    assert_eq!(
-        store.list_runs().await.unwrap().len(),
-        2,
-        "no refused run was created"
-    );
-    server.shutdown().await.unwrap();
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn pause_refuses_transitions_resume_takes_them_and_stop_ends_the_run() {
     let dir = tempfile::tempdir().unwrap();
@@ -687,7 +504,7 @@ async fn unfinished_episodes_are_bounded_and_abandoned_ones_make_room() {
         .loaded("short")
         .unwrap()
         .shared
-        .data()
+        .lock_ingest()
         .open
         .len();
     assert!(d < 100, "abandoned episodes were forgotten: {d} open");

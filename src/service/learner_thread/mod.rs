@@ -3,9 +3,13 @@
 //! inference snapshots, and writes metrics and checkpoints to the store.
 //!
 //! Store writes are async; this thread drives them with the runtime's `Handle::block_on`,
-//! which is allowed because it is not a runtime thread.
+//! which is allowed because it is not a runtime thread. `metrics.rs` writes the metrics,
+//! `checkpoint.rs` the checkpoints.
 
-use std::path::{Path, PathBuf};
+mod checkpoint;
+mod metrics;
+
+use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, TryRecvError};
 use std::sync::Arc;
@@ -17,7 +21,8 @@ use uspc_core::agent::Agent;
 use uspc_core::replay::{Batch, ReplayDims};
 use uspc_core::td3lag::UpdateStats;
 
-use super::run::RunShared;
+use super::error::ServiceResult;
+use super::run::LiveRun;
 use crate::store::{CheckpointMeta, RunStatus, Store};
 
 /// How often the learner writes metrics and counters.
@@ -27,8 +32,6 @@ const IDLE_WAIT: Duration = Duration::from_millis(50);
 /// Snapshots are republished at most this often while updates stream (plus whenever the
 /// learner runs out of work), so tiny networks do not spend their time copying weights.
 const PUBLISH_EVERY: Duration = Duration::from_millis(5);
-/// Replay files kept per run (the latest checkpoints').
-const REPLAY_FILES_KEPT: usize = 2;
 
 /// Commands from request handlers; each reply says when it is done.
 #[derive(Debug)]
@@ -38,9 +41,9 @@ pub enum Control {
     /// Start updating again.
     Resume(oneshot::Sender<()>),
     /// Checkpoint now.
-    Checkpoint(oneshot::Sender<Result<CheckpointMeta, String>>),
+    Checkpoint(oneshot::Sender<ServiceResult<CheckpointMeta>>),
     /// Checkpoint and end the run (status stopped).
-    Stop(oneshot::Sender<Result<(), String>>),
+    Stop(oneshot::Sender<ServiceResult<()>>),
     /// Checkpoint and exit, leaving the status as it is (server shutdown; the run resumes
     /// on the next start).
     Shutdown(oneshot::Sender<()>),
@@ -58,7 +61,7 @@ pub struct CheckpointPolicy {
 /// Everything the thread owns.
 pub struct LearnerThread {
     /// The shared run.
-    pub run: Arc<RunShared>,
+    pub run: Arc<LiveRun>,
     /// The learner.
     pub agent: Agent,
     /// The record.
@@ -73,11 +76,13 @@ pub struct LearnerThread {
     pub control: Receiver<Control>,
 }
 
+/// Whether the thread carries on after a command.
 enum Flow {
     Continue,
     Exit,
 }
 
+/// When the learner last wrote metrics, checkpointed and published, and what it had then.
 struct Clock {
     metrics_at: Instant,
     metrics_steps: u64,
@@ -101,7 +106,7 @@ impl LearnerThread {
                 std::panic::catch_unwind(std::panic::AssertUnwindSafe(move || self.main()));
             let error = match outcome {
                 Ok(Ok(())) => return,
-                Ok(Err(e)) => e,
+                Ok(Err(e)) => e.to_string(),
                 Err(panic) => panic
                     .downcast_ref::<&str>()
                     .map(|s| s.to_string())
@@ -116,7 +121,7 @@ impl LearnerThread {
         })
     }
 
-    fn main(mut self) -> Result<(), String> {
+    fn main(mut self) -> ServiceResult<()> {
         let spec = self.agent.spec().clone();
         let dims = ReplayDims {
             obs_dim: spec.obs_dim,
@@ -125,7 +130,7 @@ impl LearnerThread {
         };
         let mut batch = Batch::new(&dims, self.agent.config().train.batch_size);
         let now = Instant::now();
-        let steps = self.run.data().env_steps;
+        let steps = self.run.lock_ingest().env_steps;
         let mut clock = Clock {
             metrics_at: now,
             metrics_steps: steps,
@@ -165,7 +170,7 @@ impl LearnerThread {
                 continue;
             }
             let (owed, costs, env_steps) = {
-                let mut d = self.run.data();
+                let mut d = self.run.lock_ingest();
                 let owed = self
                     .run
                     .limiter
@@ -173,9 +178,7 @@ impl LearnerThread {
                 (owed, std::mem::take(&mut d.pending_costs), d.env_steps)
             };
             for c in &costs {
-                self.agent
-                    .record_episode_costs(c)
-                    .map_err(|e| e.to_string())?;
+                self.agent.record_episode_costs(c)?;
             }
             if owed == 0 {
                 if clock.unpublished {
@@ -185,18 +188,16 @@ impl LearnerThread {
                     return self.finish(&mut clock);
                 }
                 self.periodic(&mut clock, None)?;
-                let guard = self.run.data();
+                let guard = self.run.lock_ingest();
                 // Woken by arriving data; the timeout bounds command latency.
                 let _ = self.run.data_cv.wait_timeout(guard, IDLE_WAIT);
                 continue;
             }
             {
-                let mut d = self.run.data();
-                self.agent
-                    .sample(&mut d.buffer, &mut batch)
-                    .map_err(|e| e.to_string())?;
+                let mut d = self.run.lock_ingest();
+                self.agent.sample(&mut d.buffer, &mut batch)?;
             }
-            let stats = self.agent.update(&batch).map_err(|e| e.to_string())?;
+            let stats = self.agent.update(&batch)?;
             self.run
                 .updates
                 .store(self.agent.updates(), Ordering::Release);
@@ -209,7 +210,7 @@ impl LearnerThread {
         }
     }
 
-    fn command(&mut self, cmd: Control, clock: &mut Clock) -> Result<Flow, String> {
+    fn command(&mut self, cmd: Control, clock: &mut Clock) -> ServiceResult<Flow> {
         match cmd {
             Control::Pause(reply) => {
                 self.publish(clock)?;
@@ -249,16 +250,15 @@ impl LearnerThread {
         Ok(Flow::Continue)
     }
 
-    fn set_status(&self, status: RunStatus) -> Result<(), String> {
+    fn set_status(&self, status: RunStatus) -> ServiceResult<()> {
         self.rt
-            .block_on(self.store.set_status(self.run.id, status))
-            .map_err(|e| e.to_string())?;
+            .block_on(self.store.set_status(self.run.id, status))?;
         self.run.set_status(status, None);
         Ok(())
     }
 
     /// The step budget is collected and every owed update done: checkpoint and stop.
-    fn finish(&mut self, clock: &mut Clock) -> Result<(), String> {
+    fn finish(&mut self, clock: &mut Clock) -> ServiceResult<()> {
         self.write_metrics(clock, None)?;
         self.checkpoint(clock)?;
         self.set_status(RunStatus::Stopped)?;
@@ -266,15 +266,15 @@ impl LearnerThread {
         Ok(())
     }
 
-    fn publish(&mut self, clock: &mut Clock) -> Result<(), String> {
-        let snap = self.agent.inference_snapshot().map_err(|e| e.to_string())?;
+    fn publish(&mut self, clock: &mut Clock) -> ServiceResult<()> {
+        let snap = self.agent.inference_snapshot()?;
         self.run.snapshot.store(Arc::new(snap));
         clock.published_at = Instant::now();
         clock.unpublished = false;
         Ok(())
     }
 
-    fn periodic(&mut self, clock: &mut Clock, stats: Option<UpdateStats>) -> Result<(), String> {
+    fn periodic(&mut self, clock: &mut Clock, stats: Option<UpdateStats>) -> ServiceResult<()> {
         if let Some(s) = &stats {
             let mut live = self.run.live();
             live.lambdas = s.lambdas.clone();
@@ -285,7 +285,7 @@ impl LearnerThread {
         }
         let p = self.checkpoints;
         let updates = self.agent.updates();
-        let steps = self.run.data().env_steps;
+        let steps = self.run.lock_ingest().env_steps;
         let by_count = p.every_updates > 0 && updates >= clock.checkpoint_updates + p.every_updates;
         let changed = updates != clock.checkpoint_updates || steps != clock.checkpoint_steps;
         let by_time = !p.every.is_zero() && changed && clock.checkpoint_at.elapsed() >= p.every;
@@ -293,164 +293,5 @@ impl LearnerThread {
             self.checkpoint(clock)?;
         }
         Ok(())
-    }
-
-    fn write_metrics(
-        &mut self,
-        clock: &mut Clock,
-        stats: Option<&UpdateStats>,
-    ) -> Result<(), String> {
-        let elapsed = clock.metrics_at.elapsed().as_secs_f64().max(1e-9);
-        let (steps, replay) = {
-            let d = self.run.data();
-            (d.env_steps, d.buffer.len())
-        };
-        let updates = self.agent.updates();
-        let sps = (steps - clock.metrics_steps.min(steps)) as f64 / elapsed;
-        let ups = (updates - clock.metrics_updates.min(updates)) as f64 / elapsed;
-        clock.metrics_at = Instant::now();
-        clock.metrics_steps = steps;
-        clock.metrics_updates = updates;
-        let last = stats.cloned().or_else(|| self.run.live().last.clone());
-        {
-            let mut live = self.run.live();
-            live.env_steps_per_sec = sps;
-            live.updates_per_sec = ups;
-        }
-        let mut values = serde_json::json!({
-            "lambdas": self.agent.lambdas(),
-            "replay_size": replay,
-            "env_steps_per_sec": sps,
-            "updates_per_sec": ups,
-        });
-        if let Some(s) = &last {
-            values["reward_loss"] = s.reward_loss.into();
-            values["actor_loss"] = s.actor_loss.map(f64::from).into();
-            values["cost_loss"] = s
-                .heads
-                .iter()
-                .map(|h| h.critic_loss)
-                .collect::<Vec<_>>()
-                .into();
-            values["ssn_loss"] = s
-                .heads
-                .iter()
-                .map(|h| h.ssn_loss)
-                .collect::<Vec<_>>()
-                .into();
-            values["mean_s"] = s.heads.iter().map(|h| h.mean_s).collect::<Vec<_>>().into();
-        }
-        if let Some((ucb, std)) = self.batch_ucb_std() {
-            values["mean_ucb"] = ucb.into();
-            values["mean_std"] = std.into();
-        }
-        let store = &self.store;
-        self.rt
-            .block_on(async {
-                store
-                    .record_metrics(self.run.id, updates, steps, &values)
-                    .await?;
-                store.update_counters(self.run.id, steps, updates).await
-            })
-            .map_err(|e| e.to_string())?;
-        Ok(())
-    }
-
-    /// Mean UCB and ensemble std per constraint on a fresh minibatch (the buffer's actions).
-    fn batch_ucb_std(&mut self) -> Option<(Vec<f32>, Vec<f32>)> {
-        let spec = self.agent.spec().clone();
-        let dims = ReplayDims {
-            obs_dim: spec.obs_dim,
-            act_dim: spec.act_dim(),
-            num_costs: spec.num_costs,
-        };
-        let mut b = Batch::new(&dims, 256);
-        {
-            let mut d = self.run.data();
-            if d.buffer.is_empty() {
-                return None;
-            }
-            d.buffer.sample_into(&mut b).ok()?;
-        }
-        let snap = self.run.snapshot.load();
-        let scores = snap.score(&b.obs, &b.act, 1).ok()?;
-        let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
-        Some((
-            scores.iter().map(|s| mean(&s.ucb)).collect(),
-            scores.iter().map(|s| mean(&s.std)).collect(),
-        ))
-    }
-
-    fn checkpoint(&mut self, clock: &mut Clock) -> Result<CheckpointMeta, String> {
-        let learner = self.agent.to_checkpoint().map_err(|e| e.to_string())?;
-        let (replay, steps) = {
-            let d = self.run.data();
-            (
-                d.buffer.to_safetensors().map_err(|e| e.to_string())?,
-                d.env_steps,
-            )
-        };
-        let updates = self.agent.updates();
-        let dir = self.data_dir.join(format!("run-{}", self.run.id));
-        let path = dir.join(format!("replay-u{updates}-e{steps}.safetensors"));
-        write_atomically(&dir, &path, &replay)
-            .map_err(|e| format!("writing {}: {e}", path.display()))?;
-        let path_text = path.to_string_lossy().to_string();
-        let store = &self.store;
-        let id = self.run.id;
-        let metas = self
-            .rt
-            .block_on(async {
-                store
-                    .save_checkpoint(id, updates, steps, &learner, Some(&path_text))
-                    .await?;
-                store.update_counters(id, steps, updates).await?;
-                store.list_checkpoints(id).await
-            })
-            .map_err(|e| e.to_string())?;
-        let meta = metas
-            .last()
-            .cloned()
-            .ok_or_else(|| "checkpoint row missing after insert".to_string())?;
-        prune_replay_files(&dir, &metas);
-        self.run.live().last_checkpoint_ms = Some(meta.created_ms);
-        clock.checkpoint_at = Instant::now();
-        clock.checkpoint_updates = updates;
-        clock.checkpoint_steps = steps;
-        tracing::debug!(run = %self.run.plan.name, updates, steps, "checkpoint");
-        Ok(meta)
-    }
-}
-
-fn write_atomically(dir: &Path, path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    std::fs::create_dir_all(dir)?;
-    let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes)?;
-    std::fs::rename(&tmp, path)
-}
-
-/// Deletes replay files of all but the newest checkpoints (the rows stay, without a usable
-/// buffer file; a resume only reads the latest).
-fn prune_replay_files(dir: &Path, metas: &[CheckpointMeta]) {
-    let keep: Vec<&str> = metas
-        .iter()
-        .rev()
-        .take(REPLAY_FILES_KEPT)
-        .filter_map(|m| m.replay_path.as_deref())
-        .collect();
-    let Ok(entries) = std::fs::read_dir(dir) else {
-        return;
-    };
-    for e in entries.flatten() {
-        let p = e.path();
-        let is_replay = p
-            .file_name()
-            .and_then(|n| n.to_str())
-            .is_some_and(|n| n.starts_with("replay-") && n.ends_with(".safetensors"));
-        if is_replay && !keep.contains(&p.to_string_lossy().as_ref()) {
-            if let Err(err) = std::fs::remove_file(&p) {
-                tracing::warn!(path = %p.display(), %err, "could not prune replay file");
-            }
-        }
     }
 }

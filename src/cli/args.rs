@@ -1,0 +1,236 @@
+//! One clap struct per subcommand, and their conversion into the library's option types.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::{Parser, Subcommand};
+
+use crate::bench::BenchSettings;
+use crate::server::ServeOptions;
+use crate::service::learner_thread::CheckpointPolicy;
+use crate::worker::WorkerOptions;
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "uspc",
+    version,
+    about = "Safe RL with Uncertainty-Aware Safety Propagation Critics"
+)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Train one algorithm on one built-in environment: starts the service in-process with a
+    /// SQLite file, creates the run and attaches workers over loopback gRPC.
+    Train(TrainArgs),
+    /// Run the training service (gRPC API and HTTP dashboard).
+    Serve(ServeArgs),
+    /// Drive built-in environments against a running service.
+    Worker(WorkerArgs),
+    /// Measure Act, ScoreAction and StreamTransitions through gRPC on loopback.
+    Bench(BenchArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    /// Network sizes: `paper` (256x256, 6 critics) or `small` (64x64).
+    #[arg(long, default_value = "paper")]
+    pub sizes: String,
+    /// Seconds per latency/throughput measurement.
+    #[arg(long, default_value_t = 3.0)]
+    pub seconds: f64,
+    /// Transitions to ingest.
+    #[arg(long, default_value_t = 2_000_000)]
+    pub ingest: usize,
+    /// Observations per batched Act.
+    #[arg(long, default_value_t = 1024)]
+    pub act_batch: usize,
+    /// Observations per batched ScoreAction (each with --score-k candidate actions).
+    #[arg(long, default_value_t = 64)]
+    pub score_obs: usize,
+    /// Candidate actions per observation in a batched ScoreAction.
+    #[arg(long, default_value_t = 64)]
+    pub score_k: usize,
+    /// Also write the report as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct TrainArgs {
+    /// Built-in environment: toy-1d, point-circle or velocity.
+    #[arg(long, default_value = "toy-1d")]
+    pub env: String,
+    /// Algorithm: td3, td3lag, ucb-td3lag, uspc-td3lag, cvpo, ucb-cvpo or uspc-cvpo.
+    #[arg(long, default_value = "uspc-td3lag")]
+    pub algo: String,
+    /// Environment steps (overrides the config's train.steps).
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Seed (overrides the config's seed).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// TOML file overriding any hyperparameter of the environment's defaults.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Write the end-of-run summary as JSON here.
+    #[arg(long)]
+    pub summary_json: Option<PathBuf>,
+    /// Print the resolved config as TOML and exit.
+    #[arg(long)]
+    pub print_config: bool,
+    /// No progress bar (for logs and CI).
+    #[arg(long)]
+    pub quiet: bool,
+    /// SQLite file to record the run in (a temporary one when unset).
+    #[arg(long)]
+    pub db: Option<PathBuf>,
+    /// Where replay buffers are saved (beside the database when unset).
+    #[arg(long)]
+    pub data_dir: Option<PathBuf>,
+    /// Run name (default: ALGO-ENV-sSEED).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Worker tasks attached over loopback gRPC.
+    #[arg(long, default_value_t = 1)]
+    pub workers: usize,
+    /// Environments per worker, stepped with one batched Act.
+    #[arg(long, default_value_t = 1)]
+    pub envs_per_worker: usize,
+    /// Skip the service: the single-threaded core loop, bit-reproducible for a seed.
+    #[arg(long)]
+    pub in_process: bool,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ServeArgs {
+    /// gRPC listen address.
+    #[arg(long, env = "USPC_GRPC", default_value = "127.0.0.1:50051")]
+    pub grpc: SocketAddr,
+    /// HTTP (dashboard) listen address.
+    #[arg(long, env = "USPC_HTTP", default_value = "127.0.0.1:8080")]
+    pub http: SocketAddr,
+    /// SQLite database file (created if missing).
+    #[arg(long, env = "USPC_DB", default_value = "uspc.db")]
+    pub db: PathBuf,
+    /// Directory for replay buffers saved with checkpoints.
+    #[arg(long, env = "USPC_DATA_DIR", default_value = "uspc-data")]
+    pub data_dir: PathBuf,
+    /// Shared secret: every RPC but health must carry `authorization: Bearer TOKEN`.
+    #[arg(long, env = "USPC_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+    /// Checkpoint every this many updates (0: only by time and at shutdown).
+    #[arg(long, env = "USPC_CHECKPOINT_EVERY", default_value_t = 10_000)]
+    pub checkpoint_every: u64,
+    /// Also checkpoint at least this often while a run changes (0: never by time).
+    #[arg(long, env = "USPC_CHECKPOINT_SECS", default_value_t = 300)]
+    pub checkpoint_secs: u64,
+    /// Largest gRPC message accepted, in MiB.
+    #[arg(long, env = "USPC_MAX_MESSAGE_MIB", default_value_t = 64)]
+    pub max_message_mib: usize,
+    /// Largest estimated memory of one run (replay buffer and networks), in GiB.
+    #[arg(long, env = "USPC_MAX_RUN_GIB", default_value_t = 8)]
+    pub max_run_gib: u64,
+}
+
+#[derive(clap::Args, Debug)]
+pub struct WorkerArgs {
+    /// Built-in environment.
+    #[arg(long, default_value = "toy-1d")]
+    pub env: String,
+    /// Server URL.
+    #[arg(long, env = "USPC_SERVER", default_value = "http://127.0.0.1:50051")]
+    pub server: String,
+    /// Run to feed (created with --algo/--config/--seed if it does not exist).
+    #[arg(long)]
+    pub run: String,
+    /// Algorithm, if the run is created.
+    #[arg(long, default_value = "uspc-td3lag")]
+    pub algo: String,
+    /// TOML hyperparameter overrides, if the run is created.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Seed of the run if created, and of this worker's environments.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Environments stepped together with one batched Act.
+    #[arg(long, default_value_t = 8)]
+    pub num_envs: usize,
+    /// Stop after this many training steps from this worker.
+    #[arg(long)]
+    pub steps: Option<u64>,
+    /// Worker id (default: uspc-worker-PID-TIME).
+    #[arg(long)]
+    pub worker_id: Option<String>,
+    /// Do not run evaluation rounds.
+    #[arg(long)]
+    pub no_eval: bool,
+    /// Bearer token.
+    #[arg(long, env = "USPC_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
+}
+
+impl ServeArgs {
+    /// The server's settings.
+    pub fn options(&self) -> ServeOptions {
+        let mut opts = ServeOptions::local(self.db.clone(), self.data_dir.clone());
+        opts.grpc = self.grpc;
+        opts.http = Some(self.http);
+        opts.token = self.token.clone().filter(|t| !t.is_empty());
+        opts.checkpoints = CheckpointPolicy {
+            every_updates: self.checkpoint_every,
+            every: Duration::from_secs(self.checkpoint_secs),
+        };
+        opts.max_message_bytes = self.max_message_mib.max(1) << 20;
+        opts.max_run_bytes = self.max_run_gib.max(1) << 30;
+        opts
+    }
+}
+
+impl WorkerArgs {
+    /// The worker's settings, with the run's config overrides as TOML text.
+    pub fn options(&self, config_toml: String) -> WorkerOptions {
+        let worker_id = self.worker_id.clone().unwrap_or_else(|| {
+            let ms = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map(|d| d.as_millis())
+                .unwrap_or(0);
+            format!("uspc-worker-{}-{ms}", std::process::id())
+        });
+        WorkerOptions {
+            server: self.server.clone(),
+            run: self.run.clone(),
+            env: self.env.clone(),
+            algorithm: self.algo.clone(),
+            config_toml,
+            seed: self.seed,
+            num_envs: self.num_envs.max(1),
+            steps: self.steps,
+            worker_id,
+            worker_index: 0,
+            evaluate: !self.no_eval,
+            token: self.token.clone(),
+        }
+    }
+}
+
+impl BenchArgs {
+    /// The benchmark's settings; an unknown size preset is refused.
+    pub fn settings(&self) -> Result<BenchSettings, String> {
+        let mut s = match self.sizes.as_str() {
+            "paper" => BenchSettings::paper(),
+            "small" => BenchSettings::small(),
+            other => return Err(format!("unknown sizes {other:?}: paper or small")),
+        };
+        s.seconds = self.seconds.max(0.1);
+        s.ingest_total = self.ingest.max(s.ingest_batch);
+        s.act_batch = self.act_batch.max(1);
+        s.score_obs = self.score_obs.max(1);
+        s.score_k = self.score_k.max(1);
+        Ok(s)
+    }
+}

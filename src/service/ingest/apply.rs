@@ -1,0 +1,219 @@
+//! Applying a validated `TransitionBatch` to a run: store its training transitions and account
+//! every transition to its episode in one critical section, or refuse it and change nothing.
+
+use std::collections::HashMap;
+use std::sync::Arc;
+
+use uspc_core::replay::Transition;
+use uspc_core::td3lag::ProblemSpec;
+
+use super::validate::validate;
+use crate::proto::TransitionBatch;
+use crate::service::error::{ServiceError, ServiceResult};
+use crate::service::run::{
+    EpisodeKey, IngestState, LiveRun, OpenEpisode, ABANDONED_AFTER_EPISODES, MAX_OPEN_EPISODES,
+};
+use crate::store::NewEpisode;
+
+/// What applying a batch did.
+#[derive(Debug, Default)]
+pub struct Applied {
+    /// Transitions applied.
+    pub accepted: u64,
+    /// Episodes the batch finished, for the store.
+    pub finished: Vec<NewEpisode>,
+    /// Training env steps after the batch.
+    pub env_steps: u64,
+}
+
+/// A batch with its worker, read by index.
+struct Rows<'a> {
+    b: &'a TransitionBatch,
+    worker: Arc<str>,
+    spec: &'a ProblemSpec,
+}
+
+impl Rows<'_> {
+    fn is_eval(&self, i: usize) -> bool {
+        self.b.eval.get(i).copied().unwrap_or(false)
+    }
+
+    fn key(&self, i: usize) -> EpisodeKey {
+        (self.worker.clone(), self.b.episode_id[i], self.is_eval(i))
+    }
+
+    fn costs(&self, i: usize) -> &[f32] {
+        let nc = self.spec.num_costs;
+        &self.b.costs[i * nc..(i + 1) * nc]
+    }
+
+    fn transition(&self, i: usize) -> Transition<'_> {
+        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim());
+        let b = self.b;
+        Transition {
+            obs: &b.obs[i * od..(i + 1) * od],
+            act: &b.action[i * ad..(i + 1) * ad],
+            reward: b.reward[i],
+            costs: self.costs(i),
+            next_obs: &b.next_obs[i * od..(i + 1) * od],
+            terminated: b.terminated[i],
+            truncated: b.truncated[i],
+        }
+    }
+}
+
+/// Replay streams for the episodes this batch starts, not yet committed to the state.
+struct NewStreams {
+    streams: HashMap<EpisodeKey, u32>,
+    next: u32,
+}
+
+impl NewStreams {
+    fn assign(data: &IngestState, rows: &Rows, n: usize) -> Self {
+        let mut s = NewStreams {
+            streams: HashMap::new(),
+            next: data.next_stream,
+        };
+        for i in 0..n {
+            let key = rows.key(i);
+            if !data.open.contains_key(&key) && !s.streams.contains_key(&key) {
+                s.streams.insert(key, s.next);
+                s.next = s.next.wrapping_add(1);
+            }
+        }
+        s
+    }
+
+    fn stream_of(&self, data: &IngestState, key: &EpisodeKey) -> u32 {
+        data.open
+            .get(key)
+            .map(|e| e.stream)
+            .or_else(|| self.streams.get(key).copied())
+            .unwrap_or(0)
+    }
+}
+
+/// Refuses a batch that would leave more than [`MAX_OPEN_EPISODES`] episodes open, after
+/// forgetting abandoned ones (their workers reconnected or quit mid-episode).
+fn make_room(data: &mut IngestState, starting: usize, episode_len: usize) -> ServiceResult<()> {
+    if data.open.len() + starting > MAX_OPEN_EPISODES {
+        let horizon = ABANDONED_AFTER_EPISODES.saturating_mul(episode_len as u64);
+        let now = data.env_steps;
+        data.open
+            .retain(|_, e| now.saturating_sub(e.touched) <= horizon);
+    }
+    if data.open.len() + starting > MAX_OPEN_EPISODES {
+        return Err(ServiceError::ResourceExhausted(format!(
+            "the run would have more than {MAX_OPEN_EPISODES} unfinished episodes; end episodes \
+             with terminated or truncated"
+        )));
+    }
+    Ok(())
+}
+
+/// Pushes the batch's training transitions, each on its episode's stream: all or none.
+fn store_training(
+    data: &mut IngestState,
+    rows: &Rows,
+    n: usize,
+    streams: &NewStreams,
+) -> ServiceResult<()> {
+    let items: Vec<(u32, Transition)> = (0..n)
+        .filter(|&i| !rows.is_eval(i))
+        .map(|i| (streams.stream_of(data, &rows.key(i)), rows.transition(i)))
+        .collect();
+    if items.is_empty() {
+        return Ok(());
+    }
+    data.buffer
+        .push_many_stream(&items)
+        .map_err(|e| ServiceError::InvalidArgument(format!("transitions refused: {e}")))
+}
+
+/// Adds row `i` to its episode's returns; the finished episode when the row ends it.
+fn account_row(
+    data: &mut IngestState,
+    rows: &Rows,
+    i: usize,
+    streams: &NewStreams,
+) -> Option<NewEpisode> {
+    let (eval, key) = (rows.is_eval(i), rows.key(i));
+    if !eval {
+        data.env_steps += 1;
+    }
+    let stream = streams.stream_of(data, &key);
+    let now = data.env_steps;
+    let nc = rows.spec.num_costs;
+    let ep = data.open.entry(key.clone()).or_insert_with(|| OpenEpisode {
+        stream,
+        reward: 0.0,
+        costs: vec![0.0; nc],
+        length: 0,
+        touched: 0,
+    });
+    ep.touched = now;
+    ep.reward += f64::from(rows.b.reward[i]);
+    for (c, x) in ep.costs.iter_mut().zip(rows.costs(i)) {
+        *c += f64::from(*x);
+    }
+    ep.length += 1;
+    if !(rows.b.terminated[i] || rows.b.truncated[i]) {
+        return None;
+    }
+    let ep = data.open.remove(&key)?;
+    Some(finish_episode(data, rows, i, ep))
+}
+
+/// Counts a finished episode in the run's statistics and describes it for the store.
+fn finish_episode(data: &mut IngestState, rows: &Rows, i: usize, ep: OpenEpisode) -> NewEpisode {
+    let eval = rows.is_eval(i);
+    let violated = ep
+        .costs
+        .iter()
+        .zip(&rows.spec.cost_limits)
+        .any(|(c, h)| c > h);
+    let total: f64 = ep.costs.iter().sum();
+    data.stats.record(eval, ep.reward, total, violated);
+    if !eval {
+        data.pending_costs.push(ep.costs.clone());
+    }
+    NewEpisode {
+        worker_id: rows.b.worker_id.clone(),
+        episode_id: rows.b.episode_id[i].to_string(),
+        eval,
+        reward: ep.reward,
+        costs: ep.costs,
+        length: ep.length,
+        violated,
+        env_step: data.env_steps,
+    }
+}
+
+/// Validates and applies `b` to `run`: training transitions go to the replay buffer, every
+/// transition to its episode's returns; finished episodes are returned for the store. On any
+/// error nothing is changed (beyond forgetting abandoned episodes to make room).
+pub fn apply(run: &LiveRun, b: &TransitionBatch) -> ServiceResult<Applied> {
+    let spec = &run.plan.spec;
+    let n = validate(b, spec)?;
+    let rows = Rows {
+        b,
+        worker: Arc::from(b.worker_id.as_str()),
+        spec,
+    };
+    let mut data = run.lock_ingest();
+    let streams = NewStreams::assign(&data, &rows, n);
+    make_room(&mut data, streams.streams.len(), spec.episode_len)?;
+    store_training(&mut data, &rows, n, &streams)?;
+    data.next_stream = streams.next;
+    let finished = (0..n)
+        .filter_map(|i| account_row(&mut data, &rows, i, &streams))
+        .collect();
+    let env_steps = data.env_steps;
+    drop(data);
+    run.data_cv.notify_all();
+    Ok(Applied {
+        accepted: n as u64,
+        finished,
+        env_steps,
+    })
+}

@@ -1,0 +1,160 @@
+//! Transition ingest: one `StreamTransitions` call's loop ([`serve_stream`]), which paces the
+//! worker by the rate limiter and acks each batch only after its finished episodes are in
+//! SQLite; [`validate`] checks a batch and [`apply`] stores it, all or nothing.
+
+mod apply;
+mod validate;
+
+#[cfg(test)]
+mod tests;
+
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::sync::{mpsc, watch};
+use tonic::{Status, Streaming};
+
+pub use self::apply::{apply, Applied};
+pub use self::validate::{validate, MAX_BATCH_TRANSITIONS, MAX_WORKER_CHARS};
+use super::error::{ServiceError, ServiceResult};
+use super::registry::Registry;
+use super::run::LiveRun;
+use crate::proto;
+use crate::store::RunStatus;
+
+/// Maps tonic's "message too large" decode error to the status gRPC specifies for it.
+pub fn decode_status(s: Status) -> Status {
+    if s.code() == tonic::Code::OutOfRange && s.message().contains("message length too large") {
+        Status::resource_exhausted(s.message().to_string())
+    } else {
+        s
+    }
+}
+
+fn shutting_down() -> ServiceError {
+    ServiceError::Unavailable("server is shutting down".into())
+}
+
+/// Waits until the rate limiter admits more transitions for `run` (or its status changes).
+async fn wait_for_room(run: &LiveRun, shutdown: &mut watch::Receiver<bool>) -> ServiceResult<()> {
+    loop {
+        if *shutdown.borrow() {
+            return Err(shutting_down());
+        }
+        if run.status() != RunStatus::Running || run.insert_allowed() {
+            return Ok(());
+        }
+        tokio::select! {
+            _ = run.progress.notified() => {}
+            // Notifications only reach registered waiters; the poll bounds any missed one.
+            _ = tokio::time::sleep(Duration::from_millis(20)) => {}
+            _ = shutdown.changed() => {}
+        }
+    }
+}
+
+/// The run a batch is for: the stream's run once bound (a stream carries one run).
+async fn run_for(
+    reg: &Registry,
+    bound: &Option<Arc<LiveRun>>,
+    batch: &proto::TransitionBatch,
+) -> ServiceResult<Arc<LiveRun>> {
+    match bound {
+        Some(r) if r.plan.name == batch.run => Ok(r.clone()),
+        Some(r) => Err(ServiceError::InvalidArgument(format!(
+            "this stream carries run {:?}; batch names {:?}",
+            r.plan.name, batch.run
+        ))),
+        None => Ok(reg.require_loaded(&batch.run).await?.shared.clone()),
+    }
+}
+
+/// Refuses training transitions for a run that is not running or has its steps. Evaluation
+/// episodes are only accounted, never learned from, so a paused or finished run still takes
+/// them (the final policy's evaluation round).
+fn check_accepts(run: &LiveRun, batch: &proto::TransitionBatch) -> ServiceResult<()> {
+    let trains = batch.eval.is_empty() || batch.eval.iter().any(|e| !e);
+    if !trains {
+        return Ok(());
+    }
+    let s = run.status();
+    if s != RunStatus::Running {
+        return Err(ServiceError::FailedPrecondition(format!(
+            "run {:?} is {} and takes no training transitions",
+            run.plan.name,
+            s.as_str()
+        )));
+    }
+    if run.budget_reached(run.lock_ingest().env_steps) {
+        return Err(ServiceError::FailedPrecondition(format!(
+            "run {:?} has collected its {} steps",
+            run.plan.name, run.plan.config.train.steps
+        )));
+    }
+    Ok(())
+}
+
+/// Applies one batch and records its finished episodes; the ack to send.
+async fn ingest_batch(
+    reg: &Registry,
+    run: &Arc<LiveRun>,
+    batch: proto::TransitionBatch,
+) -> ServiceResult<proto::TransitionAck> {
+    check_accepts(run, &batch)?;
+    let r = run.clone();
+    let applied = tokio::task::spawn_blocking(move || apply(&r, &batch))
+        .await
+        .map_err(|e| ServiceError::internal("ingest", e))??;
+    if !applied.finished.is_empty() {
+        reg.store()
+            .record_episodes(run.id, &applied.finished)
+            .await?;
+    }
+    Ok(proto::TransitionAck {
+        accepted: applied.accepted,
+        episodes_finished: applied.finished.len() as u64,
+        env_steps: applied.env_steps,
+        updates: run.updates.load(Ordering::Acquire),
+        done: run.budget_reached(applied.env_steps),
+    })
+}
+
+/// Serves one `StreamTransitions` call until the client ends it, an error ends it (sent to
+/// the client as the call's status) or the server shuts down.
+pub async fn serve_stream(
+    reg: Arc<Registry>,
+    mut inbound: Streaming<proto::TransitionBatch>,
+    tx: mpsc::Sender<Result<proto::TransitionAck, Status>>,
+) {
+    if let Err(e) = ingest_loop(&reg, &mut inbound, &tx).await {
+        let _ = tx.send(Err(e.into())).await;
+    }
+}
+
+async fn ingest_loop(
+    reg: &Registry,
+    inbound: &mut Streaming<proto::TransitionBatch>,
+    tx: &mpsc::Sender<Result<proto::TransitionAck, Status>>,
+) -> ServiceResult<()> {
+    let mut shutdown = reg.shutdown_signal();
+    let mut bound: Option<Arc<LiveRun>> = None;
+    loop {
+        if let Some(run) = &bound {
+            wait_for_room(run, &mut shutdown).await?;
+        }
+        let msg = tokio::select! {
+            m = inbound.message() => m.map_err(|s| ServiceError::Wire(decode_status(s)))?,
+            _ = shutdown.changed() => return Err(shutting_down()),
+        };
+        let Some(batch) = msg else {
+            return Ok(());
+        };
+        let run = run_for(reg, &bound, &batch).await?;
+        let ack = ingest_batch(reg, &run, batch).await?;
+        if tx.send(Ok(ack)).await.is_err() {
+            return Ok(());
+        }
+        bound = Some(run);
+    }
+}

@@ -1,0 +1,164 @@
+//! `apply`'s all-or-nothing rule on a real run state (toy-1d's shapes), no server.
+
+use uspc_core::agent::Agent;
+
+use super::apply;
+use crate::proto::{self, TransitionBatch};
+use crate::service::plan::{plan_run, RunPlan};
+use crate::service::registry::{fresh_data, new_buffer};
+use crate::service::run::{EpisodeStats, LiveRun};
+use crate::store::RunStatus;
+
+fn live_run() -> LiveRun {
+    let req = proto::CreateRunRequest {
+        name: "r".into(),
+        algorithm: "td3lag".into(),
+        env: Some(proto::EnvSpec {
+            name: "toy-1d".into(),
+            obs_dim: 1,
+            act_low: vec![-1.0],
+            act_high: vec![1.0],
+            num_costs: 1,
+            cost_limits: vec![0.1],
+            episode_len: 3,
+        }),
+        config_toml: "[train]\nbuffer_capacity = 64\n[td3]\nhidden = [8]".into(),
+        seed: Some(1),
+        get_if_exists: false,
+    };
+    let plan: RunPlan = plan_run(&req, u64::MAX).unwrap();
+    let agent = Agent::new(plan.algorithm, plan.config.clone(), plan.spec.clone()).unwrap();
+    let data = fresh_data(
+        new_buffer(&plan).unwrap(),
+        &plan,
+        EpisodeStats::default(),
+        0,
+    );
+    let snap = agent.inference_snapshot().unwrap();
+    LiveRun::new(1, plan, data, snap, RunStatus::Running, 0)
+}
+
+/// `n` transitions of episode `ep`, the last one ending it when `end`.
+fn batch(ep: u64, n: usize, end: bool) -> TransitionBatch {
+    let mut terminated = vec![false; n];
+    if end {
+        terminated[n - 1] = true;
+    }
+    TransitionBatch {
+        run: "r".into(),
+        worker_id: "w".into(),
+        episode_id: vec![ep; n],
+        obs: vec![0.5; n],
+        action: vec![0.25; n],
+        reward: vec![1.0; n],
+        costs: vec![0.5; n],
+        next_obs: vec![0.5; n],
+        terminated,
+        truncated: vec![false; n],
+        eval: vec![],
+    }
+}
+
+/// Everything `apply` may change, for before/after comparisons.
+fn state(run: &LiveRun) -> (u64, usize, usize, u32, u64, u64, usize) {
+    let d = run.lock_ingest();
+    (
+        d.env_steps,
+        d.buffer.len(),
+        d.open.len(),
+        d.next_stream,
+        d.stats.train,
+        d.stats.eval,
+        d.pending_costs.len(),
+    )
+}
+
+#[test]
+fn a_good_batch_is_stored_and_its_episodes_accounted() {
+    let run = live_run();
+    let a = apply(&run, &batch(7, 2, false)).unwrap();
+    assert_eq!((a.accepted, a.env_steps, a.finished.len()), (2, 2, 0));
+    let a = apply(&run, &batch(7, 1, true)).unwrap();
+    assert_eq!((a.accepted, a.env_steps), (1, 3));
+    let ep = &a.finished[0];
+    assert_eq!(
+        (ep.length, ep.reward, ep.costs.clone()),
+        (3, 3.0, vec![1.5])
+    );
+    assert!(ep.violated, "1.5 > limit 0.1");
+    assert_eq!(state(&run), (3, 3, 0, 1, 1, 0, 1));
+}
+
+#[test]
+fn evaluation_rows_are_accounted_but_never_learned_from() {
+    let run = live_run();
+    let mut b = batch(1, 2, true);
+    b.eval = vec![true, true];
+    let a = apply(&run, &b).unwrap();
+    assert_eq!((a.accepted, a.env_steps, a.finished.len()), (2, 0, 1));
+    assert!(a.finished[0].eval);
+    let (steps, replay, _, _, train, eval, pending) = state(&run);
+    assert_eq!((steps, replay, train, eval, pending), (0, 0, 0, 1, 0));
+}
+
+#[test]
+fn every_bad_batch_is_refused_and_changes_nothing() {
+    type Edit = fn(&mut TransitionBatch);
+    let cases: Vec<(&str, Edit, &str)> = vec![
+        ("no transitions", |b| b.episode_id.clear(), "no transitions"),
+        ("no worker id", |b| b.worker_id.clear(), "worker_id"),
+        ("short obs", |b| b.obs.truncate(2), "obs has"),
+        ("long next_obs", |b| b.next_obs.push(0.0), "next_obs has"),
+        ("short action", |b| b.action.truncate(1), "action has"),
+        ("short reward", |b| b.reward.truncate(1), "reward has"),
+        ("long costs", |b| b.costs.push(0.0), "costs has"),
+        (
+            "short terminated",
+            |b| b.terminated.truncate(1),
+            "terminated has",
+        ),
+        (
+            "short truncated",
+            |b| b.truncated.truncate(1),
+            "truncated has",
+        ),
+        ("ragged eval", |b| b.eval = vec![true], "eval has"),
+        ("nan obs", |b| b.obs[1] = f32::NAN, "obs[1] is not finite"),
+        ("inf reward", |b| b.reward[0] = f32::INFINITY, "reward[0]"),
+        ("nan cost", |b| b.costs[2] = f32::NAN, "costs[2]"),
+        (
+            "action outside the box",
+            |b| b.action[2] = 1.5,
+            "action[2] = 1.5",
+        ),
+    ];
+    let run = live_run();
+    apply(&run, &batch(1, 2, false)).unwrap();
+    let before = state(&run);
+    let mut failures = Vec::new();
+    for (name, edit, needle) in cases {
+        let mut b = batch(1, 3, true);
+        edit(&mut b);
+        match apply(&run, &b) {
+            Ok(_) => failures.push(format!("{name}: accepted")),
+            Err(e) if !e.to_string().contains(needle) => {
+                failures.push(format!("{name}: {e:?} lacks {needle:?}"))
+            }
+            Err(_) => {}
+        }
+        if state(&run) != before {
+            failures.push(format!("{name}: changed the run"));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}
+
+#[test]
+fn a_batch_split_differently_gives_the_same_state() {
+    let (one, two) = (live_run(), live_run());
+    apply(&one, &batch(4, 3, true)).unwrap();
+    for (n, end) in [(1, false), (1, false), (1, true)] {
+        apply(&two, &batch(4, n, end)).unwrap();
+    }
+    assert_eq!(state(&one), state(&two));
+}

@@ -1,0 +1,324 @@
+//! One training run of a built-in environment through the real service: the run is created
+//! over gRPC, built-in workers stream to it over loopback, progress comes from `WatchRun`, and
+//! the summary is read back from the run and its stored evaluation episodes. `uspc train`
+//! runs this against an in-process server.
+
+use std::time::{Duration, Instant};
+
+use tokio::sync::watch;
+use tokio::task::JoinSet;
+use tonic::Status;
+use uspc_core::config::{Algorithm, Config};
+use uspc_core::env::ENV_NAMES;
+use uspc_core::trainer::{EvalResult, Summary};
+
+use crate::proto;
+use crate::server::RunningServer;
+use crate::store::{Store, StoreError};
+use crate::worker::{self, WorkerError, WorkerOptions, WorkerReport};
+
+/// What can end a training job early.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// No built-in environment has this name.
+    #[error("unknown environment {0:?}; known: {known}", known = ENV_NAMES.join(", "))]
+    UnknownEnv(String),
+    /// The config or environment refused.
+    #[error("{0}")]
+    Core(#[from] uspc_core::Error),
+    /// The server refused a call.
+    #[error("{what}: {}", status.message())]
+    Rpc {
+        /// The call.
+        what: String,
+        /// Its status.
+        status: Status,
+    },
+    /// A worker failed.
+    #[error("worker: {0}")]
+    Worker(#[from] WorkerError),
+    /// Reading the run's record failed.
+    #[error("store: {0}")]
+    Store(#[from] StoreError),
+    /// The config could not be written as TOML for the run.
+    #[error("config: {0}")]
+    Toml(#[from] toml::ser::Error),
+    /// A worker task panicked or was cancelled.
+    #[error("worker task: {0}")]
+    Join(#[from] tokio::task::JoinError),
+    /// The learner failed.
+    #[error("run {name:?} failed: {error}")]
+    RunFailed {
+        /// The run.
+        name: String,
+        /// Its recorded error.
+        error: String,
+    },
+}
+
+fn rpc(what: impl Into<String>) -> impl FnOnce(Status) -> TrainError {
+    let what = what.into();
+    move |status| TrainError::Rpc { what, status }
+}
+
+/// A built-in environment's defaults, then a TOML override, then explicit steps and seed.
+pub fn resolve_config(
+    env: &str,
+    toml: Option<&str>,
+    steps: Option<u64>,
+    seed: Option<u64>,
+) -> Result<Config, TrainError> {
+    if !ENV_NAMES.contains(&env) {
+        return Err(TrainError::UnknownEnv(env.to_string()));
+    }
+    let mut cfg = Config::for_env(env);
+    if let Some(text) = toml {
+        cfg = cfg.with_toml(text)?;
+    }
+    if let Some(steps) = steps {
+        cfg.train.steps = steps;
+    }
+    if let Some(seed) = seed {
+        cfg.seed = seed;
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// One run to train.
+#[derive(Debug, Clone)]
+pub struct TrainJob {
+    /// Built-in environment name.
+    pub env: String,
+    /// Algorithm.
+    pub algorithm: Algorithm,
+    /// Resolved hyperparameters (seed and step budget included).
+    pub config: Config,
+    /// Run name.
+    pub name: String,
+    /// Worker tasks attached over loopback.
+    pub workers: usize,
+    /// Environments per worker, stepped with one batched `Act`.
+    pub envs_per_worker: usize,
+}
+
+/// How a job ended.
+#[derive(Debug, Clone)]
+pub struct TrainOutcome {
+    /// The run's summary (as the in-process trainer reports it).
+    pub summary: Summary,
+    /// Whether it was cancelled before its budget (it was checkpointed and can be resumed).
+    pub interrupted: bool,
+}
+
+impl TrainJob {
+    /// The default run name, `ALGO-ENV-sSEED`.
+    pub fn default_name(algorithm: Algorithm, env: &str, seed: u64) -> String {
+        format!("{}-{env}-s{seed}", algorithm.name())
+    }
+
+    fn worker_options(&self, url: &str, i: usize) -> Result<WorkerOptions, TrainError> {
+        Ok(WorkerOptions {
+            server: url.to_string(),
+            run: self.name.clone(),
+            env: self.env.clone(),
+            algorithm: self.algorithm.name().to_string(),
+            config_toml: toml::to_string(&self.config)?,
+            seed: self.config.seed,
+            num_envs: self.envs_per_worker.max(1),
+            steps: None,
+            worker_id: format!("train-worker-{i}"),
+            worker_index: i as u64,
+            evaluate: i == 0,
+            token: None,
+        })
+    }
+
+    async fn create(&self, client: &mut worker::Client) -> Result<proto::Run, TrainError> {
+        let probe = uspc_core::env::make(&self.env, 0)?;
+        let req = proto::CreateRunRequest {
+            name: self.name.clone(),
+            algorithm: self.algorithm.name().to_string(),
+            env: Some(worker::env_spec(probe.as_ref())),
+            config_toml: toml::to_string(&self.config)?,
+            seed: Some(self.config.seed),
+            get_if_exists: false,
+        };
+        let what = format!("creating run {:?}", self.name);
+        Ok(client
+            .create_run(req)
+            .await
+            .map_err(rpc(what))?
+            .into_inner())
+    }
+
+    /// Trains on `server` until the run's budget is collected (or `cancel` flips), calling
+    /// `on_progress` with each `WatchRun` message.
+    pub async fn run(
+        &self,
+        server: &RunningServer,
+        mut on_progress: impl FnMut(&proto::Progress) + Send + 'static,
+        mut cancel: watch::Receiver<bool>,
+    ) -> Result<TrainOutcome, TrainError> {
+        let started = Instant::now();
+        let url = format!("http://{}", server.grpc_addr);
+        let mut client = worker::connect(&url, None).await?;
+        let run = self.create(&mut client).await?;
+        let (stop_tx, stop_rx) = watch::channel(false);
+        let mut workers = JoinSet::new();
+        for i in 0..self.workers.max(1) {
+            let opts = self.worker_options(&url, i)?;
+            workers.spawn(worker::run_worker(opts, stop_rx.clone()));
+        }
+        let req = proto::WatchRunRequest {
+            run: self.name.clone(),
+            interval_ms: 200,
+        };
+        let mut watch = client.watch_run(req).await.map_err(rpc("watching"))?;
+        let watcher = tokio::spawn(async move {
+            while let Ok(Some(p)) = watch.get_mut().message().await {
+                on_progress(&p);
+            }
+        });
+        // Workers end on their own at the run's budget (after the final evaluation round).
+        let interrupted = tokio::select! {
+            r = join_all(&mut workers) => { r?; false }
+            _ = cancelled(&mut cancel) => true,
+        };
+        let _ = stop_tx.send(true);
+        join_all(&mut workers).await?;
+        if !interrupted {
+            // The learner finishes its owed updates, checkpoints and stops the run.
+            wait_stopped(&mut client, &self.name).await?;
+        }
+        watcher.abort();
+        let summary = self
+            .summary(&mut client, server.registry().store(), &run, started)
+            .await?;
+        Ok(TrainOutcome {
+            summary,
+            interrupted,
+        })
+    }
+
+    async fn summary(
+        &self,
+        client: &mut worker::Client,
+        store: &Store,
+        run: &proto::Run,
+        started: Instant,
+    ) -> Result<Summary, TrainError> {
+        let name = self.name.clone();
+        let r = client
+            .get_run(proto::RunRef { run: name.clone() })
+            .await
+            .map_err(rpc("reading the run"))?
+            .into_inner();
+        if r.status == proto::RunStatus::Failed as i32 {
+            return Err(TrainError::RunFailed {
+                name,
+                error: r.error,
+            });
+        }
+        let window = self.config.train.eval_episodes.max(1);
+        Ok(Summary {
+            algorithm: self.algorithm.name().to_string(),
+            env: self.env.clone(),
+            seed: self.config.seed,
+            episodes: r.episodes as usize,
+            mean_reward_last10: r.mean_reward_last10,
+            mean_cost_last10: r.mean_cost_last10,
+            violation_rate: r.violation_rate,
+            env_steps: r.env_steps,
+            updates: r.updates,
+            seconds: started.elapsed().as_secs_f64(),
+            cost_limits: run
+                .env
+                .as_ref()
+                .map(|e| e.cost_limits.clone())
+                .unwrap_or_default(),
+            lambdas: r.lambdas.clone(),
+            eval: last_eval_round(store, run.id, window).await?,
+        })
+    }
+}
+
+/// Resolves once `cancel` is true; never, if its sender goes away without setting it.
+async fn cancelled(cancel: &mut watch::Receiver<bool>) {
+    while !*cancel.borrow_and_update() {
+        if cancel.changed().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    }
+}
+
+async fn join_all(
+    workers: &mut JoinSet<Result<WorkerReport, WorkerError>>,
+) -> Result<(), TrainError> {
+    while let Some(res) = workers.join_next().await {
+        res??;
+    }
+    Ok(())
+}
+
+async fn wait_stopped(client: &mut worker::Client, name: &str) -> Result<(), TrainError> {
+    loop {
+        let r = client
+            .get_run(proto::RunRef { run: name.into() })
+            .await
+            .map_err(rpc("reading the run"))?
+            .into_inner();
+        if r.status != proto::RunStatus::Running as i32 {
+            return Ok(());
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// The latest evaluation round: the run's last `window` evaluation episodes.
+pub async fn last_eval_round(
+    store: &Store,
+    run_id: i64,
+    window: u32,
+) -> Result<Option<EvalResult>, StoreError> {
+    let eps = store.episodes(run_id, window, Some(true)).await?;
+    if eps.is_empty() {
+        return Ok(None);
+    }
+    let n = eps.len() as f64;
+    Ok(Some(EvalResult {
+        env_step: eps.iter().map(|e| e.env_step).max().unwrap_or(0),
+        episodes: eps.len(),
+        mean_reward: eps.iter().map(|e| e.reward).sum::<f64>() / n,
+        mean_cost: eps.iter().map(|e| e.costs.iter().sum::<f64>()).sum::<f64>() / n,
+        violation_rate: eps.iter().filter(|e| e.violated).count() as f64 / n,
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn config_layers_apply_in_order() {
+        let c = resolve_config(
+            "toy-1d",
+            Some("seed = 3\n[train]\nsteps = 50"),
+            Some(70),
+            None,
+        )
+        .unwrap();
+        assert_eq!(
+            (c.seed, c.train.steps),
+            (3, 70),
+            "explicit steps beat the file"
+        );
+        let c = resolve_config("toy-1d", None, None, Some(9)).unwrap();
+        assert_eq!(c.seed, 9);
+        assert!(matches!(
+            resolve_config("nope", None, None, None),
+            Err(TrainError::UnknownEnv(_))
+        ));
+        assert!(resolve_config("toy-1d", Some("[nope]"), None, None).is_err());
+    }
+}

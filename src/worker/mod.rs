@@ -1,0 +1,172 @@
+//! `uspc worker`: drives built-in environments as an external gRPC client of the service,
+//! exactly as a worker in another language would. Several environments step together with
+//! one batched `Act` per step; their transitions go out as one batch on a bidirectional
+//! `StreamTransitions` call, and the next step waits for that batch's ack (so the server's
+//! back-pressure paces the worker). Every `eval_every` steps a round of deterministic
+//! evaluation episodes runs on separate environment instances. Lost connections are retried
+//! with exponential back-off; a paused run is waited out.
+//!
+//! `client.rs` connects, `stream.rs` sends batches, `session.rs` runs the training loop of
+//! one connection, `eval.rs` the evaluation rounds.
+
+mod client;
+mod eval;
+mod session;
+mod stream;
+
+use std::time::Duration;
+
+use tokio::sync::watch;
+use tonic::{Code, Status};
+use uspc_core::env::make;
+
+pub use self::client::{connect, env_spec, Bearer, Client};
+use self::session::{session, Outcome};
+use crate::proto;
+
+/// Longest wait between reconnection attempts.
+const MAX_BACKOFF: Duration = Duration::from_secs(5);
+
+/// What can end a worker with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum WorkerError {
+    /// The server refused a call for a reason retrying cannot fix.
+    #[error("server: {0}")]
+    Rpc(#[from] Status),
+    /// The server address is malformed or could not be reached in time.
+    #[error("connection: {0}")]
+    Connect(String),
+    /// An environment or the run's config misbehaved.
+    #[error("{0}")]
+    Core(#[from] uspc_core::Error),
+}
+
+/// Settings of one worker.
+#[derive(Debug, Clone)]
+pub struct WorkerOptions {
+    /// Server URL.
+    pub server: String,
+    /// Run name (created if missing).
+    pub run: String,
+    /// Built-in environment.
+    pub env: String,
+    /// Algorithm, if the run must be created.
+    pub algorithm: String,
+    /// Hyperparameter overrides (TOML), if the run must be created.
+    pub config_toml: String,
+    /// Seed of the run if created; also seeds this worker's environments.
+    pub seed: u64,
+    /// Environments stepped together.
+    pub num_envs: usize,
+    /// Stop after this many training steps of this worker (the run's budget also stops it).
+    pub steps: Option<u64>,
+    /// Identifies this worker's episodes.
+    pub worker_id: String,
+    /// Distinguishes the environment seeds of several workers.
+    pub worker_index: u64,
+    /// Run evaluation rounds (every `train.eval_every` of the run's config).
+    pub evaluate: bool,
+    /// Bearer token.
+    pub token: Option<String>,
+}
+
+/// What a worker did.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct WorkerReport {
+    /// Training transitions sent and accepted.
+    pub steps: u64,
+    /// Training episodes finished.
+    pub episodes: u64,
+    /// Evaluation episodes finished.
+    pub eval_episodes: u64,
+    /// Reconnections after a lost server.
+    pub reconnects: u64,
+}
+
+pub(super) fn is_connection_loss(s: &Status) -> bool {
+    matches!(
+        s.code(),
+        Code::Unavailable | Code::Unknown | Code::Cancelled
+    ) || s.message().contains("transport")
+}
+
+/// Runs a worker until its step limit, the run's budget, or `cancel` turns true.
+pub async fn run_worker(
+    opts: WorkerOptions,
+    mut cancel: watch::Receiver<bool>,
+) -> Result<WorkerReport, WorkerError> {
+    let probe = make(&opts.env, 0)?;
+    let spec = env_spec(probe.as_ref());
+    drop(probe);
+    let mut report = WorkerReport::default();
+    let mut backoff = Duration::from_millis(100);
+    let mut episode_counter = 0u64;
+    loop {
+        if *cancel.borrow() {
+            return Ok(report);
+        }
+        let attempt = async {
+            let mut client = connect(&opts.server, opts.token.as_deref()).await?;
+            let run = client
+                .create_run(proto::CreateRunRequest {
+                    name: opts.run.clone(),
+                    algorithm: opts.algorithm.clone(),
+                    env: Some(spec.clone()),
+                    config_toml: opts.config_toml.clone(),
+                    seed: Some(opts.seed),
+                    get_if_exists: true,
+                })
+                .await?
+                .into_inner();
+            Ok::<_, WorkerError>((client, run))
+        };
+        let (mut client, run) = match attempt.await {
+            Ok(x) => x,
+            Err(WorkerError::Connect(e)) => {
+                tracing::warn!(error = %e, "server unreachable; retrying");
+                sleep_or_cancel(&mut backoff, &mut cancel).await;
+                report.reconnects += 1;
+                continue;
+            }
+            Err(WorkerError::Rpc(s)) if is_connection_loss(&s) => {
+                sleep_or_cancel(&mut backoff, &mut cancel).await;
+                report.reconnects += 1;
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
+        backoff = Duration::from_millis(100);
+        match session(
+            &opts,
+            &mut client,
+            &run,
+            &mut report,
+            &mut episode_counter,
+            &mut cancel,
+        )
+        .await
+        {
+            Ok(Outcome::Done) => return Ok(report),
+            Ok(Outcome::Paused) => {
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                    _ = cancel.changed() => {}
+                }
+            }
+            Ok(Outcome::Lost(s)) => {
+                tracing::warn!(status = %s.message(), "lost the server; reconnecting");
+                report.reconnects += 1;
+                sleep_or_cancel(&mut backoff, &mut cancel).await;
+            }
+            Err(e) => return Err(e),
+        }
+    }
+}
+
+async fn sleep_or_cancel(backoff: &mut Duration, cancel: &mut watch::Receiver<bool>) {
+    tokio::select! {
+        _ = tokio::time::sleep(*backoff) => {}
+        _ = cancel.changed() => {}
+    }
+    *backoff = (*backoff * 2).min(MAX_BACKOFF);
+}

@@ -1,0 +1,304 @@
+//! Every kind of bad request gets a clear status, and none changes anything: one table, each
+//! case named, every failing case reported at once.
+
+use tonic::{Code, Status};
+use uspc::proto::{ActRequest, CreateRunRequest, RunRef, ScoreRequest, TransitionBatch};
+
+use crate::common::*;
+
+/// One request to make.
+enum Call {
+    Create(CreateRunRequest),
+    Get(&'static str),
+    Pause(&'static str),
+    Act(ActRequest),
+    Score(ScoreRequest),
+    Stream(Vec<TransitionBatch>),
+}
+
+/// A request and what it must get: a status code and words its message contains.
+struct Case {
+    name: &'static str,
+    call: Call,
+    code: Code,
+    needle: &'static str,
+}
+
+async fn make(app: &mut TestApp, call: Call) -> Result<(), Status> {
+    let c = &mut app.client;
+    match call {
+        Call::Create(r) => c.create_run(r).await.map(drop),
+        Call::Get(run) => c.get_run(RunRef { run: run.into() }).await.map(drop),
+        Call::Pause(run) => c.pause_run(RunRef { run: run.into() }).await.map(drop),
+        Call::Act(r) => c.act(r).await.map(drop),
+        Call::Score(r) => c.score_action(r).await.map(drop),
+        Call::Stream(b) => send_all(c, b).await.map(drop),
+    }
+}
+
+fn act(run: &str, obs: Vec<f32>) -> Call {
+    Call::Act(ActRequest {
+        run: run.into(),
+        obs,
+        explore: false,
+    })
+}
+
+fn score(obs: Vec<f32>, actions: Vec<f32>) -> Call {
+    Call::Score(ScoreRequest {
+        run: "r".into(),
+        obs,
+        actions,
+        actions_per_obs: 1,
+    })
+}
+
+fn batch(edit: impl FnOnce(&mut TransitionBatch)) -> Call {
+    let mut b = toy_batch("r", "w", 100, 0.5, 0.1);
+    edit(&mut b);
+    Call::Stream(vec![b])
+}
+
+fn create(edit: impl FnOnce(&mut CreateRunRequest)) -> Call {
+    let mut r = create_req("x", "td3lag", SMALL);
+    edit(&mut r);
+    Call::Create(r)
+}
+
+/// A second toy row appended to a one-row batch.
+fn push_row(b: &mut TransitionBatch, reward: f32) {
+    b.episode_id.push(101);
+    b.obs.push(0.5);
+    b.action.push(0.2);
+    b.reward.push(reward);
+    b.costs.push(0.0);
+    b.next_obs.push(0.5);
+    b.terminated.push(true);
+    b.truncated.push(false);
+}
+
+fn cases() -> Vec<Case> {
+    use Code::*;
+    let case = |name, call, code, needle| Case {
+        name,
+        call,
+        code,
+        needle,
+    };
+    vec![
+        // Run management.
+        case(
+            "duplicate name",
+            create(|r| r.name = "r".into()),
+            AlreadyExists,
+            "\"r\"",
+        ),
+        case(
+            "unknown algorithm",
+            create(|r| r.algorithm = "ppo".into()),
+            InvalidArgument,
+            "ppo",
+        ),
+        case(
+            "negative beta",
+            create(|r| r.config_toml = "[uspc]\nbeta = -1.0".into()),
+            InvalidArgument,
+            "beta",
+        ),
+        case(
+            "zero batch size",
+            create(|r| r.config_toml = "[train]\nbatch_size = 0".into()),
+            InvalidArgument,
+            "batch_size",
+        ),
+        case(
+            "unknown config key",
+            create(|r| r.config_toml = "[nope]".into()),
+            InvalidArgument,
+            "nope",
+        ),
+        case(
+            "run too large",
+            create(|r| {
+                r.config_toml = "[train]\nbuffer_capacity = 50000000".into();
+                r.env.as_mut().unwrap().obs_dim = 60_000;
+            }),
+            ResourceExhausted,
+            "GiB",
+        ),
+        case(
+            "NaN action bound",
+            create(|r| r.env.as_mut().unwrap().act_high = vec![f32::NAN]),
+            InvalidArgument,
+            "bound",
+        ),
+        case(
+            "no env spec",
+            create(|r| r.env = None),
+            InvalidArgument,
+            "env",
+        ),
+        case(
+            "empty name",
+            create(|r| r.name.clear()),
+            InvalidArgument,
+            "run name",
+        ),
+        case("unknown run: get", Call::Get("nope"), NotFound, "nope"),
+        case("unknown run: pause", Call::Pause("nope"), NotFound, "nope"),
+        case("unknown run: act", act("nope", vec![0.5]), NotFound, "nope"),
+        // Act and ScoreAction.
+        case(
+            "act without observations",
+            act("r", vec![]),
+            InvalidArgument,
+            "obs",
+        ),
+        case(
+            "act on NaN",
+            act("r", vec![f32::NAN]),
+            InvalidArgument,
+            "obs[0]",
+        ),
+        case(
+            "act too large for a message",
+            act("r", vec![0.5; 1 << 19]),
+            ResourceExhausted,
+            "too large",
+        ),
+        case(
+            "score with too many actions",
+            score(vec![0.5], vec![0.1, 0.2]),
+            InvalidArgument,
+            "actions has 2",
+        ),
+        case(
+            "score outside the box",
+            score(vec![0.5], vec![1.5]),
+            InvalidArgument,
+            "actions[0] = 1.5",
+        ),
+        case(
+            "score on infinity",
+            score(vec![0.5], vec![f32::INFINITY]),
+            InvalidArgument,
+            "actions[0]",
+        ),
+        // Transition batches are refused whole: a bad row anywhere applies nothing.
+        case(
+            "batch with a NaN reward in row 2",
+            batch(|b| push_row(b, f32::NAN)),
+            InvalidArgument,
+            "reward[1]",
+        ),
+        case(
+            "batch action outside the box",
+            batch(|b| b.action = vec![1.5]),
+            InvalidArgument,
+            "outside the action box",
+        ),
+        case(
+            "batch without next_obs",
+            batch(|b| b.next_obs.clear()),
+            InvalidArgument,
+            "next_obs",
+        ),
+        case(
+            "batch with ragged eval flags",
+            batch(|b| b.eval = vec![true, false]),
+            InvalidArgument,
+            "eval",
+        ),
+        case(
+            "empty batch",
+            batch(|b| {
+                *b = TransitionBatch {
+                    run: "r".into(),
+                    worker_id: "w".into(),
+                    ..Default::default()
+                }
+            }),
+            InvalidArgument,
+            "no transitions",
+        ),
+        case(
+            "batch without worker id",
+            batch(|b| b.worker_id.clear()),
+            InvalidArgument,
+            "worker_id",
+        ),
+        case(
+            "batch for an unknown run",
+            batch(|b| b.run = "nope".into()),
+            NotFound,
+            "nope",
+        ),
+        case(
+            "batch too large for a message",
+            batch(|b| b.obs = vec![0.5; 1 << 19]),
+            ResourceExhausted,
+            "too large",
+        ),
+        case(
+            "stream switching runs",
+            Call::Stream(vec![
+                toy_batch("r", "w", 200, 0.5, 0.1),
+                toy_batch("other", "w", 201, 0.5, 0.1),
+            ]),
+            InvalidArgument,
+            "this stream carries run \"r\"",
+        ),
+    ]
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_gets_a_clear_status_and_changes_nothing() {
+    let mut app = TestApp::spawn_with(|o| o.max_message_bytes = 1 << 20).await;
+    let cfg = SMALL.replace("steps = 600", "steps = 100000");
+    app.create("r", "td3lag", &cfg).await;
+    app.create("other", "td3lag", &cfg).await;
+    let good: Vec<_> = (0..5).map(|i| toy_batch("r", "w", i, 0.5, 0.1)).collect();
+    assert_eq!(app.send(good).await.unwrap().len(), 5);
+
+    let mut failures = Vec::new();
+    for Case {
+        name,
+        call,
+        code,
+        needle,
+    } in cases()
+    {
+        match make(&mut app, call).await {
+            Ok(()) => failures.push(format!("{name}: accepted, expected {code:?}")),
+            Err(s) if s.code() != code || !s.message().contains(needle) => failures.push(format!(
+                "{name}: got {:?} {:?}, expected {code:?} containing {needle:?}",
+                s.code(),
+                s.message()
+            )),
+            Err(_) => {}
+        }
+    }
+    assert!(
+        failures.is_empty(),
+        "{} cases failed:\n{}",
+        failures.len(),
+        failures.join("\n")
+    );
+
+    // Only the good batches, and the first batch of the stream that switched runs, counted.
+    let after = app.run("r").await;
+    assert_eq!((after.env_steps, after.episodes), (6, 6));
+    assert_eq!(app.run("other").await.env_steps, 0);
+    let store = app.store().await;
+    let row = store.get_run_by_name("r").await.unwrap();
+    assert_eq!(store.episodes(row.id, 100, None).await.unwrap().len(), 6);
+    let names: Vec<String> = store
+        .list_runs()
+        .await
+        .unwrap()
+        .into_iter()
+        .map(|r| r.name)
+        .collect();
+    assert_eq!(names.len(), 2, "no refused run was created: {names:?}");
+    app.shutdown().await;
+}
