@@ -1,5 +1,5 @@
-//! The service's record in SQLite: runs, finished episodes, periodic training metrics and
-//! checkpoints.
+//! The service's record in SQLite: runs, finished episodes, periodic training metrics,
+//! checkpoints, and experiments (`experiments.rs`: named grids of runs).
 //!
 //! One [`Store`] wraps a WAL-mode connection pool on a database file; the migrations in
 //! `migrations/` are embedded at compile time and applied by [`Store::open`]. Every write
@@ -7,6 +7,7 @@
 //! milliseconds, JSON columns hold `serde_json` text, and counters are `u64` in Rust but stored
 //! as SQLite's signed 64-bit INTEGER (values above `i64::MAX` are refused as invalid).
 
+mod experiments;
 mod rows;
 
 use std::path::Path;
@@ -18,6 +19,7 @@ use sqlx::sqlite::{
 };
 use sqlx::Row;
 
+pub use experiments::{Cell, ExperimentRow, ExperimentRun};
 pub use rows::{
     CheckpointMeta, CheckpointRow, EpisodeRow, EpisodeSummary, MetricRow, NewEpisode, NewRun,
     RunRow,

@@ -68,7 +68,10 @@ async fn open_applies_migrations_in_wal_mode_and_reopen_keeps_data() {
     .iter()
     .map(|r| r.get(0))
     .collect();
-    assert_eq!(tables, ["checkpoints", "episodes", "metrics", "runs"]);
+    assert_eq!(
+        tables,
+        ["checkpoints", "episodes", "experiment_runs", "experiments", "metrics", "runs"]
+    );
     let index: i64 = sqlx::query(
         "SELECT COUNT(*) FROM sqlite_master WHERE type = 'index' AND name = 'metrics_run_update'",
     )
@@ -95,7 +98,7 @@ async fn open_applies_migrations_in_wal_mode_and_reopen_keeps_data() {
         .await
         .unwrap()
         .get(0);
-    assert_eq!(applied, 1);
+    assert_eq!(applied, 2);
 }
 
 #[tokio::test]
@@ -611,4 +614,58 @@ async fn concurrent_episode_recording_both_succeed() {
     assert_eq!(row.eval_episodes, 80);
     assert_eq!((row.env_steps, row.updates), (1900, 19));
     assert_eq!(store.episodes(run.id, 1000, None).await.unwrap().len(), 400);
+}
+
+#[tokio::test]
+async fn experiments_link_each_cell_to_one_run_and_list_in_grid_order() {
+    use uspc::store::Cell;
+    let (_dir, store) = open_temp().await;
+    let spec = serde_json::json!({"name": "grid", "seeds": [0, 1]});
+    let e = store.upsert_experiment("grid", &spec).await.unwrap();
+    let again = store
+        .upsert_experiment("grid", &serde_json::json!({"seeds": [0, 1, 2]}))
+        .await
+        .unwrap();
+    assert_eq!(again.id, e.id, "the same experiment, its file updated");
+    assert_eq!(again.spec["seeds"], serde_json::json!([0, 1, 2]));
+    assert!(store.upsert_experiment(" grid", &spec).await.is_err());
+
+    let cell = |algo: &str, seed: u64| Cell {
+        env: "toy-1d".into(),
+        algorithm: algo.into(),
+        variant: String::new(),
+        seed,
+    };
+    let a = store.create_run(new_run("a")).await.unwrap();
+    let b = store.create_run(new_run("b")).await.unwrap();
+    store
+        .link_experiment_run(e.id, b.id, &cell("td3lag", 1))
+        .await
+        .unwrap();
+    store
+        .link_experiment_run(e.id, a.id, &cell("td3lag", 0))
+        .await
+        .unwrap();
+    // Linking again is a no-op; a second run for a taken cell is refused.
+    store
+        .link_experiment_run(e.id, a.id, &cell("td3lag", 0))
+        .await
+        .unwrap();
+    let c = store.create_run(new_run("c")).await.unwrap();
+    let err = store
+        .link_experiment_run(e.id, c.id, &cell("td3lag", 0))
+        .await;
+    assert!(matches!(err, Err(StoreError::AlreadyExists(_))), "{err:?}");
+
+    let runs = store.experiment_runs(e.id).await.unwrap();
+    let got: Vec<(u64, &str)> = runs
+        .iter()
+        .map(|r| (r.cell.seed, r.run.name.as_str()))
+        .collect();
+    assert_eq!(got, vec![(0, "a"), (1, "b")]);
+    assert_eq!(store.list_experiments().await.unwrap().len(), 1);
+    assert!(matches!(
+        store.experiment("nope").await,
+        Err(StoreError::NotFound(_))
+    ));
 }
