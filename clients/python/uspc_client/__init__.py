@@ -5,7 +5,7 @@ score, log transitions); `uspc-worker` (uspc_client.worker) attaches Gymnasium a
 Safety-Gymnasium environments with one command.
 """
 
-from .client import ScoreResult, StreamError, UspcClient, UspcError, env_spec_from_spaces
+from .client import ScoreResult, StreamError, Undelivered, UspcClient, UspcError, env_spec_from_spaces
 from ._proto.uspc.v1 import uspc_pb2 as pb
 from ._proto.uspc.v1 import uspc_pb2_grpc as pb_grpc
 
@@ -15,6 +15,7 @@ __all__ = [
     "UspcClient",
     "UspcError",
     "StreamError",
+    "Undelivered",
     "ScoreResult",
     "env_spec_from_spaces",
     "pb",

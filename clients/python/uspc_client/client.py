@@ -10,7 +10,8 @@
 Arrays are cast to float32 and flattened row-major, as the API wants. Transitions are buffered
 into columnar `TransitionBatch`es and streamed by one background thread over the
 bidirectional `StreamTransitions` call; its acks are consumed there, and an error the server
-ended the stream with is raised by the next `log_transitions`, `flush` or `close`.
+ended the stream with is raised by the next `log_transitions`, `flush` or `close`. At most
+`max_unacked` transitions are logged and not yet acknowledged (see `UspcClient`).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import dataclasses
 import queue
 import threading
 import time
+from collections import deque
 from typing import Any, Iterator, Sequence
 
 import grpc
@@ -31,6 +33,7 @@ __all__ = [
     "UspcClient",
     "UspcError",
     "StreamError",
+    "Undelivered",
     "ScoreResult",
     "env_spec_from_spaces",
     "pb",
@@ -56,12 +59,16 @@ class StreamError(UspcError):
     `code` is the `grpc.StatusCode` (UNAVAILABLE when the server went away, FAILED_PRECONDITION
     when the run is paused, INVALID_ARGUMENT for a refused batch, ...)."""
 
-    def __init__(self, code: grpc.StatusCode | None, details: str, unacked: int = 0):
+    def __init__(self, code: grpc.StatusCode | None, details: str, unacked: int = 0, unacked_transitions: int = 0):
         name = code.name if code is not None else "UNKNOWN"
-        super().__init__(f"transition stream failed: {name}: {details} ({unacked} batch(es) unacknowledged)")
+        super().__init__(
+            f"transition stream failed: {name}: {details} "
+            f"({unacked} batch(es), {unacked_transitions} transition(s) unacknowledged)"
+        )
         self.code = code
         self.details = details
         self.unacked = unacked
+        self.unacked_transitions = unacked_transitions
 
 
 def _flat32(x: Any) -> np.ndarray:
@@ -193,16 +200,73 @@ class _Buffer:
 _END = object()
 
 
-class _Streamer:
-    """One `StreamTransitions` call fed from a bounded queue by a background thread."""
+def _train_rows(batch: pb.TransitionBatch) -> int:
+    """Training (non-evaluation) transitions in a batch: what the run's env_steps counts."""
+    n = len(batch.episode_id)
+    return n - sum(1 for e in batch.eval if e) if len(batch.eval) else n
 
-    def __init__(self, stub: pb_grpc.UspcStub, metadata: Sequence[tuple[str, str]], max_in_flight: int):
-        self._outbox: queue.Queue[Any] = queue.Queue(maxsize=max_in_flight)
+
+@dataclasses.dataclass
+class Undelivered:
+    """Transitions logged and not acknowledged: sent on a stream and never acked (`batches` of
+    them), or `buffered` and never sent. `train` of them are training transitions (the run's
+    `env_steps` counts those). As `UspcClient.dropped` / `last_dropped`: given up on, with the
+    `reason`; as `UspcClient.pending()`: still owed.
+
+    An unacknowledged transition is lost unless the server applied it just before the stream
+    failed (after an error status the server chose, e.g. INVALID_ARGUMENT, nothing of the failed
+    batch was applied and nothing after it was read)."""
+
+    transitions: int = 0
+    train: int = 0
+    batches: int = 0
+    buffered: int = 0
+    reason: str = ""
+
+    def __bool__(self) -> bool:
+        return self.transitions > 0
+
+    def __str__(self) -> str:
+        text = (
+            f"{self.transitions} transition(s) ({self.train} training): "
+            f"{self.transitions - self.buffered} sent in {self.batches} unacknowledged batch(es), "
+            f"{self.buffered} never sent"
+        )
+        return f"{text} ({self.reason})" if self.reason else text
+
+
+class _Streamer:
+    """One `StreamTransitions` call fed by a background thread.
+
+    Back-pressure is counted in transitions the server has not acknowledged, whatever gRPC and
+    HTTP/2 buffer in between: `send` blocks while the transitions sent but not yet acked plus
+    the new batch would exceed `max_unacked` (a batch larger than that goes alone, once
+    everything before it is acked), or `max_in_flight` batches are unacked. The outbox itself is
+    unbounded, since what can be in it is bounded by the unacked count."""
+
+    def __init__(
+        self,
+        stub: pb_grpc.UspcStub,
+        metadata: Sequence[tuple[str, str]],
+        max_unacked: int,
+        max_in_flight: int,
+    ):
+        self._outbox: queue.Queue[Any] = queue.Queue()
         self._cond = threading.Condition()
-        self.sent = 0
-        self.acked = 0
+        self.max_unacked = max_unacked
+        self.max_in_flight = max_in_flight
+        # (transitions, training transitions) of each batch sent and not yet acked, in order.
+        self._pending: deque[tuple[int, int]] = deque()
+        self.sent = 0  # batches
+        self.acked = 0  # batches
+        self.unacked_transitions = 0
+        self.unacked_train = 0
+        self.acked_transitions = 0
+        self.acked_train = 0
         self.accepted = 0
         self.last_ack: pb.TransitionAck | None = None
+        self.last_progress = time.monotonic()  # when the stream opened or last acked a batch
+        self.waiting = False  # a producer is blocked in send() / wait_for() on the server's acks
         self.done = False
         self.error: StreamError | None = None
         self.finished = False
@@ -217,13 +281,27 @@ class _Streamer:
                 return
             yield item
 
+    def _fail(self, code: grpc.StatusCode | None, details: str) -> None:
+        # Under self._cond.
+        self.error = StreamError(code, details, self.sent - self.acked, self.unacked_transitions)
+
     def _read_acks(self) -> None:
         try:
             for ack in self._call:
                 with self._cond:
+                    if not self._pending:
+                        self._fail(grpc.StatusCode.INTERNAL, "server acknowledged a batch that was not sent")
+                        self._cond.notify_all()
+                        break
+                    n, train = self._pending.popleft()
                     self.acked += 1
+                    self.unacked_transitions -= n
+                    self.unacked_train -= train
+                    self.acked_transitions += n
+                    self.acked_train += train
                     self.accepted += ack.accepted
                     self.last_ack = ack
+                    self.last_progress = time.monotonic()
                     if ack.done:
                         self.done = True
                     self._cond.notify_all()
@@ -232,25 +310,19 @@ class _Streamer:
             details = err.details() if hasattr(err, "details") else str(err)
             with self._cond:
                 if code != grpc.StatusCode.CANCELLED or not self.finished:
-                    self.error = StreamError(code, details or "", self.sent - self.acked)
+                    self._fail(code, details or "")
         except Exception as err:  # noqa: BLE001 - surfaced to the caller
             with self._cond:
-                self.error = StreamError(None, repr(err), self.sent - self.acked)
+                self._fail(None, repr(err))
         finally:
             with self._cond:
                 if self.error is None and self.acked < self.sent and not self.finished:
-                    self.error = StreamError(
-                        grpc.StatusCode.UNAVAILABLE, "stream ended before every batch was acknowledged",
-                        self.sent - self.acked,
-                    )
+                    self._fail(grpc.StatusCode.UNAVAILABLE, "stream ended before every batch was acknowledged")
                 self.finished = True
                 self._cond.notify_all()
-            # Unblock a producer waiting on a full queue, and gRPC's thread reading requests.
+            # Unblock gRPC's thread reading requests.
             self._drain()
-            try:
-                self._outbox.put_nowait(_END)
-            except queue.Full:
-                pass
+            self._outbox.put_nowait(_END)
 
     def _drain(self) -> None:
         try:
@@ -264,37 +336,82 @@ class _Streamer:
             if self.error is not None:
                 raise self.error
 
-    def send(self, batch: pb.TransitionBatch) -> None:
-        with self._cond:
-            self.sent += 1
-        while True:
-            self.check()
-            if self.finished:
-                raise StreamError(grpc.StatusCode.UNAVAILABLE, "stream is closed", self.sent - self.acked)
-            try:
-                # Blocks while the server applies back-pressure (the queue is bounded).
-                self._outbox.put(batch, timeout=0.2)
-                return
-            except queue.Full:
-                continue
+    def _room(self, n: int) -> bool:
+        # Under self._cond.
+        if not self._pending:
+            return True
+        return self.unacked_transitions + n <= self.max_unacked and len(self._pending) < self.max_in_flight
 
-    def wait_acked(self, timeout: float | None) -> bool:
-        deadline = None if timeout is None else time.monotonic() + timeout
+    def _raise_if_unusable(self) -> None:
+        # Under self._cond.
+        if self.error is not None:
+            raise self.error
+        if self.finished:
+            raise StreamError(
+                grpc.StatusCode.UNAVAILABLE, "stream is closed", self.sent - self.acked, self.unacked_transitions
+            )
+
+    def send(self, batch: pb.TransitionBatch) -> None:
+        """Queues `batch` once the unacked transitions leave room for it (blocks until then)."""
+        n = len(batch.episode_id)
         with self._cond:
-            while self.acked < self.sent and self.error is None and not self.finished:
+            while True:
+                self._raise_if_unusable()
+                if self._room(n):
+                    break
+                self.waiting = True
+                try:
+                    self._cond.wait(timeout=1.0)
+                finally:
+                    self.waiting = False
+            self._pending.append((n, _train_rows(batch)))
+            self.sent += 1
+            self.unacked_transitions += n
+            self.unacked_train += self._pending[-1][1]
+            self._outbox.put_nowait(batch)
+
+    def wait_for(self, pred: Any, deadline: float | None) -> bool:
+        """Waits until `pred()` (evaluated under the lock) holds; False at `deadline`. Raises
+        the stream's error."""
+        with self._cond:
+            while not pred():
+                self._raise_if_unusable()
                 remaining = None if deadline is None else deadline - time.monotonic()
                 if remaining is not None and remaining <= 0:
                     return False
-                self._cond.wait(timeout=remaining if remaining is not None else 1.0)
+                self.waiting = True
+                try:
+                    self._cond.wait(timeout=1.0 if remaining is None else min(remaining, 1.0))
+                finally:
+                    self.waiting = False
+            return True
+
+    def wait_acked(self, timeout: float | None, stall_timeout: float | None = None) -> bool:
+        """Waits until every batch sent is acked. False when `timeout` passes, or when no ack
+        arrives for `stall_timeout` seconds (None: no limit); raises the stream's error."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._cond:
+            while self.acked < self.sent and self.error is None and not self.finished:
+                now = time.monotonic()
+                limits = []
+                if deadline is not None:
+                    limits.append(deadline - now)
+                if stall_timeout is not None:
+                    limits.append(self.last_progress + stall_timeout - now)
+                remaining = min(limits) if limits else 1.0
+                if limits and remaining <= 0:
+                    return False
+                self.waiting = True
+                try:
+                    self._cond.wait(timeout=min(remaining, 1.0))
+                finally:
+                    self.waiting = False
             if self.error is not None:
                 raise self.error
             return self.acked >= self.sent
 
     def end(self, timeout: float | None) -> None:
-        try:
-            self._outbox.put(_END, timeout=timeout if timeout is not None else 5.0)
-        except queue.Full:
-            pass
+        self._outbox.put_nowait(_END)
         self._thread.join(timeout=timeout)
         if self._thread.is_alive():
             self.cancel()
@@ -302,6 +419,7 @@ class _Streamer:
     def cancel(self) -> None:
         with self._cond:
             self.finished = True
+            self._cond.notify_all()
         self._call.cancel()
         self._drain()
         self._thread.join(timeout=5.0)
@@ -311,9 +429,18 @@ class UspcClient:
     """A connection to a uspc server, bound to one run once `create_run` or `attach` was called.
 
     `server` is `host:port`; `token` adds `authorization: Bearer <token>` to every call.
-    `batch_size` transitions (or `flush_interval` seconds of them) make one streamed batch; at
-    most `max_in_flight` batches wait for the server, after which `log_transitions` blocks (the
-    server's back-pressure)."""
+    `batch_size` transitions (or `flush_interval` seconds of them) make one streamed batch.
+
+    Back-pressure is counted in transitions the server has not acknowledged, not in buffered
+    batches (gRPC and HTTP/2 would otherwise carry thousands of transitions past the server's
+    pacing): `max_unacked` (default `batch_size`: one batch unacked, the pacing of the built-in
+    `uspc worker`) bounds the transitions logged and not yet acknowledged, buffered here or sent.
+    `log_transitions` waits for acks while sent-and-unacked + buffered + the new transitions
+    would exceed it; `wait_room(n)` before stepping makes the bound exact. The server acks a
+    batch once applied, and reads the next one only while its learner is within
+    `train.max_ahead` transitions, so an environment loop stays within `max_unacked` transitions
+    of the run's acknowledged `env_steps`. `max_in_flight` additionally caps unacked batches.
+    """
 
     def __init__(
         self,
@@ -323,15 +450,23 @@ class UspcClient:
         worker_id: str | None = None,
         batch_size: int = 256,
         flush_interval: float = 1.0,
+        max_unacked: int | None = None,
         max_in_flight: int = 8,
         timeout: float = 30.0,
     ):
         if batch_size < 1:
             raise UspcError("batch_size must be at least 1")
+        if max_unacked is None:
+            max_unacked = batch_size
+        if int(max_unacked) < 1:
+            raise UspcError("max_unacked must be at least 1")
+        if int(max_in_flight) < 1:
+            raise UspcError("max_in_flight must be at least 1")
         self.server = server
         self.timeout = timeout
         self.batch_size = int(batch_size)
         self.flush_interval = float(flush_interval)
+        self.max_unacked = int(max_unacked)
         self.max_in_flight = int(max_in_flight)
         if worker_id is None:
             import os
@@ -350,6 +485,17 @@ class UspcClient:
         self._lock = threading.RLock()
         self._closed = False
         self.batches_sent = 0
+        # Totals over every stream this client opened.
+        self.transitions_logged = 0
+        self.train_logged = 0
+        self._acked_base = 0
+        self._acked_train_base = 0
+        self._last_ack_base: pb.TransitionAck | None = None
+        # Given up on (stream failures, reset_stream, close): the total, and the latest event.
+        self.dropped = Undelivered()
+        self.last_dropped = Undelivered()
+        self._unsent = [0, 0]  # transitions (all, training) taken from the buffer, never sent
+        self._done_seen = False
 
     # ----- runs -------------------------------------------------------------------------------
 
@@ -548,6 +694,7 @@ class UspcClient:
         term, trunc, ev = flags(terminated, "terminated"), flags(truncated, "truncated"), flags(eval, "eval")
         with self._lock:
             self._check_stream()
+            self._wait_room(n, None, partial=False)
             buf = self._buffer
             if buf.started is None:
                 buf.started = time.monotonic()
@@ -560,8 +707,48 @@ class UspcClient:
             buf.terminated.extend(term)
             buf.truncated.extend(trunc)
             buf.eval.extend(ev)
-            if len(buf) >= self.batch_size or time.monotonic() - buf.started >= self.flush_interval:
+            self.transitions_logged += n
+            self.train_logged += n - sum(ev)
+            if (
+                len(buf) >= min(self.batch_size, self.max_unacked)
+                or time.monotonic() - buf.started >= self.flush_interval
+            ):
                 self._send_buffer()
+
+    def wait_room(self, n: int = 1, timeout: float | None = None) -> bool:
+        """Blocks until `n` more transitions fit in `max_unacked` transitions logged and not
+        acknowledged (buffered + sent and unacked); when only the buffer is in the way, it is
+        sent now as a partial batch. Returns False when `timeout` passes first; raises the
+        stream's error. (n > max_unacked fits once nothing is owed.)
+
+        An environment loop calls it *before* stepping n environments: then it is never more
+        than `max_unacked` transitions ahead of the server's acks (`uspc-worker` does this).
+        `log_transitions` alone only waits while something is unacknowledged, so it may run up
+        to n - 1 transitions past the limit."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        with self._lock:
+            self._check_stream()
+            return self._wait_room(int(n), deadline, partial=True)
+
+    def _wait_room(self, n: int, deadline: float | None, partial: bool) -> bool:
+        # Under self._lock. With `partial`, a buffer that alone leaves no room goes out now (a
+        # partial batch) and its ack is waited for; without, nothing waits while nothing is
+        # unacknowledged (the buffer then grows past the limit by at most this call, and the
+        # batches are cut exactly as without back-pressure).
+        while True:
+            s = self._streamer
+            unacked = 0 if s is None or (s.finished and s.error is None) else s.unacked_transitions
+            buffered = len(self._buffer)
+            if unacked + buffered + n <= self.max_unacked or (unacked == 0 and (buffered == 0 or not partial)):
+                return True
+            if unacked == 0:
+                self._send_buffer()
+                continue
+            assert s is not None
+            limit = self.max_unacked
+            if not s.wait_for(lambda: s.unacked_transitions == 0 or s.unacked_transitions + buffered + n <= limit,
+                              deadline):
+                return False
 
     def _check_stream(self) -> None:
         if self._streamer is not None:
@@ -572,11 +759,48 @@ class UspcClient:
             return
         batches = self._buffer.to_batches(self._run_name(None), self.worker_id, self.batch_size)
         self._buffer.clear()
-        for batch in batches:
-            if self._streamer is None or self._streamer.finished:
-                self._streamer = _Streamer(self.stub, self._metadata, self.max_in_flight)
-            self._streamer.send(batch)
+        for j, batch in enumerate(batches):
+            try:
+                if self._streamer is None or self._streamer.finished:
+                    self._retire_streamer("")
+                    self._streamer = _Streamer(self.stub, self._metadata, self.max_unacked, self.max_in_flight)
+                self._streamer.send(batch)
+            except BaseException:
+                # These batches left the buffer but never reached the stream.
+                for b in batches[j:]:
+                    self._unsent[0] += len(b.episode_id)
+                    self._unsent[1] += _train_rows(b)
+                raise
             self.batches_sent += 1
+
+    def _retire_streamer(self, reason: str) -> Undelivered:
+        """Forgets the current stream (ended, failed or cancelled), keeping its totals; what it
+        left unacknowledged is dropped. Returns that."""
+        s = self._streamer
+        lost = Undelivered()
+        if s is None:
+            return lost
+        with s._cond:
+            self._acked_base += s.acked_transitions
+            self._acked_train_base += s.acked_train
+            if s.last_ack is not None:
+                self._last_ack_base = s.last_ack
+            self._done_seen = self._done_seen or s.done
+            if s.unacked_transitions:
+                why = reason or (str(s.error) if s.error is not None else "stream closed before its acks")
+                lost = Undelivered(s.unacked_transitions, s.unacked_train, s.sent - s.acked, 0, why)
+        self._streamer = None
+        self._add_dropped(lost)
+        return lost
+
+    def _add_dropped(self, lost: Undelivered) -> None:
+        d = self.dropped
+        d.transitions += lost.transitions
+        d.train += lost.train
+        d.batches += lost.batches
+        d.buffered += lost.buffered
+        if lost.transitions:
+            d.reason = lost.reason
 
     @property
     def buffered(self) -> int:
@@ -584,50 +808,122 @@ class UspcClient:
         return len(self._buffer)
 
     @property
+    def unacked_transitions(self) -> int:
+        """Transitions sent on the current stream and not yet acknowledged."""
+        s = self._streamer
+        return 0 if s is None else s.unacked_transitions
+
+    @property
+    def acked_transitions(self) -> int:
+        """Transitions the server acknowledged, over every stream of this client."""
+        s = self._streamer
+        return self._acked_base + (0 if s is None else s.acked_transitions)
+
+    @property
+    def acked_train(self) -> int:
+        """Training (non-evaluation) transitions the server acknowledged."""
+        s = self._streamer
+        return self._acked_train_base + (0 if s is None else s.acked_train)
+
+    def pending(self, reason: str = "") -> Undelivered:
+        """What is logged and not acknowledged now: sent and unacked, or still buffered."""
+        with self._lock:
+            s = self._streamer
+            unacked, unacked_train, batches = (0, 0, 0) if s is None else (
+                s.unacked_transitions, s.unacked_train, s.sent - s.acked)
+            buffered = len(self._buffer) + self._unsent[0]
+            buffered_train = sum(1 for e in self._buffer.eval if not e) + self._unsent[1]
+            return Undelivered(unacked + buffered, unacked_train + buffered_train, batches, buffered, reason)
+
+    @property
+    def waiting_for_acks(self) -> bool:
+        """A caller is blocked on the server's acks right now (back-pressure)."""
+        s = self._streamer
+        return s is not None and s.waiting
+
+    @property
     def done(self) -> bool:
         """The server acknowledged a batch with done=true (the run reached its step budget)."""
-        return self._streamer is not None and self._streamer.done
+        return self._done_seen or (self._streamer is not None and self._streamer.done)
 
     @property
     def last_ack(self) -> pb.TransitionAck | None:
-        return None if self._streamer is None else self._streamer.last_ack
+        """The latest ack on any of this client's streams."""
+        s = self._streamer
+        if s is not None and s.last_ack is not None:
+            return s.last_ack
+        return self._last_ack_base
 
-    def flush(self, timeout: float | None = 60.0) -> bool:
+    def flush(self, timeout: float | None = 60.0, stall_timeout: float | None = None) -> bool:
         """Sends what is buffered and waits until every batch sent is acknowledged. Returns
-        False on time-out; raises the stream's error."""
+        False when `timeout` passes (None: no limit) or, with `stall_timeout`, when no ack
+        arrives for that many seconds while some are owed; raises the stream's error."""
         with self._lock:
             self._check_stream()
             self._send_buffer()
             streamer = self._streamer
         if streamer is None:
             return True
-        return streamer.wait_acked(timeout)
+        return streamer.wait_acked(timeout, stall_timeout)
 
-    def reset_stream(self) -> int:
+    def reset_stream(self, reason: str = "") -> int:
         """Drops the buffered transitions and the current stream (after an error), so the next
-        `log_transitions` opens a new one. Returns the number of transitions dropped."""
+        `log_transitions` opens a new one. Returns the number of transitions dropped: buffered,
+        and sent but never acknowledged (`last_dropped` says more; `dropped` is the total)."""
         with self._lock:
-            dropped = len(self._buffer)
-            self._buffer.clear()
-            if self._streamer is not None:
-                self._streamer.cancel()
-                self._streamer = None
-            return dropped
+            s = self._streamer
+            if not reason and s is not None and s.error is not None:
+                reason = str(s.error)
+            reason = reason or "stream reset"
+            if s is not None:
+                s.cancel()
+            lost = self._retire_streamer(reason)
+            unsent = self._drop_buffer(reason)
+            self.last_dropped = Undelivered(
+                lost.transitions + unsent.transitions, lost.train + unsent.train, lost.batches, unsent.buffered,
+                reason,
+            )
+            return self.last_dropped.transitions
 
-    def close(self, timeout: float | None = 30.0) -> None:
-        """Flushes, ends the stream and closes the channel. Idempotent."""
+    def _drop_buffer(self, reason: str) -> Undelivered:
+        # Under self._lock.
+        n = len(self._buffer) + self._unsent[0]
+        train = sum(1 for e in self._buffer.eval if not e) + self._unsent[1]
+        self._buffer.clear()
+        self._unsent = [0, 0]
+        lost = Undelivered(n, train, 0, n, reason)
+        self._add_dropped(lost)
+        return lost
+
+    def close(self, timeout: float | None = 30.0, stall_timeout: float | None = None) -> None:
+        """Flushes, ends the stream and closes the channel. Idempotent. What could not be
+        delivered (stream error, time-out) is added to `dropped`."""
         if self._closed:
             return
+        reason = ""
         try:
             if self._streamer is None or self._streamer.error is None:
-                self.flush(timeout)
+                if not self.flush(timeout, stall_timeout):
+                    reason = f"not acknowledged within the close time-out ({timeout} s)"
+        except StreamError as err:
+            reason = str(err)
         finally:
             self._closed = True
-            if self._streamer is not None:
-                if self._streamer.error is None:
-                    self._streamer.end(timeout)
-                else:
-                    self._streamer.cancel()
+            with self._lock:
+                s = self._streamer
+                if s is not None:
+                    if s.error is None:
+                        s.end(timeout)
+                    else:
+                        s.cancel()
+                    if not reason and s.error is not None:
+                        reason = str(s.error)
+                lost = self._retire_streamer(reason or "stream ended before its acks")
+                unsent = self._drop_buffer(reason or "closed")
+                self.last_dropped = Undelivered(
+                    lost.transitions + unsent.transitions, lost.train + unsent.train, lost.batches,
+                    unsent.buffered, reason,
+                )
             self._channel.close()
 
     def __enter__(self) -> "UspcClient":
