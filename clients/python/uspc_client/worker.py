@@ -8,6 +8,17 @@ truncated passed through unchanged), runs deterministic evaluation episodes ever
 `--eval-every` steps, reconnects with exponential back-off when the server goes away, waits
 while the run is paused, stops when the server says the run is done or after `--steps`, and
 exits 0 on Ctrl-C after flushing what it has.
+
+Pacing: before stepping its environments the worker waits until the server has acknowledged
+enough transitions that at most `--max-unacked` (default `--batch-size`: one batch, as the
+built-in `uspc worker`) are logged and unacknowledged, so it is never more than that many
+steps ahead of the run's acknowledged `env_steps` (the server reads a stream only while its
+learner is within `train.max_ahead` transitions). Progress lines show that lag.
+
+`--steps N` counts training environment steps over the whole pool (evaluation steps are not
+counted): with `--num-envs 2`, N steps in total, about N / 2 per environment. The worker stops
+stepping at exactly N, then waits for every ack as long as acks keep coming (`--ack-timeout`
+seconds without one gives up) and says exactly what was not acknowledged, if anything, and why.
 """
 
 from __future__ import annotations
@@ -80,7 +91,7 @@ class Worker:
         self.args = args
         self.stop = threading.Event()
         self.worker_id = args.worker_id or f"{socket.gethostname()}-{os.getpid()}"
-        self.steps = 0  # training transitions logged by this worker
+        self.steps = 0  # training transitions logged by this worker (what --steps counts)
         self.eval_steps = 0
         self.episodes = 0
         self.eval_episodes_done = 0
@@ -96,6 +107,17 @@ class Worker:
         self.done_by_server = False
         # After --steps: no more training steps, but evaluation episodes under way finish.
         self.draining = False
+        # Delivery: training transitions acknowledged by earlier clients (before reconnects),
+        # and given up on (stream failures, exit); steps == acked + dropped + pending.
+        self.acked_before = 0
+        self.dropped_train = 0
+        self.dropped = 0
+        # Policy lag as the worker sees it: its steps vs the run's acknowledged env_steps.
+        # The run would have lag_base + steps env_steps if everything logged were applied.
+        self.lag_base = 0
+        self.env_steps_at_connect = 0
+        self.max_lag = 0
+        self.aborted = False
 
     # ----- set-up -----------------------------------------------------------------------------
 
@@ -126,10 +148,17 @@ class Worker:
     def _connect(self) -> None:
         """(Re)creates the client and creates or attaches to the run."""
         if self.client is not None:
+            old = self.client
+            self.client = None
             try:
-                self.client.reset_stream()
-                self.client.close(timeout=1.0)
+                self._drop(old.pending("reconnecting"), old)
+                old.reset_stream("reconnecting")
             except Exception:  # noqa: BLE001 - the old connection is being dropped
+                pass
+            self.acked_before += old.acked_train
+            try:
+                old.close(timeout=1.0)
+            except Exception:  # noqa: BLE001
                 pass
         self.client = UspcClient(
             self.args.server,
@@ -137,6 +166,7 @@ class Worker:
             worker_id=self.worker_id,
             batch_size=self.args.batch_size,
             flush_interval=self.args.flush_interval,
+            max_unacked=self.args.max_unacked,
         )
         spec = self._env_spec()
         run = self.client.create_run(
@@ -156,6 +186,8 @@ class Worker:
             )
         self.act_low = np.asarray(env.act_low, dtype=np.float32)
         self.act_high = np.asarray(env.act_high, dtype=np.float32)
+        self.env_steps_at_connect = int(run.env_steps)
+        self.lag_base = int(run.env_steps) - self.steps
         log.info(
             "run %s (id %d, %s, status %s): env_steps=%d updates=%d; worker %s",
             run.name, run.id, run.algorithm, pb.RunStatus.Name(run.status), run.env_steps, run.updates, self.worker_id,
@@ -286,11 +318,15 @@ class Worker:
                     if code in _TRANSIENT or broken_stream:
                         self.reconnects += 1
                         log.warning("lost the server (%s); reconnecting", _details(err))
+                        if self.client is not None:
+                            self._drop(self.client.pending(_details(err)), self.client)
+                            self.client.reset_stream(_details(err))
                         self._connect_with_backoff("reconnect")
                         self._restart_all(states)
                     elif code == grpc.StatusCode.FAILED_PRECONDITION:
                         # Paused (wait for it to resume) or stopped (RunEnded, exit 0).
-                        self.client.reset_stream()
+                        self._drop(self.client.pending(_details(err)), self.client)
+                        self.client.reset_stream(_details(err))
                         self._wait_resumed(_details(err))
                         self._restart_all(states)
                     else:
@@ -315,19 +351,72 @@ class Worker:
             pool.close()
             if self.client is not None:
                 try:
+                    if self.aborted:
+                        self.client.reset_stream("interrupted")
                     self.client.close(timeout=5.0)
                 except Exception:  # noqa: BLE001 - reported by _finish already
                     pass
 
-    def _finish(self) -> None:
-        if self.client is None:
+    def _drop(self, lost: Any, client: UspcClient | None = None) -> None:
+        """Counts and reports transitions given up on (`client.pending()` just before)."""
+        if not lost:
             return
+        self.dropped += lost.transitions
+        self.dropped_train += lost.train
+        self.lag_base -= lost.train
+        log.warning("dropped %s", lost)
+
+    @property
+    def acked_train(self) -> int:
+        """Training transitions the server acknowledged to this worker, over all connections."""
+        return self.acked_before + (self.client.acked_train if self.client is not None else 0)
+
+    def lag(self) -> int:
+        """Steps this worker is ahead of the run's acknowledged env_steps (exact for the only
+        worker of a run; other workers' steps make it look smaller)."""
+        client = self.client
+        ack = client.last_ack if client is not None else None
+        acked = int(ack.env_steps) if ack is not None else self.env_steps_at_connect
+        return max(0, self.lag_base + self.steps - acked)
+
+    def _finish(self) -> None:
+        """Waits for every ack as long as they keep coming, else says exactly what was dropped."""
+        client = self.client
+        if client is None:
+            return
+        args = self.args
+        owed = client.pending()
+        if owed:
+            log.info("waiting for the server to acknowledge %s", owed)
+        t0 = time.monotonic()
+        why = ""
         try:
-            ok = self.client.flush(timeout=self.args.flush_timeout)
-            if not ok:
-                log.warning("server did not acknowledge every batch within %.0f s", self.args.flush_timeout)
-        except (grpc.RpcError, StreamError, UspcError) as err:
-            log.warning("final flush failed: %s", err)
+            if not client.flush(timeout=args.flush_timeout or None, stall_timeout=args.ack_timeout or None):
+                if args.flush_timeout and time.monotonic() - t0 >= args.flush_timeout:
+                    why = f"gave up after --flush-timeout {args.flush_timeout:g} s"
+                else:
+                    why = f"gave up: no ack for --ack-timeout {args.ack_timeout:g} s"
+        except StreamError as err:
+            why = str(err)
+        except (grpc.RpcError, UspcError) as err:
+            why = f"final flush failed: {err}"
+        except KeyboardInterrupt:
+            self.aborted = True
+            self._drop(client.pending("interrupted while waiting for acks"))
+            raise
+        if why:
+            self._drop(client.pending(why))
+            client.reset_stream(why)
+        acked = self.acked_train
+        if acked == self.steps:
+            log.info("all %d training transitions acknowledged", self.steps)
+        else:
+            log.warning(
+                "%d of %d training transitions acknowledged, %d dropped%s",
+                acked, self.steps, self.dropped_train,
+                "" if acked + self.dropped_train == self.steps
+                else f", {self.steps - acked - self.dropped_train} unaccounted for",
+            )
 
     def _iteration(self, states: list[_EnvState], cost_reader: CostReader) -> None:
         pool = self.pool
@@ -352,6 +441,17 @@ class Worker:
                 pool.ready(resetting[0], timeout=0.02)
         train = [i for i in idle if not states[i].eval]
         evals = [i for i in idle if states[i].eval]
+        if self.args.steps:
+            # Exactly --steps training steps: the last round steps only the environments needed.
+            train = train[: max(0, self.args.steps - self.steps)]
+        idle = train + evals
+        if not idle:
+            return
+        # Back-pressure before stepping, as the built-in worker: the transitions about to be
+        # made must fit in --max-unacked logged and unacknowledged ones.
+        while not client.wait_room(len(idle), timeout=0.5):
+            if self.stop.is_set():
+                return
         actions: dict[int, np.ndarray] = {}
         for group, explore in ((train, True), (evals, False)):
             if group:
@@ -410,15 +510,21 @@ class Worker:
             trunc_l,
             eval_l,
         )
+        self.max_lag = max(self.max_lag, self.lag())
 
     def _log_progress(self) -> None:
-        ack = self.client.last_ack if self.client is not None else None
+        client = self.client
+        ack = client.last_ack if client is not None else None
         mean_r = np.mean([r for r, _ in self.recent]) if self.recent else float("nan")
         mean_c = np.mean([c for _, c in self.recent]) if self.recent else float("nan")
+        lag = self.lag()
+        self.max_lag = max(self.max_lag, lag)
         log.info(
-            "steps %d (eval %d), episodes %d (eval %d), last10 reward %.2f cost %.2f; server env_steps %s updates %s",
+            "steps %d (eval %d), episodes %d (eval %d), last10 reward %.2f cost %.2f; server env_steps %s "
+            "updates %s; lag %d steps (max %d, limit %d)",
             self.steps, self.eval_steps, self.episodes, self.eval_episodes_done, mean_r, mean_c,
-            ack.env_steps if ack else "?", ack.updates if ack else "?",
+            ack.env_steps if ack else "?", ack.updates if ack else "?", lag, self.max_lag,
+            client.max_unacked if client is not None else 0,
         )
 
 
@@ -432,7 +538,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", required=True, help="run name (created if it does not exist)")
     p.add_argument("--env", required=True, help="environment id, e.g. SafetyPointCircle1-v0, or module:EnvId")
     p.add_argument("--num-envs", type=int, default=8, help="environments stepped in parallel (default 8)")
-    p.add_argument("--steps", type=int, default=0, help="stop after this many training steps (0: until the run is done)")
+    p.add_argument("--steps", type=int, default=0,
+                   help="stop after exactly this many training steps, counted over all --num-envs environments "
+                        "(evaluation steps not counted; 0: until the run is done)")
     p.add_argument("--algo", default="uspc-td3lag", help="algorithm for a new run (default uspc-td3lag)")
     p.add_argument("--config", help="TOML file of hyperparameter overrides for a new run")
     p.add_argument("--seed", type=int, default=None, help="run seed, and environment i's first reset seed + i")
@@ -446,7 +554,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--worker-id", default=None, help="default hostname-pid")
     p.add_argument("--batch-size", type=int, default=256, help="transitions per streamed batch")
     p.add_argument("--flush-interval", type=float, default=1.0, help="seconds before a partial batch is sent")
-    p.add_argument("--flush-timeout", type=float, default=60.0, help="seconds to wait for the last acks on exit")
+    p.add_argument("--max-unacked", type=int, default=None,
+                   help="most transitions logged and not yet acknowledged by the server: the worker waits before "
+                        "stepping so it is never more than this many steps ahead of the run's acknowledged "
+                        "env_steps (default: --batch-size, one batch, as the built-in worker)")
+    p.add_argument("--ack-timeout", type=float, default=600.0,
+                   help="on exit, give up on the last acks only after this many seconds without any ack "
+                        "(0: wait forever; default 600); what was dropped is reported")
+    p.add_argument("--flush-timeout", type=float, default=0.0,
+                   help="on exit, give up on the last acks after this many seconds in all (default 0: no limit)")
     p.add_argument("--reconnect-timeout", type=float, default=300.0, help="give up after this long without the server")
     p.add_argument("--backoff-initial", type=float, default=0.5, help=argparse.SUPPRESS)
     p.add_argument("--backoff-max", type=float, default=15.0, help=argparse.SUPPRESS)
@@ -460,6 +576,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.num_envs < 1:
         print("uspc-worker: --num-envs must be at least 1", file=sys.stderr)
+        return 2
+    if args.max_unacked is not None and args.max_unacked < 1:
+        print("uspc-worker: --max-unacked must be at least 1", file=sys.stderr)
         return 2
     logging.basicConfig(
         level=logging.WARNING if args.quiet else logging.INFO,
