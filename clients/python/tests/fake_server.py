@@ -2,11 +2,18 @@
 acks and error handling and the worker's loop are tested without the Rust server.
 
 It validates batches the way the contract says (columns sized N, N * obs_dim, ...) and refuses
-a bad batch with INVALID_ARGUMENT, a paused run with FAILED_PRECONDITION."""
+a bad batch with INVALID_ARGUMENT, a paused run with FAILED_PRECONDITION.
+
+With `gate_acks=True` it reads every stream eagerly (as if transport windows were unbounded),
+counts what it received and has not acknowledged (`unacked_transitions`, and the most ever,
+`max_unacked_seen`), and acknowledges only as `ack_credits` allows (None: at once; n: n more
+batches, then hold; `release`, `hold`, `ack_freely`); `fail_streams` ends every stream with
+an error. Tests wait on `cond` (`wait_until`), never on time."""
 
 from __future__ import annotations
 
 import threading
+from collections import deque
 from concurrent import futures
 
 import grpc
@@ -16,8 +23,18 @@ from uspc_client import pb, pb_grpc
 
 
 class FakeUspc(pb_grpc.UspcServicer):
-    def __init__(self, steps_budget: int = 0, token: str | None = None):
+    def __init__(self, steps_budget: int = 0, token: str | None = None, gate_acks: bool = False):
         self.lock = threading.Lock()
+        self.cond = threading.Condition(self.lock)
+        self.gate_acks = gate_acks
+        self.ack_credits: int | None = None
+        self.fail_with: tuple[grpc.StatusCode, str] | None = None
+        self.received_batches = 0
+        self.received_transitions = 0
+        self.acked_batches = 0
+        self.acked_transitions = 0
+        self.unacked_transitions = 0
+        self.max_unacked_seen = 0
         self.runs: dict[str, pb.Run] = {}
         self.batches: list[pb.TransitionBatch] = []
         self.episodes: list[tuple[str, int, bool, float, list[float], int]] = []
@@ -140,39 +157,130 @@ class FakeUspc(pb_grpc.UspcServicer):
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, "action outside the box")
         return run
 
+    # ----- ack gate (tests drive it) --------------------------------------------------------
+
+    def hold(self) -> None:
+        with self.cond:
+            self.ack_credits = 0
+            self.cond.notify_all()
+
+    def release(self, batches: int = 1) -> None:
+        with self.cond:
+            self.ack_credits = (self.ack_credits or 0) + batches
+            self.cond.notify_all()
+
+    def ack_freely(self) -> None:
+        with self.cond:
+            self.ack_credits = None
+            self.cond.notify_all()
+
+    def fail_streams(self, code: grpc.StatusCode, details: str) -> None:
+        with self.cond:
+            self.fail_with = (code, details)
+            self.cond.notify_all()
+
+    def wait_until(self, pred, timeout: float = 60.0, what: str = "") -> None:
+        """Waits (on the condition every count change notifies) until pred() holds."""
+        with self.cond:
+            if not self.cond.wait_for(pred, timeout=timeout):
+                raise AssertionError(
+                    f"fake server: timed out after {timeout} s waiting for {what or pred}; "
+                    f"received {self.received_transitions} in {self.received_batches} batches, "
+                    f"acked {self.acked_transitions} in {self.acked_batches}"
+                )
+
+    # ----- transitions ----------------------------------------------------------------------
+
+    def _apply(self, b: pb.TransitionBatch, context) -> pb.TransitionAck:
+        # Under self.lock.
+        run = self._validate(b, context)
+        n = len(b.episode_id)
+        c = run.env.num_costs
+        costs = np.asarray(b.costs).reshape(n, c) if n else np.zeros((0, c))
+        finished = 0
+        for j in range(n):
+            key = (b.worker_id, b.episode_id[j])
+            ev = bool(b.eval[j]) if len(b.eval) else False
+            ep = self._open.setdefault(key, [0.0, np.zeros(c), 0, ev])
+            ep[0] += b.reward[j]
+            ep[1] = ep[1] + costs[j]
+            ep[2] += 1
+            if not ev:
+                run.env_steps += 1
+            if b.terminated[j] or b.truncated[j]:
+                finished += 1
+                self.episodes.append((b.worker_id, b.episode_id[j], ev, ep[0], ep[1].tolist(), ep[2]))
+                del self._open[key]
+                if ev:
+                    run.eval_episodes += 1
+                else:
+                    run.episodes += 1
+        run.updates = run.env_steps // 2
+        self.batches.append(b)
+        done = bool(self.steps_budget) and run.env_steps >= self.steps_budget
+        return pb.TransitionAck(
+            accepted=n, episodes_finished=finished, env_steps=run.env_steps, updates=run.updates, done=done
+        )
+
     def StreamTransitions(self, request_iterator, context):
         self._auth(context)
+        if self.gate_acks:
+            yield from self._gated_stream(request_iterator, context)
+            return
         for b in request_iterator:
             with self.lock:
-                run = self._validate(b, context)
-                n = len(b.episode_id)
-                c = run.env.num_costs
-                costs = np.asarray(b.costs).reshape(n, c) if n else np.zeros((0, c))
-                finished = 0
-                for j in range(n):
-                    key = (b.worker_id, b.episode_id[j])
-                    ev = bool(b.eval[j]) if len(b.eval) else False
-                    ep = self._open.setdefault(key, [0.0, np.zeros(c), 0, ev])
-                    ep[0] += b.reward[j]
-                    ep[1] = ep[1] + costs[j]
-                    ep[2] += 1
-                    if not ev:
-                        run.env_steps += 1
-                    if b.terminated[j] or b.truncated[j]:
-                        finished += 1
-                        self.episodes.append((b.worker_id, b.episode_id[j], ev, ep[0], ep[1].tolist(), ep[2]))
-                        del self._open[key]
-                        if ev:
-                            run.eval_episodes += 1
-                        else:
-                            run.episodes += 1
-                run.updates = run.env_steps // 2
-                self.batches.append(b)
-                done = bool(self.steps_budget) and run.env_steps >= self.steps_budget
-                ack = pb.TransitionAck(
-                    accepted=n, episodes_finished=finished, env_steps=run.env_steps, updates=run.updates, done=done
-                )
+                ack = self._apply(b, context)
             yield ack
+
+    def _gated_stream(self, request_iterator, context):
+        pending: deque[pb.TransitionBatch] = deque()
+        ended = threading.Event()
+
+        def reader() -> None:
+            try:
+                for b in request_iterator:
+                    with self.cond:
+                        n = len(b.episode_id)
+                        self.received_batches += 1
+                        self.received_transitions += n
+                        self.unacked_transitions += n
+                        self.max_unacked_seen = max(self.max_unacked_seen, self.unacked_transitions)
+                        pending.append(b)
+                        self.cond.notify_all()
+            except Exception:  # noqa: BLE001 - the call ended
+                pass
+            finally:
+                with self.cond:
+                    ended.set()
+                    self.cond.notify_all()
+
+        threading.Thread(target=reader, name="fake-stream-reader", daemon=True).start()
+        try:
+            while True:
+                with self.cond:
+                    while True:
+                        if self.fail_with is not None:
+                            context.abort(*self.fail_with)
+                        if pending and (self.ack_credits is None or self.ack_credits > 0):
+                            break
+                        if (ended.is_set() and not pending) or not context.is_active():
+                            return
+                        self.cond.wait(0.05)  # also notices a cancelled call
+                    b = pending.popleft()
+                    if self.ack_credits is not None:
+                        self.ack_credits -= 1
+                    n = len(b.episode_id)
+                    self.unacked_transitions -= n
+                    ack = self._apply(b, context)
+                    self.acked_batches += 1
+                    self.acked_transitions += n
+                    self.cond.notify_all()
+                yield ack
+        finally:
+            with self.cond:
+                self.unacked_transitions -= sum(len(b.episode_id) for b in pending)
+                pending.clear()
+                self.cond.notify_all()
 
 
 class FakeServer:

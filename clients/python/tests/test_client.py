@@ -211,3 +211,133 @@ def test_token_is_sent():
         good.act(np.zeros(OBS_DIM))
         good.log_transitions(**transitions(1))
         assert good.flush(timeout=10)
+
+
+# ----- back-pressure: bounded by unacknowledged transitions --------------------------------
+
+
+def _produce_in_thread(c, t, step):
+    """Logs `t` `step` transitions at a time, then flushes, in a thread; returns (thread, errors)."""
+    import threading
+
+    errors = []
+
+    def produce():
+        try:
+            n = len(t["episode_id"])
+            for j in range(0, n, step):
+                c.log_transitions(**{k: v[j : j + step] for k, v in t.items()})
+            assert c.flush(timeout=None)
+        except BaseException as err:  # noqa: BLE001 - reported by the test
+            errors.append(err)
+
+    th = threading.Thread(target=produce, daemon=True)
+    th.start()
+    return th, errors
+
+
+def _wait_blocked(c):
+    from helpers import wait_for
+
+    wait_for(lambda: c.waiting_for_acks, 30, "the client to block on the server's acks", interval=0.005)
+
+
+def test_unacked_transitions_never_exceed_the_limit():
+    # The fake reads streams eagerly (whatever gRPC/HTTP/2 would buffer arrives) and holds its
+    # acks: what it holds received-but-unacked is what the client has in flight.
+    with FakeServer(gate_acks=True) as s:
+        srv = s.servicer
+        srv.hold()
+        c = UspcClient(s.address, batch_size=10, max_unacked=30, flush_interval=1e9)
+        c.create_run("r", "uspc-td3lag", spec())
+        th, errors = _produce_in_thread(c, transitions(200), 5)
+        # Up to the limit, then the client blocks on the acks ...
+        srv.wait_until(lambda: srv.received_transitions == 30, what="the first 30 transitions")
+        _wait_blocked(c)
+        assert srv.unacked_transitions == 30 and c.unacked_transitions == 30
+        # ... and each ack lets exactly one more batch through.
+        for k in range(4, 21):
+            srv.release(1)
+            srv.wait_until(lambda: srv.received_transitions == 10 * k, what=f"batch {k}")
+            if k < 20:
+                _wait_blocked(c)
+                assert srv.unacked_transitions == 30, k
+        srv.ack_freely()
+        th.join(timeout=60)
+        assert not th.is_alive() and not errors, errors
+        assert srv.max_unacked_seen == 30  # the limit, reached and never passed
+        assert [len(b.episode_id) for b in srv.batches] == [10] * 20  # batches as before
+        assert srv.runs["r"].env_steps == 200 and c.acked_transitions == 200 and not c.pending()
+        c.close()
+
+
+def test_default_limit_is_one_batch_and_an_oversized_call_goes_alone():
+    with FakeServer(gate_acks=True) as s:
+        srv = s.servicer
+        srv.hold()
+        c = UspcClient(s.address, batch_size=8, flush_interval=1e9)
+        assert c.max_unacked == 8
+        c.create_run("r", "uspc-td3lag", spec())
+        t = transitions(8 + 20 + 8)
+        parts = [(0, 8), (8, 28), (28, 36)]
+        import threading
+
+        errors = []
+
+        def produce():
+            try:
+                for lo, hi in parts:
+                    c.log_transitions(**{k: v[lo:hi] for k, v in t.items()})
+                assert c.flush(timeout=None)
+            except BaseException as err:  # noqa: BLE001
+                errors.append(err)
+
+        th = threading.Thread(target=produce, daemon=True)
+        th.start()
+        srv.wait_until(lambda: srv.received_transitions == 8, what="the first batch")
+        _wait_blocked(c)
+        srv.release(1)  # the 20 (more than the limit) go once nothing is owed: 8 + 8 + 4
+        srv.wait_until(lambda: srv.received_transitions == 16, what="the next batch")
+        _wait_blocked(c)
+        assert srv.unacked_transitions == 8
+        srv.ack_freely()
+        th.join(timeout=60)
+        assert not errors, errors
+        assert srv.max_unacked_seen == 8
+        assert srv.runs["r"].env_steps == 36
+        c.close()
+
+
+def test_wait_room_sends_a_partial_buffer_and_times_out_while_acks_are_held():
+    with FakeServer(gate_acks=True) as s:
+        srv = s.servicer
+        c = UspcClient(s.address, batch_size=10, max_unacked=10, flush_interval=1e9)
+        c.create_run("r", "uspc-td3lag", spec())
+        c.log_transitions(**transitions(6))
+        assert c.wait_room(4, timeout=5)  # 6 + 4 fit
+        srv.hold()
+        assert not c.wait_room(5, timeout=0.2)  # 6 + 5 do not: the 6 went out, unacked
+        assert c.buffered == 0 and c.unacked_transitions == 6
+        srv.release(1)
+        assert c.wait_room(5, timeout=30)
+        assert c.pending().transitions == 0 and c.acked_transitions == 6
+        c.close()
+
+
+def test_flush_gives_up_on_a_stall_and_counts_what_was_dropped():
+    with FakeServer(gate_acks=True) as s:
+        srv = s.servicer
+        srv.hold()
+        c = UspcClient(s.address, batch_size=5, max_unacked=20, flush_interval=1e9)
+        c.create_run("r", "uspc-td3lag", spec())
+        c.log_transitions(**transitions(12))
+        assert not c.flush(timeout=None, stall_timeout=0.2)
+        owed = c.pending()
+        assert (owed.transitions, owed.train, owed.batches, owed.buffered) == (12, 12, 3, 0)
+        srv.fail_streams(grpc.StatusCode.INTERNAL, "fake failure")
+        with pytest.raises(StreamError) as err:
+            c.flush(timeout=30)
+        assert err.value.unacked == 3 and err.value.unacked_transitions == 12
+        assert c.reset_stream() == 12
+        assert c.last_dropped.batches == 3 and "fake failure" in c.last_dropped.reason
+        assert c.dropped.transitions == 12 and c.acked_transitions == 0

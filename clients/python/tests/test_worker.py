@@ -3,6 +3,8 @@
 import signal
 import time
 
+import grpc
+
 from fake_server import FakeServer
 from helpers import finish, free_port, start_worker, wait_for
 
@@ -157,3 +159,90 @@ def test_worker_reports_an_unknown_env_and_exits_one():
         assert rc == 1, out
         assert "NoSuchEnv-v9" in out and "failed to start" in out, out
         assert "x" not in s.servicer.runs
+
+
+# ----- pacing on acks and the exit ---------------------------------------------------------
+
+_PROGRESS = None
+
+
+def progress_lines(out):
+    """(steps, acknowledged server env_steps) of every progress line that has an ack."""
+    import re
+
+    global _PROGRESS
+    if _PROGRESS is None:
+        _PROGRESS = re.compile(r" steps (\d+) \(eval \d+\).*server env_steps (\d+) updates \d+; lag (\d+) steps \(max (\d+)")
+    return [tuple(int(g) for g in m.groups()) for m in _PROGRESS.finditer(out)]
+
+
+def _slow_exit_worker(s, run, steps, max_unacked):
+    # Batches of exactly 10 (2 envs, no partial flushes): the fake acks the first
+    # (steps - max_unacked) transitions, then holds, so the worker reaches --steps owing
+    # max_unacked transitions.
+    s.servicer.ack_credits = (steps - max_unacked) // 10
+    return start_worker(*common(s.address, run, steps, 2, "--threads", "--eval-every", "0", "--batch-size", "10",
+                                "--max-unacked", str(max_unacked), "--flush-interval", "1000",
+                                "--log-every", "0.2", "--ack-timeout", "3"))
+
+
+def test_worker_paces_on_acks_and_waits_at_exit_for_a_slow_server():
+    with FakeServer(gate_acks=True) as s:
+        srv = s.servicer
+        proc = _slow_exit_worker(s, "slow", 400, 120)
+        try:
+            # Everything stepped has been sent, and 120 of it is unacknowledged: the worker is
+            # at its exit, waiting.
+            srv.wait_until(lambda: srv.received_transitions == 400, 120, "all 400 transitions")
+            assert srv.unacked_transitions == 120 and srv.acked_transitions == 280
+            # Acks trickle in: 12 batches over ~6 s, twice --ack-timeout in all, but never
+            # 3 s without one. A fixed give-up after 3 s would drop some.
+            for _ in range(12):
+                time.sleep(0.5)
+                srv.release(1)
+            rc, out = finish(proc, 60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert rc == 0, out
+        assert srv.runs["slow"].env_steps == 400, out
+        assert "waiting for the server to acknowledge 120 transition(s)" in out, out
+        assert "all 400 training transitions acknowledged" in out, out
+        assert "dropped" not in out, out
+        assert srv.max_unacked_seen <= 120
+        lines = progress_lines(out)
+        assert lines, out
+        for steps, env_steps, lag, max_lag in lines:
+            assert steps - env_steps == lag <= max_lag <= 120, (steps, env_steps, lag, max_lag)
+
+
+def test_worker_reports_exactly_what_a_failed_stream_dropped_at_exit():
+    with FakeServer(gate_acks=True) as s:
+        srv = s.servicer
+        proc = _slow_exit_worker(s, "fail", 400, 120)
+        try:
+            srv.wait_until(lambda: srv.received_transitions == 400, 120, "all 400 transitions")
+            srv.release(5)
+            srv.wait_until(lambda: srv.acked_transitions == 330, 30, "5 more acks")
+            srv.fail_streams(grpc.StatusCode.INTERNAL, "fake failure")
+            rc, out = finish(proc, 60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert rc == 0, out
+        assert srv.runs["fail"].env_steps == 330
+        assert "dropped 70 transition(s) (70 training): 70 sent in 7 unacknowledged batch(es), 0 never sent" in out, out
+        assert "fake failure" in out, out
+        assert "330 of 400 training transitions acknowledged, 70 dropped" in out, out
+        assert "unaccounted" not in out, out
+
+
+def test_worker_stops_at_exactly_steps_with_an_odd_count_and_evaluation():
+    with FakeServer() as s:
+        rc, out = finish(start_worker(*common(s.address, "odd", 701, 3, "--threads", "--eval-every", "300",
+                                              "--seed", "3")), 180)
+        assert rc == 0, out
+        run = s.servicer.runs["odd"]
+        assert run.env_steps == 701, out  # training steps over the pool; evaluation not counted
+        assert run.eval_episodes >= 1, out
+        assert "all 701 training transitions acknowledged" in out, out

@@ -241,7 +241,7 @@ class _Streamer:
     Back-pressure is counted in transitions the server has not acknowledged, whatever gRPC and
     HTTP/2 buffer in between: `send` blocks while the transitions sent but not yet acked plus
     the new batch would exceed `max_unacked` (a batch larger than that goes alone, once
-    everything before it is acked), or `max_in_flight` batches are unacked. The outbox itself is
+    everything before it is acked), or `max_in_flight` (if set) batches are unacked. The outbox itself is
     unbounded, since what can be in it is bounded by the unacked count."""
 
     def __init__(
@@ -249,7 +249,7 @@ class _Streamer:
         stub: pb_grpc.UspcStub,
         metadata: Sequence[tuple[str, str]],
         max_unacked: int,
-        max_in_flight: int,
+        max_in_flight: int | None,
     ):
         self._outbox: queue.Queue[Any] = queue.Queue()
         self._cond = threading.Condition()
@@ -340,7 +340,9 @@ class _Streamer:
         # Under self._cond.
         if not self._pending:
             return True
-        return self.unacked_transitions + n <= self.max_unacked and len(self._pending) < self.max_in_flight
+        if self.max_in_flight is not None and len(self._pending) >= self.max_in_flight:
+            return False
+        return self.unacked_transitions + n <= self.max_unacked
 
     def _raise_if_unusable(self) -> None:
         # Under self._cond.
@@ -439,7 +441,8 @@ class UspcClient:
     would exceed it; `wait_room(n)` before stepping makes the bound exact. The server acks a
     batch once applied, and reads the next one only while its learner is within
     `train.max_ahead` transitions, so an environment loop stays within `max_unacked` transitions
-    of the run's acknowledged `env_steps`. `max_in_flight` additionally caps unacked batches.
+    of the run's acknowledged `env_steps`. `max_in_flight` (default None: no cap) can also cap
+    the unacked batches.
     """
 
     def __init__(
@@ -451,7 +454,7 @@ class UspcClient:
         batch_size: int = 256,
         flush_interval: float = 1.0,
         max_unacked: int | None = None,
-        max_in_flight: int = 8,
+        max_in_flight: int | None = None,
         timeout: float = 30.0,
     ):
         if batch_size < 1:
@@ -460,14 +463,14 @@ class UspcClient:
             max_unacked = batch_size
         if int(max_unacked) < 1:
             raise UspcError("max_unacked must be at least 1")
-        if int(max_in_flight) < 1:
+        if max_in_flight is not None and int(max_in_flight) < 1:
             raise UspcError("max_in_flight must be at least 1")
         self.server = server
         self.timeout = timeout
         self.batch_size = int(batch_size)
         self.flush_interval = float(flush_interval)
         self.max_unacked = int(max_unacked)
-        self.max_in_flight = int(max_in_flight)
+        self.max_in_flight = None if max_in_flight is None else int(max_in_flight)
         if worker_id is None:
             import os
             import socket

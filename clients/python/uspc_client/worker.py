@@ -371,11 +371,12 @@ class Worker:
         """Training transitions the server acknowledged to this worker, over all connections."""
         return self.acked_before + (self.client.acked_train if self.client is not None else 0)
 
-    def lag(self) -> int:
-        """Steps this worker is ahead of the run's acknowledged env_steps (exact for the only
-        worker of a run; other workers' steps make it look smaller)."""
+    def lag(self, ack: pb.TransitionAck | None = None) -> int:
+        """Steps this worker is ahead of the run's acknowledged env_steps (of `ack`, default the
+        latest; exact for the only worker of a run, other workers' steps make it look smaller)."""
         client = self.client
-        ack = client.last_ack if client is not None else None
+        if ack is None and client is not None:
+            ack = client.last_ack
         acked = int(ack.env_steps) if ack is not None else self.env_steps_at_connect
         return max(0, self.lag_base + self.steps - acked)
 
@@ -517,7 +518,7 @@ class Worker:
         ack = client.last_ack if client is not None else None
         mean_r = np.mean([r for r, _ in self.recent]) if self.recent else float("nan")
         mean_c = np.mean([c for _, c in self.recent]) if self.recent else float("nan")
-        lag = self.lag()
+        lag = self.lag(ack)
         self.max_lag = max(self.max_lag, lag)
         log.info(
             "steps %d (eval %d), episodes %d (eval %d), last10 reward %.2f cost %.2f; server env_steps %s "
