@@ -1,4 +1,5 @@
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -38,3 +39,14 @@ def wait_for(cond, timeout: float, what: str, interval: float = 0.1) -> None:
             return
         time.sleep(interval)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+_PROGRESS = re.compile(
+    r" steps (\d+) \(eval \d+\).*server env_steps (\d+) updates \d+; lag (\d+) steps \(max (\d+), limit (\d+)\)"
+)
+
+
+def progress_lines(out: str) -> list[tuple[int, int, int, int, int]]:
+    """(steps, acknowledged server env_steps, lag, max lag, limit) of each of the worker's
+    progress lines that has an ack."""
+    return [tuple(int(g) for g in m.groups()) for m in _PROGRESS.finditer(out)]

@@ -17,7 +17,7 @@ import grpc
 import numpy as np
 import pytest
 
-from helpers import finish, free_port, start_worker, wait_for
+from helpers import finish, free_port, progress_lines, start_worker, wait_for
 from uspc_client import StreamError, UspcClient, env_spec_from_spaces, pb
 
 USPC_BIN = os.environ.get("USPC_BIN")
@@ -134,7 +134,9 @@ def _run_worker_and_check(server: Server, tmp_path: Path, env_id: str, run: str,
 
     client = UspcClient(server.address)
     live = client.get_run(run)
-    assert live.env_steps >= steps, f"server counted {live.env_steps} steps\n{out}\n{server.log()}"
+    # --steps counts training steps over the pool: exactly that many reach the run.
+    assert live.env_steps == steps, f"server counted {live.env_steps} steps\n{out}\n{server.log()}"
+    assert f"all {steps} training transitions acknowledged" in out, out
     assert live.updates > 0, f"the learner made no updates\n{server.log()}"
 
     rows = server.sql("SELECT id, env_steps, updates, episodes, eval_episodes FROM runs WHERE name = ?", run)
@@ -184,6 +186,42 @@ def test_gymnasium_pendulum_cost_worker(server, tmp_path):
     )
     assert all(e[5] == 200 for e in train), train
     assert sum(json.loads(e[4])[0] for e in train) > 0, "Pendulum's speed cost never reached SQLite"
+
+
+def test_python_worker_paced_by_the_server_stops_at_exactly_steps(server, tmp_path):
+    # An odd --steps over 2 environments, small batches and limit, evaluation on: the run must
+    # end with exactly `steps` training transitions, and at every progress line (5 a second)
+    # the worker may be ahead of the acknowledged env_steps by at most its unacked limit (the
+    # server adds train.max_ahead between acks and the learner).
+    config = tmp_path / "small.toml"
+    config.write_text(SMALL_CONFIG)
+    steps, limit = 1501, 48
+    args = [
+        "--server", server.address, "--run", "paced", "--env", "uspc_client.cost_envs:PendulumCost-v1",
+        "--num-envs", "2", "--steps", str(steps), "--config", str(config), "--seed", "3",
+        "--eval-every", "700", "--eval-episodes", "1", "--batch-size", "16", "--max-unacked", str(limit),
+        "--flush-interval", "0.2", "--log-every", "0.2",
+    ]
+    rc, out = finish(start_worker(*args), 400)
+    assert rc == 0, f"worker exited {rc}\n{out}\n{server.log()}"
+    client = UspcClient(server.address)
+    live = client.get_run("paced")
+    client.close()
+    assert live.env_steps == steps, f"server counted {live.env_steps} steps\n{out}\n{server.log()}"
+    assert live.eval_episodes >= 1, f"{live}\n{out}"
+    assert f"all {steps} training transitions acknowledged" in out, out
+    assert "dropped" not in out, out
+    import re
+
+    max_ahead = int(re.search(r"(?m)^max_ahead\s*=\s*(\d+)", live.config_toml).group(1))
+    lines = progress_lines(out)
+    assert len(lines) >= 3, out
+    for s, e, lag, max_lag, lim in lines:
+        assert lim == limit
+        assert s - e <= max_ahead + limit, (s, e, out)
+        assert s - e == lag <= max_lag <= limit, (s, e, lag, max_lag, out)
+    print("PACED", json.dumps(dict(lines=len(lines), max_lag=max(l[3] for l in lines), max_ahead=max_ahead,
+                                  updates=live.updates)))
 
 
 def test_client_api_against_server(server):

@@ -6,7 +6,7 @@ import time
 import grpc
 
 from fake_server import FakeServer
-from helpers import finish, free_port, start_worker, wait_for
+from helpers import finish, free_port, progress_lines, start_worker, wait_for
 
 PENDULUM = "uspc_client.cost_envs:PendulumCost-v1"
 
@@ -163,19 +163,6 @@ def test_worker_reports_an_unknown_env_and_exits_one():
 
 # ----- pacing on acks and the exit ---------------------------------------------------------
 
-_PROGRESS = None
-
-
-def progress_lines(out):
-    """(steps, acknowledged server env_steps) of every progress line that has an ack."""
-    import re
-
-    global _PROGRESS
-    if _PROGRESS is None:
-        _PROGRESS = re.compile(r" steps (\d+) \(eval \d+\).*server env_steps (\d+) updates \d+; lag (\d+) steps \(max (\d+)")
-    return [tuple(int(g) for g in m.groups()) for m in _PROGRESS.finditer(out)]
-
-
 def _slow_exit_worker(s, run, steps, max_unacked):
     # Batches of exactly 10 (2 envs, no partial flushes): the fake acks the first
     # (steps - max_unacked) transitions, then holds, so the worker reaches --steps owing
@@ -212,8 +199,9 @@ def test_worker_paces_on_acks_and_waits_at_exit_for_a_slow_server():
         assert srv.max_unacked_seen <= 120
         lines = progress_lines(out)
         assert lines, out
-        for steps, env_steps, lag, max_lag in lines:
-            assert steps - env_steps == lag <= max_lag <= 120, (steps, env_steps, lag, max_lag)
+        for steps, env_steps, lag, max_lag, limit in lines:
+            assert limit == 120
+            assert steps - env_steps == lag <= max_lag <= limit, (steps, env_steps, lag, max_lag)
 
 
 def test_worker_reports_exactly_what_a_failed_stream_dropped_at_exit():
