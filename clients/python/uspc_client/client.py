@@ -391,7 +391,8 @@ class _Streamer:
     def wait_acked(self, timeout: float | None, stall_timeout: float | None = None) -> bool:
         """Waits until every batch sent is acked. False when `timeout` passes, or when no ack
         arrives for `stall_timeout` seconds (None: no limit); raises the stream's error."""
-        deadline = None if timeout is None else time.monotonic() + timeout
+        start = time.monotonic()
+        deadline = None if timeout is None else start + timeout
         with self._cond:
             while self.acked < self.sent and self.error is None and not self.finished:
                 now = time.monotonic()
@@ -399,7 +400,7 @@ class _Streamer:
                 if deadline is not None:
                     limits.append(deadline - now)
                 if stall_timeout is not None:
-                    limits.append(self.last_progress + stall_timeout - now)
+                    limits.append(max(self.last_progress, start) + stall_timeout - now)
                 remaining = min(limits) if limits else 1.0
                 if limits and remaining <= 0:
                     return False

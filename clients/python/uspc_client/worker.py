@@ -151,7 +151,7 @@ class Worker:
             old = self.client
             self.client = None
             try:
-                self._drop(old.pending("reconnecting"), old)
+                self._drop(old.pending("reconnecting"))
                 old.reset_stream("reconnecting")
             except Exception:  # noqa: BLE001 - the old connection is being dropped
                 pass
@@ -319,13 +319,13 @@ class Worker:
                         self.reconnects += 1
                         log.warning("lost the server (%s); reconnecting", _details(err))
                         if self.client is not None:
-                            self._drop(self.client.pending(_details(err)), self.client)
+                            self._drop(self.client.pending(_details(err)))
                             self.client.reset_stream(_details(err))
                         self._connect_with_backoff("reconnect")
                         self._restart_all(states)
                     elif code == grpc.StatusCode.FAILED_PRECONDITION:
                         # Paused (wait for it to resume) or stopped (RunEnded, exit 0).
-                        self._drop(self.client.pending(_details(err)), self.client)
+                        self._drop(self.client.pending(_details(err)))
                         self.client.reset_stream(_details(err))
                         self._wait_resumed(_details(err))
                         self._restart_all(states)
@@ -357,7 +357,7 @@ class Worker:
                 except Exception:  # noqa: BLE001 - reported by _finish already
                     pass
 
-    def _drop(self, lost: Any, client: UspcClient | None = None) -> None:
+    def _drop(self, lost: Any) -> None:
         """Counts and reports transitions given up on (`client.pending()` just before)."""
         if not lost:
             return
