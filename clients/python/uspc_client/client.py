@@ -241,8 +241,8 @@ class _Streamer:
     Back-pressure is counted in transitions the server has not acknowledged, whatever gRPC and
     HTTP/2 buffer in between: `send` blocks while the transitions sent but not yet acked plus
     the new batch would exceed `max_unacked` (a batch larger than that goes alone, once
-    everything before it is acked), or `max_in_flight` (if set) batches are unacked. The outbox itself is
-    unbounded, since what can be in it is bounded by the unacked count."""
+    everything before it is acked), or while `max_in_flight` (if set) batches are unacked. The
+    outbox itself is unbounded: what can be in it is bounded by the unacked count."""
 
     def __init__(
         self,
@@ -292,6 +292,7 @@ class _Streamer:
                     if not self._pending:
                         self._fail(grpc.StatusCode.INTERNAL, "server acknowledged a batch that was not sent")
                         self._cond.notify_all()
+                        self._call.cancel()
                         break
                     n, train = self._pending.popleft()
                     self.acked += 1
