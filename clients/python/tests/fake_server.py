@@ -7,7 +7,8 @@ a bad batch with INVALID_ARGUMENT, a paused run with FAILED_PRECONDITION.
 With `gate_acks=True` it reads every stream eagerly (as if transport windows were unbounded),
 counts what it received and has not acknowledged (`unacked_transitions`, and the most ever,
 `max_unacked_seen`), and acknowledges only as `ack_credits` allows (None: at once; n: n more
-batches, then hold; `release`, `hold`, `ack_freely`); `fail_streams` ends every stream with
+batches, then hold; `release`, `hold`, `ack_freely`) and `ack_until` (hold once that many
+transitions are acked); `fail_streams` ends every stream with
 an error. Tests wait on `cond` (`wait_until`), never on time."""
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ class FakeUspc(pb_grpc.UspcServicer):
         self.cond = threading.Condition(self.lock)
         self.gate_acks = gate_acks
         self.ack_credits: int | None = None
+        self.ack_until: int | None = None  # hold once this many transitions are acked
         self.fail_with: tuple[grpc.StatusCode, str] | None = None
         self.received_batches = 0
         self.received_transitions = 0
@@ -162,6 +164,7 @@ class FakeUspc(pb_grpc.UspcServicer):
     def hold(self) -> None:
         with self.cond:
             self.ack_credits = 0
+            self.ack_until = None
             self.cond.notify_all()
 
     def release(self, batches: int = 1) -> None:
@@ -261,7 +264,11 @@ class FakeUspc(pb_grpc.UspcServicer):
                     while True:
                         if self.fail_with is not None:
                             context.abort(*self.fail_with)
-                        if pending and (self.ack_credits is None or self.ack_credits > 0):
+                        if (
+                            pending
+                            and (self.ack_credits is None or self.ack_credits > 0)
+                            and (self.ack_until is None or self.acked_transitions < self.ack_until)
+                        ):
                             break
                         if (ended.is_set() and not pending) or not context.is_active():
                             return

@@ -163,37 +163,46 @@ def test_worker_reports_an_unknown_env_and_exits_one():
 
 # ----- pacing on acks and the exit ---------------------------------------------------------
 
-def _slow_exit_worker(s, run, steps, max_unacked):
-    # Batches of exactly 10 (2 envs, no partial flushes): the fake acks the first
-    # (steps - max_unacked) transitions, then holds, so the worker reaches --steps owing
-    # max_unacked transitions.
-    s.servicer.ack_credits = (steps - max_unacked) // 10
+def _slow_exit_worker(s, run, steps, max_unacked, ack_timeout):
+    # The fake acks batches until (steps - max_unacked) transitions are acked, then holds: the
+    # worker reaches --steps owing up to max_unacked transitions. (Batches are mostly 10, but an
+    # environment still resetting makes a round of 1, so not always.)
+    s.servicer.ack_until = steps - max_unacked
     return start_worker(*common(s.address, run, steps, 2, "--threads", "--eval-every", "0", "--batch-size", "10",
                                 "--max-unacked", str(max_unacked), "--flush-interval", "1000",
-                                "--log-every", "0.2", "--ack-timeout", "3"))
+                                "--log-every", "0.2", "--ack-timeout", str(ack_timeout)))
 
 
 def test_worker_paces_on_acks_and_waits_at_exit_for_a_slow_server():
+    ack_timeout = 5.0
     with FakeServer(gate_acks=True) as s:
         srv = s.servicer
-        proc = _slow_exit_worker(s, "slow", 400, 120)
+        proc = _slow_exit_worker(s, "slow", 400, 120, ack_timeout)
         try:
-            # Everything stepped has been sent, and 120 of it is unacknowledged: the worker is
+            # Everything stepped has been sent, and some of it is unacknowledged: the worker is
             # at its exit, waiting.
             srv.wait_until(lambda: srv.received_transitions == 400, 120, "all 400 transitions")
-            assert srv.unacked_transitions == 120 and srv.acked_transitions == 280
-            # Acks trickle in: 12 batches over ~6 s, twice --ack-timeout in all, but never
-            # 3 s without one. A fixed give-up after 3 s would drop some.
-            for _ in range(12):
-                time.sleep(0.5)
+            srv.hold()
+            owed, owed_batches = srv.unacked_transitions, srv.received_batches - srv.acked_batches
+            assert 0 < owed <= 120 and owed == 400 - srv.acked_transitions
+            assert owed_batches >= 11, owed_batches  # >= 110 owed in batches of at most 10
+            # Acks trickle in, one batch every 0.6 s: longer in all than --ack-timeout, but
+            # never that long without one. A fixed give-up after --ack-timeout would drop some.
+            t0 = time.monotonic()
+            while srv.acked_transitions < 400:
+                time.sleep(0.6)
                 srv.release(1)
+                srv.wait_until(lambda: srv.ack_credits == 0, 30, "the released ack")
+            waited = time.monotonic() - t0
             rc, out = finish(proc, 60)
         finally:
             if proc.poll() is None:
                 proc.kill()
         assert rc == 0, out
+        assert waited > ack_timeout, waited
         assert srv.runs["slow"].env_steps == 400, out
-        assert "waiting for the server to acknowledge 120 transition(s)" in out, out
+        assert f"waiting for the server to acknowledge {owed} transition(s) ({owed} training): " \
+               f"{owed} sent in {owed_batches} unacknowledged batch(es)" in out, out
         assert "all 400 training transitions acknowledged" in out, out
         assert "dropped" not in out, out
         assert srv.max_unacked_seen <= 120
@@ -207,21 +216,26 @@ def test_worker_paces_on_acks_and_waits_at_exit_for_a_slow_server():
 def test_worker_reports_exactly_what_a_failed_stream_dropped_at_exit():
     with FakeServer(gate_acks=True) as s:
         srv = s.servicer
-        proc = _slow_exit_worker(s, "fail", 400, 120)
+        proc = _slow_exit_worker(s, "fail", 400, 120, 600)
         try:
             srv.wait_until(lambda: srv.received_transitions == 400, 120, "all 400 transitions")
-            srv.release(5)
-            srv.wait_until(lambda: srv.acked_transitions == 330, 30, "5 more acks")
+            srv.hold()
+            before = srv.acked_batches
+            srv.release(2)
+            srv.wait_until(lambda: srv.acked_batches == before + 2, 30, "2 more acks")
+            lost, lost_batches = 400 - srv.acked_transitions, srv.received_batches - srv.acked_batches
+            assert lost > 0 and lost_batches > 0
             srv.fail_streams(grpc.StatusCode.INTERNAL, "fake failure")
             rc, out = finish(proc, 60)
         finally:
             if proc.poll() is None:
                 proc.kill()
         assert rc == 0, out
-        assert srv.runs["fail"].env_steps == 330
-        assert "dropped 70 transition(s) (70 training): 70 sent in 7 unacknowledged batch(es), 0 never sent" in out, out
+        assert srv.runs["fail"].env_steps == 400 - lost
+        assert f"dropped {lost} transition(s) ({lost} training): {lost} sent in {lost_batches} unacknowledged " \
+               f"batch(es), 0 never sent" in out, out
         assert "fake failure" in out, out
-        assert "330 of 400 training transitions acknowledged, 70 dropped" in out, out
+        assert f"{400 - lost} of 400 training transitions acknowledged, {lost} dropped" in out, out
         assert "unaccounted" not in out, out
 
 
