@@ -3,8 +3,10 @@
 import signal
 import time
 
+import grpc
+
 from fake_server import FakeServer
-from helpers import finish, free_port, start_worker, wait_for
+from helpers import finish, free_port, progress_lines, start_worker, wait_for
 
 PENDULUM = "uspc_client.cost_envs:PendulumCost-v1"
 
@@ -157,3 +159,92 @@ def test_worker_reports_an_unknown_env_and_exits_one():
         assert rc == 1, out
         assert "NoSuchEnv-v9" in out and "failed to start" in out, out
         assert "x" not in s.servicer.runs
+
+
+# ----- pacing on acks and the exit ---------------------------------------------------------
+
+def _slow_exit_worker(s, run, steps, max_unacked, ack_timeout):
+    # The fake acks batches until (steps - max_unacked) transitions are acked, then holds: the
+    # worker reaches --steps owing up to max_unacked transitions. (Batches are mostly 10, but an
+    # environment still resetting makes a round of 1, so not always.)
+    s.servicer.ack_until = steps - max_unacked
+    return start_worker(*common(s.address, run, steps, 2, "--threads", "--eval-every", "0", "--batch-size", "10",
+                                "--max-unacked", str(max_unacked), "--flush-interval", "1000",
+                                "--log-every", "0.2", "--ack-timeout", str(ack_timeout)))
+
+
+def test_worker_paces_on_acks_and_waits_at_exit_for_a_slow_server():
+    ack_timeout = 5.0
+    with FakeServer(gate_acks=True) as s:
+        srv = s.servicer
+        proc = _slow_exit_worker(s, "slow", 400, 120, ack_timeout)
+        try:
+            # Everything stepped has been sent, and some of it is unacknowledged: the worker is
+            # at its exit, waiting.
+            srv.wait_until(lambda: srv.received_transitions == 400, 120, "all 400 transitions")
+            srv.hold()
+            owed, owed_batches = srv.unacked_transitions, srv.received_batches - srv.acked_batches
+            assert 0 < owed <= 120 and owed == 400 - srv.acked_transitions
+            assert owed_batches >= 11, owed_batches  # >= 110 owed in batches of at most 10
+            # Acks trickle in, one batch every 0.6 s: longer in all than --ack-timeout, but
+            # never that long without one. A fixed give-up after --ack-timeout would drop some.
+            t0 = time.monotonic()
+            while srv.acked_transitions < 400:
+                time.sleep(0.6)
+                srv.release(1)
+                srv.wait_until(lambda: srv.ack_credits == 0, 30, "the released ack")
+            waited = time.monotonic() - t0
+            rc, out = finish(proc, 60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert rc == 0, out
+        assert waited > ack_timeout, waited
+        assert srv.runs["slow"].env_steps == 400, out
+        assert f"waiting for the server to acknowledge {owed} transition(s) ({owed} training): " \
+               f"{owed} sent in {owed_batches} unacknowledged batch(es)" in out, out
+        assert "all 400 training transitions acknowledged" in out, out
+        assert "dropped" not in out, out
+        assert srv.max_unacked_seen <= 120
+        lines = progress_lines(out)
+        assert lines, out
+        for steps, env_steps, lag, max_lag, limit in lines:
+            assert limit == 120
+            assert steps - env_steps == lag <= max_lag <= limit, (steps, env_steps, lag, max_lag)
+
+
+def test_worker_reports_exactly_what_a_failed_stream_dropped_at_exit():
+    with FakeServer(gate_acks=True) as s:
+        srv = s.servicer
+        proc = _slow_exit_worker(s, "fail", 400, 120, 600)
+        try:
+            srv.wait_until(lambda: srv.received_transitions == 400, 120, "all 400 transitions")
+            srv.hold()
+            before = srv.acked_batches
+            srv.release(2)
+            srv.wait_until(lambda: srv.acked_batches == before + 2, 30, "2 more acks")
+            lost, lost_batches = 400 - srv.acked_transitions, srv.received_batches - srv.acked_batches
+            assert lost > 0 and lost_batches > 0
+            srv.fail_streams(grpc.StatusCode.INTERNAL, "fake failure")
+            rc, out = finish(proc, 60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert rc == 0, out
+        assert srv.runs["fail"].env_steps == 400 - lost
+        assert f"dropped {lost} transition(s) ({lost} training): {lost} sent in {lost_batches} unacknowledged " \
+               f"batch(es), 0 never sent" in out, out
+        assert "fake failure" in out, out
+        assert f"{400 - lost} of 400 training transitions acknowledged, {lost} dropped" in out, out
+        assert "unaccounted" not in out, out
+
+
+def test_worker_stops_at_exactly_steps_with_an_odd_count_and_evaluation():
+    with FakeServer() as s:
+        rc, out = finish(start_worker(*common(s.address, "odd", 701, 3, "--threads", "--eval-every", "300",
+                                              "--seed", "3")), 180)
+        assert rc == 0, out
+        run = s.servicer.runs["odd"]
+        assert run.env_steps == 701, out  # training steps over the pool; evaluation not counted
+        assert run.eval_episodes >= 1, out
+        assert "all 701 training transitions acknowledged" in out, out
