@@ -6,8 +6,11 @@ use std::path::Path;
 use anyhow::{Context, Result};
 use clap::Parser;
 use uspc::cli::{bar_message, ctrl_c_watch, progress_bar, report, shutdown_signal};
-use uspc::cli::{BenchArgs, Cli, Command, ServeArgs, TrainArgs, WorkerArgs};
+use uspc::cli::{grid_bar, print_cells, show_grid};
+use uspc::cli::{BenchArgs, Cli, Command, ExperimentArgs, ServeArgs, TrainArgs, WorkerArgs};
+use uspc::experiment::{run as run_experiment, ExperimentSpec, RunnerOptions};
 use uspc::server::ServeOptions;
+use uspc::store::Store;
 use uspc::train::{resolve_config, TrainJob};
 use uspc_core::config::{Algorithm, Config};
 use uspc_core::env::ENV_NAMES;
@@ -28,6 +31,7 @@ fn main() -> Result<()> {
         Command::Serve(args) => runtime()?.block_on(serve(args)),
         Command::Worker(args) => runtime()?.block_on(worker(args)),
         Command::Bench(args) => runtime()?.block_on(bench(args)),
+        Command::Experiment(args) => runtime()?.block_on(experiment(args)),
     }
 }
 
@@ -96,6 +100,7 @@ async fn train(args: TrainArgs) -> Result<()> {
         algorithm,
         workers: args.workers,
         envs_per_worker: args.envs_per_worker,
+        attach: false,
         config,
     };
     let bar = progress_bar(job.config.train.steps, args.quiet)?;
@@ -106,13 +111,49 @@ async fn train(args: TrainArgs) -> Result<()> {
         let msg = bar_message(p.episodes, r, c, p.violation_rate, &p.lambdas);
         b.set_message(format!("{msg} | upd {}", p.updates));
     };
-    let outcome = job.run(&server, on_progress, ctrl_c_watch()).await;
+    let url = format!("http://{}", server.grpc_addr);
+    let store = server.registry().store();
+    let outcome = job.run(&url, store, on_progress, ctrl_c_watch()).await;
     bar.finish_and_clear();
     server.shutdown().await?;
     let outcome = outcome?;
     report(&outcome.summary, args.summary_json.as_ref())?;
     if outcome.interrupted {
         eprintln!("interrupted: the run was checkpointed and can be resumed with `uspc serve`");
+    }
+    Ok(())
+}
+
+/// An experiment's grid through a server this process starts (or the one `--server` names).
+async fn experiment(args: ExperimentArgs) -> Result<()> {
+    let spec = ExperimentSpec::parse(&read(&args.file)?)?;
+    let server = match &args.server {
+        Some(_) => None,
+        None => Some(uspc::server::start(args.server_options()).await?),
+    };
+    let (url, store) = match (&server, &args.server) {
+        (Some(s), _) => (
+            format!("http://{}", s.grpc_addr),
+            s.registry().store().clone(),
+        ),
+        (None, Some(url)) => (url.clone(), Store::open(&args.db).await?),
+        (None, None) => unreachable!("a server was started"),
+    };
+    let opts = RunnerOptions {
+        url,
+        parallel: args.parallel,
+        log_dir: args.data_dir.join("experiment-logs"),
+    };
+    let bar = grid_bar(args.quiet)?;
+    let outcome =
+        run_experiment(&spec, &store, &opts, |g| show_grid(&bar, g), ctrl_c_watch()).await;
+    bar.finish_and_clear();
+    if let Some(s) = server {
+        s.shutdown().await?;
+    }
+    let failed = print_cells(&outcome?);
+    if failed > 0 {
+        anyhow::bail!("{failed} run(s) of experiment {:?} failed", spec.name);
     }
     Ok(())
 }

@@ -13,7 +13,6 @@ use uspc_core::env::ENV_NAMES;
 use uspc_core::trainer::{EvalResult, Summary};
 
 use crate::proto;
-use crate::server::RunningServer;
 use crate::store::{Store, StoreError};
 use crate::worker::{self, WorkerError, WorkerOptions, WorkerReport};
 
@@ -46,6 +45,14 @@ pub enum TrainError {
     /// A worker task panicked or was cancelled.
     #[error("worker task: {0}")]
     Join(#[from] tokio::task::JoinError),
+    /// An existing run of this name trains something else.
+    #[error("run {name:?} exists with {found}; pick another name")]
+    Mismatch {
+        /// The run.
+        name: String,
+        /// Its algorithm and environment.
+        found: String,
+    },
     /// The learner failed.
     #[error("run {name:?} failed: {error}")]
     RunFailed {
@@ -100,6 +107,9 @@ pub struct TrainJob {
     pub workers: usize,
     /// Environments per worker, stepped with one batched `Act`.
     pub envs_per_worker: usize,
+    /// Attach to a run of this name if it exists (an interrupted run continues from its
+    /// checkpoint), instead of refusing the name.
+    pub attach: bool,
 }
 
 /// How a job ended.
@@ -134,7 +144,9 @@ impl TrainJob {
         })
     }
 
-    async fn create(&self, client: &mut worker::Client) -> Result<proto::Run, TrainError> {
+    /// Creates the run, or with `attach` finds it; an attached run must have this job's
+    /// algorithm and environment.
+    pub async fn create(&self, client: &mut worker::Client) -> Result<proto::Run, TrainError> {
         let probe = uspc_core::env::make(&self.env, 0)?;
         let req = proto::CreateRunRequest {
             name: self.name.clone(),
@@ -152,16 +164,17 @@ impl TrainJob {
             .into_inner())
     }
 
-    /// Trains on `server` until the run's budget is collected (or `cancel` flips), calling
-    /// `on_progress` with each `WatchRun` message.
+    /// Trains on the server at `url` (whose record is `store`) until the run's budget is
+    /// collected or `cancel` turns true, calling `on_progress` with each `WatchRun` message.
     pub async fn run(
         &self,
-        server: &RunningServer,
+        url: &str,
+        store: &Store,
         mut on_progress: impl FnMut(&proto::Progress) + Send + 'static,
         mut cancel: watch::Receiver<bool>,
     ) -> Result<TrainOutcome, TrainError> {
         let started = Instant::now();
-        let url = format!("http://{}", server.grpc_addr);
+        let url = url.to_string();
         let mut client = worker::connect(&url, None).await?;
         let run = self.create(&mut client).await?;
         let (stop_tx, stop_rx) = watch::channel(false);
@@ -192,9 +205,7 @@ impl TrainJob {
             wait_stopped(&mut client, &self.name).await?;
         }
         watcher.abort();
-        let summary = self
-            .summary(&mut client, server.registry().store(), &run, started)
-            .await?;
+        let summary = self.summary(&mut client, store, &run, started).await?;
         Ok(TrainOutcome {
             summary,
             interrupted,

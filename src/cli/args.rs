@@ -33,6 +33,50 @@ pub enum Command {
     Worker(WorkerArgs),
     /// Measure Act, ScoreAction and StreamTransitions through gRPC on loopback.
     Bench(BenchArgs),
+    /// Run a grid of runs (envs x algorithms x variants x seeds) from an experiment file;
+    /// again, it skips finished runs and continues interrupted ones.
+    Experiment(ExperimentArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ExperimentArgs {
+    /// The experiment file (TOML: name, envs, algorithms, seeds, steps, [config], [overrides.NAME]).
+    pub file: PathBuf,
+    /// SQLite database of the server this process starts (or of the one --server names).
+    #[arg(long, env = "USPC_DB", default_value = "uspc.db")]
+    pub db: PathBuf,
+    /// Directory for replay buffers (and the Python workers' logs).
+    #[arg(long, env = "USPC_DATA_DIR", default_value = "uspc-data")]
+    pub data_dir: PathBuf,
+    /// Runs trained at the same time.
+    #[arg(long, default_value_t = 1)]
+    pub parallel: usize,
+    /// Use the running server at this URL (its --db must be given too) instead of starting one.
+    #[arg(long)]
+    pub server: Option<String>,
+    /// Serve the dashboard here while the experiment runs (e.g. 127.0.0.1:8080).
+    #[arg(long)]
+    pub http: Option<SocketAddr>,
+    /// Checkpoint every run at least this often (an interrupted run continues from its
+    /// latest checkpoint).
+    #[arg(long, default_value_t = 30)]
+    pub checkpoint_secs: u64,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+impl ExperimentArgs {
+    /// The settings of the server the experiment starts when no --server is given.
+    pub fn server_options(&self) -> ServeOptions {
+        let mut o = ServeOptions::local(self.db.clone(), self.data_dir.clone());
+        o.http = self.http;
+        o.checkpoints = CheckpointPolicy {
+            every_updates: 0,
+            every: Duration::from_secs(self.checkpoint_secs.max(1)),
+        };
+        o
+    }
 }
 
 #[derive(clap::Args, Debug)]

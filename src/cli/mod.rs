@@ -7,5 +7,7 @@ mod output;
 mod signal;
 
 pub use self::args::*;
-pub use self::output::{bar_message, progress_bar, report, OutputError};
+pub use self::output::{
+    bar_message, grid_bar, print_cells, progress_bar, report, show_grid, OutputError,
+};
 pub use self::signal::{ctrl_c_watch, shutdown_signal};

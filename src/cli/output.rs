@@ -6,6 +6,8 @@ use std::time::Duration;
 use indicatif::{ProgressBar, ProgressStyle};
 use uspc_core::trainer::Summary;
 
+use crate::experiment::{CellOutcome, ExperimentOutcome, GridProgress};
+
 /// Errors of writing the report.
 #[derive(Debug, thiserror::Error)]
 pub enum OutputError {
@@ -86,4 +88,56 @@ pub fn report(s: &Summary, path: Option<&PathBuf>) -> Result<(), OutputError> {
         })?;
     }
     Ok(())
+}
+
+/// The experiment's progress bar, over the grid's total step budget.
+pub fn grid_bar(quiet: bool) -> Result<ProgressBar, OutputError> {
+    let bar = if quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(1)
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:30} {pos}/{len} steps | {msg}",
+        )?
+        .progress_chars("=> "),
+    );
+    bar.enable_steady_tick(Duration::from_millis(200));
+    Ok(bar)
+}
+
+/// Shows `g` on the experiment's bar.
+pub fn show_grid(bar: &ProgressBar, g: &GridProgress) {
+    bar.set_length(g.steps_total.max(1));
+    bar.set_position(g.steps_done);
+    let active = match g.active.as_slice() {
+        [] => String::new(),
+        [one] => format!(" | {one}"),
+        [one, rest @ ..] => format!(" | {one} (+{})", rest.len()),
+    };
+    bar.set_message(format!(
+        "{}/{} runs done, {} failed{active}",
+        g.ended, g.cells, g.failed
+    ));
+}
+
+/// Prints each cell's outcome; the number that failed.
+pub fn print_cells(o: &ExperimentOutcome) -> usize {
+    let mut failed = 0;
+    for (name, outcome) in &o.cells {
+        let what = match outcome {
+            CellOutcome::Finished => "finished".to_string(),
+            CellOutcome::AlreadyFinished => "finished earlier".to_string(),
+            CellOutcome::Interrupted => {
+                "interrupted (continues on the next invocation)".to_string()
+            }
+            CellOutcome::Failed(why) => {
+                failed += 1;
+                format!("FAILED: {why}")
+            }
+        };
+        println!("{name}: {what}");
+    }
+    failed
 }

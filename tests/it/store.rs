@@ -70,7 +70,14 @@ async fn open_applies_migrations_in_wal_mode_and_reopen_keeps_data() {
     .collect();
     assert_eq!(
         tables,
-        ["checkpoints", "episodes", "experiment_runs", "experiments", "metrics", "runs"]
+        [
+            "checkpoints",
+            "episodes",
+            "experiment_runs",
+            "experiments",
+            "metrics",
+            "runs"
+        ]
     );
     let index: i64 = sqlx::query(
         "SELECT COUNT(*) FROM sqlite_master WHERE type = 'index' AND name = 'metrics_run_update'",

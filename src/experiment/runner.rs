@@ -1,0 +1,270 @@
+//! Running an experiment's grid through a real server: up to `parallel` cells at a time,
+//! built-in tasks by loopback workers, other environments by the Python worker. A cell whose
+//! run has finished is skipped; one whose run was interrupted continues from its checkpoint
+//! (the server resumed it at start-up).
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use tokio::sync::{watch, Semaphore};
+use tokio::task::JoinSet;
+
+use super::python::run_python;
+use super::spec::{ExperimentSpec, PlannedRun};
+use super::ExperimentError;
+use crate::store::{RunStatus, Store, StoreError};
+use crate::train::TrainJob;
+use crate::worker;
+
+/// Where and how to run.
+#[derive(Debug, Clone)]
+pub struct RunnerOptions {
+    /// The server's gRPC URL (`http://host:port`).
+    pub url: String,
+    /// Cells run at the same time.
+    pub parallel: usize,
+    /// Where the Python workers' logs go.
+    pub log_dir: PathBuf,
+}
+
+/// How a cell ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CellOutcome {
+    /// Its run collected its budget now.
+    Finished,
+    /// Its run had finished before this invocation.
+    AlreadyFinished,
+    /// Its run failed (now or before); the reason.
+    Failed(String),
+    /// Cancelled before its budget; it continues on the next invocation.
+    Interrupted,
+}
+
+/// Progress over the whole grid.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct GridProgress {
+    /// Cells in the grid.
+    pub cells: usize,
+    /// Cells that have ended (any outcome).
+    pub ended: usize,
+    /// Of which failed.
+    pub failed: usize,
+    /// Training steps collected over every cell (each capped at its budget).
+    pub steps_done: u64,
+    /// The grid's total budget.
+    pub steps_total: u64,
+    /// Runs in progress.
+    pub active: Vec<String>,
+}
+
+/// Every cell's outcome, in grid order.
+#[derive(Debug, Clone)]
+pub struct ExperimentOutcome {
+    /// Run name and outcome per cell.
+    pub cells: Vec<(String, CellOutcome)>,
+}
+
+/// The cells still to run, and the outcomes of those that need no work.
+async fn triage(
+    store: &Store,
+    experiment_id: i64,
+    plan: &[PlannedRun],
+) -> Result<Vec<Option<CellOutcome>>, ExperimentError> {
+    let mut out = Vec::with_capacity(plan.len());
+    for p in plan {
+        let row = match store.get_run_by_name(&p.run_name).await {
+            Ok(row) => row,
+            Err(StoreError::NotFound(_)) => {
+                out.push(None);
+                continue;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        store
+            .link_experiment_run(experiment_id, row.id, &p.cell)
+            .await?;
+        out.push(match row.status {
+            RunStatus::Stopped => Some(CellOutcome::AlreadyFinished),
+            RunStatus::Failed => Some(CellOutcome::Failed(
+                "failed in an earlier invocation".into(),
+            )),
+            RunStatus::Running | RunStatus::Paused => None,
+        });
+    }
+    Ok(out)
+}
+
+/// Runs one built-in cell: create (or find) its run, link it, train it to its budget.
+async fn run_builtin(
+    spec: &ExperimentSpec,
+    p: &PlannedRun,
+    url: &str,
+    store: &Store,
+    experiment_id: i64,
+    cancel: watch::Receiver<bool>,
+) -> Result<CellOutcome, ExperimentError> {
+    let job = TrainJob {
+        env: p.cell.env.clone(),
+        algorithm: p.algorithm,
+        config: p.config.clone(),
+        name: p.run_name.clone(),
+        workers: spec.workers,
+        envs_per_worker: spec.envs_per_worker,
+        attach: true,
+    };
+    let mut client = worker::connect(url, None).await?;
+    let run = job.create(&mut client).await?;
+    store
+        .link_experiment_run(experiment_id, run.id, &p.cell)
+        .await?;
+    let outcome = job.run(url, store, |_| {}, cancel).await?;
+    Ok(if outcome.interrupted {
+        CellOutcome::Interrupted
+    } else {
+        CellOutcome::Finished
+    })
+}
+
+async fn run_cell(
+    ctx: Arc<Context>,
+    i: usize,
+    cancel: watch::Receiver<bool>,
+) -> (usize, CellOutcome) {
+    let p = &ctx.plan[i];
+    let r = if p.builtin {
+        run_builtin(
+            &ctx.spec,
+            p,
+            &ctx.opts.url,
+            &ctx.store,
+            ctx.experiment_id,
+            cancel,
+        )
+        .await
+    } else {
+        run_python(
+            &ctx.spec,
+            p,
+            &ctx.opts,
+            &ctx.store,
+            ctx.experiment_id,
+            cancel,
+        )
+        .await
+    };
+    let outcome = r.unwrap_or_else(|e| CellOutcome::Failed(e.to_string()));
+    if let CellOutcome::Failed(why) = &outcome {
+        tracing::error!(run = %p.run_name, %why, "experiment cell failed");
+    }
+    (i, outcome)
+}
+
+/// What every cell task shares.
+struct Context {
+    spec: ExperimentSpec,
+    plan: Vec<PlannedRun>,
+    opts: RunnerOptions,
+    store: Store,
+    experiment_id: i64,
+}
+
+/// Runs `spec` against the server at `opts.url` whose record is `store`, calling
+/// `on_progress` about twice a second, until every cell has ended or `cancel` turns true.
+pub async fn run(
+    spec: &ExperimentSpec,
+    store: &Store,
+    opts: &RunnerOptions,
+    mut on_progress: impl FnMut(&GridProgress),
+    cancel: watch::Receiver<bool>,
+) -> Result<ExperimentOutcome, ExperimentError> {
+    let plan = spec.plan()?;
+    let spec_json = serde_json::to_value(spec).map_err(|e| ExperimentError::Spec(e.to_string()))?;
+    let experiment_id = store.upsert_experiment(&spec.name, &spec_json).await?.id;
+    let mut outcomes = triage(store, experiment_id, &plan).await?;
+    let ctx = Arc::new(Context {
+        spec: spec.clone(),
+        plan,
+        opts: opts.clone(),
+        store: store.clone(),
+        experiment_id,
+    });
+    let slots = Arc::new(Semaphore::new(opts.parallel.max(1)));
+    let mut tasks = JoinSet::new();
+    for (i, o) in outcomes.iter().enumerate() {
+        if o.is_some() {
+            continue;
+        }
+        let (ctx, slots, cancel) = (ctx.clone(), slots.clone(), cancel.clone());
+        tasks.spawn(async move {
+            let Ok(_slot) = slots.acquire_owned().await else {
+                return (i, CellOutcome::Interrupted);
+            };
+            if *cancel.borrow() {
+                return (i, CellOutcome::Interrupted);
+            }
+            run_cell(ctx, i, cancel).await
+        });
+    }
+    let mut tick = tokio::time::interval(Duration::from_millis(500));
+    loop {
+        tokio::select! {
+            done = tasks.join_next() => match done {
+                Some(Ok((i, o))) => outcomes[i] = Some(o),
+                Some(Err(e)) => return Err(ExperimentError::Task(e.to_string())),
+                None => break,
+            },
+            _ = tick.tick() => on_progress(&progress(&ctx, &outcomes).await?),
+        }
+    }
+    on_progress(&progress(&ctx, &outcomes).await?);
+    let cells = ctx
+        .plan
+        .iter()
+        .zip(outcomes)
+        .map(|(p, o)| (p.run_name.clone(), o.unwrap_or(CellOutcome::Interrupted)))
+        .collect();
+    Ok(ExperimentOutcome { cells })
+}
+
+/// The grid's progress from the record: each run's steps as last written by its learner.
+async fn progress(
+    ctx: &Context,
+    outcomes: &[Option<CellOutcome>],
+) -> Result<GridProgress, ExperimentError> {
+    let prefix = format!("{}/", ctx.spec.name);
+    let steps: HashMap<String, (u64, RunStatus)> = ctx
+        .store
+        .list_runs()
+        .await?
+        .into_iter()
+        .filter(|r| r.name.starts_with(&prefix))
+        .map(|r| (r.name, (r.env_steps, r.status)))
+        .collect();
+    let mut g = GridProgress {
+        cells: ctx.plan.len(),
+        ..Default::default()
+    };
+    for (p, o) in ctx.plan.iter().zip(outcomes) {
+        let budget = p.config.train.steps;
+        g.steps_total += budget;
+        let (done, status) = steps
+            .get(&p.run_name)
+            .copied()
+            .unwrap_or((0, RunStatus::Running));
+        g.steps_done += done.min(budget);
+        match o {
+            Some(CellOutcome::Failed(_)) => {
+                g.ended += 1;
+                g.failed += 1;
+            }
+            Some(_) => g.ended += 1,
+            None if steps.contains_key(&p.run_name) && status == RunStatus::Running => {
+                g.active.push(p.run_name.clone())
+            }
+            None => {}
+        }
+    }
+    Ok(g)
+}

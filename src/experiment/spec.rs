@@ -1,0 +1,374 @@
+//! The experiment file: a grid of environments × algorithms × variants × seeds, and its
+//! expansion into one planned run per cell with a fully resolved config.
+//!
+//! ```toml
+//! name = "smoke"
+//! envs = ["toy-1d"]                      # built-in names or Gymnasium ids
+//! algorithms = ["td3lag", "uspc-td3lag"]
+//! seeds = [0, 1]
+//! steps = 300                            # per run (default: each env's own budget)
+//! [config]                               # config TOML applied to every run
+//! train = { eval_every = 100 }
+//! [overrides.L0]                         # a named variant: config TOML on top
+//! uspc = { lipschitz = 0.0 }
+//! ```
+//!
+//! Every run of a cell gets, in order: the env's defaults (a built-in task's own, otherwise
+//! the paper's), `[config]`, the variant's override, then `steps` and the cell's seed.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use serde::{Deserialize, Serialize};
+use uspc_core::config::{Algorithm, Config};
+use uspc_core::env::ENV_NAMES;
+
+use super::ExperimentError;
+use crate::service::plan::base_config;
+use crate::store::Cell;
+
+/// Most cells one experiment may have.
+pub const MAX_CELLS: usize = 10_000;
+/// Longest experiment name (run names are built from it and must stay within 128).
+pub const MAX_NAME_CHARS: usize = 48;
+/// The variant name of the base settings in run names.
+pub const BASE_VARIANT: &str = "base";
+
+/// How the Python worker is started for Gymnasium and Safety-Gymnasium environments.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PythonWorker {
+    /// The worker command (`uspc-worker` from `pip install ./clients/python`).
+    #[serde(default = "default_worker")]
+    pub command: String,
+    /// Environments each worker steps.
+    #[serde(default = "default_num_envs")]
+    pub num_envs: usize,
+    /// Extra arguments (e.g. `["--cost-limit", "25"]`).
+    #[serde(default)]
+    pub args: Vec<String>,
+}
+
+fn default_worker() -> String {
+    "uspc-worker".into()
+}
+
+fn default_num_envs() -> usize {
+    2
+}
+
+fn one() -> usize {
+    1
+}
+
+fn yes() -> bool {
+    true
+}
+
+impl Default for PythonWorker {
+    fn default() -> Self {
+        Self {
+            command: default_worker(),
+            num_envs: default_num_envs(),
+            args: Vec::new(),
+        }
+    }
+}
+
+/// An experiment file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ExperimentSpec {
+    /// Unique name; runs are named `NAME/ENV/ALGO/VARIANT/sSEED`.
+    pub name: String,
+    /// Built-in task names or Gymnasium ids.
+    pub envs: Vec<String>,
+    /// Algorithm names.
+    pub algorithms: Vec<String>,
+    /// Seeds, each a run per (env, algorithm, variant).
+    pub seeds: Vec<u64>,
+    /// Environment steps per run (default: the env's own budget).
+    #[serde(default)]
+    pub steps: Option<u64>,
+    /// Built-in worker tasks per run.
+    #[serde(default = "one")]
+    pub workers: usize,
+    /// Environments per built-in worker.
+    #[serde(default = "one")]
+    pub envs_per_worker: usize,
+    /// Whether the base settings are a variant of their own besides the overrides.
+    #[serde(default = "yes")]
+    pub include_base: bool,
+    /// Config TOML applied to every run.
+    #[serde(default)]
+    pub config: toml::Table,
+    /// Named variants: config TOML applied on top of `config`.
+    #[serde(default)]
+    pub overrides: BTreeMap<String, toml::Table>,
+    /// The Python worker, for environments that are not built in.
+    #[serde(default)]
+    pub python: PythonWorker,
+}
+
+/// One cell of the grid, ready to run.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlannedRun {
+    /// Where in the grid.
+    pub cell: Cell,
+    /// The run's name.
+    pub run_name: String,
+    /// Algorithm.
+    pub algorithm: Algorithm,
+    /// Resolved hyperparameters (seed and budget included).
+    pub config: Config,
+    /// Whether a built-in worker drives it (otherwise the Python worker).
+    pub builtin: bool,
+}
+
+fn invalid(msg: impl Into<String>) -> ExperimentError {
+    ExperimentError::Spec(msg.into())
+}
+
+fn is_word(s: &str) -> bool {
+    !s.is_empty()
+        && s.chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+}
+
+fn check_unique<T: Ord + std::fmt::Debug>(what: &str, xs: &[T]) -> Result<(), ExperimentError> {
+    if xs.is_empty() {
+        return Err(invalid(format!("{what}: at least one is needed")));
+    }
+    let mut seen = BTreeSet::new();
+    for x in xs {
+        if !seen.insert(x) {
+            return Err(invalid(format!("{what}: {x:?} is listed twice")));
+        }
+    }
+    Ok(())
+}
+
+fn toml_text(t: &toml::Table) -> Result<String, ExperimentError> {
+    toml::to_string(t).map_err(|e| invalid(format!("config: {e}")))
+}
+
+impl ExperimentSpec {
+    /// Parses an experiment file; unknown keys are refused by name.
+    pub fn parse(text: &str) -> Result<Self, ExperimentError> {
+        let spec: ExperimentSpec = toml::from_str(text).map_err(|e| invalid(e.to_string()))?;
+        spec.check()?;
+        Ok(spec)
+    }
+
+    fn check(&self) -> Result<(), ExperimentError> {
+        if !is_word(&self.name) || self.name.chars().count() > MAX_NAME_CHARS {
+            return Err(invalid(format!(
+                "name must be 1 to {MAX_NAME_CHARS} of A-Z a-z 0-9 - _ ., got {:?}",
+                self.name
+            )));
+        }
+        check_unique("envs", &self.envs)?;
+        check_unique("algorithms", &self.algorithms)?;
+        check_unique("seeds", &self.seeds)?;
+        if let Some(bad) = self.envs.iter().find(|e| !is_word(e) || e.len() > 64) {
+            return Err(invalid(format!("envs: {bad:?} is not an environment name")));
+        }
+        for a in &self.algorithms {
+            Algorithm::from_name(a).map_err(|e| invalid(format!("algorithms: {e}")))?;
+        }
+        for name in self.overrides.keys() {
+            if !is_word(name) || name == BASE_VARIANT || name.len() > 24 {
+                return Err(invalid(format!(
+                    "overrides: {name:?} must be 1 to 24 of A-Z a-z 0-9 - _ . and not \
+                     {BASE_VARIANT:?}"
+                )));
+            }
+        }
+        if self.workers == 0 || self.workers > 64 || self.envs_per_worker == 0 {
+            return Err(invalid("workers must be 1..=64 and envs_per_worker >= 1"));
+        }
+        if self.steps == Some(0) {
+            return Err(invalid("steps must be at least 1"));
+        }
+        let cells =
+            self.envs.len() * self.algorithms.len() * self.variants().len() * self.seeds.len();
+        if cells == 0 || cells > MAX_CELLS {
+            return Err(invalid(format!(
+                "the grid has {cells} cells; it needs 1 to {MAX_CELLS} (is include_base false \
+                 with no overrides?)"
+            )));
+        }
+        Ok(())
+    }
+
+    /// The variants in grid order: "" (the base settings, if included) then each override.
+    pub fn variants(&self) -> Vec<String> {
+        let base = self.include_base.then(String::new);
+        base.into_iter()
+            .chain(self.overrides.keys().cloned())
+            .collect()
+    }
+
+    /// The run name of a cell.
+    pub fn run_name(&self, cell: &Cell) -> String {
+        let variant = if cell.variant.is_empty() {
+            BASE_VARIANT
+        } else {
+            &cell.variant
+        };
+        format!(
+            "{}/{}/{}/{variant}/s{}",
+            self.name, cell.env, cell.algorithm, cell.seed
+        )
+    }
+
+    /// The resolved config of a cell (see the module docs for the order).
+    pub fn config_for(&self, cell: &Cell) -> Result<Config, ExperimentError> {
+        let mut cfg = base_config(&cell.env).with_toml(&toml_text(&self.config)?)?;
+        if !cell.variant.is_empty() {
+            let o = self
+                .overrides
+                .get(&cell.variant)
+                .ok_or_else(|| invalid(format!("no override named {:?}", cell.variant)))?;
+            cfg = cfg
+                .with_toml(&toml_text(o)?)
+                .map_err(|e| invalid(format!("overrides.{}: {e}", cell.variant)))?;
+        }
+        if let Some(steps) = self.steps {
+            cfg.train.steps = steps;
+        }
+        cfg.seed = cell.seed;
+        cfg.validate()
+            .map_err(|e| invalid(format!("{}: {e}", self.run_name(cell))))?;
+        Ok(cfg)
+    }
+
+    /// Every cell of the grid, planned; any cell that cannot be planned fails the whole
+    /// experiment before anything runs.
+    pub fn plan(&self) -> Result<Vec<PlannedRun>, ExperimentError> {
+        let mut out = Vec::new();
+        for env in &self.envs {
+            for algo in &self.algorithms {
+                for variant in self.variants() {
+                    for &seed in &self.seeds {
+                        let cell = Cell {
+                            env: env.clone(),
+                            algorithm: algo.clone(),
+                            variant: variant.clone(),
+                            seed,
+                        };
+                        out.push(PlannedRun {
+                            run_name: self.run_name(&cell),
+                            algorithm: Algorithm::from_name(algo)?,
+                            config: self.config_for(&cell)?,
+                            builtin: ENV_NAMES.contains(&env.as_str()),
+                            cell,
+                        });
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SMOKE: &str = r#"
+name = "smoke"
+envs = ["toy-1d"]
+algorithms = ["td3lag", "uspc-td3lag"]
+seeds = [0, 1]
+steps = 300
+[config]
+train = { eval_every = 100 }
+[overrides.L0]
+uspc = { lipschitz = 0.0 }
+"#;
+
+    #[test]
+    fn the_grid_is_every_cell_in_order_with_its_layers_applied() {
+        let spec = ExperimentSpec::parse(SMOKE).unwrap();
+        let runs = spec.plan().unwrap();
+        assert_eq!(runs.len(), 2 * 2 * 2);
+        let names: Vec<&str> = runs.iter().map(|r| r.run_name.as_str()).collect();
+        assert_eq!(names[0], "smoke/toy-1d/td3lag/base/s0");
+        assert_eq!(names[3], "smoke/toy-1d/td3lag/L0/s1");
+        for r in &runs {
+            assert_eq!(r.config.train.steps, 300, "{}", r.run_name);
+            assert_eq!(r.config.train.eval_every, 100, "{}", r.run_name);
+            assert_eq!(r.config.seed, r.cell.seed, "{}", r.run_name);
+            let want_l = if r.cell.variant == "L0" {
+                0.0
+            } else {
+                Config::for_env("toy-1d").uspc.lipschitz
+            };
+            assert_eq!(r.config.uspc.lipschitz, want_l, "{}", r.run_name);
+            assert!(r.builtin);
+        }
+    }
+
+    #[test]
+    fn gymnasium_ids_get_the_paper_defaults_and_the_python_worker() {
+        let spec =
+            ExperimentSpec::parse(&SMOKE.replace("toy-1d", "SafetyPointCircle1-v0")).unwrap();
+        let r = &spec.plan().unwrap()[0];
+        assert!(!r.builtin);
+        assert_eq!(r.config.td3.hidden, Config::paper().td3.hidden);
+    }
+
+    #[test]
+    fn bad_files_are_refused_by_name() {
+        let cases = [
+            (
+                "unknown key",
+                SMOKE.replace("steps = 300", "stepz = 300"),
+                "stepz",
+            ),
+            (
+                "bad algorithm",
+                SMOKE.replace("\"td3lag\",", "\"ppo\","),
+                "ppo",
+            ),
+            (
+                "duplicate seed",
+                SMOKE.replace("[0, 1]", "[1, 1]"),
+                "listed twice",
+            ),
+            ("no envs", SMOKE.replace("[\"toy-1d\"]", "[]"), "envs"),
+            (
+                "slash in name",
+                SMOKE.replace("\"smoke\"", "\"a/b\""),
+                "name",
+            ),
+            (
+                "bad override key",
+                SMOKE.replace("lipschitz", "lipshitz"),
+                "lipshitz",
+            ),
+            (
+                "override named base",
+                SMOKE.replace("overrides.L0", "overrides.base"),
+                "base",
+            ),
+            (
+                "zero steps",
+                SMOKE.replace("steps = 300", "steps = 0"),
+                "steps",
+            ),
+            (
+                "nothing to run",
+                SMOKE
+                    .replace("steps = 300", "steps = 300\ninclude_base = false")
+                    .replace("[overrides.L0]\nuspc = { lipschitz = 0.0 }\n", ""),
+                "cells",
+            ),
+        ];
+        for (name, text, needle) in cases {
+            let err = ExperimentSpec::parse(&text).and_then(|s| s.plan().map(drop));
+            let msg = format!("{:?}", err.err());
+            assert!(msg.contains(needle), "case {name}: {msg}");
+        }
+    }
+}
