@@ -9,12 +9,14 @@
 //! ```
 //!
 //! `g` is convex, smooth and has only 1 + C variables, so [`solve`] minimises it by projected
-//! Newton in a box rather than by the L-BFGS-B call FSRL makes through SciPy. Every sum is
+//! Newton in a box ([`crate::optim::newton`]) rather than by the L-BFGS-B call FSRL makes
+//! through SciPy. Every sum is
 //! max-shifted so that tiny temperatures neither overflow nor lose the dominant action.
 
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::optim::newton::{self, Eval, NonFiniteStart, Objective, Stop};
 
 /// One E-step dual: the sampled values and the bounds they must respect.
 #[derive(Debug, Clone)]
@@ -242,7 +244,8 @@ pub fn weights(p: &DualProblem, eta: f64, lambdas: &[f64], out: &mut [f32]) -> R
     Ok(())
 }
 
-/// Minimises g over `[eta_min, eta_max] x [0, lambda_max]^C` by projected Newton.
+/// Minimises g over `[eta_min, eta_max] x [0, lambda_max]^C` by projected Newton
+/// ([`newton::minimize`]).
 ///
 /// `warm` (clamped into the box) is the previous step's solution; without it the start is
 /// `eta = 1, lambda = 0`.
@@ -259,7 +262,27 @@ pub fn solve(
     let mut hi = vec![s.lambda_max; n];
     lo[0] = s.eta_min;
     hi[0] = s.eta_max;
-    let mut x = vec![0.0; n];
+    let x = start_point(warm, nc)?;
+    let stop = Stop {
+        tol: s.tol,
+        max_iters: s.max_iters,
+    };
+    let sol =
+        newton::minimize(&Dual(p), x, &lo, &hi, &stop).map_err(|NonFiniteStart| overflow())?;
+    Ok(DualSolution {
+        eta: sol.x[0],
+        lambdas: sol.x[1..].to_vec(),
+        value: sol.value,
+        iterations: sol.iterations,
+        converged: sol.converged,
+        grad_norm: sol.grad_norm,
+    })
+}
+
+/// `(eta, lambda_1..lambda_C)` to start from: the warm start if given (checked, not yet
+/// clamped), else `eta = 1, lambda = 0`.
+fn start_point(warm: Option<(f64, &[f64])>, nc: usize) -> Result<Vec<f64>> {
+    let mut x = vec![0.0; 1 + nc];
     match warm {
         Some((eta, lambdas)) => {
             if lambdas.len() != nc {
@@ -276,59 +299,32 @@ pub fn solve(
         }
         None => x[0] = 1.0,
     }
-    project(&mut x, &lo, &hi);
-
-    let mut ev = evaluate(p, x[0], &x[1..], true);
-    finite_or_err(ev.value)?;
-    let mut iterations = 0;
-    let mut converged = false;
-    let mut pg = projected_grad_norm(&x, &ev.grad, &lo, &hi);
-    loop {
-        if pg <= s.tol * (1.0 + ev.value.abs()) {
-            converged = true;
-            break;
-        }
-        if iterations >= s.max_iters {
-            break;
-        }
-        let newton = newton_direction(&x, &ev, &lo, &hi);
-        let step = newton
-            .and_then(|d| line_search(p, &x, &ev, pg, &d, &lo, &hi))
-            .or_else(|| {
-                let d = scaled_gradient_direction(&x, &ev, &lo, &hi);
-                line_search(p, &x, &ev, pg, &d, &lo, &hi)
-            });
-        let Some((xn, evn)) = step else {
-            // No descent left at f64 resolution: report the point as not converged.
-            break;
-        };
-        x = xn;
-        ev = evn;
-        iterations += 1;
-        pg = projected_grad_norm(&x, &ev.grad, &lo, &hi);
-    }
-    Ok(DualSolution {
-        eta: x[0],
-        lambdas: x[1..].to_vec(),
-        value: ev.value,
-        iterations,
-        converged,
-        grad_norm: pg,
-    })
+    Ok(x)
 }
 
-/// Value and (optionally) derivatives of g at one point.
-struct Eval {
-    value: f64,
-    grad: Vec<f64>,
-    hess: Vec<Vec<f64>>,
+/// g as a function of `x = (eta, lambda_1..lambda_C)`, for the box solver. The problem must
+/// already be validated.
+struct Dual<'p, 'a>(&'p DualProblem<'a>);
+
+impl Objective for Dual<'_, '_> {
+    fn value(&self, x: &[f64]) -> f64 {
+        evaluate(self.0, x[0], &x[1..], false).value
+    }
+
+    fn eval(&self, x: &[f64]) -> Eval {
+        evaluate(self.0, x[0], &x[1..], true)
+    }
+}
+
+fn overflow() -> Error {
+    Error::Input("dual value overflows at this point".into())
 }
 
 fn finite_or_err(v: f64) -> Result<f64> {
     if v.is_finite() {
         Ok(v)
     } else {
-        Err(Error::Input("dual value overflows at this point".into()))
+        Err(overflow())
     }
 }
 
@@ -449,209 +445,6 @@ fn evaluate(p: &DualProblem, eta: f64, lambdas: &[f64], derivs: bool) -> Eval {
         }
     }
     Eval { value, grad, hess }
-}
-
-fn project(x: &mut [f64], lo: &[f64], hi: &[f64]) {
-    for ((xj, &l), &h) in x.iter_mut().zip(lo).zip(hi) {
-        *xj = xj.clamp(l, h);
-    }
-}
-
-/// Inf-norm of the gradient with the components that push out of the box at a bound zeroed.
-fn projected_grad_norm(x: &[f64], g: &[f64], lo: &[f64], hi: &[f64]) -> f64 {
-    let mut m = 0.0_f64;
-    for j in 0..x.len() {
-        let pj = if x[j] <= lo[j] {
-            g[j].min(0.0)
-        } else if x[j] >= hi[j] {
-            g[j].max(0.0)
-        } else {
-            g[j]
-        };
-        m = m.max(pj.abs());
-    }
-    m
-}
-
-/// Which variables sit (within a small band) at a bound with the gradient pushing outward.
-///
-/// The band (Bertsekas 1982) lets a variable that is numerically next to its bound be snapped
-/// onto it instead of crawling there one Newton step at a time.
-fn active_set(x: &[f64], g: &[f64], lo: &[f64], hi: &[f64]) -> Vec<bool> {
-    let mut w = 0.0_f64;
-    for j in 0..x.len() {
-        w = w.max((x[j] - (x[j] - g[j]).clamp(lo[j], hi[j])).abs());
-    }
-    (0..x.len())
-        .map(|j| {
-            let band_lo = w.min(1e-9 * (1.0 + lo[j].abs()));
-            let band_hi = w.min(1e-9 * (1.0 + hi[j].abs()));
-            (x[j] <= lo[j] + band_lo && g[j] > 0.0) || (x[j] >= hi[j] - band_hi && g[j] < 0.0)
-        })
-        .collect()
-}
-
-/// Direction for an active variable: straight onto the bound it is pushed against.
-fn snap(x: f64, g: f64, lo: f64, hi: f64) -> f64 {
-    if g > 0.0 {
-        lo - x
-    } else {
-        hi - x
-    }
-}
-
-/// Damped Newton direction on the free variables; `None` if no damping made the reduced
-/// Hessian positive definite or the result is not a descent direction.
-fn newton_direction(x: &[f64], ev: &Eval, lo: &[f64], hi: &[f64]) -> Option<Vec<f64>> {
-    let n = x.len();
-    let active = active_set(x, &ev.grad, lo, hi);
-    let free: Vec<usize> = (0..n).filter(|&j| !active[j]).collect();
-    let mut d = vec![0.0; n];
-    for j in 0..n {
-        if active[j] {
-            d[j] = snap(x[j], ev.grad[j], lo[j], hi[j]);
-        }
-    }
-    if !free.is_empty() {
-        let m = free.len();
-        let scale = free
-            .iter()
-            .map(|&j| ev.hess[j][j].abs())
-            .fold(0.0_f64, f64::max)
-            .max(1.0);
-        let rhs: Vec<f64> = free.iter().map(|&j| -ev.grad[j]).collect();
-        // Levenberg damping: none first (pure Newton near the optimum), then growing.
-        let mut solved = None;
-        for t in 0..8 {
-            let mu = if t == 0 {
-                0.0
-            } else {
-                scale * 1e-12 * 100f64.powi(t - 1)
-            };
-            let mut a = vec![vec![0.0; m]; m];
-            for (r, &jr) in free.iter().enumerate() {
-                for (c, &jc) in free.iter().enumerate() {
-                    a[r][c] = ev.hess[jr][jc];
-                }
-                a[r][r] += mu;
-            }
-            if let Some(sol) = cholesky_solve(&mut a, &rhs) {
-                solved = Some(sol);
-                break;
-            }
-        }
-        let sol = solved?;
-        for (&j, v) in free.iter().zip(sol) {
-            d[j] = v;
-        }
-    }
-    let slope: f64 = d.iter().zip(&ev.grad).map(|(a, b)| a * b).sum();
-    (slope < 0.0 && d.iter().all(|v| v.is_finite())).then_some(d)
-}
-
-/// Fallback direction: the gradient scaled by the Hessian diagonal, always a descent direction.
-fn scaled_gradient_direction(x: &[f64], ev: &Eval, lo: &[f64], hi: &[f64]) -> Vec<f64> {
-    let n = x.len();
-    let active = active_set(x, &ev.grad, lo, hi);
-    let scale = (0..n)
-        .map(|j| ev.hess[j][j].abs())
-        .fold(0.0_f64, f64::max)
-        .max(1.0);
-    (0..n)
-        .map(|j| {
-            if active[j] {
-                snap(x[j], ev.grad[j], lo[j], hi[j])
-            } else {
-                -ev.grad[j] / ev.hess[j][j].max(1e-12 * scale)
-            }
-        })
-        .collect()
-}
-
-/// Solves `a y = b` for symmetric `a` by Cholesky; `None` if `a` is not clearly positive
-/// definite.
-fn cholesky_solve(a: &mut [Vec<f64>], b: &[f64]) -> Option<Vec<f64>> {
-    let m = b.len();
-    let max_diag = (0..m).map(|i| a[i][i].abs()).fold(0.0_f64, f64::max);
-    // Pivots below this are rounding noise of a singular matrix, not curvature.
-    let floor = 1e-13 * max_diag;
-    for j in 0..m {
-        let s = a[j][j] - a[j][..j].iter().map(|v| v * v).sum::<f64>();
-        if !(s > floor && s > 0.0) {
-            return None;
-        }
-        let l = s.sqrt();
-        a[j][j] = l;
-        for i in j + 1..m {
-            let t = a[i][j]
-                - a[i][..j]
-                    .iter()
-                    .zip(&a[j][..j])
-                    .map(|(x, y)| x * y)
-                    .sum::<f64>();
-            a[i][j] = t / l;
-        }
-    }
-    let mut y = b.to_vec();
-    for i in 0..m {
-        for k in 0..i {
-            y[i] -= a[i][k] * y[k];
-        }
-        y[i] /= a[i][i];
-    }
-    for i in (0..m).rev() {
-        for k in i + 1..m {
-            y[i] -= a[k][i] * y[k];
-        }
-        y[i] /= a[i][i];
-    }
-    y.iter().all(|v| v.is_finite()).then_some(y)
-}
-
-/// Backtracking Armijo search along the projected path `P(x + alpha d)`.
-///
-/// When the decrease is below what f64 can resolve in g, a step is still taken if it shrinks
-/// the projected gradient: near a sharply curved optimum (tiny eta) that is the only signal.
-fn line_search(
-    p: &DualProblem,
-    x: &[f64],
-    ev: &Eval,
-    pg: f64,
-    d: &[f64],
-    lo: &[f64],
-    hi: &[f64],
-) -> Option<(Vec<f64>, Eval)> {
-    const SIGMA: f64 = 1e-4;
-    let noise = 64.0 * f64::EPSILON * (1.0 + ev.value.abs());
-    let mut alpha = 1.0;
-    for _ in 0..64 {
-        let mut xn: Vec<f64> = x.iter().zip(d).map(|(a, b)| a + alpha * b).collect();
-        project(&mut xn, lo, hi);
-        if xn == x {
-            return None;
-        }
-        let moved: f64 = xn
-            .iter()
-            .zip(x)
-            .zip(&ev.grad)
-            .map(|((a, b), g)| (a - b) * g)
-            .sum();
-        let fv = evaluate(p, xn[0], &xn[1..], false).value;
-        if fv.is_finite() {
-            if fv <= ev.value + SIGMA * moved && moved < 0.0 {
-                let full = evaluate(p, xn[0], &xn[1..], true);
-                return Some((xn, full));
-            }
-            if fv <= ev.value + noise {
-                let full = evaluate(p, xn[0], &xn[1..], true);
-                if projected_grad_norm(&xn, &full.grad, lo, hi) < pg {
-                    return Some((xn, full));
-                }
-            }
-        }
-        alpha *= 0.5;
-    }
-    None
 }
 
 #[cfg(test)]
