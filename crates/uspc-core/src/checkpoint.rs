@@ -10,7 +10,7 @@
 use std::collections::{BTreeMap, HashMap};
 
 use candle_core::{Device, Tensor, Var};
-use safetensors::tensor::{Dtype, SafeTensors, TensorView};
+use safetensors::tensor::{Dtype, TensorView};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Algorithm, Config};
@@ -22,6 +22,7 @@ use crate::optim::Adam;
 use crate::rng::RngState;
 use crate::surrogate::CostHead;
 use crate::td3lag::{Learner, ProblemSpec};
+use crate::tensorfile::{self, TensorFile};
 
 /// Format tag; bumped on incompatible changes.
 pub const FORMAT: &str = "uspc-learner-v1";
@@ -89,13 +90,7 @@ fn collect_state(
 
 /// The header of checkpoint bytes, checked for the format tag.
 fn read_header(bytes: &[u8]) -> Result<Header> {
-    let (_, meta) = SafeTensors::read_metadata(bytes)?;
-    let header_json = meta
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get("uspc"))
-        .ok_or_else(|| Error::Checkpoint("no uspc header".into()))?;
-    let header: Header = serde_json::from_str(header_json)?;
+    let header: Header = tensorfile::json_metadata(bytes, "uspc")?;
     if header.format != FORMAT {
         return Err(Error::Checkpoint(format!(
             "format {:?}, expected {FORMAT:?}",
@@ -110,25 +105,16 @@ pub fn algorithm_of(bytes: &[u8]) -> Result<Algorithm> {
     Ok(read_header(bytes)?.algorithm)
 }
 
-/// One stored f32 tensor.
-fn get_tensor(st: &SafeTensors, name: &str, device: &Device) -> Result<Tensor> {
-    let view = st
-        .tensor(name)
-        .map_err(|_| Error::Checkpoint(format!("missing tensor {name}")))?;
-    if view.dtype() != Dtype::F32 {
-        return Err(Error::Checkpoint(format!("{name} is not f32")));
-    }
-    let values: Vec<f32> = view
-        .data()
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect();
+/// One stored f32 tensor (its shape is checked by the caller).
+fn get_tensor(st: &TensorFile, name: &str, device: &Device) -> Result<Tensor> {
+    let view = st.tensor(name, Dtype::F32, None)?;
+    let values: Vec<f32> = tensorfile::f32s(view.data()).collect();
     Ok(Tensor::from_vec(values, view.shape(), device)?)
 }
 
 /// Overwrites every named var (shapes must match) and every optimizer's state.
 fn restore(
-    st: &SafeTensors,
+    st: &TensorFile,
     device: &Device,
     params: Vec<(String, Var)>,
     optimizers: Vec<(String, &mut Adam)>,
@@ -271,7 +257,7 @@ impl Learner {
                 "a CVPO checkpoint; use Agent::from_checkpoint".into(),
             ));
         }
-        let st = SafeTensors::deserialize(bytes)?;
+        let st = TensorFile::parse(bytes, None)?;
         let mut learner =
             Learner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
         let device = learner.device.clone();
@@ -352,7 +338,7 @@ impl CvpoLearner {
             .cvpo
             .clone()
             .ok_or_else(|| Error::Checkpoint("not a CVPO checkpoint".into()))?;
-        let st = SafeTensors::deserialize(bytes)?;
+        let st = TensorFile::parse(bytes, None)?;
         let mut learner =
             CvpoLearner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
         let device = learner.device.clone();

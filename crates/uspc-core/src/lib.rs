@@ -36,4 +36,5 @@ pub mod snapshot;
 pub mod ssn;
 pub mod surrogate;
 pub mod td3lag;
+mod tensorfile;
 pub mod trainer;
