@@ -1,0 +1,499 @@
+//! The struct-of-arrays ring buffer: preallocated storage, validated pushes that overwrite the
+//! oldest slot when full, and seeded uniform sampling into a caller-owned [`Batch`].
+
+use std::collections::HashMap;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::nstep::{LINK_BYTES, NO_LINK, NO_SERIAL};
+use super::{Batch, ReplayDims, Transition};
+use crate::error::{Error, Result};
+
+/// Fixed-capacity ring buffer of transitions with seeded uniform sampling.
+#[derive(Debug, Clone)]
+pub struct ReplayBuffer {
+    pub(super) dims: ReplayDims,
+    pub(super) capacity: usize,
+    /// Bytes of one transition, computed (overflow-checked) once at construction.
+    pub(super) transition_bytes: usize,
+    pub(super) obs: Vec<f32>,
+    pub(super) act: Vec<f32>,
+    pub(super) reward: Vec<f32>,
+    pub(super) costs: Vec<f32>,
+    pub(super) next_obs: Vec<f32>,
+    pub(super) terminated: Vec<u8>,
+    pub(super) truncated: Vec<u8>,
+    /// Stream id of each slot.
+    pub(super) stream: Vec<u32>,
+    /// Insertion serial of each slot (`total_inserted` at the time it was written).
+    pub(super) serial: Vec<u64>,
+    /// Slot of the next transition of the same stream, or [`NO_LINK`].
+    pub(super) next_in_stream: Vec<u32>,
+    /// Serial the `next_in_stream` slot must carry for the link to be valid ([`NO_SERIAL`] when
+    /// there is no link).
+    pub(super) next_serial: Vec<u64>,
+    /// Stream id -> (slot, serial) of that stream's newest transition; see the module docs.
+    pub(super) last_in_stream: HashMap<u32, (u32, u64)>,
+    /// Slot the next push writes.
+    pub(super) cursor: usize,
+    pub(super) len: usize,
+    pub(super) total_inserted: u64,
+    pub(super) rng: ChaCha8Rng,
+}
+
+/// Allocate exactly `n` elements, reporting failure instead of aborting the process
+/// (a corrupt checkpoint could ask for an absurd capacity).
+fn alloc<T: Clone>(n: usize, fill: T) -> Result<Vec<T>> {
+    let mut v = Vec::new();
+    v.try_reserve_exact(n)
+        .map_err(|e| Error::Config(format!("cannot allocate replay storage of {n} items: {e}")))?;
+    v.resize(n, fill);
+    Ok(v)
+}
+
+fn check_slice(what: &str, got: &[f32], want: usize) -> Result<()> {
+    if got.len() != want {
+        return Err(Error::Input(format!(
+            "transition {what} has length {}, expected {want}",
+            got.len()
+        )));
+    }
+    if let Some(i) = got.iter().position(|x| !x.is_finite()) {
+        return Err(Error::Input(format!(
+            "transition {what}[{i}] is not finite ({})",
+            got[i]
+        )));
+    }
+    Ok(())
+}
+
+impl ReplayBuffer {
+    /// Create an empty buffer holding up to `capacity` transitions, sampling with an RNG seeded
+    /// from `seed`. All storage is allocated here.
+    ///
+    /// # Errors
+    /// [`Error::Config`] when `capacity` or any dimension is 0, or the storage size overflows or
+    /// cannot be allocated.
+    pub fn new(dims: ReplayDims, capacity: usize, seed: u64) -> Result<Self> {
+        Self::with_rng(dims, capacity, ChaCha8Rng::seed_from_u64(seed))
+    }
+
+    pub(super) fn with_rng(dims: ReplayDims, capacity: usize, rng: ChaCha8Rng) -> Result<Self> {
+        if capacity == 0 {
+            return Err(Error::Config("replay capacity must be at least 1".into()));
+        }
+        // Slots are linked by u32 index with u32::MAX reserved for "no link".
+        if u32::try_from(capacity).map_or(true, |c| c == u32::MAX) {
+            return Err(Error::Config(format!(
+                "replay capacity {capacity} exceeds the supported maximum {}",
+                u32::MAX - 1
+            )));
+        }
+        if dims.obs_dim == 0 || dims.act_dim == 0 || dims.num_costs == 0 {
+            return Err(Error::Config(format!(
+                "replay dims must all be at least 1, got {dims:?}"
+            )));
+        }
+        let size = |w: usize| {
+            capacity.checked_mul(w).ok_or_else(|| {
+                Error::Config(format!("replay capacity {capacity} x width {w} overflows"))
+            })
+        };
+        // Total byte count must also be representable, so raw_bytes never overflows.
+        let transition_bytes = Self::transition_bytes(&dims)
+            .filter(|b| b.checked_mul(capacity).is_some())
+            .ok_or_else(|| Error::Config(format!("replay capacity {capacity} is too large")))?;
+        Ok(Self {
+            obs: alloc(size(dims.obs_dim)?, 0.0)?,
+            act: alloc(size(dims.act_dim)?, 0.0)?,
+            reward: alloc(capacity, 0.0)?,
+            costs: alloc(size(dims.num_costs)?, 0.0)?,
+            next_obs: alloc(size(dims.obs_dim)?, 0.0)?,
+            terminated: alloc(capacity, 0)?,
+            truncated: alloc(capacity, 0)?,
+            stream: alloc(capacity, 0)?,
+            serial: alloc(capacity, 0)?,
+            next_in_stream: alloc(capacity, NO_LINK)?,
+            next_serial: alloc(capacity, NO_SERIAL)?,
+            last_in_stream: HashMap::new(),
+            dims,
+            capacity,
+            transition_bytes,
+            cursor: 0,
+            len: 0,
+            total_inserted: 0,
+            rng,
+        })
+    }
+
+    /// Bytes one stored transition occupies (f32 fields, two flag bytes and the
+    /// [`LINK_BYTES`] of stream bookkeeping); `None` on overflow.
+    fn transition_bytes(d: &ReplayDims) -> Option<usize> {
+        let floats = d
+            .obs_dim
+            .checked_mul(2)?
+            .checked_add(d.act_dim)?
+            .checked_add(d.num_costs)?
+            .checked_add(1)?;
+        floats
+            .checked_mul(std::mem::size_of::<f32>())?
+            .checked_add(2 + LINK_BYTES)
+    }
+
+    /// Checks field lengths and finiteness of `t` against the buffer's dims.
+    pub(super) fn validate(&self, t: &Transition) -> Result<()> {
+        let d = &self.dims;
+        check_slice("obs", t.obs, d.obs_dim)?;
+        check_slice("act", t.act, d.act_dim)?;
+        check_slice("costs", t.costs, d.num_costs)?;
+        check_slice("next_obs", t.next_obs, d.obs_dim)?;
+        if !t.reward.is_finite() {
+            return Err(Error::Input(format!(
+                "transition reward is not finite ({})",
+                t.reward
+            )));
+        }
+        Ok(())
+    }
+
+    /// Write an already validated transition of `stream` at the cursor, link it from the
+    /// stream's previous transition if that one is still stored, and advance the ring.
+    pub(super) fn write(&mut self, stream: u32, t: &Transition) {
+        let i = self.cursor;
+        let d = self.dims;
+        self.obs[i * d.obs_dim..(i + 1) * d.obs_dim].copy_from_slice(t.obs);
+        self.act[i * d.act_dim..(i + 1) * d.act_dim].copy_from_slice(t.act);
+        self.reward[i] = t.reward;
+        self.costs[i * d.num_costs..(i + 1) * d.num_costs].copy_from_slice(t.costs);
+        self.next_obs[i * d.obs_dim..(i + 1) * d.obs_dim].copy_from_slice(t.next_obs);
+        self.terminated[i] = u8::from(t.terminated);
+        self.truncated[i] = u8::from(t.truncated);
+        self.link_into_stream(i, stream);
+        self.cursor = (i + 1) % self.capacity;
+        self.len = (self.len + 1).min(self.capacity);
+        self.total_inserted += 1;
+        self.prune_streams();
+    }
+
+    /// Store one transition, overwriting the oldest when full. Equivalent to
+    /// [`Self::push_stream`] with stream 0.
+    ///
+    /// # Errors
+    /// [`Error::Input`] for a wrong field length or a non-finite value; nothing is written then.
+    pub fn push(&mut self, t: &Transition) -> Result<()> {
+        self.push_stream(0, t)
+    }
+
+    /// Store several transitions atomically: all are validated before any is written, so a
+    /// vectorised collector never leaves a partial batch behind.
+    ///
+    /// # Errors
+    /// [`Error::Input`] naming the first bad element; the buffer is then unchanged.
+    pub fn push_many(&mut self, ts: &[Transition]) -> Result<()> {
+        for (k, t) in ts.iter().enumerate() {
+            self.validate(t).map_err(|e| match e {
+                Error::Input(m) => Error::Input(format!("element {k}: {m}")),
+                other => other,
+            })?;
+        }
+        for t in ts {
+            self.write(0, t);
+        }
+        Ok(())
+    }
+
+    /// Number of transitions currently stored (at most `capacity`).
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Whether nothing has been stored yet (sampling would fail).
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Maximum number of stored transitions.
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+
+    /// Field widths, for sizing batches.
+    pub fn dims(&self) -> &ReplayDims {
+        &self.dims
+    }
+
+    /// Transitions ever pushed, including overwritten ones (for step accounting on resume).
+    pub fn total_inserted(&self) -> u64 {
+        self.total_inserted
+    }
+
+    /// Fill `batch` with `batch.size` transitions drawn uniformly with replacement from the
+    /// stored ones. Allocates nothing.
+    ///
+    /// # Errors
+    /// [`Error::Input`] when the buffer is empty or the batch was sized for other dims.
+    pub fn sample_into(&mut self, batch: &mut Batch) -> Result<()> {
+        if self.len == 0 {
+            return Err(Error::Input(
+                "cannot sample from an empty replay buffer".into(),
+            ));
+        }
+        if !batch.fits(&self.dims) {
+            return Err(Error::Input(format!(
+                "batch of size {} does not match replay dims {:?}",
+                batch.size, self.dims
+            )));
+        }
+        let d = self.dims;
+        for r in 0..batch.size {
+            // While not full, the stored items are exactly slots 0..len; when full, all slots.
+            let i = self.rng.random_range(0..self.len);
+            batch.obs[r * d.obs_dim..(r + 1) * d.obs_dim]
+                .copy_from_slice(&self.obs[i * d.obs_dim..(i + 1) * d.obs_dim]);
+            batch.act[r * d.act_dim..(r + 1) * d.act_dim]
+                .copy_from_slice(&self.act[i * d.act_dim..(i + 1) * d.act_dim]);
+            batch.reward[r] = self.reward[i];
+            batch.costs[r * d.num_costs..(r + 1) * d.num_costs]
+                .copy_from_slice(&self.costs[i * d.num_costs..(i + 1) * d.num_costs]);
+            batch.next_obs[r * d.obs_dim..(r + 1) * d.obs_dim]
+                .copy_from_slice(&self.next_obs[i * d.obs_dim..(i + 1) * d.obs_dim]);
+            batch.done[r] = f32::from(self.terminated[i]);
+            batch.truncated[r] = f32::from(self.truncated[i]);
+        }
+        Ok(())
+    }
+
+    /// Heap bytes actually held by the storage vectors (their allocated capacity), plus an
+    /// estimate of the stream map (its entry capacity times the entry size; hash-table control
+    /// bytes are not counted). With a few streams the map adds a few hundred bytes.
+    pub fn memory_bytes(&self) -> usize {
+        let f = std::mem::size_of::<f32>();
+        (self.obs.capacity()
+            + self.act.capacity()
+            + self.reward.capacity()
+            + self.costs.capacity()
+            + self.next_obs.capacity())
+            * f
+            + self.terminated.capacity()
+            + self.truncated.capacity()
+            + self.stream.capacity() * std::mem::size_of::<u32>()
+            + self.serial.capacity() * std::mem::size_of::<u64>()
+            + self.next_in_stream.capacity() * std::mem::size_of::<u32>()
+            + self.next_serial.capacity() * std::mem::size_of::<u64>()
+            + self.last_in_stream.capacity() * std::mem::size_of::<(u32, (u32, u64))>()
+    }
+
+    /// Ideal payload size, independent of how full the buffer is: `capacity` times the bytes of
+    /// one transition (its fields plus 24 bytes of per-slot stream id, serial and link).
+    /// Compared against [`Self::memory_bytes`] to catch wasted allocation.
+    pub fn raw_bytes(&self) -> usize {
+        // Checked at construction not to overflow.
+        self.capacity * self.transition_bytes
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::fixtures::*;
+    use super::*;
+    use proptest::prelude::*;
+
+    #[test]
+    fn config_errors() {
+        assert!(matches!(ReplayBuffer::new(D, 0, 0), Err(Error::Config(_))));
+        for d in [
+            ReplayDims { obs_dim: 0, ..D },
+            ReplayDims { act_dim: 0, ..D },
+            ReplayDims { num_costs: 0, ..D },
+        ] {
+            assert!(matches!(ReplayBuffer::new(d, 10, 0), Err(Error::Config(_))));
+        }
+        let huge = ReplayDims {
+            obs_dim: usize::MAX / 2,
+            ..D
+        };
+        assert!(matches!(
+            ReplayBuffer::new(huge, 10, 0),
+            Err(Error::Config(_))
+        ));
+    }
+
+    #[test]
+    fn empty_sample_and_mismatched_batch_are_input_errors() {
+        let mut b = ReplayBuffer::new(D, 4, 0).expect("valid");
+        assert!(b.is_empty());
+        let mut batch = Batch::new(&D, 8);
+        assert!(matches!(b.sample_into(&mut batch), Err(Error::Input(_))));
+        b.push(&tr(&pattern(1, &D))).expect("valid");
+        let other = ReplayDims { obs_dim: 4, ..D };
+        let mut wrong = Batch::new(&other, 8);
+        assert!(matches!(b.sample_into(&mut wrong), Err(Error::Input(_))));
+        let mut short = Batch::new(&D, 8);
+        short.done.pop();
+        assert!(matches!(b.sample_into(&mut short), Err(Error::Input(_))));
+        b.sample_into(&mut batch).expect("valid");
+        assert_eq!(check_rows(&batch, &D, 1..2), vec![1; 8]);
+    }
+
+    #[test]
+    fn ring_overwrite_keeps_newest_capacity_items() {
+        let b = filled(5, 13, 0);
+        assert_eq!(b.len(), 5);
+        assert_eq!(b.capacity(), 5);
+        assert_eq!(b.total_inserted(), 13);
+        let mut stored: Vec<f32> = b.reward.clone();
+        stored.sort_by(f32::total_cmp);
+        assert_eq!(stored, vec![8.0, 9.0, 10.0, 11.0, 12.0]);
+        // Oldest slot is next to be overwritten.
+        assert_eq!(b.cursor, 13 % 5);
+        assert_eq!(b.reward[b.cursor], 8.0);
+    }
+
+    #[test]
+    fn sampled_rows_are_real_transitions_and_cover_the_stored_range() {
+        let mut b = filled(50, 120, 3);
+        let mut batch = Batch::new(&D, 256);
+        let mut seen = std::collections::BTreeSet::new();
+        for _ in 0..20 {
+            b.sample_into(&mut batch).expect("valid");
+            seen.extend(check_rows(&batch, &D, 70..120));
+        }
+        // Uniform over 50 items with 5120 draws: all of them show up.
+        assert_eq!(seen.len(), 50);
+    }
+
+    #[test]
+    fn done_marks_terminated_only() {
+        let mut b = ReplayBuffer::new(D, 8, 1).expect("valid");
+        let mut term = pattern(1, &D);
+        term.terminated = true;
+        term.truncated = false;
+        let mut trunc = pattern(2, &D);
+        trunc.terminated = false;
+        trunc.truncated = true;
+        let mut both = pattern(3, &D);
+        both.terminated = true;
+        both.truncated = true;
+        let mut neither = pattern(4, &D);
+        neither.terminated = false;
+        neither.truncated = false;
+        b.push_many(&[tr(&term), tr(&trunc), tr(&both), tr(&neither)])
+            .expect("valid");
+        let mut batch = Batch::new(&D, 400);
+        b.sample_into(&mut batch).expect("valid");
+        let mut kinds = [0usize; 5];
+        for r in 0..batch.size {
+            let k = batch.reward[r] as usize;
+            kinds[k] += 1;
+            let (d, t) = (batch.done[r], batch.truncated[r]);
+            match k {
+                1 => assert_eq!((d, t), (1.0, 0.0)),
+                2 => assert_eq!((d, t), (0.0, 1.0)),
+                3 => assert_eq!((d, t), (1.0, 1.0)),
+                4 => assert_eq!((d, t), (0.0, 0.0)),
+                _ => panic!("unexpected row {k}"),
+            }
+        }
+        assert!(kinds[1..].iter().all(|&c| c > 50), "{kinds:?}");
+    }
+
+    #[test]
+    fn sampling_is_deterministic_per_seed() {
+        let sample = |seed| {
+            let mut b = filled(30, 30, seed);
+            let mut batch = Batch::new(&D, 64);
+            let mut out = Vec::new();
+            for _ in 0..3 {
+                b.sample_into(&mut batch).expect("valid");
+                out.push(batch.clone());
+            }
+            out
+        };
+        assert_eq!(sample(7), sample(7));
+        assert_ne!(sample(7), sample(8));
+    }
+
+    #[test]
+    fn push_validates_and_push_many_is_atomic() {
+        let mut b = filled(10, 4, 0);
+        let good = pattern(100, &D);
+        let mut nan = pattern(101, &D);
+        nan.next_obs[1] = f32::NAN;
+        let mut short = pattern(102, &D);
+        short.act.pop();
+        let mut inf_r = pattern(103, &D);
+        inf_r.reward = f32::INFINITY;
+        for bad in [&nan, &short, &inf_r] {
+            assert!(matches!(b.push(&tr(bad)), Err(Error::Input(_))));
+        }
+        let before = (b.len(), b.cursor, b.total_inserted(), b.reward.clone());
+        let err = b.push_many(&[tr(&good), tr(&good), tr(&nan)]);
+        match err {
+            Err(Error::Input(m)) => assert!(m.contains("element 2"), "{m}"),
+            other => panic!("expected input error, got {other:?}"),
+        }
+        assert_eq!(
+            (b.len(), b.cursor, b.total_inserted(), b.reward.clone()),
+            before
+        );
+        b.push_many(&[tr(&good), tr(&good)]).expect("valid");
+        assert_eq!(b.len(), 6);
+        assert_eq!(b.total_inserted(), 6);
+    }
+
+    #[test]
+    fn memory_matches_raw_bytes() {
+        let dims = ReplayDims {
+            obs_dim: 28,
+            act_dim: 2,
+            num_costs: 1,
+        };
+        let b = ReplayBuffer::new(dims, 100_000, 0).expect("valid");
+        let raw = b.raw_bytes();
+        // Fields, two flag bytes, and stream id + serial + link slot + link serial.
+        assert_eq!(raw, 100_000 * ((2 * 28 + 2 + 1 + 1) * 4 + 2 + 24));
+        let mem = b.memory_bytes();
+        let ratio = mem as f64 / raw as f64;
+        assert!((0.9..=1.1).contains(&ratio), "mem {mem} raw {raw}");
+    }
+
+    #[test]
+    fn capacity_must_fit_a_u32_link() {
+        // Rejected before any allocation.
+        assert!(matches!(
+            ReplayBuffer::new(D, u32::MAX as usize, 0),
+            Err(Error::Config(_))
+        ));
+    }
+
+    proptest! {
+        #[test]
+        fn len_is_min_of_pushed_and_capacity(
+            cap in 1usize..40,
+            chunks in proptest::collection::vec(0usize..12, 0..20),
+        ) {
+            let mut b = ReplayBuffer::new(D, cap, 0).expect("valid");
+            let mut pushed = 0usize;
+            for (i, c) in chunks.iter().enumerate() {
+                let owned: Vec<Owned> = (pushed..pushed + c).map(|k| pattern(k, &D)).collect();
+                if i % 2 == 0 {
+                    let ts: Vec<Transition> = owned.iter().map(tr).collect();
+                    b.push_many(&ts).expect("valid");
+                } else {
+                    for o in &owned {
+                        b.push(&tr(o)).expect("valid");
+                    }
+                }
+                pushed += c;
+                prop_assert_eq!(b.len(), pushed.min(cap));
+                prop_assert_eq!(b.total_inserted(), pushed as u64);
+            }
+            // The stored items are exactly the newest min(pushed, cap) ones.
+            let mut stored: Vec<usize> = b.reward[..b.len()].iter().map(|&r| r as usize).collect();
+            stored.sort_unstable();
+            let want: Vec<usize> = (pushed - pushed.min(cap)..pushed).collect();
+            prop_assert_eq!(stored, want);
+        }
+    }
+}
