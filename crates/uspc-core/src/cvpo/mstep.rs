@@ -215,69 +215,37 @@ impl MStep {
         k: usize,
     ) -> Result<MStepStats> {
         self.cfg.validate()?;
-        let (b, od) = obs.dims2()?;
-        let a = actor.act_dim();
-        if b == 0 || k == 0 {
-            return Err(Error::Input(format!(
-                "M-step needs B >= 1 states and k >= 1 samples, got {b} x {k}"
-            )));
-        }
-        if od != actor.obs_dim() || old.obs_dim() != od || old.act_dim() != a {
-            return Err(Error::Input(format!(
-                "M-step: observations have {od} features; actor expects {} -> {a}, old policy \
-                 {} -> {}",
-                actor.obs_dim(),
-                old.obs_dim(),
-                old.act_dim()
-            )));
-        }
-        if actions.len() != b * k * a {
-            return Err(Error::Input(format!(
-                "M-step: {} action values, expected B * k * act = {}",
-                actions.len(),
-                b * k * a
-            )));
-        }
-        if weights.len() != b * k {
-            return Err(Error::Input(format!(
-                "M-step: {} weights, expected B * k = {}",
-                weights.len(),
-                b * k
-            )));
-        }
-        if actions.iter().any(|v| !v.is_finite()) {
-            return Err(Error::Input("M-step: non-finite action".into()));
-        }
-        if weights.iter().any(|w| !w.is_finite() || *w < 0.0) {
-            return Err(Error::Input(
-                "M-step: weights must be finite and non-negative".into(),
-            ));
-        }
-        for (i, row) in weights.chunks(k).enumerate() {
-            let s: f64 = row.iter().map(|&w| w as f64).sum();
-            // f32 softmax rows sum to 1 within a few ulps per entry; 1e-3 catches real mistakes.
-            if (s - 1.0).abs() > 1e-3 {
-                return Err(Error::Input(format!(
-                    "M-step: weights of state {i} sum to {s}, not 1"
-                )));
-            }
-        }
+        let fit = Fit::new(actor, old, obs, actions, weights, k)?;
+        let (loss, (alpha_mean, alpha_std)) = self.fit_actor(actor, opt, &fit)?;
+        let (kl, step_kept) = self.safeguard(actor, old, &fit)?;
+        Ok(MStepStats {
+            loss,
+            kl_mean: kl.0,
+            kl_std: kl.1,
+            alpha_mean,
+            alpha_std,
+            step_kept,
+        })
+    }
 
-        let dev = obs.device();
-        let acts = Tensor::from_slice(actions, (b, k, a), dev)?;
-        let w = Tensor::from_slice(weights, (b, k), dev)?;
-        let (old_mean, old_std) = old.dist(obs)?;
-        let (old_mean, old_std) = (old_mean.detach(), old_std.detach());
+    /// The `cfg.iterations` dual-then-actor steps; returns the last iteration's total loss and
+    /// the clipped multipliers it used.
+    fn fit_actor(
+        &mut self,
+        actor: &GaussianActor,
+        opt: &mut Adam,
+        fit: &Fit,
+    ) -> Result<(f64, (f64, f64))> {
         let (eps_m, eps_s) = (self.cfg.eps_mean, self.cfg.eps_std);
-
         let mut loss_last = 0f64;
         let (mut am, mut as_) = self.multipliers();
         for _ in 0..self.cfg.iterations {
-            let (mean, std) = actor.dist(obs)?;
-            let lp = (log_prob(&mean, &old_std, &acts)? + log_prob(&old_mean, &std, &acts)?)?;
-            let loss_p = ((lp * &w)?.sum_all()? * (-1.0 / (b * k) as f64))?;
-            let kl_m = kl_mean(&old_mean, &mean, &old_std)?;
-            let kl_s = kl_std(&old_std, &std)?;
+            let (mean, std) = actor.dist(fit.obs)?;
+            let lp = (log_prob(&mean, &fit.old_std, &fit.acts)?
+                + log_prob(&fit.old_mean, &std, &fit.acts)?)?;
+            let loss_p = ((lp * &fit.w)?.sum_all()? * (-1.0 / fit.rows as f64))?;
+            let kl_m = kl_mean(&fit.old_mean, &mean, &fit.old_std)?;
+            let kl_s = kl_std(&fit.old_std, &std)?;
             let (km, ks) = (scalar(&kl_m)?, scalar(&kl_s)?);
             if !km.is_finite() || !ks.is_finite() {
                 return Err(Error::Input(format!(
@@ -286,11 +254,7 @@ impl MStep {
             }
 
             // Dual step first, from the current KL (FSRL's order).
-            self.dual_steps += 1;
-            let lr = self.cfg.alpha_lr;
-            self.alpha_mean -= self.adam_mean.delta(eps_m - km, self.dual_steps, lr);
-            self.alpha_std -= self.adam_std.delta(eps_s - ks, self.dual_steps, lr);
-            (am, as_) = self.multipliers();
+            (am, as_) = self.dual_step(km, ks);
 
             let loss = ((loss_p + ((kl_m - eps_m)? * am)?)? + ((kl_s - eps_s)? * as_)?)?;
             loss_last = scalar(&loss)?;
@@ -300,28 +264,44 @@ impl MStep {
             let grads = loss.backward()?;
             opt.step(&grads)?;
         }
+        Ok((loss_last, (am, as_)))
+    }
 
-        // The KL of the policy actually handed on, after the last step.
-        let measure = |actor: &GaussianActor| -> Result<(f64, f64)> {
-            let (mean, std) = actor.dist(obs)?;
-            let km = scalar(&kl_mean(&old_mean, &mean.detach(), &old_std)?)?;
-            let ks = scalar(&kl_std(&old_std, &std.detach())?)?;
-            Ok((km, ks))
-        };
+    /// One Adam step of both raw multipliers on `alpha * (eps - kl)`; returns the clipped
+    /// multipliers the actor step then uses.
+    fn dual_step(&mut self, km: f64, ks: f64) -> (f64, f64) {
+        self.dual_steps += 1;
+        let lr = self.cfg.alpha_lr;
+        let (eps_m, eps_s) = (self.cfg.eps_mean, self.cfg.eps_std);
+        self.alpha_mean -= self.adam_mean.delta(eps_m - km, self.dual_steps, lr);
+        self.alpha_std -= self.adam_std.delta(eps_s - ks, self.dual_steps, lr);
+        self.multipliers()
+    }
+
+    /// The trust-region safeguard (beyond FSRL): returns the KLs `(mean, std)` of the actor
+    /// handed on and the fraction of the parameter change that was kept.
+    fn safeguard(
+        &self,
+        actor: &GaussianActor,
+        old: &GaussianActor,
+        fit: &Fit,
+    ) -> Result<((f64, f64), f64)> {
         let tol = self.cfg.kl_tolerance;
+        let (eps_m, eps_s) = (self.cfg.eps_mean, self.cfg.eps_std);
         // `!(a <= b)` so that a NaN KL also triggers the pull-back.
         let outside = |(km, ks): (f64, f64)| !(km <= tol * eps_m && ks <= tol * eps_s);
-        let mut kl = measure(actor)?;
+        // The KL of the policy actually handed on, after the last step.
+        let mut kl = fit.kl_of(actor)?;
         let mut step_kept = 1.0;
         if outside(kl) {
-            // Trust-region safeguard, beyond FSRL: halve the parameter change relative to the
-            // old policy (theta <- (theta + theta_old) / 2, i.e. theta_old + 2^-n (theta_new -
-            // theta_old)) until both KLs are within tolerance. The KLs vanish at the old
-            // parameters, so this ends; after MAX_BACKTRACKS halvings the actor is the old policy.
+            // Halve the parameter change relative to the old policy (theta <- (theta +
+            // theta_old) / 2, i.e. theta_old + 2^-n (theta_new - theta_old)) until both KLs are
+            // within tolerance. The KLs vanish at the old parameters, so this ends; after
+            // MAX_BACKTRACKS halvings the actor is the old policy.
             for _ in 0..MAX_BACKTRACKS {
                 actor.net.polyak_from(&old.net, 0.5)?;
                 step_kept *= 0.5;
-                kl = measure(actor)?;
+                kl = fit.kl_of(actor)?;
                 if !outside(kl) {
                     break;
                 }
@@ -329,18 +309,120 @@ impl MStep {
             if outside(kl) {
                 actor.sync_from(old)?;
                 step_kept = 0.0;
-                kl = measure(actor)?;
+                kl = fit.kl_of(actor)?;
             }
         }
-        Ok(MStepStats {
-            loss: loss_last,
-            kl_mean: kl.0,
-            kl_std: kl.1,
-            alpha_mean: am,
-            alpha_std: as_,
-            step_kept,
+        Ok((kl, step_kept))
+    }
+}
+
+/// The fixed data of one M-step: the states, the sampled actions and their E-step weights as
+/// tensors, and the old policy's (detached) distribution at the states.
+struct Fit<'o> {
+    obs: &'o Tensor,
+    /// `[B, k, act]`.
+    acts: Tensor,
+    /// `[B, k]`.
+    w: Tensor,
+    old_mean: Tensor,
+    old_std: Tensor,
+    /// `B * k`, the likelihood's normaliser.
+    rows: usize,
+}
+
+impl<'o> Fit<'o> {
+    /// Checks the inputs of [`MStep::run`] and builds its tensors.
+    fn new(
+        actor: &GaussianActor,
+        old: &GaussianActor,
+        obs: &'o Tensor,
+        actions: &[f32],
+        weights: &[f32],
+        k: usize,
+    ) -> Result<Self> {
+        let (b, od) = obs.dims2()?;
+        let a = actor.act_dim();
+        check_inputs(actor, old, (b, od), actions, weights, k)?;
+        let dev = obs.device();
+        let acts = Tensor::from_slice(actions, (b, k, a), dev)?;
+        let w = Tensor::from_slice(weights, (b, k), dev)?;
+        let (old_mean, old_std) = old.dist(obs)?;
+        Ok(Self {
+            obs,
+            acts,
+            w,
+            old_mean: old_mean.detach(),
+            old_std: old_std.detach(),
+            rows: b * k,
         })
     }
+
+    /// The decoupled KLs `(mean, std)` from the old policy to `actor` at the states.
+    fn kl_of(&self, actor: &GaussianActor) -> Result<(f64, f64)> {
+        let (mean, std) = actor.dist(self.obs)?;
+        let km = scalar(&kl_mean(&self.old_mean, &mean.detach(), &self.old_std)?)?;
+        let ks = scalar(&kl_std(&self.old_std, &std.detach())?)?;
+        Ok((km, ks))
+    }
+}
+
+/// Sizes and values of [`MStep::run`]'s inputs: `b x od` observations matching both policies,
+/// `b * k * act` finite actions and `b * k` non-negative weights whose rows sum to 1.
+fn check_inputs(
+    actor: &GaussianActor,
+    old: &GaussianActor,
+    (b, od): (usize, usize),
+    actions: &[f32],
+    weights: &[f32],
+    k: usize,
+) -> Result<()> {
+    let a = actor.act_dim();
+    if b == 0 || k == 0 {
+        return Err(Error::Input(format!(
+            "M-step needs B >= 1 states and k >= 1 samples, got {b} x {k}"
+        )));
+    }
+    if od != actor.obs_dim() || old.obs_dim() != od || old.act_dim() != a {
+        return Err(Error::Input(format!(
+            "M-step: observations have {od} features; actor expects {} -> {a}, old policy \
+             {} -> {}",
+            actor.obs_dim(),
+            old.obs_dim(),
+            old.act_dim()
+        )));
+    }
+    if actions.len() != b * k * a {
+        return Err(Error::Input(format!(
+            "M-step: {} action values, expected B * k * act = {}",
+            actions.len(),
+            b * k * a
+        )));
+    }
+    if weights.len() != b * k {
+        return Err(Error::Input(format!(
+            "M-step: {} weights, expected B * k = {}",
+            weights.len(),
+            b * k
+        )));
+    }
+    if actions.iter().any(|v| !v.is_finite()) {
+        return Err(Error::Input("M-step: non-finite action".into()));
+    }
+    if weights.iter().any(|w| !w.is_finite() || *w < 0.0) {
+        return Err(Error::Input(
+            "M-step: weights must be finite and non-negative".into(),
+        ));
+    }
+    for (i, row) in weights.chunks(k).enumerate() {
+        let s: f64 = row.iter().map(|&w| w as f64).sum();
+        // f32 softmax rows sum to 1 within a few ulps per entry; 1e-3 catches real mistakes.
+        if (s - 1.0).abs() > 1e-3 {
+            return Err(Error::Input(format!(
+                "M-step: weights of state {i} sum to {s}, not 1"
+            )));
+        }
+    }
+    Ok(())
 }
 
 fn scalar(t: &Tensor) -> Result<f64> {
