@@ -154,14 +154,22 @@ impl TrainJob {
             env: Some(worker::env_spec(probe.as_ref())),
             config_toml: toml::to_string(&self.config)?,
             seed: Some(self.config.seed),
-            get_if_exists: false,
+            get_if_exists: self.attach,
         };
         let what = format!("creating run {:?}", self.name);
-        Ok(client
+        let run = client
             .create_run(req)
             .await
             .map_err(rpc(what))?
-            .into_inner())
+            .into_inner();
+        let env = run.env.as_ref().map(|e| e.name.as_str());
+        if run.algorithm != self.algorithm.name() || env != Some(self.env.as_str()) {
+            return Err(TrainError::Mismatch {
+                name: self.name.clone(),
+                found: format!("{} on {}", run.algorithm, env.unwrap_or("?")),
+            });
+        }
+        Ok(run)
     }
 
     /// Trains on the server at `url` (whose record is `store`) until the run's budget is

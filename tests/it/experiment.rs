@@ -1,0 +1,153 @@
+//! `uspc experiment`: a tiny grid end to end through the real service, overrides reaching the
+//! runs' resolved configs, a rerun that skips finished runs, and a process killed mid-grid
+//! whose rerun finishes the grid with one run per cell.
+
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use crate::common::*;
+use uspc::experiment::{run, CellOutcome, ExperimentSpec, RunnerOptions};
+use uspc::store::{RunStatus, Store};
+
+/// A grid of toy-1d runs small enough for the suite: the networks of `SMALL`.
+fn spec_text(name: &str, steps: u64, seeds: &str) -> String {
+    let small: toml::Table = SMALL.parse().expect("SMALL parses");
+    let mut config = small.clone();
+    // The experiment's own `steps` sets the budget.
+    if let Some(t) = config.get_mut("train").and_then(|t| t.as_table_mut()) {
+        t.remove("steps");
+    }
+    format!(
+        "name = \"{name}\"\nenvs = [\"toy-1d\"]\nalgorithms = [\"td3lag\", \"uspc-td3lag\"]\n\
+         seeds = {seeds}\nsteps = {steps}\n[config]\n{}\n[overrides.L0]\nuspc = {{ lipschitz = 0.0 }}\n",
+        toml::to_string(&config).expect("config as TOML")
+            .replace("[train]", "[config.train]")
+            .replace("[td3]", "[config.td3]")
+            .replace("[uspc]", "[config.uspc]")
+    )
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_tiny_grid_runs_every_cell_and_a_rerun_skips_them() {
+    let app = TestApp::spawn().await;
+    let spec = ExperimentSpec::parse(&spec_text("tiny", 300, "[0, 1]")).unwrap();
+    let opts = RunnerOptions {
+        url: format!("http://{}", app.server.grpc_addr),
+        parallel: 2,
+        log_dir: app.dir.path().join("logs"),
+    };
+    let store = app.server.registry().store().clone();
+    let (_tx, cancel) = tokio::sync::watch::channel(false);
+    let mut last = None;
+    let out = run(
+        &spec,
+        &store,
+        &opts,
+        |g| last = Some(g.clone()),
+        cancel.clone(),
+    )
+    .await
+    .unwrap();
+    assert_eq!(out.cells.len(), 8, "2 algorithms x 2 variants x 2 seeds");
+    for (name, o) in &out.cells {
+        assert_eq!(o, &CellOutcome::Finished, "{name}");
+    }
+    let last = last.expect("progress was reported");
+    assert_eq!((last.ended, last.cells, last.failed), (8, 8, 0));
+    assert_eq!((last.steps_done, last.steps_total), (2400, 2400));
+
+    let e = store.experiment("tiny").await.unwrap();
+    let runs = store.experiment_runs(e.id).await.unwrap();
+    assert_eq!(runs.len(), 8);
+    for r in &runs {
+        let name = &r.run.name;
+        assert_eq!(r.run.status, RunStatus::Stopped, "{name}");
+        assert_eq!(r.run.env_steps, 300, "{name}");
+        assert_eq!(r.run.seed, r.cell.seed, "{name}");
+        assert_eq!(r.run.algorithm, r.cell.algorithm, "{name}");
+        let l = r.run.config["uspc"]["lipschitz"].as_f64().unwrap();
+        let base = uspc_core::config::Config::for_env("toy-1d").uspc.lipschitz;
+        let want = if r.cell.variant == "L0" { 0.0 } else { base };
+        assert_eq!(l, want, "{name}: the override reaches the resolved config");
+        assert_eq!(
+            r.run.config["uspc"]["ensemble_size"], 3,
+            "{name}: [config] applies"
+        );
+    }
+
+    // Again: nothing to do, nothing new.
+    let again = run(&spec, &store, &opts, |_| {}, cancel).await.unwrap();
+    for (name, o) in &again.cells {
+        assert_eq!(o, &CellOutcome::AlreadyFinished, "{name}");
+    }
+    assert_eq!(store.list_runs().await.unwrap().len(), 8);
+    app.shutdown().await;
+}
+
+fn experiment_cmd(dir: &Path, file: &Path) -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_uspc"));
+    c.arg("experiment")
+        .arg(file)
+        .arg("--db")
+        .arg(dir.join("uspc.db"))
+        .arg("--data-dir")
+        .arg(dir.join("data"))
+        .args(["--checkpoint-secs", "1", "--quiet"])
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit());
+    c
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn killed_mid_grid_the_rerun_finishes_every_cell_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("grid.toml");
+    std::fs::write(&file, spec_text("killed", 1500, "[0]")).unwrap();
+    let mut child = experiment_cmd(dir.path(), &file).spawn().unwrap();
+
+    // Kill it once one run has finished and another has begun (bounded: 120 s).
+    let store = loop {
+        if let Ok(s) = Store::open(dir.path().join("uspc.db")).await {
+            break s;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    let mut mid_grid = false;
+    for _ in 0..2400 {
+        let runs = store.list_runs().await.unwrap();
+        let stopped = runs
+            .iter()
+            .filter(|r| r.status == RunStatus::Stopped)
+            .count();
+        let started = runs
+            .iter()
+            .any(|r| r.status == RunStatus::Running && r.env_steps > 0);
+        if stopped >= 1 && started {
+            mid_grid = true;
+            break;
+        }
+        if child.try_wait().unwrap().is_some() {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert!(mid_grid, "the grid was never caught mid-way");
+    child.kill().unwrap();
+    child.wait().unwrap();
+
+    let status = experiment_cmd(dir.path(), &file).status().unwrap();
+    assert!(status.success(), "the rerun finishes: {status}");
+    let e = store.experiment("killed").await.unwrap();
+    let runs = store.experiment_runs(e.id).await.unwrap();
+    assert_eq!(runs.len(), 4, "one run per cell");
+    assert_eq!(
+        store.list_runs().await.unwrap().len(),
+        4,
+        "no cell ran twice"
+    );
+    for r in &runs {
+        assert_eq!(r.run.status, RunStatus::Stopped, "{}", r.run.name);
+        assert_eq!(r.run.env_steps, 1500, "{}", r.run.name);
+    }
+}
