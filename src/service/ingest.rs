@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use tonic::Status;
 use uspc_core::replay::Transition;
-use uspc_core::td3lag::ProblemSpec;
+use uspc_core::ProblemSpec;
 
 use super::run::{EpisodeKey, OpenEpisode, RunShared, ABANDONED_AFTER_EPISODES, MAX_OPEN_EPISODES};
 use crate::proto::TransitionBatch;

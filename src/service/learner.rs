@@ -15,7 +15,7 @@ use tokio::runtime::Handle;
 use tokio::sync::oneshot;
 use uspc_core::agent::Agent;
 use uspc_core::replay::{Batch, ReplayDims};
-use uspc_core::td3lag::UpdateStats;
+use uspc_core::UpdateStats;
 
 use super::run::RunShared;
 use crate::store::{CheckpointMeta, RunStatus, Store};

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use tonic::Status;
 use uspc_core::config::{Algorithm, Config};
 use uspc_core::env::ENV_NAMES;
-use uspc_core::td3lag::ProblemSpec;
+use uspc_core::ProblemSpec;
 
 use crate::proto;
 

@@ -16,7 +16,7 @@ use tokio::sync::Notify;
 use uspc_core::ratelimit::RateLimiter;
 use uspc_core::replay::ReplayBuffer;
 use uspc_core::snapshot::InferenceSnapshot;
-use uspc_core::td3lag::UpdateStats;
+use uspc_core::UpdateStats;
 
 use super::plan::RunPlan;
 use crate::store::RunStatus;

@@ -15,7 +15,7 @@ use rand::{Rng, SeedableRng};
 use uspc_core::agent::Agent;
 use uspc_core::config::{Algorithm, Config};
 use uspc_core::replay::{Batch, ReplayBuffer, ReplayDims, Transition};
-use uspc_core::td3lag::ProblemSpec;
+use uspc_core::ProblemSpec;
 
 struct Shape {
     name: &'static str,

@@ -6,7 +6,9 @@ use crate::cvpo::learner::CvpoLearner;
 use crate::error::Result;
 use crate::replay::{Batch, ReplayBuffer};
 use crate::snapshot::{HeadSnapshot, InferenceSnapshot};
-use crate::td3lag::{Learner, PolicySnapshot, ProblemSpec, Scores, UpdateStats};
+use crate::problem::{ProblemSpec, Scores};
+use crate::stats::UpdateStats;
+use crate::td3lag::{Learner, PolicySnapshot};
 
 /// A learner of either family.
 #[derive(Debug)]

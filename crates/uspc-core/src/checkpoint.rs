@@ -21,7 +21,8 @@ use crate::lagrange::Lagrange;
 use crate::optim::Adam;
 use crate::rng::RngState;
 use crate::surrogate::CostHead;
-use crate::td3lag::{Learner, ProblemSpec};
+use crate::problem::ProblemSpec;
+use crate::td3lag::Learner;
 
 /// Format tag; bumped on incompatible changes.
 pub const FORMAT: &str = "uspc-learner-v1";

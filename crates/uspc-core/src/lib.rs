@@ -9,6 +9,8 @@
 //! - [`ssn`]: anchor sampling and the safe-set-network target of Algorithm 1.
 //! - [`surrogate`]: the pluggable cost surrogate (`critic`, `ucb`, `ssn`).
 //! - [`lagrange`]: the Lagrange multiplier and its Adam update.
+//! - [`problem`]: `ProblemSpec` (the problem a learner is built for) and `Scores`.
+//! - [`stats`]: `UpdateStats`, what one update of either family measured.
 //! - [`td3lag`]: the TD3 / TD3-Lag learner that uses a surrogate.
 //! - [`config`]: every hyperparameter with its documented default; TOML overrides.
 //! - [`checkpoint`]: learner state <-> safetensors + JSON header.
@@ -22,6 +24,8 @@ pub mod nn;
 pub mod rng;
 
 pub use error::{Error, Result};
+pub use problem::{ProblemSpec, Scores};
+pub use stats::UpdateStats;
 pub mod agent;
 pub mod checkpoint;
 pub mod config;
@@ -29,11 +33,13 @@ pub mod cvpo;
 pub mod env;
 pub mod lagrange;
 pub mod optim;
+pub mod problem;
 pub mod ratelimit;
 pub mod replay;
 pub mod runtime;
 pub mod snapshot;
 pub mod ssn;
+pub mod stats;
 pub mod surrogate;
 pub mod td3lag;
 pub mod trainer;

@@ -8,7 +8,8 @@ use crate::error::{Error, Result};
 use crate::nn::ensemble_stats_host;
 use crate::nn::host::HostMlp;
 use crate::surrogate::CostHead;
-use crate::td3lag::{PolicySnapshot, Scores};
+use crate::problem::Scores;
+use crate::td3lag::PolicySnapshot;
 
 /// One constraint's networks as host arrays.
 #[derive(Debug, Clone, PartialEq)]

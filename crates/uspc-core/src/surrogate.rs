@@ -56,19 +56,6 @@ pub struct Ssn {
     pub opt: Adam,
 }
 
-/// Losses and statistics of one head's update.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct HeadStats {
-    /// Sum over members of each member's TD MSE.
-    pub critic_loss: f32,
-    /// SSN regression loss (ssn only).
-    pub ssn_loss: f32,
-    /// Mean S(s_b, a_b) over the batch (ssn only).
-    pub mean_s: f32,
-    /// Algorithm 1 diagnostics (ssn only).
-    pub targets: Option<SsnTargets>,
-}
-
 /// One constraint's surrogate.
 #[derive(Debug)]
 pub struct CostHead {

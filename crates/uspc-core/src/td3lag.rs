@@ -22,92 +22,9 @@ use crate::optim::{Adam, AdamConfig};
 use crate::replay::Batch;
 use crate::rng::{fill_normal, rng_for, CoreRng};
 use crate::ssn::{AnchorSpec, TargetParams};
-use crate::surrogate::{critic_input, CostHead, HeadConfig, HeadStats, SsnScratch};
-
-/// The shape of the problem a learner is built for.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct ProblemSpec {
-    /// Observation width.
-    pub obs_dim: usize,
-    /// Lower action bounds.
-    pub act_low: Vec<f32>,
-    /// Upper action bounds.
-    pub act_high: Vec<f32>,
-    /// Number of constraints C >= 1.
-    pub num_costs: usize,
-    /// Episode length T (for the default h_q).
-    pub episode_len: usize,
-    /// Episode cost limits h, one per constraint.
-    pub cost_limits: Vec<f64>,
-}
-
-impl ProblemSpec {
-    /// Action width.
-    pub fn act_dim(&self) -> usize {
-        self.act_low.len()
-    }
-
-    /// Rejects a batch whose arrays do not match these dimensions.
-    pub fn check_batch(&self, b: &Batch) -> Result<()> {
-        let (od, ad, c, n) = (self.obs_dim, self.act_dim(), self.num_costs, b.size);
-        if n == 0
-            || b.obs.len() != n * od
-            || b.next_obs.len() != n * od
-            || b.act.len() != n * ad
-            || b.reward.len() != n
-            || b.costs.len() != n * c
-            || b.done.len() != n
-        {
-            return Err(Error::Input(
-                "batch does not match the learner's dimensions".into(),
-            ));
-        }
-        Ok(())
-    }
-
-    /// Rejects empty or inconsistent problems.
-    pub fn validate(&self) -> Result<()> {
-        let bad = |m: String| Err(Error::Config(m));
-        if self.obs_dim == 0 || self.obs_dim > 1 << 16 {
-            return bad(format!(
-                "obs_dim must be in 1..=65536, got {}",
-                self.obs_dim
-            ));
-        }
-        if self.act_low.is_empty()
-            || self.act_low.len() != self.act_high.len()
-            || self.act_dim() > 1024
-        {
-            return bad("action bounds must be two equal-length lists of 1..=1024 values".into());
-        }
-        if self
-            .act_low
-            .iter()
-            .zip(&self.act_high)
-            .any(|(l, h)| !(l.is_finite() && h.is_finite() && l < h))
-        {
-            return bad("every action bound must be finite with low < high".into());
-        }
-        if self.num_costs == 0 || self.num_costs > 64 || self.cost_limits.len() != self.num_costs {
-            return bad(format!(
-                "need 1..=64 constraints with one cost limit each, got {} and {}",
-                self.num_costs,
-                self.cost_limits.len()
-            ));
-        }
-        if self
-            .cost_limits
-            .iter()
-            .any(|h| !(h.is_finite() && *h >= 0.0))
-        {
-            return bad("cost limits must be finite and >= 0".into());
-        }
-        if self.episode_len == 0 {
-            return bad("episode length must be at least 1".into());
-        }
-        Ok(())
-    }
-}
+use crate::problem::{MemberValues, ProblemSpec, Scores};
+use crate::stats::{HeadStats, UpdateStats};
+use crate::surrogate::{critic_input, CostHead, HeadConfig, SsnScratch};
 
 /// One [`CostHead`] per constraint for either learner family: `hidden` sizes the critics,
 /// `critic_opt` trains them, `local_sigma` is the fixed local-anchor std (unused by
@@ -167,19 +84,6 @@ pub(crate) fn build_heads(
             CostHead::new(hc, rng, device)
         })
         .collect()
-}
-
-/// What one update measured.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct UpdateStats {
-    /// Reward-critic TD loss (sum over the twins).
-    pub reward_loss: f32,
-    /// Actor loss, when the actor was updated this step.
-    pub actor_loss: Option<f32>,
-    /// Per constraint.
-    pub heads: Vec<HeadStats>,
-    /// Lambdas after the update.
-    pub lambdas: Vec<f64>,
 }
 
 /// A TD3 / TD3-Lag learner.
@@ -491,11 +395,7 @@ impl Learner {
         for (i, head) in self.heads.iter_mut().enumerate() {
             let c = costs.narrow(1, i, 1)?;
             let critic_loss = head.update_critics(&x, &c, &not_done_gamma, &next_x_det)?;
-            let mut hs = HeadStats {
-                critic_loss,
-                ..Default::default()
-            };
-            if let Some((loss, mean_s, t)) = head.update_ssn(
+            let ssn = head.update_ssn(
                 &mut self.rng,
                 &batch.obs,
                 &batch.act,
@@ -503,12 +403,8 @@ impl Learner {
                 None,
                 &x,
                 &mut self.scratch,
-            )? {
-                hs.ssn_loss = loss;
-                hs.mean_s = mean_s;
-                hs.targets = Some(t);
-            }
-            heads.push(hs);
+            )?;
+            heads.push(HeadStats::of_update(critic_loss, ssn));
         }
 
         // 3. Delayed actor and target updates.
@@ -637,24 +533,6 @@ pub(crate) fn score_heads(
             })
         })
         .collect()
-}
-
-/// Per-member values at N rows: `[M][N]`.
-pub type MemberValues = Vec<Vec<f32>>;
-
-/// One constraint's values at N state-action rows.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Scores {
-    /// Ensemble mean (the critic itself for `critic`).
-    pub mean: Vec<f32>,
-    /// Ensemble std (eps for a single critic).
-    pub std: Vec<f32>,
-    /// mean + beta * std.
-    pub ucb: Vec<f32>,
-    /// S(s, a), for `ssn`.
-    pub ssn: Option<Vec<f32>>,
-    /// h_q.
-    pub threshold_q: f32,
 }
 
 /// The actor as host arrays plus the action box: what acting needs, and nothing that a

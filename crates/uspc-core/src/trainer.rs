@@ -16,7 +16,9 @@ use crate::env::{make, Env};
 use crate::error::Result;
 use crate::replay::{Batch, ReplayBuffer, ReplayDims, Transition};
 use crate::rng::{fill_uniform_box, rng_for, CoreRng};
-use crate::td3lag::{PolicySnapshot, ProblemSpec, UpdateStats};
+use crate::problem::ProblemSpec;
+use crate::stats::UpdateStats;
+use crate::td3lag::PolicySnapshot;
 
 const STREAM_EXPLORE: u64 = 3;
 const STREAM_REPLAY: u64 = 4;

@@ -23,8 +23,10 @@ use crate::nn::{obs_act, tensor2, EnsembleMlp, HostMlp};
 use crate::optim::{Adam, AdamConfig};
 use crate::replay::Batch;
 use crate::rng::{rng_for, CoreRng};
-use crate::surrogate::{CostHead, HeadStats, SsnScratch};
-use crate::td3lag::{build_heads, PolicySnapshot, ProblemSpec, Scores, UpdateStats};
+use crate::problem::{ProblemSpec, Scores};
+use crate::stats::{HeadStats, UpdateStats};
+use crate::surrogate::{CostHead, SsnScratch};
+use crate::td3lag::{build_heads, PolicySnapshot};
 
 /// Streams of [`rng_for`] (distinct from TD3's, which use 1 and 2).
 pub(crate) const STREAM_WEIGHTS: u64 = 11;
@@ -270,11 +272,7 @@ impl CvpoLearner {
         for (i, head) in self.heads.iter_mut().enumerate() {
             let c = costs.narrow(1, i, 1)?;
             let critic_loss = head.update_critics(&x, &c, &bootstrap, &next_x)?;
-            let mut hs = HeadStats {
-                critic_loss,
-                ..Default::default()
-            };
-            if let Some((loss, mean_s, t)) = head.update_ssn(
+            let ssn = head.update_ssn(
                 &mut self.rng,
                 &batch.obs,
                 &batch.act,
@@ -282,12 +280,8 @@ impl CvpoLearner {
                 Some(&std_host),
                 &x,
                 &mut self.scratch,
-            )? {
-                hs.ssn_loss = loss;
-                hs.mean_s = mean_s;
-                hs.targets = Some(t);
-            }
-            heads.push(hs);
+            )?;
+            heads.push(HeadStats::of_update(critic_loss, ssn));
         }
 
         // 2. E-step on the old policy's samples.

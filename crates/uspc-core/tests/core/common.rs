@@ -3,7 +3,7 @@
 use rand::{Rng, SeedableRng};
 use uspc_core::config::Config;
 use uspc_core::replay::{Batch, ReplayBuffer, ReplayDims, Transition};
-use uspc_core::td3lag::ProblemSpec;
+use uspc_core::ProblemSpec;
 
 pub fn tiny_config(seed: u64) -> Config {
     let mut c = Config::for_env("point-circle");
