@@ -5,10 +5,10 @@ use crate::config::{Algorithm, Config};
 use crate::cvpo::learner::CvpoLearner;
 use crate::error::Result;
 use crate::replay::{Batch, ReplayBuffer};
-use crate::snapshot::{HeadSnapshot, InferenceSnapshot};
+use crate::snapshot::{HeadSnapshot, InferenceSnapshot, PolicySnapshot};
 use crate::problem::{ProblemSpec, Scores};
 use crate::stats::UpdateStats;
-use crate::td3lag::{Learner, PolicySnapshot};
+use crate::td3lag::Learner;
 
 /// A learner of either family.
 #[derive(Debug)]

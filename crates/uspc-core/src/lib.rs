@@ -25,6 +25,7 @@ pub mod rng;
 
 pub use error::{Error, Result};
 pub use problem::{ProblemSpec, Scores};
+pub use snapshot::{InferenceSnapshot, PolicyHead, PolicySnapshot};
 pub use stats::UpdateStats;
 pub mod agent;
 pub mod checkpoint;

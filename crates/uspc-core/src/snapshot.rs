@@ -2,14 +2,146 @@
 //! (the actor, each constraint's critic ensemble and safe set network), taken from a learner
 //! between updates. A service publishes one after updates and answers queries from it, so a
 //! query never waits for a training step and never sees a half-updated network.
+//!
+//! [`PolicySnapshot`] is its acting half (the trainer holds one on its own): the actor's host
+//! copy, the action box and a [`PolicyHead`] saying how the actor's outputs become actions.
 
 use crate::config::SurrogateKind;
 use crate::error::{Error, Result};
 use crate::nn::ensemble_stats_host;
 use crate::nn::host::HostMlp;
-use crate::surrogate::CostHead;
 use crate::problem::Scores;
-use crate::td3lag::PolicySnapshot;
+use crate::rng::{fill_normal, CoreRng};
+use crate::surrogate::CostHead;
+
+/// Lower clamp of a Gaussian policy's raw log-std (std >= `half * e^-5`, about 0.7% of the
+/// half-width). CVPO's actor (`algo::cvpo::gaussian`) trains under the same clamp.
+pub const LOG_STD_MIN: f32 = -5.0;
+/// Upper clamp of a Gaussian policy's raw log-std (std <= `half * e`).
+pub const LOG_STD_MAX: f32 = 1.0;
+
+/// How a policy network's outputs become actions. With `mid = (low + high) / 2` and
+/// `half = (high - low) / 2` per action dimension, the mean action is always
+/// `mid + half * tanh(raw_mean)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PolicyHead {
+    /// `act` outputs, the pre-tanh means (TD3). Exploration adds `N(0, (sigma * half)^2)`.
+    Deterministic,
+    /// `2 * act` outputs, pre-tanh means then raw log-stds (CVPO). Exploration samples
+    /// `mean + half * exp(clamp(raw_log_std, log_std_min, log_std_max)) * N(0, 1)`.
+    Gaussian {
+        /// Lower clamp of the raw log-std.
+        log_std_min: f32,
+        /// Upper clamp of the raw log-std.
+        log_std_max: f32,
+    },
+}
+
+impl PolicyHead {
+    /// Network outputs per observation for `act_dim` action dimensions.
+    pub fn outputs(self, act_dim: usize) -> usize {
+        match self {
+            PolicyHead::Deterministic => act_dim,
+            PolicyHead::Gaussian { .. } => 2 * act_dim,
+        }
+    }
+}
+
+/// The actor as host arrays plus the action box: what acting needs, and nothing that a
+/// training step could be holding.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicySnapshot {
+    /// The actor network, with `head.outputs(act_dim)` outputs.
+    pub net: HostMlp,
+    /// How `net`'s outputs become actions.
+    pub head: PolicyHead,
+    /// Lower action bounds.
+    pub low: Vec<f32>,
+    /// Upper action bounds.
+    pub high: Vec<f32>,
+}
+
+impl PolicySnapshot {
+    fn dims(&self, obs: &[f32]) -> Result<(usize, usize, usize)> {
+        let (din, d) = (self.net.din(), self.low.len());
+        let width = self.net.dout();
+        if din == 0 || obs.len() % din != 0 || width != self.head.outputs(d) {
+            return Err(Error::Input(
+                "act: observation batch does not match the policy".into(),
+            ));
+        }
+        Ok((obs.len() / din, d, width))
+    }
+
+    /// Whether the policy is a Gaussian with its own std (CVPO) rather than deterministic.
+    pub fn is_stochastic(&self) -> bool {
+        matches!(self.head, PolicyHead::Gaussian { .. })
+    }
+
+    /// Raw network outputs, `[N, width]`.
+    fn raw(&self, obs: &[f32]) -> Result<(Vec<f32>, usize, usize, usize)> {
+        let (n, d, width) = self.dims(obs)?;
+        let mut raw = vec![0f32; n * width];
+        self.net.forward(obs, n, &mut raw)?;
+        Ok((raw, n, d, width))
+    }
+
+    /// Deterministic actions (the policy mean) for `[N, obs]` observations into `out`
+    /// (`[N, act]`).
+    pub fn act(&self, obs: &[f32], out: &mut [f32]) -> Result<()> {
+        let (raw, n, d, width) = self.raw(obs)?;
+        if out.len() != n * d {
+            return Err(Error::Input("act: output buffer has the wrong size".into()));
+        }
+        for i in 0..n {
+            for j in 0..d {
+                let (l, h) = (self.low[j], self.high[j]);
+                out[i * d + j] = (l + h) / 2.0 + (h - l) / 2.0 * raw[i * width + j].tanh();
+            }
+        }
+        Ok(())
+    }
+
+    /// Exploration actions: a Gaussian policy samples its own distribution; a deterministic
+    /// one adds N(0, (sigma * half range)^2). Clipped to the box.
+    pub fn explore(
+        &self,
+        obs: &[f32],
+        sigma: f32,
+        rng: &mut CoreRng,
+        out: &mut [f32],
+    ) -> Result<()> {
+        let (raw, n, d, width) = self.raw(obs)?;
+        if out.len() != n * d {
+            return Err(Error::Input(
+                "explore: output buffer has the wrong size".into(),
+            ));
+        }
+        let mut noise = vec![0f32; n * d];
+        fill_normal(rng, &mut noise);
+        for i in 0..n {
+            for j in 0..d {
+                let (l, h) = (self.low[j], self.high[j]);
+                let mean = (l + h) / 2.0 + (h - l) / 2.0 * raw[i * width + j].tanh();
+                let z = noise[i * d + j];
+                let a = match self.head {
+                    PolicyHead::Gaussian {
+                        log_std_min,
+                        log_std_max,
+                    } => {
+                        let ls = raw[i * width + d + j].clamp(log_std_min, log_std_max);
+                        mean + (h - l) / 2.0 * ls.exp() * z
+                    }
+                    // Same arithmetic as before Gaussian policies existed: runs stay comparable.
+                    PolicyHead::Deterministic => mean + z * sigma * (h - l) / 2.0,
+                };
+                out[i * d + j] = a.clamp(l, h);
+            }
+        }
+        Ok(())
+    }
+}
+
 
 /// One constraint's networks as host arrays.
 #[derive(Debug, Clone, PartialEq)]

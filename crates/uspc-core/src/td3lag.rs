@@ -17,10 +17,11 @@ use candle_core::{Device, Tensor};
 use crate::config::{Algorithm, Config, SurrogateKind};
 use crate::error::{Error, Result};
 use crate::lagrange::Lagrange;
-use crate::nn::{tensor2, EnsembleMlp, HostMlp, Mlp};
+use crate::nn::{tensor2, EnsembleMlp, Mlp};
 use crate::optim::{Adam, AdamConfig};
 use crate::replay::Batch;
 use crate::rng::{fill_normal, rng_for, CoreRng};
+use crate::snapshot::{PolicyHead, PolicySnapshot};
 use crate::ssn::{AnchorSpec, TargetParams};
 use crate::problem::{MemberValues, ProblemSpec, Scores};
 use crate::stats::{HeadStats, UpdateStats};
@@ -278,6 +279,7 @@ impl Learner {
     pub fn policy_snapshot(&self) -> Result<PolicySnapshot> {
         Ok(PolicySnapshot {
             net: self.actor.to_host()?,
+            head: PolicyHead::Deterministic,
             low: self.spec.act_low.clone(),
             high: self.spec.act_high.clone(),
         })
@@ -533,99 +535,4 @@ pub(crate) fn score_heads(
             })
         })
         .collect()
-}
-
-/// The actor as host arrays plus the action box: what acting needs, and nothing that a
-/// training step could be holding.
-///
-/// A deterministic actor (TD3) outputs `act` pre-tanh means; a Gaussian actor (CVPO) outputs
-/// `2 * act` values, pre-tanh means then raw log-stds (see `cvpo::gaussian`).
-#[derive(Debug, Clone, PartialEq)]
-pub struct PolicySnapshot {
-    /// The actor network.
-    pub net: HostMlp,
-    /// Lower action bounds.
-    pub low: Vec<f32>,
-    /// Upper action bounds.
-    pub high: Vec<f32>,
-}
-
-impl PolicySnapshot {
-    fn dims(&self, obs: &[f32]) -> Result<(usize, usize, usize)> {
-        let (din, d) = (self.net.din(), self.low.len());
-        let width = self.net.dout();
-        if din == 0 || obs.len() % din != 0 || !(width == d || width == 2 * d) {
-            return Err(Error::Input(
-                "act: observation batch does not match the policy".into(),
-            ));
-        }
-        Ok((obs.len() / din, d, width))
-    }
-
-    /// Whether the policy is a Gaussian with its own std (CVPO) rather than deterministic.
-    pub fn is_stochastic(&self) -> bool {
-        self.net.dout() == 2 * self.low.len()
-    }
-
-    /// Raw network outputs, `[N, width]`.
-    fn raw(&self, obs: &[f32]) -> Result<(Vec<f32>, usize, usize, usize)> {
-        let (n, d, width) = self.dims(obs)?;
-        let mut raw = vec![0f32; n * width];
-        self.net.forward(obs, n, &mut raw)?;
-        Ok((raw, n, d, width))
-    }
-
-    /// Deterministic actions (the policy mean) for `[N, obs]` observations into `out`
-    /// (`[N, act]`).
-    pub fn act(&self, obs: &[f32], out: &mut [f32]) -> Result<()> {
-        let (raw, n, d, width) = self.raw(obs)?;
-        if out.len() != n * d {
-            return Err(Error::Input("act: output buffer has the wrong size".into()));
-        }
-        for i in 0..n {
-            for j in 0..d {
-                let (l, h) = (self.low[j], self.high[j]);
-                out[i * d + j] = (l + h) / 2.0 + (h - l) / 2.0 * raw[i * width + j].tanh();
-            }
-        }
-        Ok(())
-    }
-
-    /// Exploration actions: a Gaussian policy samples its own distribution; a deterministic
-    /// one adds N(0, (sigma * half range)^2). Clipped to the box.
-    pub fn explore(
-        &self,
-        obs: &[f32],
-        sigma: f32,
-        rng: &mut CoreRng,
-        out: &mut [f32],
-    ) -> Result<()> {
-        let (raw, n, d, width) = self.raw(obs)?;
-        if out.len() != n * d {
-            return Err(Error::Input(
-                "explore: output buffer has the wrong size".into(),
-            ));
-        }
-        let mut noise = vec![0f32; n * d];
-        fill_normal(rng, &mut noise);
-        for i in 0..n {
-            for j in 0..d {
-                let (l, h) = (self.low[j], self.high[j]);
-                let mean = (l + h) / 2.0 + (h - l) / 2.0 * raw[i * width + j].tanh();
-                let z = noise[i * d + j];
-                let a = if width == 2 * d {
-                    let ls = raw[i * width + d + j].clamp(
-                        crate::cvpo::gaussian::LOG_STD_MIN,
-                        crate::cvpo::gaussian::LOG_STD_MAX,
-                    );
-                    mean + (h - l) / 2.0 * ls.exp() * z
-                } else {
-                    // Same arithmetic as before Gaussian policies existed: runs stay comparable.
-                    mean + z * sigma * (h - l) / 2.0
-                };
-                out[i * d + j] = a.clamp(l, h);
-            }
-        }
-        Ok(())
-    }
 }

@@ -18,7 +18,7 @@ use crate::replay::{Batch, ReplayBuffer, ReplayDims, Transition};
 use crate::rng::{fill_uniform_box, rng_for, CoreRng};
 use crate::problem::ProblemSpec;
 use crate::stats::UpdateStats;
-use crate::td3lag::PolicySnapshot;
+use crate::snapshot::PolicySnapshot;
 
 const STREAM_EXPLORE: u64 = 3;
 const STREAM_REPLAY: u64 = 4;

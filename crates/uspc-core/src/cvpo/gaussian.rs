@@ -22,11 +22,8 @@ use candle_core::{Device, Tensor, Var};
 use crate::error::{Error, Result};
 use crate::nn::{tensor2, Mlp, NamedVar};
 use crate::rng::{fill_normal, CoreRng};
+use crate::snapshot::{PolicyHead, LOG_STD_MAX, LOG_STD_MIN};
 
-/// Lower clamp of the raw log-std (std >= `half * e^-5`, about 0.7% of the half-width).
-pub const LOG_STD_MIN: f32 = -5.0;
-/// Upper clamp of the raw log-std (std <= `half * e`).
-pub const LOG_STD_MAX: f32 = 1.0;
 
 /// `0.5 * ln(2 pi)`, the per-dimension constant of a Gaussian log-density.
 const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
@@ -42,6 +39,12 @@ pub struct GaussianActor {
 }
 
 impl GaussianActor {
+    /// How a [`crate::snapshot::PolicySnapshot`] of this actor reads its `2 * act` outputs.
+    pub const HEAD: PolicyHead = PolicyHead::Gaussian {
+        log_std_min: LOG_STD_MIN,
+        log_std_max: LOG_STD_MAX,
+    };
+
     /// An actor for `obs_dim` observations with hidden layers `hidden`, acting in the box
     /// `[low, high]` (one bound per action dimension, `low < high`, all finite).
     pub fn new(

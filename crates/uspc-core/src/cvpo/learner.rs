@@ -26,7 +26,8 @@ use crate::rng::{rng_for, CoreRng};
 use crate::problem::{ProblemSpec, Scores};
 use crate::stats::{HeadStats, UpdateStats};
 use crate::surrogate::{CostHead, SsnScratch};
-use crate::td3lag::{build_heads, PolicySnapshot};
+use crate::snapshot::PolicySnapshot;
+use crate::td3lag::build_heads;
 
 /// Streams of [`rng_for`] (distinct from TD3's, which use 1 and 2).
 pub(crate) const STREAM_WEIGHTS: u64 = 11;
@@ -205,6 +206,7 @@ impl CvpoLearner {
     pub fn policy_snapshot(&self) -> Result<PolicySnapshot> {
         Ok(PolicySnapshot {
             net: self.actor.net.to_host()?,
+            head: GaussianActor::HEAD,
             low: self.spec.act_low.clone(),
             high: self.spec.act_high.clone(),
         })
