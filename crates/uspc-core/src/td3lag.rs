@@ -22,70 +22,9 @@ use crate::optim::{Adam, AdamConfig};
 use crate::replay::Batch;
 use crate::rng::{fill_normal, rng_for, CoreRng};
 use crate::snapshot::{PolicyHead, PolicySnapshot};
-use crate::ssn::{AnchorSpec, TargetParams};
 use crate::problem::{MemberValues, ProblemSpec, Scores};
 use crate::stats::{HeadStats, UpdateStats};
-use crate::surrogate::{critic_input, CostHead, HeadConfig, SsnScratch};
-
-/// One [`CostHead`] per constraint for either learner family: `hidden` sizes the critics,
-/// `critic_opt` trains them, `local_sigma` is the fixed local-anchor std (unused by
-/// stochastic policies, whose anchors use their own std).
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn build_heads(
-    kind: SurrogateKind,
-    cfg: &Config,
-    spec: &ProblemSpec,
-    hidden: &[usize],
-    critic_opt: AdamConfig,
-    local_sigma: Vec<f32>,
-    rng: &mut CoreRng,
-    device: &Device,
-) -> Result<Vec<CostHead>> {
-    let input = spec.obs_dim + spec.act_dim();
-    let sizes = |hidden: &[usize]| {
-        let mut s = vec![input];
-        s.extend_from_slice(hidden);
-        s.push(1);
-        s
-    };
-    let h_q = cfg.thresholds_q(&spec.cost_limits, spec.episode_len)?;
-    let u = &cfg.uspc;
-    let ssn_opt = AdamConfig {
-        lr: u.ssn_lr,
-        ..critic_opt
-    };
-    (0..spec.num_costs)
-        .map(|i| {
-            let hc = HeadConfig {
-                kind,
-                members: if kind == SurrogateKind::Critic {
-                    1
-                } else {
-                    u.ensemble_size
-                },
-                critic_sizes: sizes(hidden),
-                ssn_sizes: sizes(&u.ssn_hidden),
-                critic_opt,
-                ssn_opt,
-                target: TargetParams {
-                    h_q: h_q[i] as f32,
-                    lipschitz: u.lipschitz as f32,
-                    beta: u.beta as f32,
-                    eps: u.std_eps as f32,
-                },
-                anchors: AnchorSpec {
-                    low: spec.act_low.clone(),
-                    high: spec.act_high.clone(),
-                    local_sigma: local_sigma.clone(),
-                    k_loc: u.k_loc,
-                    k_glob: u.k_glob,
-                },
-                ssn_alpha: u.ssn_alpha,
-            };
-            CostHead::new(hc, rng, device)
-        })
-        .collect()
-}
+use crate::surrogate::{build_heads, critic_input, score_heads, CostHead, SsnScratch};
 
 /// A TD3 / TD3-Lag learner.
 #[derive(Debug)]
@@ -498,41 +437,4 @@ impl Learner {
     pub fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
         score_heads(&self.heads, &self.spec, &self.device, obs, act)
     }
-}
-
-/// Ensemble member outputs, UCB and (for `ssn`) S of every head at `[N]` state-action rows.
-pub(crate) fn score_heads(
-    heads: &[CostHead],
-    spec: &ProblemSpec,
-    device: &Device,
-    obs: &[f32],
-    act: &[f32],
-) -> Result<Vec<Scores>> {
-    let (od, ad) = (spec.obs_dim, spec.act_dim());
-    if obs.len() % od != 0 || act.len() != obs.len() / od * ad || obs.is_empty() {
-        return Err(Error::Input(
-            "score: obs and actions must be [N, obs_dim] and [N, act_dim]".into(),
-        ));
-    }
-    let n = obs.len() / od;
-    let x = critic_input(&tensor2(obs, n, od, device)?, &tensor2(act, n, ad, device)?)?;
-    heads
-        .iter()
-        .map(|h| {
-            let q = h.members(&x)?;
-            let (mean, std, ucb) =
-                crate::nn::ensemble_stats(&q, h.cfg.target.beta as f64, h.cfg.target.eps as f64)?;
-            let ssn = match &h.ssn {
-                Some(s) => Some(s.net.forward(&x)?.flatten_all()?.to_vec1()?),
-                None => None,
-            };
-            Ok(Scores {
-                mean: mean.flatten_all()?.to_vec1()?,
-                std: std.flatten_all()?.to_vec1()?,
-                ucb: ucb.flatten_all()?.to_vec1()?,
-                ssn,
-                threshold_q: h.cfg.target.h_q,
-            })
-        })
-        .collect()
 }

@@ -25,9 +25,8 @@ use crate::replay::Batch;
 use crate::rng::{rng_for, CoreRng};
 use crate::problem::{ProblemSpec, Scores};
 use crate::stats::{HeadStats, UpdateStats};
-use crate::surrogate::{CostHead, SsnScratch};
+use crate::surrogate::{build_heads, score_heads, CostHead, SsnScratch};
 use crate::snapshot::PolicySnapshot;
-use crate::td3lag::build_heads;
 
 /// Streams of [`rng_for`] (distinct from TD3's, which use 1 and 2).
 pub(crate) const STREAM_WEIGHTS: u64 = 11;
@@ -214,7 +213,7 @@ impl CvpoLearner {
 
     /// Safety-query values, as [`crate::td3lag::Learner::score`].
     pub fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
-        crate::td3lag::score_heads(&self.heads, &self.spec, &self.device, obs, act)
+        score_heads(&self.heads, &self.spec, &self.device, obs, act)
     }
 
     fn check_batch(&self, b: &Batch) -> Result<()> {
