@@ -2,7 +2,7 @@
 //! service): TD3 / TD3-Lag variants or CVPO variants.
 
 use crate::config::{Algorithm, Config};
-use crate::cvpo::learner::CvpoLearner;
+use crate::algo::cvpo::learner::CvpoLearner;
 use crate::error::Result;
 use crate::replay::{Batch, ReplayBuffer};
 use crate::snapshot::{HeadSnapshot, InferenceSnapshot, PolicySnapshot};

@@ -14,8 +14,8 @@ use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{Algorithm, Config};
-use crate::cvpo::learner::CvpoLearner;
-use crate::cvpo::mstep::MStep;
+use crate::algo::cvpo::learner::CvpoLearner;
+use crate::algo::cvpo::mstep::MStep;
 use crate::error::{Error, Result};
 use crate::lagrange::Lagrange;
 use crate::optim::Adam;

@@ -12,6 +12,7 @@
 //! - [`problem`]: `ProblemSpec` (the problem a learner is built for) and `Scores`.
 //! - [`stats`]: `UpdateStats`, what one update of either family measured.
 //! - [`td3lag`]: the TD3 / TD3-Lag learner that uses a surrogate.
+//! - [`algo`]: the learner families; [`algo::cvpo`] is CVPO and its variants.
 //! - [`config`]: every hyperparameter with its documented default; TOML overrides.
 //! - [`checkpoint`]: learner state <-> safetensors + JSON header.
 //! - [`replay`]: struct-of-arrays replay buffer.
@@ -28,9 +29,9 @@ pub use problem::{ProblemSpec, Scores};
 pub use snapshot::{InferenceSnapshot, PolicyHead, PolicySnapshot};
 pub use stats::UpdateStats;
 pub mod agent;
+pub mod algo;
 pub mod checkpoint;
 pub mod config;
-pub mod cvpo;
 pub mod env;
 pub mod lagrange;
 pub mod optim;

@@ -38,7 +38,7 @@
 
 use candle_core::{Device, Tensor};
 
-use crate::cvpo::gaussian::{kl_mean, kl_std, log_prob, GaussianActor};
+use crate::algo::cvpo::gaussian::{kl_mean, kl_std, log_prob, GaussianActor};
 use crate::error::{Error, Result};
 use crate::optim::Adam;
 

@@ -1,0 +1,3 @@
+//! The learner families: [`cvpo`] (CVPO and its UCB / USPC variants).
+
+pub mod cvpo;
