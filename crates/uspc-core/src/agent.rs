@@ -8,7 +8,7 @@ use crate::replay::{Batch, ReplayBuffer};
 use crate::snapshot::{HeadSnapshot, InferenceSnapshot, PolicySnapshot};
 use crate::problem::{ProblemSpec, Scores};
 use crate::stats::UpdateStats;
-use crate::td3lag::Learner;
+use crate::algo::td3lag::Learner;
 
 /// A learner of either family.
 #[derive(Debug)]

@@ -22,7 +22,7 @@ use crate::optim::Adam;
 use crate::rng::RngState;
 use crate::surrogate::CostHead;
 use crate::problem::ProblemSpec;
-use crate::td3lag::Learner;
+use crate::algo::td3lag::Learner;
 
 /// Format tag; bumped on incompatible changes.
 pub const FORMAT: &str = "uspc-learner-v1";

@@ -11,8 +11,8 @@
 //! - [`lagrange`]: the Lagrange multiplier and its Adam update.
 //! - [`problem`]: `ProblemSpec` (the problem a learner is built for) and `Scores`.
 //! - [`stats`]: `UpdateStats`, what one update of either family measured.
-//! - [`td3lag`]: the TD3 / TD3-Lag learner that uses a surrogate.
-//! - [`algo`]: the learner families; [`algo::cvpo`] is CVPO and its variants.
+//! - [`algo`]: the learner families: [`algo::td3lag`] (TD3 / TD3-Lag over a surrogate) and
+//!   [`algo::cvpo`] (CVPO and its variants).
 //! - [`config`]: every hyperparameter with its documented default; TOML overrides.
 //! - [`checkpoint`]: learner state <-> safetensors + JSON header.
 //! - [`replay`]: struct-of-arrays replay buffer.
@@ -43,5 +43,4 @@ pub mod snapshot;
 pub mod ssn;
 pub mod stats;
 pub mod surrogate;
-pub mod td3lag;
 pub mod trainer;

@@ -2,7 +2,7 @@
 
 use uspc_core::config::Algorithm;
 use uspc_core::replay::Batch;
-use uspc_core::td3lag::Learner;
+use uspc_core::algo::td3lag::Learner;
 
 use crate::common::{batches, filled_buffer, tiny_config, tiny_spec};
 

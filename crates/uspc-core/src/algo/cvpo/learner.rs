@@ -211,7 +211,7 @@ impl CvpoLearner {
         })
     }
 
-    /// Safety-query values, as [`crate::td3lag::Learner::score`].
+    /// Safety-query values, as [`crate::algo::td3lag::Learner::score`].
     pub fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
         score_heads(&self.heads, &self.spec, &self.device, obs, act)
     }
