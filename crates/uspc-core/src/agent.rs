@@ -1,31 +1,24 @@
-//! [`Agent`]: any learner the core offers, behind one interface for the training loop (and the
-//! service): TD3 / TD3-Lag variants or CVPO variants.
+//! [`Agent`]: a learner of either family, picked by the algorithm, for the training loop (and
+//! the service): TD3 / TD3-Lag variants or CVPO variants. Everything else goes through the
+//! [`Learner`] trait: an `Agent` derefs to `dyn Learner`.
 
-use crate::config::{Algorithm, Config};
+use std::ops::{Deref, DerefMut};
+
 use crate::algo::cvpo::learner::CvpoLearner;
+use crate::algo::td3lag::Td3Learner;
+use crate::algo::Learner;
+use crate::config::{Algorithm, Config};
 use crate::error::Result;
-use crate::replay::{Batch, ReplayBuffer};
-use crate::snapshot::{HeadSnapshot, InferenceSnapshot, PolicySnapshot};
-use crate::problem::{ProblemSpec, Scores};
-use crate::stats::UpdateStats;
-use crate::algo::td3lag::Learner;
+use crate::problem::ProblemSpec;
 
-/// A learner of either family.
+/// A learner of either family. Derefs to [`Learner`], so `agent.update(&batch)` and the other
+/// trait methods work on it directly, without importing the trait.
 #[derive(Debug)]
 pub enum Agent {
     /// `td3`, `td3lag`, `ucb-td3lag`, `uspc-td3lag`.
-    Td3(Box<Learner>),
+    Td3(Box<Td3Learner>),
     /// `cvpo`, `ucb-cvpo`, `uspc-cvpo`.
     Cvpo(Box<CvpoLearner>),
-}
-
-macro_rules! both {
-    ($self:ident, $l:ident => $e:expr) => {
-        match $self {
-            Agent::Td3($l) => $e,
-            Agent::Cvpo($l) => $e,
-        }
-    };
 }
 
 impl Agent {
@@ -34,88 +27,8 @@ impl Agent {
         Ok(if algo.is_cvpo() {
             Agent::Cvpo(Box::new(CvpoLearner::new(algo, cfg, spec)?))
         } else {
-            Agent::Td3(Box::new(Learner::new(algo, cfg, spec)?))
+            Agent::Td3(Box::new(Td3Learner::new(algo, cfg, spec)?))
         })
-    }
-
-    /// The algorithm.
-    pub fn algorithm(&self) -> Algorithm {
-        both!(self, l => l.algorithm())
-    }
-
-    /// Hyperparameters.
-    pub fn config(&self) -> &Config {
-        both!(self, l => l.config())
-    }
-
-    /// Problem shape.
-    pub fn spec(&self) -> &ProblemSpec {
-        both!(self, l => l.spec())
-    }
-
-    /// Gradient updates done.
-    pub fn updates(&self) -> u64 {
-        both!(self, l => l.updates())
-    }
-
-    /// Current multipliers (Lagrange for TD3-Lag, the E-step dual's for CVPO).
-    pub fn lambdas(&self) -> Vec<f64> {
-        both!(self, l => l.lambdas())
-    }
-
-    /// A finished episode's cost returns.
-    pub fn record_episode_costs(&mut self, costs: &[f64]) -> Result<()> {
-        both!(self, l => l.record_episode_costs(costs))
-    }
-
-    /// Draws this learner's kind of batch (n-step for CVPO) from `buffer`.
-    pub fn sample(&self, buffer: &mut ReplayBuffer, batch: &mut Batch) -> Result<()> {
-        match self {
-            Agent::Td3(_) => buffer.sample_into(batch),
-            Agent::Cvpo(l) => {
-                let c = l.config();
-                buffer.sample_nstep_into(batch, c.cvpo.n_step, c.td3.gamma as f32)
-            }
-        }
-    }
-
-    /// One update.
-    pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
-        both!(self, l => l.update(batch))
-    }
-
-    /// The policy for acting.
-    pub fn policy_snapshot(&self) -> Result<PolicySnapshot> {
-        both!(self, l => l.policy_snapshot())
-    }
-
-    /// A gradient-free copy of the actor and every head, stamped with the update count.
-    pub fn inference_snapshot(&self) -> Result<InferenceSnapshot> {
-        let heads = both!(self, l => l.heads())
-            .iter()
-            .map(HeadSnapshot::of)
-            .collect::<Result<Vec<_>>>()?;
-        Ok(InferenceSnapshot {
-            version: self.updates(),
-            obs_dim: self.spec().obs_dim,
-            policy: self.policy_snapshot()?,
-            heads,
-        })
-    }
-
-    /// Safety-query values at state-action rows.
-    pub fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
-        both!(self, l => l.score(obs, act))
-    }
-
-    /// FLOPs of the anchor path (and, for TD3, estimated training passes).
-    pub fn flops(&self) -> u64 {
-        both!(self, l => l.flops())
-    }
-
-    /// The complete learner state.
-    pub fn to_checkpoint(&self) -> Result<Vec<u8>> {
-        both!(self, l => l.to_checkpoint())
     }
 
     /// Restores either family, by the algorithm named in the checkpoint.
@@ -124,7 +37,27 @@ impl Agent {
         Ok(if algo.is_cvpo() {
             Agent::Cvpo(Box::new(CvpoLearner::from_checkpoint(bytes)?))
         } else {
-            Agent::Td3(Box::new(Learner::from_checkpoint(bytes)?))
+            Agent::Td3(Box::new(Td3Learner::from_checkpoint(bytes)?))
         })
+    }
+}
+
+impl Deref for Agent {
+    type Target = dyn Learner;
+
+    fn deref(&self) -> &Self::Target {
+        match self {
+            Agent::Td3(l) => l.as_ref(),
+            Agent::Cvpo(l) => l.as_ref(),
+        }
+    }
+}
+
+impl DerefMut for Agent {
+    fn deref_mut(&mut self) -> &mut Self::Target {
+        match self {
+            Agent::Td3(l) => l.as_mut(),
+            Agent::Cvpo(l) => l.as_mut(),
+        }
     }
 }

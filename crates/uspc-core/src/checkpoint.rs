@@ -13,16 +13,17 @@ use candle_core::{Device, Tensor, Var};
 use safetensors::tensor::{Dtype, SafeTensors, TensorView};
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Algorithm, Config};
 use crate::algo::cvpo::learner::CvpoLearner;
 use crate::algo::cvpo::mstep::MStep;
+use crate::algo::td3lag::Td3Learner;
+use crate::config::{Algorithm, Config};
 use crate::error::{Error, Result};
 use crate::lagrange::Lagrange;
+use crate::nn::{EnsembleMlp, Mlp};
 use crate::optim::Adam;
+use crate::problem::ProblemSpec;
 use crate::rng::RngState;
 use crate::surrogate::CostHead;
-use crate::problem::ProblemSpec;
-use crate::algo::td3lag::Learner;
 
 /// Format tag; bumped on incompatible changes.
 pub const FORMAT: &str = "uspc-learner-v1";
@@ -156,37 +157,132 @@ fn restore(
     Ok(())
 }
 
-/// Every cost head's parameters, named `cost{i}.*`.
-fn head_params(heads: &[CostHead]) -> Vec<(String, &Var)> {
-    heads
-        .iter()
-        .enumerate()
-        .flat_map(|(i, h)| h.named_vars(&format!("cost{i}")))
-        .collect()
+/// The networks and optimizers both learner families save, borrowed from one learner.
+struct Parts<'a> {
+    /// The actor network (a Gaussian actor's `net`).
+    actor: &'a Mlp,
+    /// The second actor and its name: TD3's `actor_target`, CVPO's `actor_old`.
+    actor_copy: (&'static str, &'a Mlp),
+    reward: &'a EnsembleMlp,
+    reward_target: &'a EnsembleMlp,
+    heads: &'a [CostHead],
+    actor_opt: &'a Adam,
+    reward_opt: &'a Adam,
 }
 
-/// Every cost head's optimizers, named `opt.cost{i}.critics` / `.ssn`.
-fn head_optimizers(heads: &[CostHead]) -> Vec<(String, &Adam)> {
-    let mut v = Vec::new();
-    for (i, h) in heads.iter().enumerate() {
-        v.push((format!("opt.cost{i}.critics"), &h.critic_opt));
-        if let Some(s) = &h.ssn {
-            v.push((format!("opt.cost{i}.ssn"), &s.opt));
-        }
-    }
-    v
+/// The optimizers of [`Parts`], mutable, for restoring.
+struct OptimizersMut<'a> {
+    actor_opt: &'a mut Adam,
+    reward_opt: &'a mut Adam,
+    heads: &'a mut [CostHead],
 }
 
-/// [`head_optimizers`], mutable, for restoring.
-fn head_optimizers_mut(heads: &mut [CostHead]) -> Vec<(String, &mut Adam)> {
-    let mut v = Vec::new();
-    for (i, h) in heads.iter_mut().enumerate() {
-        v.push((format!("opt.cost{i}.critics"), &mut h.critic_opt));
-        if let Some(s) = h.ssn.as_mut() {
-            v.push((format!("opt.cost{i}.ssn"), &mut s.opt));
+/// A learner whose tensors [`Parts`] names; one implementation of the tensor and optimizer
+/// names for both families.
+trait Checkpointed {
+    /// Borrows what is saved.
+    fn parts(&self) -> Parts<'_>;
+
+    /// Borrows the optimizers mutably.
+    fn optimizer_parts(&mut self) -> OptimizersMut<'_>;
+
+    /// Every parameter: `actor.*`, the second actor, `reward.*`, `reward_target.*` and the
+    /// cost heads as `cost{i}.*`.
+    fn named_params(&self) -> Vec<(String, &Var)> {
+        let p = self.parts();
+        let mut v = p.actor.named_vars("actor");
+        v.extend(p.actor_copy.1.named_vars(p.actor_copy.0));
+        v.extend(p.reward.named_vars("reward"));
+        v.extend(p.reward_target.named_vars("reward_target"));
+        v.extend(
+            p.heads
+                .iter()
+                .enumerate()
+                .flat_map(|(i, h)| h.named_vars(&format!("cost{i}"))),
+        );
+        v
+    }
+
+    /// Every optimizer: `opt.actor`, `opt.reward`, and per head `opt.cost{i}.critics` and
+    /// (for `ssn`) `opt.cost{i}.ssn`.
+    fn optimizers(&self) -> Vec<(String, &Adam)> {
+        let p = self.parts();
+        let mut v = vec![
+            ("opt.actor".to_string(), p.actor_opt),
+            ("opt.reward".to_string(), p.reward_opt),
+        ];
+        for (i, h) in p.heads.iter().enumerate() {
+            v.push((format!("opt.cost{i}.critics"), &h.critic_opt));
+            if let Some(s) = &h.ssn {
+                v.push((format!("opt.cost{i}.ssn"), &s.opt));
+            }
+        }
+        v
+    }
+
+    /// [`Checkpointed::optimizers`], mutable, for restoring.
+    fn optimizers_mut(&mut self) -> Vec<(String, &mut Adam)> {
+        let OptimizersMut {
+            actor_opt,
+            reward_opt,
+            heads,
+        } = self.optimizer_parts();
+        let mut v = vec![
+            ("opt.actor".to_string(), actor_opt),
+            ("opt.reward".to_string(), reward_opt),
+        ];
+        for (i, h) in heads.iter_mut().enumerate() {
+            v.push((format!("opt.cost{i}.critics"), &mut h.critic_opt));
+            if let Some(s) = h.ssn.as_mut() {
+                v.push((format!("opt.cost{i}.ssn"), &mut s.opt));
+            }
+        }
+        v
+    }
+}
+
+impl Checkpointed for Td3Learner {
+    fn parts(&self) -> Parts<'_> {
+        Parts {
+            actor: &self.actor,
+            actor_copy: ("actor_target", &self.actor_target),
+            reward: &self.reward,
+            reward_target: &self.reward_target,
+            heads: &self.heads,
+            actor_opt: &self.actor_opt,
+            reward_opt: &self.reward_opt,
         }
     }
-    v
+
+    fn optimizer_parts(&mut self) -> OptimizersMut<'_> {
+        OptimizersMut {
+            actor_opt: &mut self.actor_opt,
+            reward_opt: &mut self.reward_opt,
+            heads: &mut self.heads,
+        }
+    }
+}
+
+impl Checkpointed for CvpoLearner {
+    fn parts(&self) -> Parts<'_> {
+        Parts {
+            actor: &self.actor.net,
+            actor_copy: ("actor_old", &self.actor_old.net),
+            reward: &self.reward,
+            reward_target: &self.reward_target,
+            heads: &self.heads,
+            actor_opt: &self.actor_opt,
+            reward_opt: &self.reward_opt,
+        }
+    }
+
+    fn optimizer_parts(&mut self) -> OptimizersMut<'_> {
+        OptimizersMut {
+            actor_opt: &mut self.actor_opt,
+            reward_opt: &mut self.reward_opt,
+            heads: &mut self.heads,
+        }
+    }
 }
 
 /// Owned handles to named vars (a `Var` clone shares its storage), so the learner can be
@@ -219,36 +315,9 @@ impl Header {
     }
 }
 
-impl Learner {
-    fn named_params(&self) -> Vec<(String, &Var)> {
-        let mut v = self.actor.named_vars("actor");
-        v.extend(self.actor_target.named_vars("actor_target"));
-        v.extend(self.reward.named_vars("reward"));
-        v.extend(self.reward_target.named_vars("reward_target"));
-        v.extend(head_params(&self.heads));
-        v
-    }
-
-    fn optimizers(&self) -> Vec<(String, &Adam)> {
-        let mut v = vec![
-            ("opt.actor".to_string(), &self.actor_opt),
-            ("opt.reward".to_string(), &self.reward_opt),
-        ];
-        v.extend(head_optimizers(&self.heads));
-        v
-    }
-
-    fn optimizers_mut(&mut self) -> Vec<(String, &mut Adam)> {
-        let mut v = vec![
-            ("opt.actor".to_string(), &mut self.actor_opt),
-            ("opt.reward".to_string(), &mut self.reward_opt),
-        ];
-        v.extend(head_optimizers_mut(&mut self.heads));
-        v
-    }
-
-    /// Serialises the complete learner state.
-    pub fn to_checkpoint(&self) -> Result<Vec<u8>> {
+impl Td3Learner {
+    /// The bytes of [`crate::algo::Learner::to_checkpoint`]: the complete learner state.
+    pub(crate) fn checkpoint_bytes(&self) -> Result<Vec<u8>> {
         let (tensors, optimizer_steps) = collect_state(self.named_params(), self.optimizers());
         let header = Header {
             lagrange: self.lagrange.clone(),
@@ -264,7 +333,7 @@ impl Learner {
         encode(tensors, &header)
     }
 
-    /// Rebuilds a learner from [`Learner::to_checkpoint`] bytes.
+    /// Rebuilds a TD3-family learner from its [`crate::algo::Learner::to_checkpoint`] bytes.
     pub fn from_checkpoint(bytes: &[u8]) -> Result<Self> {
         let header = read_header(bytes)?;
         if header.algorithm.is_cvpo() {
@@ -274,7 +343,7 @@ impl Learner {
         }
         let st = SafeTensors::deserialize(bytes)?;
         let mut learner =
-            Learner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
+            Td3Learner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
         let device = learner.device.clone();
         let params = owned(learner.named_params());
         restore(
@@ -297,36 +366,9 @@ impl Learner {
 }
 
 impl CvpoLearner {
-    fn named_params(&self) -> Vec<(String, &Var)> {
-        let mut v = self.actor.named_vars("actor");
-        v.extend(self.actor_old.named_vars("actor_old"));
-        v.extend(self.reward.named_vars("reward"));
-        v.extend(self.reward_target.named_vars("reward_target"));
-        v.extend(head_params(&self.heads));
-        v
-    }
-
-    fn optimizers(&self) -> Vec<(String, &Adam)> {
-        let mut v = vec![
-            ("opt.actor".to_string(), &self.actor_opt),
-            ("opt.reward".to_string(), &self.reward_opt),
-        ];
-        v.extend(head_optimizers(&self.heads));
-        v
-    }
-
-    fn optimizers_mut(&mut self) -> Vec<(String, &mut Adam)> {
-        let mut v = vec![
-            ("opt.actor".to_string(), &mut self.actor_opt),
-            ("opt.reward".to_string(), &mut self.reward_opt),
-        ];
-        v.extend(head_optimizers_mut(&mut self.heads));
-        v
-    }
-
-    /// Serialises the complete learner state (networks, old policy, targets, Adam moments,
-    /// dual warm start, M-step multipliers, generator position, counters).
-    pub fn to_checkpoint(&self) -> Result<Vec<u8>> {
+    /// The bytes of [`crate::algo::Learner::to_checkpoint`]: networks, old policy, targets,
+    /// Adam moments, dual warm start, M-step multipliers, generator position, counters.
+    pub(crate) fn checkpoint_bytes(&self) -> Result<Vec<u8>> {
         let (tensors, optimizer_steps) = collect_state(self.named_params(), self.optimizers());
         let header = Header {
             cvpo: Some(CvpoState {
@@ -346,7 +388,7 @@ impl CvpoLearner {
         encode(tensors, &header)
     }
 
-    /// Rebuilds a CVPO learner from [`CvpoLearner::to_checkpoint`] bytes.
+    /// Rebuilds a CVPO learner from its [`crate::algo::Learner::to_checkpoint`] bytes.
     pub fn from_checkpoint(bytes: &[u8]) -> Result<Self> {
         let header = read_header(bytes)?;
         let state = header

@@ -24,6 +24,10 @@ pub mod error;
 pub mod nn;
 pub mod rng;
 
+pub use agent::Agent;
+pub use algo::cvpo::learner::CvpoLearner;
+pub use algo::td3lag::Td3Learner;
+pub use algo::Learner;
 pub use error::{Error, Result};
 pub use problem::{ProblemSpec, Scores};
 pub use snapshot::{InferenceSnapshot, PolicyHead, PolicySnapshot};

@@ -142,7 +142,6 @@ impl PolicySnapshot {
     }
 }
 
-
 /// One constraint's networks as host arrays.
 #[derive(Debug, Clone, PartialEq)]
 pub struct HeadSnapshot {

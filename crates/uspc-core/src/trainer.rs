@@ -14,11 +14,11 @@ use crate::agent::Agent;
 use crate::config::{Algorithm, Config};
 use crate::env::{make, Env};
 use crate::error::Result;
+use crate::problem::ProblemSpec;
 use crate::replay::{Batch, ReplayBuffer, ReplayDims, Transition};
 use crate::rng::{fill_uniform_box, rng_for, CoreRng};
-use crate::problem::ProblemSpec;
-use crate::stats::UpdateStats;
 use crate::snapshot::PolicySnapshot;
+use crate::stats::UpdateStats;
 
 const STREAM_EXPLORE: u64 = 3;
 const STREAM_REPLAY: u64 = 4;

@@ -14,21 +14,22 @@
 
 use candle_core::{Device, Tensor};
 
+use super::Learner;
 use crate::config::{Algorithm, Config, SurrogateKind};
 use crate::error::{Error, Result};
 use crate::lagrange::Lagrange;
 use crate::nn::{tensor2, EnsembleMlp, Mlp};
 use crate::optim::{Adam, AdamConfig};
-use crate::replay::Batch;
+use crate::problem::{MemberValues, ProblemSpec, Scores};
+use crate::replay::{Batch, ReplayBuffer};
 use crate::rng::{fill_normal, rng_for, CoreRng};
 use crate::snapshot::{PolicyHead, PolicySnapshot};
-use crate::problem::{MemberValues, ProblemSpec, Scores};
 use crate::stats::{HeadStats, UpdateStats};
 use crate::surrogate::{build_heads, critic_input, score_heads, CostHead, SsnScratch};
 
 /// A TD3 / TD3-Lag learner.
 #[derive(Debug)]
-pub struct Learner {
+pub struct Td3Learner {
     pub(crate) algo: Algorithm,
     pub(crate) cfg: Config,
     pub(crate) spec: ProblemSpec,
@@ -58,7 +59,7 @@ pub struct Learner {
 pub(crate) const STREAM_WEIGHTS: u64 = 1;
 pub(crate) const STREAM_LEARNER: u64 = 2;
 
-impl Learner {
+impl Td3Learner {
     /// Fresh networks for `algo` on `spec`, all weights drawn from `cfg.seed`.
     pub fn new(algo: Algorithm, cfg: Config, spec: ProblemSpec) -> Result<Self> {
         cfg.validate()?;
@@ -151,60 +152,6 @@ impl Learner {
         })
     }
 
-    /// The algorithm.
-    pub fn algorithm(&self) -> Algorithm {
-        self.algo
-    }
-
-    /// The run's hyperparameters.
-    pub fn config(&self) -> &Config {
-        &self.cfg
-    }
-
-    /// The problem shape.
-    pub fn spec(&self) -> &ProblemSpec {
-        &self.spec
-    }
-
-    /// Gradient updates done.
-    pub fn updates(&self) -> u64 {
-        self.updates
-    }
-
-    /// Current multipliers.
-    pub fn lambdas(&self) -> Vec<f64> {
-        self.lagrange.iter().map(|l| l.lambda).collect()
-    }
-
-    /// The per-constraint surrogates.
-    pub fn heads(&self) -> &[CostHead] {
-        &self.heads
-    }
-
-    /// h_q per constraint.
-    pub fn thresholds_q(&self) -> Vec<f32> {
-        self.heads.iter().map(|h| h.cfg.target.h_q).collect()
-    }
-
-    /// FLOPs done by updates so far (anchor path counted exactly, training passes estimated).
-    pub fn flops(&self) -> u64 {
-        self.scratch.flops + self.train_flops
-    }
-
-    /// Tells the multipliers about a finished episode's cost returns (one per constraint).
-    pub fn record_episode_costs(&mut self, costs: &[f64]) -> Result<()> {
-        if costs.len() != self.lagrange.len() || costs.iter().any(|c| !c.is_finite()) {
-            return Err(Error::Input(format!(
-                "expected {} finite episode costs",
-                self.lagrange.len()
-            )));
-        }
-        for (l, &c) in self.lagrange.iter_mut().zip(costs) {
-            l.record_episode(c);
-        }
-        Ok(())
-    }
-
     /// The deterministic policy on `[N, obs]`, squashed into the action box.
     fn policy(&self, net: &Mlp, obs: &Tensor) -> Result<Tensor> {
         Ok(net
@@ -212,16 +159,6 @@ impl Learner {
             .tanh()?
             .broadcast_mul(&self.half)?
             .broadcast_add(&self.mid)?)
-    }
-
-    /// A gradient-free copy of the actor, for acting.
-    pub fn policy_snapshot(&self) -> Result<PolicySnapshot> {
-        Ok(PolicySnapshot {
-            net: self.actor.to_host()?,
-            head: PolicyHead::Deterministic,
-            low: self.spec.act_low.clone(),
-            high: self.spec.act_high.clone(),
-        })
     }
 
     fn check_batch(&self, b: &Batch) -> Result<()> {
@@ -296,8 +233,100 @@ impl Learner {
         Ok((r, c))
     }
 
+    /// FLOP estimate of the trained-network passes of one update: 2 per multiply-add forward,
+    /// twice that backward.
+    fn train_flops_per_update(&self, n: usize, actor_step: bool) -> u64 {
+        let macs = |sizes: &[usize]| sizes.windows(2).map(|w| w[0] * w[1]).sum::<usize>() as u64;
+        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim());
+        let mut s = vec![od + ad];
+        s.extend_from_slice(&self.cfg.td3.hidden);
+        s.push(1);
+        let critic = macs(&s);
+        let mut a = vec![od];
+        a.extend_from_slice(&self.cfg.td3.hidden);
+        a.push(ad);
+        let actor = macs(&a);
+        let mut ssn = vec![od + ad];
+        ssn.extend_from_slice(&self.cfg.uspc.ssn_hidden);
+        ssn.push(1);
+        let ssn = macs(&ssn);
+        let n = n as u64;
+        let fwd = |m: u64| 2 * n * m;
+        let train = |m: u64| 6 * n * m;
+        // reward: target actor + 2 target critics forward, 2 critics trained.
+        let mut f = fwd(actor) + 2 * fwd(critic) + 2 * train(critic);
+        for h in &self.heads {
+            let m = h.critics.members() as u64;
+            f += m * fwd(critic) + m * train(critic);
+            if h.ssn.is_some() {
+                f += train(ssn) + fwd(actor);
+            }
+        }
+        if actor_step {
+            f += train(actor) + 2 * train(critic);
+            for h in &self.heads {
+                f += match h.cfg.kind {
+                    SurrogateKind::Ssn => train(ssn),
+                    SurrogateKind::Ucb => h.critics.members() as u64 * train(critic),
+                    SurrogateKind::Critic => train(critic),
+                };
+            }
+        }
+        f
+    }
+}
+
+impl Learner for Td3Learner {
+    fn algorithm(&self) -> Algorithm {
+        self.algo
+    }
+
+    fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    fn spec(&self) -> &ProblemSpec {
+        &self.spec
+    }
+
+    fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    fn lambdas(&self) -> Vec<f64> {
+        self.lagrange.iter().map(|l| l.lambda).collect()
+    }
+
+    fn heads(&self) -> &[CostHead] {
+        &self.heads
+    }
+
+    /// FLOPs done by updates so far (anchor path counted exactly, training passes estimated).
+    fn flops(&self) -> u64 {
+        self.scratch.flops + self.train_flops
+    }
+
+    /// Feeds each constraint's multiplier its episode cost (the multipliers' cost window).
+    fn record_episode_costs(&mut self, costs: &[f64]) -> Result<()> {
+        if costs.len() != self.lagrange.len() || costs.iter().any(|c| !c.is_finite()) {
+            return Err(Error::Input(format!(
+                "expected {} finite episode costs",
+                self.lagrange.len()
+            )));
+        }
+        for (l, &c) in self.lagrange.iter_mut().zip(costs) {
+            l.record_episode(c);
+        }
+        Ok(())
+    }
+
+    /// Uniform one-step batches.
+    fn sample(&self, buffer: &mut ReplayBuffer, batch: &mut Batch) -> Result<()> {
+        buffer.sample_into(batch)
+    }
+
     /// One gradient step on `batch` (see the module docs).
-    pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
+    fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
         self.check_batch(batch)?;
         let n = batch.size;
         let (od, ad, nc) = (self.spec.obs_dim, self.spec.act_dim(), self.spec.num_costs);
@@ -390,51 +419,20 @@ impl Learner {
         })
     }
 
-    /// FLOP estimate of the trained-network passes of one update: 2 per multiply-add forward,
-    /// twice that backward.
-    fn train_flops_per_update(&self, n: usize, actor_step: bool) -> u64 {
-        let macs = |sizes: &[usize]| sizes.windows(2).map(|w| w[0] * w[1]).sum::<usize>() as u64;
-        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim());
-        let mut s = vec![od + ad];
-        s.extend_from_slice(&self.cfg.td3.hidden);
-        s.push(1);
-        let critic = macs(&s);
-        let mut a = vec![od];
-        a.extend_from_slice(&self.cfg.td3.hidden);
-        a.push(ad);
-        let actor = macs(&a);
-        let mut ssn = vec![od + ad];
-        ssn.extend_from_slice(&self.cfg.uspc.ssn_hidden);
-        ssn.push(1);
-        let ssn = macs(&ssn);
-        let n = n as u64;
-        let fwd = |m: u64| 2 * n * m;
-        let train = |m: u64| 6 * n * m;
-        // reward: target actor + 2 target critics forward, 2 critics trained.
-        let mut f = fwd(actor) + 2 * fwd(critic) + 2 * train(critic);
-        for h in &self.heads {
-            let m = h.critics.members() as u64;
-            f += m * fwd(critic) + m * train(critic);
-            if h.ssn.is_some() {
-                f += train(ssn) + fwd(actor);
-            }
-        }
-        if actor_step {
-            f += train(actor) + 2 * train(critic);
-            for h in &self.heads {
-                f += match h.cfg.kind {
-                    SurrogateKind::Ssn => train(ssn),
-                    SurrogateKind::Ucb => h.critics.members() as u64 * train(critic),
-                    SurrogateKind::Critic => train(critic),
-                };
-            }
-        }
-        f
+    fn policy_snapshot(&self) -> Result<PolicySnapshot> {
+        Ok(PolicySnapshot {
+            net: self.actor.to_host()?,
+            head: PolicyHead::Deterministic,
+            low: self.spec.act_low.clone(),
+            high: self.spec.act_high.clone(),
+        })
     }
 
-    /// Ensemble member outputs, UCB and (for `ssn`) S at `[N]` state-action rows, per
-    /// constraint: the values a safety query reports.
-    pub fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
+    fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
         score_heads(&self.heads, &self.spec, &self.device, obs, act)
+    }
+
+    fn to_checkpoint(&self) -> Result<Vec<u8>> {
+        self.checkpoint_bytes()
     }
 }

@@ -2,11 +2,11 @@
 
 use uspc_core::config::Algorithm;
 use uspc_core::replay::Batch;
-use uspc_core::algo::td3lag::Learner;
+use uspc_core::{Learner, Td3Learner};
 
 use crate::common::{batches, filled_buffer, tiny_config, tiny_spec};
 
-fn run_updates(l: &mut Learner, bs: &[Batch]) {
+fn run_updates(l: &mut Td3Learner, bs: &[Batch]) {
     for (i, b) in bs.iter().enumerate() {
         if i % 5 == 0 {
             l.record_episode_costs(&vec![(i % 13) as f64 + 10.0; l.spec().num_costs])
@@ -31,7 +31,7 @@ fn termination_stops_bootstrapping_and_truncation_does_not() {
     let spec = tiny_spec(2);
     let mut cfg = tiny_config(3);
     cfg.td3.policy_noise = 0.0; // so the reward target is deterministic
-    let mut l = Learner::new(Algorithm::UspcTd3Lag, cfg.clone(), spec.clone()).unwrap();
+    let mut l = Td3Learner::new(Algorithm::UspcTd3Lag, cfg.clone(), spec.clone()).unwrap();
     let mut buf = filled_buffer(&spec, 200, 1);
     run_updates(&mut l, &batches(&mut buf, 32, 10));
     let batch = batches(&mut buf, 32, 1).remove(0);
@@ -73,7 +73,7 @@ fn termination_stops_bootstrapping_and_truncation_does_not() {
 #[test]
 fn ensemble_members_get_their_own_different_targets() {
     let spec = tiny_spec(1);
-    let mut l = Learner::new(Algorithm::UcbTd3Lag, tiny_config(4), spec.clone()).unwrap();
+    let mut l = Td3Learner::new(Algorithm::UcbTd3Lag, tiny_config(4), spec.clone()).unwrap();
     let mut buf = filled_buffer(&spec, 200, 2);
     run_updates(&mut l, &batches(&mut buf, 32, 5));
     let batch = flagged(&batches(&mut buf, 32, 1).remove(0), false);
@@ -106,7 +106,7 @@ fn a_single_member_ensemble_works_and_reports_the_floor_as_std() {
     let spec = tiny_spec(1);
     let mut cfg = tiny_config(5);
     cfg.uspc.ensemble_size = 1;
-    let mut l = Learner::new(Algorithm::UspcTd3Lag, cfg.clone(), spec.clone()).unwrap();
+    let mut l = Td3Learner::new(Algorithm::UspcTd3Lag, cfg.clone(), spec.clone()).unwrap();
     let mut buf = filled_buffer(&spec, 200, 3);
     run_updates(&mut l, &batches(&mut buf, 32, 6));
     let b = batches(&mut buf, 4, 1).remove(0);
@@ -124,9 +124,9 @@ fn same_seed_same_weights_and_other_seed_other_weights() {
     let spec = tiny_spec(2);
     let mut buf = filled_buffer(&spec, 300, 4);
     let bs = batches(&mut buf, 32, 12);
-    let mut a = Learner::new(Algorithm::UspcTd3Lag, tiny_config(11), spec.clone()).unwrap();
-    let mut b = Learner::new(Algorithm::UspcTd3Lag, tiny_config(11), spec.clone()).unwrap();
-    let mut c = Learner::new(Algorithm::UspcTd3Lag, tiny_config(12), spec.clone()).unwrap();
+    let mut a = Td3Learner::new(Algorithm::UspcTd3Lag, tiny_config(11), spec.clone()).unwrap();
+    let mut b = Td3Learner::new(Algorithm::UspcTd3Lag, tiny_config(11), spec.clone()).unwrap();
+    let mut c = Td3Learner::new(Algorithm::UspcTd3Lag, tiny_config(12), spec.clone()).unwrap();
     run_updates(&mut a, &bs);
     run_updates(&mut b, &bs);
     run_updates(&mut c, &bs);
@@ -152,12 +152,12 @@ fn checkpoint_round_trip_continues_bit_exactly() {
         let mut buf = filled_buffer(&spec, 300, 5);
         let first = batches(&mut buf, 32, 7);
         let second = batches(&mut buf, 32, 9);
-        let mut straight = Learner::new(algo, tiny_config(21), spec.clone()).unwrap();
+        let mut straight = Td3Learner::new(algo, tiny_config(21), spec.clone()).unwrap();
         run_updates(&mut straight, &first);
         let saved = straight.to_checkpoint().unwrap();
         run_updates(&mut straight, &second);
 
-        let mut resumed = Learner::from_checkpoint(&saved).unwrap();
+        let mut resumed = Td3Learner::from_checkpoint(&saved).unwrap();
         assert_eq!(resumed.updates(), 7);
         assert!(
             resumed.to_checkpoint().unwrap() == saved,
@@ -181,33 +181,33 @@ fn checkpoint_round_trip_continues_bit_exactly() {
 #[test]
 fn corrupt_checkpoints_are_errors_not_panics() {
     let spec = tiny_spec(1);
-    let l = Learner::new(Algorithm::UspcTd3Lag, tiny_config(1), spec).unwrap();
+    let l = Td3Learner::new(Algorithm::UspcTd3Lag, tiny_config(1), spec).unwrap();
     let bytes = l.to_checkpoint().unwrap();
-    assert!(Learner::from_checkpoint(&bytes[..bytes.len() / 2]).is_err());
-    assert!(Learner::from_checkpoint(b"not a checkpoint").is_err());
+    assert!(Td3Learner::from_checkpoint(&bytes[..bytes.len() / 2]).is_err());
+    assert!(Td3Learner::from_checkpoint(b"not a checkpoint").is_err());
     let mut flipped = bytes.clone();
     flipped[20] ^= 0xff; // inside the JSON header
-    assert!(Learner::from_checkpoint(&flipped).is_err());
+    assert!(Td3Learner::from_checkpoint(&flipped).is_err());
 }
 
 #[test]
 fn mismatched_batches_and_bad_specs_are_rejected() {
     let spec = tiny_spec(1);
-    let mut l = Learner::new(Algorithm::Td3Lag, tiny_config(1), spec.clone()).unwrap();
+    let mut l = Td3Learner::new(Algorithm::Td3Lag, tiny_config(1), spec.clone()).unwrap();
     let mut buf = filled_buffer(&tiny_spec(2), 50, 1);
     let wrong = batches(&mut buf, 8, 1).remove(0);
     assert!(l.update(&wrong).is_err());
     assert_eq!(l.updates(), 0, "a refused batch changes nothing");
     let mut bad = spec.clone();
     bad.act_high = vec![-1.0, 2.0];
-    assert!(Learner::new(Algorithm::Td3Lag, tiny_config(1), bad).is_err());
+    assert!(Td3Learner::new(Algorithm::Td3Lag, tiny_config(1), bad).is_err());
     assert!(l.record_episode_costs(&[f64::NAN]).is_err());
 }
 
 #[test]
 fn uspc_update_reports_algorithm1_diagnostics() {
     let spec = tiny_spec(1);
-    let mut l = Learner::new(Algorithm::UspcTd3Lag, tiny_config(6), spec.clone()).unwrap();
+    let mut l = Td3Learner::new(Algorithm::UspcTd3Lag, tiny_config(6), spec.clone()).unwrap();
     let mut buf = filled_buffer(&spec, 100, 6);
     let b = batches(&mut buf, 32, 1).remove(0);
     let s = l.update(&b).unwrap();

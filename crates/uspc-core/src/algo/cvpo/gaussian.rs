@@ -24,7 +24,6 @@ use crate::nn::{tensor2, Mlp, NamedVar};
 use crate::rng::{fill_normal, CoreRng};
 use crate::snapshot::{PolicyHead, LOG_STD_MAX, LOG_STD_MIN};
 
-
 /// `0.5 * ln(2 pi)`, the per-dimension constant of a Gaussian log-density.
 const HALF_LN_2PI: f64 = 0.918_938_533_204_672_7;
 

@@ -17,16 +17,17 @@ use candle_core::Device;
 use super::dual::{self, DualProblem, DualSettings};
 use super::gaussian::GaussianActor;
 use super::mstep::{MStep, MStepConfig};
+use crate::algo::Learner;
 use crate::config::{Algorithm, Config};
 use crate::error::{Error, Result};
 use crate::nn::{obs_act, tensor2, EnsembleMlp, HostMlp};
 use crate::optim::{Adam, AdamConfig};
-use crate::replay::Batch;
-use crate::rng::{rng_for, CoreRng};
 use crate::problem::{ProblemSpec, Scores};
+use crate::replay::{Batch, ReplayBuffer};
+use crate::rng::{rng_for, CoreRng};
+use crate::snapshot::PolicySnapshot;
 use crate::stats::{HeadStats, UpdateStats};
 use crate::surrogate::{build_heads, score_heads, CostHead, SsnScratch};
-use crate::snapshot::PolicySnapshot;
 
 /// Streams of [`rng_for`] (distinct from TD3's, which use 1 and 2).
 pub(crate) const STREAM_WEIGHTS: u64 = 11;
@@ -144,31 +145,6 @@ impl CvpoLearner {
         })
     }
 
-    /// The algorithm.
-    pub fn algorithm(&self) -> Algorithm {
-        self.algo
-    }
-
-    /// The run's hyperparameters.
-    pub fn config(&self) -> &Config {
-        &self.cfg
-    }
-
-    /// The problem shape.
-    pub fn spec(&self) -> &ProblemSpec {
-        &self.spec
-    }
-
-    /// Gradient updates done.
-    pub fn updates(&self) -> u64 {
-        self.updates
-    }
-
-    /// The E-step's multipliers of the last update.
-    pub fn lambdas(&self) -> Vec<f64> {
-        self.lambdas.clone()
-    }
-
     /// The E-step's temperature of the last update.
     pub fn eta(&self) -> f64 {
         self.eta
@@ -177,43 +153,6 @@ impl CvpoLearner {
     /// Dual-solver iterations of the last update.
     pub fn last_dual_iterations(&self) -> usize {
         self.last_dual_iterations
-    }
-
-    /// The per-constraint surrogates.
-    pub fn heads(&self) -> &[CostHead] {
-        &self.heads
-    }
-
-    /// FLOPs of the anchor path so far (the E-step and training passes are not counted).
-    pub fn flops(&self) -> u64 {
-        self.scratch.flops
-    }
-
-    /// CVPO's multipliers come from each batch's dual, not from episode costs; the costs are
-    /// only validated.
-    pub fn record_episode_costs(&mut self, costs: &[f64]) -> Result<()> {
-        if costs.len() != self.spec.num_costs || costs.iter().any(|c| !c.is_finite()) {
-            return Err(Error::Input(format!(
-                "expected {} finite episode costs",
-                self.spec.num_costs
-            )));
-        }
-        Ok(())
-    }
-
-    /// The Gaussian actor for acting (mean for evaluation, samples for exploration).
-    pub fn policy_snapshot(&self) -> Result<PolicySnapshot> {
-        Ok(PolicySnapshot {
-            net: self.actor.net.to_host()?,
-            head: GaussianActor::HEAD,
-            low: self.spec.act_low.clone(),
-            high: self.spec.act_high.clone(),
-        })
-    }
-
-    /// Safety-query values, as [`crate::algo::td3lag::Learner::score`].
-    pub fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
-        score_heads(&self.heads, &self.spec, &self.device, obs, act)
     }
 
     fn check_batch(&self, b: &Batch) -> Result<()> {
@@ -229,10 +168,75 @@ impl CvpoLearner {
         }
         Ok(())
     }
+}
+
+impl Learner for CvpoLearner {
+    fn algorithm(&self) -> Algorithm {
+        self.algo
+    }
+
+    fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    fn spec(&self) -> &ProblemSpec {
+        &self.spec
+    }
+
+    fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// The E-step's multipliers of the last update.
+    fn lambdas(&self) -> Vec<f64> {
+        self.lambdas.clone()
+    }
+
+    fn heads(&self) -> &[CostHead] {
+        &self.heads
+    }
+
+    /// FLOPs of the anchor path so far (the E-step and training passes are not counted).
+    fn flops(&self) -> u64 {
+        self.scratch.flops
+    }
+
+    /// CVPO's multipliers come from each batch's dual, not from episode costs; the costs are
+    /// only validated.
+    fn record_episode_costs(&mut self, costs: &[f64]) -> Result<()> {
+        if costs.len() != self.spec.num_costs || costs.iter().any(|c| !c.is_finite()) {
+            return Err(Error::Input(format!(
+                "expected {} finite episode costs",
+                self.spec.num_costs
+            )));
+        }
+        Ok(())
+    }
+
+    /// n-step batches (`ReplayBuffer::sample_nstep_into`), whose `discount` is the bootstrap
+    /// multiplier.
+    fn sample(&self, buffer: &mut ReplayBuffer, batch: &mut Batch) -> Result<()> {
+        let c = &self.cfg;
+        buffer.sample_nstep_into(batch, c.cvpo.n_step, c.td3.gamma as f32)
+    }
+
+    /// The Gaussian actor for acting (mean for evaluation, samples for exploration).
+    fn policy_snapshot(&self) -> Result<PolicySnapshot> {
+        Ok(PolicySnapshot {
+            net: self.actor.net.to_host()?,
+            head: GaussianActor::HEAD,
+            low: self.spec.act_low.clone(),
+            high: self.spec.act_high.clone(),
+        })
+    }
+
+    fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
+        score_heads(&self.heads, &self.spec, &self.device, obs, act)
+    }
 
     /// One update (see the module docs). The batch must come from
     /// `ReplayBuffer::sample_nstep_into` (its `discount` is the bootstrap multiplier).
-    pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
+    fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
         self.check_batch(batch)?;
         let n = batch.size;
         let (od, ad, nc) = (self.spec.obs_dim, self.spec.act_dim(), self.spec.num_costs);
@@ -341,6 +345,12 @@ impl CvpoLearner {
             heads,
             lambdas: self.lambdas.clone(),
         })
+    }
+
+    /// Networks, old policy, targets, Adam moments, dual warm start, M-step multipliers,
+    /// generator position and counters.
+    fn to_checkpoint(&self) -> Result<Vec<u8>> {
+        self.checkpoint_bytes()
     }
 }
 
