@@ -4,47 +4,70 @@
 //! `tests/it/core_is_pure.rs` at the workspace root). The service wraps this crate.
 //!
 //! ## Layout
-//! - [`nn`]: candle networks (MLP, batched ensemble) and their gradient-free host copies.
-//! - [`optim`]: Adam with inspectable, saveable moments.
+//! Learners and what they share:
+//! - [`algo`]: the [`Learner`] trait, one per algorithm family behind it:
+//!   - [`algo::td3lag`]: [`Td3Learner`], TD3 / TD3-Lag (and their UCB / USPC variants);
+//!   - [`algo::cvpo`]: [`CvpoLearner`], CVPO (E-step dual, Gaussian actor, M-step).
+//! - [`agent`]: [`Agent`], a learner of either family picked by the algorithm; what the trainer
+//!   and the service hold.
+//! - [`problem`]: [`ProblemSpec`] (observation size, action box, constraints, limits, the batch
+//!   check) and [`Scores`], a safety query's answer.
+//! - [`stats`]: [`UpdateStats`] and [`HeadStats`], what one update measured.
+//! - [`surrogate`]: [`surrogate::CostHead`], the pluggable cost surrogate (`critic`, `ucb`,
+//!   `ssn`), and the per-constraint head builder and scorer both families use.
 //! - [`ssn`]: anchor sampling and the safe-set-network target of Algorithm 1.
-//! - [`surrogate`]: the pluggable cost surrogate (`critic`, `ucb`, `ssn`).
 //! - [`lagrange`]: the Lagrange multiplier and its Adam update.
-//! - [`problem`]: `ProblemSpec` (the problem a learner is built for) and `Scores`.
-//! - [`stats`]: `UpdateStats`, what one update of either family measured.
-//! - [`algo`]: the learner families: [`algo::td3lag`] (TD3 / TD3-Lag over a surrogate) and
-//!   [`algo::cvpo`] (CVPO and its variants).
-//! - [`config`]: every hyperparameter with its documented default; TOML overrides.
-//! - [`checkpoint`]: learner state <-> safetensors + JSON header.
-//! - [`replay`]: struct-of-arrays replay buffer.
-//! - [`env`]: built-in environments.
-//! - [`trainer`]: the in-process loop env -> buffer -> learner.
+//! - [`snapshot`]: [`PolicySnapshot`] (with its [`PolicyHead`]) and [`InferenceSnapshot`],
+//!   gradient-free copies for acting and safety queries.
+//! - [`checkpoint`]: learner state <-> safetensors + JSON header (`uspc-learner-v1`).
+//!
+//! Building blocks:
+//! - [`nn`]: candle networks (MLP, batched ensemble), fused layer ops and their gradient-free
+//!   host copies.
+//! - [`optim`]: Adam with inspectable, saveable moments.
 //! - [`rng`]: seeded generators whose state can be saved.
+//! - [`config`]: [`Config`], every hyperparameter with its documented default; TOML overrides;
+//!   [`Algorithm`] and [`SurrogateKind`].
+//! - [`replay`]: [`ReplayBuffer`], the struct-of-arrays replay buffer, and the [`Batch`] it
+//!   samples into.
+//! - [`error`]: [`Error`], the core's one error type, and [`Result`].
+//!
+//! Around the learners:
+//! - [`env`]: built-in environments (`toy-1d`, `point-circle`, `velocity`).
+//! - [`trainer`]: the in-process loop env -> buffer -> learner.
+//! - [`ratelimit`]: [`ratelimit::RateLimiter`], keeping updates and data collection in step.
+//! - [`runtime`]: process settings for fast CPU candle (allocator, thread count).
+//!
+//! The types callers need are re-exported here, so `uspc_core::ProblemSpec` works as well as
+//! `uspc_core::problem::ProblemSpec`.
 
-pub mod error;
-pub mod nn;
-pub mod rng;
-
-pub use agent::Agent;
-pub use algo::cvpo::learner::CvpoLearner;
-pub use algo::td3lag::Td3Learner;
-pub use algo::Learner;
-pub use error::{Error, Result};
-pub use problem::{ProblemSpec, Scores};
-pub use snapshot::{InferenceSnapshot, PolicyHead, PolicySnapshot};
-pub use stats::UpdateStats;
 pub mod agent;
 pub mod algo;
 pub mod checkpoint;
 pub mod config;
 pub mod env;
+pub mod error;
 pub mod lagrange;
+pub mod nn;
 pub mod optim;
 pub mod problem;
 pub mod ratelimit;
 pub mod replay;
+pub mod rng;
 pub mod runtime;
 pub mod snapshot;
 pub mod ssn;
 pub mod stats;
 pub mod surrogate;
 pub mod trainer;
+
+pub use agent::Agent;
+pub use algo::cvpo::learner::CvpoLearner;
+pub use algo::td3lag::Td3Learner;
+pub use algo::Learner;
+pub use config::{Algorithm, Config, SurrogateKind};
+pub use error::{Error, Result};
+pub use problem::{MemberValues, ProblemSpec, Scores};
+pub use replay::{Batch, ReplayBuffer, ReplayDims, Transition};
+pub use snapshot::{HeadSnapshot, InferenceSnapshot, PolicyHead, PolicySnapshot};
+pub use stats::{HeadStats, UpdateStats};
