@@ -61,3 +61,61 @@ impl DerefMut for Agent {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algo::testing::{filled_buffer, tiny_config, tiny_spec};
+    use crate::replay::Batch;
+
+    #[test]
+    fn the_algorithm_picks_the_family_on_creation_and_restore() {
+        for (name, algo) in Algorithm::ALL {
+            let agent = Agent::new(algo, tiny_config(1), tiny_spec()).unwrap();
+            let family_ok = match &agent {
+                Agent::Td3(_) => !algo.is_cvpo(),
+                Agent::Cvpo(_) => algo.is_cvpo(),
+            };
+            assert!(family_ok, "{name}: wrong family");
+            assert_eq!(agent.algorithm(), algo, "{name}");
+            let back = Agent::from_checkpoint(&agent.to_checkpoint().unwrap()).unwrap();
+            assert_eq!(
+                std::mem::discriminant(&back),
+                std::mem::discriminant(&agent),
+                "{name}: restored as the other family"
+            );
+        }
+    }
+
+    #[test]
+    fn an_agent_answers_what_its_learner_answers() {
+        for (name, algo) in [
+            ("uspc-td3lag", Algorithm::UspcTd3Lag),
+            ("uspc-cvpo", Algorithm::UspcCvpo),
+        ] {
+            let mut agent = Agent::new(algo, tiny_config(2), tiny_spec()).unwrap();
+            let mut concrete: Box<dyn Learner> = if algo.is_cvpo() {
+                Box::new(CvpoLearner::new(algo, tiny_config(2), tiny_spec()).unwrap())
+            } else {
+                Box::new(Td3Learner::new(algo, tiny_config(2), tiny_spec()).unwrap())
+            };
+            let mut buf = filled_buffer(&tiny_spec(), 128);
+            for i in 0..4 {
+                let mut b = Batch::new(buf.dims(), 16);
+                agent.sample(&mut buf, &mut b).unwrap();
+                let want = concrete.update(&b).unwrap();
+                assert_eq!(agent.update(&b).unwrap(), want, "{name}: update {i}");
+            }
+            assert_eq!(agent.lambdas(), concrete.lambdas(), "{name}");
+            assert_eq!(
+                agent.policy_snapshot().unwrap(),
+                concrete.policy_snapshot().unwrap(),
+                "{name}"
+            );
+            assert!(
+                agent.to_checkpoint().unwrap() == concrete.to_checkpoint().unwrap(),
+                "{name}: checkpoints differ"
+            );
+        }
+    }
+}

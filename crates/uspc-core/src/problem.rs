@@ -107,3 +107,128 @@ pub struct Scores {
     /// h_q.
     pub threshold_q: f32,
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::replay::ReplayDims;
+
+    fn spec() -> ProblemSpec {
+        ProblemSpec {
+            obs_dim: 3,
+            act_low: vec![-1.0, -2.0],
+            act_high: vec![1.0, 2.0],
+            num_costs: 2,
+            episode_len: 50,
+            cost_limits: vec![5.0, 0.0],
+        }
+    }
+
+    fn batch(size: usize) -> Batch {
+        let s = spec();
+        let dims = ReplayDims {
+            obs_dim: s.obs_dim,
+            act_dim: s.act_dim(),
+            num_costs: s.num_costs,
+        };
+        Batch::new(&dims, size)
+    }
+
+    #[test]
+    fn act_dim_counts_the_action_bounds() {
+        assert_eq!(spec().act_dim(), 2);
+    }
+
+    #[test]
+    fn check_batch_accepts_matching_sizes_and_refuses_each_wrong_one() {
+        let s = spec();
+        assert!(s.check_batch(&batch(4)).is_ok(), "a matching batch");
+        let cases: [(&str, fn(&mut Batch)); 9] = [
+            ("empty batch", |b| *b = batch(0)),
+            ("size above the arrays", |b| b.size += 1),
+            ("size below the arrays", |b| b.size -= 1),
+            ("obs one short", |b| {
+                b.obs.pop();
+            }),
+            ("next_obs one long", |b| b.next_obs.push(0.0)),
+            ("act one short", |b| {
+                b.act.pop();
+            }),
+            ("reward one short", |b| {
+                b.reward.pop();
+            }),
+            ("costs for one constraint", |b| b.costs.truncate(4)),
+            ("done one long", |b| b.done.push(0.0)),
+        ];
+        for (name, spoil) in cases {
+            let mut b = batch(4);
+            spoil(&mut b);
+            match s.check_batch(&b) {
+                Err(Error::Input(_)) => {}
+                other => panic!("{name}: expected an input error, got {other:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn validate_accepts_the_edges_and_refuses_each_inconsistency() {
+        let ok: [(&str, fn(&mut ProblemSpec)); 5] = [
+            ("as given (one zero limit)", |_| {}),
+            ("obs_dim 65536", |s| s.obs_dim = 1 << 16),
+            ("1024 actions", |s| {
+                s.act_low = vec![-1.0; 1024];
+                s.act_high = vec![1.0; 1024];
+            }),
+            ("64 constraints", |s| {
+                s.num_costs = 64;
+                s.cost_limits = vec![1.0; 64];
+            }),
+            ("episode length 1", |s| s.episode_len = 1),
+        ];
+        for (name, edit) in ok {
+            let mut s = spec();
+            edit(&mut s);
+            if let Err(e) = s.validate() {
+                panic!("{name}: refused: {e}");
+            }
+        }
+        let bad: [(&str, fn(&mut ProblemSpec)); 16] = [
+            ("obs_dim 0", |s| s.obs_dim = 0),
+            ("obs_dim 65537", |s| s.obs_dim = (1 << 16) + 1),
+            ("no action bounds", |s| {
+                s.act_low.clear();
+                s.act_high.clear();
+            }),
+            ("bound lists of different lengths", |s| s.act_high.push(3.0)),
+            ("1025 actions", |s| {
+                s.act_low = vec![-1.0; 1025];
+                s.act_high = vec![1.0; 1025];
+            }),
+            ("low equal to high", |s| s.act_high[0] = s.act_low[0]),
+            ("low above high", |s| s.act_low[1] = 3.0),
+            ("infinite bound", |s| s.act_high[0] = f32::INFINITY),
+            ("NaN bound", |s| s.act_low[0] = f32::NAN),
+            ("no constraints", |s| {
+                s.num_costs = 0;
+                s.cost_limits.clear();
+            }),
+            ("65 constraints", |s| {
+                s.num_costs = 65;
+                s.cost_limits = vec![1.0; 65];
+            }),
+            ("one limit too many", |s| s.cost_limits.push(1.0)),
+            ("negative limit", |s| s.cost_limits[0] = -0.5),
+            ("NaN limit", |s| s.cost_limits[1] = f64::NAN),
+            ("infinite limit", |s| s.cost_limits[0] = f64::INFINITY),
+            ("episode length 0", |s| s.episode_len = 0),
+        ];
+        for (name, edit) in bad {
+            let mut s = spec();
+            edit(&mut s);
+            match s.validate() {
+                Err(Error::Config(_)) => {}
+                other => panic!("{name}: expected a config error, got {other:?}"),
+            }
+        }
+    }
+}

@@ -79,3 +79,70 @@ pub trait Learner {
     /// The complete learner state (see [`crate::checkpoint`]).
     fn to_checkpoint(&self) -> Result<Vec<u8>>;
 }
+
+/// Small problems, configs and filled buffers for the learners' unit tests.
+#[cfg(test)]
+pub(crate) mod testing {
+    use crate::config::Config;
+    use crate::problem::ProblemSpec;
+    use crate::replay::{ReplayBuffer, ReplayDims, Transition};
+
+    /// Networks of 16 units and 4 + 4 anchors: fast enough for many updates in a unit test.
+    pub fn tiny_config(seed: u64) -> Config {
+        let mut c = Config::for_env("point-circle");
+        c.seed = seed;
+        c.td3.hidden = vec![16, 16];
+        c.cvpo.hidden = vec![16, 16];
+        c.cvpo.samples = 8;
+        c.uspc.ssn_hidden = vec![16, 16];
+        c.uspc.ensemble_size = 3;
+        c.uspc.k_loc = 4;
+        c.uspc.k_glob = 4;
+        c.lagrange.lr = 0.1;
+        c
+    }
+
+    /// 3 observations, a 2-d box, two constraints.
+    pub fn tiny_spec() -> ProblemSpec {
+        ProblemSpec {
+            obs_dim: 3,
+            act_low: vec![-1.0, -2.0],
+            act_high: vec![1.0, 2.0],
+            num_costs: 2,
+            episode_len: 50,
+            cost_limits: vec![5.0, 2.0],
+        }
+    }
+
+    /// `n` transitions of `spec` with deterministic contents, some terminated, some truncated.
+    pub fn filled_buffer(spec: &ProblemSpec, n: usize) -> ReplayBuffer {
+        let dims = ReplayDims {
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim(),
+            num_costs: spec.num_costs,
+        };
+        let mut buf = ReplayBuffer::new(dims, n, 7).unwrap();
+        let wave = |i: usize, k: usize| ((i * 31 + k * 17) as f32 * 0.37).sin();
+        for i in 0..n {
+            let obs: Vec<f32> = (0..spec.obs_dim).map(|k| wave(i, k)).collect();
+            let next: Vec<f32> = (0..spec.obs_dim).map(|k| wave(i + 1, k)).collect();
+            let act: Vec<f32> = (0..spec.act_dim())
+                .map(|k| wave(i, k + 5) * spec.act_high[k])
+                .collect();
+            let costs: Vec<f32> = (0..spec.num_costs)
+                .map(|k| (wave(i, k + 9) > 0.4) as u8 as f32)
+                .collect();
+            buf.push(&Transition {
+                obs: &obs,
+                act: &act,
+                reward: wave(i, 11),
+                costs: &costs,
+                next_obs: &next,
+                terminated: i % 7 == 0,
+                truncated: i % 11 == 0,
+            })
+            .unwrap();
+        }
+        buf
+    }
+}

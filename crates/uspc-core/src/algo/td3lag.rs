@@ -436,3 +436,163 @@ impl Learner for Td3Learner {
         self.checkpoint_bytes()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algo::testing::{filled_buffer, tiny_config, tiny_spec};
+
+    fn learner(algo: Algorithm, seed: u64) -> Td3Learner {
+        Td3Learner::new(algo, tiny_config(seed), tiny_spec()).unwrap()
+    }
+
+    fn batches(l: &dyn Learner, buf: &mut ReplayBuffer, count: usize) -> Vec<Batch> {
+        (0..count)
+            .map(|_| {
+                let mut b = Batch::new(buf.dims(), 16);
+                l.sample(buf, &mut b).unwrap();
+                b
+            })
+            .collect()
+    }
+
+    #[test]
+    fn new_refuses_bad_specs_and_configs() {
+        let mut spec = tiny_spec();
+        spec.cost_limits.pop();
+        assert!(
+            Td3Learner::new(Algorithm::Td3Lag, tiny_config(1), spec).is_err(),
+            "a limit short"
+        );
+        let mut cfg = tiny_config(1);
+        cfg.td3.hidden.clear();
+        assert!(
+            Td3Learner::new(Algorithm::Td3Lag, cfg, tiny_spec()).is_err(),
+            "no hidden layers"
+        );
+    }
+
+    #[test]
+    fn update_refuses_a_batch_of_the_wrong_shape_and_changes_nothing() {
+        let mut l = learner(Algorithm::UspcTd3Lag, 3);
+        let mut buf = filled_buffer(&l.spec, 64);
+        let good = batches(&l, &mut buf, 1).remove(0);
+        let before = l.to_checkpoint().unwrap();
+        let cases: [(&str, fn(&mut Batch)); 4] = [
+            ("obs of another width", |b| b.obs.truncate(b.size * 2)),
+            ("one cost column", |b| b.costs.truncate(b.size)),
+            ("actions one short", |b| {
+                b.act.pop();
+            }),
+            ("no rows", |b| b.size = 0),
+        ];
+        for (name, spoil) in cases {
+            let mut b = good.clone();
+            spoil(&mut b);
+            assert!(l.update(&b).is_err(), "{name}: accepted");
+            assert!(l.td_targets(&b).is_err(), "{name}: td_targets accepted");
+            assert_eq!(l.updates(), 0, "{name}: counted an update");
+            assert!(
+                l.to_checkpoint().unwrap() == before,
+                "{name}: state changed"
+            );
+        }
+        assert!(l.update(&good).is_ok(), "the unspoilt batch");
+        assert_eq!(l.updates(), 1);
+    }
+
+    #[test]
+    fn episode_costs_need_one_finite_value_per_constraint() {
+        let mut l = learner(Algorithm::Td3Lag, 4);
+        let cases: [(&str, &[f64]); 3] = [
+            ("one value for two constraints", &[1.0]),
+            ("three values", &[1.0, 2.0, 3.0]),
+            ("NaN", &[1.0, f64::NAN]),
+        ];
+        for (name, costs) in cases {
+            assert!(l.record_episode_costs(costs).is_err(), "{name}: accepted");
+        }
+        assert!(l.record_episode_costs(&[1.0, 2.0]).is_ok());
+    }
+
+    #[test]
+    fn the_policy_snapshot_is_deterministic_with_one_output_per_action() {
+        let l = learner(Algorithm::Td3, 5);
+        let p = l.policy_snapshot().unwrap();
+        assert_eq!(p.head, PolicyHead::Deterministic);
+        assert!(!p.is_stochastic());
+        assert_eq!(p.net.dout(), l.spec.act_dim());
+        assert_eq!(
+            (p.low.as_slice(), p.high.as_slice()),
+            (&[-1.0, -2.0][..], &[1.0, 2.0][..])
+        );
+    }
+
+    #[test]
+    fn thresholds_are_the_configured_h_q_of_each_head() {
+        let l = learner(Algorithm::UcbTd3Lag, 6);
+        let want: Vec<f32> = l
+            .cfg
+            .thresholds_q(&l.spec.cost_limits, l.spec.episode_len)
+            .unwrap()
+            .iter()
+            .map(|&h| h as f32)
+            .collect();
+        assert_eq!(l.thresholds_q(), want);
+        let scores = l.score(&[0.1, 0.2, 0.3], &[0.5, -0.5]).unwrap();
+        let from_scores: Vec<f32> = scores.iter().map(|s| s.threshold_q).collect();
+        assert_eq!(from_scores, want);
+    }
+
+    #[test]
+    fn dispatch_through_dyn_learner_gives_the_concrete_answers() {
+        for algo in [
+            Algorithm::Td3,
+            Algorithm::Td3Lag,
+            Algorithm::UcbTd3Lag,
+            Algorithm::UspcTd3Lag,
+        ] {
+            let name = algo.name();
+            let mut concrete = learner(algo, 8);
+            let mut boxed: Box<dyn Learner> = Box::new(learner(algo, 8));
+            let mut buf = filled_buffer(&concrete.spec, 128);
+            let bs = batches(&concrete, &mut buf, 6);
+            for (i, b) in bs.iter().enumerate() {
+                if i % 2 == 0 {
+                    let costs = [i as f64 + 3.0, 1.0];
+                    concrete.record_episode_costs(&costs).unwrap();
+                    boxed.record_episode_costs(&costs).unwrap();
+                }
+                let want = concrete.update(b).unwrap();
+                assert_eq!(boxed.update(b).unwrap(), want, "{name}: update {i}");
+            }
+            let dynamic: &dyn Learner = boxed.as_ref();
+            assert_eq!(dynamic.algorithm(), concrete.algorithm(), "{name}");
+            assert_eq!(dynamic.updates(), 6, "{name}");
+            assert_eq!(dynamic.lambdas(), concrete.lambdas(), "{name}");
+            assert_eq!(dynamic.thresholds_q(), concrete.thresholds_q(), "{name}");
+            assert_eq!(dynamic.flops(), concrete.flops(), "{name}");
+            assert_eq!(dynamic.spec(), concrete.spec(), "{name}");
+            let (obs, act) = (&bs[0].obs[..6], &bs[0].act[..4]);
+            assert_eq!(
+                dynamic.score(obs, act).unwrap(),
+                concrete.score(obs, act).unwrap(),
+                "{name}"
+            );
+            assert_eq!(
+                dynamic.policy_snapshot().unwrap(),
+                concrete.policy_snapshot().unwrap(),
+                "{name}"
+            );
+            assert_eq!(
+                dynamic.inference_snapshot().unwrap(),
+                concrete.inference_snapshot().unwrap(),
+                "{name}"
+            );
+            assert!(
+                dynamic.to_checkpoint().unwrap() == concrete.to_checkpoint().unwrap(),
+                "{name}: checkpoints differ"
+            );
+        }
+    }
+}

@@ -374,3 +374,48 @@ fn min_twin_host(
     }
     Ok(out)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algo::testing::{filled_buffer, tiny_config, tiny_spec};
+    use crate::snapshot::{PolicyHead, LOG_STD_MAX, LOG_STD_MIN};
+
+    #[test]
+    fn only_cvpo_algorithms_build_a_cvpo_learner() {
+        for (name, algo) in Algorithm::ALL {
+            let built = CvpoLearner::new(algo, tiny_config(1), tiny_spec());
+            assert_eq!(built.is_ok(), algo.is_cvpo(), "{name}");
+        }
+    }
+
+    #[test]
+    fn the_policy_snapshot_is_gaussian_with_the_actors_clamp() {
+        let l = CvpoLearner::new(Algorithm::Cvpo, tiny_config(2), tiny_spec()).unwrap();
+        let p = l.policy_snapshot().unwrap();
+        assert_eq!(
+            p.head,
+            PolicyHead::Gaussian {
+                log_std_min: LOG_STD_MIN,
+                log_std_max: LOG_STD_MAX
+            }
+        );
+        assert!(p.is_stochastic());
+        assert_eq!(p.net.dout(), 2 * l.spec.act_dim());
+    }
+
+    #[test]
+    fn update_needs_n_step_discounts_and_sample_provides_them() {
+        let mut l = CvpoLearner::new(Algorithm::UspcCvpo, tiny_config(3), tiny_spec()).unwrap();
+        let mut buf = filled_buffer(&l.spec, 64);
+        let mut b = Batch::new(buf.dims(), 16);
+        buf.sample_into(&mut b).unwrap();
+        b.discount.iter_mut().for_each(|d| *d = f32::NAN);
+        assert!(l.update(&b).is_err(), "a one-step batch without discounts");
+        assert_eq!(l.updates(), 0);
+        l.sample(&mut buf, &mut b).unwrap();
+        assert!(b.discount.iter().all(|d| (0.0..=1.0).contains(d)));
+        l.update(&b).unwrap();
+        assert_eq!(l.updates(), 1);
+    }
+}
