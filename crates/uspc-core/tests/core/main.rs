@@ -1,6 +1,7 @@
 //! Integration tests of the learning core, one binary (faster to build than one per file).
 
 mod common;
+mod compat;
 mod cvpo;
 mod learner;
 mod smoke;
