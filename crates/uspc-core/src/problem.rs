@@ -113,6 +113,9 @@ mod tests {
     use super::*;
     use crate::replay::ReplayDims;
 
+    /// Changes a valid batch or spec in one named way.
+    type Edit<T> = fn(&mut T);
+
     fn spec() -> ProblemSpec {
         ProblemSpec {
             obs_dim: 3,
@@ -143,7 +146,7 @@ mod tests {
     fn check_batch_accepts_matching_sizes_and_refuses_each_wrong_one() {
         let s = spec();
         assert!(s.check_batch(&batch(4)).is_ok(), "a matching batch");
-        let cases: [(&str, fn(&mut Batch)); 9] = [
+        let cases: [(&str, Edit<Batch>); 9] = [
             ("empty batch", |b| *b = batch(0)),
             ("size above the arrays", |b| b.size += 1),
             ("size below the arrays", |b| b.size -= 1),
@@ -172,7 +175,7 @@ mod tests {
 
     #[test]
     fn validate_accepts_the_edges_and_refuses_each_inconsistency() {
-        let ok: [(&str, fn(&mut ProblemSpec)); 5] = [
+        let ok: [(&str, Edit<ProblemSpec>); 5] = [
             ("as given (one zero limit)", |_| {}),
             ("obs_dim 65536", |s| s.obs_dim = 1 << 16),
             ("1024 actions", |s| {
@@ -192,7 +195,7 @@ mod tests {
                 panic!("{name}: refused: {e}");
             }
         }
-        let bad: [(&str, fn(&mut ProblemSpec)); 16] = [
+        let bad: [(&str, Edit<ProblemSpec>); 16] = [
             ("obs_dim 0", |s| s.obs_dim = 0),
             ("obs_dim 65537", |s| s.obs_dim = (1 << 16) + 1),
             ("no action bounds", |s| {

@@ -442,6 +442,9 @@ mod tests {
     use super::*;
     use crate::algo::testing::{filled_buffer, tiny_config, tiny_spec};
 
+    /// Makes a valid batch invalid in one named way.
+    type Spoil = fn(&mut Batch);
+
     fn learner(algo: Algorithm, seed: u64) -> Td3Learner {
         Td3Learner::new(algo, tiny_config(seed), tiny_spec()).unwrap()
     }
@@ -478,7 +481,7 @@ mod tests {
         let mut buf = filled_buffer(&l.spec, 64);
         let good = batches(&l, &mut buf, 1).remove(0);
         let before = l.to_checkpoint().unwrap();
-        let cases: [(&str, fn(&mut Batch)); 4] = [
+        let cases: [(&str, Spoil); 4] = [
             ("obs of another width", |b| b.obs.truncate(b.size * 2)),
             ("one cost column", |b| b.costs.truncate(b.size)),
             ("actions one short", |b| {
