@@ -5,7 +5,7 @@
 use serde::{Deserialize, Serialize};
 use uspc_core::config::{Algorithm, Config};
 use uspc_core::env::ENV_NAMES;
-use uspc_core::td3lag::ProblemSpec;
+use uspc_core::ProblemSpec;
 
 use super::convert::env_spec_from_proto;
 use super::error::{ServiceError, ServiceResult};

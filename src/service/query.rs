@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use uspc_core::config::SurrogateKind;
 use uspc_core::rng::{fill_uniform_box, rng_for};
-use uspc_core::td3lag::{ProblemSpec, Scores};
+use uspc_core::{ProblemSpec, Scores};
 
 use super::error::{ServiceError, ServiceResult};
 use super::run::LiveRun;

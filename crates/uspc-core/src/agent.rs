@@ -1,29 +1,24 @@
-//! [`Agent`]: any learner the core offers, behind one interface for the training loop (and the
-//! service): TD3 / TD3-Lag variants or CVPO variants.
+//! [`Agent`]: a learner of either family, picked by the algorithm, for the training loop (and
+//! the service): TD3 / TD3-Lag variants or CVPO variants. Everything else goes through the
+//! [`Learner`] trait: an `Agent` derefs to `dyn Learner`.
 
+use std::ops::{Deref, DerefMut};
+
+use crate::algo::cvpo::learner::CvpoLearner;
+use crate::algo::td3lag::Td3Learner;
+use crate::algo::Learner;
 use crate::config::{Algorithm, Config};
-use crate::cvpo::learner::CvpoLearner;
 use crate::error::Result;
-use crate::replay::{Batch, ReplayBuffer};
-use crate::snapshot::{HeadSnapshot, InferenceSnapshot};
-use crate::td3lag::{Learner, PolicySnapshot, ProblemSpec, Scores, UpdateStats};
+use crate::problem::ProblemSpec;
 
-/// A learner of either family.
+/// A learner of either family. Derefs to [`Learner`], so `agent.update(&batch)` and the other
+/// trait methods work on it directly, without importing the trait.
 #[derive(Debug)]
 pub enum Agent {
     /// `td3`, `td3lag`, `ucb-td3lag`, `uspc-td3lag`.
-    Td3(Box<Learner>),
+    Td3(Box<Td3Learner>),
     /// `cvpo`, `ucb-cvpo`, `uspc-cvpo`.
     Cvpo(Box<CvpoLearner>),
-}
-
-macro_rules! both {
-    ($self:ident, $l:ident => $e:expr) => {
-        match $self {
-            Agent::Td3($l) => $e,
-            Agent::Cvpo($l) => $e,
-        }
-    };
 }
 
 impl Agent {
@@ -32,88 +27,8 @@ impl Agent {
         Ok(if algo.is_cvpo() {
             Agent::Cvpo(Box::new(CvpoLearner::new(algo, cfg, spec)?))
         } else {
-            Agent::Td3(Box::new(Learner::new(algo, cfg, spec)?))
+            Agent::Td3(Box::new(Td3Learner::new(algo, cfg, spec)?))
         })
-    }
-
-    /// The algorithm.
-    pub fn algorithm(&self) -> Algorithm {
-        both!(self, l => l.algorithm())
-    }
-
-    /// Hyperparameters.
-    pub fn config(&self) -> &Config {
-        both!(self, l => l.config())
-    }
-
-    /// Problem shape.
-    pub fn spec(&self) -> &ProblemSpec {
-        both!(self, l => l.spec())
-    }
-
-    /// Gradient updates done.
-    pub fn updates(&self) -> u64 {
-        both!(self, l => l.updates())
-    }
-
-    /// Current multipliers (Lagrange for TD3-Lag, the E-step dual's for CVPO).
-    pub fn lambdas(&self) -> Vec<f64> {
-        both!(self, l => l.lambdas())
-    }
-
-    /// A finished episode's cost returns.
-    pub fn record_episode_costs(&mut self, costs: &[f64]) -> Result<()> {
-        both!(self, l => l.record_episode_costs(costs))
-    }
-
-    /// Draws this learner's kind of batch (n-step for CVPO) from `buffer`.
-    pub fn sample(&self, buffer: &mut ReplayBuffer, batch: &mut Batch) -> Result<()> {
-        match self {
-            Agent::Td3(_) => buffer.sample_into(batch),
-            Agent::Cvpo(l) => {
-                let c = l.config();
-                buffer.sample_nstep_into(batch, c.cvpo.n_step, c.td3.gamma as f32)
-            }
-        }
-    }
-
-    /// One update.
-    pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
-        both!(self, l => l.update(batch))
-    }
-
-    /// The policy for acting.
-    pub fn policy_snapshot(&self) -> Result<PolicySnapshot> {
-        both!(self, l => l.policy_snapshot())
-    }
-
-    /// A gradient-free copy of the actor and every head, stamped with the update count.
-    pub fn inference_snapshot(&self) -> Result<InferenceSnapshot> {
-        let heads = both!(self, l => l.heads())
-            .iter()
-            .map(HeadSnapshot::of)
-            .collect::<Result<Vec<_>>>()?;
-        Ok(InferenceSnapshot {
-            version: self.updates(),
-            obs_dim: self.spec().obs_dim,
-            policy: self.policy_snapshot()?,
-            heads,
-        })
-    }
-
-    /// Safety-query values at state-action rows.
-    pub fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
-        both!(self, l => l.score(obs, act))
-    }
-
-    /// FLOPs of the anchor path (and, for TD3, estimated training passes).
-    pub fn flops(&self) -> u64 {
-        both!(self, l => l.flops())
-    }
-
-    /// The complete learner state.
-    pub fn to_checkpoint(&self) -> Result<Vec<u8>> {
-        both!(self, l => l.to_checkpoint())
     }
 
     /// Restores either family, by the algorithm named in the checkpoint.
@@ -122,7 +37,85 @@ impl Agent {
         Ok(if algo.is_cvpo() {
             Agent::Cvpo(Box::new(CvpoLearner::from_checkpoint(bytes)?))
         } else {
-            Agent::Td3(Box::new(Learner::from_checkpoint(bytes)?))
+            Agent::Td3(Box::new(Td3Learner::from_checkpoint(bytes)?))
         })
+    }
+}
+
+impl Deref for Agent {
+    type Target = dyn Learner;
+
+    fn deref(&self) -> &Self::Target {
+        match self {
+            Agent::Td3(l) => l.as_ref(),
+            Agent::Cvpo(l) => l.as_ref(),
+        }
+    }
+}
+
+impl DerefMut for Agent {
+    fn deref_mut(&mut self) -> &mut Self::Target {
+        match self {
+            Agent::Td3(l) => l.as_mut(),
+            Agent::Cvpo(l) => l.as_mut(),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algo::testing::{filled_buffer, tiny_config, tiny_spec};
+    use crate::replay::Batch;
+
+    #[test]
+    fn the_algorithm_picks_the_family_on_creation_and_restore() {
+        for (name, algo) in Algorithm::ALL {
+            let agent = Agent::new(algo, tiny_config(1), tiny_spec()).unwrap();
+            let family_ok = match &agent {
+                Agent::Td3(_) => !algo.is_cvpo(),
+                Agent::Cvpo(_) => algo.is_cvpo(),
+            };
+            assert!(family_ok, "{name}: wrong family");
+            assert_eq!(agent.algorithm(), algo, "{name}");
+            let back = Agent::from_checkpoint(&agent.to_checkpoint().unwrap()).unwrap();
+            assert_eq!(
+                std::mem::discriminant(&back),
+                std::mem::discriminant(&agent),
+                "{name}: restored as the other family"
+            );
+        }
+    }
+
+    #[test]
+    fn an_agent_answers_what_its_learner_answers() {
+        for (name, algo) in [
+            ("uspc-td3lag", Algorithm::UspcTd3Lag),
+            ("uspc-cvpo", Algorithm::UspcCvpo),
+        ] {
+            let mut agent = Agent::new(algo, tiny_config(2), tiny_spec()).unwrap();
+            let mut concrete: Box<dyn Learner> = if algo.is_cvpo() {
+                Box::new(CvpoLearner::new(algo, tiny_config(2), tiny_spec()).unwrap())
+            } else {
+                Box::new(Td3Learner::new(algo, tiny_config(2), tiny_spec()).unwrap())
+            };
+            let mut buf = filled_buffer(&tiny_spec(), 128);
+            for i in 0..4 {
+                let mut b = Batch::new(buf.dims(), 16);
+                agent.sample(&mut buf, &mut b).unwrap();
+                let want = concrete.update(&b).unwrap();
+                assert_eq!(agent.update(&b).unwrap(), want, "{name}: update {i}");
+            }
+            assert_eq!(agent.lambdas(), concrete.lambdas(), "{name}");
+            assert_eq!(
+                agent.policy_snapshot().unwrap(),
+                concrete.policy_snapshot().unwrap(),
+                "{name}"
+            );
+            assert!(
+                agent.to_checkpoint().unwrap() == concrete.to_checkpoint().unwrap(),
+                "{name}: checkpoints differ"
+            );
+        }
     }
 }

@@ -2,13 +2,145 @@
 //! (the actor, each constraint's critic ensemble and safe set network), taken from a learner
 //! between updates. A service publishes one after updates and answers queries from it, so a
 //! query never waits for a training step and never sees a half-updated network.
+//!
+//! [`PolicySnapshot`] is its acting half (the trainer holds one on its own): the actor's host
+//! copy, the action box and a [`PolicyHead`] saying how the actor's outputs become actions.
 
 use crate::config::SurrogateKind;
 use crate::error::{Error, Result};
 use crate::nn::ensemble_stats_host;
 use crate::nn::host::HostMlp;
+use crate::problem::Scores;
+use crate::rng::{fill_normal, CoreRng};
 use crate::surrogate::CostHead;
-use crate::td3lag::{PolicySnapshot, Scores};
+
+/// Lower clamp of a Gaussian policy's raw log-std (std >= `half * e^-5`, about 0.7% of the
+/// half-width). CVPO's actor (`algo::cvpo::gaussian`) trains under the same clamp.
+pub const LOG_STD_MIN: f32 = -5.0;
+/// Upper clamp of a Gaussian policy's raw log-std (std <= `half * e`).
+pub const LOG_STD_MAX: f32 = 1.0;
+
+/// How a policy network's outputs become actions. With `mid = (low + high) / 2` and
+/// `half = (high - low) / 2` per action dimension, the mean action is always
+/// `mid + half * tanh(raw_mean)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PolicyHead {
+    /// `act` outputs, the pre-tanh means (TD3). Exploration adds `N(0, (sigma * half)^2)`.
+    Deterministic,
+    /// `2 * act` outputs, pre-tanh means then raw log-stds (CVPO). Exploration samples
+    /// `mean + half * exp(clamp(raw_log_std, log_std_min, log_std_max)) * N(0, 1)`.
+    Gaussian {
+        /// Lower clamp of the raw log-std.
+        log_std_min: f32,
+        /// Upper clamp of the raw log-std.
+        log_std_max: f32,
+    },
+}
+
+impl PolicyHead {
+    /// Network outputs per observation for `act_dim` action dimensions.
+    pub fn outputs(self, act_dim: usize) -> usize {
+        match self {
+            PolicyHead::Deterministic => act_dim,
+            PolicyHead::Gaussian { .. } => 2 * act_dim,
+        }
+    }
+}
+
+/// The actor as host arrays plus the action box: what acting needs, and nothing that a
+/// training step could be holding.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicySnapshot {
+    /// The actor network, with `head.outputs(act_dim)` outputs.
+    pub net: HostMlp,
+    /// How `net`'s outputs become actions.
+    pub head: PolicyHead,
+    /// Lower action bounds.
+    pub low: Vec<f32>,
+    /// Upper action bounds.
+    pub high: Vec<f32>,
+}
+
+impl PolicySnapshot {
+    fn dims(&self, obs: &[f32]) -> Result<(usize, usize, usize)> {
+        let (din, d) = (self.net.din(), self.low.len());
+        let width = self.net.dout();
+        if din == 0 || obs.len() % din != 0 || width != self.head.outputs(d) {
+            return Err(Error::Input(
+                "act: observation batch does not match the policy".into(),
+            ));
+        }
+        Ok((obs.len() / din, d, width))
+    }
+
+    /// Whether the policy is a Gaussian with its own std (CVPO) rather than deterministic.
+    pub fn is_stochastic(&self) -> bool {
+        matches!(self.head, PolicyHead::Gaussian { .. })
+    }
+
+    /// Raw network outputs, `[N, width]`.
+    fn raw(&self, obs: &[f32]) -> Result<(Vec<f32>, usize, usize, usize)> {
+        let (n, d, width) = self.dims(obs)?;
+        let mut raw = vec![0f32; n * width];
+        self.net.forward(obs, n, &mut raw)?;
+        Ok((raw, n, d, width))
+    }
+
+    /// Deterministic actions (the policy mean) for `[N, obs]` observations into `out`
+    /// (`[N, act]`).
+    pub fn act(&self, obs: &[f32], out: &mut [f32]) -> Result<()> {
+        let (raw, n, d, width) = self.raw(obs)?;
+        if out.len() != n * d {
+            return Err(Error::Input("act: output buffer has the wrong size".into()));
+        }
+        for i in 0..n {
+            for j in 0..d {
+                let (l, h) = (self.low[j], self.high[j]);
+                out[i * d + j] = (l + h) / 2.0 + (h - l) / 2.0 * raw[i * width + j].tanh();
+            }
+        }
+        Ok(())
+    }
+
+    /// Exploration actions: a Gaussian policy samples its own distribution; a deterministic
+    /// one adds N(0, (sigma * half range)^2). Clipped to the box.
+    pub fn explore(
+        &self,
+        obs: &[f32],
+        sigma: f32,
+        rng: &mut CoreRng,
+        out: &mut [f32],
+    ) -> Result<()> {
+        let (raw, n, d, width) = self.raw(obs)?;
+        if out.len() != n * d {
+            return Err(Error::Input(
+                "explore: output buffer has the wrong size".into(),
+            ));
+        }
+        let mut noise = vec![0f32; n * d];
+        fill_normal(rng, &mut noise);
+        for i in 0..n {
+            for j in 0..d {
+                let (l, h) = (self.low[j], self.high[j]);
+                let mean = (l + h) / 2.0 + (h - l) / 2.0 * raw[i * width + j].tanh();
+                let z = noise[i * d + j];
+                let a = match self.head {
+                    PolicyHead::Gaussian {
+                        log_std_min,
+                        log_std_max,
+                    } => {
+                        let ls = raw[i * width + d + j].clamp(log_std_min, log_std_max);
+                        mean + (h - l) / 2.0 * ls.exp() * z
+                    }
+                    // Same arithmetic as before Gaussian policies existed: runs stay comparable.
+                    PolicyHead::Deterministic => mean + z * sigma * (h - l) / 2.0,
+                };
+                out[i * d + j] = a.clamp(l, h);
+            }
+        }
+        Ok(())
+    }
+}
 
 /// One constraint's networks as host arrays.
 #[derive(Debug, Clone, PartialEq)]
@@ -127,5 +259,134 @@ impl InferenceSnapshot {
                 })
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::Device;
+
+    use super::*;
+    use crate::nn::Mlp;
+    use crate::rng::rng_for;
+
+    const GAUSSIAN: PolicyHead = PolicyHead::Gaussian {
+        log_std_min: LOG_STD_MIN,
+        log_std_max: LOG_STD_MAX,
+    };
+
+    /// A policy on 3 observations acting in a 2-d box, with `outputs` network outputs.
+    fn policy(head: PolicyHead, outputs: usize) -> PolicySnapshot {
+        let net = Mlp::new(&[3, 8, outputs], &mut rng_for(1, 1), &Device::Cpu)
+            .unwrap()
+            .to_host()
+            .unwrap();
+        PolicySnapshot {
+            net,
+            head,
+            low: vec![-1.0, 0.0],
+            high: vec![1.0, 4.0],
+        }
+    }
+
+    fn obs(n: usize) -> Vec<f32> {
+        (0..n * 3).map(|i| (i as f32 * 0.9).sin() * 3.0).collect()
+    }
+
+    fn in_box(p: &PolicySnapshot, a: &[f32]) -> bool {
+        a.chunks(2).all(|r| {
+            r.iter()
+                .enumerate()
+                .all(|(j, x)| p.low[j] <= *x && *x <= p.high[j])
+        })
+    }
+
+    #[test]
+    fn a_head_says_how_many_outputs_it_reads() {
+        assert_eq!(PolicyHead::Deterministic.outputs(3), 3);
+        assert_eq!(GAUSSIAN.outputs(3), 6);
+        assert!(!policy(PolicyHead::Deterministic, 2).is_stochastic());
+        assert!(policy(GAUSSIAN, 4).is_stochastic());
+    }
+
+    #[test]
+    fn act_and_explore_fill_n_rows_inside_the_box_for_either_head() {
+        for (name, head, outputs) in [
+            ("deterministic", PolicyHead::Deterministic, 2),
+            ("gaussian", GAUSSIAN, 4),
+        ] {
+            let p = policy(head, outputs);
+            let n = 5;
+            let mut a = vec![f32::NAN; n * 2];
+            p.act(&obs(n), &mut a).unwrap();
+            assert!(in_box(&p, &a), "{name}: act left the box: {a:?}");
+            let mut e = vec![f32::NAN; n * 2];
+            p.explore(&obs(n), 0.5, &mut rng_for(2, 3), &mut e).unwrap();
+            assert!(in_box(&p, &e), "{name}: explore left the box: {e:?}");
+            assert_ne!(a, e, "{name}: exploration adds noise");
+        }
+    }
+
+    #[test]
+    fn a_deterministic_head_explores_with_sigma_and_a_gaussian_with_its_own_std() {
+        let det = policy(PolicyHead::Deterministic, 2);
+        let mut mean = vec![0f32; 8];
+        det.act(&obs(4), &mut mean).unwrap();
+        let mut still = vec![0f32; 8];
+        det.explore(&obs(4), 0.0, &mut rng_for(2, 3), &mut still)
+            .unwrap();
+        assert_eq!(still, mean, "deterministic: sigma 0 explores at the mean");
+
+        let gauss = policy(GAUSSIAN, 4);
+        let (mut a, mut b) = (vec![0f32; 8], vec![0f32; 8]);
+        gauss
+            .explore(&obs(4), 0.0, &mut rng_for(2, 3), &mut a)
+            .unwrap();
+        gauss
+            .explore(&obs(4), 5.0, &mut rng_for(2, 3), &mut b)
+            .unwrap();
+        assert_eq!(a, b, "gaussian: sigma is not used");
+        let mut m = vec![0f32; 8];
+        gauss.act(&obs(4), &mut m).unwrap();
+        assert_ne!(a, m, "gaussian: samples around the mean");
+    }
+
+    #[test]
+    fn mismatched_shapes_are_refused() {
+        let cases: [(&str, PolicyHead, usize, usize, usize); 5] = [
+            (
+                "deterministic head on a 2 * act network",
+                PolicyHead::Deterministic,
+                4,
+                6,
+                4,
+            ),
+            ("gaussian head on an act network", GAUSSIAN, 2, 6, 4),
+            (
+                "observations not a multiple of obs_dim",
+                PolicyHead::Deterministic,
+                2,
+                5,
+                4,
+            ),
+            (
+                "output buffer one short",
+                PolicyHead::Deterministic,
+                2,
+                6,
+                3,
+            ),
+            ("gaussian output buffer one long", GAUSSIAN, 4, 6, 5),
+        ];
+        for (name, head, outputs, obs_len, out_len) in cases {
+            let p = policy(head, outputs);
+            let o = obs(2)[..obs_len].to_vec();
+            let mut out = vec![0f32; out_len];
+            assert!(p.act(&o, &mut out).is_err(), "{name}: act accepted");
+            assert!(
+                p.explore(&o, 0.1, &mut rng_for(0, 0), &mut out).is_err(),
+                "{name}: explore accepted"
+            );
+        }
     }
 }

@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::sync::Arc;
 
 use uspc_core::replay::Transition;
-use uspc_core::td3lag::ProblemSpec;
+use uspc_core::ProblemSpec;
 
 use super::validate::validate;
 use crate::proto::TransitionBatch;

@@ -1,6 +1,6 @@
 //! Checking a `TransitionBatch` against a run's shapes and bounds, before anything is touched.
 
-use uspc_core::td3lag::ProblemSpec;
+use uspc_core::ProblemSpec;
 
 use crate::proto::TransitionBatch;
 use crate::service::error::{ServiceError, ServiceResult};

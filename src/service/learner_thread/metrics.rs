@@ -4,7 +4,7 @@
 use std::time::Instant;
 
 use uspc_core::replay::{Batch, ReplayDims};
-use uspc_core::td3lag::UpdateStats;
+use uspc_core::UpdateStats;
 
 use super::{Clock, LearnerThread};
 use crate::service::error::ServiceResult;

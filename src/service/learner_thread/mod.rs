@@ -19,7 +19,7 @@ use tokio::runtime::Handle;
 use tokio::sync::oneshot;
 use uspc_core::agent::Agent;
 use uspc_core::replay::{Batch, ReplayDims};
-use uspc_core::td3lag::UpdateStats;
+use uspc_core::UpdateStats;
 
 use super::error::ServiceResult;
 use super::run::LiveRun;

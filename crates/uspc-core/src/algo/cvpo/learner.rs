@@ -17,14 +17,17 @@ use candle_core::Device;
 use super::dual::{self, DualProblem, DualSettings};
 use super::gaussian::GaussianActor;
 use super::mstep::{MStep, MStepConfig};
+use crate::algo::Learner;
 use crate::config::{Algorithm, Config};
 use crate::error::{Error, Result};
 use crate::nn::{obs_act, tensor2, EnsembleMlp, HostMlp};
 use crate::optim::{Adam, AdamConfig};
-use crate::replay::Batch;
+use crate::problem::{ProblemSpec, Scores};
+use crate::replay::{Batch, ReplayBuffer};
 use crate::rng::{rng_for, CoreRng};
-use crate::surrogate::{CostHead, HeadStats, SsnScratch};
-use crate::td3lag::{build_heads, PolicySnapshot, ProblemSpec, Scores, UpdateStats};
+use crate::snapshot::PolicySnapshot;
+use crate::stats::{HeadStats, UpdateStats};
+use crate::surrogate::{build_heads, score_heads, CostHead, SsnScratch};
 
 /// Streams of [`rng_for`] (distinct from TD3's, which use 1 and 2).
 pub(crate) const STREAM_WEIGHTS: u64 = 11;
@@ -142,31 +145,6 @@ impl CvpoLearner {
         })
     }
 
-    /// The algorithm.
-    pub fn algorithm(&self) -> Algorithm {
-        self.algo
-    }
-
-    /// The run's hyperparameters.
-    pub fn config(&self) -> &Config {
-        &self.cfg
-    }
-
-    /// The problem shape.
-    pub fn spec(&self) -> &ProblemSpec {
-        &self.spec
-    }
-
-    /// Gradient updates done.
-    pub fn updates(&self) -> u64 {
-        self.updates
-    }
-
-    /// The E-step's multipliers of the last update.
-    pub fn lambdas(&self) -> Vec<f64> {
-        self.lambdas.clone()
-    }
-
     /// The E-step's temperature of the last update.
     pub fn eta(&self) -> f64 {
         self.eta
@@ -175,42 +153,6 @@ impl CvpoLearner {
     /// Dual-solver iterations of the last update.
     pub fn last_dual_iterations(&self) -> usize {
         self.last_dual_iterations
-    }
-
-    /// The per-constraint surrogates.
-    pub fn heads(&self) -> &[CostHead] {
-        &self.heads
-    }
-
-    /// FLOPs of the anchor path so far (the E-step and training passes are not counted).
-    pub fn flops(&self) -> u64 {
-        self.scratch.flops
-    }
-
-    /// CVPO's multipliers come from each batch's dual, not from episode costs; the costs are
-    /// only validated.
-    pub fn record_episode_costs(&mut self, costs: &[f64]) -> Result<()> {
-        if costs.len() != self.spec.num_costs || costs.iter().any(|c| !c.is_finite()) {
-            return Err(Error::Input(format!(
-                "expected {} finite episode costs",
-                self.spec.num_costs
-            )));
-        }
-        Ok(())
-    }
-
-    /// The Gaussian actor for acting (mean for evaluation, samples for exploration).
-    pub fn policy_snapshot(&self) -> Result<PolicySnapshot> {
-        Ok(PolicySnapshot {
-            net: self.actor.net.to_host()?,
-            low: self.spec.act_low.clone(),
-            high: self.spec.act_high.clone(),
-        })
-    }
-
-    /// Safety-query values, as [`crate::td3lag::Learner::score`].
-    pub fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
-        crate::td3lag::score_heads(&self.heads, &self.spec, &self.device, obs, act)
     }
 
     fn check_batch(&self, b: &Batch) -> Result<()> {
@@ -226,10 +168,75 @@ impl CvpoLearner {
         }
         Ok(())
     }
+}
+
+impl Learner for CvpoLearner {
+    fn algorithm(&self) -> Algorithm {
+        self.algo
+    }
+
+    fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    fn spec(&self) -> &ProblemSpec {
+        &self.spec
+    }
+
+    fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// The E-step's multipliers of the last update.
+    fn lambdas(&self) -> Vec<f64> {
+        self.lambdas.clone()
+    }
+
+    fn heads(&self) -> &[CostHead] {
+        &self.heads
+    }
+
+    /// FLOPs of the anchor path so far (the E-step and training passes are not counted).
+    fn flops(&self) -> u64 {
+        self.scratch.flops
+    }
+
+    /// CVPO's multipliers come from each batch's dual, not from episode costs; the costs are
+    /// only validated.
+    fn record_episode_costs(&mut self, costs: &[f64]) -> Result<()> {
+        if costs.len() != self.spec.num_costs || costs.iter().any(|c| !c.is_finite()) {
+            return Err(Error::Input(format!(
+                "expected {} finite episode costs",
+                self.spec.num_costs
+            )));
+        }
+        Ok(())
+    }
+
+    /// n-step batches (`ReplayBuffer::sample_nstep_into`), whose `discount` is the bootstrap
+    /// multiplier.
+    fn sample(&self, buffer: &mut ReplayBuffer, batch: &mut Batch) -> Result<()> {
+        let c = &self.cfg;
+        buffer.sample_nstep_into(batch, c.cvpo.n_step, c.td3.gamma as f32)
+    }
+
+    /// The Gaussian actor for acting (mean for evaluation, samples for exploration).
+    fn policy_snapshot(&self) -> Result<PolicySnapshot> {
+        Ok(PolicySnapshot {
+            net: self.actor.net.to_host()?,
+            head: GaussianActor::HEAD,
+            low: self.spec.act_low.clone(),
+            high: self.spec.act_high.clone(),
+        })
+    }
+
+    fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
+        score_heads(&self.heads, &self.spec, &self.device, obs, act)
+    }
 
     /// One update (see the module docs). The batch must come from
     /// `ReplayBuffer::sample_nstep_into` (its `discount` is the bootstrap multiplier).
-    pub fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
+    fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
         self.check_batch(batch)?;
         let n = batch.size;
         let (od, ad, nc) = (self.spec.obs_dim, self.spec.act_dim(), self.spec.num_costs);
@@ -270,11 +277,7 @@ impl CvpoLearner {
         for (i, head) in self.heads.iter_mut().enumerate() {
             let c = costs.narrow(1, i, 1)?;
             let critic_loss = head.update_critics(&x, &c, &bootstrap, &next_x)?;
-            let mut hs = HeadStats {
-                critic_loss,
-                ..Default::default()
-            };
-            if let Some((loss, mean_s, t)) = head.update_ssn(
+            let ssn = head.update_ssn(
                 &mut self.rng,
                 &batch.obs,
                 &batch.act,
@@ -282,12 +285,8 @@ impl CvpoLearner {
                 Some(&std_host),
                 &x,
                 &mut self.scratch,
-            )? {
-                hs.ssn_loss = loss;
-                hs.mean_s = mean_s;
-                hs.targets = Some(t);
-            }
-            heads.push(hs);
+            )?;
+            heads.push(HeadStats::of_update(critic_loss, ssn));
         }
 
         // 2. E-step on the old policy's samples.
@@ -347,6 +346,12 @@ impl CvpoLearner {
             lambdas: self.lambdas.clone(),
         })
     }
+
+    /// Networks, old policy, targets, Adam moments, dual warm start, M-step multipliers,
+    /// generator position and counters.
+    fn to_checkpoint(&self) -> Result<Vec<u8>> {
+        self.checkpoint_bytes()
+    }
 }
 
 /// `min(Q_1, Q_2)` of the reward twins at `k` actions per state, on the host path.
@@ -368,4 +373,49 @@ fn min_twin_host(
         }
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algo::testing::{filled_buffer, tiny_config, tiny_spec};
+    use crate::snapshot::{PolicyHead, LOG_STD_MAX, LOG_STD_MIN};
+
+    #[test]
+    fn only_cvpo_algorithms_build_a_cvpo_learner() {
+        for (name, algo) in Algorithm::ALL {
+            let built = CvpoLearner::new(algo, tiny_config(1), tiny_spec());
+            assert_eq!(built.is_ok(), algo.is_cvpo(), "{name}");
+        }
+    }
+
+    #[test]
+    fn the_policy_snapshot_is_gaussian_with_the_actors_clamp() {
+        let l = CvpoLearner::new(Algorithm::Cvpo, tiny_config(2), tiny_spec()).unwrap();
+        let p = l.policy_snapshot().unwrap();
+        assert_eq!(
+            p.head,
+            PolicyHead::Gaussian {
+                log_std_min: LOG_STD_MIN,
+                log_std_max: LOG_STD_MAX
+            }
+        );
+        assert!(p.is_stochastic());
+        assert_eq!(p.net.dout(), 2 * l.spec.act_dim());
+    }
+
+    #[test]
+    fn update_needs_n_step_discounts_and_sample_provides_them() {
+        let mut l = CvpoLearner::new(Algorithm::UspcCvpo, tiny_config(3), tiny_spec()).unwrap();
+        let mut buf = filled_buffer(&l.spec, 64);
+        let mut b = Batch::new(buf.dims(), 16);
+        buf.sample_into(&mut b).unwrap();
+        b.discount.iter_mut().for_each(|d| *d = f32::NAN);
+        assert!(l.update(&b).is_err(), "a one-step batch without discounts");
+        assert_eq!(l.updates(), 0);
+        l.sample(&mut buf, &mut b).unwrap();
+        assert!(b.discount.iter().all(|d| (0.0..=1.0).contains(d)));
+        l.update(&b).unwrap();
+        assert_eq!(l.updates(), 1);
+    }
 }

@@ -1,0 +1,148 @@
+//! The learner families and what they share: [`td3lag`] (TD3 / TD3-Lag and their UCB / USPC
+//! variants) and [`cvpo`] (CVPO and its UCB / USPC variants), both behind [`Learner`].
+
+pub mod cvpo;
+pub mod td3lag;
+
+use crate::config::{Algorithm, Config};
+use crate::error::Result;
+use crate::problem::{ProblemSpec, Scores};
+use crate::replay::{Batch, ReplayBuffer};
+use crate::snapshot::{HeadSnapshot, InferenceSnapshot, PolicySnapshot};
+use crate::stats::UpdateStats;
+use crate::surrogate::CostHead;
+
+/// What a learner of any family offers the training loop and the service: updates on replay
+/// batches, the policy and the cost heads for acting and safety queries, and its complete
+/// state as checkpoint bytes. Implemented by [`td3lag::Td3Learner`] and
+/// [`cvpo::learner::CvpoLearner`]; [`crate::agent::Agent`] holds either and derefs to
+/// `dyn Learner`. Restoring is family-specific: `from_checkpoint` on the concrete type, or
+/// [`crate::agent::Agent::from_checkpoint`] for whichever family saved the bytes.
+pub trait Learner {
+    /// The algorithm.
+    fn algorithm(&self) -> Algorithm;
+
+    /// The run's hyperparameters.
+    fn config(&self) -> &Config;
+
+    /// The problem shape.
+    fn spec(&self) -> &ProblemSpec;
+
+    /// Gradient updates done.
+    fn updates(&self) -> u64;
+
+    /// Current multipliers (Lagrange for TD3-Lag, the E-step dual's for CVPO).
+    fn lambdas(&self) -> Vec<f64>;
+
+    /// The per-constraint surrogates.
+    fn heads(&self) -> &[CostHead];
+
+    /// h_q per constraint.
+    fn thresholds_q(&self) -> Vec<f32> {
+        self.heads().iter().map(|h| h.cfg.target.h_q).collect()
+    }
+
+    /// FLOPs done by updates so far (what each family counts is on its implementation).
+    fn flops(&self) -> u64;
+
+    /// Tells the learner about a finished episode's cost returns (one per constraint).
+    fn record_episode_costs(&mut self, costs: &[f64]) -> Result<()>;
+
+    /// Draws this learner's kind of batch from `buffer` (n-step for CVPO).
+    fn sample(&self, buffer: &mut ReplayBuffer, batch: &mut Batch) -> Result<()>;
+
+    /// One update on a batch drawn by [`Learner::sample`].
+    fn update(&mut self, batch: &Batch) -> Result<UpdateStats>;
+
+    /// A gradient-free copy of the actor, for acting.
+    fn policy_snapshot(&self) -> Result<PolicySnapshot>;
+
+    /// A gradient-free copy of the actor and every head, stamped with the update count.
+    fn inference_snapshot(&self) -> Result<InferenceSnapshot> {
+        let heads = self
+            .heads()
+            .iter()
+            .map(HeadSnapshot::of)
+            .collect::<Result<Vec<_>>>()?;
+        Ok(InferenceSnapshot {
+            version: self.updates(),
+            obs_dim: self.spec().obs_dim,
+            policy: self.policy_snapshot()?,
+            heads,
+        })
+    }
+
+    /// Ensemble member outputs, UCB and (for `ssn`) S at `[N]` state-action rows, per
+    /// constraint: the values a safety query reports.
+    fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>>;
+
+    /// The complete learner state (see [`crate::checkpoint`]).
+    fn to_checkpoint(&self) -> Result<Vec<u8>>;
+}
+
+/// Small problems, configs and filled buffers for the learners' unit tests.
+#[cfg(test)]
+pub(crate) mod testing {
+    use crate::config::Config;
+    use crate::problem::ProblemSpec;
+    use crate::replay::{ReplayBuffer, ReplayDims, Transition};
+
+    /// Networks of 16 units and 4 + 4 anchors: fast enough for many updates in a unit test.
+    pub fn tiny_config(seed: u64) -> Config {
+        let mut c = Config::for_env("point-circle");
+        c.seed = seed;
+        c.td3.hidden = vec![16, 16];
+        c.cvpo.hidden = vec![16, 16];
+        c.cvpo.samples = 8;
+        c.uspc.ssn_hidden = vec![16, 16];
+        c.uspc.ensemble_size = 3;
+        c.uspc.k_loc = 4;
+        c.uspc.k_glob = 4;
+        c.lagrange.lr = 0.1;
+        c
+    }
+
+    /// 3 observations, a 2-d box, two constraints.
+    pub fn tiny_spec() -> ProblemSpec {
+        ProblemSpec {
+            obs_dim: 3,
+            act_low: vec![-1.0, -2.0],
+            act_high: vec![1.0, 2.0],
+            num_costs: 2,
+            episode_len: 50,
+            cost_limits: vec![5.0, 2.0],
+        }
+    }
+
+    /// `n` transitions of `spec` with deterministic contents, some terminated, some truncated.
+    pub fn filled_buffer(spec: &ProblemSpec, n: usize) -> ReplayBuffer {
+        let dims = ReplayDims {
+            obs_dim: spec.obs_dim,
+            act_dim: spec.act_dim(),
+            num_costs: spec.num_costs,
+        };
+        let mut buf = ReplayBuffer::new(dims, n, 7).unwrap();
+        let wave = |i: usize, k: usize| ((i * 31 + k * 17) as f32 * 0.37).sin();
+        for i in 0..n {
+            let obs: Vec<f32> = (0..spec.obs_dim).map(|k| wave(i, k)).collect();
+            let next: Vec<f32> = (0..spec.obs_dim).map(|k| wave(i + 1, k)).collect();
+            let act: Vec<f32> = (0..spec.act_dim())
+                .map(|k| wave(i, k + 5) * spec.act_high[k])
+                .collect();
+            let costs: Vec<f32> = (0..spec.num_costs)
+                .map(|k| (wave(i, k + 9) > 0.4) as u8 as f32)
+                .collect();
+            buf.push(&Transition {
+                obs: &obs,
+                act: &act,
+                reward: wave(i, 11),
+                costs: &costs,
+                next_obs: &next,
+                terminated: i % 7 == 0,
+                truncated: i % 11 == 0,
+            })
+            .unwrap();
+        }
+        buf
+    }
+}

@@ -1,0 +1,601 @@
+//! TD3 and TD3-Lag (OmniSafe's `TD3Lag`) over a pluggable cost surrogate.
+//!
+//! One [`Learner::update`] is one gradient step on a replay batch:
+//! 1. twin reward critics towards `r + gamma (1 - terminated) min_j Q_j'(s', a~)` with target
+//!    policy smoothing `a~ = clip(pi'(s') + clip(N(0, 0.2), -0.5, 0.5))`;
+//! 2. each constraint's [`CostHead`] towards `c + gamma (1 - terminated) C'(s', pi'(s'))`
+//!    (and, for USPC, Algorithm 1 on S);
+//! 3. every `policy_delay` updates: the actor on
+//!    `(-Q_1(s, pi(s)) + sum_i lambda_i C_i(s, pi(s))) / (1 + sum_i lambda_i)`, then polyak
+//!    updates of every target network;
+//! 4. for Lagrangian algorithms, each lambda_i by Adam on `-lambda_i (J_c,i - h_i)`.
+//!
+//! Truncation is never termination: the TD mask is `terminated` only.
+
+use candle_core::{Device, Tensor};
+
+use super::Learner;
+use crate::config::{Algorithm, Config, SurrogateKind};
+use crate::error::{Error, Result};
+use crate::lagrange::Lagrange;
+use crate::nn::{tensor2, EnsembleMlp, Mlp};
+use crate::optim::{Adam, AdamConfig};
+use crate::problem::{MemberValues, ProblemSpec, Scores};
+use crate::replay::{Batch, ReplayBuffer};
+use crate::rng::{fill_normal, rng_for, CoreRng};
+use crate::snapshot::{PolicyHead, PolicySnapshot};
+use crate::stats::{HeadStats, UpdateStats};
+use crate::surrogate::{build_heads, critic_input, score_heads, CostHead, SsnScratch};
+
+/// A TD3 / TD3-Lag learner.
+#[derive(Debug)]
+pub struct Td3Learner {
+    pub(crate) algo: Algorithm,
+    pub(crate) cfg: Config,
+    pub(crate) spec: ProblemSpec,
+    pub(crate) device: Device,
+    pub(crate) actor: Mlp,
+    pub(crate) actor_target: Mlp,
+    pub(crate) actor_opt: Adam,
+    pub(crate) reward: EnsembleMlp,
+    pub(crate) reward_target: EnsembleMlp,
+    pub(crate) reward_opt: Adam,
+    pub(crate) heads: Vec<CostHead>,
+    pub(crate) lagrange: Vec<Lagrange>,
+    /// Noise for target smoothing and anchors; saved in checkpoints.
+    pub(crate) rng: CoreRng,
+    pub(crate) updates: u64,
+    /// Cached `[1, act]` action-box tensors.
+    mid: Tensor,
+    half: Tensor,
+    low: Tensor,
+    high: Tensor,
+    scratch: SsnScratch,
+    /// FLOPs of the trained-network passes (estimate: forward + 2x for backward).
+    train_flops: u64,
+}
+
+/// Streams of [`rng_for`]: one per consumer.
+pub(crate) const STREAM_WEIGHTS: u64 = 1;
+pub(crate) const STREAM_LEARNER: u64 = 2;
+
+impl Td3Learner {
+    /// Fresh networks for `algo` on `spec`, all weights drawn from `cfg.seed`.
+    pub fn new(algo: Algorithm, cfg: Config, spec: ProblemSpec) -> Result<Self> {
+        cfg.validate()?;
+        spec.validate()?;
+        let device = Device::Cpu;
+        let mut wrng = rng_for(cfg.seed, STREAM_WEIGHTS);
+        let (od, ad) = (spec.obs_dim, spec.act_dim());
+        let sizes = |input: usize, hidden: &[usize], out: usize| {
+            let mut s = vec![input];
+            s.extend_from_slice(hidden);
+            s.push(out);
+            s
+        };
+        let t = &cfg.td3;
+        let opt = |lr: f64| AdamConfig {
+            max_grad_norm: t.max_grad_norm,
+            ..AdamConfig::with_lr(lr)
+        };
+        let actor = Mlp::new(&sizes(od, &t.hidden, ad), &mut wrng, &device)?;
+        let actor_target = actor.duplicate()?;
+        let actor_opt = Adam::new(actor.vars(), opt(t.actor_lr))?;
+        let reward = EnsembleMlp::new(2, &sizes(od + ad, &t.hidden, 1), &mut wrng, &device)?;
+        let reward_target = reward.duplicate()?;
+        let reward_opt = Adam::new(reward.vars(), opt(t.critic_lr))?;
+        let half_range: Vec<f32> = spec
+            .act_low
+            .iter()
+            .zip(&spec.act_high)
+            .map(|(l, h)| (h - l) / 2.0)
+            .collect();
+        let local_sigma = half_range
+            .iter()
+            .map(|h| h * t.exploration_noise as f32)
+            .collect();
+        let heads = build_heads(
+            algo.surrogate(),
+            &cfg,
+            &spec,
+            &t.hidden,
+            opt(t.critic_lr),
+            local_sigma,
+            &mut wrng,
+            &device,
+        )?;
+        let l = &cfg.lagrange;
+        let lagrange = spec
+            .cost_limits
+            .iter()
+            .map(|&h| {
+                Lagrange::new(
+                    if algo.constrained() { l.init } else { 0.0 },
+                    l.lr,
+                    l.max,
+                    h,
+                    l.cost_window,
+                )
+            })
+            .collect();
+        let row = |v: Vec<f32>| Tensor::from_vec(v, (1, ad), &device);
+        let mid = row(spec
+            .act_low
+            .iter()
+            .zip(&spec.act_high)
+            .map(|(l, h)| (l + h) / 2.0)
+            .collect())?;
+        let half = row(half_range)?;
+        let low = row(spec.act_low.clone())?;
+        let high = row(spec.act_high.clone())?;
+        Ok(Self {
+            algo,
+            rng: rng_for(cfg.seed, STREAM_LEARNER),
+            cfg,
+            spec,
+            device,
+            actor,
+            actor_target,
+            actor_opt,
+            reward,
+            reward_target,
+            reward_opt,
+            heads,
+            lagrange,
+            updates: 0,
+            mid,
+            half,
+            low,
+            high,
+            scratch: SsnScratch::default(),
+            train_flops: 0,
+        })
+    }
+
+    /// The deterministic policy on `[N, obs]`, squashed into the action box.
+    fn policy(&self, net: &Mlp, obs: &Tensor) -> Result<Tensor> {
+        Ok(net
+            .forward(obs)?
+            .tanh()?
+            .broadcast_mul(&self.half)?
+            .broadcast_add(&self.mid)?)
+    }
+
+    fn check_batch(&self, b: &Batch) -> Result<()> {
+        self.spec.check_batch(b)
+    }
+
+    /// `r + gamma (1 - terminated) min_j Q_j'(s', clip(pi'(s') + clip(noise)))`, `[B, 1]`.
+    fn reward_targets(
+        &mut self,
+        next_obs: &Tensor,
+        next_det: &Tensor,
+        reward: &Tensor,
+        not_done_gamma: &Tensor,
+    ) -> Result<Tensor> {
+        let (n, ad) = next_det.dims2()?;
+        let mut noise = vec![0f32; n * ad];
+        fill_normal(&mut self.rng, &mut noise);
+        let (pn, clip) = (
+            self.cfg.td3.policy_noise as f32,
+            self.cfg.td3.noise_clip as f32,
+        );
+        noise
+            .iter_mut()
+            .for_each(|z| *z = (*z * pn).clamp(-clip, clip));
+        let noise = tensor2(&noise, n, ad, &self.device)?.broadcast_mul(&self.half)?;
+        let next_smooth = (next_det + noise)?
+            .broadcast_maximum(&self.low)?
+            .broadcast_minimum(&self.high)?;
+        let q_next = self
+            .reward_target
+            .forward(&critic_input(next_obs, &next_smooth)?)?
+            .min(0)?;
+        Ok((q_next * not_done_gamma)?.add(reward)?.detach())
+    }
+
+    /// The TD targets an update on `batch` would regress on, without updating anything (for
+    /// tests and diagnostics): reward targets `[B]` and per constraint the members' own cost
+    /// targets `[M][B]`. Uses (and advances) the smoothing-noise generator.
+    pub fn td_targets(&mut self, batch: &Batch) -> Result<(Vec<f32>, Vec<MemberValues>)> {
+        self.check_batch(batch)?;
+        let n = batch.size;
+        let (od, nc) = (self.spec.obs_dim, self.spec.num_costs);
+        let dev = self.device.clone();
+        let next_obs = tensor2(&batch.next_obs, n, od, &dev)?;
+        let reward = tensor2(&batch.reward, n, 1, &dev)?;
+        let costs = tensor2(&batch.costs, n, nc, &dev)?;
+        let not_done_gamma = ((1.0 - tensor2(&batch.done, n, 1, &dev)?)? * self.cfg.td3.gamma)?;
+        let next_det = self.policy(&self.actor_target, &next_obs)?.detach();
+        let y = self.reward_targets(&next_obs, &next_det, &reward, &not_done_gamma)?;
+        let next_x = critic_input(&next_obs, &next_det)?;
+        let mut cost_targets = Vec::with_capacity(nc);
+        for (i, head) in self.heads.iter().enumerate() {
+            let t = head.td_targets(&costs.narrow(1, i, 1)?, &not_done_gamma, &next_x)?;
+            cost_targets.push(t.squeeze(2)?.to_vec2()?);
+        }
+        Ok((y.flatten_all()?.to_vec1()?, cost_targets))
+    }
+
+    /// Q-values of the target networks at `(s', pi'(s'))` without smoothing noise: reward
+    /// twins `[2][B]` and cost members per constraint `[M][B]` (for tests).
+    pub fn target_values(&self, next_obs: &[f32]) -> Result<(MemberValues, Vec<MemberValues>)> {
+        let n = next_obs.len() / self.spec.obs_dim;
+        let next_obs = tensor2(next_obs, n, self.spec.obs_dim, &self.device)?;
+        let next_det = self.policy(&self.actor_target, &next_obs)?;
+        let x = critic_input(&next_obs, &next_det)?;
+        let r = self.reward_target.forward(&x)?.squeeze(2)?.to_vec2()?;
+        let c = self
+            .heads
+            .iter()
+            .map(|h| Ok(h.critics_target.forward(&x)?.squeeze(2)?.to_vec2()?))
+            .collect::<Result<Vec<_>>>()?;
+        Ok((r, c))
+    }
+
+    /// FLOP estimate of the trained-network passes of one update: 2 per multiply-add forward,
+    /// twice that backward.
+    fn train_flops_per_update(&self, n: usize, actor_step: bool) -> u64 {
+        let macs = |sizes: &[usize]| sizes.windows(2).map(|w| w[0] * w[1]).sum::<usize>() as u64;
+        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim());
+        let mut s = vec![od + ad];
+        s.extend_from_slice(&self.cfg.td3.hidden);
+        s.push(1);
+        let critic = macs(&s);
+        let mut a = vec![od];
+        a.extend_from_slice(&self.cfg.td3.hidden);
+        a.push(ad);
+        let actor = macs(&a);
+        let mut ssn = vec![od + ad];
+        ssn.extend_from_slice(&self.cfg.uspc.ssn_hidden);
+        ssn.push(1);
+        let ssn = macs(&ssn);
+        let n = n as u64;
+        let fwd = |m: u64| 2 * n * m;
+        let train = |m: u64| 6 * n * m;
+        // reward: target actor + 2 target critics forward, 2 critics trained.
+        let mut f = fwd(actor) + 2 * fwd(critic) + 2 * train(critic);
+        for h in &self.heads {
+            let m = h.critics.members() as u64;
+            f += m * fwd(critic) + m * train(critic);
+            if h.ssn.is_some() {
+                f += train(ssn) + fwd(actor);
+            }
+        }
+        if actor_step {
+            f += train(actor) + 2 * train(critic);
+            for h in &self.heads {
+                f += match h.cfg.kind {
+                    SurrogateKind::Ssn => train(ssn),
+                    SurrogateKind::Ucb => h.critics.members() as u64 * train(critic),
+                    SurrogateKind::Critic => train(critic),
+                };
+            }
+        }
+        f
+    }
+}
+
+impl Learner for Td3Learner {
+    fn algorithm(&self) -> Algorithm {
+        self.algo
+    }
+
+    fn config(&self) -> &Config {
+        &self.cfg
+    }
+
+    fn spec(&self) -> &ProblemSpec {
+        &self.spec
+    }
+
+    fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    fn lambdas(&self) -> Vec<f64> {
+        self.lagrange.iter().map(|l| l.lambda).collect()
+    }
+
+    fn heads(&self) -> &[CostHead] {
+        &self.heads
+    }
+
+    /// FLOPs done by updates so far (anchor path counted exactly, training passes estimated).
+    fn flops(&self) -> u64 {
+        self.scratch.flops + self.train_flops
+    }
+
+    /// Feeds each constraint's multiplier its episode cost (the multipliers' cost window).
+    fn record_episode_costs(&mut self, costs: &[f64]) -> Result<()> {
+        if costs.len() != self.lagrange.len() || costs.iter().any(|c| !c.is_finite()) {
+            return Err(Error::Input(format!(
+                "expected {} finite episode costs",
+                self.lagrange.len()
+            )));
+        }
+        for (l, &c) in self.lagrange.iter_mut().zip(costs) {
+            l.record_episode(c);
+        }
+        Ok(())
+    }
+
+    /// Uniform one-step batches.
+    fn sample(&self, buffer: &mut ReplayBuffer, batch: &mut Batch) -> Result<()> {
+        buffer.sample_into(batch)
+    }
+
+    /// One gradient step on `batch` (see the module docs).
+    fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
+        self.check_batch(batch)?;
+        let n = batch.size;
+        let (od, ad, nc) = (self.spec.obs_dim, self.spec.act_dim(), self.spec.num_costs);
+        let dev = self.device.clone();
+        let gamma = self.cfg.td3.gamma;
+        let obs = tensor2(&batch.obs, n, od, &dev)?;
+        let act = tensor2(&batch.act, n, ad, &dev)?;
+        let next_obs = tensor2(&batch.next_obs, n, od, &dev)?;
+        let reward = tensor2(&batch.reward, n, 1, &dev)?;
+        let costs = tensor2(&batch.costs, n, nc, &dev)?;
+        let done = tensor2(&batch.done, n, 1, &dev)?;
+        let not_done_gamma = ((1.0 - done)? * gamma)?;
+        let x = critic_input(&obs, &act)?;
+        self.updates += 1;
+
+        // 1. Reward critics with target policy smoothing.
+        let next_det = self.policy(&self.actor_target, &next_obs)?.detach();
+        let y = self.reward_targets(&next_obs, &next_det, &reward, &not_done_gamma)?;
+        let q = self.reward.forward(&x)?;
+        let reward_loss = (q.broadcast_sub(&y.unsqueeze(0)?)?.sqr()?.mean_all()? * 2.0)?;
+        let grads = reward_loss.backward()?;
+        self.reward_opt.step(&grads)?;
+
+        // 2. Cost surrogates.
+        let next_x_det = critic_input(&next_obs, &next_det)?;
+        let needs_ssn = self.heads.iter().any(|h| h.ssn.is_some());
+        let policy_host: Vec<f32> = if needs_ssn {
+            self.policy(&self.actor, &obs)?
+                .detach()
+                .flatten_all()?
+                .to_vec1()?
+        } else {
+            Vec::new()
+        };
+        let mut heads = Vec::with_capacity(nc);
+        for (i, head) in self.heads.iter_mut().enumerate() {
+            let c = costs.narrow(1, i, 1)?;
+            let critic_loss = head.update_critics(&x, &c, &not_done_gamma, &next_x_det)?;
+            let ssn = head.update_ssn(
+                &mut self.rng,
+                &batch.obs,
+                &batch.act,
+                &policy_host,
+                None,
+                &x,
+                &mut self.scratch,
+            )?;
+            heads.push(HeadStats::of_update(critic_loss, ssn));
+        }
+
+        // 3. Delayed actor and target updates.
+        let mut actor_loss = None;
+        if self.updates % self.cfg.td3.policy_delay == 0 {
+            let a_pi = self.policy(&self.actor, &obs)?;
+            let x_pi = critic_input(&obs, &a_pi)?;
+            let q_pi = self.reward.forward(&x_pi)?.get(0)?;
+            let mut objective = q_pi.neg()?;
+            let lambda_sum: f64 = self.lagrange.iter().map(|l| l.lambda).sum();
+            if self.algo.constrained() {
+                for (head, l) in self.heads.iter().zip(&self.lagrange) {
+                    if l.lambda > 0.0 {
+                        objective = (objective + (head.value(&x_pi)? * l.lambda)?)?;
+                    }
+                }
+            }
+            let loss = (objective.mean_all()? / (1.0 + lambda_sum))?;
+            let grads = loss.backward()?;
+            self.actor_opt.step(&grads)?;
+            actor_loss = Some(loss.to_scalar::<f32>()?);
+            let tau = self.cfg.td3.polyak;
+            self.actor_target.polyak_from(&self.actor, tau)?;
+            self.reward_target.polyak_from(&self.reward, tau)?;
+            for head in &self.heads {
+                head.critics_target.polyak_from(&head.critics, tau)?;
+            }
+        }
+
+        // 4. Multipliers.
+        if self.algo.constrained() {
+            for l in &mut self.lagrange {
+                l.update();
+            }
+        }
+        self.train_flops += self.train_flops_per_update(n, actor_loss.is_some());
+        Ok(UpdateStats {
+            reward_loss: reward_loss.to_scalar::<f32>()?,
+            actor_loss,
+            heads,
+            lambdas: self.lambdas(),
+        })
+    }
+
+    fn policy_snapshot(&self) -> Result<PolicySnapshot> {
+        Ok(PolicySnapshot {
+            net: self.actor.to_host()?,
+            head: PolicyHead::Deterministic,
+            low: self.spec.act_low.clone(),
+            high: self.spec.act_high.clone(),
+        })
+    }
+
+    fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
+        score_heads(&self.heads, &self.spec, &self.device, obs, act)
+    }
+
+    fn to_checkpoint(&self) -> Result<Vec<u8>> {
+        self.checkpoint_bytes()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::algo::testing::{filled_buffer, tiny_config, tiny_spec};
+
+    /// Makes a valid batch invalid in one named way.
+    type Spoil = fn(&mut Batch);
+
+    fn learner(algo: Algorithm, seed: u64) -> Td3Learner {
+        Td3Learner::new(algo, tiny_config(seed), tiny_spec()).unwrap()
+    }
+
+    fn batches(l: &dyn Learner, buf: &mut ReplayBuffer, count: usize) -> Vec<Batch> {
+        (0..count)
+            .map(|_| {
+                let mut b = Batch::new(buf.dims(), 16);
+                l.sample(buf, &mut b).unwrap();
+                b
+            })
+            .collect()
+    }
+
+    #[test]
+    fn new_refuses_bad_specs_and_configs() {
+        let mut spec = tiny_spec();
+        spec.cost_limits.pop();
+        assert!(
+            Td3Learner::new(Algorithm::Td3Lag, tiny_config(1), spec).is_err(),
+            "a limit short"
+        );
+        let mut cfg = tiny_config(1);
+        cfg.td3.hidden.clear();
+        assert!(
+            Td3Learner::new(Algorithm::Td3Lag, cfg, tiny_spec()).is_err(),
+            "no hidden layers"
+        );
+    }
+
+    #[test]
+    fn update_refuses_a_batch_of_the_wrong_shape_and_changes_nothing() {
+        let mut l = learner(Algorithm::UspcTd3Lag, 3);
+        let mut buf = filled_buffer(&l.spec, 64);
+        let good = batches(&l, &mut buf, 1).remove(0);
+        let before = l.to_checkpoint().unwrap();
+        let cases: [(&str, Spoil); 4] = [
+            ("obs of another width", |b| b.obs.truncate(b.size * 2)),
+            ("one cost column", |b| b.costs.truncate(b.size)),
+            ("actions one short", |b| {
+                b.act.pop();
+            }),
+            ("no rows", |b| b.size = 0),
+        ];
+        for (name, spoil) in cases {
+            let mut b = good.clone();
+            spoil(&mut b);
+            assert!(l.update(&b).is_err(), "{name}: accepted");
+            assert!(l.td_targets(&b).is_err(), "{name}: td_targets accepted");
+            assert_eq!(l.updates(), 0, "{name}: counted an update");
+            assert!(
+                l.to_checkpoint().unwrap() == before,
+                "{name}: state changed"
+            );
+        }
+        assert!(l.update(&good).is_ok(), "the unspoilt batch");
+        assert_eq!(l.updates(), 1);
+    }
+
+    #[test]
+    fn episode_costs_need_one_finite_value_per_constraint() {
+        let mut l = learner(Algorithm::Td3Lag, 4);
+        let cases: [(&str, &[f64]); 3] = [
+            ("one value for two constraints", &[1.0]),
+            ("three values", &[1.0, 2.0, 3.0]),
+            ("NaN", &[1.0, f64::NAN]),
+        ];
+        for (name, costs) in cases {
+            assert!(l.record_episode_costs(costs).is_err(), "{name}: accepted");
+        }
+        assert!(l.record_episode_costs(&[1.0, 2.0]).is_ok());
+    }
+
+    #[test]
+    fn the_policy_snapshot_is_deterministic_with_one_output_per_action() {
+        let l = learner(Algorithm::Td3, 5);
+        let p = l.policy_snapshot().unwrap();
+        assert_eq!(p.head, PolicyHead::Deterministic);
+        assert!(!p.is_stochastic());
+        assert_eq!(p.net.dout(), l.spec.act_dim());
+        assert_eq!(
+            (p.low.as_slice(), p.high.as_slice()),
+            (&[-1.0, -2.0][..], &[1.0, 2.0][..])
+        );
+    }
+
+    #[test]
+    fn thresholds_are_the_configured_h_q_of_each_head() {
+        let l = learner(Algorithm::UcbTd3Lag, 6);
+        let want: Vec<f32> = l
+            .cfg
+            .thresholds_q(&l.spec.cost_limits, l.spec.episode_len)
+            .unwrap()
+            .iter()
+            .map(|&h| h as f32)
+            .collect();
+        assert_eq!(l.thresholds_q(), want);
+        let scores = l.score(&[0.1, 0.2, 0.3], &[0.5, -0.5]).unwrap();
+        let from_scores: Vec<f32> = scores.iter().map(|s| s.threshold_q).collect();
+        assert_eq!(from_scores, want);
+    }
+
+    #[test]
+    fn dispatch_through_dyn_learner_gives_the_concrete_answers() {
+        for algo in [
+            Algorithm::Td3,
+            Algorithm::Td3Lag,
+            Algorithm::UcbTd3Lag,
+            Algorithm::UspcTd3Lag,
+        ] {
+            let name = algo.name();
+            let mut concrete = learner(algo, 8);
+            let mut boxed: Box<dyn Learner> = Box::new(learner(algo, 8));
+            let mut buf = filled_buffer(&concrete.spec, 128);
+            let bs = batches(&concrete, &mut buf, 6);
+            for (i, b) in bs.iter().enumerate() {
+                if i % 2 == 0 {
+                    let costs = [i as f64 + 3.0, 1.0];
+                    concrete.record_episode_costs(&costs).unwrap();
+                    boxed.record_episode_costs(&costs).unwrap();
+                }
+                let want = concrete.update(b).unwrap();
+                assert_eq!(boxed.update(b).unwrap(), want, "{name}: update {i}");
+            }
+            let dynamic: &dyn Learner = boxed.as_ref();
+            assert_eq!(dynamic.algorithm(), concrete.algorithm(), "{name}");
+            assert_eq!(dynamic.updates(), 6, "{name}");
+            assert_eq!(dynamic.lambdas(), concrete.lambdas(), "{name}");
+            assert_eq!(dynamic.thresholds_q(), concrete.thresholds_q(), "{name}");
+            assert_eq!(dynamic.flops(), concrete.flops(), "{name}");
+            assert_eq!(dynamic.spec(), concrete.spec(), "{name}");
+            let (obs, act) = (&bs[0].obs[..6], &bs[0].act[..4]);
+            assert_eq!(
+                dynamic.score(obs, act).unwrap(),
+                concrete.score(obs, act).unwrap(),
+                "{name}"
+            );
+            assert_eq!(
+                dynamic.policy_snapshot().unwrap(),
+                concrete.policy_snapshot().unwrap(),
+                "{name}"
+            );
+            assert_eq!(
+                dynamic.inference_snapshot().unwrap(),
+                concrete.inference_snapshot().unwrap(),
+                "{name}"
+            );
+            assert!(
+                dynamic.to_checkpoint().unwrap() == concrete.to_checkpoint().unwrap(),
+                "{name}: checkpoints differ"
+            );
+        }
+    }
+}
