@@ -104,15 +104,11 @@ async fn killed_mid_grid_the_rerun_finishes_every_cell_once() {
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("grid.toml");
     std::fs::write(&file, spec_text("killed", 1500, "[0]")).unwrap();
+    // The test's handle migrates the database first, so the two processes never race to.
+    let store = Store::open(dir.path().join("uspc.db")).await.unwrap();
     let mut child = experiment_cmd(dir.path(), &file).spawn().unwrap();
 
-    // Kill it once one run has finished and another has begun (bounded: 120 s).
-    let store = loop {
-        if let Ok(s) = Store::open(dir.path().join("uspc.db")).await {
-            break s;
-        }
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    };
+    // Kill it once some of the grid's runs have finished and some not (bounded: 120 s).
     let mut mid_grid = false;
     for _ in 0..2400 {
         let runs = store.list_runs().await.unwrap();
@@ -120,17 +116,14 @@ async fn killed_mid_grid_the_rerun_finishes_every_cell_once() {
             .iter()
             .filter(|r| r.status == RunStatus::Stopped)
             .count();
-        let started = runs
-            .iter()
-            .any(|r| r.status == RunStatus::Running && r.env_steps > 0);
-        if stopped >= 1 && started {
+        if (1..4).contains(&stopped) {
             mid_grid = true;
             break;
         }
         if child.try_wait().unwrap().is_some() {
             break;
         }
-        tokio::time::sleep(Duration::from_millis(50)).await;
+        tokio::time::sleep(Duration::from_millis(20)).await;
     }
     assert!(mid_grid, "the grid was never caught mid-way");
     child.kill().unwrap();
