@@ -269,6 +269,7 @@ async fn ingest(c: &mut Client, s: &BenchSettings) -> Result<f64, BenchError> {
             terminated: vec![false; n],
             truncated: (first..first + n).map(|i| i % 1000 == 999).collect(),
             eval: Vec::new(),
+            model_version: None,
         }
     };
     // Batches are built before the clock starts: the client's own work is not the server's.

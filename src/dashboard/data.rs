@@ -62,6 +62,8 @@ pub struct RunSummary {
     pub env_steps_per_sec: Option<f64>,
     /// Updates per second from the latest metrics.
     pub updates_per_sec: Option<f64>,
+    /// Mean and largest policy lag (updates) of the latest metrics window.
+    pub policy_lag: Option<(f64, f64)>,
 }
 
 impl RunSummary {
@@ -98,6 +100,12 @@ impl RunSummary {
             last_checkpoint_ms: run.last_checkpoint_ms,
             env_steps_per_sec: values.and_then(|v| f64_key(v, "env_steps_per_sec")),
             updates_per_sec: values.and_then(|v| f64_key(v, "updates_per_sec")),
+            policy_lag: values.and_then(|v| {
+                Some((
+                    f64_key(v, "policy_lag_mean")?,
+                    f64_key(v, "policy_lag_max")?,
+                ))
+            }),
         })
     }
 

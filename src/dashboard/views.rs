@@ -420,6 +420,12 @@ pub fn run_page(d: &RunDetail, curves: &Curves) -> Markup {
             (stat("Cost, last 10", html!{ (format_num(s.mean_cost_last10)) }))
             (stat("λ", html!{ (lambdas_text(&s.lambdas)) }))
             (stat("Steps/s", html!{ (format_num(s.env_steps_per_sec)) }))
+            (stat("Policy lag (updates, mean / max)", html!{
+                @match s.policy_lag {
+                    Some((mean, max)) => { (format_num(Some(mean))) " / " (format_num(Some(max))) }
+                    None => { "—" }
+                }
+            }))
         }
         h2 { "Curves" }
         (run_charts(curves, &s.cost_limits))

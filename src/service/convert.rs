@@ -139,6 +139,8 @@ pub fn progress(run: &LiveRun) -> proto::Progress {
     p.lambdas = live.lambdas.clone();
     p.env_steps_per_sec = live.env_steps_per_sec;
     p.updates_per_sec = live.updates_per_sec;
+    p.policy_lag_mean = live.lag.mean().unwrap_or(0.0);
+    p.policy_lag_max = live.lag.max;
     if let Some(s) = &live.last {
         p.reward_loss = s.reward_loss;
         p.actor_loss = s.actor_loss.unwrap_or(0.0);

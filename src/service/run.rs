@@ -155,6 +155,36 @@ pub struct LiveStats {
     pub updates_per_sec: f64,
     /// Time of the last checkpoint, unix ms.
     pub last_checkpoint_ms: Option<i64>,
+    /// Policy lags of the batches that arrived in the current metrics window.
+    pub lag_window: PolicyLag,
+    /// Policy lag over the last finished metrics window.
+    pub lag: PolicyLag,
+}
+
+/// Policy lag of arriving batches: how many updates the learner had done since the model that
+/// chose their training actions.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PolicyLag {
+    /// Batches counted.
+    pub batches: u64,
+    /// Sum of their lags.
+    pub sum: u64,
+    /// The largest.
+    pub max: u64,
+}
+
+impl PolicyLag {
+    /// Counts one batch.
+    pub fn record(&mut self, lag: u64) {
+        self.batches += 1;
+        self.sum = self.sum.saturating_add(lag);
+        self.max = self.max.max(lag);
+    }
+
+    /// Mean lag, if any batch was counted.
+    pub fn mean(&self) -> Option<f64> {
+        (self.batches > 0).then(|| self.sum as f64 / self.batches as f64)
+    }
 }
 
 /// A run as held by the server.

@@ -213,7 +213,8 @@ impl Session<'_> {
             obs,
             explore: true,
         };
-        let acts = client.act(req).await?.into_inner().actions;
+        let resp = client.act(req).await?.into_inner();
+        let acts = resp.actions;
         let ad = self.act_dim;
         check_actions(&acts, self.envs.len() * ad)?;
         let active = self.active(report);
@@ -233,6 +234,7 @@ impl Session<'_> {
         if self.cols.len() == 0 {
             return Ok(false);
         }
+        self.cols.note_version(resp.model_version);
         let sent = self.cols.len() as u64;
         let ack = self.sender.send(self.cols.take()).await?;
         report.steps += sent;

@@ -86,6 +86,12 @@ impl Columns {
         b.eval.push(eval);
     }
 
+    /// Records that `version` chose actions of this batch; the batch carries the oldest.
+    pub(super) fn note_version(&mut self, version: u64) {
+        let v = &mut self.0.model_version;
+        *v = Some(v.map_or(version, |old| old.min(version)));
+    }
+
     pub(super) fn len(&self) -> usize {
         self.0.episode_id.len()
     }

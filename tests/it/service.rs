@@ -134,6 +134,18 @@ async fn a_worker_trains_a_run_and_everything_reaches_sqlite() {
     ] {
         assert!(m.get(key).is_some(), "metrics lack {key}: {m}");
     }
+    // The worker's batches carry the model version that chose them: the policy lag stays
+    // within what the rate limiter allows (max_ahead = 50 owed updates, plus one batch of 4
+    // and the snapshot's publishing delay).
+    let lags: Vec<u64> = metrics
+        .iter()
+        .filter_map(|m| m.values.get("policy_lag_max").and_then(|v| v.as_u64()))
+        .collect();
+    assert!(!lags.is_empty(), "no metrics window reported a policy lag");
+    assert!(
+        lags.iter().all(|&l| l <= 2 * 50 + 4),
+        "policy lags {lags:?}"
+    );
     let ckpts = c
         .list_checkpoints(proto::RunRef { run: "toy".into() })
         .await
@@ -470,6 +482,7 @@ async fn unfinished_episodes_are_bounded_and_abandoned_ones_make_room() {
         terminated: vec![false; n],
         truncated: vec![false; n],
         eval: vec![],
+        model_version: None,
     };
     // Long episodes: none of the open ones counts as abandoned, so the cap refuses the batch.
     let mut long = create_req("long", "td3lag", &cfg);

@@ -102,10 +102,16 @@ async fn ingest_batch(
     batch: proto::TransitionBatch,
 ) -> ServiceResult<proto::TransitionAck> {
     check_accepts(run, &batch)?;
+    let trains = batch.eval.is_empty() || batch.eval.iter().any(|e| !e);
+    let version = batch.model_version.filter(|_| trains);
     let r = run.clone();
     let applied = tokio::task::spawn_blocking(move || apply(&r, &batch))
         .await
         .map_err(|e| ServiceError::internal("ingest", e))??;
+    if let Some(v) = version {
+        let lag = run.updates.load(Ordering::Acquire).saturating_sub(v);
+        run.live().lag_window.record(lag);
+    }
     if !applied.finished.is_empty() {
         reg.store()
             .record_episodes(run.id, &applied.finished)

@@ -56,6 +56,7 @@ fn batch(ep: u64, n: usize, end: bool) -> TransitionBatch {
         terminated,
         truncated: vec![false; n],
         eval: vec![],
+        model_version: None,
     }
 }
 

@@ -27,11 +27,13 @@ impl LearnerThread {
         clock.metrics_steps = steps;
         clock.metrics_updates = updates;
         let last = stats.cloned().or_else(|| self.run.live().last.clone());
-        {
+        let lag = {
             let mut live = self.run.live();
             live.env_steps_per_sec = sps;
             live.updates_per_sec = ups;
-        }
+            live.lag = std::mem::take(&mut live.lag_window);
+            live.lag
+        };
         let mut values = serde_json::json!({
             "lambdas": self.agent.lambdas(),
             "replay_size": replay,
@@ -54,6 +56,10 @@ impl LearnerThread {
                 .collect::<Vec<_>>()
                 .into();
             values["mean_s"] = s.heads.iter().map(|h| h.mean_s).collect::<Vec<_>>().into();
+        }
+        if let Some(mean) = lag.mean() {
+            values["policy_lag_mean"] = mean.into();
+            values["policy_lag_max"] = lag.max.into();
         }
         if let Some((ucb, std)) = self.batch_ucb_std() {
             values["mean_ucb"] = ucb.into();
