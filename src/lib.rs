@@ -5,6 +5,7 @@ pub mod bench;
 pub mod cli;
 pub mod dashboard;
 pub mod proto;
+pub mod report;
 pub mod server;
 pub mod service;
 pub mod store;
