@@ -5,6 +5,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use clap::Parser;
+use uspc::cli::ReportArgs;
 use uspc::cli::{bar_message, ctrl_c_watch, progress_bar, report, shutdown_signal};
 use uspc::cli::{BenchArgs, Cli, Command, ServeArgs, TrainArgs, WorkerArgs};
 use uspc::server::ServeOptions;
@@ -28,6 +29,7 @@ fn main() -> Result<()> {
         Command::Serve(args) => runtime()?.block_on(serve(args)),
         Command::Worker(args) => runtime()?.block_on(worker(args)),
         Command::Bench(args) => runtime()?.block_on(bench(args)),
+        Command::Report(args) => runtime()?.block_on(report_cmd(args)),
     }
 }
 
@@ -153,6 +155,28 @@ async fn worker(args: WorkerArgs) -> Result<()> {
     println!(
         "worker done: {} steps, {} training episodes, {} evaluation episodes, {} reconnects",
         r.steps, r.episodes, r.eval_episodes, r.reconnects
+    );
+    Ok(())
+}
+
+/// `uspc report`: reads the experiment, writes the files, prints the summary table.
+async fn report_cmd(args: ReportArgs) -> Result<()> {
+    if !args.db.exists() {
+        anyhow::bail!("no database at {}", args.db.display());
+    }
+    let store = uspc::store::Store::open(&args.db)
+        .await
+        .with_context(|| format!("opening {}", args.db.display()))?;
+    let data = uspc::report::load(&store, &args.name)
+        .await
+        .with_context(|| format!("reading experiment {:?}", args.name))?;
+    let out = args.out.clone();
+    let written = tokio::task::spawn_blocking(move || uspc::report::write(&data, &out)).await??;
+    print!("{}", uspc::report::summary_table(&written.analysis));
+    println!(
+        "\nwrote {} files to {}",
+        written.files.len(),
+        args.out.display()
     );
     Ok(())
 }

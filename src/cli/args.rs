@@ -33,6 +33,21 @@ pub enum Command {
     Worker(WorkerArgs),
     /// Measure Act, ScoreAction and StreamTransitions through gRPC on loopback.
     Bench(BenchArgs),
+    /// Write an experiment's results report: results.json, results.csv and plots (SVG, PNG);
+    /// prints the Table-1 summary.
+    Report(ReportArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ReportArgs {
+    /// The experiment's name.
+    pub name: String,
+    /// SQLite database file holding the experiment.
+    #[arg(long, env = "USPC_DB", default_value = "uspc.db")]
+    pub db: PathBuf,
+    /// Folder to write the report into (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(clap::Args, Debug)]

@@ -8,6 +8,7 @@
 //! | `/runs` | every run: status, counters, violation rates, last-10 means, λ, checkpoint, steps/s; `?sort=&dir=`, `?status=` |
 //! | `/runs/{id}` | one run (id or name): stats, SVG charts, checkpoints, env spec and config |
 //! | `/runs/{id}/episodes.csv`, `/runs/{id}/metrics.csv` | CSV export (`?eval=true|false` for episodes) |
+//! | `/experiments`, `/experiments/{name}` | experiments; one's Table-1 summary, comparisons with the base algorithms and plots (`crate::report`) |
 //! | `/compare?runs=a,b` | reward, cost and rolling violation rate of several runs overlaid |
 //! | `/api/runs`, `/api/runs/{id}` | JSON |
 //! | `/metrics` | Prometheus / OpenMetrics text, built per scrape from the store |
@@ -160,6 +161,8 @@ pub fn router(store: Store) -> Router {
         .route("/api/runs", get(runs_json))
         .route("/api/runs/{id}", get(run_json))
         .route("/compare", get(compare))
+        .route("/experiments", get(experiments_html))
+        .route("/experiments/{name}", get(experiment_html))
         .route("/metrics", get(metrics))
         .route("/healthz", get(healthz))
         .fallback(not_found)
@@ -468,4 +471,40 @@ async fn healthz(State(st): State<AppState>) -> Response {
             (StatusCode::SERVICE_UNAVAILABLE, "store unavailable\n").into_response()
         }
     }
+}
+
+async fn experiments_html(State(st): State<AppState>) -> Result<Response> {
+    let mut rows = Vec::new();
+    for e in st.store.list_experiments().await? {
+        let n = st.store.experiment_runs(e.id).await?.len();
+        rows.push((e, n));
+    }
+    Ok(views::experiments_page(&rows).into_response())
+}
+
+async fn experiment_html(
+    State(st): State<AppState>,
+    name: std::result::Result<Path<String>, PathRejection>,
+) -> Result<Response> {
+    let name = name.map(|Path(n)| n).map_err(|e| {
+        DashboardError::BadRequest(format!("bad experiment name: {}", e.body_text()))
+    })?;
+    let data = match crate::report::load(&st.store, &name).await {
+        Ok(d) => d,
+        Err(StoreError::NotFound(_)) => {
+            return Err(DashboardError::NotFound(format!(
+                "No experiment named {name:?}."
+            )))
+        }
+        Err(e) => return Err(e.into()),
+    };
+    // The bootstrap and the plots are CPU work: off the async worker threads.
+    let page = tokio::task::spawn_blocking(move || {
+        let analysis = crate::report::analyse(&data);
+        let plots = crate::report::plots(&data);
+        views::experiment_page(&analysis, &plots, data.runs.len())
+    })
+    .await
+    .map_err(|e| DashboardError::Internal(format!("building the report: {e}")))?;
+    Ok(page.into_response())
 }

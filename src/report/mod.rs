@@ -31,7 +31,7 @@ pub use measures::{
     mean_std, run_measures, summarise, GroupKey, GroupSummary, Measure, RunMeasures, Stats,
     FINAL_WINDOW,
 };
-pub use output::{results_csv, results_json, summary_table};
+pub use output::{num, pm, results_csv, results_json, summary_table, NOTE};
 pub use plots::{plots, render_png, Plot, ROLLING_WINDOW};
 
 /// Bootstrap resamples per interval.
