@@ -32,7 +32,7 @@ pub use measures::{
     FINAL_WINDOW,
 };
 pub use output::{num, pm, results_csv, results_json, summary_table, NOTE};
-pub use plots::{plots, render_png, Plot, ROLLING_WINDOW};
+pub use plots::{plots, render_png, seed_id, Plot, ROLLING_WINDOW};
 
 /// Bootstrap resamples per interval.
 pub const BOOTSTRAP_RESAMPLES: usize = 10_000;

@@ -5,7 +5,8 @@
 //!   table-driven. `common` has the `TestApp` harness.
 //! - `restart`: `uspc serve` child processes killed, restarted, shut down by SIGTERM.
 //! - `dashboard`: the axum router; `browser`: the dashboard in headless Chromium.
-//! - `store`: the SQLite store; `cli`: the binary as a user runs it.
+//! - `store`: the SQLite store; `cli`: the binary as a user runs it; `report`: the results
+//!   report of an experiment (files, CLI, dashboard pages).
 //! - `core_is_pure`: the learning core's dependency closure has no service crates.
 
 mod bad_input;
@@ -14,6 +15,7 @@ mod cli;
 mod common;
 mod core_is_pure;
 mod dashboard;
+mod report;
 mod restart;
 mod service;
 mod store;
