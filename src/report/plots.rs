@@ -330,19 +330,24 @@ fn interp(curve: &[(f64, f64)], x: f64) -> Option<f64> {
     Some(a.1 + (b.1 - a.1) * t)
 }
 
-/// Mean ± std across seeds on a common env-step grid (seeds count where their curve spans x).
+/// Mean ± std across seeds on a common env-step grid, over the steps every seed's curve spans
+/// (so the band never jumps where a seed ends; each seed's own line shows the rest). Empty when
+/// the seeds' step ranges do not overlap.
 pub fn band(curves: &[Vec<(f64, f64)>]) -> Vec<(f64, f64, f64)> {
+    if curves.iter().any(Vec::is_empty) {
+        return Vec::new();
+    }
     let lo = curves
         .iter()
         .filter_map(|c| c.first())
         .map(|p| p.0)
-        .fold(f64::INFINITY, f64::min);
+        .fold(f64::NEG_INFINITY, f64::max);
     let hi = curves
         .iter()
         .filter_map(|c| c.last())
         .map(|p| p.0)
-        .fold(f64::NEG_INFINITY, f64::max);
-    if !(lo.is_finite() && hi.is_finite()) {
+        .fold(f64::INFINITY, f64::min);
+    if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
         return Vec::new();
     }
     let steps = if hi > lo { GRID } else { 1 };
@@ -887,6 +892,14 @@ mod tests {
         assert_eq!((x, m), (0.0, 1.0));
         assert!((s - 2f64.sqrt()).abs() < 1e-12);
         assert!(band(&[vec![]]).is_empty());
+        // Only where every seed has data: here steps 5 to 10.
+        let c = vec![(5.0, 1.0), (20.0, 1.0)];
+        let bd = band(&[vec![(0.0, 0.0), (10.0, 0.0)], c]);
+        assert_eq!((bd[0].0, bd[bd.len() - 1].0), (5.0, 10.0));
+        assert!(
+            band(&[vec![(0.0, 0.0)], vec![(1.0, 1.0)]]).is_empty(),
+            "no overlap"
+        );
     }
 
     #[test]

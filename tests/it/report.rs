@@ -578,6 +578,14 @@ async fn cli_writes_the_report_and_prints_the_summary_table() {
     );
     assert!(stdout.contains("comparisons"), "{stdout}");
     assert!(out.join("results.json").exists() && out.join("toy-1d-pareto.png").exists());
+    // To look at the plots: USPC_REPORT_KEEP=DIR keeps a copy of this report.
+    if let Some(keep) = std::env::var_os("USPC_REPORT_KEEP") {
+        std::fs::create_dir_all(&keep).unwrap();
+        for e in std::fs::read_dir(&out).unwrap() {
+            let e = e.unwrap();
+            std::fs::copy(e.path(), Path::new(&keep).join(e.file_name())).unwrap();
+        }
+    }
 
     let missing = Command::new(env!("CARGO_BIN_EXE_uspc"))
         .args(["report", "nope", "--db"])
