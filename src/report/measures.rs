@@ -306,7 +306,8 @@ mod tests {
 
     #[test]
     fn mean_std_cases() {
-        let cases: [(&str, Vec<f64>, Option<f64>, Option<f64>); 4] = [
+        type Case = (&'static str, Vec<f64>, Option<f64>, Option<f64>);
+        let cases: [Case; 4] = [
             ("empty", vec![], None, None),
             ("one value: std undefined", vec![3.0], Some(3.0), None),
             ("two values", vec![1.0, 3.0], Some(2.0), Some(2f64.sqrt())),

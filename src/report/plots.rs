@@ -383,6 +383,17 @@ fn points_attr(f: &Frame, pts: &[(f64, f64)]) -> String {
         .join(" ")
 }
 
+/// A group's key, colour, per-seed curves and seed band.
+type GroupCurves<'a> = (
+    GroupKey,
+    &'static str,
+    Vec<(&'a RunData, Vec<(f64, f64)>)>,
+    Vec<(f64, f64, f64)>,
+);
+
+/// A seed's group, colour, run and (final cost, final reward) if it has training episodes.
+type SeedPoint<'a> = (GroupKey, &'static str, &'a RunData, Option<(f64, f64)>);
+
 enum Curve {
     Reward,
     Cost,
@@ -409,12 +420,7 @@ fn learning_plot(env: &str, runs: &[&RunData], which: Curve) -> Plot {
             Curve::Violation => rolling(r, ROLLING_WINDOW, |e| f64::from(u8::from(e.violated))),
         }
     };
-    let per_group: Vec<(
-        GroupKey,
-        &str,
-        Vec<(&RunData, Vec<(f64, f64)>)>,
-        Vec<(f64, f64, f64)>,
-    )> = groups
+    let per_group: Vec<GroupCurves> = groups
         .iter()
         .map(|(k, colour)| {
             let seeds: Vec<(&RunData, Vec<(f64, f64)>)> = runs
@@ -685,7 +691,7 @@ fn pareto_plot(env: &str, runs: &[&RunData]) -> Plot {
     let name = format!("{}-pareto", slug(env));
     let title = format!("{env}: final training reward vs cost (last 50 episodes)");
     let groups = env_groups(runs);
-    let pts: Vec<(GroupKey, &str, &RunData, Option<(f64, f64)>)> = runs
+    let pts: Vec<SeedPoint> = runs
         .iter()
         .map(|r| {
             let k = key_of(r);
@@ -750,8 +756,7 @@ fn pareto_plot(env: &str, runs: &[&RunData]) -> Plot {
     for (k, colour) in &groups {
         let gid = format!("{}-{}", slug(&name), slug(&k.label()));
         let _ = write!(out, r#"<g id="{}" class="group">"#, esc(&gid));
-        let mine: Vec<&(GroupKey, &str, &RunData, Option<(f64, f64)>)> =
-            pts.iter().filter(|p| &p.0 == k).collect();
+        let mine: Vec<&SeedPoint> = pts.iter().filter(|p| &p.0 == k).collect();
         for (_, _, r, p) in &mine {
             let Some((x, y)) = p else {
                 missing.push(format!("{} seed {}", k.label(), r.cell.seed));

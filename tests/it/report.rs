@@ -391,7 +391,8 @@ async fn undefined_values_are_null_with_a_reason_never_nan() {
     );
     let j: Value = serde_json::from_str(&text).unwrap();
 
-    let cases: [(&str, &dyn Fn(&Value) -> bool); 6] = [
+    type Check = dyn Fn(&Value) -> bool;
+    let cases: [(&str, &Check); 6] = [
         ("run without eval: eval_reward null", &|j| {
             group(j, "toy-1d", "uspc-td3lag")["runs"][2]["eval_reward"].is_null()
         }),
