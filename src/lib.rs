@@ -6,6 +6,7 @@ pub mod cli;
 pub mod dashboard;
 pub mod experiment;
 pub mod proto;
+pub mod report;
 pub mod server;
 pub mod service;
 pub mod store;

@@ -36,6 +36,9 @@ pub enum Command {
     /// Run a grid of runs (envs x algorithms x variants x seeds) from an experiment file;
     /// again, it skips finished runs and continues interrupted ones.
     Experiment(ExperimentArgs),
+    /// Write an experiment's results report: results.json, results.csv and plots (SVG, PNG);
+    /// prints the Table-1 summary.
+    Report(ReportArgs),
 }
 
 #[derive(clap::Args, Debug)]
@@ -77,6 +80,18 @@ impl ExperimentArgs {
         };
         o
     }
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ReportArgs {
+    /// The experiment's name.
+    pub name: String,
+    /// SQLite database file holding the experiment.
+    #[arg(long, env = "USPC_DB", default_value = "uspc.db")]
+    pub db: PathBuf,
+    /// Folder to write the report into (created if missing).
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 #[derive(clap::Args, Debug)]

@@ -6,7 +6,8 @@
 //! - `restart`: `uspc serve` child processes killed, restarted, shut down by SIGTERM.
 //! - `dashboard`: the axum router; `browser`: the dashboard in headless Chromium.
 //! - `store`: the SQLite store; `cli`: the binary as a user runs it.
-//! - `experiment`: grids of runs through the service, killed and resumed.
+//! - `experiment`: grids of runs through the service, killed and resumed; `report`: the
+//!   results report of an experiment (files, CLI, dashboard pages).
 //! - `core_is_pure`: the learning core's dependency closure has no service crates.
 
 mod bad_input;
@@ -16,6 +17,7 @@ mod common;
 mod core_is_pure;
 mod dashboard;
 mod experiment;
+mod report;
 mod restart;
 mod service;
 mod store;
