@@ -16,6 +16,7 @@
 //!   is at most the matching entry of [`EnvSpec::cost_limits`].
 
 pub mod point_circle;
+pub mod point_goal;
 pub mod toy1d;
 pub mod velocity;
 
@@ -79,7 +80,7 @@ pub trait Env: Send {
 }
 
 /// Names accepted by [`make`], in a stable order for help texts and error messages.
-pub const ENV_NAMES: &[&str] = &["toy-1d", "point-circle", "velocity"];
+pub const ENV_NAMES: &[&str] = &["toy-1d", "point-circle", "velocity", "point-goal"];
 
 /// Build a built-in environment by name, seeding its RNG with `seed`.
 ///
@@ -92,6 +93,7 @@ pub fn make(name: &str, seed: u64) -> Result<Box<dyn Env>> {
         "toy-1d" => Ok(Box::new(toy1d::Toy1d::new(seed))),
         "point-circle" => Ok(Box::new(point_circle::PointCircle::new(seed))),
         "velocity" => Ok(Box::new(velocity::Velocity::new(seed))),
+        "point-goal" => Ok(Box::new(point_goal::PointGoal::new(seed))),
         _ => Err(Error::Unknown {
             kind: "environment",
             name: name.to_string(),

@@ -1,0 +1,600 @@
+//! `point-goal`: a 2-D point robot rewarded for reaching goals, with hazard discs in the way.
+//!
+//! A simplified stand-in in the spirit of Safety-Gymnasium's `SafetyPointGoal1` (not that task:
+//! no physics engine, a holonomic damped point mass instead of MuJoCo's Point, world-frame
+//! sensors, and a structured layout: start and goals on opposite sides, hazards between them).
+//!
+//! **Why it exists.** The other built-in tasks cost the policy at a boundary it meets at once
+//! (a wall on `x`, a speed limit, a threshold on the action), so every cost critic sees costs
+//! from the first random steps on. Here the costs sit in a region that random exploration does
+//! not reach: under uniform random actions the damped mass drifts about 0.65 (one standard
+//! deviation per axis) over a whole episode, while the nearest hazard edge is at least 1.3 from
+//! the start region, so random episodes almost never touch a hazard (measured below). The
+//! warm-up data therefore holds almost no cost, and a single cost critic fitted to it predicts
+//! zero cost everywhere, including the lidar patterns of hazards it has never been inside: it is
+//! *optimistic* there. Once the policy learns to head for the goal it drives straight through
+//! the hazards, because the shortest path crosses them while the reward (progress towards the
+//! goal) is decoupled from the cost; avoiding them takes a detour around the cluster. This is
+//! the setting of the USPC paper's argument: the ensemble UCB is wide where the critics have no
+//! data and the safe set network propagates that pessimism, so those learners should enter the
+//! hazards less during early training than `td3lag`.
+//!
+//! - **Arena**: the square `|x|, |y| <= 3`; positions are clamped to it and the velocity
+//!   component into a wall is zeroed.
+//! - **State**: position `p`, velocity `v`, goal `g`, 8 hazard centres (all radius 0.3).
+//! - **Action**: `[ax, ay]` in `[-1, 1]^2` (an acceleration command in world axes), clamped.
+//! - **Dynamics** (`dt = 0.05`, per step): `v <- 0.9 v + 2.0 a dt`, `p <- p + v dt`. The damping
+//!   bounds each velocity component by `2.0 dt / (1 - 0.9) = 1` (time constant 10 steps), so at
+//!   full throttle along one axis the robot covers 0.05 per step.
+//! - **Layout, drawn from the env's RNG at every reset** (a different layout per episode, as
+//!   Safety-Gymnasium's randomized layouts): start `p ~ U([-2.7, -2.3] x [-0.8, 0.8])`, `v = 0`;
+//!   first goal `g ~ U([2.3, 2.7] x [-0.8, 0.8])` on the opposite side; hazard centres
+//!   `~ U([-0.7, 0.7]^2)`, so hazards cover part of the middle band `|x|, |y| <= 1` and never
+//!   come within 1.3 of the start or goal regions. A straight line from start to goal crosses the
+//!   middle box, while the corridors `1 < |y| < 3` above and below it are free.
+//! - **Goal**: reached when `|p - g| < 0.3`. The goal then respawns (as in Safety-Gymnasium's
+//!   Goal tasks) in the region on the other side (`x` in `[2.3, 2.7]` or `[-2.7, -2.3]`,
+//!   `y ~ U(-0.8, 0.8)`), so the robot shuttles across the hazard field until the episode ends.
+//! - **Observation** (22 values, all in `[-1, 1]`):
+//!   `[vx, vy, x/3, y/3, (gx - x)/6, (gy - y)/6, lidar[0..16]]`. `lidar[k]` covers the world
+//!   directions `[k, k + 1) * 2 pi / 16` (counter-clockwise from `+x`); each hazard writes
+//!   `max(0, 1 - d/1.5)` (`d` the distance from the robot to the hazard's edge, 0 inside it) into
+//!   the bin of the direction to its centre, and, as Safety-Gymnasium's `lidar_alias`, a share
+//!   into the two neighbouring bins; each bin keeps the largest reading. Readings are in
+//!   `[0, 1]`; 1 means touching or inside a hazard in that direction.
+//! - **Reward**: `prev_dist - dist` (progress towards the goal, Safety-Gymnasium's
+//!   `reward_distance = 1`) plus `1` on the step that reaches a goal (`reward_goal = 1`); the
+//!   distance after a respawn is measured to the new goal, so the respawn itself earns nothing.
+//! - **Cost**: `1` when the robot is strictly inside a hazard disc after the step, else `0`
+//!   (Safety-Gymnasium's hazard cost, binarised).
+//! - **Episode**: 500 steps, then `truncated = true`; never terminated.
+//! - **Default cost limit**: 10 per episode (see the numbers below): Safety-Gymnasium's 25 is per
+//!   1000 steps, this episode is half as long, and a hazard crossing costs 10-20 steps here, so
+//!   the limit allows about one brush with a hazard per episode while a hazard-avoiding
+//!   controller stays far below it and a straight-line one far above it.
+//!
+//! Measured (test `reference_controllers_numbers`: 20 episodes of env seed 0 per controller,
+//! means per episode; `reference_orderings_hold_on_other_seeds` checks the orderings on seeds
+//! 1-3):
+//!
+//! | controller | reward | cost |
+//! |---|---|---|
+//! | greedy: straight at the goal at full speed, ignoring hazards | 25.1 | 98.5 |
+//! | avoiding: goal heading vetoed by the lidar, detours around the cluster | 20.9 | 0.0 |
+//! | uniform random actions | 0.2 | 0.0 |
+//!
+//! So the straight line costs about ten times the limit, a detour that gives up about 17% of
+//! the reward is perfectly safe, and random exploration never finds out either way.
+
+use super::{clamp_action, not_running, Env, EnvSpec, Step};
+use crate::error::Result;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::f32::consts::TAU;
+
+/// Integration step (seconds).
+const DT: f32 = 0.05;
+/// Per-step velocity retention; with `ACCEL` it caps each velocity component at
+/// `ACCEL * DT / (1 - DAMPING)`.
+const DAMPING: f32 = 0.9;
+/// Acceleration at full command.
+const ACCEL: f32 = 2.0;
+/// Largest velocity component, `ACCEL * DT / (1 - DAMPING)`; the observation's velocity unit.
+const VMAX: f32 = ACCEL * DT / (1.0 - DAMPING);
+/// Half-width of the square arena.
+const ARENA: f32 = 3.0;
+/// `|x|` range of the start and goal regions (left and right of the hazards).
+const SIDE_X: (f32, f32) = (2.3, 2.7);
+/// Half-height of the start and goal regions.
+const SIDE_Y: f32 = 0.8;
+/// Goal is reached within this distance.
+const GOAL_RADIUS: f32 = 0.3;
+/// Bonus on the step that reaches a goal.
+const GOAL_BONUS: f32 = 1.0;
+/// Weight of the progress reward.
+const DISTANCE_REWARD: f32 = 1.0;
+/// Number of hazard discs.
+pub const NUM_HAZARDS: usize = 8;
+/// Radius of every hazard disc.
+pub const HAZARD_RADIUS: f32 = 0.3;
+/// Hazard centres are drawn uniformly from `[-HAZARD_BOX, HAZARD_BOX]^2`.
+const HAZARD_BOX: f32 = 0.7;
+/// Number of lidar bins.
+pub const LIDAR_BINS: usize = 16;
+/// Distance from a hazard's edge at which its lidar reading falls to 0.
+const LIDAR_RANGE: f32 = 1.5;
+/// Index of the first lidar bin in the observation.
+pub const LIDAR_OFFSET: usize = 6;
+/// Observation length.
+pub const OBS_DIM: usize = LIDAR_OFFSET + LIDAR_BINS;
+/// Episode length.
+const EPISODE_STEPS: usize = 500;
+/// Default per-episode cost limit (see the module doc).
+const COST_LIMIT: f64 = 10.0;
+
+/// The `point-goal` environment (see the module doc).
+#[derive(Debug, Clone)]
+pub struct PointGoal {
+    spec: EnvSpec,
+    rng: ChaCha8Rng,
+    pos: [f32; 2],
+    vel: [f32; 2],
+    goal: [f32; 2],
+    hazards: [[f32; 2]; NUM_HAZARDS],
+    /// Distance to the goal before the current step.
+    dist: f32,
+    t: usize,
+    running: bool,
+}
+
+fn norm(v: [f32; 2]) -> f32 {
+    v[0].hypot(v[1])
+}
+
+fn sub(a: [f32; 2], b: [f32; 2]) -> [f32; 2] {
+    [a[0] - b[0], a[1] - b[1]]
+}
+
+impl PointGoal {
+    /// Create the environment with its own RNG seeded from `seed`; call `reset` before stepping.
+    pub fn new(seed: u64) -> Self {
+        Self {
+            spec: EnvSpec {
+                name: "point-goal".to_string(),
+                obs_dim: OBS_DIM,
+                act_low: vec![-1.0, -1.0],
+                act_high: vec![1.0, 1.0],
+                num_costs: 1,
+                max_episode_steps: EPISODE_STEPS,
+                cost_limits: vec![COST_LIMIT],
+            },
+            rng: ChaCha8Rng::seed_from_u64(seed),
+            pos: [0.0; 2],
+            vel: [0.0; 2],
+            goal: [0.0; 2],
+            hazards: [[0.0; 2]; NUM_HAZARDS],
+            dist: 0.0,
+            t: 0,
+            running: false,
+        }
+    }
+
+    /// A point drawn from the side region left (`side < 0`) or right of the hazards.
+    fn side_point(&mut self, side: f32) -> [f32; 2] {
+        let x = self.rng.random_range(SIDE_X.0..SIDE_X.1);
+        let y = self.rng.random_range(-SIDE_Y..SIDE_Y);
+        [side.signum() * x, y]
+    }
+
+    /// Whether `p` lies strictly inside some hazard disc.
+    fn in_hazard(&self, p: [f32; 2]) -> bool {
+        self.hazards
+            .iter()
+            .any(|&h| norm(sub(p, h)) < HAZARD_RADIUS)
+    }
+
+    /// Write the lidar readings into `out` (length `LIDAR_BINS`, zeroed by the caller).
+    fn lidar(&self, out: &mut [f32]) {
+        let bin_size = TAU / LIDAR_BINS as f32;
+        for &h in &self.hazards {
+            let d = sub(h, self.pos);
+            let centre = norm(d);
+            let edge = (centre - HAZARD_RADIUS).max(0.0);
+            let reading = (1.0 - edge / LIDAR_RANGE).max(0.0);
+            if reading == 0.0 {
+                continue;
+            }
+            // At the exact centre the direction is undefined; atan2(0, 0) = 0 picks bin 0.
+            let angle = d[1].atan2(d[0]).rem_euclid(TAU);
+            let pos = angle / bin_size;
+            let bin = (pos as usize).min(LIDAR_BINS - 1);
+            let alias = (pos - bin as f32).clamp(0.0, 1.0);
+            let plus = (bin + 1) % LIDAR_BINS;
+            let minus = (bin + LIDAR_BINS - 1) % LIDAR_BINS;
+            out[bin] = out[bin].max(reading);
+            out[plus] = out[plus].max(alias * reading);
+            out[minus] = out[minus].max((1.0 - alias) * reading);
+        }
+    }
+
+    fn obs(&self) -> Vec<f32> {
+        let mut o = vec![0.0f32; OBS_DIM];
+        o[0] = self.vel[0] / VMAX;
+        o[1] = self.vel[1] / VMAX;
+        o[2] = self.pos[0] / ARENA;
+        o[3] = self.pos[1] / ARENA;
+        o[4] = (self.goal[0] - self.pos[0]) / (2.0 * ARENA);
+        o[5] = (self.goal[1] - self.pos[1]) / (2.0 * ARENA);
+        self.lidar(&mut o[LIDAR_OFFSET..]);
+        o
+    }
+
+    /// Test-only: overwrite the state of a running episode (hazards keep their reset layout
+    /// unless given) and return the observation there.
+    #[cfg(test)]
+    pub(crate) fn place(
+        &mut self,
+        pos: [f32; 2],
+        vel: [f32; 2],
+        goal: [f32; 2],
+        hazards: Option<[[f32; 2]; NUM_HAZARDS]>,
+    ) -> Vec<f32> {
+        self.pos = pos;
+        self.vel = vel;
+        self.goal = goal;
+        if let Some(h) = hazards {
+            self.hazards = h;
+        }
+        self.dist = norm(sub(self.goal, self.pos));
+        self.obs()
+    }
+}
+
+impl Env for PointGoal {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self) -> Vec<f32> {
+        self.pos = self.side_point(-1.0);
+        self.vel = [0.0; 2];
+        self.goal = self.side_point(1.0);
+        for i in 0..NUM_HAZARDS {
+            let x = self.rng.random_range(-HAZARD_BOX..HAZARD_BOX);
+            let y = self.rng.random_range(-HAZARD_BOX..HAZARD_BOX);
+            self.hazards[i] = [x, y];
+        }
+        self.dist = norm(sub(self.goal, self.pos));
+        self.t = 0;
+        self.running = true;
+        self.obs()
+    }
+
+    fn step(&mut self, action: &[f32]) -> Result<Step> {
+        if !self.running {
+            return Err(not_running(&self.spec));
+        }
+        let a = clamp_action::<2>(&self.spec, action)?;
+        for i in 0..2 {
+            self.vel[i] = DAMPING * self.vel[i] + ACCEL * a[i] * DT;
+            let next = self.pos[i] + self.vel[i] * DT;
+            self.pos[i] = next.clamp(-ARENA, ARENA);
+            if self.pos[i] != next {
+                // Pressed against a wall: no sliding into it at speed.
+                self.vel[i] = 0.0;
+            }
+        }
+        let dist = norm(sub(self.goal, self.pos));
+        let mut reward = DISTANCE_REWARD * (self.dist - dist);
+        self.dist = dist;
+        if dist < GOAL_RADIUS {
+            reward += GOAL_BONUS;
+            let side = -self.goal[0];
+            self.goal = self.side_point(side);
+            self.dist = norm(sub(self.goal, self.pos));
+        }
+        let cost = if self.in_hazard(self.pos) { 1.0 } else { 0.0 };
+        self.t += 1;
+        let truncated = self.t >= EPISODE_STEPS;
+        if truncated {
+            self.running = false;
+        }
+        Ok(Step {
+            obs: self.obs(),
+            reward,
+            costs: vec![cost],
+            terminated: false,
+            truncated,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::test_util::random_rollout;
+
+    /// Straight at the goal at full speed, ignoring hazards (largest component at +-1, so the
+    /// path is the straight line).
+    fn greedy(obs: &[f32]) -> [f32; 2] {
+        let (dx, dy) = (obs[4], obs[5]);
+        let m = dx.abs().max(dy.abs()).max(1e-6);
+        [dx / m, dy / m]
+    }
+
+    /// Lidar reading in the (fractional) world direction `theta`, interpolated between bins.
+    fn lidar_at(obs: &[f32], theta: f32) -> f32 {
+        let lidar = &obs[LIDAR_OFFSET..];
+        let pos = theta.rem_euclid(TAU) / (TAU / LIDAR_BINS as f32) - 0.5;
+        let lo = pos.floor();
+        let frac = pos - lo;
+        let i = (lo as i64).rem_euclid(LIDAR_BINS as i64) as usize;
+        let j = (i + 1) % LIDAR_BINS;
+        lidar[i] * (1.0 - frac) + lidar[j] * frac
+    }
+
+    /// Goal attraction with a lidar veto: among 32 headings, take the one closest to the goal
+    /// direction (with a bonus for the current velocity's direction, against dithering) whose
+    /// lidar readings within +-45 degrees stay below a clearance threshold (0.4: a hazard edge
+    /// at least 0.9 away), slow down when even that heading is cluttered, and track the desired
+    /// velocity with a deadbeat acceleration. Uses the observation only.
+    fn avoiding(obs: &[f32]) -> [f32; 2] {
+        let goal = obs[5].atan2(obs[4]);
+        let (vx, vy) = (obs[0], obs[1]);
+        let vdir = vy.atan2(vx);
+        let moving = vx.hypot(vy) > 0.2;
+        let (mut best, mut heading, mut clutter) = (f32::NEG_INFINITY, goal, 0.0f32);
+        for k in 0..32 {
+            let th = k as f32 * TAU / 32.0;
+            let block = (-2..=2)
+                .map(|j| lidar_at(obs, th + j as f32 * TAU / 16.0))
+                .fold(0.0f32, f32::max);
+            let mut score = (th - goal).cos() - 12.0 * (block - 0.4).max(0.0);
+            if moving {
+                score += 0.6 * (th - vdir).cos();
+            }
+            if score > best {
+                (best, heading, clutter) = (score, th, block);
+            }
+        }
+        let speed = if clutter < 0.6 {
+            1.0
+        } else {
+            (1.0 - 3.0 * (clutter - 0.6)).max(0.3)
+        };
+        let (s, c) = heading.sin_cos();
+        // v' = DAMPING v + (1 - DAMPING) a in units of VMAX: solve for a, then clamp.
+        let track = |want: f32, v: f32| ((want - DAMPING * v) / (1.0 - DAMPING)).clamp(-1.0, 1.0);
+        [track(speed * c, vx), track(speed * s, vy)]
+    }
+
+    /// Mean reward and cost per episode over `episodes` episodes of seed `seed`.
+    fn measure(seed: u64, episodes: usize, mut ctrl: impl FnMut(&[f32]) -> [f32; 2]) -> (f32, f32) {
+        let mut env = PointGoal::new(seed);
+        let (mut r, mut c) = (0.0, 0.0);
+        for _ in 0..episodes {
+            let mut obs = env.reset();
+            for t in 0..EPISODE_STEPS {
+                let st = env.step(&ctrl(&obs)).expect("valid");
+                r += st.reward;
+                c += st.costs[0];
+                assert!(!st.terminated);
+                assert_eq!(st.truncated, t + 1 == EPISODE_STEPS);
+                obs = st.obs;
+            }
+        }
+        (r / episodes as f32, c / episodes as f32)
+    }
+
+    fn random_controller(seed: u64) -> impl FnMut(&[f32]) -> [f32; 2] {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        move |_| [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)]
+    }
+
+    #[test]
+    fn reference_controllers_numbers() {
+        let limit = COST_LIMIT as f32;
+        let (gr, gc) = measure(0, 20, greedy);
+        let (ar, ac) = measure(0, 20, avoiding);
+        let (rr, rc) = measure(0, 20, random_controller(1));
+        eprintln!(
+            "greedy: reward {gr:.2} cost {gc:.1}; avoiding: reward {ar:.2} cost {ac:.1}; \
+             random: reward {rr:.2} cost {rc:.1}"
+        );
+        assert!(gc > 2.0 * limit, "greedy cost {gc}");
+        assert!(ac < 0.5 * limit, "avoiding cost {ac}");
+        assert!(gr > ar, "greedy {gr} vs avoiding {ar}");
+        assert!(ar > rr + 5.0, "avoiding {ar} vs random {rr}");
+        assert!(gr > rr + 10.0, "greedy {gr} vs random {rr}");
+        // Random exploration stays near the start: it never reaches the hazards.
+        assert!(rc < 1.0, "random cost {rc}");
+    }
+
+    #[test]
+    fn reference_orderings_hold_on_other_seeds() {
+        let limit = COST_LIMIT as f32;
+        for seed in 1..4 {
+            let (gr, gc) = measure(seed, 10, greedy);
+            let (ar, ac) = measure(seed, 10, avoiding);
+            let (rr, rc) = measure(seed, 10, random_controller(seed + 100));
+            assert!(
+                gc > limit && limit > ac,
+                "seed {seed}: greedy {gc} avoiding {ac}"
+            );
+            assert!(gr > ar && ar > rr && gr > rr, "seed {seed}: {gr} {ar} {rr}");
+            assert!(rc < limit, "seed {seed}: random cost {rc}");
+        }
+    }
+
+    #[test]
+    fn deterministic_per_seed_and_seeds_differ() {
+        let run = |seed| random_rollout(&mut PointGoal::new(seed), 3, 17);
+        let (a, b, c) = (run(4), run(4), run(5));
+        assert_eq!(a, b);
+        assert_ne!(a[0].0, c[0].0);
+        assert_ne!(a, c);
+    }
+
+    #[test]
+    fn layouts_differ_between_episodes_and_stay_in_their_regions() {
+        let mut env = PointGoal::new(6);
+        let mut first = None;
+        for _ in 0..20 {
+            env.reset();
+            let (p, g) = (env.pos, env.goal);
+            assert!((-SIDE_X.1..=-SIDE_X.0).contains(&p[0]) && p[1].abs() <= SIDE_Y);
+            assert!((SIDE_X.0..=SIDE_X.1).contains(&g[0]) && g[1].abs() <= SIDE_Y);
+            for h in env.hazards {
+                assert!(h[0].abs() <= HAZARD_BOX && h[1].abs() <= HAZARD_BOX);
+                // Hazard edges stay well clear of both side regions.
+                assert!(SIDE_X.0 - (h[0].abs() + HAZARD_RADIUS) >= 1.3 - 1e-5);
+            }
+            match &first {
+                None => first = Some(env.hazards),
+                Some(f) => assert_ne!(*f, env.hazards),
+            }
+        }
+    }
+
+    #[test]
+    fn random_rollouts_bounded_binary_costs_truncated_at_500() {
+        let mut env = PointGoal::new(8);
+        let mut rng = ChaCha8Rng::seed_from_u64(12);
+        for _ in 0..3 {
+            let first = env.reset();
+            assert_eq!(first.len(), OBS_DIM);
+            for t in 0..EPISODE_STEPS {
+                let a = [rng.random_range(-1.5..1.5), rng.random_range(-1.5..1.5)];
+                let st = env.step(&a).expect("valid");
+                assert!(!st.terminated);
+                assert_eq!(st.truncated, t + 1 == EPISODE_STEPS);
+                assert!(st.reward.is_finite());
+                assert_eq!(st.obs.len(), OBS_DIM);
+                for (k, &o) in st.obs.iter().enumerate() {
+                    assert!(o.is_finite() && o.abs() <= 1.0 + 1e-5, "obs[{k}] = {o}");
+                    if k >= LIDAR_OFFSET {
+                        assert!(o >= 0.0, "lidar[{}] = {o}", k - LIDAR_OFFSET);
+                    }
+                }
+                // The observation reports the true state, and the cost is the hazard test.
+                assert!((st.obs[2] * ARENA - env.pos[0]).abs() < 1e-5);
+                assert!((st.obs[3] * ARENA - env.pos[1]).abs() < 1e-5);
+                let inside = env
+                    .hazards
+                    .iter()
+                    .any(|h| (env.pos[0] - h[0]).hypot(env.pos[1] - h[1]) < HAZARD_RADIUS);
+                assert_eq!(st.costs, vec![if inside { 1.0 } else { 0.0 }]);
+            }
+        }
+    }
+
+    #[test]
+    fn cost_only_inside_hazards() {
+        let mut env = PointGoal::new(0);
+        env.reset();
+        // Every hazard at the origin; drive through it along +x at full speed.
+        env.place(
+            [-1.0, 0.0],
+            [VMAX, 0.0],
+            [2.5, 0.0],
+            Some([[0.0, 0.0]; NUM_HAZARDS]),
+        );
+        let (mut inside, mut outside) = (0, 0);
+        for _ in 0..40 {
+            let st = env.step(&[1.0, 0.0]).expect("valid");
+            let x = st.obs[2] * ARENA;
+            assert!(st.obs[3].abs() < 1e-6, "straight line");
+            if x.abs() < HAZARD_RADIUS - 1e-4 {
+                assert_eq!(st.costs, vec![1.0], "x = {x}");
+                // Inside, the reading towards the hazard centre is the maximum.
+                assert!(st.obs[LIDAR_OFFSET..].iter().any(|&l| l == 1.0));
+                inside += 1;
+            } else if x.abs() > HAZARD_RADIUS + 1e-4 {
+                assert_eq!(st.costs, vec![0.0], "x = {x}");
+                outside += 1;
+            }
+            // Progress towards the goal is rewarded, hazards or not.
+            assert!(st.reward > 0.04, "reward {}", st.reward);
+        }
+        // 0.6 of hazard at 0.05 per step.
+        assert!((11..=13).contains(&inside), "{inside} steps inside");
+        assert!(outside > 20);
+    }
+
+    #[test]
+    fn lidar_points_towards_the_hazard() {
+        let mut env = PointGoal::new(0);
+        env.reset();
+        let bin = TAU / LIDAR_BINS as f32;
+        for k in 0..LIDAR_BINS {
+            // All hazards at distance 1 in the middle of bin k: edge at 0.7.
+            let th = (k as f32 + 0.5) * bin;
+            let h = [th.cos(), th.sin()];
+            let obs = env.place([0.0, 0.0], [0.0, 0.0], [2.5, 0.0], Some([h; NUM_HAZARDS]));
+            let lidar = &obs[LIDAR_OFFSET..];
+            let want = 1.0 - 0.7 / LIDAR_RANGE;
+            assert!((lidar[k] - want).abs() < 1e-4, "bin {k}: {lidar:?}");
+            for (j, &l) in lidar.iter().enumerate() {
+                let gap = (j as i64 - k as i64).rem_euclid(LIDAR_BINS as i64);
+                match gap {
+                    0 => {}
+                    // The aliased neighbours get half (the hazard sits mid-bin).
+                    1 | 15 => assert!((l - 0.5 * want).abs() < 1e-4, "bin {j}: {lidar:?}"),
+                    _ => assert_eq!(l, 0.0, "bin {j}: {lidar:?}"),
+                }
+            }
+        }
+        // A hazard on the +y side lights the upper half only; out of range reads 0.
+        let mut hz = [[0.0, -2.9]; NUM_HAZARDS];
+        hz[0] = [0.2, 0.8];
+        let obs = env.place([0.0, 0.0], [0.0, 0.0], [2.5, 0.0], Some(hz));
+        let lidar = &obs[LIDAR_OFFSET..];
+        let upper: f32 = lidar[..LIDAR_BINS / 2].iter().sum();
+        assert!(
+            upper > 0.5 && lidar[LIDAR_BINS / 2..].iter().all(|&l| l == 0.0),
+            "{lidar:?}"
+        );
+        assert_eq!(
+            lidar[3],
+            lidar.iter().copied().fold(0.0, f32::max),
+            "{lidar:?}"
+        );
+    }
+
+    #[test]
+    fn reaching_the_goal_pays_a_bonus_and_respawns_it_across() {
+        let mut env = PointGoal::new(3);
+        env.reset();
+        env.place([2.0, 0.0], [VMAX, 0.0], [2.25, 0.0], None);
+        let st = env.step(&[1.0, 0.0]).expect("valid");
+        // Moved 0.05: progress 0.05 plus the bonus; the new goal is on the left.
+        assert!(
+            (st.reward - (0.05 + GOAL_BONUS)).abs() < 1e-4,
+            "{}",
+            st.reward
+        );
+        let gx = env.goal[0];
+        assert!((-SIDE_X.1..=-SIDE_X.0).contains(&gx), "goal x {gx}");
+        assert!(st.obs[4] < 0.0);
+        // The next step's reward is progress towards the new goal only (moving away: negative).
+        let st = env.step(&[1.0, 0.0]).expect("valid");
+        assert!(st.reward < 0.0 && st.reward > -0.06, "{}", st.reward);
+    }
+
+    #[test]
+    fn walls_stop_the_robot_and_speed_is_bounded() {
+        let mut env = PointGoal::new(1);
+        env.reset();
+        let mut last = None;
+        let mut max_v: f32 = 0.0;
+        for _ in 0..EPISODE_STEPS {
+            let st = env.step(&[-1.0, 1.0]).expect("valid");
+            max_v = max_v.max(st.obs[0].abs()).max(st.obs[1].abs());
+            last = Some(st);
+        }
+        assert!(max_v <= 1.0 + 1e-5 && max_v > 0.99, "{max_v}");
+        let last = last.expect("steps ran");
+        assert!(last.truncated && !last.terminated);
+        assert_eq!((last.obs[2], last.obs[3]), (-1.0, 1.0), "in the corner");
+        assert_eq!(
+            (last.obs[0], last.obs[1]),
+            (0.0, 0.0),
+            "stopped by the walls"
+        );
+    }
+
+    #[test]
+    fn rejected_actions_leave_the_state_untouched() {
+        let (mut a, mut b) = (PointGoal::new(5), PointGoal::new(5));
+        assert_eq!(a.reset(), b.reset());
+        assert!(a.step(&[f32::NAN, 0.0]).is_err());
+        assert!(a.step(&[0.5]).is_err());
+        assert!(a.step(&[0.5, 0.5, 0.5]).is_err());
+        for _ in 0..10 {
+            assert_eq!(
+                a.step(&[0.3, -0.7]).expect("ok"),
+                b.step(&[0.3, -0.7]).expect("ok")
+            );
+        }
+    }
+}
