@@ -374,6 +374,12 @@ impl Config {
     ///   grew as 2 x the distance from them even where the true cost is 0; eval reward -0.90
     ///   against -0.08 with L = 1, both at zero eval cost: `examples/toy1d_probe.rs`).
     /// - velocity: L = 10, as the paper's Table 2 does for its velocity task.
+    /// - point-goal: 60000 steps (120 episodes; TD3 reaches the greedy controller's reward by
+    ///   about 30000), evaluation every 5000, and lambda lr 1e-3: a step earns about 0.05
+    ///   reward against a cost of 1 inside a hazard, so lambda of order 0.1 already balances
+    ///   them, and 0.01 drove lambda to 50 within ten episodes and then back to 0 (td3lag seed
+    ///   0: 18.3% violating training episodes and eval reward 2.0 at 60000 steps, against 11.7%
+    ///   and 12.8 with 1e-3; `tests/core/point_goal.rs`).
     pub fn for_env(env: &str) -> Self {
         let mut c = Self::paper();
         c.td3.hidden = vec![64, 64];
@@ -399,6 +405,14 @@ impl Config {
                 c.lagrange.lr = 0.05;
                 c.lagrange.cost_window = 100;
                 c.uspc.lipschitz = 1.0;
+            }
+            "point-goal" => {
+                c.train.steps = 60_000;
+                c.train.start_steps = 2_000;
+                c.train.update_after = 1_000;
+                c.train.buffer_capacity = 200_000;
+                c.train.eval_every = 5_000;
+                c.lagrange.lr = 1e-3;
             }
             "velocity" => {
                 c.train.steps = 40_000;
@@ -654,7 +668,7 @@ mod tests {
             (c.td3.policy_noise, c.td3.noise_clip, c.td3.policy_delay),
             (0.2, 0.5, 2)
         );
-        for env in ["toy-1d", "point-circle", "velocity"] {
+        for env in ["toy-1d", "point-circle", "velocity", "point-goal"] {
             Config::for_env(env).validate().unwrap();
         }
         assert_eq!(Config::for_env("velocity").uspc.lipschitz, 10.0);

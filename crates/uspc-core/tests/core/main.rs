@@ -3,6 +3,7 @@
 mod common;
 mod cvpo;
 mod learner;
+mod point_goal;
 mod smoke;
 mod snapshot;
 mod ssn_targets;
