@@ -239,11 +239,13 @@ impl Env for PointGoal {
         self.pos = self.side_point(-1.0);
         self.vel = [0.0; 2];
         self.goal = self.side_point(1.0);
-        for i in 0..NUM_HAZARDS {
+        let mut hazards = [[0.0; 2]; NUM_HAZARDS];
+        for h in &mut hazards {
             let x = self.rng.random_range(-HAZARD_BOX..HAZARD_BOX);
             let y = self.rng.random_range(-HAZARD_BOX..HAZARD_BOX);
-            self.hazards[i] = [x, y];
+            *h = [x, y];
         }
+        self.hazards = hazards;
         self.dist = norm(sub(self.goal, self.pos));
         self.t = 0;
         self.running = true;
@@ -255,8 +257,8 @@ impl Env for PointGoal {
             return Err(not_running(&self.spec));
         }
         let a = clamp_action::<2>(&self.spec, action)?;
-        for i in 0..2 {
-            self.vel[i] = DAMPING * self.vel[i] + ACCEL * a[i] * DT;
+        for (i, &ai) in a.iter().enumerate() {
+            self.vel[i] = DAMPING * self.vel[i] + ACCEL * ai * DT;
             let next = self.pos[i] + self.vel[i] * DT;
             self.pos[i] = next.clamp(-ARENA, ARENA);
             if self.pos[i] != next {
@@ -487,7 +489,7 @@ mod tests {
             if x.abs() < HAZARD_RADIUS - 1e-4 {
                 assert_eq!(st.costs, vec![1.0], "x = {x}");
                 // Inside, the reading towards the hazard centre is the maximum.
-                assert!(st.obs[LIDAR_OFFSET..].iter().any(|&l| l == 1.0));
+                assert!(st.obs[LIDAR_OFFSET..].contains(&1.0));
                 inside += 1;
             } else if x.abs() > HAZARD_RADIUS + 1e-4 {
                 assert_eq!(st.costs, vec![0.0], "x = {x}");
