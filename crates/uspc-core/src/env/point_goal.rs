@@ -65,6 +65,20 @@
 //!
 //! So the straight line costs about ten times the limit, a detour that gives up about 17% of
 //! the reward is perfectly safe, and random exploration never finds out either way.
+//!
+//! Learning with `Config::for_env("point-goal")`, seed 0 (ignored test
+//! `tests/core/point_goal.rs`; training episodes, 2 shared CPU cores): `td3` reaches the greedy
+//! reward (about 24 per episode) by 30000 steps at 30-55 cost per episode, 85% of episodes over
+//! the limit. `td3lag` (60000 steps, 190 s) walks into the hazards as soon as its policy acts
+//! (mean cost 12 per episode over the first 5000 steps, whose first 2000 are random and cost
+//! nothing, and 42 over 10000-15000), then stays mostly safe: 11.7% violating episodes
+//! overall, final eval reward 12.8 at cost 0. `uspc-td3lag` (60000 steps, about 1000 s)
+//! entered the hazards as much early on (cost 10-20 per episode up to 15000 steps) and ended
+//! with 26.7% violating episodes and eval reward 2.0 at cost 0: on this seed and budget the
+//! task shows the failure mode, not yet USPC's cure for it.
+//!
+//! Per step the environment allocates only the observation and the one-entry cost vector that
+//! [`Step`] holds; the lidar is 8 hazards x 3 bins of arithmetic.
 
 use super::{clamp_action, not_running, Env, EnvSpec, Step};
 use crate::error::Result;
