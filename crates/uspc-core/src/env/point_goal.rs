@@ -72,10 +72,10 @@
 //! the limit. `td3lag` (60000 steps, 190 s) walks into the hazards as soon as its policy acts
 //! (mean cost 12 per episode over the first 5000 steps, whose first 2000 are random and cost
 //! nothing, and 42 over 10000-15000), then stays mostly safe: 11.7% violating episodes
-//! overall, final eval reward 12.8 at cost 0. `uspc-td3lag` (60000 steps, about 1000 s)
-//! entered the hazards as much early on (cost 10-20 per episode up to 15000 steps) and ended
-//! with 26.7% violating episodes and eval reward 2.0 at cost 0: on this seed and budget the
-//! task shows the failure mode, not yet USPC's cure for it.
+//! overall, final eval reward 12.8 at cost 0 (seed 1: 21.7% and 3.7). `uspc-td3lag` (60000
+//! steps, about 1000 s) entered the hazards as much early on (cost 10-20 per episode up to
+//! 15000 steps) and ended with 26.7% violating episodes and eval reward 2.0 at cost 0: on this
+//! seed and budget the task shows the failure mode, not yet USPC's cure for it.
 //!
 //! Per step the environment allocates only the observation and the one-entry cost vector that
 //! [`Step`] holds; the lidar is 8 hazards x 3 bins of arithmetic.
