@@ -62,7 +62,7 @@ pub struct BenchArgs {
 
 #[derive(clap::Args, Debug)]
 pub struct TrainArgs {
-    /// Built-in environment: toy-1d, point-circle or velocity.
+    /// Built-in environment: toy-1d, point-circle, velocity or point-goal.
     #[arg(long, default_value = "toy-1d")]
     pub env: String,
     /// Algorithm: td3, td3lag, ucb-td3lag, uspc-td3lag, cvpo, ucb-cvpo or uspc-cvpo.
