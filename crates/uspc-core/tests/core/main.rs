@@ -4,6 +4,7 @@ mod common;
 mod compat;
 mod cvpo;
 mod learner;
+mod point_goal;
 mod smoke;
 mod snapshot;
 mod ssn_targets;
