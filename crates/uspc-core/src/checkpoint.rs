@@ -234,7 +234,7 @@ impl Checkpointed for Td3Learner {
             actor_copy: ("actor_target", &self.actor_target),
             reward: &self.reward,
             reward_target: &self.reward_target,
-            heads: &self.heads,
+            heads: &self.base.heads,
             actor_opt: &self.actor_opt,
             reward_opt: &self.reward_opt,
         }
@@ -244,7 +244,7 @@ impl Checkpointed for Td3Learner {
         OptimizersMut {
             actor_opt: &mut self.actor_opt,
             reward_opt: &mut self.reward_opt,
-            heads: &mut self.heads,
+            heads: &mut self.base.heads,
         }
     }
 }
@@ -256,7 +256,7 @@ impl Checkpointed for CvpoLearner {
             actor_copy: ("actor_old", &self.actor_old.net),
             reward: &self.reward,
             reward_target: &self.reward_target,
-            heads: &self.heads,
+            heads: &self.base.heads,
             actor_opt: &self.actor_opt,
             reward_opt: &self.reward_opt,
         }
@@ -266,7 +266,7 @@ impl Checkpointed for CvpoLearner {
         OptimizersMut {
             actor_opt: &mut self.actor_opt,
             reward_opt: &mut self.reward_opt,
-            heads: &mut self.heads,
+            heads: &mut self.base.heads,
         }
     }
 }
@@ -308,12 +308,12 @@ impl Td3Learner {
         let header = Header {
             lagrange: self.lagrange.clone(),
             ..Header::base(
-                self.algo,
-                &self.cfg,
-                &self.spec,
-                self.updates,
+                self.base.algo,
+                &self.base.cfg,
+                &self.base.spec,
+                self.base.updates,
                 optimizer_steps,
-                &self.rng,
+                &self.base.rng,
             )
         };
         encode(tensors, &header)
@@ -330,7 +330,7 @@ impl Td3Learner {
         let st = TensorFile::parse(bytes, None)?;
         let mut learner =
             Td3Learner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
-        let device = learner.device.clone();
+        let device = learner.base.device.clone();
         let params = owned(learner.named_params());
         restore(
             &st,
@@ -345,8 +345,8 @@ impl Td3Learner {
             ));
         }
         learner.lagrange = header.lagrange;
-        learner.updates = header.updates;
-        learner.rng = header.rng.restore()?;
+        learner.base.updates = header.updates;
+        learner.base.rng = header.rng.restore()?;
         Ok(learner)
     }
 }
@@ -363,12 +363,12 @@ impl CvpoLearner {
                 mstep: self.mstep.clone(),
             }),
             ..Header::base(
-                self.algo,
-                &self.cfg,
-                &self.spec,
-                self.updates,
+                self.base.algo,
+                &self.base.cfg,
+                &self.base.spec,
+                self.base.updates,
                 optimizer_steps,
-                &self.rng,
+                &self.base.rng,
             )
         };
         encode(tensors, &header)
@@ -384,7 +384,7 @@ impl CvpoLearner {
         let st = TensorFile::parse(bytes, None)?;
         let mut learner =
             CvpoLearner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
-        let device = learner.device.clone();
+        let device = learner.base.device.clone();
         let params = owned(learner.named_params());
         restore(
             &st,
@@ -393,7 +393,7 @@ impl CvpoLearner {
             learner.optimizers_mut(),
             &header.optimizer_steps,
         )?;
-        if state.lambdas.len() != learner.spec.num_costs {
+        if state.lambdas.len() != learner.base.spec.num_costs {
             return Err(Error::Checkpoint(
                 "multiplier count does not match the constraints".into(),
             ));
@@ -401,8 +401,8 @@ impl CvpoLearner {
         learner.eta = state.eta;
         learner.lambdas = state.lambdas;
         learner.mstep = state.mstep;
-        learner.updates = header.updates;
-        learner.rng = header.rng.restore()?;
+        learner.base.updates = header.updates;
+        learner.base.rng = header.rng.restore()?;
         Ok(learner)
     }
 }

@@ -4,13 +4,70 @@
 pub mod cvpo;
 pub mod td3lag;
 
+use candle_core::Device;
+
 use crate::config::{Algorithm, Config};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::problem::{ProblemSpec, Scores};
 use crate::replay::{Batch, ReplayBuffer};
+use crate::rng::{rng_for, CoreRng};
 use crate::snapshot::{HeadSnapshot, InferenceSnapshot, PolicySnapshot};
 use crate::stats::UpdateStats;
-use crate::surrogate::CostHead;
+use crate::surrogate::{score_heads, CostHead, SsnScratch};
+
+/// What every learner holds whatever its family: the run's identity (algorithm, config,
+/// problem, device), the per-constraint cost heads, the learner's generator, the update count
+/// and the anchor path's scratch. Both families embed one as `base`; [`Learner`]'s accessors
+/// read it through [`Learner::base`].
+#[derive(Debug)]
+pub struct LearnerBase {
+    pub(crate) algo: Algorithm,
+    pub(crate) cfg: Config,
+    pub(crate) spec: ProblemSpec,
+    pub(crate) device: Device,
+    pub(crate) heads: Vec<CostHead>,
+    /// The learner's own noise (target smoothing, policy samples, anchors); saved in
+    /// checkpoints.
+    pub(crate) rng: CoreRng,
+    pub(crate) updates: u64,
+    /// Anchor buffers of the `ssn` heads, and the FLOPs counted on that path.
+    pub(crate) scratch: SsnScratch,
+}
+
+impl LearnerBase {
+    /// A learner's shared part before any update, its generator on `cfg.seed`'s stream
+    /// `learner_stream`.
+    pub(crate) fn new(
+        algo: Algorithm,
+        cfg: Config,
+        spec: ProblemSpec,
+        device: Device,
+        heads: Vec<CostHead>,
+        learner_stream: u64,
+    ) -> Self {
+        Self {
+            algo,
+            rng: rng_for(cfg.seed, learner_stream),
+            cfg,
+            spec,
+            device,
+            heads,
+            updates: 0,
+            scratch: SsnScratch::default(),
+        }
+    }
+
+    /// Refuses episode costs that are not one finite value per constraint.
+    pub(crate) fn check_episode_costs(&self, costs: &[f64]) -> Result<()> {
+        if costs.len() != self.spec.num_costs || costs.iter().any(|c| !c.is_finite()) {
+            return Err(Error::Input(format!(
+                "expected {} finite episode costs",
+                self.spec.num_costs
+            )));
+        }
+        Ok(())
+    }
+}
 
 /// What a learner of any family offers the training loop and the service: updates on replay
 /// batches, the policy and the cost heads for acting and safety queries, and its complete
@@ -19,23 +76,36 @@ use crate::surrogate::CostHead;
 /// `dyn Learner`. Restoring is family-specific: `from_checkpoint` on the concrete type, or
 /// [`crate::agent::Agent::from_checkpoint`] for whichever family saved the bytes.
 pub trait Learner {
+    /// The part every family shares (the accessors below read it).
+    fn base(&self) -> &LearnerBase;
+
     /// The algorithm.
-    fn algorithm(&self) -> Algorithm;
+    fn algorithm(&self) -> Algorithm {
+        self.base().algo
+    }
 
     /// The run's hyperparameters.
-    fn config(&self) -> &Config;
+    fn config(&self) -> &Config {
+        &self.base().cfg
+    }
 
     /// The problem shape.
-    fn spec(&self) -> &ProblemSpec;
+    fn spec(&self) -> &ProblemSpec {
+        &self.base().spec
+    }
 
     /// Gradient updates done.
-    fn updates(&self) -> u64;
+    fn updates(&self) -> u64 {
+        self.base().updates
+    }
 
     /// Current multipliers (Lagrange for TD3-Lag, the E-step dual's for CVPO).
     fn lambdas(&self) -> Vec<f64>;
 
     /// The per-constraint surrogates.
-    fn heads(&self) -> &[CostHead];
+    fn heads(&self) -> &[CostHead] {
+        &self.base().heads
+    }
 
     /// h_q per constraint.
     fn thresholds_q(&self) -> Vec<f32> {
@@ -74,7 +144,10 @@ pub trait Learner {
 
     /// Ensemble member outputs, UCB and (for `ssn`) S at `[N]` state-action rows, per
     /// constraint: the values a safety query reports.
-    fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>>;
+    fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
+        let b = self.base();
+        score_heads(&b.heads, &b.spec, &b.device, obs, act)
+    }
 
     /// The complete learner state (see [`crate::checkpoint`]).
     fn to_checkpoint(&self) -> Result<Vec<u8>>;

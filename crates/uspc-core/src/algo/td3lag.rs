@@ -14,43 +14,36 @@
 
 use candle_core::{Device, Tensor};
 
-use super::Learner;
+use super::{Learner, LearnerBase};
 use crate::config::{Algorithm, Config, SurrogateKind};
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::lagrange::Lagrange;
 use crate::nn::{tensor2, EnsembleMlp, Mlp};
 use crate::optim::{Adam, AdamConfig};
-use crate::problem::{MemberValues, ProblemSpec, Scores};
+use crate::problem::{MemberValues, ProblemSpec};
 use crate::replay::{Batch, ReplayBuffer};
-use crate::rng::{fill_normal, rng_for, CoreRng};
+use crate::rng::{fill_normal, rng_for};
 use crate::snapshot::{PolicyHead, PolicySnapshot};
 use crate::stats::{HeadStats, UpdateStats};
-use crate::surrogate::{build_heads, critic_input, score_heads, CostHead, SsnScratch};
+use crate::surrogate::{build_heads, critic_input};
 
 /// A TD3 / TD3-Lag learner.
 #[derive(Debug)]
 pub struct Td3Learner {
-    pub(crate) algo: Algorithm,
-    pub(crate) cfg: Config,
-    pub(crate) spec: ProblemSpec,
-    pub(crate) device: Device,
+    /// Algorithm, config, problem, device, cost heads, generator, update count.
+    pub(crate) base: LearnerBase,
     pub(crate) actor: Mlp,
     pub(crate) actor_target: Mlp,
     pub(crate) actor_opt: Adam,
     pub(crate) reward: EnsembleMlp,
     pub(crate) reward_target: EnsembleMlp,
     pub(crate) reward_opt: Adam,
-    pub(crate) heads: Vec<CostHead>,
     pub(crate) lagrange: Vec<Lagrange>,
-    /// Noise for target smoothing and anchors; saved in checkpoints.
-    pub(crate) rng: CoreRng,
-    pub(crate) updates: u64,
     /// Cached `[1, act]` action-box tensors.
     mid: Tensor,
     half: Tensor,
     low: Tensor,
     high: Tensor,
-    scratch: SsnScratch,
     /// FLOPs of the trained-network passes (estimate: forward + 2x for backward).
     train_flops: u64,
 }
@@ -129,25 +122,18 @@ impl Td3Learner {
         let low = row(spec.act_low.clone())?;
         let high = row(spec.act_high.clone())?;
         Ok(Self {
-            algo,
-            rng: rng_for(cfg.seed, STREAM_LEARNER),
-            cfg,
-            spec,
-            device,
+            base: LearnerBase::new(algo, cfg, spec, device, heads, STREAM_LEARNER),
             actor,
             actor_target,
             actor_opt,
             reward,
             reward_target,
             reward_opt,
-            heads,
             lagrange,
-            updates: 0,
             mid,
             half,
             low,
             high,
-            scratch: SsnScratch::default(),
             train_flops: 0,
         })
     }
@@ -162,7 +148,7 @@ impl Td3Learner {
     }
 
     fn check_batch(&self, b: &Batch) -> Result<()> {
-        self.spec.check_batch(b)
+        self.base.spec.check_batch(b)
     }
 
     /// `r + gamma (1 - terminated) min_j Q_j'(s', clip(pi'(s') + clip(noise)))`, `[B, 1]`.
@@ -175,15 +161,15 @@ impl Td3Learner {
     ) -> Result<Tensor> {
         let (n, ad) = next_det.dims2()?;
         let mut noise = vec![0f32; n * ad];
-        fill_normal(&mut self.rng, &mut noise);
+        fill_normal(&mut self.base.rng, &mut noise);
         let (pn, clip) = (
-            self.cfg.td3.policy_noise as f32,
-            self.cfg.td3.noise_clip as f32,
+            self.base.cfg.td3.policy_noise as f32,
+            self.base.cfg.td3.noise_clip as f32,
         );
         noise
             .iter_mut()
             .for_each(|z| *z = (*z * pn).clamp(-clip, clip));
-        let noise = tensor2(&noise, n, ad, &self.device)?.broadcast_mul(&self.half)?;
+        let noise = tensor2(&noise, n, ad, &self.base.device)?.broadcast_mul(&self.half)?;
         let next_smooth = (next_det + noise)?
             .broadcast_maximum(&self.low)?
             .broadcast_minimum(&self.high)?;
@@ -200,17 +186,18 @@ impl Td3Learner {
     pub fn td_targets(&mut self, batch: &Batch) -> Result<(Vec<f32>, Vec<MemberValues>)> {
         self.check_batch(batch)?;
         let n = batch.size;
-        let (od, nc) = (self.spec.obs_dim, self.spec.num_costs);
-        let dev = self.device.clone();
+        let (od, nc) = (self.base.spec.obs_dim, self.base.spec.num_costs);
+        let dev = self.base.device.clone();
         let next_obs = tensor2(&batch.next_obs, n, od, &dev)?;
         let reward = tensor2(&batch.reward, n, 1, &dev)?;
         let costs = tensor2(&batch.costs, n, nc, &dev)?;
-        let not_done_gamma = ((1.0 - tensor2(&batch.done, n, 1, &dev)?)? * self.cfg.td3.gamma)?;
+        let not_done_gamma =
+            ((1.0 - tensor2(&batch.done, n, 1, &dev)?)? * self.base.cfg.td3.gamma)?;
         let next_det = self.policy(&self.actor_target, &next_obs)?.detach();
         let y = self.reward_targets(&next_obs, &next_det, &reward, &not_done_gamma)?;
         let next_x = critic_input(&next_obs, &next_det)?;
         let mut cost_targets = Vec::with_capacity(nc);
-        for (i, head) in self.heads.iter().enumerate() {
+        for (i, head) in self.base.heads.iter().enumerate() {
             let t = head.td_targets(&costs.narrow(1, i, 1)?, &not_done_gamma, &next_x)?;
             cost_targets.push(t.squeeze(2)?.to_vec2()?);
         }
@@ -220,12 +207,13 @@ impl Td3Learner {
     /// Q-values of the target networks at `(s', pi'(s'))` without smoothing noise: reward
     /// twins `[2][B]` and cost members per constraint `[M][B]` (for tests).
     pub fn target_values(&self, next_obs: &[f32]) -> Result<(MemberValues, Vec<MemberValues>)> {
-        let n = next_obs.len() / self.spec.obs_dim;
-        let next_obs = tensor2(next_obs, n, self.spec.obs_dim, &self.device)?;
+        let n = next_obs.len() / self.base.spec.obs_dim;
+        let next_obs = tensor2(next_obs, n, self.base.spec.obs_dim, &self.base.device)?;
         let next_det = self.policy(&self.actor_target, &next_obs)?;
         let x = critic_input(&next_obs, &next_det)?;
         let r = self.reward_target.forward(&x)?.squeeze(2)?.to_vec2()?;
         let c = self
+            .base
             .heads
             .iter()
             .map(|h| Ok(h.critics_target.forward(&x)?.squeeze(2)?.to_vec2()?))
@@ -237,17 +225,17 @@ impl Td3Learner {
     /// twice that backward.
     fn train_flops_per_update(&self, n: usize, actor_step: bool) -> u64 {
         let macs = |sizes: &[usize]| sizes.windows(2).map(|w| w[0] * w[1]).sum::<usize>() as u64;
-        let (od, ad) = (self.spec.obs_dim, self.spec.act_dim());
+        let (od, ad) = (self.base.spec.obs_dim, self.base.spec.act_dim());
         let mut s = vec![od + ad];
-        s.extend_from_slice(&self.cfg.td3.hidden);
+        s.extend_from_slice(&self.base.cfg.td3.hidden);
         s.push(1);
         let critic = macs(&s);
         let mut a = vec![od];
-        a.extend_from_slice(&self.cfg.td3.hidden);
+        a.extend_from_slice(&self.base.cfg.td3.hidden);
         a.push(ad);
         let actor = macs(&a);
         let mut ssn = vec![od + ad];
-        ssn.extend_from_slice(&self.cfg.uspc.ssn_hidden);
+        ssn.extend_from_slice(&self.base.cfg.uspc.ssn_hidden);
         ssn.push(1);
         let ssn = macs(&ssn);
         let n = n as u64;
@@ -255,7 +243,7 @@ impl Td3Learner {
         let train = |m: u64| 6 * n * m;
         // reward: target actor + 2 target critics forward, 2 critics trained.
         let mut f = fwd(actor) + 2 * fwd(critic) + 2 * train(critic);
-        for h in &self.heads {
+        for h in &self.base.heads {
             let m = h.critics.members() as u64;
             f += m * fwd(critic) + m * train(critic);
             if h.ssn.is_some() {
@@ -264,7 +252,7 @@ impl Td3Learner {
         }
         if actor_step {
             f += train(actor) + 2 * train(critic);
-            for h in &self.heads {
+            for h in &self.base.heads {
                 f += match h.cfg.kind {
                     SurrogateKind::Ssn => train(ssn),
                     SurrogateKind::Ucb => h.critics.members() as u64 * train(critic),
@@ -277,43 +265,22 @@ impl Td3Learner {
 }
 
 impl Learner for Td3Learner {
-    fn algorithm(&self) -> Algorithm {
-        self.algo
-    }
-
-    fn config(&self) -> &Config {
-        &self.cfg
-    }
-
-    fn spec(&self) -> &ProblemSpec {
-        &self.spec
-    }
-
-    fn updates(&self) -> u64 {
-        self.updates
+    fn base(&self) -> &LearnerBase {
+        &self.base
     }
 
     fn lambdas(&self) -> Vec<f64> {
         self.lagrange.iter().map(|l| l.lambda).collect()
     }
 
-    fn heads(&self) -> &[CostHead] {
-        &self.heads
-    }
-
     /// FLOPs done by updates so far (anchor path counted exactly, training passes estimated).
     fn flops(&self) -> u64 {
-        self.scratch.flops + self.train_flops
+        self.base.scratch.flops + self.train_flops
     }
 
     /// Feeds each constraint's multiplier its episode cost (the multipliers' cost window).
     fn record_episode_costs(&mut self, costs: &[f64]) -> Result<()> {
-        if costs.len() != self.lagrange.len() || costs.iter().any(|c| !c.is_finite()) {
-            return Err(Error::Input(format!(
-                "expected {} finite episode costs",
-                self.lagrange.len()
-            )));
-        }
+        self.base.check_episode_costs(costs)?;
         for (l, &c) in self.lagrange.iter_mut().zip(costs) {
             l.record_episode(c);
         }
@@ -329,9 +296,13 @@ impl Learner for Td3Learner {
     fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
         self.check_batch(batch)?;
         let n = batch.size;
-        let (od, ad, nc) = (self.spec.obs_dim, self.spec.act_dim(), self.spec.num_costs);
-        let dev = self.device.clone();
-        let gamma = self.cfg.td3.gamma;
+        let (od, ad, nc) = (
+            self.base.spec.obs_dim,
+            self.base.spec.act_dim(),
+            self.base.spec.num_costs,
+        );
+        let dev = self.base.device.clone();
+        let gamma = self.base.cfg.td3.gamma;
         let obs = tensor2(&batch.obs, n, od, &dev)?;
         let act = tensor2(&batch.act, n, ad, &dev)?;
         let next_obs = tensor2(&batch.next_obs, n, od, &dev)?;
@@ -340,7 +311,7 @@ impl Learner for Td3Learner {
         let done = tensor2(&batch.done, n, 1, &dev)?;
         let not_done_gamma = ((1.0 - done)? * gamma)?;
         let x = critic_input(&obs, &act)?;
-        self.updates += 1;
+        self.base.updates += 1;
 
         // 1. Reward critics with target policy smoothing.
         let next_det = self.policy(&self.actor_target, &next_obs)?.detach();
@@ -352,7 +323,7 @@ impl Learner for Td3Learner {
 
         // 2. Cost surrogates.
         let next_x_det = critic_input(&next_obs, &next_det)?;
-        let needs_ssn = self.heads.iter().any(|h| h.ssn.is_some());
+        let needs_ssn = self.base.heads.iter().any(|h| h.ssn.is_some());
         let policy_host: Vec<f32> = if needs_ssn {
             self.policy(&self.actor, &obs)?
                 .detach()
@@ -362,31 +333,31 @@ impl Learner for Td3Learner {
             Vec::new()
         };
         let mut heads = Vec::with_capacity(nc);
-        for (i, head) in self.heads.iter_mut().enumerate() {
+        for (i, head) in self.base.heads.iter_mut().enumerate() {
             let c = costs.narrow(1, i, 1)?;
             let critic_loss = head.update_critics(&x, &c, &not_done_gamma, &next_x_det)?;
             let ssn = head.update_ssn(
-                &mut self.rng,
+                &mut self.base.rng,
                 &batch.obs,
                 &batch.act,
                 &policy_host,
                 None,
                 &x,
-                &mut self.scratch,
+                &mut self.base.scratch,
             )?;
             heads.push(HeadStats::of_update(critic_loss, ssn));
         }
 
         // 3. Delayed actor and target updates.
         let mut actor_loss = None;
-        if self.updates % self.cfg.td3.policy_delay == 0 {
+        if self.base.updates % self.base.cfg.td3.policy_delay == 0 {
             let a_pi = self.policy(&self.actor, &obs)?;
             let x_pi = critic_input(&obs, &a_pi)?;
             let q_pi = self.reward.forward(&x_pi)?.get(0)?;
             let mut objective = q_pi.neg()?;
             let lambda_sum: f64 = self.lagrange.iter().map(|l| l.lambda).sum();
-            if self.algo.constrained() {
-                for (head, l) in self.heads.iter().zip(&self.lagrange) {
+            if self.base.algo.constrained() {
+                for (head, l) in self.base.heads.iter().zip(&self.lagrange) {
                     if l.lambda > 0.0 {
                         objective = (objective + (head.value(&x_pi)? * l.lambda)?)?;
                     }
@@ -396,16 +367,16 @@ impl Learner for Td3Learner {
             let grads = loss.backward()?;
             self.actor_opt.step(&grads)?;
             actor_loss = Some(loss.to_scalar::<f32>()?);
-            let tau = self.cfg.td3.polyak;
+            let tau = self.base.cfg.td3.polyak;
             self.actor_target.polyak_from(&self.actor, tau)?;
             self.reward_target.polyak_from(&self.reward, tau)?;
-            for head in &self.heads {
+            for head in &self.base.heads {
                 head.critics_target.polyak_from(&head.critics, tau)?;
             }
         }
 
         // 4. Multipliers.
-        if self.algo.constrained() {
+        if self.base.algo.constrained() {
             for l in &mut self.lagrange {
                 l.update();
             }
@@ -423,13 +394,9 @@ impl Learner for Td3Learner {
         Ok(PolicySnapshot {
             net: self.actor.to_host()?,
             head: PolicyHead::Deterministic,
-            low: self.spec.act_low.clone(),
-            high: self.spec.act_high.clone(),
+            low: self.base.spec.act_low.clone(),
+            high: self.base.spec.act_high.clone(),
         })
-    }
-
-    fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
-        score_heads(&self.heads, &self.spec, &self.device, obs, act)
     }
 
     fn to_checkpoint(&self) -> Result<Vec<u8>> {
@@ -478,7 +445,7 @@ mod tests {
     #[test]
     fn update_refuses_a_batch_of_the_wrong_shape_and_changes_nothing() {
         let mut l = learner(Algorithm::UspcTd3Lag, 3);
-        let mut buf = filled_buffer(&l.spec, 64);
+        let mut buf = filled_buffer(&l.base.spec, 64);
         let good = batches(&l, &mut buf, 1).remove(0);
         let before = l.to_checkpoint().unwrap();
         let cases: [(&str, Spoil); 4] = [
@@ -524,7 +491,7 @@ mod tests {
         let p = l.policy_snapshot().unwrap();
         assert_eq!(p.head, PolicyHead::Deterministic);
         assert!(!p.is_stochastic());
-        assert_eq!(p.net.dout(), l.spec.act_dim());
+        assert_eq!(p.net.dout(), l.base.spec.act_dim());
         assert_eq!(
             (p.low.as_slice(), p.high.as_slice()),
             (&[-1.0, -2.0][..], &[1.0, 2.0][..])
@@ -535,8 +502,9 @@ mod tests {
     fn thresholds_are_the_configured_h_q_of_each_head() {
         let l = learner(Algorithm::UcbTd3Lag, 6);
         let want: Vec<f32> = l
+            .base
             .cfg
-            .thresholds_q(&l.spec.cost_limits, l.spec.episode_len)
+            .thresholds_q(&l.base.spec.cost_limits, l.base.spec.episode_len)
             .unwrap()
             .iter()
             .map(|&h| h as f32)
@@ -558,7 +526,7 @@ mod tests {
             let name = algo.name();
             let mut concrete = learner(algo, 8);
             let mut boxed: Box<dyn Learner> = Box::new(learner(algo, 8));
-            let mut buf = filled_buffer(&concrete.spec, 128);
+            let mut buf = filled_buffer(&concrete.base.spec, 128);
             let bs = batches(&concrete, &mut buf, 6);
             for (i, b) in bs.iter().enumerate() {
                 if i % 2 == 0 {

@@ -17,17 +17,17 @@ use candle_core::Device;
 use super::dual::{self, DualProblem, DualSettings};
 use super::gaussian::GaussianActor;
 use super::mstep::{MStep, MStepConfig};
-use crate::algo::Learner;
+use crate::algo::{Learner, LearnerBase};
 use crate::config::{Algorithm, Config};
 use crate::error::{Error, Result};
 use crate::nn::{obs_act, tensor2, EnsembleMlp, HostMlp};
 use crate::optim::{Adam, AdamConfig};
-use crate::problem::{ProblemSpec, Scores};
+use crate::problem::ProblemSpec;
 use crate::replay::{Batch, ReplayBuffer};
-use crate::rng::{rng_for, CoreRng};
+use crate::rng::rng_for;
 use crate::snapshot::PolicySnapshot;
 use crate::stats::{HeadStats, UpdateStats};
-use crate::surrogate::{build_heads, score_heads, CostHead, SsnScratch};
+use crate::surrogate::build_heads;
 
 /// Streams of [`rng_for`] (distinct from TD3's, which use 1 and 2).
 pub(crate) const STREAM_WEIGHTS: u64 = 11;
@@ -36,25 +36,19 @@ pub(crate) const STREAM_LEARNER: u64 = 12;
 /// A CVPO learner.
 #[derive(Debug)]
 pub struct CvpoLearner {
-    pub(crate) algo: Algorithm,
-    pub(crate) cfg: Config,
-    pub(crate) spec: ProblemSpec,
-    pub(crate) device: Device,
+    /// Algorithm, config, problem, device, cost heads, generator, update count.
+    pub(crate) base: LearnerBase,
     pub(crate) actor: GaussianActor,
     pub(crate) actor_old: GaussianActor,
     pub(crate) actor_opt: Adam,
     pub(crate) reward: EnsembleMlp,
     pub(crate) reward_target: EnsembleMlp,
     pub(crate) reward_opt: Adam,
-    pub(crate) heads: Vec<CostHead>,
     pub(crate) mstep: MStep,
     /// Last dual solution, the next warm start.
     pub(crate) eta: f64,
     pub(crate) lambdas: Vec<f64>,
-    pub(crate) rng: CoreRng,
-    pub(crate) updates: u64,
     dual_settings: DualSettings,
-    scratch: SsnScratch,
     /// Dual iterations of the last update (diagnostics).
     last_dual_iterations: usize,
 }
@@ -117,22 +111,16 @@ impl CvpoLearner {
             ..MStepConfig::default()
         })?;
         Ok(Self {
-            algo,
-            rng: rng_for(cfg.seed, STREAM_LEARNER),
             lambdas: vec![0.0; spec.num_costs],
             eta: 1.0,
-            cfg,
-            spec,
-            device,
+            base: LearnerBase::new(algo, cfg, spec, device, heads, STREAM_LEARNER),
             actor,
             actor_old,
             actor_opt,
             reward,
             reward_target,
             reward_opt,
-            heads,
             mstep,
-            updates: 0,
             // FSRL clamps both duals to [1e-6, 20]; an infeasible batch then saturates lambda
             // at 20 rather than 1e6, keeping some reward signal in the weights.
             dual_settings: DualSettings {
@@ -140,7 +128,6 @@ impl CvpoLearner {
                 lambda_max: 20.0,
                 ..DualSettings::default()
             },
-            scratch: SsnScratch::default(),
             last_dual_iterations: 0,
         })
     }
@@ -156,7 +143,7 @@ impl CvpoLearner {
     }
 
     fn check_batch(&self, b: &Batch) -> Result<()> {
-        self.spec.check_batch(b)?;
+        self.base.spec.check_batch(b)?;
         if b.discount.len() != b.size
             || b.discount
                 .iter()
@@ -171,20 +158,8 @@ impl CvpoLearner {
 }
 
 impl Learner for CvpoLearner {
-    fn algorithm(&self) -> Algorithm {
-        self.algo
-    }
-
-    fn config(&self) -> &Config {
-        &self.cfg
-    }
-
-    fn spec(&self) -> &ProblemSpec {
-        &self.spec
-    }
-
-    fn updates(&self) -> u64 {
-        self.updates
+    fn base(&self) -> &LearnerBase {
+        &self.base
     }
 
     /// The E-step's multipliers of the last update.
@@ -192,31 +167,21 @@ impl Learner for CvpoLearner {
         self.lambdas.clone()
     }
 
-    fn heads(&self) -> &[CostHead] {
-        &self.heads
-    }
-
     /// FLOPs of the anchor path so far (the E-step and training passes are not counted).
     fn flops(&self) -> u64 {
-        self.scratch.flops
+        self.base.scratch.flops
     }
 
     /// CVPO's multipliers come from each batch's dual, not from episode costs; the costs are
     /// only validated.
     fn record_episode_costs(&mut self, costs: &[f64]) -> Result<()> {
-        if costs.len() != self.spec.num_costs || costs.iter().any(|c| !c.is_finite()) {
-            return Err(Error::Input(format!(
-                "expected {} finite episode costs",
-                self.spec.num_costs
-            )));
-        }
-        Ok(())
+        self.base.check_episode_costs(costs)
     }
 
     /// n-step batches (`ReplayBuffer::sample_nstep_into`), whose `discount` is the bootstrap
     /// multiplier.
     fn sample(&self, buffer: &mut ReplayBuffer, batch: &mut Batch) -> Result<()> {
-        let c = &self.cfg;
+        let c = &self.base.cfg;
         buffer.sample_nstep_into(batch, c.cvpo.n_step, c.td3.gamma as f32)
     }
 
@@ -225,13 +190,9 @@ impl Learner for CvpoLearner {
         Ok(PolicySnapshot {
             net: self.actor.net.to_host()?,
             head: GaussianActor::HEAD,
-            low: self.spec.act_low.clone(),
-            high: self.spec.act_high.clone(),
+            low: self.base.spec.act_low.clone(),
+            high: self.base.spec.act_high.clone(),
         })
-    }
-
-    fn score(&self, obs: &[f32], act: &[f32]) -> Result<Vec<Scores>> {
-        score_heads(&self.heads, &self.spec, &self.device, obs, act)
     }
 
     /// One update (see the module docs). The batch must come from
@@ -239,8 +200,12 @@ impl Learner for CvpoLearner {
     fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
         self.check_batch(batch)?;
         let n = batch.size;
-        let (od, ad, nc) = (self.spec.obs_dim, self.spec.act_dim(), self.spec.num_costs);
-        let dev = self.device.clone();
+        let (od, ad, nc) = (
+            self.base.spec.obs_dim,
+            self.base.spec.act_dim(),
+            self.base.spec.num_costs,
+        );
+        let dev = self.base.device.clone();
         let obs = tensor2(&batch.obs, n, od, &dev)?;
         let act = tensor2(&batch.act, n, ad, &dev)?;
         let next_obs = tensor2(&batch.next_obs, n, od, &dev)?;
@@ -254,7 +219,7 @@ impl Learner for CvpoLearner {
         // 1. Critics on n-step targets, next actions sampled from the policy.
         let mut next_act = Vec::new();
         self.actor
-            .sample(&batch.next_obs, 1, &mut self.rng, &mut next_act)?;
+            .sample(&batch.next_obs, 1, &mut self.base.rng, &mut next_act)?;
         let next_x = obs_act(&next_obs, &tensor2(&next_act, n, ad, &dev)?)?;
         let q_next = self.reward_target.forward(&next_x)?.min(0)?;
         let y = (q_next * &bootstrap)?.add(&reward)?.detach();
@@ -263,7 +228,7 @@ impl Learner for CvpoLearner {
         let grads = reward_loss.backward()?;
         self.reward_opt.step(&grads)?;
 
-        let needs_ssn = self.heads.iter().any(|h| h.ssn.is_some());
+        let needs_ssn = self.base.heads.iter().any(|h| h.ssn.is_some());
         let (mean_host, std_host) = if needs_ssn {
             let (m, s) = self.actor.dist(&obs)?;
             (
@@ -274,39 +239,45 @@ impl Learner for CvpoLearner {
             (Vec::new(), Vec::new())
         };
         let mut heads = Vec::with_capacity(nc);
-        for (i, head) in self.heads.iter_mut().enumerate() {
+        for (i, head) in self.base.heads.iter_mut().enumerate() {
             let c = costs.narrow(1, i, 1)?;
             let critic_loss = head.update_critics(&x, &c, &bootstrap, &next_x)?;
             let ssn = head.update_ssn(
-                &mut self.rng,
+                &mut self.base.rng,
                 &batch.obs,
                 &batch.act,
                 &mean_host,
                 Some(&std_host),
                 &x,
-                &mut self.scratch,
+                &mut self.base.scratch,
             )?;
             heads.push(HeadStats::of_update(critic_loss, ssn));
         }
 
         // 2. E-step on the old policy's samples.
-        let k = self.cfg.cvpo.samples;
+        let k = self.base.cfg.cvpo.samples;
         let mut samples = Vec::new();
         self.actor_old
-            .sample(&batch.obs, k, &mut self.rng, &mut samples)?;
+            .sample(&batch.obs, k, &mut self.base.rng, &mut samples)?;
         let q_r = min_twin_host(&self.reward, &batch.obs, n, &samples, k)?;
         let c_vals = self
+            .base
             .heads
             .iter()
             .map(|h| h.value_host(&batch.obs, n, &samples, k))
             .collect::<Result<Vec<_>>>()?;
-        let thresholds: Vec<f64> = self.heads.iter().map(|h| h.cfg.target.h_q as f64).collect();
+        let thresholds: Vec<f64> = self
+            .base
+            .heads
+            .iter()
+            .map(|h| h.cfg.target.h_q as f64)
+            .collect();
         let problem = DualProblem {
             q: &q_r,
             c: c_vals.iter().map(|v| v.as_slice()).collect(),
             states: n,
             samples: k,
-            eps: self.cfg.cvpo.estep_kl,
+            eps: self.base.cfg.cvpo.estep_kl,
             thresholds,
         };
         let sol = dual::solve(
@@ -333,12 +304,12 @@ impl Learner for CvpoLearner {
         self.actor_old.sync_from(&self.actor)?;
 
         // 4. Critic targets.
-        let tau = self.cfg.cvpo.tau;
+        let tau = self.base.cfg.cvpo.tau;
         self.reward_target.polyak_from(&self.reward, tau)?;
-        for head in &self.heads {
+        for head in &self.base.heads {
             head.critics_target.polyak_from(&head.critics, tau)?;
         }
-        self.updates += 1;
+        self.base.updates += 1;
         Ok(UpdateStats {
             reward_loss: reward_loss.to_scalar::<f32>()?,
             actor_loss: Some(m.loss as f32),
@@ -401,13 +372,13 @@ mod tests {
             }
         );
         assert!(p.is_stochastic());
-        assert_eq!(p.net.dout(), 2 * l.spec.act_dim());
+        assert_eq!(p.net.dout(), 2 * l.base.spec.act_dim());
     }
 
     #[test]
     fn update_needs_n_step_discounts_and_sample_provides_them() {
         let mut l = CvpoLearner::new(Algorithm::UspcCvpo, tiny_config(3), tiny_spec()).unwrap();
-        let mut buf = filled_buffer(&l.spec, 64);
+        let mut buf = filled_buffer(&l.base.spec, 64);
         let mut b = Batch::new(buf.dims(), 16);
         buf.sample_into(&mut b).unwrap();
         b.discount.iter_mut().for_each(|d| *d = f32::NAN);
