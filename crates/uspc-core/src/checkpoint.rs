@@ -16,6 +16,7 @@ use serde::{Deserialize, Serialize};
 use crate::algo::cvpo::learner::CvpoLearner;
 use crate::algo::cvpo::mstep::MStep;
 use crate::algo::td3lag::Td3Learner;
+use crate::algo::{Learner, LearnerBase};
 use crate::config::{Algorithm, Config};
 use crate::error::{Error, Result};
 use crate::lagrange::Lagrange;
@@ -165,7 +166,7 @@ struct OptimizersMut<'a> {
 
 /// A learner whose tensors [`Parts`] names; one implementation of the tensor and optimizer
 /// names for both families.
-trait Checkpointed {
+trait Checkpointed: Learner {
     /// Borrows what is saved.
     fn parts(&self) -> Parts<'_>;
 
@@ -277,76 +278,86 @@ fn owned(params: Vec<(String, &Var)>) -> Vec<(String, Var)> {
     params.into_iter().map(|(n, v)| (n, v.clone())).collect()
 }
 
-impl Header {
-    /// The fields both learner families share; `lagrange` and `cvpo` are filled by the caller.
-    fn base(
-        algorithm: Algorithm,
-        config: &Config,
-        spec: &ProblemSpec,
-        updates: u64,
-        optimizer_steps: BTreeMap<String, u64>,
-        rng: &crate::rng::CoreRng,
-    ) -> Self {
-        Self {
-            format: FORMAT.into(),
-            algorithm,
-            config: config.clone(),
-            spec: spec.clone(),
-            updates,
-            optimizer_steps,
-            lagrange: Vec::new(),
-            rng: RngState::capture(rng),
-            cvpo: None,
-        }
+/// The bytes of a learner of either family: its tensors ([`Checkpointed`]) and a header of
+/// the shared fields plus the family's own (`lagrange` for TD3, `cvpo` for CVPO).
+fn checkpoint_of<L: Checkpointed>(
+    learner: &L,
+    lagrange: Vec<Lagrange>,
+    cvpo: Option<CvpoState>,
+) -> Result<Vec<u8>> {
+    let (tensors, optimizer_steps) = collect_state(learner.named_params(), learner.optimizers());
+    let b = learner.base();
+    let header = Header {
+        format: FORMAT.into(),
+        algorithm: b.algo,
+        config: b.cfg.clone(),
+        spec: b.spec.clone(),
+        updates: b.updates,
+        optimizer_steps,
+        lagrange,
+        rng: RngState::capture(&b.rng),
+        cvpo,
+    };
+    encode(tensors, &header)
+}
+
+/// A fresh learner built by `new` from the header's algorithm, config and problem, with every
+/// tensor and optimizer overwritten from `bytes`; the caller restores its family's state, then
+/// [`restore_counters`].
+fn rebuild<L: Checkpointed>(
+    bytes: &[u8],
+    header: &Header,
+    new: fn(Algorithm, Config, ProblemSpec) -> Result<L>,
+) -> Result<L> {
+    let st = TensorFile::parse(bytes, None)?;
+    let mut learner = new(header.algorithm, header.config.clone(), header.spec.clone())?;
+    let device = learner.base().device.clone();
+    let params = owned(learner.named_params());
+    restore(
+        &st,
+        &device,
+        params,
+        learner.optimizers_mut(),
+        &header.optimizer_steps,
+    )?;
+    Ok(learner)
+}
+
+/// Refuses a saved multiplier list that is not one per constraint.
+fn check_multiplier_count(saved: usize, base: &LearnerBase) -> Result<()> {
+    if saved != base.spec.num_costs {
+        return Err(Error::Checkpoint(
+            "multiplier count does not match the constraints".into(),
+        ));
     }
+    Ok(())
+}
+
+/// The update count and generator position, the last of a restore.
+fn restore_counters(base: &mut LearnerBase, header: &Header) -> Result<()> {
+    base.updates = header.updates;
+    base.rng = header.rng.restore()?;
+    Ok(())
 }
 
 impl Td3Learner {
     /// The bytes of [`crate::algo::Learner::to_checkpoint`]: the complete learner state.
     pub(crate) fn checkpoint_bytes(&self) -> Result<Vec<u8>> {
-        let (tensors, optimizer_steps) = collect_state(self.named_params(), self.optimizers());
-        let header = Header {
-            lagrange: self.lagrange.clone(),
-            ..Header::base(
-                self.base.algo,
-                &self.base.cfg,
-                &self.base.spec,
-                self.base.updates,
-                optimizer_steps,
-                &self.base.rng,
-            )
-        };
-        encode(tensors, &header)
+        checkpoint_of(self, self.lagrange.clone(), None)
     }
 
     /// Rebuilds a TD3-family learner from its [`crate::algo::Learner::to_checkpoint`] bytes.
     pub fn from_checkpoint(bytes: &[u8]) -> Result<Self> {
-        let header = read_header(bytes)?;
+        let mut header = read_header(bytes)?;
         if header.algorithm.is_cvpo() {
             return Err(Error::Checkpoint(
                 "a CVPO checkpoint; use Agent::from_checkpoint".into(),
             ));
         }
-        let st = TensorFile::parse(bytes, None)?;
-        let mut learner =
-            Td3Learner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
-        let device = learner.base.device.clone();
-        let params = owned(learner.named_params());
-        restore(
-            &st,
-            &device,
-            params,
-            learner.optimizers_mut(),
-            &header.optimizer_steps,
-        )?;
-        if header.lagrange.len() != learner.lagrange.len() {
-            return Err(Error::Checkpoint(
-                "multiplier count does not match the constraints".into(),
-            ));
-        }
-        learner.lagrange = header.lagrange;
-        learner.base.updates = header.updates;
-        learner.base.rng = header.rng.restore()?;
+        let mut learner = rebuild(bytes, &header, Td3Learner::new)?;
+        check_multiplier_count(header.lagrange.len(), &learner.base)?;
+        learner.lagrange = std::mem::take(&mut header.lagrange);
+        restore_counters(&mut learner.base, &header)?;
         Ok(learner)
     }
 }
@@ -355,23 +366,12 @@ impl CvpoLearner {
     /// The bytes of [`crate::algo::Learner::to_checkpoint`]: networks, old policy, targets,
     /// Adam moments, dual warm start, M-step multipliers, generator position, counters.
     pub(crate) fn checkpoint_bytes(&self) -> Result<Vec<u8>> {
-        let (tensors, optimizer_steps) = collect_state(self.named_params(), self.optimizers());
-        let header = Header {
-            cvpo: Some(CvpoState {
-                eta: self.eta,
-                lambdas: self.lambdas.clone(),
-                mstep: self.mstep.clone(),
-            }),
-            ..Header::base(
-                self.base.algo,
-                &self.base.cfg,
-                &self.base.spec,
-                self.base.updates,
-                optimizer_steps,
-                &self.base.rng,
-            )
+        let state = CvpoState {
+            eta: self.eta,
+            lambdas: self.lambdas.clone(),
+            mstep: self.mstep.clone(),
         };
-        encode(tensors, &header)
+        checkpoint_of(self, Vec::new(), Some(state))
     }
 
     /// Rebuilds a CVPO learner from its [`crate::algo::Learner::to_checkpoint`] bytes.
@@ -381,28 +381,12 @@ impl CvpoLearner {
             .cvpo
             .clone()
             .ok_or_else(|| Error::Checkpoint("not a CVPO checkpoint".into()))?;
-        let st = TensorFile::parse(bytes, None)?;
-        let mut learner =
-            CvpoLearner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
-        let device = learner.base.device.clone();
-        let params = owned(learner.named_params());
-        restore(
-            &st,
-            &device,
-            params,
-            learner.optimizers_mut(),
-            &header.optimizer_steps,
-        )?;
-        if state.lambdas.len() != learner.base.spec.num_costs {
-            return Err(Error::Checkpoint(
-                "multiplier count does not match the constraints".into(),
-            ));
-        }
+        let mut learner = rebuild(bytes, &header, CvpoLearner::new)?;
+        check_multiplier_count(state.lambdas.len(), &learner.base)?;
         learner.eta = state.eta;
         learner.lambdas = state.lambdas;
         learner.mstep = state.mstep;
-        learner.base.updates = header.updates;
-        learner.base.rng = header.rng.restore()?;
+        restore_counters(&mut learner.base, &header)?;
         Ok(learner)
     }
 }
