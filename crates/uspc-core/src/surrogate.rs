@@ -18,7 +18,8 @@ use candle_core::{Device, Tensor};
 use crate::config::{Config, SurrogateKind};
 use crate::error::{Error, Result};
 use crate::nn::{
-    ensemble_stats, ensemble_stats_host, obs_act, tensor2, EnsembleMlp, HostMlp, Mlp, NamedVar,
+    ensemble_stats, ensemble_stats_host, layer_sizes, obs_act, tensor2, EnsembleMlp, HostMlp, Mlp,
+    NamedVar,
 };
 use crate::optim::{Adam, AdamConfig};
 use crate::problem::{ProblemSpec, Scores};
@@ -293,12 +294,7 @@ pub(crate) fn build_heads(
     device: &Device,
 ) -> Result<Vec<CostHead>> {
     let input = spec.obs_dim + spec.act_dim();
-    let sizes = |hidden: &[usize]| {
-        let mut s = vec![input];
-        s.extend_from_slice(hidden);
-        s.push(1);
-        s
-    };
+    let sizes = |hidden: &[usize]| layer_sizes(input, hidden, 1);
     let h_q = cfg.thresholds_q(&spec.cost_limits, spec.episode_len)?;
     let u = &cfg.uspc;
     let ssn_opt = AdamConfig {

@@ -18,7 +18,7 @@ use super::{Learner, LearnerBase};
 use crate::config::{Algorithm, Config, SurrogateKind};
 use crate::error::Result;
 use crate::lagrange::Lagrange;
-use crate::nn::{tensor2, EnsembleMlp, Mlp};
+use crate::nn::{layer_sizes, tensor2, EnsembleMlp, Mlp};
 use crate::optim::{Adam, AdamConfig};
 use crate::problem::{MemberValues, ProblemSpec};
 use crate::replay::{Batch, ReplayBuffer};
@@ -60,21 +60,15 @@ impl Td3Learner {
         let device = Device::Cpu;
         let mut wrng = rng_for(cfg.seed, STREAM_WEIGHTS);
         let (od, ad) = (spec.obs_dim, spec.act_dim());
-        let sizes = |input: usize, hidden: &[usize], out: usize| {
-            let mut s = vec![input];
-            s.extend_from_slice(hidden);
-            s.push(out);
-            s
-        };
         let t = &cfg.td3;
         let opt = |lr: f64| AdamConfig {
             max_grad_norm: t.max_grad_norm,
             ..AdamConfig::with_lr(lr)
         };
-        let actor = Mlp::new(&sizes(od, &t.hidden, ad), &mut wrng, &device)?;
+        let actor = Mlp::new(&layer_sizes(od, &t.hidden, ad), &mut wrng, &device)?;
         let actor_target = actor.duplicate()?;
         let actor_opt = Adam::new(actor.vars(), opt(t.actor_lr))?;
-        let reward = EnsembleMlp::new(2, &sizes(od + ad, &t.hidden, 1), &mut wrng, &device)?;
+        let reward = EnsembleMlp::new(2, &layer_sizes(od + ad, &t.hidden, 1), &mut wrng, &device)?;
         let reward_target = reward.duplicate()?;
         let reward_opt = Adam::new(reward.vars(), opt(t.critic_lr))?;
         let half_range: Vec<f32> = spec
@@ -226,18 +220,10 @@ impl Td3Learner {
     fn train_flops_per_update(&self, n: usize, actor_step: bool) -> u64 {
         let macs = |sizes: &[usize]| sizes.windows(2).map(|w| w[0] * w[1]).sum::<usize>() as u64;
         let (od, ad) = (self.base.spec.obs_dim, self.base.spec.act_dim());
-        let mut s = vec![od + ad];
-        s.extend_from_slice(&self.base.cfg.td3.hidden);
-        s.push(1);
-        let critic = macs(&s);
-        let mut a = vec![od];
-        a.extend_from_slice(&self.base.cfg.td3.hidden);
-        a.push(ad);
-        let actor = macs(&a);
-        let mut ssn = vec![od + ad];
-        ssn.extend_from_slice(&self.base.cfg.uspc.ssn_hidden);
-        ssn.push(1);
-        let ssn = macs(&ssn);
+        let (hidden, ssn_hidden) = (&self.base.cfg.td3.hidden, &self.base.cfg.uspc.ssn_hidden);
+        let critic = macs(&layer_sizes(od + ad, hidden, 1));
+        let actor = macs(&layer_sizes(od, hidden, ad));
+        let ssn = macs(&layer_sizes(od + ad, ssn_hidden, 1));
         let n = n as u64;
         let fwd = |m: u64| 2 * n * m;
         let train = |m: u64| 6 * n * m;

@@ -18,6 +18,35 @@ pub use host::{HostLayer, HostMlp};
 /// A parameter with its checkpoint name.
 pub type NamedVar<'a> = (String, &'a Var);
 
+/// Layer widths `[input, hidden.., out]` of a network.
+pub fn layer_sizes(input: usize, hidden: &[usize], out: usize) -> Vec<usize> {
+    let mut s = vec![input];
+    s.extend_from_slice(hidden);
+    s.push(out);
+    s
+}
+
+/// Per-layer `(weight, bias)` pairs named `{prefix}.l{i}.w` / `.b`, in layer order.
+fn named_layers<'a>(
+    prefix: &str,
+    layers: impl Iterator<Item = (&'a Var, &'a Var)>,
+) -> Vec<NamedVar<'a>> {
+    layers
+        .enumerate()
+        .flat_map(|(i, (w, b))| {
+            [
+                (format!("{prefix}.l{i}.w"), w),
+                (format!("{prefix}.l{i}.b"), b),
+            ]
+        })
+        .collect()
+}
+
+/// The vars of `named`, without their names (shared storage), for an optimizer.
+fn unnamed(named: Vec<NamedVar<'_>>) -> Vec<Var> {
+    named.into_iter().map(|(_, v)| v.clone()).collect()
+}
+
 /// PyTorch's `nn.Linear` default initialisation, U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weight
 /// and bias, drawn from our own generator so that a seed fixes every weight.
 fn uniform_var(rng: &mut CoreRng, shape: &[usize], fan_in: usize, device: &Device) -> Result<Var> {
@@ -106,24 +135,12 @@ impl Mlp {
 
     /// Parameters in a fixed order, named `{prefix}.l{i}.w` / `.b`.
     pub fn named_vars(&self, prefix: &str) -> Vec<NamedVar<'_>> {
-        self.layers
-            .iter()
-            .enumerate()
-            .flat_map(|(i, l)| {
-                [
-                    (format!("{prefix}.l{i}.w"), &l.w),
-                    (format!("{prefix}.l{i}.b"), &l.b),
-                ]
-            })
-            .collect()
+        named_layers(prefix, self.layers.iter().map(|l| (&l.w, &l.b)))
     }
 
     /// All parameters, for an optimizer.
     pub fn vars(&self) -> Vec<Var> {
-        self.named_vars("")
-            .into_iter()
-            .map(|(_, v)| v.clone())
-            .collect()
+        unnamed(self.named_vars(""))
     }
 
     /// A new network with the same weights (a target network at initialisation).
@@ -221,25 +238,12 @@ impl EnsembleMlp {
 
     /// Parameters named `{prefix}.l{i}.w` / `.b` (stacked over members).
     pub fn named_vars(&self, prefix: &str) -> Vec<NamedVar<'_>> {
-        self.ws
-            .iter()
-            .zip(&self.bs)
-            .enumerate()
-            .flat_map(|(i, (w, b))| {
-                [
-                    (format!("{prefix}.l{i}.w"), w),
-                    (format!("{prefix}.l{i}.b"), b),
-                ]
-            })
-            .collect()
+        named_layers(prefix, self.ws.iter().zip(&self.bs))
     }
 
     /// All parameters, for an optimizer.
     pub fn vars(&self) -> Vec<Var> {
-        self.named_vars("")
-            .into_iter()
-            .map(|(_, v)| v.clone())
-            .collect()
+        unnamed(self.named_vars(""))
     }
 
     /// A new ensemble with the same weights (target networks: one per member).

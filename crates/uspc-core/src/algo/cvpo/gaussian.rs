@@ -20,7 +20,7 @@
 use candle_core::{Device, Tensor, Var};
 
 use crate::error::{Error, Result};
-use crate::nn::{tensor2, Mlp, NamedVar};
+use crate::nn::{layer_sizes, tensor2, Mlp, NamedVar};
 use crate::rng::{fill_normal, CoreRng};
 use crate::snapshot::{PolicyHead, LOG_STD_MAX, LOG_STD_MIN};
 
@@ -69,10 +69,7 @@ impl GaussianActor {
                 "action bounds must be finite with low < high".into(),
             ));
         }
-        let mut sizes = Vec::with_capacity(hidden.len() + 2);
-        sizes.push(obs_dim);
-        sizes.extend_from_slice(hidden);
-        sizes.push(2 * low.len());
+        let sizes = layer_sizes(obs_dim, hidden, 2 * low.len());
         let net = Mlp::new(&sizes, rng, &Device::Cpu)?;
         Ok(Self {
             net,

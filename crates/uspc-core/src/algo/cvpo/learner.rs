@@ -20,7 +20,7 @@ use super::mstep::{MStep, MStepConfig};
 use crate::algo::{Learner, LearnerBase};
 use crate::config::{Algorithm, Config};
 use crate::error::{Error, Result};
-use crate::nn::{obs_act, tensor2, EnsembleMlp, HostMlp};
+use crate::nn::{layer_sizes, obs_act, tensor2, EnsembleMlp, HostMlp};
 use crate::optim::{Adam, AdamConfig};
 use crate::problem::ProblemSpec;
 use crate::replay::{Batch, ReplayBuffer};
@@ -68,12 +68,6 @@ impl CvpoLearner {
         let mut wrng = rng_for(cfg.seed, STREAM_WEIGHTS);
         let (od, ad) = (spec.obs_dim, spec.act_dim());
         let c = &cfg.cvpo;
-        let sizes = |input: usize, hidden: &[usize], out: usize| {
-            let mut s = vec![input];
-            s.extend_from_slice(hidden);
-            s.push(out);
-            s
-        };
         let clip = cfg.td3.max_grad_norm;
         let opt = |lr: f64| AdamConfig {
             max_grad_norm: clip,
@@ -88,7 +82,7 @@ impl CvpoLearner {
         )?;
         let actor_old = actor.duplicate()?;
         let actor_opt = Adam::new(actor.vars(), opt(c.actor_lr))?;
-        let reward = EnsembleMlp::new(2, &sizes(od + ad, &c.hidden, 1), &mut wrng, &device)?;
+        let reward = EnsembleMlp::new(2, &layer_sizes(od + ad, &c.hidden, 1), &mut wrng, &device)?;
         let reward_target = reward.duplicate()?;
         let reward_opt = Adam::new(reward.vars(), opt(c.critic_lr))?;
         // Local anchors come from the policy's own std, so no fixed sigma.
