@@ -4,6 +4,7 @@
 
 use rand::Rng;
 
+use super::ring::copy_row;
 use super::{Batch, ReplayBuffer, Transition};
 use crate::error::{Error, Result};
 
@@ -114,25 +115,14 @@ impl ReplayBuffer {
                 "n-step discount gamma must lie in [0, 1], got {gamma}"
             )));
         }
-        if self.len == 0 {
-            return Err(Error::Input(
-                "cannot sample from an empty replay buffer".into(),
-            ));
-        }
-        if !batch.fits(&self.dims) || batch.discount.len() != batch.size {
-            return Err(Error::Input(format!(
-                "batch of size {} does not match replay dims {:?}",
-                batch.size, self.dims
-            )));
-        }
+        let fits = batch.fits(&self.dims) && batch.discount.len() == batch.size;
+        self.check_sample(batch, fits)?;
         let d = self.dims;
         let nc = d.num_costs;
         for r in 0..batch.size {
             let i = self.rng.random_range(0..self.len);
-            batch.obs[r * d.obs_dim..(r + 1) * d.obs_dim]
-                .copy_from_slice(&self.obs[i * d.obs_dim..(i + 1) * d.obs_dim]);
-            batch.act[r * d.act_dim..(r + 1) * d.act_dim]
-                .copy_from_slice(&self.act[i * d.act_dim..(i + 1) * d.act_dim]);
+            copy_row(&mut batch.obs, r, &self.obs, i, d.obs_dim);
+            copy_row(&mut batch.act, r, &self.act, i, d.act_dim);
             let mut reward = self.reward[i];
             let costs = &mut batch.costs[r * nc..(r + 1) * nc];
             costs.copy_from_slice(&self.costs[i * nc..(i + 1) * nc]);
@@ -152,8 +142,7 @@ impl ReplayBuffer {
                 j = nx;
             }
             batch.reward[r] = reward;
-            batch.next_obs[r * d.obs_dim..(r + 1) * d.obs_dim]
-                .copy_from_slice(&self.next_obs[j * d.obs_dim..(j + 1) * d.obs_dim]);
+            copy_row(&mut batch.next_obs, r, &self.next_obs, j, d.obs_dim);
             batch.done[r] = f32::from(self.terminated[j]);
             batch.truncated[r] = f32::from(self.truncated[j]);
             batch.discount[r] = g * gamma;

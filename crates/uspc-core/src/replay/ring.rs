@@ -234,32 +234,35 @@ impl ReplayBuffer {
     /// # Errors
     /// [`Error::Input`] when the buffer is empty or the batch was sized for other dims.
     pub fn sample_into(&mut self, batch: &mut Batch) -> Result<()> {
+        self.check_sample(batch, batch.fits(&self.dims))?;
+        let d = self.dims;
+        for r in 0..batch.size {
+            // While not full, the stored items are exactly slots 0..len; when full, all slots.
+            let i = self.rng.random_range(0..self.len);
+            copy_row(&mut batch.obs, r, &self.obs, i, d.obs_dim);
+            copy_row(&mut batch.act, r, &self.act, i, d.act_dim);
+            batch.reward[r] = self.reward[i];
+            copy_row(&mut batch.costs, r, &self.costs, i, d.num_costs);
+            copy_row(&mut batch.next_obs, r, &self.next_obs, i, d.obs_dim);
+            batch.done[r] = f32::from(self.terminated[i]);
+            batch.truncated[r] = f32::from(self.truncated[i]);
+        }
+        Ok(())
+    }
+
+    /// The checks before drawing a batch: something stored, and a batch that `fits` (the
+    /// caller's test of its shape).
+    pub(super) fn check_sample(&self, batch: &Batch, fits: bool) -> Result<()> {
         if self.len == 0 {
             return Err(Error::Input(
                 "cannot sample from an empty replay buffer".into(),
             ));
         }
-        if !batch.fits(&self.dims) {
+        if !fits {
             return Err(Error::Input(format!(
                 "batch of size {} does not match replay dims {:?}",
                 batch.size, self.dims
             )));
-        }
-        let d = self.dims;
-        for r in 0..batch.size {
-            // While not full, the stored items are exactly slots 0..len; when full, all slots.
-            let i = self.rng.random_range(0..self.len);
-            batch.obs[r * d.obs_dim..(r + 1) * d.obs_dim]
-                .copy_from_slice(&self.obs[i * d.obs_dim..(i + 1) * d.obs_dim]);
-            batch.act[r * d.act_dim..(r + 1) * d.act_dim]
-                .copy_from_slice(&self.act[i * d.act_dim..(i + 1) * d.act_dim]);
-            batch.reward[r] = self.reward[i];
-            batch.costs[r * d.num_costs..(r + 1) * d.num_costs]
-                .copy_from_slice(&self.costs[i * d.num_costs..(i + 1) * d.num_costs]);
-            batch.next_obs[r * d.obs_dim..(r + 1) * d.obs_dim]
-                .copy_from_slice(&self.next_obs[i * d.obs_dim..(i + 1) * d.obs_dim]);
-            batch.done[r] = f32::from(self.terminated[i]);
-            batch.truncated[r] = f32::from(self.truncated[i]);
         }
         Ok(())
     }
@@ -291,6 +294,11 @@ impl ReplayBuffer {
         // Checked at construction not to overflow.
         self.capacity * self.transition_bytes
     }
+}
+
+/// Row `i` of the `width`-wide rows of `src` into row `r` of `dst`.
+pub(super) fn copy_row(dst: &mut [f32], r: usize, src: &[f32], i: usize, width: usize) {
+    dst[r * width..(r + 1) * width].copy_from_slice(&src[i * width..(i + 1) * width]);
 }
 
 #[cfg(test)]
