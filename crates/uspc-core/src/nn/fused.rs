@@ -840,6 +840,28 @@ mod tests {
         h
     }
 
+    /// The gradients of `mean((y - t)^2)` for the fused `y1` and the unfused `y2` agree at
+    /// every var of `vars`.
+    fn assert_mse_grads_match(y1: &Tensor, y2: &Tensor, t: &Tensor, vars: &[Var], what: &str) {
+        let grads = |y: &Tensor| {
+            (y - t)
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .mean_all()
+                .unwrap()
+                .backward()
+                .unwrap()
+        };
+        let (g1, g2) = (grads(y1), grads(y2));
+        for v in vars {
+            let a = g1.get(v.as_tensor()).unwrap();
+            let e = g2.get(v.as_tensor()).unwrap();
+            let err = rel_err(a, e);
+            assert!(err < 1e-4, "{what} var {:?}: rel err {err}", v.dims());
+        }
+    }
+
     #[test]
     fn mlp_end_to_end_gradients_match() {
         let dev = Device::Cpu;
@@ -856,34 +878,9 @@ mod tests {
             let y1 = net.forward(x.as_tensor()).unwrap();
             let y2 = mlp_unfused(&net, x.as_tensor());
             assert!(rel_err(&y1, &y2) < 1e-5);
-            let g1 = (y1 - &t)
-                .unwrap()
-                .sqr()
-                .unwrap()
-                .mean_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            let g2 = (y2 - &t)
-                .unwrap()
-                .sqr()
-                .unwrap()
-                .mean_all()
-                .unwrap()
-                .backward()
-                .unwrap();
             let mut vars: Vec<Var> = net.vars();
             vars.push(x.clone());
-            for v in &vars {
-                let a = g1.get(v.as_tensor()).unwrap();
-                let e = g2.get(v.as_tensor()).unwrap();
-                let err = rel_err(a, e);
-                assert!(
-                    err < 1e-4,
-                    "sizes {sizes:?} var {:?}: rel err {err}",
-                    v.dims()
-                );
-            }
+            assert_mse_grads_match(&y1, &y2, &t, &vars, &format!("sizes {sizes:?}"));
         }
     }
 
@@ -903,34 +900,9 @@ mod tests {
             let y2 = ens_unfused(&net, x.as_tensor());
             assert_eq!(y1.dims(), &[m, 17, 1]);
             assert!(rel_err(&y1, &y2) < 1e-5);
-            let g1 = (y1 - &t)
-                .unwrap()
-                .sqr()
-                .unwrap()
-                .mean_all()
-                .unwrap()
-                .backward()
-                .unwrap();
-            let g2 = (y2 - &t)
-                .unwrap()
-                .sqr()
-                .unwrap()
-                .mean_all()
-                .unwrap()
-                .backward()
-                .unwrap();
             let mut vars: Vec<Var> = net.vars();
             vars.push(x.clone());
-            for v in &vars {
-                let a = g1.get(v.as_tensor()).unwrap();
-                let e = g2.get(v.as_tensor()).unwrap();
-                let err = rel_err(a, e);
-                assert!(
-                    err < 1e-4,
-                    "m {m} sizes {sizes:?} var {:?}: rel err {err}",
-                    v.dims()
-                );
-            }
+            assert_mse_grads_match(&y1, &y2, &t, &vars, &format!("m {m} sizes {sizes:?}"));
         }
     }
 
