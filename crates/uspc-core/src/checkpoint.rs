@@ -16,11 +16,11 @@ use serde::{Deserialize, Serialize};
 use crate::algo::cvpo::learner::CvpoLearner;
 use crate::algo::cvpo::mstep::MStep;
 use crate::algo::td3lag::Td3Learner;
-use crate::algo::{Learner, LearnerBase};
+use crate::algo::{Learner, LearnerBase, RewardCritics};
 use crate::config::{Algorithm, Config};
 use crate::error::{Error, Result};
 use crate::lagrange::Lagrange;
-use crate::nn::{EnsembleMlp, Mlp};
+use crate::nn::Mlp;
 use crate::optim::Adam;
 use crate::problem::ProblemSpec;
 use crate::rng::RngState;
@@ -150,11 +150,10 @@ struct Parts<'a> {
     actor: &'a Mlp,
     /// The second actor and its name: TD3's `actor_target`, CVPO's `actor_old`.
     actor_copy: (&'static str, &'a Mlp),
-    reward: &'a EnsembleMlp,
-    reward_target: &'a EnsembleMlp,
+    /// The twin reward critics, their targets and their Adam.
+    reward: &'a RewardCritics,
     heads: &'a [CostHead],
     actor_opt: &'a Adam,
-    reward_opt: &'a Adam,
 }
 
 /// The optimizers of [`Parts`], mutable, for restoring.
@@ -179,8 +178,8 @@ trait Checkpointed: Learner {
         let p = self.parts();
         let mut v = p.actor.named_vars("actor");
         v.extend(p.actor_copy.1.named_vars(p.actor_copy.0));
-        v.extend(p.reward.named_vars("reward"));
-        v.extend(p.reward_target.named_vars("reward_target"));
+        v.extend(p.reward.net.named_vars("reward"));
+        v.extend(p.reward.target.named_vars("reward_target"));
         v.extend(
             p.heads
                 .iter()
@@ -196,7 +195,7 @@ trait Checkpointed: Learner {
         let p = self.parts();
         let mut v = vec![
             ("opt.actor".to_string(), p.actor_opt),
-            ("opt.reward".to_string(), p.reward_opt),
+            ("opt.reward".to_string(), &p.reward.opt),
         ];
         for (i, h) in p.heads.iter().enumerate() {
             v.push((format!("opt.cost{i}.critics"), &h.critic_opt));
@@ -234,17 +233,15 @@ impl Checkpointed for Td3Learner {
             actor: &self.actor,
             actor_copy: ("actor_target", &self.actor_target),
             reward: &self.reward,
-            reward_target: &self.reward_target,
             heads: &self.base.heads,
             actor_opt: &self.actor_opt,
-            reward_opt: &self.reward_opt,
         }
     }
 
     fn optimizer_parts(&mut self) -> OptimizersMut<'_> {
         OptimizersMut {
             actor_opt: &mut self.actor_opt,
-            reward_opt: &mut self.reward_opt,
+            reward_opt: &mut self.reward.opt,
             heads: &mut self.base.heads,
         }
     }
@@ -256,17 +253,15 @@ impl Checkpointed for CvpoLearner {
             actor: &self.actor.net,
             actor_copy: ("actor_old", &self.actor_old.net),
             reward: &self.reward,
-            reward_target: &self.reward_target,
             heads: &self.base.heads,
             actor_opt: &self.actor_opt,
-            reward_opt: &self.reward_opt,
         }
     }
 
     fn optimizer_parts(&mut self) -> OptimizersMut<'_> {
         OptimizersMut {
             actor_opt: &mut self.actor_opt,
-            reward_opt: &mut self.reward_opt,
+            reward_opt: &mut self.reward.opt,
             heads: &mut self.base.heads,
         }
     }

@@ -8,6 +8,8 @@ use candle_core::Device;
 
 use crate::config::{Algorithm, Config};
 use crate::error::{Error, Result};
+use crate::nn::{layer_sizes, EnsembleMlp};
+use crate::optim::{Adam, AdamConfig};
 use crate::problem::{ProblemSpec, Scores};
 use crate::replay::{Batch, ReplayBuffer};
 use crate::rng::{rng_for, CoreRng};
@@ -66,6 +68,31 @@ impl LearnerBase {
             )));
         }
         Ok(())
+    }
+}
+
+/// The twin reward critics both families train: `Q_1, Q_2` on `[obs, act]`, their target
+/// copies and their Adam.
+#[derive(Debug)]
+pub struct RewardCritics {
+    pub(crate) net: EnsembleMlp,
+    pub(crate) target: EnsembleMlp,
+    pub(crate) opt: Adam,
+}
+
+impl RewardCritics {
+    /// Fresh twins of `[input, hidden.., 1]` drawn from `rng`, targets equal to them.
+    pub(crate) fn new(
+        input: usize,
+        hidden: &[usize],
+        opt: AdamConfig,
+        rng: &mut CoreRng,
+        device: &Device,
+    ) -> Result<Self> {
+        let net = EnsembleMlp::new(2, &layer_sizes(input, hidden, 1), rng, device)?;
+        let target = net.duplicate()?;
+        let opt = Adam::new(net.vars(), opt)?;
+        Ok(Self { net, target, opt })
     }
 }
 

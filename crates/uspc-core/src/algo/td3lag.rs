@@ -14,11 +14,11 @@
 
 use candle_core::{Device, Tensor};
 
-use super::{Learner, LearnerBase};
+use super::{Learner, LearnerBase, RewardCritics};
 use crate::config::{Algorithm, Config, SurrogateKind};
 use crate::error::Result;
 use crate::lagrange::Lagrange;
-use crate::nn::{layer_sizes, tensor2, EnsembleMlp, Mlp};
+use crate::nn::{layer_sizes, tensor2, Mlp};
 use crate::optim::{Adam, AdamConfig};
 use crate::problem::{MemberValues, ProblemSpec};
 use crate::replay::{Batch, ReplayBuffer};
@@ -35,9 +35,8 @@ pub struct Td3Learner {
     pub(crate) actor: Mlp,
     pub(crate) actor_target: Mlp,
     pub(crate) actor_opt: Adam,
-    pub(crate) reward: EnsembleMlp,
-    pub(crate) reward_target: EnsembleMlp,
-    pub(crate) reward_opt: Adam,
+    /// Twin reward critics, their targets and their Adam.
+    pub(crate) reward: RewardCritics,
     pub(crate) lagrange: Vec<Lagrange>,
     /// Cached `[1, act]` action-box tensors.
     mid: Tensor,
@@ -68,9 +67,7 @@ impl Td3Learner {
         let actor = Mlp::new(&layer_sizes(od, &t.hidden, ad), &mut wrng, &device)?;
         let actor_target = actor.duplicate()?;
         let actor_opt = Adam::new(actor.vars(), opt(t.actor_lr))?;
-        let reward = EnsembleMlp::new(2, &layer_sizes(od + ad, &t.hidden, 1), &mut wrng, &device)?;
-        let reward_target = reward.duplicate()?;
-        let reward_opt = Adam::new(reward.vars(), opt(t.critic_lr))?;
+        let reward = RewardCritics::new(od + ad, &t.hidden, opt(t.critic_lr), &mut wrng, &device)?;
         let half_range: Vec<f32> = spec
             .act_low
             .iter()
@@ -121,8 +118,6 @@ impl Td3Learner {
             actor_target,
             actor_opt,
             reward,
-            reward_target,
-            reward_opt,
             lagrange,
             mid,
             half,
@@ -168,7 +163,8 @@ impl Td3Learner {
             .broadcast_maximum(&self.low)?
             .broadcast_minimum(&self.high)?;
         let q_next = self
-            .reward_target
+            .reward
+            .target
             .forward(&critic_input(next_obs, &next_smooth)?)?
             .min(0)?;
         Ok((q_next * not_done_gamma)?.add(reward)?.detach())
@@ -205,7 +201,7 @@ impl Td3Learner {
         let next_obs = tensor2(next_obs, n, self.base.spec.obs_dim, &self.base.device)?;
         let next_det = self.policy(&self.actor_target, &next_obs)?;
         let x = critic_input(&next_obs, &next_det)?;
-        let r = self.reward_target.forward(&x)?.squeeze(2)?.to_vec2()?;
+        let r = self.reward.target.forward(&x)?.squeeze(2)?.to_vec2()?;
         let c = self
             .base
             .heads
@@ -302,10 +298,10 @@ impl Learner for Td3Learner {
         // 1. Reward critics with target policy smoothing.
         let next_det = self.policy(&self.actor_target, &next_obs)?.detach();
         let y = self.reward_targets(&next_obs, &next_det, &reward, &not_done_gamma)?;
-        let q = self.reward.forward(&x)?;
+        let q = self.reward.net.forward(&x)?;
         let reward_loss = (q.broadcast_sub(&y.unsqueeze(0)?)?.sqr()?.mean_all()? * 2.0)?;
         let grads = reward_loss.backward()?;
-        self.reward_opt.step(&grads)?;
+        self.reward.opt.step(&grads)?;
 
         // 2. Cost surrogates.
         let next_x_det = critic_input(&next_obs, &next_det)?;
@@ -339,7 +335,7 @@ impl Learner for Td3Learner {
         if self.base.updates % self.base.cfg.td3.policy_delay == 0 {
             let a_pi = self.policy(&self.actor, &obs)?;
             let x_pi = critic_input(&obs, &a_pi)?;
-            let q_pi = self.reward.forward(&x_pi)?.get(0)?;
+            let q_pi = self.reward.net.forward(&x_pi)?.get(0)?;
             let mut objective = q_pi.neg()?;
             let lambda_sum: f64 = self.lagrange.iter().map(|l| l.lambda).sum();
             if self.base.algo.constrained() {
@@ -355,7 +351,7 @@ impl Learner for Td3Learner {
             actor_loss = Some(loss.to_scalar::<f32>()?);
             let tau = self.base.cfg.td3.polyak;
             self.actor_target.polyak_from(&self.actor, tau)?;
-            self.reward_target.polyak_from(&self.reward, tau)?;
+            self.reward.target.polyak_from(&self.reward.net, tau)?;
             for head in &self.base.heads {
                 head.critics_target.polyak_from(&head.critics, tau)?;
             }

@@ -17,10 +17,10 @@ use candle_core::Device;
 use super::dual::{self, DualProblem, DualSettings};
 use super::gaussian::GaussianActor;
 use super::mstep::{MStep, MStepConfig};
-use crate::algo::{Learner, LearnerBase};
+use crate::algo::{Learner, LearnerBase, RewardCritics};
 use crate::config::{Algorithm, Config};
 use crate::error::{Error, Result};
-use crate::nn::{layer_sizes, obs_act, tensor2, EnsembleMlp, HostMlp};
+use crate::nn::{obs_act, tensor2, EnsembleMlp, HostMlp};
 use crate::optim::{Adam, AdamConfig};
 use crate::problem::ProblemSpec;
 use crate::replay::{Batch, ReplayBuffer};
@@ -41,9 +41,8 @@ pub struct CvpoLearner {
     pub(crate) actor: GaussianActor,
     pub(crate) actor_old: GaussianActor,
     pub(crate) actor_opt: Adam,
-    pub(crate) reward: EnsembleMlp,
-    pub(crate) reward_target: EnsembleMlp,
-    pub(crate) reward_opt: Adam,
+    /// Twin reward critics, their targets and their Adam.
+    pub(crate) reward: RewardCritics,
     pub(crate) mstep: MStep,
     /// Last dual solution, the next warm start.
     pub(crate) eta: f64,
@@ -82,9 +81,7 @@ impl CvpoLearner {
         )?;
         let actor_old = actor.duplicate()?;
         let actor_opt = Adam::new(actor.vars(), opt(c.actor_lr))?;
-        let reward = EnsembleMlp::new(2, &layer_sizes(od + ad, &c.hidden, 1), &mut wrng, &device)?;
-        let reward_target = reward.duplicate()?;
-        let reward_opt = Adam::new(reward.vars(), opt(c.critic_lr))?;
+        let reward = RewardCritics::new(od + ad, &c.hidden, opt(c.critic_lr), &mut wrng, &device)?;
         // Local anchors come from the policy's own std, so no fixed sigma.
         let heads = build_heads(
             algo.surrogate(),
@@ -112,8 +109,6 @@ impl CvpoLearner {
             actor_old,
             actor_opt,
             reward,
-            reward_target,
-            reward_opt,
             mstep,
             // FSRL clamps both duals to [1e-6, 20]; an infeasible batch then saturates lambda
             // at 20 rather than 1e6, keeping some reward signal in the weights.
@@ -215,12 +210,12 @@ impl Learner for CvpoLearner {
         self.actor
             .sample(&batch.next_obs, 1, &mut self.base.rng, &mut next_act)?;
         let next_x = obs_act(&next_obs, &tensor2(&next_act, n, ad, &dev)?)?;
-        let q_next = self.reward_target.forward(&next_x)?.min(0)?;
+        let q_next = self.reward.target.forward(&next_x)?.min(0)?;
         let y = (q_next * &bootstrap)?.add(&reward)?.detach();
-        let q = self.reward.forward(&x)?;
+        let q = self.reward.net.forward(&x)?;
         let reward_loss = (q.broadcast_sub(&y.unsqueeze(0)?)?.sqr()?.mean_all()? * 2.0)?;
         let grads = reward_loss.backward()?;
-        self.reward_opt.step(&grads)?;
+        self.reward.opt.step(&grads)?;
 
         let needs_ssn = self.base.heads.iter().any(|h| h.ssn.is_some());
         let (mean_host, std_host) = if needs_ssn {
@@ -253,7 +248,7 @@ impl Learner for CvpoLearner {
         let mut samples = Vec::new();
         self.actor_old
             .sample(&batch.obs, k, &mut self.base.rng, &mut samples)?;
-        let q_r = min_twin_host(&self.reward, &batch.obs, n, &samples, k)?;
+        let q_r = min_twin_host(&self.reward.net, &batch.obs, n, &samples, k)?;
         let c_vals = self
             .base
             .heads
@@ -299,7 +294,7 @@ impl Learner for CvpoLearner {
 
         // 4. Critic targets.
         let tau = self.base.cfg.cvpo.tau;
-        self.reward_target.polyak_from(&self.reward, tau)?;
+        self.reward.target.polyak_from(&self.reward.net, tau)?;
         for head in &self.base.heads {
             head.critics_target.polyak_from(&head.critics, tau)?;
         }
