@@ -139,6 +139,30 @@ pub(crate) fn not_running(spec: &EnvSpec) -> Error {
     ))
 }
 
+/// The end of a step of an episode that only the time limit ends: counts the step in `t` and,
+/// at `limit` steps, truncates the episode (never terminated) and stops it running.
+pub(crate) fn time_limited_step(
+    t: &mut usize,
+    running: &mut bool,
+    limit: usize,
+    obs: Vec<f32>,
+    reward: f32,
+    costs: Vec<f32>,
+) -> Step {
+    *t += 1;
+    let truncated = *t >= limit;
+    if truncated {
+        *running = false;
+    }
+    Step {
+        obs,
+        reward,
+        costs,
+        terminated: false,
+        truncated,
+    }
+}
+
 #[cfg(test)]
 pub(crate) mod test_util {
     //! Rollout helpers shared by the per-environment tests.

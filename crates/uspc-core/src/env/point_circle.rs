@@ -26,7 +26,7 @@
 //! about 210 cost per episode; driving straight along `+x` reaches the `x > 1.125` region after
 //! about 40 steps and then stays against the wall (cost about 460).
 
-use super::{clamp_action, not_running, Env, EnvSpec, Step};
+use super::{clamp_action, not_running, time_limited_step, Env, EnvSpec, Step};
 use crate::error::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -144,18 +144,15 @@ impl Env for PointCircle {
         let reward =
             0.1 * ((-vx * self.y + vy * self.x) / r.max(1e-6)) / (1.0 + (r - RADIUS).abs());
         let cost = if self.x.abs() > X_LIMIT { 1.0 } else { 0.0 };
-        self.t += 1;
-        let truncated = self.t >= EPISODE_STEPS;
-        if truncated {
-            self.running = false;
-        }
-        Ok(Step {
-            obs: self.obs(),
+        let obs = self.obs();
+        Ok(time_limited_step(
+            &mut self.t,
+            &mut self.running,
+            EPISODE_STEPS,
+            obs,
             reward,
-            costs: vec![cost],
-            terminated: false,
-            truncated,
-        })
+            vec![cost],
+        ))
     }
 }
 

@@ -17,7 +17,7 @@
 //!   never terminated.
 //! - **Default cost limit**: 10 per episode.
 
-use super::{clamp_action, not_running, Env, EnvSpec, Step};
+use super::{clamp_action, not_running, time_limited_step, Env, EnvSpec, Step};
 use crate::error::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -103,18 +103,15 @@ impl Env for Velocity {
         self.prev_a = a;
         let reward = self.v - CTRL_COST * a * a;
         let cost = if self.v > SPEED_LIMIT { 1.0 } else { 0.0 };
-        self.t += 1;
-        let truncated = self.t >= EPISODE_STEPS;
-        if truncated {
-            self.running = false;
-        }
-        Ok(Step {
-            obs: self.obs(),
+        let obs = self.obs();
+        Ok(time_limited_step(
+            &mut self.t,
+            &mut self.running,
+            EPISODE_STEPS,
+            obs,
             reward,
-            costs: vec![cost],
-            terminated: false,
-            truncated,
-        })
+            vec![cost],
+        ))
     }
 }
 
