@@ -210,6 +210,18 @@ pub(crate) mod test_util {
 mod tests {
     use super::*;
 
+    /// Steps `env` with `a` until its episode ends; the number of steps taken.
+    fn steps_to_end(env: &mut dyn Env, a: &[f32]) -> usize {
+        let mut steps = 0;
+        loop {
+            let s = env.step(a).expect("running");
+            steps += 1;
+            if s.terminated || s.truncated {
+                return steps;
+            }
+        }
+    }
+
     #[test]
     fn unknown_name_is_error_unknown() {
         match make("nope", 0) {
@@ -246,15 +258,11 @@ mod tests {
             let a = vec![0.0; env.spec().act_dim()];
             assert!(matches!(env.step(&a), Err(Error::Input(_))), "{n}");
             env.reset();
-            let mut steps = 0;
-            loop {
-                let s = env.step(&a).expect("running");
-                steps += 1;
-                if s.terminated || s.truncated {
-                    break;
-                }
-            }
-            assert_eq!(steps, env.spec().max_episode_steps, "{n}");
+            assert_eq!(
+                steps_to_end(env.as_mut(), &a),
+                env.spec().max_episode_steps,
+                "{n}"
+            );
             assert!(matches!(env.step(&a), Err(Error::Input(_))), "{n}");
             env.reset();
             assert!(env.step(&a).is_ok(), "{n}");
@@ -276,15 +284,11 @@ mod tests {
             }
             // The episode is still intact: it lasts the full length after the rejected calls.
             let a = vec![0.0; d];
-            let mut steps = 0;
-            loop {
-                let s = env.step(&a).expect("running");
-                steps += 1;
-                if s.terminated || s.truncated {
-                    break;
-                }
-            }
-            assert_eq!(steps, env.spec().max_episode_steps, "{n}");
+            assert_eq!(
+                steps_to_end(env.as_mut(), &a),
+                env.spec().max_episode_steps,
+                "{n}"
+            );
         }
     }
 
