@@ -141,6 +141,30 @@ pub(crate) fn not_running(spec: &EnvSpec) -> Error {
     ))
 }
 
+/// The end of a step of an episode that only the time limit ends: counts the step in `t` and,
+/// at `limit` steps, truncates the episode (never terminated) and stops it running.
+pub(crate) fn time_limited_step(
+    t: &mut usize,
+    running: &mut bool,
+    limit: usize,
+    obs: Vec<f32>,
+    reward: f32,
+    costs: Vec<f32>,
+) -> Step {
+    *t += 1;
+    let truncated = *t >= limit;
+    if truncated {
+        *running = false;
+    }
+    Step {
+        obs,
+        reward,
+        costs,
+        terminated: false,
+        truncated,
+    }
+}
+
 #[cfg(test)]
 pub(crate) mod test_util {
     //! Rollout helpers shared by the per-environment tests.
@@ -188,6 +212,18 @@ pub(crate) mod test_util {
 mod tests {
     use super::*;
 
+    /// Steps `env` with `a` until its episode ends; the number of steps taken.
+    fn steps_to_end(env: &mut dyn Env, a: &[f32]) -> usize {
+        let mut steps = 0;
+        loop {
+            let s = env.step(a).expect("running");
+            steps += 1;
+            if s.terminated || s.truncated {
+                return steps;
+            }
+        }
+    }
+
     #[test]
     fn unknown_name_is_error_unknown() {
         match make("nope", 0) {
@@ -224,15 +260,11 @@ mod tests {
             let a = vec![0.0; env.spec().act_dim()];
             assert!(matches!(env.step(&a), Err(Error::Input(_))), "{n}");
             env.reset();
-            let mut steps = 0;
-            loop {
-                let s = env.step(&a).expect("running");
-                steps += 1;
-                if s.terminated || s.truncated {
-                    break;
-                }
-            }
-            assert_eq!(steps, env.spec().max_episode_steps, "{n}");
+            assert_eq!(
+                steps_to_end(env.as_mut(), &a),
+                env.spec().max_episode_steps,
+                "{n}"
+            );
             assert!(matches!(env.step(&a), Err(Error::Input(_))), "{n}");
             env.reset();
             assert!(env.step(&a).is_ok(), "{n}");
@@ -254,15 +286,11 @@ mod tests {
             }
             // The episode is still intact: it lasts the full length after the rejected calls.
             let a = vec![0.0; d];
-            let mut steps = 0;
-            loop {
-                let s = env.step(&a).expect("running");
-                steps += 1;
-                if s.terminated || s.truncated {
-                    break;
-                }
-            }
-            assert_eq!(steps, env.spec().max_episode_steps, "{n}");
+            assert_eq!(
+                steps_to_end(env.as_mut(), &a),
+                env.spec().max_episode_steps,
+                "{n}"
+            );
         }
     }
 
