@@ -341,3 +341,18 @@ def test_flush_gives_up_on_a_stall_and_counts_what_was_dropped():
         assert c.reset_stream() == 12
         assert c.last_dropped.batches == 3 and "fake failure" in c.last_dropped.reason
         assert c.dropped.transitions == 12 and c.acked_transitions == 0
+
+
+def test_batches_carry_the_oldest_model_version_of_their_training_actions(server):
+    c = UspcClient(server.address, batch_size=6)
+    c.create_run("r", "uspc-td3lag", spec())
+    c.log_transitions(**transitions(2), model_version=9)
+    c.log_transitions(**transitions(2), model_version=7)
+    # Evaluation rows and rows of unknown version do not count.
+    c.log_transitions(**transitions(2), eval=True, model_version=1)
+    c.flush(timeout=10)
+    c.log_transitions(**transitions(2))
+    c.flush(timeout=10)
+    first, second = server.servicer.batches[0], server.servicer.batches[1]
+    assert first.HasField("model_version") and first.model_version == 7
+    assert not second.HasField("model_version")

@@ -163,6 +163,8 @@ class _Buffer:
         self.terminated: list[bool] = []
         self.truncated: list[bool] = []
         self.eval: list[bool] = []
+        # Per transition: the model version that chose its action, if known.
+        self.version: list[int | None] = []
         self.started: float | None = None
 
     def __len__(self) -> int:
@@ -183,6 +185,7 @@ class _Buffer:
         for lo in range(0, n, batch_size):
             hi = min(n, lo + batch_size)
             ev = self.eval[lo:hi]
+            versions = [v for v, e in zip(self.version[lo:hi], ev) if v is not None and not e]
             out.append(
                 pb.TransitionBatch(
                     run=run,
@@ -191,6 +194,8 @@ class _Buffer:
                     terminated=self.terminated[lo:hi],
                     truncated=self.truncated[lo:hi],
                     eval=ev if any(ev) else [],
+                    # The oldest policy of the batch's training actions: the server's lag metric.
+                    model_version=min(versions) if versions else None,
                     **{k: v[lo * per[k] : hi * per[k]].tolist() for k, v in cols.items()},
                 )
             )
@@ -666,8 +671,12 @@ class UspcClient:
         terminated: Any,
         truncated: Any,
         eval: Any = False,  # noqa: A002 - the API's name
+        model_version: int | None = None,
     ) -> None:
         """Buffers N transitions (N = len(episode_id); a scalar episode_id means one).
+
+        `model_version` is the `act` version that chose their actions, if known: the server
+        reports how stale the data's policy was (the policy lag) from it.
 
         `obs`/`next_obs` hold N * obs_dim values, `action` N * act_dim, `costs` N * num_costs;
         `reward`, `terminated`, `truncated` and `eval` N values (or a scalar for all). A full
@@ -712,6 +721,7 @@ class UspcClient:
             buf.terminated.extend(term)
             buf.truncated.extend(trunc)
             buf.eval.extend(ev)
+            buf.version.extend([None if model_version is None else int(model_version)] * n)
             self.transitions_logged += n
             self.train_logged += n - sum(ev)
             if (

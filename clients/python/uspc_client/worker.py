@@ -454,10 +454,13 @@ class Worker:
             if self.stop.is_set():
                 return
         actions: dict[int, np.ndarray] = {}
+        train_version: int | None = None
         for group, explore in ((train, True), (evals, False)):
             if group:
                 obs = np.stack([states[i].obs for i in group])
-                acts, _version = client.act(obs, explore=explore)
+                acts, version = client.act(obs, explore=explore)
+                if explore:
+                    train_version = version
                 acts = np.clip(acts, self.act_low, self.act_high)
                 for i, a in zip(group, acts):
                     actions[i] = a
@@ -510,6 +513,7 @@ class Worker:
             term_l,
             trunc_l,
             eval_l,
+            model_version=train_version,
         )
         self.max_lag = max(self.max_lag, self.lag())
 

@@ -150,7 +150,7 @@ class ListCheckpointsResponse(_message.Message):
     def __init__(self, checkpoints: _Optional[_Iterable[_Union[CheckpointInfo, _Mapping]]] = ...) -> None: ...
 
 class TransitionBatch(_message.Message):
-    __slots__ = ("run", "worker_id", "episode_id", "obs", "action", "reward", "costs", "next_obs", "terminated", "truncated", "eval")
+    __slots__ = ("run", "worker_id", "episode_id", "obs", "action", "reward", "costs", "next_obs", "terminated", "truncated", "eval", "model_version")
     RUN_FIELD_NUMBER: _ClassVar[int]
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
@@ -162,6 +162,7 @@ class TransitionBatch(_message.Message):
     TERMINATED_FIELD_NUMBER: _ClassVar[int]
     TRUNCATED_FIELD_NUMBER: _ClassVar[int]
     EVAL_FIELD_NUMBER: _ClassVar[int]
+    MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
     run: str
     worker_id: str
     episode_id: _containers.RepeatedScalarFieldContainer[int]
@@ -173,7 +174,8 @@ class TransitionBatch(_message.Message):
     terminated: _containers.RepeatedScalarFieldContainer[bool]
     truncated: _containers.RepeatedScalarFieldContainer[bool]
     eval: _containers.RepeatedScalarFieldContainer[bool]
-    def __init__(self, run: _Optional[str] = ..., worker_id: _Optional[str] = ..., episode_id: _Optional[_Iterable[int]] = ..., obs: _Optional[_Iterable[float]] = ..., action: _Optional[_Iterable[float]] = ..., reward: _Optional[_Iterable[float]] = ..., costs: _Optional[_Iterable[float]] = ..., next_obs: _Optional[_Iterable[float]] = ..., terminated: _Optional[_Iterable[bool]] = ..., truncated: _Optional[_Iterable[bool]] = ..., eval: _Optional[_Iterable[bool]] = ...) -> None: ...
+    model_version: int
+    def __init__(self, run: _Optional[str] = ..., worker_id: _Optional[str] = ..., episode_id: _Optional[_Iterable[int]] = ..., obs: _Optional[_Iterable[float]] = ..., action: _Optional[_Iterable[float]] = ..., reward: _Optional[_Iterable[float]] = ..., costs: _Optional[_Iterable[float]] = ..., next_obs: _Optional[_Iterable[float]] = ..., terminated: _Optional[_Iterable[bool]] = ..., truncated: _Optional[_Iterable[bool]] = ..., eval: _Optional[_Iterable[bool]] = ..., model_version: _Optional[int] = ...) -> None: ...
 
 class TransitionAck(_message.Message):
     __slots__ = ("accepted", "episodes_finished", "env_steps", "updates", "done")
@@ -256,7 +258,7 @@ class WatchRunRequest(_message.Message):
     def __init__(self, run: _Optional[str] = ..., interval_ms: _Optional[int] = ...) -> None: ...
 
 class Progress(_message.Message):
-    __slots__ = ("run", "status", "env_steps", "updates", "episodes", "eval_episodes", "violation_rate", "eval_violation_rate", "mean_reward_last10", "mean_cost_last10", "lambdas", "reward_loss", "actor_loss", "cost_loss", "ssn_loss", "mean_s", "replay_size", "env_steps_per_sec", "updates_per_sec", "eval_mean_reward", "eval_mean_cost")
+    __slots__ = ("run", "status", "env_steps", "updates", "episodes", "eval_episodes", "violation_rate", "eval_violation_rate", "mean_reward_last10", "mean_cost_last10", "lambdas", "reward_loss", "actor_loss", "cost_loss", "ssn_loss", "mean_s", "replay_size", "env_steps_per_sec", "updates_per_sec", "eval_mean_reward", "eval_mean_cost", "policy_lag_mean", "policy_lag_max")
     RUN_FIELD_NUMBER: _ClassVar[int]
     STATUS_FIELD_NUMBER: _ClassVar[int]
     ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
@@ -278,6 +280,8 @@ class Progress(_message.Message):
     UPDATES_PER_SEC_FIELD_NUMBER: _ClassVar[int]
     EVAL_MEAN_REWARD_FIELD_NUMBER: _ClassVar[int]
     EVAL_MEAN_COST_FIELD_NUMBER: _ClassVar[int]
+    POLICY_LAG_MEAN_FIELD_NUMBER: _ClassVar[int]
+    POLICY_LAG_MAX_FIELD_NUMBER: _ClassVar[int]
     run: str
     status: RunStatus
     env_steps: int
@@ -299,4 +303,6 @@ class Progress(_message.Message):
     updates_per_sec: float
     eval_mean_reward: float
     eval_mean_cost: float
-    def __init__(self, run: _Optional[str] = ..., status: _Optional[_Union[RunStatus, str]] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., episodes: _Optional[int] = ..., eval_episodes: _Optional[int] = ..., violation_rate: _Optional[float] = ..., eval_violation_rate: _Optional[float] = ..., mean_reward_last10: _Optional[float] = ..., mean_cost_last10: _Optional[float] = ..., lambdas: _Optional[_Iterable[float]] = ..., reward_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., cost_loss: _Optional[_Iterable[float]] = ..., ssn_loss: _Optional[_Iterable[float]] = ..., mean_s: _Optional[_Iterable[float]] = ..., replay_size: _Optional[int] = ..., env_steps_per_sec: _Optional[float] = ..., updates_per_sec: _Optional[float] = ..., eval_mean_reward: _Optional[float] = ..., eval_mean_cost: _Optional[float] = ...) -> None: ...
+    policy_lag_mean: float
+    policy_lag_max: int
+    def __init__(self, run: _Optional[str] = ..., status: _Optional[_Union[RunStatus, str]] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., episodes: _Optional[int] = ..., eval_episodes: _Optional[int] = ..., violation_rate: _Optional[float] = ..., eval_violation_rate: _Optional[float] = ..., mean_reward_last10: _Optional[float] = ..., mean_cost_last10: _Optional[float] = ..., lambdas: _Optional[_Iterable[float]] = ..., reward_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., cost_loss: _Optional[_Iterable[float]] = ..., ssn_loss: _Optional[_Iterable[float]] = ..., mean_s: _Optional[_Iterable[float]] = ..., replay_size: _Optional[int] = ..., env_steps_per_sec: _Optional[float] = ..., updates_per_sec: _Optional[float] = ..., eval_mean_reward: _Optional[float] = ..., eval_mean_cost: _Optional[float] = ..., policy_lag_mean: _Optional[float] = ..., policy_lag_max: _Optional[int] = ...) -> None: ...
