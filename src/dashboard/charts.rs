@@ -112,8 +112,9 @@ pub fn rolling_mean(xs: &[f64], values: &[f64], window: usize) -> Vec<(f64, f64)
     out
 }
 
-/// A "nice" step (1, 2 or 5 times a power of ten) giving about `target` ticks over `span`.
-fn nice_step(span: f64, target: f64) -> f64 {
+/// A "nice" step (1, 2 or 5 times a power of ten) giving about `target` ticks over `span`
+/// (the report's plots use it too).
+pub(crate) fn nice_step(span: f64, target: f64) -> f64 {
     if !(span.is_finite() && span > 0.0) {
         return 1.0;
     }

@@ -11,6 +11,7 @@ use std::fmt::Write as _;
 
 use super::measures::{mean_std, run_measures, GroupKey};
 use super::{ExperimentData, RunData};
+use crate::dashboard::charts::nice_step;
 
 /// Episodes in the rolling means of the learning curves.
 pub const ROLLING_WINDOW: usize = 20;
@@ -92,25 +93,6 @@ fn c(v: f64) -> String {
     let v = if v.is_finite() { v } else { 0.0 };
     let s = format!("{v:.2}");
     s.trim_end_matches('0').trim_end_matches('.').to_string()
-}
-
-fn nice_step(span: f64, target: f64) -> f64 {
-    if !(span.is_finite() && span > 0.0) {
-        return 1.0;
-    }
-    let raw = span / target;
-    let mag = 10f64.powf(raw.log10().floor());
-    let norm = raw / mag;
-    let n = if norm < 1.5 {
-        1.0
-    } else if norm < 3.0 {
-        2.0
-    } else if norm < 7.0 {
-        5.0
-    } else {
-        10.0
-    };
-    n * mag
 }
 
 fn tick_label(v: f64) -> String {

@@ -144,3 +144,20 @@ async fn killed_mid_grid_the_rerun_finishes_every_cell_once() {
         assert_eq!(r.run.env_steps, 1500, "{}", r.run.name);
     }
 }
+
+#[test]
+fn every_shipped_experiment_file_plans() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("experiments");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().and_then(|e| e.to_str()) != Some("toml") {
+            continue;
+        }
+        let text = std::fs::read_to_string(&path).unwrap();
+        let plan = ExperimentSpec::parse(&text).and_then(|s| s.plan());
+        assert!(plan.is_ok(), "{}: {:?}", path.display(), plan.err());
+        n += 1;
+    }
+    assert!(n >= 3, "the experiments/ files were found");
+}
