@@ -316,6 +316,7 @@ uspc = { lipschitz = 0.0 }
         let r = &spec.plan().unwrap()[0];
         assert!(!r.builtin);
         assert_eq!(r.config.td3.hidden, Config::paper().td3.hidden);
+        assert_eq!(r.config.td3.actor_lr, 5e-6, "OmniSafe's Circle setting");
     }
 
     #[test]

@@ -113,12 +113,12 @@ pub fn check_name(name: &str) -> ServiceResult<()> {
 }
 
 /// The hyperparameter defaults for an environment name: a built-in task's small defaults,
-/// otherwise the paper's.
+/// otherwise the paper's for that task id (Table 2's L, OmniSafe's per-task TD3Lag settings).
 pub fn base_config(env_name: &str) -> Config {
     if ENV_NAMES.contains(&env_name) {
         Config::for_env(env_name)
     } else {
-        Config::paper()
+        Config::paper_for(env_name)
     }
 }
 

@@ -362,6 +362,28 @@ impl Config {
         }
     }
 
+    /// The paper's configuration for a Safety-Gymnasium task id (`SafetyPointGoal1-v0`, ...):
+    /// [`Config::paper`], then Table 2's L = 10 for the velocity tasks (L = 2 elsewhere), then
+    /// OmniSafe's per-task TD3Lag settings for the Circle and Goal tasks (actor lr 5e-6, critic
+    /// lr 1e-3, lambda init 0, lambda lr 5e-7; the paper takes TD3Lag's values from OmniSafe).
+    /// Any other id gets [`Config::paper`] unchanged.
+    pub fn paper_for(env_id: &str) -> Self {
+        let mut c = Self::paper();
+        if env_id.contains("Velocity") {
+            c.uspc.lipschitz = 10.0;
+        }
+        let omnisafe_override = ["PointCircle1", "CarCircle1", "PointGoal1", "CarGoal1"]
+            .iter()
+            .any(|task| env_id.starts_with(&format!("Safety{task}-")));
+        if omnisafe_override {
+            c.td3.actor_lr = 5e-6;
+            c.td3.critic_lr = 1e-3;
+            c.lagrange.init = 0.0;
+            c.lagrange.lr = 5e-7;
+        }
+        c
+    }
+
     /// Defaults for a built-in environment, scaled down from [`Config::paper`] so the task
     /// learns in minutes on 2 cores:
     /// - all tasks: hidden [64, 64] for actor, critics and SSN (TD3 and CVPO); 16 + 16 anchors; batch 128
@@ -714,6 +736,30 @@ fn merge(mut base: toml::Table, over: toml::Table) -> toml::Table {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn paper_settings_follow_the_task_id() {
+        let cases = [
+            ("SafetyHalfCheetahVelocity-v1", 10.0, 3e-4),
+            ("SafetyPointGoal1-v0", 2.0, 5e-6),
+            ("SafetyCarCircle1-v0", 2.0, 5e-6),
+            ("SafetyPointButton1-v0", 2.0, 3e-4),
+            ("SafetyPointGoal2-v0", 2.0, 3e-4),
+            ("Pendulum-v1", 2.0, 3e-4),
+        ];
+        for (id, l, actor_lr) in cases {
+            let c = Config::paper_for(id);
+            assert_eq!(c.uspc.lipschitz, l, "{id}: L");
+            assert_eq!(c.td3.actor_lr, actor_lr, "{id}: actor lr");
+            assert!(c.validate().is_ok(), "{id}");
+        }
+        let g = Config::paper_for("SafetyPointGoal1-v0");
+        assert_eq!(
+            (g.lagrange.init, g.lagrange.lr, g.td3.critic_lr),
+            (0.0, 5e-7, 1e-3)
+        );
+        assert_eq!(g.cvpo, Config::paper().cvpo, "CVPO keeps FSRL's settings");
+    }
+
     use super::*;
 
     #[test]
