@@ -12,7 +12,7 @@ use uspc::cli::{BenchArgs, Cli, Command, ExperimentArgs, ServeArgs, TrainArgs, W
 use uspc::experiment::{run as run_experiment, ExperimentSpec, RunnerOptions};
 use uspc::server::ServeOptions;
 use uspc::store::Store;
-use uspc::train::{resolve_config, TrainJob};
+use uspc::train::{annotated_config, resolve_config, TrainJob};
 use uspc_core::config::{Algorithm, Config};
 use uspc_core::env::ENV_NAMES;
 use uspc_core::trainer::Trainer;
@@ -57,13 +57,24 @@ fn config_of(args: &TrainArgs) -> Result<Config> {
     })
 }
 
+/// The resolved config as TOML, each value commented with where it came from.
+fn print_config(args: &TrainArgs) -> Result<()> {
+    let text = args.config.as_deref().map(read).transpose()?;
+    let label = args.config.as_ref().map(|p| format!("{}", p.display()));
+    let file = label.as_deref().zip(text.as_deref());
+    print!(
+        "{}",
+        annotated_config(&args.env, file, args.steps, args.seed)?
+    );
+    Ok(())
+}
+
 /// The core loop without the service (`--in-process`).
 fn train_in_process(args: TrainArgs) -> Result<()> {
     let algo = Algorithm::from_name(&args.algo)?;
     let cfg = config_of(&args)?;
     if args.print_config {
-        print!("{}", toml::to_string(&cfg)?);
-        return Ok(());
+        return print_config(&args);
     }
     let bar = progress_bar(cfg.train.steps, args.quiet)?;
     let every = (cfg.train.steps / 200).max(1);
@@ -84,8 +95,7 @@ async fn train(args: TrainArgs) -> Result<()> {
     let algorithm = Algorithm::from_name(&args.algo)?;
     let config = config_of(&args)?;
     if args.print_config {
-        print!("{}", toml::to_string(&config)?);
-        return Ok(());
+        return print_config(&args);
     }
     let tmp = tempfile::tempdir()?;
     let db = args

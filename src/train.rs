@@ -314,9 +314,109 @@ pub async fn last_eval_round(
     }))
 }
 
+/// One config value under its (section, key); top-level keys have section "".
+type Setting = ((String, String), toml::Value);
+
+/// Flattens a config to `(section, key) -> value`; top-level keys have section "".
+fn flatten(cfg: &Config) -> Result<Vec<Setting>, TrainError> {
+    let table = toml::Table::try_from(cfg)?;
+    let mut out = Vec::new();
+    for (k, v) in table {
+        match v {
+            toml::Value::Table(t) => {
+                out.extend(t.into_iter().map(|(k2, v2)| ((k.clone(), k2), v2)));
+            }
+            v => out.push(((String::new(), k), v)),
+        }
+    }
+    Ok(out)
+}
+
+/// The resolved config of [`resolve_config`] as TOML, each value commented with the layer that
+/// set it: the paper's defaults, the built-in task's, the file (`file_label`), or a flag.
+pub fn annotated_config(
+    env: &str,
+    toml: Option<(&str, &str)>,
+    steps: Option<u64>,
+    seed: Option<u64>,
+) -> Result<String, TrainError> {
+    let paper = Config::paper();
+    let task = resolve_config(env, None, None, None)?;
+    let file = resolve_config(env, toml.map(|t| t.1), None, None)?;
+    let last = resolve_config(env, toml.map(|t| t.1), steps, seed)?;
+    let layers = [
+        (flatten(&task)?, format!("built-in task {env}")),
+        (
+            flatten(&file)?,
+            toml.map_or(String::new(), |t| t.0.to_string()),
+        ),
+        (flatten(&last)?, "command line".to_string()),
+    ];
+    let base: std::collections::HashMap<_, _> = flatten(&paper)?.into_iter().collect();
+    let mut out = String::from("# The resolved config; after each value, the layer that set it.\n");
+    let mut section = String::new();
+    // Top-level keys first: TOML puts every key after a table header inside that table.
+    let mut keys: Vec<&Setting> = layers[2].0.iter().collect();
+    keys.sort_by_key(|((s, _), _)| !s.is_empty());
+    for (key, value) in keys {
+        let mut source = "default (config.rs names its source)".to_string();
+        let mut prev = base.get(key);
+        for (layer, name) in &layers {
+            let v = layer.iter().find(|(k, _)| k == key).map(|(_, v)| v);
+            if v != prev {
+                source.clone_from(name);
+            }
+            prev = v;
+        }
+        if key.0 != section {
+            section.clone_from(&key.0);
+            out.push_str(&format!("\n[{section}]\n"));
+        }
+        out.push_str(&format!("{} = {value}  # {source}\n", key.1));
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_annotated_config_parses_and_names_each_layer() {
+        let text = annotated_config(
+            "toy-1d",
+            Some(("my.toml", "[uspc]\nbeta = 0.5")),
+            Some(70),
+            None,
+        )
+        .unwrap();
+        let parsed: toml::Table = text.parse().unwrap();
+        let back = Config::paper().with_toml(&text).unwrap();
+        assert_eq!(
+            back,
+            resolve_config("toy-1d", Some("[uspc]\nbeta = 0.5"), Some(70), None).unwrap()
+        );
+        assert_eq!(parsed["train"]["steps"].as_integer(), Some(70));
+        let line = |key: &str| {
+            text.lines()
+                .find(|l| l.starts_with(&format!("{key} = ")))
+                .unwrap_or_else(|| panic!("no {key} in {text}"))
+                .to_string()
+        };
+        let cases = [
+            ("beta", "my.toml"),
+            ("steps", "command line"),
+            ("lipschitz", "built-in task toy-1d"),
+            ("gamma", "default (config.rs"),
+        ];
+        for (key, source) in cases {
+            assert!(
+                line(key).ends_with(source) || line(key).contains(source),
+                "{key}: {}",
+                line(key)
+            );
+        }
+    }
 
     #[test]
     fn config_layers_apply_in_order() {
