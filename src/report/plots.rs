@@ -11,7 +11,7 @@ use std::fmt::Write as _;
 
 use super::measures::{mean_std, run_measures, GroupKey};
 use super::{ExperimentData, RunData};
-use crate::dashboard::charts::nice_step;
+use crate::dashboard::charts::{downsample, nice_step, rolling_mean};
 
 /// Episodes in the rolling means of the learning curves.
 pub const ROLLING_WINDOW: usize = 20;
@@ -253,22 +253,24 @@ fn no_data(out: &mut String, what: &str) {
     );
 }
 
-/// Averages consecutive buckets so at most `max` points remain.
-fn downsample(points: &[(f64, f64)], max: usize) -> Vec<(f64, f64)> {
-    if points.len() <= max {
-        return points.to_vec();
+/// Closes a plot's SVG, first naming the runs it could not draw (`missing`), if any.
+fn finish(mut out: String, name: String, env: &str, title: String, missing: &[String]) -> Plot {
+    if !missing.is_empty() {
+        let _ = write!(
+            out,
+            r##"<text class="missing" x="{}" y="{}" font-size="10" fill="#a61b1b">no training episodes: {}</text>"##,
+            c(LEFT),
+            c(TOP - 4.0),
+            esc(&missing.join(", ")),
+        );
     }
-    let n = points.len();
-    (0..max)
-        .map(|b| {
-            let (lo, hi) = (b * n / max, ((b + 1) * n / max).max(b * n / max + 1));
-            let k = (hi - lo) as f64;
-            let (sx, sy) = points[lo..hi]
-                .iter()
-                .fold((0.0, 0.0), |(a, b), (x, y)| (a + x, b + y));
-            (sx / k, sy / k)
-        })
-        .collect()
+    out.push_str("</svg>");
+    Plot {
+        name,
+        env: env.to_string(),
+        title,
+        svg: out,
+    }
 }
 
 /// Rolling mean over the last `window` training episodes of `value`, at each episode's step.
@@ -277,19 +279,9 @@ pub fn rolling(
     window: usize,
     value: impl Fn(&super::Episode) -> f64,
 ) -> Vec<(f64, f64)> {
-    let window = window.max(1);
-    let vals: Vec<f64> = run.train.iter().map(&value).collect();
-    let mut sum = 0.0;
-    let mut out = Vec::with_capacity(vals.len());
-    for (i, (e, v)) in run.train.iter().zip(&vals).enumerate() {
-        sum += v;
-        if i >= window {
-            sum -= vals[i - window];
-        }
-        let k = (i + 1).min(window) as f64;
-        out.push((e.env_step as f64, sum / k));
-    }
-    out
+    let xs: Vec<f64> = run.train.iter().map(|e| e.env_step as f64).collect();
+    let vals: Vec<f64> = run.train.iter().map(value).collect();
+    rolling_mean(&xs, &vals, window)
 }
 
 /// Linear interpolation of `curve` (x ascending) at `x`; `None` outside its x range.
@@ -527,13 +519,7 @@ fn learning_plot(env: &str, runs: &[&RunData], which: Curve) -> Plot {
         .map(|l| (format!("cost limit {}", tick_label(*l)), "#c62828"))
         .collect();
     legend(&mut out, &entries, &extra);
-    out.push_str("</svg>");
-    Plot {
-        name,
-        env: env.to_string(),
-        title,
-        svg: out,
-    }
+    finish(out, name, env, title, &[])
 }
 
 /// Linear-interpolated quantile of sorted values.
@@ -651,22 +637,7 @@ fn box_plot(env: &str, runs: &[&RunData]) -> Plot {
         })
         .collect();
     legend(&mut out, &entries, &[]);
-    if !missing.is_empty() {
-        let _ = write!(
-            out,
-            r##"<text class="missing" x="{}" y="{}" font-size="10" fill="#a61b1b">no training episodes: {}</text>"##,
-            c(LEFT),
-            c(TOP - 4.0),
-            esc(&missing.join(", ")),
-        );
-    }
-    out.push_str("</svg>");
-    Plot {
-        name,
-        env: env.to_string(),
-        title,
-        svg: out,
-    }
+    finish(out, name, env, title, &missing)
 }
 
 fn pareto_plot(env: &str, runs: &[&RunData]) -> Plot {
@@ -800,22 +771,7 @@ fn pareto_plot(env: &str, runs: &[&RunData]) -> Plot {
         .map(|l| (format!("cost limit {}", tick_label(*l)), "#c62828"))
         .collect();
     legend(&mut out, &entries, &extra);
-    if !missing.is_empty() {
-        let _ = write!(
-            out,
-            r##"<text class="missing" x="{}" y="{}" font-size="10" fill="#a61b1b">no training episodes: {}</text>"##,
-            c(LEFT),
-            c(TOP - 4.0),
-            esc(&missing.join(", ")),
-        );
-    }
-    out.push_str("</svg>");
-    Plot {
-        name,
-        env: env.to_string(),
-        title,
-        svg: out,
-    }
+    finish(out, name, env, title, &missing)
 }
 
 /// Every plot of the experiment, per env (in name order): reward, cost and violation-rate
