@@ -178,17 +178,30 @@ impl TrainJob {
         &self,
         url: &str,
         store: &Store,
+        on_progress: impl FnMut(&proto::Progress) + Send + 'static,
+        cancel: watch::Receiver<bool>,
+    ) -> Result<TrainOutcome, TrainError> {
+        let mut client = worker::connect(url, None).await?;
+        let run = self.create(&mut client).await?;
+        self.train(client, &run, url, store, on_progress, cancel)
+            .await
+    }
+
+    /// [`TrainJob::run`] for a run already created (or found) with [`TrainJob::create`].
+    pub async fn train(
+        &self,
+        mut client: worker::Client,
+        run: &proto::Run,
+        url: &str,
+        store: &Store,
         mut on_progress: impl FnMut(&proto::Progress) + Send + 'static,
         mut cancel: watch::Receiver<bool>,
     ) -> Result<TrainOutcome, TrainError> {
         let started = Instant::now();
-        let url = url.to_string();
-        let mut client = worker::connect(&url, None).await?;
-        let run = self.create(&mut client).await?;
         let (stop_tx, stop_rx) = watch::channel(false);
         let mut workers = JoinSet::new();
         for i in 0..self.workers.max(1) {
-            let opts = self.worker_options(&url, i)?;
+            let opts = self.worker_options(url, i)?;
             workers.spawn(worker::run_worker(opts, stop_rx.clone()));
         }
         let req = proto::WatchRunRequest {
@@ -213,7 +226,7 @@ impl TrainJob {
             wait_stopped(&mut client, &self.name).await?;
         }
         watcher.abort();
-        let summary = self.summary(&mut client, store, &run, started).await?;
+        let summary = self.summary(&mut client, store, run, started).await?;
         Ok(TrainOutcome {
             summary,
             interrupted,

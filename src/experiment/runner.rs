@@ -119,7 +119,7 @@ async fn run_builtin(
     store
         .link_experiment_run(experiment_id, run.id, &p.cell)
         .await?;
-    let outcome = job.run(url, store, |_| {}, cancel).await?;
+    let outcome = job.train(client, &run, url, store, |_| {}, cancel).await?;
     Ok(if outcome.interrupted {
         CellOutcome::Interrupted
     } else {
@@ -228,19 +228,18 @@ pub async fn run(
     Ok(ExperimentOutcome { cells })
 }
 
-/// The grid's progress from the record: each run's steps as last written by its learner.
+/// The grid's progress from the record: each linked run's steps as last written by its
+/// learner (a cell's run is linked as soon as it exists).
 async fn progress(
     ctx: &Context,
     outcomes: &[Option<CellOutcome>],
 ) -> Result<GridProgress, ExperimentError> {
-    let prefix = format!("{}/", ctx.spec.name);
     let steps: HashMap<String, (u64, RunStatus)> = ctx
         .store
-        .list_runs()
+        .experiment_runs(ctx.experiment_id)
         .await?
         .into_iter()
-        .filter(|r| r.name.starts_with(&prefix))
-        .map(|r| (r.name, (r.env_steps, r.status)))
+        .map(|r| (r.run.name, (r.run.env_steps, r.run.status)))
         .collect();
     let mut g = GridProgress {
         cells: ctx.plan.len(),
