@@ -45,14 +45,6 @@ pub enum TrainError {
     /// A worker task panicked or was cancelled.
     #[error("worker task: {0}")]
     Join(#[from] tokio::task::JoinError),
-    /// An existing run of this name trains something else.
-    #[error("run {name:?} exists with {found}; pick another name")]
-    Mismatch {
-        /// The run.
-        name: String,
-        /// Its algorithm and environment.
-        found: String,
-    },
     /// The learner failed.
     #[error("run {name:?} failed: {error}")]
     RunFailed {
@@ -144,8 +136,8 @@ impl TrainJob {
         })
     }
 
-    /// Creates the run, or with `attach` finds it; an attached run must have this job's
-    /// algorithm and environment.
+    /// Creates the run, or with `attach` finds it (the server refuses one of another
+    /// algorithm or environment).
     pub async fn create(&self, client: &mut worker::Client) -> Result<proto::Run, TrainError> {
         let probe = uspc_core::env::make(&self.env, 0)?;
         let req = proto::CreateRunRequest {
@@ -157,19 +149,12 @@ impl TrainJob {
             get_if_exists: self.attach,
         };
         let what = format!("creating run {:?}", self.name);
-        let run = client
+        // The server refuses to attach to a run of another algorithm or environment.
+        Ok(client
             .create_run(req)
             .await
             .map_err(rpc(what))?
-            .into_inner();
-        let env = run.env.as_ref().map(|e| e.name.as_str());
-        if run.algorithm != self.algorithm.name() || env != Some(self.env.as_str()) {
-            return Err(TrainError::Mismatch {
-                name: self.name.clone(),
-                found: format!("{} on {}", run.algorithm, env.unwrap_or("?")),
-            });
-        }
-        Ok(run)
+            .into_inner())
     }
 
     /// Trains on the server at `url` (whose record is `store`) until the run's budget is

@@ -207,7 +207,10 @@ impl Registry {
         let plan = plan::plan_run(&req, self.cfg.max_run_bytes)?;
         let _guard = self.creating.lock().await;
         match self.store.get_run_by_name(&plan.name).await {
-            Ok(row) if req.get_if_exists => return self.run_message(row).await,
+            Ok(row) if req.get_if_exists => {
+                check_attach(&row, &plan)?;
+                return self.run_message(row).await;
+            }
             Ok(_) => {
                 return Err(ServiceError::AlreadyExists(format!(
                     "a run named {:?} exists already",
@@ -386,6 +389,35 @@ impl Registry {
     pub async fn list_checkpoints(&self, name: &str) -> ServiceResult<Vec<CheckpointMeta>> {
         let row = self.store.get_run_by_name(name).await?;
         Ok(self.store.list_checkpoints(row.id).await?)
+    }
+}
+
+/// Refuses to attach a request to a stored run that trains something else: another
+/// algorithm or another environment spec (FAILED_PRECONDITION naming what differs).
+fn check_attach(row: &RunRow, plan: &RunPlan) -> ServiceResult<()> {
+    let differs = |what: &str, stored: &dyn std::fmt::Display, asked: &dyn std::fmt::Display| {
+        ServiceError::FailedPrecondition(format!(
+            "run {:?} exists with {what} {stored}, not {asked}; attach with the same {what} or \
+             pick another name",
+            row.name
+        ))
+    };
+    if row.algorithm != plan.algorithm.name() {
+        return Err(differs("algorithm", &row.algorithm, &plan.algorithm.name()));
+    }
+    let asked =
+        serde_json::to_value(&plan.env).map_err(|e| ServiceError::internal("env spec", e))?;
+    let (Some(stored), Some(asked)) = (row.env_spec.as_object(), asked.as_object()) else {
+        return Err(ServiceError::Internal(
+            "stored env spec is not an object".into(),
+        ));
+    };
+    match asked.iter().find(|(k, v)| stored.get(*k) != Some(*v)) {
+        Some((k, v)) => {
+            let old = stored.get(k).cloned().unwrap_or_default();
+            Err(differs(&format!("env.{k}"), &old, v))
+        }
+        None => Ok(()),
     }
 }
 

@@ -144,6 +144,26 @@ fn cases() -> Vec<Case> {
             InvalidArgument,
             "run name",
         ),
+        case(
+            "attach with another algorithm",
+            create(|r| {
+                r.name = "r".into();
+                r.algorithm = "cvpo".into();
+                r.get_if_exists = true;
+            }),
+            FailedPrecondition,
+            "algorithm td3lag, not cvpo",
+        ),
+        case(
+            "attach with another env spec",
+            create(|r| {
+                r.name = "r".into();
+                r.env.as_mut().unwrap().obs_dim = 7;
+                r.get_if_exists = true;
+            }),
+            FailedPrecondition,
+            "env.obs_dim 1, not 7",
+        ),
         case("unknown run: get", Call::Get("nope"), NotFound, "nope"),
         case("unknown run: pause", Call::Pause("nope"), NotFound, "nope"),
         case("unknown run: act", act("nope", vec![0.5]), NotFound, "nope"),
