@@ -1,5 +1,6 @@
 """`uspc-worker` end to end against the in-process fake server (no Rust server needed)."""
 
+import re
 import signal
 import time
 
@@ -201,8 +202,15 @@ def test_worker_paces_on_acks_and_waits_at_exit_for_a_slow_server():
         assert rc == 0, out
         assert waited > ack_timeout, waited
         assert srv.runs["slow"].env_steps == 400, out
-        assert f"waiting for the server to acknowledge {owed} transition(s) ({owed} training): " \
-               f"{owed} sent in {owed_batches} unacknowledged batch(es)" in out, out
+        # The exit message is a snapshot taken as the worker stops stepping: its last partial
+        # batch may still be unsent then, and an ack may still be on its way, so it can owe more
+        # than the server counted later, and split it differently, but it must add up.
+        said = re.search(r"waiting for the server to acknowledge (\d+) transition\(s\) \((\d+) training\): "
+                         r"(\d+) sent in (\d+) unacknowledged batch\(es\)(?:, (\d+) never sent)?", out)
+        assert said, out
+        total, train, sent, batches, unsent = (int(g or 0) for g in said.groups())
+        assert owed <= total <= 120 and train == total and sent + unsent == total, (said.group(0), owed)
+        assert 0 < batches <= sent and sent <= 10 * batches, said.group(0)
         assert "all 400 training transitions acknowledged" in out, out
         assert "dropped" not in out, out
         assert srv.max_unacked_seen <= 120
