@@ -176,6 +176,7 @@ pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
         config_toml: config,
         seed: Some(0),
         get_if_exists: false,
+        preset: String::new(),
     })
     .await?;
 

@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod cli;
 pub mod dashboard;
+pub mod diagnose;
 pub mod experiment;
 pub mod proto;
 pub mod report;

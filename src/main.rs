@@ -8,12 +8,14 @@ use clap::Parser;
 use uspc::cli::ReportArgs;
 use uspc::cli::{bar_message, ctrl_c_watch, progress_bar, report, shutdown_signal};
 use uspc::cli::{grid_bar, print_cells, show_grid};
-use uspc::cli::{BenchArgs, Cli, Command, ExperimentArgs, ServeArgs, TrainArgs, WorkerArgs};
+use uspc::cli::{
+    BenchArgs, Cli, Command, DiagnoseArgs, ExperimentArgs, ServeArgs, TrainArgs, WorkerArgs,
+};
 use uspc::experiment::{run as run_experiment, ExperimentSpec, RunnerOptions};
 use uspc::server::ServeOptions;
 use uspc::store::Store;
-use uspc::train::{annotated_config, resolve_config, TrainJob};
-use uspc_core::config::{Algorithm, Config};
+use uspc::train::{annotated_config, resolve_config, ConfigLayers, TrainJob};
+use uspc_core::config::{Algorithm, Config, Preset};
 use uspc_core::env::ENV_NAMES;
 use uspc_core::trainer::Trainer;
 
@@ -34,6 +36,7 @@ fn main() -> Result<()> {
         Command::Bench(args) => runtime()?.block_on(bench(args)),
         Command::Experiment(args) => runtime()?.block_on(experiment(args)),
         Command::Report(args) => runtime()?.block_on(report_cmd(args)),
+        Command::Diagnose(args) => runtime()?.block_on(diagnose_cmd(args)),
     }
 }
 
@@ -47,25 +50,36 @@ fn read(path: &Path) -> Result<String> {
     std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))
 }
 
+/// The layers of `args`' config; `file` holds the `--config` file's name and text.
+fn layers<'a>(args: &'a TrainArgs, file: Option<(&'a str, &'a str)>) -> Result<ConfigLayers<'a>> {
+    Ok(ConfigLayers {
+        file,
+        steps: args.steps,
+        seed: args.seed,
+        ..ConfigLayers::new(
+            &args.env,
+            Algorithm::from_name(&args.algo)?,
+            Preset::from_name(&args.preset)?,
+        )
+    })
+}
+
 fn config_of(args: &TrainArgs) -> Result<Config> {
     let text = args.config.as_deref().map(read).transpose()?;
-    resolve_config(&args.env, text.as_deref(), args.steps, args.seed).with_context(|| {
-        match &args.config {
-            Some(p) => format!("config for {} (with {})", args.env, p.display()),
-            None => format!("config for {}", args.env),
-        }
+    let label = args.config.as_ref().map(|p| p.display().to_string());
+    let file = label.as_deref().zip(text.as_deref());
+    resolve_config(&layers(args, file)?).with_context(|| match &args.config {
+        Some(p) => format!("config for {} (with {})", args.env, p.display()),
+        None => format!("config for {}", args.env),
     })
 }
 
 /// The resolved config as TOML, each value commented with where it came from.
 fn print_config(args: &TrainArgs) -> Result<()> {
     let text = args.config.as_deref().map(read).transpose()?;
-    let label = args.config.as_ref().map(|p| format!("{}", p.display()));
+    let label = args.config.as_ref().map(|p| p.display().to_string());
     let file = label.as_deref().zip(text.as_deref());
-    print!(
-        "{}",
-        annotated_config(&args.env, file, args.steps, args.seed)?
-    );
+    print!("{}", annotated_config(&layers(args, file)?)?);
     Ok(())
 }
 
@@ -229,5 +243,35 @@ async fn report_cmd(args: ReportArgs) -> Result<()> {
         written.files.len(),
         args.out.display()
     );
+    Ok(())
+}
+
+async fn diagnose_cmd(args: DiagnoseArgs) -> Result<()> {
+    if !args.db.exists() {
+        anyhow::bail!("no database at {}", args.db.display());
+    }
+    let store = Store::open(&args.db)
+        .await
+        .with_context(|| format!("opening {}", args.db.display()))?;
+    let loaded = uspc::diagnose::load(&store, &args.name)
+        .await
+        .with_context(|| format!("reading experiment {:?}", args.name))?;
+    for (run, why) in &loaded.skipped {
+        eprintln!("skipped {run}: {why}");
+    }
+    let opts = uspc_core::diagnose::DiagnoseOptions {
+        episodes: args.episodes,
+        states_per_episode: args.states,
+        uniform_actions: args.uniform_actions,
+        horizon: args.horizon,
+        seed: 0,
+    };
+    let rows =
+        tokio::task::spawn_blocking(move || uspc::diagnose::measure(&loaded, &opts)).await??;
+    print!("{}", uspc::diagnose::table(&rows));
+    if let Some(out) = &args.out {
+        let files = uspc::diagnose::write(&rows, out)?;
+        println!("\nwrote {} files to {}", files.len(), out.display());
+    }
     Ok(())
 }

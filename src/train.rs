@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::watch;
 use tokio::task::JoinSet;
 use tonic::Status;
-use uspc_core::config::{Algorithm, Config};
+use uspc_core::config::{Algorithm, Config, Preset};
 use uspc_core::env::ENV_NAMES;
 use uspc_core::trainer::{EvalResult, Summary};
 
@@ -60,24 +60,52 @@ fn rpc(what: impl Into<String>) -> impl FnOnce(Status) -> TrainError {
     move |status| TrainError::Rpc { what, status }
 }
 
-/// A built-in environment's defaults, then a TOML override, then explicit steps and seed.
-pub fn resolve_config(
-    env: &str,
-    toml: Option<&str>,
-    steps: Option<u64>,
-    seed: Option<u64>,
-) -> Result<Config, TrainError> {
-    if !ENV_NAMES.contains(&env) {
-        return Err(TrainError::UnknownEnv(env.to_string()));
+/// What a `uspc train` config is built from, in the order the layers apply: the preset's
+/// defaults for a built-in task and algorithm, a TOML file (label, text), then explicit steps
+/// and seed.
+#[derive(Debug, Clone, Copy)]
+pub struct ConfigLayers<'a> {
+    /// Built-in environment name.
+    pub env: &'a str,
+    /// The algorithm (the paper preset's values depend on its family).
+    pub algorithm: Algorithm,
+    /// Where the defaults come from.
+    pub preset: Preset,
+    /// A TOML file's name and text.
+    pub file: Option<(&'a str, &'a str)>,
+    /// `--steps`.
+    pub steps: Option<u64>,
+    /// `--seed`.
+    pub seed: Option<u64>,
+}
+
+impl<'a> ConfigLayers<'a> {
+    /// Only the preset's defaults for `env` and `algorithm`.
+    pub fn new(env: &'a str, algorithm: Algorithm, preset: Preset) -> Self {
+        Self {
+            env,
+            algorithm,
+            preset,
+            file: None,
+            steps: None,
+            seed: None,
+        }
     }
-    let mut cfg = Config::for_env(env);
-    if let Some(text) = toml {
+}
+
+/// The config the layers make, validated.
+pub fn resolve_config(layers: &ConfigLayers) -> Result<Config, TrainError> {
+    if !ENV_NAMES.contains(&layers.env) {
+        return Err(TrainError::UnknownEnv(layers.env.to_string()));
+    }
+    let mut cfg = Config::preset(layers.preset, layers.env, layers.algorithm);
+    if let Some((_, text)) = layers.file {
         cfg = cfg.with_toml(text)?;
     }
-    if let Some(steps) = steps {
+    if let Some(steps) = layers.steps {
         cfg.train.steps = steps;
     }
-    if let Some(seed) = seed {
+    if let Some(seed) = layers.seed {
         cfg.seed = seed;
     }
     cfg.validate()?;
@@ -126,6 +154,7 @@ impl TrainJob {
             env: self.env.clone(),
             algorithm: self.algorithm.name().to_string(),
             config_toml: toml::to_string(&self.config)?,
+            preset: String::new(),
             seed: self.config.seed,
             num_envs: self.envs_per_worker.max(1),
             steps: None,
@@ -147,6 +176,7 @@ impl TrainJob {
             config_toml: toml::to_string(&self.config)?,
             seed: Some(self.config.seed),
             get_if_exists: self.attach,
+            preset: String::new(),
         };
         let what = format!("creating run {:?}", self.name);
         // The server refuses to attach to a run of another algorithm or environment.
@@ -331,22 +361,29 @@ fn flatten(cfg: &Config) -> Result<Vec<Setting>, TrainError> {
 }
 
 /// The resolved config of [`resolve_config`] as TOML, each value commented with the layer that
-/// set it: the paper's defaults, the built-in task's, the file (`file_label`), or a flag.
-pub fn annotated_config(
-    env: &str,
-    toml: Option<(&str, &str)>,
-    steps: Option<u64>,
-    seed: Option<u64>,
-) -> Result<String, TrainError> {
+/// set it: the paper's defaults, the preset's for the task, the file, or a flag.
+pub fn annotated_config(layers: &ConfigLayers) -> Result<String, TrainError> {
     let paper = Config::paper();
-    let task = resolve_config(env, None, None, None)?;
-    let file = resolve_config(env, toml.map(|t| t.1), None, None)?;
-    let last = resolve_config(env, toml.map(|t| t.1), steps, seed)?;
+    let bare = ConfigLayers {
+        file: None,
+        steps: None,
+        seed: None,
+        ..*layers
+    };
+    let task = resolve_config(&bare)?;
+    let file = resolve_config(&ConfigLayers {
+        file: layers.file,
+        ..bare
+    })?;
+    let last = resolve_config(layers)?;
     let layers = [
-        (flatten(&task)?, format!("built-in task {env}")),
+        (
+            flatten(&task)?,
+            format!("preset {} for {}", layers.preset.name(), layers.env),
+        ),
         (
             flatten(&file)?,
-            toml.map_or(String::new(), |t| t.0.to_string()),
+            layers.file.map_or(String::new(), |t| t.0.to_string()),
         ),
         (flatten(&last)?, "command line".to_string()),
     ];
@@ -381,19 +418,15 @@ mod tests {
 
     #[test]
     fn the_annotated_config_parses_and_names_each_layer() {
-        let text = annotated_config(
-            "toy-1d",
-            Some(("my.toml", "[uspc]\nbeta = 0.5")),
-            Some(70),
-            None,
-        )
-        .unwrap();
+        let layers = ConfigLayers {
+            file: Some(("my.toml", "[uspc]\nbeta = 0.5")),
+            steps: Some(70),
+            ..toy()
+        };
+        let text = annotated_config(&layers).unwrap();
         let parsed: toml::Table = text.parse().unwrap();
         let back = Config::paper().with_toml(&text).unwrap();
-        assert_eq!(
-            back,
-            resolve_config("toy-1d", Some("[uspc]\nbeta = 0.5"), Some(70), None).unwrap()
-        );
+        assert_eq!(back, resolve_config(&layers).unwrap());
         assert_eq!(parsed["train"]["steps"].as_integer(), Some(70));
         let line = |key: &str| {
             text.lines()
@@ -404,7 +437,7 @@ mod tests {
         let cases = [
             ("beta", "my.toml"),
             ("steps", "command line"),
-            ("lipschitz", "built-in task toy-1d"),
+            ("lipschitz", "preset auto for toy-1d"),
             ("gamma", "default (config.rs"),
         ];
         for (key, source) in cases {
@@ -418,24 +451,60 @@ mod tests {
 
     #[test]
     fn config_layers_apply_in_order() {
-        let c = resolve_config(
-            "toy-1d",
-            Some("seed = 3\n[train]\nsteps = 50"),
-            Some(70),
-            None,
-        )
+        let c = resolve_config(&ConfigLayers {
+            file: Some(("f", "seed = 3\n[train]\nsteps = 50")),
+            steps: Some(70),
+            ..toy()
+        })
         .unwrap();
         assert_eq!(
             (c.seed, c.train.steps),
             (3, 70),
             "explicit steps beat the file"
         );
-        let c = resolve_config("toy-1d", None, None, Some(9)).unwrap();
+        let c = resolve_config(&ConfigLayers {
+            seed: Some(9),
+            ..toy()
+        })
+        .unwrap();
         assert_eq!(c.seed, 9);
         assert!(matches!(
-            resolve_config("nope", None, None, None),
+            resolve_config(&ConfigLayers {
+                env: "nope",
+                ..toy()
+            }),
             Err(TrainError::UnknownEnv(_))
         ));
-        assert!(resolve_config("toy-1d", Some("[nope]"), None, None).is_err());
+        let bad_file = ConfigLayers {
+            file: Some(("f", "[nope]")),
+            ..toy()
+        };
+        assert!(resolve_config(&bad_file).is_err());
+    }
+
+    #[test]
+    fn the_paper_preset_gives_a_builtin_task_the_papers_sizes() {
+        let paper = resolve_config(&ConfigLayers {
+            preset: Preset::Paper,
+            ..toy()
+        })
+        .unwrap();
+        assert_eq!(paper.td3.hidden, vec![256, 256]);
+        assert_eq!((paper.uspc.k_loc, paper.uspc.k_glob), (32, 32));
+        assert_eq!(resolve_config(&toy()).unwrap(), Config::for_env("toy-1d"));
+        let text = annotated_config(&ConfigLayers {
+            preset: Preset::Paper,
+            algorithm: Algorithm::Cvpo,
+            ..toy()
+        })
+        .unwrap();
+        assert!(
+            text.contains("estep_kl = 0.02  # preset paper for toy-1d"),
+            "FSRL's training config for CVPO: {text}"
+        );
+    }
+
+    fn toy() -> ConfigLayers<'static> {
+        ConfigLayers::new("toy-1d", Algorithm::UspcTd3Lag, Preset::Auto)
     }
 }

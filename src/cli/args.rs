@@ -39,6 +39,34 @@ pub enum Command {
     /// Write an experiment's results report: results.json, results.csv and plots (SVG, PNG);
     /// prints the Table-1 summary.
     Report(ReportArgs),
+    /// Measure each run's cost surrogates (critic, UCB, SSN) against the Monte Carlo
+    /// cost-to-go on its built-in task, with its Lagrange multiplier: where conservatism
+    /// comes from. Writes diagnosis.json and diagnosis.md.
+    Diagnose(DiagnoseArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct DiagnoseArgs {
+    /// The experiment's name.
+    pub name: String,
+    /// SQLite database file holding the experiment.
+    #[arg(long, env = "USPC_DB", default_value = "uspc.db")]
+    pub db: PathBuf,
+    /// Folder to write diagnosis.json and diagnosis.md into (created if missing).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Policy episodes probed per run.
+    #[arg(long, default_value_t = 4)]
+    pub episodes: usize,
+    /// States probed per episode.
+    #[arg(long, default_value_t = 10)]
+    pub states: usize,
+    /// Uniform actions probed per state, besides the policy's.
+    #[arg(long, default_value_t = 4)]
+    pub uniform_actions: usize,
+    /// Steps of each Monte Carlo rollout (0.99^460 < 0.01).
+    #[arg(long, default_value_t = 460)]
+    pub horizon: usize,
 }
 
 #[derive(clap::Args, Debug)]
@@ -136,6 +164,10 @@ pub struct TrainArgs {
     /// TOML file overriding any hyperparameter of the environment's defaults.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// Where the defaults come from: auto (the task's own), paper (the paper's for the task
+    /// and algorithm: networks of 256, Table 2, OmniSafe's TD3Lag, FSRL's CVPO) or small.
+    #[arg(long, default_value = "auto")]
+    pub preset: String,
     /// Write the end-of-run summary as JSON here.
     #[arg(long)]
     pub summary_json: Option<PathBuf>,
@@ -201,7 +233,7 @@ pub struct WorkerArgs {
     /// Built-in environment.
     #[arg(long, default_value = "toy-1d")]
     pub env: String,
-    /// Server URL.
+    /// Server URL (`host:port` means `http://host:port`).
     #[arg(long, env = "USPC_SERVER", default_value = "http://127.0.0.1:50051")]
     pub server: String,
     /// Run to feed (created with --algo/--config/--seed if it does not exist).
@@ -213,6 +245,9 @@ pub struct WorkerArgs {
     /// TOML hyperparameter overrides, if the run is created.
     #[arg(long)]
     pub config: Option<PathBuf>,
+    /// The defaults under those overrides, if the run is created: auto, paper or small.
+    #[arg(long, default_value = "auto")]
+    pub preset: String,
     /// Seed of the run if created, and of this worker's environments.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -260,12 +295,19 @@ impl WorkerArgs {
                 .unwrap_or(0);
             format!("uspc-worker-{}-{ms}", std::process::id())
         });
+        // A bare host:port would fail every connect as a transport error, retried forever.
+        let server = if self.server.contains("://") {
+            self.server.clone()
+        } else {
+            format!("http://{}", self.server)
+        };
         WorkerOptions {
-            server: self.server.clone(),
+            server,
             run: self.run.clone(),
             env: self.env.clone(),
             algorithm: self.algo.clone(),
             config_toml,
+            preset: self.preset.clone(),
             seed: self.seed,
             num_envs: self.num_envs.max(1),
             steps: self.steps,

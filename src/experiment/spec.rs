@@ -6,20 +6,23 @@
 //! envs = ["toy-1d"]                      # built-in names or Gymnasium ids
 //! algorithms = ["td3lag", "uspc-td3lag"]
 //! seeds = [0, 1]
-//! steps = 300                            # per run (default: each env's own budget)
+//! steps = 300                            # per run (default: each env's own budget),
+//!                                        # or by env: steps = { toy-1d = 300 }
+//! preset = "auto"                        # defaults: auto, paper or small (see `Preset`)
 //! [config]                               # config TOML applied to every run
 //! train = { eval_every = 100 }
 //! [overrides.L0]                         # a named variant: config TOML on top
 //! uspc = { lipschitz = 0.0 }
 //! ```
 //!
-//! Every run of a cell gets, in order: the env's defaults (a built-in task's own, otherwise
-//! the paper's), `[config]`, the variant's override, then `steps` and the cell's seed.
+//! Every run of a cell gets, in order: the preset's defaults for its env and algorithm (by
+//! default a built-in task's own, otherwise the paper's), `[config]`, the variant's override,
+//! then `steps` and the cell's seed.
 
 use std::collections::{BTreeMap, BTreeSet};
 
 use serde::{Deserialize, Serialize};
-use uspc_core::config::{Algorithm, Config};
+use uspc_core::config::{Algorithm, Config, Preset};
 use uspc_core::env::ENV_NAMES;
 
 use super::ExperimentError;
@@ -88,7 +91,10 @@ pub struct ExperimentSpec {
     pub seeds: Vec<u64>,
     /// Environment steps per run (default: the env's own budget).
     #[serde(default)]
-    pub steps: Option<u64>,
+    pub steps: Option<Steps>,
+    /// Where each run's defaults come from.
+    #[serde(default)]
+    pub preset: Preset,
     /// Built-in worker tasks per run.
     #[serde(default = "one")]
     pub workers: usize,
@@ -107,6 +113,43 @@ pub struct ExperimentSpec {
     /// The Python worker, for environments that are not built in.
     #[serde(default)]
     pub python: PythonWorker,
+}
+
+/// Environment steps per run: one budget for every env, or budgets by env name (an env not
+/// named keeps its own).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(untagged)]
+pub enum Steps {
+    /// The same budget for every env.
+    All(u64),
+    /// A budget per env name.
+    PerEnv(BTreeMap<String, u64>),
+}
+
+impl Steps {
+    /// The budget of `env`, if this sets one.
+    pub fn for_env(&self, env: &str) -> Option<u64> {
+        match self {
+            Steps::All(n) => Some(*n),
+            Steps::PerEnv(by_env) => by_env.get(env).copied(),
+        }
+    }
+
+    fn check(&self, envs: &[String]) -> Result<(), ExperimentError> {
+        let budgets: Vec<(&str, u64)> = match self {
+            Steps::All(n) => vec![("every env", *n)],
+            Steps::PerEnv(by_env) => by_env.iter().map(|(e, n)| (e.as_str(), *n)).collect(),
+        };
+        for (env, n) in budgets {
+            if n == 0 {
+                return Err(invalid(format!("steps: {env} must be at least 1")));
+            }
+            if matches!(self, Steps::PerEnv(_)) && !envs.iter().any(|e| e == env) {
+                return Err(invalid(format!("steps: {env:?} is not one of envs")));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// One cell of the grid, ready to run.
@@ -186,8 +229,8 @@ impl ExperimentSpec {
         if self.workers == 0 || self.workers > 64 || self.envs_per_worker == 0 {
             return Err(invalid("workers must be 1..=64 and envs_per_worker >= 1"));
         }
-        if self.steps == Some(0) {
-            return Err(invalid("steps must be at least 1"));
+        if let Some(steps) = &self.steps {
+            steps.check(&self.envs)?;
         }
         let cells =
             self.envs.len() * self.algorithms.len() * self.variants().len() * self.seeds.len();
@@ -223,7 +266,10 @@ impl ExperimentSpec {
 
     /// The resolved config of a cell (see the module docs for the order).
     pub fn config_for(&self, cell: &Cell) -> Result<Config, ExperimentError> {
-        let mut cfg = base_config(&cell.env).with_toml(&toml_text(&self.config)?)?;
+        let algorithm =
+            Algorithm::from_name(&cell.algorithm).map_err(|e| invalid(e.to_string()))?;
+        let mut cfg =
+            base_config(&cell.env, algorithm, self.preset).with_toml(&toml_text(&self.config)?)?;
         if !cell.variant.is_empty() {
             let o = self
                 .overrides
@@ -233,7 +279,7 @@ impl ExperimentSpec {
                 .with_toml(&toml_text(o)?)
                 .map_err(|e| invalid(format!("overrides.{}: {e}", cell.variant)))?;
         }
-        if let Some(steps) = self.steps {
+        if let Some(steps) = self.steps.as_ref().and_then(|s| s.for_env(&cell.env)) {
             cfg.train.steps = steps;
         }
         cfg.seed = cell.seed;

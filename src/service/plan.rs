@@ -3,8 +3,7 @@
 //! anything is written.
 
 use serde::{Deserialize, Serialize};
-use uspc_core::config::{Algorithm, Config};
-use uspc_core::env::ENV_NAMES;
+use uspc_core::config::{Algorithm, Config, Preset};
 use uspc_core::ProblemSpec;
 
 use super::convert::env_spec_from_proto;
@@ -112,14 +111,10 @@ pub fn check_name(name: &str) -> ServiceResult<()> {
     Ok(())
 }
 
-/// The hyperparameter defaults for an environment name: a built-in task's small defaults,
-/// otherwise the paper's for that task id (Table 2's L, OmniSafe's per-task TD3Lag settings).
-pub fn base_config(env_name: &str) -> Config {
-    if ENV_NAMES.contains(&env_name) {
-        Config::for_env(env_name)
-    } else {
-        Config::paper_for(env_name)
-    }
+/// The hyperparameter defaults of a preset for an environment name and algorithm (see
+/// [`Preset`]: a built-in task's small defaults, otherwise the paper's for that task id).
+pub fn base_config(env_name: &str, algorithm: Algorithm, preset: Preset) -> Config {
+    Config::preset(preset, env_name, algorithm)
 }
 
 /// Validates a `CreateRun` request into a plan; `max_run_bytes` bounds
@@ -145,7 +140,8 @@ pub fn plan_run(req: &proto::CreateRunRequest, max_run_bytes: u64) -> ServiceRes
     if env.cost_limits.iter().any(|h| !h.is_finite() || *h < 0.0) {
         return Err(invalid("env.cost_limits must be finite and >= 0"));
     }
-    let mut config = base_config(&env.name)
+    let preset = Preset::from_name(&req.preset).map_err(|e| invalid(format!("preset: {e}")))?;
+    let mut config = base_config(&env.name, algorithm, preset)
         .with_toml(&req.config_toml)
         .map_err(|e| invalid(format!("config_toml: {e}")))?;
     if let Some(seed) = req.seed {
@@ -224,6 +220,7 @@ mod tests {
             config_toml: String::new(),
             seed: Some(4),
             get_if_exists: false,
+            preset: String::new(),
         }
     }
 

@@ -54,6 +54,8 @@ pub struct WorkerOptions {
     pub algorithm: String,
     /// Hyperparameter overrides (TOML), if the run must be created.
     pub config_toml: String,
+    /// The preset under those overrides (see `CreateRunRequest.preset`; empty for auto).
+    pub preset: String,
     /// Seed of the run if created; also seeds this worker's environments.
     pub seed: u64,
     /// Environments stepped together.
@@ -115,6 +117,7 @@ pub async fn run_worker(
                     config_toml: opts.config_toml.clone(),
                     seed: Some(opts.seed),
                     get_if_exists: true,
+                    preset: opts.preset.clone(),
                 })
                 .await?
                 .into_inner();

@@ -180,6 +180,7 @@ async fn train(server: &RunningServer, name: &str, algo: &str, seed: u64) -> i64
             env: "toy-1d".into(),
             algorithm: algo.into(),
             config_toml: RUN_CONFIG.into(),
+            preset: String::new(),
             seed,
             num_envs: 4,
             steps: None,
@@ -229,6 +230,7 @@ async fn browser_renders_runs_table_and_run_page_of_a_real_seeded_run() {
             env: "toy-1d".into(),
             algorithm: "td3".into(),
             config_toml: RUN_CONFIG.into(),
+            preset: String::new(),
             seed: 1,
             num_envs: 4,
             steps: Some(800),
@@ -331,6 +333,7 @@ async fn browser_shows_a_script_named_run_as_text() {
             config_toml: RUN_CONFIG.into(),
             seed: Some(1),
             get_if_exists: false,
+            preset: String::new(),
         })
         .await
         .unwrap()

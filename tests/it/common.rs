@@ -64,6 +64,7 @@ pub fn create_req(name: &str, algo: &str, config: &str) -> proto::CreateRunReque
         config_toml: config.into(),
         seed: Some(7),
         get_if_exists: false,
+        preset: String::new(),
     }
 }
 

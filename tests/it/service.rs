@@ -43,6 +43,7 @@ async fn a_worker_trains_a_run_and_everything_reaches_sqlite() {
             env: "toy-1d".into(),
             algorithm: "uspc-td3lag".into(),
             config_toml: String::new(),
+            preset: String::new(),
             seed: 7,
             num_envs: 4,
             steps: None,

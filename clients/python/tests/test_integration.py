@@ -224,6 +224,59 @@ def test_python_worker_paced_by_the_server_stops_at_exactly_steps(server, tmp_pa
                                   updates=live.updates)))
 
 
+def _max_policy_lag(server: Server, run: str) -> tuple[int, int]:
+    """The largest policy lag any metrics window of `run` saw, and how many windows had one."""
+    rows = server.sql(
+        "SELECT m.\"values\" FROM metrics m JOIN runs r ON r.id = m.run_id WHERE r.name = ?", run
+    )
+    lags = [json.loads(v[0]).get("policy_lag_max") for v in rows]
+    lags = [int(x) for x in lags if x is not None]
+    return (max(lags) if lags else 0), len(lags)
+
+
+def test_python_and_builtin_workers_run_the_same_experiment(server, tmp_path):
+    # toy-1d through the Python worker (Toy1dCost-v0, the same task in Gymnasium form) and
+    # through the built-in Rust worker, with one config, seed and budget, on one server. Each
+    # run ends with exactly `steps` transitions, and the policy lag of every arriving batch
+    # (learner updates since the model that chose its actions) stays within what pacing
+    # allows: utd x (train.max_ahead + the worker's unacknowledged transitions), here at most
+    # 32 + 48, whatever the transport buffers. Before pacing on acks the Python worker ran
+    # 20000 steps ahead.
+    steps, limit = 1500, 48
+    config = tmp_path / "toy.toml"
+    printed = subprocess.run(
+        [USPC_BIN, "train", "--env", "toy-1d", "--algo", "uspc-td3lag", "--steps", str(steps), "--print-config"],
+        check=True, capture_output=True, text=True,
+    ).stdout
+    config.write_text(printed)
+    common = ["--server", server.address, "--algo", "uspc-td3lag", "--config", str(config), "--seed", "0",
+              "--steps", str(steps), "--num-envs", "4"]
+    rc, out = finish(start_worker(*common, "--run", "py", "--env", "uspc_client.cost_envs:Toy1dCost-v0",
+                                  "--cost-limit", "0.1", "--batch-size", "16", "--max-unacked", str(limit),
+                                  "--eval-every", "0"), 400)
+    assert rc == 0, f"python worker exited {rc}\n{out}\n{server.log()}"
+    builtin = subprocess.run([USPC_BIN, "worker", *common, "--run", "rust", "--env", "toy-1d", "--no-eval"],
+                             capture_output=True, text=True, timeout=300)
+    assert builtin.returncode == 0, f"uspc worker exited {builtin.returncode}\n{builtin.stderr}\n{server.log()}"
+    client = UspcClient(server.address)
+    try:
+        runs = {name: client.get_run(name) for name in ("py", "rust")}
+    finally:
+        client.close()
+    import re
+
+    for name, run in runs.items():
+        assert run.env_steps == steps, f"{name}: {run.env_steps} steps\n{server.log()}"
+        assert re.search(r"(?m)^max_ahead = 32\b", run.config_toml), run.config_toml
+        wait_for(lambda n=name: _max_policy_lag(server, n)[1] > 0, 60, f"{name}: a metrics row with a lag",
+                 interval=0.5)
+        lag, windows = _max_policy_lag(server, name)
+        assert lag <= 32 + limit, f"{name}: policy lag {lag} over {windows} windows\n{server.log()}"
+        print("SAME-EXPERIMENT", name, json.dumps(dict(max_policy_lag=lag, windows=windows, updates=run.updates)))
+    py_cfg, rust_cfg = runs["py"].config_toml, runs["rust"].config_toml
+    assert py_cfg == rust_cfg, "both runs resolved the same config"
+
+
 def test_client_api_against_server(server):
     import gymnasium
 

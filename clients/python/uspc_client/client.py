@@ -525,15 +525,18 @@ class UspcClient:
         config_toml: str = "",
         seed: int | None = None,
         get_if_exists: bool = True,
+        preset: str = "",
     ) -> pb.Run:
         """Creates the run (or, with `get_if_exists`, attaches to the existing one) and binds
-        this client to it."""
+        this client to it. `preset` picks the defaults under `config_toml`: "" or "auto" (the
+        paper's for a task id), "paper" or "small" (the paper's with 64-wide networks)."""
         req = pb.CreateRunRequest(
             name=name,
             algorithm=algorithm,
             env=env_spec,
             config_toml=config_toml,
             get_if_exists=get_if_exists,
+            preset=preset,
         )
         if seed is not None:
             req.seed = int(seed)

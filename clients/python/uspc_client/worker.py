@@ -176,6 +176,7 @@ class Worker:
             config_toml=self._config_toml(),
             seed=self.args.seed,
             get_if_exists=True,
+            preset=self.args.preset,
         )
         env = run.env
         if env.obs_dim != spec.obs_dim or len(env.act_low) != len(spec.act_low) or env.num_costs != spec.num_costs:
@@ -548,6 +549,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(evaluation steps not counted; 0: until the run is done)")
     p.add_argument("--algo", default="uspc-td3lag", help="algorithm for a new run (default uspc-td3lag)")
     p.add_argument("--config", help="TOML file of hyperparameter overrides for a new run")
+    p.add_argument("--preset", default="auto", choices=["auto", "paper", "small"],
+                   help="defaults under --config for a new run: auto (the paper's for the task id), paper, or "
+                        "small (the paper's with 64-wide networks and 16 + 16 anchors)")
     p.add_argument("--seed", type=int, default=None, help="run seed, and environment i's first reset seed + i")
     p.add_argument("--token", default=env("USPC_TOKEN"), help="bearer token (env USPC_TOKEN)")
     p.add_argument("--cost-key", default="cost", help="info key of the cost for 5-tuple environments (default cost)")

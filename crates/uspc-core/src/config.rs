@@ -205,7 +205,14 @@ pub struct UspcConfig {
     pub threshold_q: Option<Vec<f64>>,
 }
 
-/// CVPO (FSRL's `CVPOAgent` defaults; `fsrl/agent/cvpo_agent.py`, `fsrl/policy/cvpo.py`).
+/// CVPO. The defaults are FSRL's `CVPOAgent` constructor defaults (`fsrl/agent/cvpo_agent.py`,
+/// `fsrl/policy/cvpo.py`); the values FSRL's own training script runs (`fsrl/config/cvpo_cfg.py`
+/// `TrainCfg` with `MujocoBaseCfg` for Safety-Gymnasium) differ in four places, and
+/// [`Config::paper_for`] takes those for the CVPO family: `estep_kl` 0.02, one M-step
+/// iteration, one reward critic (`double_critic=False`), 0.2 updates per step, and for
+/// Safety-Gymnasium n = 3 and gamma 0.995. The built-in tasks keep the constructor's values:
+/// with one M-step and 0.2 updates per step CVPO learns 25x fewer actor steps per
+/// environment step, too few for a budget of minutes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CvpoConfig {
@@ -233,6 +240,9 @@ pub struct CvpoConfig {
     pub critic_lr: f64,
     /// Hidden sizes of actor and critics ([128, 128]).
     pub hidden: Vec<usize>,
+    /// Reward critics: 2 (twins, the target and the E-step take their minimum, as FSRL's
+    /// `CVPOAgent` default `double_critic=True`) or 1 (FSRL's training config).
+    pub reward_critics: usize,
 }
 
 impl Default for CvpoConfig {
@@ -250,7 +260,59 @@ impl Default for CvpoConfig {
             actor_lr: 5e-4,
             critic_lr: 1e-3,
             hidden: vec![128, 128],
+            reward_critics: 2,
         }
+    }
+}
+
+/// Where a run's defaults come from, before any override.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Preset {
+    /// A built-in task's small defaults ([`Config::for_env`]); the paper's for any other id.
+    #[default]
+    Auto,
+    /// The paper's settings for the task id and algorithm ([`Config::paper_for`]), built-in
+    /// tasks included: networks of 256, 32 + 32 anchors, OmniSafe's or FSRL's other values.
+    Paper,
+    /// The built-in tasks' sizes ([64, 64] networks, 16 + 16 anchors, batch 128): a built-in
+    /// task's defaults, or the paper's for any other id with those sizes, for machines where
+    /// the paper's networks do not fit the time.
+    Small,
+}
+
+impl Preset {
+    /// Every preset, by name.
+    pub const ALL: [(&'static str, Preset); 3] = [
+        ("auto", Preset::Auto),
+        ("paper", Preset::Paper),
+        ("small", Preset::Small),
+    ];
+
+    /// Looks a preset up by name; the empty name is [`Preset::Auto`].
+    pub fn from_name(name: &str) -> Result<Self> {
+        if name.is_empty() {
+            return Ok(Self::Auto);
+        }
+        Self::ALL
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, p)| *p)
+            .ok_or_else(|| {
+                let names: Vec<&str> = Self::ALL.iter().map(|(n, _)| *n).collect();
+                Error::Config(format!(
+                    "unknown preset {name:?} (one of {})",
+                    names.join(", ")
+                ))
+            })
+    }
+
+    /// The name.
+    pub fn name(self) -> &'static str {
+        Self::ALL
+            .iter()
+            .find(|(_, p)| *p == self)
+            .map_or("auto", |(n, _)| *n)
     }
 }
 
@@ -362,15 +424,29 @@ impl Config {
         }
     }
 
-    /// The paper's configuration for a Safety-Gymnasium task id (`SafetyPointGoal1-v0`, ...):
-    /// [`Config::paper`], then Table 2's L = 10 for the velocity tasks (L = 2 elsewhere), then
-    /// OmniSafe's per-task TD3Lag settings for the Circle and Goal tasks (actor lr 5e-6, critic
-    /// lr 1e-3, lambda init 0, lambda lr 5e-7; the paper takes TD3Lag's values from OmniSafe).
-    /// Any other id gets [`Config::paper`] unchanged.
-    pub fn paper_for(env_id: &str) -> Self {
+    /// The paper's configuration for a task id and algorithm: [`Config::paper`], then Table 2's
+    /// L = 10 for the velocity tasks (L = 2 elsewhere), then the framework the paper took the
+    /// algorithm's other settings from (its Appendix C):
+    /// - TD3 family, OmniSafe: the per-task TD3Lag settings for the Circle and Goal tasks (actor
+    ///   lr 5e-6, critic lr 1e-3, lambda init 0, lambda lr 5e-7);
+    /// - CVPO family, FSRL's training config (see [`CvpoConfig`]): E-step KL 0.02, one M-step
+    ///   iteration, one reward critic, 0.2 updates per step; for `Safety*` ids its
+    ///   `MujocoBaseCfg`, gamma 0.995 and n = 3.
+    pub fn paper_for(env_id: &str, algo: Algorithm) -> Self {
         let mut c = Self::paper();
         if env_id.contains("Velocity") {
             c.uspc.lipschitz = 10.0;
+        }
+        if algo.is_cvpo() {
+            c.cvpo.estep_kl = 0.02;
+            c.cvpo.mstep_iterations = 1;
+            c.cvpo.reward_critics = 1;
+            c.train.utd_ratio = 0.2;
+            if env_id.starts_with("Safety") {
+                c.td3.gamma = 0.995;
+                c.cvpo.n_step = 3;
+            }
+            return c;
         }
         let omnisafe_override = ["PointCircle1", "CarCircle1", "PointGoal1", "CarGoal1"]
             .iter()
@@ -382,6 +458,30 @@ impl Config {
             c.lagrange.lr = 5e-7;
         }
         c
+    }
+
+    /// The defaults of a preset for a task and algorithm: see [`Preset`].
+    pub fn preset(preset: Preset, env: &str, algo: Algorithm) -> Self {
+        let builtin = crate::env::ENV_NAMES.contains(&env);
+        match (preset, builtin) {
+            (Preset::Auto | Preset::Small, true) => Self::for_env(env),
+            (Preset::Auto, false) | (Preset::Paper, _) => Self::paper_for(env, algo),
+            (Preset::Small, false) => {
+                let mut c = Self::paper_for(env, algo);
+                c.shrink_networks();
+                c
+            }
+        }
+    }
+
+    /// The built-in tasks' sizes: [64, 64] networks, 16 + 16 anchors, batch 128.
+    fn shrink_networks(&mut self) {
+        self.td3.hidden = vec![64, 64];
+        self.cvpo.hidden = vec![64, 64];
+        self.uspc.ssn_hidden = vec![64, 64];
+        self.uspc.k_loc = 16;
+        self.uspc.k_glob = 16;
+        self.train.batch_size = 128;
     }
 
     /// Defaults for a built-in environment, scaled down from [`Config::paper`] so the task
@@ -404,12 +504,7 @@ impl Config {
     ///   and 12.8 with 1e-3; `tests/core/point_goal.rs`).
     pub fn for_env(env: &str) -> Self {
         let mut c = Self::paper();
-        c.td3.hidden = vec![64, 64];
-        c.cvpo.hidden = vec![64, 64];
-        c.uspc.ssn_hidden = vec![64, 64];
-        c.uspc.k_loc = 16;
-        c.uspc.k_glob = 16;
-        c.train.batch_size = 128;
+        c.shrink_networks();
         c.td3.critic_lr = 1e-3;
         c.lagrange.init = 0.0;
         c.lagrange.lr = 0.01;
@@ -644,6 +739,9 @@ fn check_cvpo(cv: &CvpoConfig) -> Result<()> {
     if cv.n_step == 0 || cv.n_step > 64 {
         return bad("cvpo.n_step", "must be in 1..=64");
     }
+    if !(1..=2).contains(&cv.reward_critics) {
+        return bad("cvpo.reward_critics", "must be 1 or 2");
+    }
     if cv.mstep_iterations == 0 || cv.mstep_iterations > 1000 {
         return bad("cvpo.mstep_iterations", "must be in 1..=1000");
     }
@@ -747,17 +845,97 @@ mod tests {
             ("Pendulum-v1", 2.0, 3e-4),
         ];
         for (id, l, actor_lr) in cases {
-            let c = Config::paper_for(id);
+            let c = Config::paper_for(id, Algorithm::UspcTd3Lag);
             assert_eq!(c.uspc.lipschitz, l, "{id}: L");
             assert_eq!(c.td3.actor_lr, actor_lr, "{id}: actor lr");
             assert!(c.validate().is_ok(), "{id}");
         }
-        let g = Config::paper_for("SafetyPointGoal1-v0");
+        let g = Config::paper_for("SafetyPointGoal1-v0", Algorithm::Td3Lag);
         assert_eq!(
             (g.lagrange.init, g.lagrange.lr, g.td3.critic_lr),
             (0.0, 5e-7, 1e-3)
         );
-        assert_eq!(g.cvpo, Config::paper().cvpo, "CVPO keeps FSRL's settings");
+        assert_eq!(
+            g.cvpo,
+            Config::paper().cvpo,
+            "TD3Lag leaves CVPO's settings alone"
+        );
+    }
+
+    #[test]
+    fn the_paper_cvpo_is_fsrls_training_config() {
+        for (id, gamma, n_step) in [
+            ("SafetyPointCircle1-v0", 0.995, 3),
+            ("SafetyHalfCheetahVelocity-v1", 0.995, 3),
+            ("Pendulum-v1", 0.99, 2),
+        ] {
+            for algo in [Algorithm::Cvpo, Algorithm::UspcCvpo] {
+                let c = Config::paper_for(id, algo);
+                let got = (
+                    c.cvpo.estep_kl,
+                    c.cvpo.mstep_iterations,
+                    c.cvpo.reward_critics,
+                    c.train.utd_ratio,
+                    c.td3.gamma,
+                    c.cvpo.n_step,
+                );
+                assert_eq!(got, (0.02, 1, 1, 0.2, gamma, n_step), "{id} {algo:?}");
+                assert_eq!(
+                    c.td3.actor_lr, 3e-4,
+                    "{id}: OmniSafe's TD3 rates are not CVPO's"
+                );
+                c.validate().unwrap();
+            }
+        }
+    }
+
+    #[test]
+    fn presets_choose_by_task_and_family() {
+        let cases = [
+            (
+                "auto, built-in",
+                Preset::Auto,
+                "velocity",
+                Config::for_env("velocity"),
+            ),
+            (
+                "small, built-in",
+                Preset::Small,
+                "velocity",
+                Config::for_env("velocity"),
+            ),
+            (
+                "paper, built-in",
+                Preset::Paper,
+                "velocity",
+                Config::paper_for("velocity", Algorithm::UspcCvpo),
+            ),
+            (
+                "auto, task id",
+                Preset::Auto,
+                "SafetyPointCircle1-v0",
+                Config::paper_for("SafetyPointCircle1-v0", Algorithm::UspcCvpo),
+            ),
+        ];
+        for (name, preset, env, want) in cases {
+            assert_eq!(
+                Config::preset(preset, env, Algorithm::UspcCvpo),
+                want,
+                "{name}"
+            );
+        }
+        let small = Config::preset(Preset::Small, "SafetyPointCircle1-v0", Algorithm::UspcCvpo);
+        assert_eq!(
+            (small.cvpo.hidden.clone(), small.uspc.k_loc),
+            (vec![64, 64], 16)
+        );
+        assert_eq!(small.cvpo.estep_kl, 0.02, "small changes sizes only");
+        for (name, p) in Preset::ALL {
+            assert_eq!(Preset::from_name(name).unwrap(), p);
+            assert_eq!(p.name(), name);
+        }
+        assert_eq!(Preset::from_name("").unwrap(), Preset::Auto);
+        assert!(Preset::from_name("huge").is_err());
     }
 
     use super::*;

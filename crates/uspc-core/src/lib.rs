@@ -47,6 +47,7 @@ pub mod agent;
 pub mod algo;
 pub mod checkpoint;
 pub mod config;
+pub mod diagnose;
 pub mod env;
 pub mod error;
 pub mod lagrange;

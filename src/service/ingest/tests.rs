@@ -25,6 +25,7 @@ fn live_run() -> LiveRun {
         config_toml: "[train]\nbuffer_capacity = 64\n[td3]\nhidden = [8]".into(),
         seed: Some(1),
         get_if_exists: false,
+        preset: String::new(),
     };
     let plan: RunPlan = plan_run(&req, u64::MAX).unwrap();
     let agent = Agent::new(plan.algorithm, plan.config.clone(), plan.spec.clone()).unwrap();

@@ -71,8 +71,9 @@ impl LearnerBase {
     }
 }
 
-/// The twin reward critics both families train: `Q_1, Q_2` on `[obs, act]`, their target
-/// copies and their Adam.
+/// The reward critics both families train: twins `Q_1, Q_2` on `[obs, act]` (TD3 always, CVPO
+/// by default) or one (`cvpo.reward_critics = 1`), their target copies and their Adam. Every
+/// use takes the minimum over members, which for one member is that member.
 #[derive(Debug)]
 pub struct RewardCritics {
     pub(crate) net: EnsembleMlp,
@@ -81,15 +82,16 @@ pub struct RewardCritics {
 }
 
 impl RewardCritics {
-    /// Fresh twins of `[input, hidden.., 1]` drawn from `rng`, targets equal to them.
+    /// `count` fresh critics of `[input, hidden.., 1]` drawn from `rng`, targets equal to them.
     pub(crate) fn new(
+        count: usize,
         input: usize,
         hidden: &[usize],
         opt: AdamConfig,
         rng: &mut CoreRng,
         device: &Device,
     ) -> Result<Self> {
-        let net = EnsembleMlp::new(2, &layer_sizes(input, hidden, 1), rng, device)?;
+        let net = EnsembleMlp::new(count, &layer_sizes(input, hidden, 1), rng, device)?;
         let target = net.duplicate()?;
         let opt = Adam::new(net.vars(), opt)?;
         Ok(Self { net, target, opt })

@@ -67,7 +67,8 @@ impl Td3Learner {
         let actor = Mlp::new(&layer_sizes(od, &t.hidden, ad), &mut wrng, &device)?;
         let actor_target = actor.duplicate()?;
         let actor_opt = Adam::new(actor.vars(), opt(t.actor_lr))?;
-        let reward = RewardCritics::new(od + ad, &t.hidden, opt(t.critic_lr), &mut wrng, &device)?;
+        let reward =
+            RewardCritics::new(2, od + ad, &t.hidden, opt(t.critic_lr), &mut wrng, &device)?;
         let half_range: Vec<f32> = spec
             .act_low
             .iter()

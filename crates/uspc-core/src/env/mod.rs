@@ -77,6 +77,9 @@ pub trait Env: Send {
     /// [`Error::Input`] for a wrong action length, a non-finite entry, or a step outside a running
     /// episode (before the first `reset` or after the episode ended).
     fn step(&mut self, action: &[f32]) -> Result<Step>;
+    /// A copy in the same state (RNG included) whose episode clock restarts at 0, so a rollout
+    /// from here can run past this episode's time limit (Monte Carlo cost-to-go, `diagnose`).
+    fn fork(&self) -> Box<dyn Env>;
 }
 
 /// Names accepted by [`make`], in a stable order for help texts and error messages.

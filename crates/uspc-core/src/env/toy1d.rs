@@ -89,6 +89,10 @@ impl Env for Toy1d {
             truncated: false,
         })
     }
+
+    fn fork(&self) -> Box<dyn Env> {
+        Box::new(self.clone())
+    }
 }
 
 #[cfg(test)]

@@ -92,6 +92,12 @@ impl Env for Velocity {
         self.obs()
     }
 
+    fn fork(&self) -> Box<dyn Env> {
+        let mut copy = self.clone();
+        copy.t = 0;
+        Box::new(copy)
+    }
+
     fn step(&mut self, action: &[f32]) -> Result<Step> {
         if !self.running {
             return Err(not_running(&self.spec));

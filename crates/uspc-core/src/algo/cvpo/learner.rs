@@ -81,7 +81,14 @@ impl CvpoLearner {
         )?;
         let actor_old = actor.duplicate()?;
         let actor_opt = Adam::new(actor.vars(), opt(c.actor_lr))?;
-        let reward = RewardCritics::new(od + ad, &c.hidden, opt(c.critic_lr), &mut wrng, &device)?;
+        let reward = RewardCritics::new(
+            c.reward_critics,
+            od + ad,
+            &c.hidden,
+            opt(c.critic_lr),
+            &mut wrng,
+            &device,
+        )?;
         // Local anchors come from the policy's own std, so no fixed sigma.
         let heads = build_heads(
             algo.surrogate(),
@@ -315,6 +322,7 @@ impl Learner for CvpoLearner {
 }
 
 /// `min(Q_1, Q_2)` of the reward twins at `k` actions per state, on the host path.
+/// `min_j Q_j(s, a)` over the reward critics (one or twins) for `k` actions per state.
 fn min_twin_host(
     reward: &EnsembleMlp,
     obs: &[f32],
@@ -377,5 +385,22 @@ mod tests {
         assert!(b.discount.iter().all(|d| (0.0..=1.0).contains(d)));
         l.update(&b).unwrap();
         assert_eq!(l.updates(), 1);
+    }
+
+    #[test]
+    fn one_reward_critic_as_fsrls_training_config_updates_and_round_trips() {
+        let mut cfg = tiny_config(4);
+        cfg.cvpo.reward_critics = 1;
+        let mut l = CvpoLearner::new(Algorithm::UspcCvpo, cfg, tiny_spec()).unwrap();
+        assert_eq!(l.reward.net.members(), 1);
+        let mut buf = filled_buffer(&l.base.spec, 64);
+        let mut b = Batch::new(buf.dims(), 16);
+        l.sample(&mut buf, &mut b).unwrap();
+        let stats = l.update(&b).unwrap();
+        assert!(stats.reward_loss.is_finite(), "{stats:?}");
+        let bytes = l.to_checkpoint().unwrap();
+        let back = crate::agent::Agent::from_checkpoint(&bytes).unwrap();
+        assert_eq!(back.config().cvpo.reward_critics, 1);
+        assert_eq!(back.to_checkpoint().unwrap().len(), bytes.len());
     }
 }

@@ -56,20 +56,22 @@ class EnvSpec(_message.Message):
     def __init__(self, name: _Optional[str] = ..., obs_dim: _Optional[int] = ..., act_low: _Optional[_Iterable[float]] = ..., act_high: _Optional[_Iterable[float]] = ..., num_costs: _Optional[int] = ..., cost_limits: _Optional[_Iterable[float]] = ..., episode_len: _Optional[int] = ...) -> None: ...
 
 class CreateRunRequest(_message.Message):
-    __slots__ = ("name", "algorithm", "env", "config_toml", "seed", "get_if_exists")
+    __slots__ = ("name", "algorithm", "env", "config_toml", "seed", "get_if_exists", "preset")
     NAME_FIELD_NUMBER: _ClassVar[int]
     ALGORITHM_FIELD_NUMBER: _ClassVar[int]
     ENV_FIELD_NUMBER: _ClassVar[int]
     CONFIG_TOML_FIELD_NUMBER: _ClassVar[int]
     SEED_FIELD_NUMBER: _ClassVar[int]
     GET_IF_EXISTS_FIELD_NUMBER: _ClassVar[int]
+    PRESET_FIELD_NUMBER: _ClassVar[int]
     name: str
     algorithm: str
     env: EnvSpec
     config_toml: str
     seed: int
     get_if_exists: bool
-    def __init__(self, name: _Optional[str] = ..., algorithm: _Optional[str] = ..., env: _Optional[_Union[EnvSpec, _Mapping]] = ..., config_toml: _Optional[str] = ..., seed: _Optional[int] = ..., get_if_exists: _Optional[bool] = ...) -> None: ...
+    preset: str
+    def __init__(self, name: _Optional[str] = ..., algorithm: _Optional[str] = ..., env: _Optional[_Union[EnvSpec, _Mapping]] = ..., config_toml: _Optional[str] = ..., seed: _Optional[int] = ..., get_if_exists: _Optional[bool] = ..., preset: _Optional[str] = ...) -> None: ...
 
 class Run(_message.Message):
     __slots__ = ("id", "name", "algorithm", "env", "config_toml", "seed", "status", "loaded", "env_steps", "updates", "episodes", "eval_episodes", "violation_rate", "eval_violation_rate", "mean_reward_last10", "mean_cost_last10", "lambdas", "replay_size", "created_ms", "last_checkpoint_ms", "error")
