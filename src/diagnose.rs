@@ -33,8 +33,8 @@ pub enum DiagnoseError {
     Core {
         /// The run.
         run: String,
-        /// Why.
-        err: uspc_core::Error,
+        /// Why (boxed: the core's error is large and this is the rare path).
+        err: Box<uspc_core::Error>,
     },
     /// Writing the output.
     #[error("writing {path}: {err}")]
@@ -149,7 +149,7 @@ pub fn measure(loaded: &Loaded, opts: &DiagnoseOptions) -> Result<Vec<DiagnoseRo
     for run in &loaded.runs {
         let core = |err| DiagnoseError::Core {
             run: run.run_name.clone(),
-            err,
+            err: Box::new(err),
         };
         let agent = Agent::from_checkpoint(&run.checkpoint).map_err(core)?;
         let mut env = env::make(&run.cell.env, run.cell.seed + PROBE_SEED_OFFSET).map_err(core)?;
@@ -253,7 +253,8 @@ mod tests {
 
     #[test]
     fn lambda_summary_reads_the_history() {
-        let cases: [(&str, &[f64], Option<(f64, f64, f64)>); 3] = [
+        type Case<'a> = (&'a str, &'a [f64], Option<(f64, f64, f64)>);
+        let cases: [Case; 3] = [
             ("no metrics", &[], None),
             ("never positive", &[0.0, 0.0], Some((0.0, 0.0, 0.0))),
             (
