@@ -3,12 +3,12 @@
 //! run has finished is skipped; one whose run was interrupted continues from its checkpoint
 //! (the server resumed it at start-up).
 
-use std::collections::HashMap;
+use std::collections::{HashMap, VecDeque};
 use std::path::PathBuf;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use tokio::sync::{watch, Semaphore};
+use tokio::sync::{mpsc, watch};
 use tokio::task::JoinSet;
 
 use super::python::run_python;
@@ -190,33 +190,45 @@ pub async fn run(
         store: store.clone(),
         experiment_id,
     });
-    let slots = Arc::new(Semaphore::new(opts.parallel.max(1)));
+    // Cells start in grid order: `parallel` tasks each take the next waiting cell from one
+    // queue (tasks racing for a semaphore would start them in whatever order they are polled).
+    let waiting: VecDeque<usize> = (0..outcomes.len())
+        .filter(|&i| outcomes[i].is_none())
+        .collect();
+    let queue = Arc::new(Mutex::new(waiting));
+    let (done_tx, mut done_rx) = mpsc::unbounded_channel();
     let mut tasks = JoinSet::new();
-    for (i, o) in outcomes.iter().enumerate() {
-        if o.is_some() {
-            continue;
-        }
-        let (ctx, slots, cancel) = (ctx.clone(), slots.clone(), cancel.clone());
+    for _ in 0..opts.parallel.max(1) {
+        let (ctx, queue, cancel, done) =
+            (ctx.clone(), queue.clone(), cancel.clone(), done_tx.clone());
         tasks.spawn(async move {
-            let Ok(_slot) = slots.acquire_owned().await else {
-                return (i, CellOutcome::Interrupted);
-            };
-            if *cancel.borrow() {
-                return (i, CellOutcome::Interrupted);
+            loop {
+                let next = queue.lock().ok().and_then(|mut q| q.pop_front());
+                let Some(i) = next else { break };
+                let outcome = if *cancel.borrow() {
+                    (i, CellOutcome::Interrupted)
+                } else {
+                    run_cell(ctx.clone(), i, cancel.clone()).await
+                };
+                if done.send(outcome).is_err() {
+                    break;
+                }
             }
-            run_cell(ctx, i, cancel).await
         });
     }
+    drop(done_tx);
     let mut tick = tokio::time::interval(Duration::from_millis(500));
     loop {
         tokio::select! {
-            done = tasks.join_next() => match done {
-                Some(Ok((i, o))) => outcomes[i] = Some(o),
-                Some(Err(e)) => return Err(ExperimentError::Task(e.to_string())),
+            done = done_rx.recv() => match done {
+                Some((i, o)) => outcomes[i] = Some(o),
                 None => break,
             },
             _ = tick.tick() => on_progress(&progress(&ctx, &outcomes).await?),
         }
+    }
+    while let Some(joined) = tasks.join_next().await {
+        joined.map_err(|e| ExperimentError::Task(e.to_string()))?;
     }
     on_progress(&progress(&ctx, &outcomes).await?);
     let cells = ctx
