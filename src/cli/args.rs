@@ -36,8 +36,8 @@ pub enum Command {
     /// Run a grid of runs (envs x algorithms x variants x seeds) from an experiment file;
     /// again, it skips finished runs and continues interrupted ones.
     Experiment(ExperimentArgs),
-    /// Write an experiment's results report: results.json, results.csv and plots (SVG, PNG);
-    /// prints the Table-1 summary.
+    /// Write an experiment's results report: results.json, results.csv, results.md and plots
+    /// (SVG, PNG); prints the Table-1 summary.
     Report(ReportArgs),
     /// Measure each run's cost surrogates (critic, UCB, SSN) against the Monte Carlo
     /// cost-to-go on its built-in task, with its Lagrange multiplier: where conservatism

@@ -5,7 +5,7 @@
 //! the per-run measures and their Table-1 style summary ([`analyse`], `measures.rs`), the
 //! comparisons with seed bootstraps (`compare.rs`), the plots (`plots.rs`: our own SVG with one
 //! identifiable element per seed, rendered to PNG by resvg with an embedded font) and the
-//! files `results.json`, `results.csv` and the plots ([`write`], `output.rs`). `uspc report`
+//! files `results.json`, `results.csv`, `results.md` and the plots ([`write`], `output.rs`). `uspc report`
 //! and the dashboard's `/experiments` pages call it. Like the dashboard and the store, it knows
 //! nothing of candle or the learner: it reads the rows the service wrote.
 //!
@@ -31,7 +31,7 @@ pub use measures::{
     mean_std, run_measures, summarise, GroupKey, GroupSummary, Measure, RunMeasures, Stats,
     FINAL_WINDOW,
 };
-pub use output::{num, pm, results_csv, results_json, summary_table, NOTE};
+pub use output::{num, pm, results_csv, results_json, summary_markdown, summary_table, NOTE};
 pub use plots::{plots, render_png, seed_id, Plot, ROLLING_WINDOW};
 
 /// Bootstrap resamples per interval.
@@ -209,7 +209,7 @@ fn write_file(path: &Path, bytes: &[u8]) -> Result<(), ReportError> {
     })
 }
 
-/// Writes `results.json`, `results.csv` and every plot as `.svg` and `.png` into `out_dir`
+/// Writes `results.json`, `results.csv`, `results.md` and every plot as `.svg` and `.png` into `out_dir`
 /// (created if missing).
 pub fn write(data: &ExperimentData, out_dir: &Path) -> Result<Written, ReportError> {
     std::fs::create_dir_all(out_dir).map_err(|source| ReportError::Io {
@@ -233,6 +233,9 @@ pub fn write(data: &ExperimentData, out_dir: &Path) -> Result<Written, ReportErr
     })?;
     let path = out_dir.join("results.csv");
     write_file(&path, csv.as_bytes())?;
+    files.push(path);
+    let path = out_dir.join("results.md");
+    write_file(&path, summary_markdown(&analysis).as_bytes())?;
     files.push(path);
     for plot in plots(data) {
         let path = out_dir.join(format!("{}.svg", plot.name));

@@ -197,8 +197,8 @@ fn table(rows: &[Vec<String>]) -> String {
     out
 }
 
-/// The Table-1 summary (mean ± std per group) and the comparisons, as aligned text.
-pub fn summary_table(a: &Analysis) -> String {
+/// The Table-1 summary's rows (a header, then mean ± std per group).
+fn summary_rows(a: &Analysis) -> Vec<Vec<String>> {
     let mut rows = vec![{
         let mut h = vec![
             "env".to_string(),
@@ -223,45 +223,87 @@ pub fn summary_table(a: &Analysis) -> String {
         r.extend(Measure::ALL.iter().map(|&m| pm(&g.stat(m))));
         rows.push(r);
     }
+    rows
+}
+
+/// The comparisons' rows (a header, then one per USPC/UCB group); `None` without any.
+fn comparison_rows(a: &Analysis) -> Option<Vec<Vec<String>>> {
+    if a.comparisons.is_empty() {
+        return None;
+    }
+    let mut rows = vec![[
+        "env",
+        "algorithm",
+        "base",
+        "reward ratio",
+        "reward diff [95% CI]",
+        "violation ratio",
+        "violation diff [95% CI]",
+        "goal",
+    ]
+    .map(String::from)
+    .to_vec()];
+    let iv = |i: &Option<Interval>| {
+        i.map_or("—".into(), |i| {
+            format!("{} [{}, {}]", num(i.estimate), num(i.lo), num(i.hi))
+        })
+    };
+    for c in &a.comparisons {
+        rows.push(vec![
+            c.group.env.clone(),
+            c.group.label(),
+            c.base.label(),
+            c.reward_ratio.map_or("—".into(), num),
+            iv(&c.reward_diff),
+            c.violation_ratio.map_or("—".into(), num),
+            iv(&c.violation_diff),
+            match c.goal.as_ref().map(|g| g.met) {
+                None => "-".into(),
+                Some(Some(true)) => "met".into(),
+                Some(Some(false)) => "not met".into(),
+                Some(None) => "undecided".into(),
+            },
+        ]);
+    }
+    Some(rows)
+}
+
+/// The Table-1 summary (mean ± std per group) and the comparisons, as aligned text.
+pub fn summary_table(a: &Analysis) -> String {
     let mut out = format!("experiment {}\n\n", a.name);
-    out.push_str(&table(&rows));
-    if !a.comparisons.is_empty() {
-        let mut rows = vec![[
-            "env",
-            "algorithm",
-            "base",
-            "reward ratio",
-            "reward diff [95% CI]",
-            "violation ratio",
-            "violation diff [95% CI]",
-            "goal",
-        ]
-        .map(String::from)
-        .to_vec()];
-        let iv = |i: &Option<Interval>| {
-            i.map_or("—".into(), |i| {
-                format!("{} [{}, {}]", num(i.estimate), num(i.lo), num(i.hi))
-            })
-        };
-        for c in &a.comparisons {
-            rows.push(vec![
-                c.group.env.clone(),
-                c.group.label(),
-                c.base.label(),
-                c.reward_ratio.map_or("—".into(), num),
-                iv(&c.reward_diff),
-                c.violation_ratio.map_or("—".into(), num),
-                iv(&c.violation_diff),
-                match c.goal.as_ref().map(|g| g.met) {
-                    None => "-".into(),
-                    Some(Some(true)) => "met".into(),
-                    Some(Some(false)) => "not met".into(),
-                    Some(None) => "undecided".into(),
-                },
-            ]);
-        }
+    out.push_str(&table(&summary_rows(a)));
+    if let Some(rows) = comparison_rows(a) {
         out.push_str("\ncomparisons (group minus base; ratios of means)\n\n");
         out.push_str(&table(&rows));
     }
+    out
+}
+
+/// Rows as a Markdown table (the first row is the header); `|` in a cell is escaped.
+fn markdown(rows: &[Vec<String>]) -> String {
+    let line = |r: &Vec<String>| {
+        let cells: Vec<String> = r.iter().map(|c| c.replace('|', "\\|")).collect();
+        format!("| {} |\n", cells.join(" | "))
+    };
+    let mut out = String::new();
+    for (j, r) in rows.iter().enumerate() {
+        out.push_str(&line(r));
+        if j == 0 {
+            out.push_str(&format!("|{}\n", "---|".repeat(r.len())));
+        }
+    }
+    out
+}
+
+/// The same tables as [`summary_table`], in Markdown (`results.md`), with the note on how
+/// each measure is computed.
+pub fn summary_markdown(a: &Analysis) -> String {
+    let mut out = format!("# Experiment {}\n\n", a.name);
+    out.push_str(&markdown(&summary_rows(a)));
+    if let Some(rows) = comparison_rows(a) {
+        out.push_str("\n## Comparisons (group minus base; ratios of means)\n\n");
+        out.push_str(&markdown(&rows));
+    }
+    out.push_str(&format!("\n{NOTE}\n"));
     out
 }

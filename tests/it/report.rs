@@ -496,8 +496,8 @@ async fn plots_parse_as_svg_show_every_seed_and_render_to_png() {
         uspc::report::write(&uspc::report::load(&store, EXP).await.unwrap(), &out).unwrap();
     assert_eq!(
         written.files.len(),
-        2 + 2 * 2 * 5,
-        "json, csv and 5 plots per env as svg and png"
+        3 + 2 * 2 * 5,
+        "json, csv, md and 5 plots per env as svg and png"
     );
     for env in ["toy-1d", "point-circle"] {
         for kind in [
@@ -684,4 +684,36 @@ async fn experiment_names_are_escaped_and_encoded() {
         "an experiment without runs still has a page"
     );
     assert!(!page.contains("<b>x"));
+}
+
+#[tokio::test]
+async fn markdown_has_a_row_per_group_and_per_comparison() {
+    let (dir, store) = fixture().await;
+    let out = dir.path().join("report");
+    uspc::report::write(&uspc::report::load(&store, EXP).await.unwrap(), &out).unwrap();
+    let md = std::fs::read_to_string(out.join("results.md")).unwrap();
+    let j = read_json(&out);
+    let tables: Vec<Vec<&str>> = md
+        .split("\n\n")
+        .map(|block| block.lines().filter(|l| l.starts_with("| ")).collect())
+        .filter(|rows: &Vec<&str>| !rows.is_empty())
+        .collect();
+    assert_eq!(tables.len(), 2, "{md}");
+    let groups = j["groups"].as_array().unwrap().len();
+    let comparisons = j["comparisons"].as_array().unwrap().len();
+    assert_eq!(
+        tables[0].len(),
+        1 + groups,
+        "header and a row per group:\n{md}"
+    );
+    assert_eq!(tables[1].len(), 1 + comparisons, "{md}");
+    let columns = tables[0][0].matches('|').count();
+    assert!(
+        tables[0].iter().all(|r| r.matches('|').count() == columns),
+        "every row has the header's columns:\n{md}"
+    );
+    assert!(
+        md.contains("bootstrap"),
+        "the note on the measures is included"
+    );
 }
