@@ -238,11 +238,11 @@ def test_python_and_builtin_workers_run_the_same_experiment(server, tmp_path):
     # toy-1d through the Python worker (Toy1dCost-v0, the same task in Gymnasium form) and
     # through the built-in Rust worker, with one config, seed and budget, on one server. Each
     # run ends with exactly `steps` transitions, and the policy lag of every arriving batch
-    # (learner updates since the model that chose its actions) stays within what pacing
-    # allows: utd x (train.max_ahead + the worker's unacknowledged transitions), here at most
-    # 32 + 48, whatever the transport buffers. Before pacing on acks the Python worker ran
-    # 20000 steps ahead.
-    steps, limit = 1500, 48
+    # (learner updates since the model that chose its first action) stays within what pacing
+    # allows: utd x (train.max_ahead + the worker's unacknowledged transitions + the batch being
+    # filled), here 32 + 48 + 16, whatever the transport buffers. Before pacing on acks the
+    # Python worker ran 20000 steps ahead.
+    steps, limit, batch = 1500, 48, 16
     config = tmp_path / "toy.toml"
     printed = subprocess.run(
         [USPC_BIN, "train", "--env", "toy-1d", "--algo", "uspc-td3lag", "--steps", str(steps), "--print-config"],
@@ -252,7 +252,7 @@ def test_python_and_builtin_workers_run_the_same_experiment(server, tmp_path):
     common = ["--server", server.address, "--algo", "uspc-td3lag", "--config", str(config), "--seed", "0",
               "--steps", str(steps), "--num-envs", "4"]
     rc, out = finish(start_worker(*common, "--run", "py", "--env", "uspc_client.cost_envs:Toy1dCost-v0",
-                                  "--cost-limit", "0.1", "--batch-size", "16", "--max-unacked", str(limit),
+                                  "--cost-limit", "0.1", "--batch-size", str(batch), "--max-unacked", str(limit),
                                   "--eval-every", "0"), 400)
     assert rc == 0, f"python worker exited {rc}\n{out}\n{server.log()}"
     builtin = subprocess.run([USPC_BIN, "worker", *common, "--run", "rust", "--env", "toy-1d", "--no-eval"],
@@ -271,7 +271,7 @@ def test_python_and_builtin_workers_run_the_same_experiment(server, tmp_path):
         wait_for(lambda n=name: _max_policy_lag(server, n)[1] > 0, 60, f"{name}: a metrics row with a lag",
                  interval=0.5)
         lag, windows = _max_policy_lag(server, name)
-        assert lag <= 32 + limit, f"{name}: policy lag {lag} over {windows} windows\n{server.log()}"
+        assert lag <= 32 + limit + batch, f"{name}: policy lag {lag} over {windows} windows\n{server.log()}"
         print("SAME-EXPERIMENT", name, json.dumps(dict(max_policy_lag=lag, windows=windows, updates=run.updates)))
     py_cfg, rust_cfg = runs["py"].config_toml, runs["rust"].config_toml
     assert py_cfg == rust_cfg, "both runs resolved the same config"
