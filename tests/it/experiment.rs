@@ -82,6 +82,26 @@ async fn a_tiny_grid_runs_every_cell_and_a_rerun_skips_them() {
         assert_eq!(o, &CellOutcome::AlreadyFinished, "{name}");
     }
     assert_eq!(store.list_runs().await.unwrap().len(), 8);
+
+    // One at a time, cells start in grid order (run ids follow the plan).
+    let spec = ExperimentSpec::parse(&spec_text("ordered", 100, "[0]")).unwrap();
+    let one = RunnerOptions {
+        parallel: 1,
+        ..opts.clone()
+    };
+    let (_keep, never) = tokio::sync::watch::channel(false);
+    run(&spec, &store, &one, |_| {}, never).await.unwrap();
+    let e = store.experiment("ordered").await.unwrap();
+    let mut runs = store.experiment_runs(e.id).await.unwrap();
+    runs.sort_by_key(|r| r.run.id);
+    let started: Vec<String> = runs.iter().map(|r| r.run.name.clone()).collect();
+    let planned: Vec<String> = spec
+        .plan()
+        .unwrap()
+        .into_iter()
+        .map(|p| p.run_name)
+        .collect();
+    assert_eq!(started, planned);
     app.shutdown().await;
 }
 

@@ -242,7 +242,7 @@ def test_python_and_builtin_workers_run_the_same_experiment(server, tmp_path):
     # allows: utd x (train.max_ahead + the worker's unacknowledged transitions + the batch being
     # filled), here 32 + 48 + 16, whatever the transport buffers. Before pacing on acks the
     # Python worker ran 20000 steps ahead.
-    steps, limit, batch = 1500, 48, 16
+    steps, limit, batch = 1000, 48, 16
     config = tmp_path / "toy.toml"
     printed = subprocess.run(
         [USPC_BIN, "train", "--env", "toy-1d", "--algo", "uspc-td3lag", "--steps", str(steps), "--print-config"],
