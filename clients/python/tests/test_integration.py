@@ -332,6 +332,30 @@ def test_client_api_against_server(server):
     c.close()
 
 
+def test_create_run_takes_a_preset(server):
+    # The preset picks the defaults under config_toml: "small" gives a task id the paper's
+    # settings with 64-wide networks; "paper" the paper's sizes; an unknown one is refused.
+    import gymnasium
+    import re
+
+    Box = gymnasium.spaces.Box
+    spec = env_spec_from_spaces(Box(-1, 1, (3,)), Box(-1, 1, (2,)), num_costs=1, cost_limits=[25.0],
+                                episode_len=500, name="SafetyPointCircle1-v0")
+    c = UspcClient(server.address)
+    try:
+        small = c.create_run("p-small", "uspc-cvpo", spec, preset="small", get_if_exists=False)
+        paper = c.create_run("p-paper", "uspc-cvpo", spec, preset="paper", get_if_exists=False)
+        for run, hidden in [(small, "[64, 64]"), (paper, "[256, 256]")]:
+            assert re.search(r"(?m)^ssn_hidden = " + re.escape(hidden), run.config_toml), run.config_toml
+            assert re.search(r"(?m)^reward_critics = 1$", run.config_toml), "FSRL's training config"
+        with pytest.raises(grpc.RpcError) as err:
+            c.create_run("p-bad", "uspc-cvpo", spec, preset="huge", get_if_exists=False)
+        assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "preset" in err.value.details()
+        assert "p-bad" not in [r.name for r in c.list_runs()]
+    finally:
+        c.close()
+
+
 def test_token_is_required_when_set(tmp_path):
     s = Server(tmp_path, token="t0ken")
     s.start()
