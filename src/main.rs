@@ -64,10 +64,17 @@ fn layers<'a>(args: &'a TrainArgs, file: Option<(&'a str, &'a str)>) -> Result<C
     })
 }
 
+/// The `--config` file's name and text, if one was given.
+fn config_file(args: &TrainArgs) -> Result<Option<(String, String)>> {
+    args.config
+        .as_deref()
+        .map(|p| Ok((p.display().to_string(), read(p)?)))
+        .transpose()
+}
+
 fn config_of(args: &TrainArgs) -> Result<Config> {
-    let text = args.config.as_deref().map(read).transpose()?;
-    let label = args.config.as_ref().map(|p| p.display().to_string());
-    let file = label.as_deref().zip(text.as_deref());
+    let file = config_file(args)?;
+    let file = file.as_ref().map(|(l, t)| (l.as_str(), t.as_str()));
     resolve_config(&layers(args, file)?).with_context(|| match &args.config {
         Some(p) => format!("config for {} (with {})", args.env, p.display()),
         None => format!("config for {}", args.env),
@@ -76,9 +83,8 @@ fn config_of(args: &TrainArgs) -> Result<Config> {
 
 /// The resolved config as TOML, each value commented with where it came from.
 fn print_config(args: &TrainArgs) -> Result<()> {
-    let text = args.config.as_deref().map(read).transpose()?;
-    let label = args.config.as_ref().map(|p| p.display().to_string());
-    let file = label.as_deref().zip(text.as_deref());
+    let file = config_file(args)?;
+    let file = file.as_ref().map(|(l, t)| (l.as_str(), t.as_str()));
     print!("{}", annotated_config(&layers(args, file)?)?);
     Ok(())
 }

@@ -295,14 +295,8 @@ impl WorkerArgs {
                 .unwrap_or(0);
             format!("uspc-worker-{}-{ms}", std::process::id())
         });
-        // A bare host:port would fail every connect as a transport error, retried forever.
-        let server = if self.server.contains("://") {
-            self.server.clone()
-        } else {
-            format!("http://{}", self.server)
-        };
         WorkerOptions {
-            server,
+            server: self.server.clone(),
             run: self.run.clone(),
             env: self.env.clone(),
             algorithm: self.algo.clone(),

@@ -26,7 +26,6 @@ use uspc_core::config::{Algorithm, Config, Preset};
 use uspc_core::env::ENV_NAMES;
 
 use super::ExperimentError;
-use crate::service::plan::base_config;
 use crate::store::Cell;
 
 /// Most cells one experiment may have.
@@ -268,8 +267,8 @@ impl ExperimentSpec {
     pub fn config_for(&self, cell: &Cell) -> Result<Config, ExperimentError> {
         let algorithm =
             Algorithm::from_name(&cell.algorithm).map_err(|e| invalid(e.to_string()))?;
-        let mut cfg =
-            base_config(&cell.env, algorithm, self.preset).with_toml(&toml_text(&self.config)?)?;
+        let mut cfg = Config::preset(self.preset, &cell.env, algorithm)
+            .with_toml(&toml_text(&self.config)?)?;
         if !cell.variant.is_empty() {
             let o = self
                 .overrides

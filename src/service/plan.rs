@@ -111,12 +111,6 @@ pub fn check_name(name: &str) -> ServiceResult<()> {
     Ok(())
 }
 
-/// The hyperparameter defaults of a preset for an environment name and algorithm (see
-/// [`Preset`]: a built-in task's small defaults, otherwise the paper's for that task id).
-pub fn base_config(env_name: &str, algorithm: Algorithm, preset: Preset) -> Config {
-    Config::preset(preset, env_name, algorithm)
-}
-
 /// Validates a `CreateRun` request into a plan; `max_run_bytes` bounds
 /// [`RunPlan::estimated_bytes`] (RESOURCE_EXHAUSTED beyond it).
 pub fn plan_run(req: &proto::CreateRunRequest, max_run_bytes: u64) -> ServiceResult<RunPlan> {
@@ -141,7 +135,7 @@ pub fn plan_run(req: &proto::CreateRunRequest, max_run_bytes: u64) -> ServiceRes
         return Err(invalid("env.cost_limits must be finite and >= 0"));
     }
     let preset = Preset::from_name(&req.preset).map_err(|e| invalid(format!("preset: {e}")))?;
-    let mut config = base_config(&env.name, algorithm, preset)
+    let mut config = Config::preset(preset, &env.name, algorithm)
         .with_toml(&req.config_toml)
         .map_err(|e| invalid(format!("config_toml: {e}")))?;
     if let Some(seed) = req.seed {

@@ -44,9 +44,15 @@ impl Interceptor for Bearer {
 /// A client of the service with the optional token attached.
 pub type Client = UspcClient<InterceptedService<Channel, Bearer>>;
 
-/// Connects to `url` (e.g. `http://127.0.0.1:50051`).
+/// Connects to `url` (e.g. `http://127.0.0.1:50051`; a bare `host:port` means `http://`).
 pub async fn connect(url: &str, token: Option<&str>) -> Result<Client, WorkerError> {
-    let channel = Endpoint::from_shared(url.to_string())
+    // Without a scheme every connect would fail as a transport error, retried forever.
+    let url = if url.contains("://") {
+        url.to_string()
+    } else {
+        format!("http://{url}")
+    };
+    let channel = Endpoint::from_shared(url.clone())
         .map_err(|e| WorkerError::Connect(format!("{url}: {e}")))?
         .connect_timeout(Duration::from_secs(5))
         .tcp_nodelay(true)

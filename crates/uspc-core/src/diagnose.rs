@@ -239,12 +239,11 @@ fn rollout(
 /// The action the policy takes in training minus exploration noise: a Gaussian policy's
 /// sample (its critics evaluate that policy), a deterministic actor's output.
 fn policy_action(policy: &PolicySnapshot, obs: &[f32], rng: &mut CoreRng) -> Result<Vec<f32>> {
-    let mut a = vec![0f32; policy.low.len()];
-    if policy.is_stochastic() {
-        policy.explore(obs, 0.0, rng, &mut a)?;
-    } else {
-        policy.act(obs, &mut a)?;
+    if !policy.is_stochastic() {
+        return mean_action(policy, obs);
     }
+    let mut a = vec![0f32; policy.low.len()];
+    policy.explore(obs, 0.0, rng, &mut a)?;
     Ok(a)
 }
 
