@@ -15,6 +15,9 @@
 //! - [`stats`]: [`UpdateStats`] and [`HeadStats`], what one update measured.
 //! - [`surrogate`]: [`surrogate::CostHead`], the pluggable cost surrogate (`critic`, `ucb`,
 //!   `ssn`), and the per-constraint head builder and scorer both families use.
+//! - [`shield`]: the certified-action filter (`FilterAction`): the nearest action the learned
+//!   surrogate certifies, by sampled candidates, Newton steps and bisection.
+//! - [`certify`]: a toy-1d agent's certified set against the closed-form truth.
 //! - [`ssn`]: anchor sampling and the safe-set-network target of Algorithm 1.
 //! - [`lagrange`]: the Lagrange multiplier and its Adam update.
 //! - [`snapshot`]: [`PolicySnapshot`] (with its [`PolicyHead`]) and [`InferenceSnapshot`],
@@ -45,6 +48,7 @@
 
 pub mod agent;
 pub mod algo;
+pub mod certify;
 pub mod checkpoint;
 pub mod config;
 pub mod diagnose;
@@ -58,6 +62,7 @@ pub mod ratelimit;
 pub mod replay;
 pub mod rng;
 pub mod runtime;
+pub mod shield;
 pub mod snapshot;
 pub mod ssn;
 pub mod stats;
