@@ -14,7 +14,7 @@ use serde::Serialize;
 use crate::env::toy1d::{cost_boundary, true_cost};
 use crate::error::{Error, Result};
 use crate::rng::{fill_uniform, CoreRng};
-use crate::shield::{self, FilterOptions};
+use crate::shield::{self, certified_limit, FilterOptions};
 use crate::snapshot::InferenceSnapshot;
 
 /// What the comparison found.
@@ -71,12 +71,12 @@ fn grid(n: usize) -> Vec<f32> {
         .collect()
 }
 
-/// Whether row `r` of a scored batch is certified under every head (margin 0).
+/// Whether row `r` of a scored batch is certified under every head, as the filter decides.
 fn certified_at(snap: &InferenceSnapshot, scores: &[crate::Scores], r: usize) -> bool {
     snap.heads
         .iter()
         .zip(scores)
-        .all(|(h, s)| h.surrogate_value(s, r) <= h.threshold_q)
+        .all(|(h, s)| h.surrogate_value(s, r) <= certified_limit(h.threshold_q, 0.0))
 }
 
 /// Compares a toy-1d agent's certified set with the truth.
@@ -90,6 +90,13 @@ pub fn toy1d_certified_vs_truth(
             "certify: a toy-1d snapshot (1-d state and action) and a non-empty grid".into(),
         ));
     }
+    let mut out = grid_view(snap, opts)?;
+    filter_view(snap, opts.proposals, rng, &mut out)?;
+    Ok(out)
+}
+
+/// The grid: precision, coverage and the gap to the boundary per state.
+fn grid_view(snap: &InferenceSnapshot, opts: &CertifyOptions) -> Result<CertifiedVsTruth> {
     let (states, actions) = (grid(opts.states), grid(opts.actions));
     let k = actions.len();
     let acts: Vec<f32> = states
@@ -98,14 +105,12 @@ pub fn toy1d_certified_vs_truth(
         .collect();
     let scores = snap.score(&states, &acts, k)?;
     let (mut certified, mut true_certified, mut safe) = (0, 0, 0);
-    let (mut gaps, mut without, mut over) = (Vec::new(), 0, 0);
+    let (mut gaps, mut without) = (Vec::new(), 0);
     for (i, &s) in states.iter().enumerate() {
         let mut best: Option<f32> = None;
         for (j, &a) in actions.iter().enumerate() {
-            let (c, truly) = (
-                certified_at(snap, &scores, i * k + j),
-                true_cost(s, a) == 0.0,
-            );
+            let c = certified_at(snap, &scores, i * k + j);
+            let truly = true_cost(s, a) == 0.0;
             certified += usize::from(c);
             true_certified += usize::from(c && truly);
             safe += usize::from(truly);
@@ -114,30 +119,24 @@ pub fn toy1d_certified_vs_truth(
             }
         }
         match best {
-            Some(b) => {
-                let gap = f64::from(cost_boundary(s) - b);
-                over += usize::from(gap < 0.0);
-                gaps.push(gap);
-            }
+            Some(b) => gaps.push(f64::from(cost_boundary(s) - b)),
             None => without += 1,
         }
     }
     let share = |a: usize, b: usize| (b > 0).then(|| a as f64 / b as f64);
-    let mut out = CertifiedVsTruth {
+    Ok(CertifiedVsTruth {
         grid_points: states.len() * k,
         certified,
         precision: share(true_certified, certified),
         coverage: share(true_certified, safe).unwrap_or(0.0),
         mean_gap: mean(&gaps),
         states_without_certified: without,
-        states_overreaching: over,
+        states_overreaching: gaps.iter().filter(|g| **g < 0.0).count(),
         filtered: 0,
         filter_certified: 0.0,
         filter_precision: None,
         filter_mean_distance: 0.0,
-    };
-    filter_view(snap, opts.proposals, rng, &mut out)?;
-    Ok(out)
+    })
 }
 
 fn mean(xs: &[f64]) -> Option<f64> {
