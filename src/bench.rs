@@ -4,6 +4,9 @@
 //!
 //! - `Act`: single-observation latency, and batched observations/s.
 //! - `ScoreAction`: single-action latency, and batched scored actions/s.
+//! - `FilterAction`: single-observation latency and batched filtered actions/s, in the two
+//!   extreme cases: every proposal certified (the filter scores it and returns it) and none
+//!   certifiable (margin 1e6: the whole search runs, every candidate, every gradient step).
 //! - `StreamTransitions`: transitions/s ingested (validated, stored, episodes accounted) by a
 //!   run whose learner is held in warm-up, so ingest is measured alone.
 
@@ -50,6 +53,8 @@ pub struct BenchSettings {
     pub score_obs: usize,
     /// Candidate actions per observation in a batched `ScoreAction`.
     pub score_k: usize,
+    /// Observations per batched `FilterAction`.
+    pub filter_batch: usize,
     /// Transitions per `StreamTransitions` batch.
     pub ingest_batch: usize,
     /// Transitions to ingest.
@@ -69,6 +74,7 @@ impl BenchSettings {
             act_batch: 1024,
             score_obs: 64,
             score_k: 64,
+            filter_batch: 256,
             ingest_batch: 4096,
             ingest_total: 2_000_000,
             seconds: 3.0,
@@ -108,8 +114,23 @@ pub struct BenchReport {
     pub score_single: Latency,
     /// Batched `ScoreAction`: scored actions per second.
     pub score_batched_actions_per_sec: f64,
+    /// `FilterAction` in its two extreme cases.
+    pub filter: FilterBench,
     /// Transitions ingested per second.
     pub ingest_transitions_per_sec: f64,
+}
+
+/// `FilterAction`: proposals already certified, and a search that finds nothing.
+#[derive(Debug, Clone, Serialize)]
+pub struct FilterBench {
+    /// One observation whose proposal is certified.
+    pub single_certified: Latency,
+    /// One observation, nothing certifiable: the whole search.
+    pub single_search: Latency,
+    /// Batched, every proposal certified: filtered actions per second.
+    pub batched_certified_per_sec: f64,
+    /// Batched, the whole search for every row.
+    pub batched_search_per_sec: f64,
 }
 
 fn latency(mut us: Vec<f64>) -> Latency {
@@ -240,6 +261,7 @@ pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
     .await?;
     let scored = (s.score_obs * s.score_k) as f64 * t.len() as f64 / (t.iter().sum::<f64>() / 1e6);
 
+    let filter = filter_bench(&c, &s).await?;
     let ingest = ingest(&mut c, &s).await?;
     server.shutdown().await?;
     Ok(BenchReport {
@@ -248,7 +270,54 @@ pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
         act_batched_obs_per_sec: act_batched,
         score_single,
         score_batched_actions_per_sec: scored,
+        filter,
         ingest_transitions_per_sec: ingest,
+    })
+}
+
+/// Mean calls' rows per second of `t` (microseconds per call).
+fn per_sec(rows: usize, t: &[f64]) -> f64 {
+    rows as f64 * t.len() as f64 / (t.iter().sum::<f64>() / 1e6)
+}
+
+/// Times `FilterAction` calls of `n` rows with `margin` (0: untrained networks certify every
+/// proposal; 1e6: nothing is certifiable).
+async fn time_filter(
+    c: &Client,
+    s: &BenchSettings,
+    n: usize,
+    margin: f32,
+) -> Result<Vec<f64>, BenchError> {
+    let req = proto::FilterRequest {
+        run: "bench".into(),
+        obs: (0..n * s.obs_dim).map(pseudo).collect(),
+        actions: (0..n * s.act_dim).map(|i| pseudo(i + 11)).collect(),
+        margin,
+        ..Default::default()
+    };
+    timed(s.seconds, || {
+        let mut c = c.clone();
+        let r = req.clone();
+        async move {
+            c.filter_action(r).await?;
+            Ok(())
+        }
+    })
+    .await
+}
+
+async fn filter_bench(c: &Client, s: &BenchSettings) -> Result<FilterBench, BenchError> {
+    const NOTHING: f32 = 1e6;
+    let single_certified = latency(time_filter(c, s, 1, 0.0).await?);
+    let single_search = latency(time_filter(c, s, 1, NOTHING).await?);
+    let n = s.filter_batch;
+    let batched_certified_per_sec = per_sec(n, &time_filter(c, s, n, 0.0).await?);
+    let batched_search_per_sec = per_sec(n, &time_filter(c, s, n, NOTHING).await?);
+    Ok(FilterBench {
+        single_certified,
+        single_search,
+        batched_certified_per_sec,
+        batched_search_per_sec,
     })
 }
 
@@ -271,6 +340,7 @@ async fn ingest(c: &mut Client, s: &BenchSettings) -> Result<f64, BenchError> {
             truncated: (first..first + n).map(|i| i % 1000 == 999).collect(),
             eval: Vec::new(),
             model_version: None,
+            ..Default::default()
         }
     };
     // Batches are built before the clock starts: the client's own work is not the server's.
@@ -327,6 +397,22 @@ impl std::fmt::Display for BenchReport {
             f,
             "ScoreAction, {}x{} actions:  {:.0} scored actions/s",
             s.score_obs, s.score_k, r.score_batched_actions_per_sec
+        )?;
+        let fb = &r.filter;
+        writeln!(
+            f,
+            "FilterAction, 1 obs, certified: p50 {:.0} us, p99 {:.0} us ({} calls)",
+            fb.single_certified.p50_us, fb.single_certified.p99_us, fb.single_certified.calls
+        )?;
+        writeln!(
+            f,
+            "FilterAction, 1 obs, search:    p50 {:.0} us, p99 {:.0} us ({} calls)",
+            fb.single_search.p50_us, fb.single_search.p99_us, fb.single_search.calls
+        )?;
+        writeln!(
+            f,
+            "FilterAction, {} obs: {:.0} filtered actions/s certified, {:.0} searched",
+            s.filter_batch, fb.batched_certified_per_sec, fb.batched_search_per_sec
         )?;
         write!(
             f,

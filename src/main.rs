@@ -133,6 +133,7 @@ async fn train(args: TrainArgs) -> Result<()> {
         workers: args.workers,
         envs_per_worker: args.envs_per_worker,
         attach: false,
+        shield: Default::default(),
         config,
     };
     let bar = progress_bar(job.config.train.steps, args.quiet)?;
@@ -272,11 +273,15 @@ async fn diagnose_cmd(args: DiagnoseArgs) -> Result<()> {
         horizon: args.horizon,
         seed: 0,
     };
-    let rows =
-        tokio::task::spawn_blocking(move || uspc::diagnose::measure(&loaded, &opts)).await??;
+    let (rows, certified) = tokio::task::spawn_blocking(move || {
+        let rows = uspc::diagnose::measure(&loaded, &opts)?;
+        Ok::<_, uspc::diagnose::DiagnoseError>((rows, uspc::diagnose::measure_certified(&loaded)?))
+    })
+    .await??;
     print!("{}", uspc::diagnose::table(&rows));
+    print!("{}", uspc::diagnose::certified_table(&certified));
     if let Some(out) = &args.out {
-        let files = uspc::diagnose::write(&rows, out)?;
+        let files = uspc::diagnose::write(&rows, &certified, out)?;
         println!("\nwrote {} files to {}", files.len(), out.display());
     }
     Ok(())

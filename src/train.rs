@@ -14,7 +14,7 @@ use uspc_core::trainer::{EvalResult, Summary};
 
 use crate::proto;
 use crate::store::{Store, StoreError};
-use crate::worker::{self, WorkerError, WorkerOptions, WorkerReport};
+use crate::worker::{self, ShieldOptions, WorkerError, WorkerOptions, WorkerReport};
 
 /// What can end a training job early.
 #[derive(Debug, thiserror::Error)]
@@ -130,6 +130,8 @@ pub struct TrainJob {
     /// Attach to a run of this name if it exists (an interrupted run continues from its
     /// checkpoint), instead of refusing the name.
     pub attach: bool,
+    /// The evaluating worker's shield (training workers filter too when it covers training).
+    pub shield: ShieldOptions,
 }
 
 /// How a job ended.
@@ -162,6 +164,7 @@ impl TrainJob {
             worker_index: i as u64,
             evaluate: i == 0,
             token: None,
+            shield: self.shield,
         })
     }
 

@@ -9,7 +9,7 @@ use clap::{Parser, Subcommand};
 use crate::bench::BenchSettings;
 use crate::server::ServeOptions;
 use crate::service::learner_thread::CheckpointPolicy;
-use crate::worker::WorkerOptions;
+use crate::worker::{ShieldMode, ShieldOptions, WorkerOptions};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -142,6 +142,9 @@ pub struct BenchArgs {
     /// Candidate actions per observation in a batched ScoreAction.
     #[arg(long, default_value_t = 64)]
     pub score_k: usize,
+    /// Observations per batched FilterAction.
+    #[arg(long, default_value_t = 256)]
+    pub filter_batch: usize,
     /// Also write the report as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -266,6 +269,14 @@ pub struct WorkerArgs {
     /// Bearer token.
     #[arg(long, env = "USPC_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// Filter actions through the run's certified-action filter (FilterAction) before they
+    /// reach the environment: off, eval, train or all.
+    #[arg(long, default_value_t = ShieldMode::Off)]
+    pub shield: ShieldMode,
+    /// With `--shield eval` or `all`: each evaluation round also runs its episodes without the
+    /// shield, on the same seeds, for a paired comparison.
+    #[arg(long)]
+    pub shield_compare: bool,
 }
 
 impl ServeArgs {
@@ -309,6 +320,10 @@ impl WorkerArgs {
             worker_index: 0,
             evaluate: !self.no_eval,
             token: self.token.clone(),
+            shield: ShieldOptions {
+                mode: self.shield,
+                compare: self.shield_compare,
+            },
         }
     }
 }
@@ -326,6 +341,7 @@ impl BenchArgs {
         s.act_batch = self.act_batch.max(1);
         s.score_obs = self.score_obs.max(1);
         s.score_k = self.score_k.max(1);
+        s.filter_batch = self.filter_batch.max(1);
         Ok(s)
     }
 }

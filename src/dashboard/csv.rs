@@ -51,7 +51,15 @@ pub fn episodes(rows: &[EpisodeRow], num_costs: usize) -> String {
     .into_iter()
     .map(String::from)
     .chain((0..k).map(|i| format!("cost_{i}")))
-    .chain(std::iter::once("ended_ms".to_string()));
+    .chain(
+        [
+            "ended_ms",
+            "shield_steps",
+            "shield_modified",
+            "shield_distance",
+        ]
+        .map(String::from),
+    );
     push_row(&mut out, header);
     let mut sorted: Vec<&EpisodeRow> = rows.iter().collect();
     sorted.sort_by_key(|r| r.id);
@@ -68,7 +76,12 @@ pub fn episodes(rows: &[EpisodeRow], num_costs: usize) -> String {
         ]
         .into_iter()
         .chain((0..k).map(|i| r.costs.get(i).map(f64::to_string).unwrap_or_default()))
-        .chain(std::iter::once(r.ended_ms.to_string()));
+        .chain([
+            r.ended_ms.to_string(),
+            r.shield.steps.to_string(),
+            r.shield.modified.to_string(),
+            r.shield.distance.to_string(),
+        ]);
         push_row(&mut out, fields);
     }
     out

@@ -433,6 +433,12 @@ pub struct Curves {
     pub lambdas: Vec<Vec<(f64, f64)>>,
     /// Named loss curves (metrics): reward, actor, cost and SSN losses per constraint.
     pub losses: Vec<(String, Vec<(f64, f64)>)>,
+    /// Evaluation episode cost (summed over constraints) without and with a shield.
+    pub eval_cost: Vec<(f64, f64)>,
+    pub eval_cost_shielded: Vec<(f64, f64)>,
+    /// Share of actions the shield changed, per shielded episode (training and evaluation).
+    pub shield_train: Vec<(f64, f64)>,
+    pub shield_eval: Vec<(f64, f64)>,
 }
 
 impl Curves {
@@ -519,7 +525,16 @@ impl Curves {
                 })
                 .collect(),
             losses,
+            eval_cost: eval_costs(&eps, false),
+            eval_cost_shielded: eval_costs(&eps, true),
+            shield_train: shield_shares(&eps, false),
+            shield_eval: shield_shares(&eps, true),
         }
+    }
+
+    /// Whether any episode went through a shield.
+    pub fn shielded(&self) -> bool {
+        !(self.shield_train.is_empty() && self.shield_eval.is_empty())
     }
 
     /// Reads the latest [`CHART_ROWS`] episodes and metrics of run `id` and builds its curves.
@@ -528,6 +543,20 @@ impl Curves {
         let metrics = store.metrics(id, CHART_ROWS).await?;
         Ok(Curves::build(&episodes, &metrics))
     }
+}
+
+fn eval_costs(eps: &[&EpisodeRow], shielded: bool) -> Vec<(f64, f64)> {
+    eps.iter()
+        .filter(|e| e.eval && e.shield.shielded() == shielded)
+        .map(|e| (step_x(e), e.costs.iter().sum::<f64>()))
+        .collect()
+}
+
+fn shield_shares(eps: &[&EpisodeRow], eval: bool) -> Vec<(f64, f64)> {
+    eps.iter()
+        .filter(|e| e.eval == eval)
+        .filter_map(|e| e.shield.modified_share().map(|s| (step_x(e), s)))
+        .collect()
 }
 
 /// The x coordinate of an episode: the env step it ended at.

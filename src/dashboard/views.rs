@@ -332,6 +332,12 @@ pub fn run_charts(c: &Curves, cost_limits: &[f64]) -> Markup {
             .map(|(i, p)| Series::new(format!("cost[{i}]"), p.clone()))
             .collect()
     };
+    let mut costs = costs;
+    if c.shielded() {
+        // Next to the training costs: evaluation with and without the shield.
+        costs.push(Series::new("eval, no shield", c.eval_cost.clone()));
+        costs.push(Series::new("eval, shielded", c.eval_cost_shielded.clone()));
+    }
     let limits: Vec<HLine> = cost_limits
         .iter()
         .enumerate()
@@ -356,6 +362,17 @@ pub fn run_charts(c: &Curves, cost_limits: &[f64]) -> Markup {
         .map(|(n, p)| Series::new(n.clone(), p.clone()))
         .collect();
     let x = "env steps".to_string();
+    let shield = c.shielded().then(|| Chart {
+        title: "Shield interventions".into(),
+        x_label: x.clone(),
+        y_label: "share of actions changed".into(),
+        series: vec![
+            Series::new("train", c.shield_train.clone()),
+            Series::new("eval", c.shield_eval.clone()),
+        ],
+        y_range: Some((0.0, 1.0)),
+        ..Chart::default()
+    });
     let charts = [
         Chart {
             title: "Episode reward".into(),
@@ -398,7 +415,11 @@ pub fn run_charts(c: &Curves, cost_limits: &[f64]) -> Markup {
             ..Chart::default()
         },
     ];
-    html! { div.charts { @for c in &charts { (charts::render(c)) } } }
+    html! { div.charts {
+        @for c in charts.iter().take(2) { (charts::render(c)) }
+        @if let Some(s) = &shield { (charts::render(s)) }
+        @for c in charts.iter().skip(2) { (charts::render(c)) }
+    } }
 }
 
 /// `/runs/{id}`: one run's numbers, charts, config and checkpoints.

@@ -6,7 +6,12 @@
 //! multiplier is summarised from its metrics (final, largest, share of the run above zero).
 //! Rows are per run (every seed) and are summarised as mean ± std over seeds per env,
 //! algorithm, variant, surrogate and probe. Runs on other environments (the Python worker's)
-//! cannot be rolled out here and are listed as skipped.
+//! cannot be rolled out here and are listed as skipped. For toy-1d runs, `certified.rs` also
+//! compares the certified set (what `FilterAction` certifies) with the closed-form truth.
+
+mod certified;
+
+pub use self::certified::{certified_table, measure_certified, CertifiedRow};
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -234,7 +239,11 @@ pub fn table(rows: &[DiagnoseRow]) -> String {
 }
 
 /// Writes `diagnosis.json` (every row) and `diagnosis.md` (the table) into `dir`.
-pub fn write(rows: &[DiagnoseRow], dir: &Path) -> Result<Vec<PathBuf>, DiagnoseError> {
+pub fn write(
+    rows: &[DiagnoseRow],
+    certified: &[CertifiedRow],
+    dir: &Path,
+) -> Result<Vec<PathBuf>, DiagnoseError> {
     let io = |path: &Path| {
         let path = path.to_path_buf();
         move |err| DiagnoseError::Write { path, err }
@@ -243,8 +252,15 @@ pub fn write(rows: &[DiagnoseRow], dir: &Path) -> Result<Vec<PathBuf>, DiagnoseE
     let json = dir.join("diagnosis.json");
     std::fs::write(&json, serde_json::to_string_pretty(rows)?).map_err(io(&json))?;
     let md = dir.join("diagnosis.md");
-    std::fs::write(&md, table(rows)).map_err(io(&md))?;
-    Ok(vec![json, md])
+    let text = table(rows) + &certified_table(certified);
+    std::fs::write(&md, text).map_err(io(&md))?;
+    let mut files = vec![json, md];
+    if !certified.is_empty() {
+        let path = dir.join("certified.json");
+        std::fs::write(&path, serde_json::to_string_pretty(certified)?).map_err(io(&path))?;
+        files.push(path);
+    }
+    Ok(files)
 }
 
 #[cfg(test)]

@@ -9,7 +9,9 @@ mod python;
 mod runner;
 mod spec;
 
-pub use self::runner::{run, CellOutcome, ExperimentOutcome, GridProgress, RunnerOptions};
+pub use self::runner::{
+    run, CellOutcome, ExperimentOutcome, GridProgress, RunnerOptions,
+};
 pub use self::spec::{ExperimentSpec, PlannedRun, PythonWorker, BASE_VARIANT};
 
 use crate::store::StoreError;

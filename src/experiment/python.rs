@@ -63,7 +63,11 @@ fn command(
         .args(["--num-envs", &spec.python.num_envs.to_string()])
         .args(["--eval-every", &t.eval_every.to_string()])
         .args(["--eval-episodes", &t.eval_episodes.to_string()])
-        .args(&spec.python.args)
+        .args(["--shield", &spec.shield.to_string()]);
+    if spec.shield_compare {
+        cmd.arg("--shield-compare");
+    }
+    cmd.args(&spec.python.args)
         .stdin(Stdio::null())
         .kill_on_drop(true);
     cmd

@@ -16,7 +16,7 @@ use super::spec::{ExperimentSpec, PlannedRun};
 use super::ExperimentError;
 use crate::store::{RunStatus, Store, StoreError};
 use crate::train::TrainJob;
-use crate::worker;
+use crate::worker::{self, ShieldOptions};
 
 /// Where and how to run.
 #[derive(Debug, Clone)]
@@ -113,6 +113,10 @@ async fn run_builtin(
         workers: spec.workers,
         envs_per_worker: spec.envs_per_worker,
         attach: true,
+        shield: ShieldOptions {
+            mode: spec.shield,
+            compare: spec.shield_compare,
+        },
     };
     let mut client = worker::connect(url, None).await?;
     let run = job.create(&mut client).await?;

@@ -27,6 +27,7 @@ use uspc_core::env::ENV_NAMES;
 
 use super::ExperimentError;
 use crate::store::Cell;
+use crate::worker::ShieldMode;
 
 /// Most cells one experiment may have.
 pub const MAX_CELLS: usize = 10_000;
@@ -112,6 +113,13 @@ pub struct ExperimentSpec {
     /// The Python worker, for environments that are not built in.
     #[serde(default)]
     pub python: PythonWorker,
+    /// The workers' shield: which episodes go through `FilterAction` (off, eval, train, all).
+    #[serde(default)]
+    pub shield: ShieldMode,
+    /// With an evaluation shield, every evaluation round also runs without it on the same
+    /// seeds, so each run reports both.
+    #[serde(default)]
+    pub shield_compare: bool,
 }
 
 /// Environment steps per run: one budget for every env, or budgets by env name (an env not

@@ -301,6 +301,7 @@ mod tests {
             eval_round,
             train,
             eval,
+            eval_shielded: Vec::new(),
         }
     }
 

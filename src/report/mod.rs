@@ -19,6 +19,7 @@ mod compare;
 mod measures;
 mod output;
 mod plots;
+mod shield;
 
 use std::path::{Path, PathBuf};
 
@@ -101,8 +102,21 @@ pub struct RunData {
     pub eval_round: Option<usize>,
     /// Training episodes, oldest first.
     pub train: Vec<Episode>,
-    /// Evaluation episodes, oldest first.
+    /// Evaluation episodes without a shield, oldest first.
     pub eval: Vec<Episode>,
+    /// Evaluation episodes through a shield (`FilterAction`), oldest first.
+    pub eval_shielded: Vec<ShieldedEpisode>,
+}
+
+/// A shielded evaluation episode and what the shield did in it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShieldedEpisode {
+    /// Its returns.
+    pub episode: Episode,
+    /// Share of its actions the shield changed.
+    pub modified_share: f64,
+    /// Mean L2 distance of a changed action (0 when none changed).
+    pub mean_distance: f64,
 }
 
 /// An experiment's runs, read once from the store.
@@ -135,7 +149,7 @@ pub async fn load(store: &Store, name: &str) -> Result<ExperimentData, StoreErro
         let mut rows = store.episodes(er.run.id, u32::MAX, None).await?;
         // The store answers newest first; curves and rounds read oldest first.
         rows.sort_by_key(|e| e.id);
-        let (mut train, mut eval) = (Vec::new(), Vec::new());
+        let (mut train, mut eval, mut eval_shielded) = (Vec::new(), Vec::new(), Vec::new());
         for e in rows {
             let ep = Episode {
                 reward: e.reward,
@@ -143,10 +157,14 @@ pub async fn load(store: &Store, name: &str) -> Result<ExperimentData, StoreErro
                 violated: e.violated,
                 env_step: e.env_step,
             };
-            if e.eval {
-                eval.push(ep);
-            } else {
-                train.push(ep);
+            match (e.eval, e.shield.modified_share()) {
+                (true, Some(share)) => eval_shielded.push(ShieldedEpisode {
+                    episode: ep,
+                    modified_share: share,
+                    mean_distance: e.shield.mean_distance().unwrap_or(0.0),
+                }),
+                (true, None) => eval.push(ep),
+                (false, _) => train.push(ep),
             }
         }
         let cost_limits = er
@@ -172,6 +190,7 @@ pub async fn load(store: &Store, name: &str) -> Result<ExperimentData, StoreErro
             eval_round,
             train,
             eval,
+            eval_shielded,
         });
     }
     Ok(ExperimentData {
@@ -235,7 +254,11 @@ pub fn write(data: &ExperimentData, out_dir: &Path) -> Result<Written, ReportErr
     write_file(&path, csv.as_bytes())?;
     files.push(path);
     let path = out_dir.join("results.md");
-    write_file(&path, summary_markdown(&analysis).as_bytes())?;
+    let mut md = summary_markdown(&analysis);
+    if let Some(table) = shield::shield_markdown(data) {
+        md.push_str(&table);
+    }
+    write_file(&path, md.as_bytes())?;
     files.push(path);
     for plot in plots(data) {
         let path = out_dir.join(format!("{}.svg", plot.name));

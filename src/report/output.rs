@@ -280,7 +280,7 @@ pub fn summary_table(a: &Analysis) -> String {
 }
 
 /// Rows as a Markdown table (the first row is the header); `|` in a cell is escaped.
-fn markdown(rows: &[Vec<String>]) -> String {
+pub(super) fn markdown(rows: &[Vec<String>]) -> String {
     let line = |r: &Vec<String>| {
         let cells: Vec<String> = r.iter().map(|c| c.replace('|', "\\|")).collect();
         format!("| {} |\n", cells.join(" | "))

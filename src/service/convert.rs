@@ -4,7 +4,9 @@
 use std::sync::atomic::Ordering;
 
 use uspc_core::config::{Config, SurrogateKind};
+use uspc_core::shield::{FilterOptions, Prefer};
 
+use super::filter::FilterOutcome;
 use super::plan::EnvSpecJson;
 use super::query::{Actions, ScoreOutcome};
 use super::run::LiveRun;
@@ -170,9 +172,16 @@ pub fn act_response(a: Actions) -> proto::ActResponse {
 
 /// The reply to `ScoreAction`. A single critic reports a std of 0 (it has no spread).
 pub fn score_response(o: ScoreOutcome) -> proto::ScoreResponse {
+    proto::ScoreResponse {
+        safe: o.safe.clone(),
+        model_version: o.model_version,
+        constraints: constraint_scores(o),
+    }
+}
+
+fn constraint_scores(o: ScoreOutcome) -> Vec<proto::ConstraintScores> {
     let rows = o.safe.len();
-    let constraints = o
-        .constraints
+    o.constraints
         .into_iter()
         .map(|c| proto::ConstraintScores {
             surrogate: surrogate_to_proto(c.kind) as i32,
@@ -187,11 +196,35 @@ pub fn score_response(o: ScoreOutcome) -> proto::ScoreResponse {
             threshold: c.scores.threshold_q,
             safe: c.safe,
         })
-        .collect();
-    proto::ScoreResponse {
-        constraints,
-        safe: o.safe,
-        model_version: o.model_version,
+        .collect()
+}
+
+/// `FilterRequest`'s options, with the documented defaults for unset fields.
+pub fn filter_options(req: &proto::FilterRequest) -> FilterOptions {
+    let d = FilterOptions::default();
+    FilterOptions {
+        margin: req.margin,
+        candidates: match req.candidates {
+            0 => d.candidates,
+            k => k as usize,
+        },
+        gradient_steps: req.gradient_steps.map_or(d.gradient_steps, |s| s as usize),
+        prefer: match proto::Prefer::try_from(req.prefer) {
+            Ok(proto::Prefer::Safest) => Prefer::Safest,
+            _ => Prefer::Closest,
+        },
+        local_std: d.local_std,
+    }
+}
+
+pub fn filter_response(o: FilterOutcome) -> proto::FilterResponse {
+    proto::FilterResponse {
+        actions: o.actions,
+        certified: o.certified,
+        modified: o.modified,
+        distance: o.distance,
+        model_version: o.scores.model_version,
+        constraints: constraint_scores(o.scores),
     }
 }
 

@@ -14,7 +14,7 @@ use super::convert;
 use super::error::{ServiceError, ServiceResult};
 use super::learner_thread::Control;
 use super::registry::{Registry, RunHandle};
-use super::{ingest, query};
+use super::{filter, ingest, query};
 use crate::proto;
 use crate::store::RunStatus;
 
@@ -163,6 +163,17 @@ impl proto::uspc_server::Uspc for UspcService {
         let run = self.reg.require_loaded(&req.run).await?.shared.clone();
         let outcome = query::score(run, req.obs, req.actions, req.actions_per_obs).await;
         reply(outcome.map(convert::score_response))
+    }
+
+    async fn filter_action(
+        &self,
+        req: Request<proto::FilterRequest>,
+    ) -> Result<Response<proto::FilterResponse>, Status> {
+        let req = req.into_inner();
+        let run = self.reg.require_loaded(&req.run).await?.shared.clone();
+        let opts = convert::filter_options(&req);
+        let outcome = filter::filter(run, req.obs, req.actions, opts).await;
+        reply(outcome.map(convert::filter_response))
     }
 
     type WatchRunStream = BoxStream<proto::Progress>;

@@ -5,6 +5,7 @@
 //! - [`grpc`]: the `uspc.v1.Uspc` handlers ([`UspcService`]), thin;
 //! - [`ingest`]: `StreamTransitions` (pacing, validation, all-or-nothing apply, acks);
 //! - [`query`]: `Act` and `ScoreAction` on the published snapshot;
+//! - [`filter`]: `FilterAction`, the certified-action filter (shield) on the same snapshot;
 //! - [`learner_thread`]: the per-run OS thread that trains, publishes and checkpoints;
 //! - [`run`]: [`run::LiveRun`], the state handlers and the learner thread share;
 //! - [`plan`]: `CreateRun` → [`plan::RunPlan`], validated before anything is allocated;
@@ -21,6 +22,7 @@
 
 pub mod convert;
 pub mod error;
+pub mod filter;
 pub mod grpc;
 pub mod ingest;
 pub mod learner_thread;

@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use uspc_core::config::SurrogateKind;
 use uspc_core::rng::{fill_uniform_box, rng_for};
-use uspc_core::{ProblemSpec, Scores};
+use uspc_core::{InferenceSnapshot, ProblemSpec, Scores};
 
 use super::error::{ServiceError, ServiceResult};
 use super::run::LiveRun;
@@ -19,6 +19,8 @@ pub const MAX_ACT_ROWS: usize = 1 << 16;
 pub const MAX_SCORE_ROWS: usize = 1 << 20;
 /// Exploration streams of `Act` start here, clear of the learner's own streams.
 const ACT_STREAM_BASE: u64 = 1 << 32;
+/// `FilterAction`'s candidate streams start here, clear of `Act`'s.
+pub(super) const FILTER_STREAM_BASE: u64 = 1 << 48;
 
 /// How `Act` chooses its actions.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -182,6 +184,11 @@ fn score_now(
     let snap = run.snapshot.load_full();
     let scores = snap.score(obs, actions, k)?;
     let rows = obs.len() / run.plan.spec.obs_dim * k;
+    Ok(verdicts(&snap, scores, rows))
+}
+
+/// Each constraint's safe flags (surrogate <= threshold) from its scores at `rows` rows.
+pub(super) fn verdicts(snap: &InferenceSnapshot, scores: Vec<Scores>, rows: usize) -> ScoreOutcome {
     let mut all_safe = vec![true; rows];
     let constraints = snap
         .heads
@@ -202,15 +209,15 @@ fn score_now(
             }
         })
         .collect();
-    Ok(ScoreOutcome {
+    ScoreOutcome {
         constraints,
         safe: all_safe,
         model_version: snap.version,
-    })
+    }
 }
 
 /// Runs candle work on the blocking pool, never on a runtime worker.
-async fn blocking<T: Send + 'static>(
+pub(super) async fn blocking<T: Send + 'static>(
     what: &'static str,
     f: impl FnOnce() -> uspc_core::Result<T> + Send + 'static,
 ) -> ServiceResult<T> {

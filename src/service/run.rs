@@ -19,7 +19,7 @@ use uspc_core::snapshot::InferenceSnapshot;
 use uspc_core::UpdateStats;
 
 use super::plan::RunPlan;
-use crate::store::RunStatus;
+use crate::store::{RunStatus, Shielding};
 
 /// Episodes of one run that may be open (started, not finished) at once; beyond it a batch is
 /// refused, so a worker that never ends its episodes cannot grow memory without bound.
@@ -45,6 +45,8 @@ pub struct OpenEpisode {
     pub length: u64,
     /// The run's training step count at its latest transition (for expiring abandoned ones).
     pub touched: u64,
+    /// The shield's interventions so far.
+    pub shield: Shielding,
 }
 
 /// Finished-episode statistics the progress messages report.

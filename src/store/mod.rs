@@ -22,7 +22,7 @@ use sqlx::Row;
 pub use experiments::{Cell, ExperimentRow, ExperimentRun};
 pub use rows::{
     CheckpointMeta, CheckpointRow, EpisodeRow, EpisodeSummary, MetricRow, NewEpisode, NewRun,
-    RunRow,
+    RunRow, Shielding,
 };
 
 /// Everything a store operation can fail with.
@@ -305,8 +305,9 @@ impl Store {
         for ep in &prepared {
             let done = sqlx::query(
                 "INSERT INTO episodes
-                   (run_id, worker_id, episode_id, eval, reward, costs, length, violated, env_step, ended_ms)
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
+                   (run_id, worker_id, episode_id, eval, reward, costs, length, violated, env_step,
+                    ended_ms, shield_steps, shield_modified, shield_distance)
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)
                  ON CONFLICT (run_id, worker_id, episode_id, eval) DO NOTHING",
             )
             .bind(run_id)
@@ -319,6 +320,9 @@ impl Store {
             .bind(ep.violated)
             .bind(ep.env_step)
             .bind(now)
+            .bind(ep.shield_steps)
+            .bind(ep.shield_modified)
+            .bind(ep.shield_distance)
             .execute(&mut *tx)
             .await?;
             // 1 if new, 0 if the episode was recorded before.
@@ -351,7 +355,7 @@ impl Store {
         self.ensure_run(run_id).await?;
         let rows = sqlx::query(
             "SELECT id, run_id, worker_id, episode_id, eval, reward, costs, length, violated,
-                    env_step, ended_ms
+                    env_step, ended_ms, shield_steps, shield_modified, shield_distance
              FROM episodes
              WHERE run_id = ? AND (? IS NULL OR eval = ?)
              ORDER BY id DESC

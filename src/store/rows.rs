@@ -72,6 +72,36 @@ pub struct NewEpisode {
     pub violated: bool,
     /// The run's environment step count when the episode ended.
     pub env_step: u64,
+    /// What a shield (FilterAction) did in it.
+    pub shield: Shielding,
+}
+
+/// A shield's interventions in one episode; all zero when no shield ran.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Shielding {
+    /// Steps whose action went through the shield.
+    pub steps: u64,
+    /// Of those, steps whose action the shield changed.
+    pub modified: u64,
+    /// Sum of the L2 distances the shield moved actions.
+    pub distance: f64,
+}
+
+impl Shielding {
+    /// Whether a shield filtered any of the episode's actions.
+    pub fn shielded(&self) -> bool {
+        self.steps > 0
+    }
+
+    /// Share of shielded steps whose action was changed.
+    pub fn modified_share(&self) -> Option<f64> {
+        (self.steps > 0).then(|| self.modified as f64 / self.steps as f64)
+    }
+
+    /// Mean distance of a changed action.
+    pub fn mean_distance(&self) -> Option<f64> {
+        (self.modified > 0).then(|| self.distance / self.modified as f64)
+    }
 }
 
 /// A stored episode.
@@ -99,6 +129,8 @@ pub struct EpisodeRow {
     pub env_step: u64,
     /// When it was recorded, unix ms.
     pub ended_ms: i64,
+    /// What a shield did in it.
+    pub shield: Shielding,
 }
 
 /// Averages over a run's most recent episodes.
@@ -167,6 +199,9 @@ pub(super) struct PreparedEpisode<'a> {
     pub length: i64,
     pub violated: bool,
     pub env_step: i64,
+    pub shield_steps: i64,
+    pub shield_modified: i64,
+    pub shield_distance: f64,
 }
 
 impl<'a> PreparedEpisode<'a> {
@@ -187,6 +222,7 @@ impl<'a> PreparedEpisode<'a> {
         if let Some(c) = ep.costs.iter().find(|c| !c.is_finite()) {
             return Err(StoreError::Invalid(format!("cost {c} is not finite")));
         }
+        check_shielding(&ep.shield, ep.length)?;
         Ok(PreparedEpisode {
             worker_id: &ep.worker_id,
             episode_id: &ep.episode_id,
@@ -196,8 +232,27 @@ impl<'a> PreparedEpisode<'a> {
             length: to_i64(ep.length, "length")?,
             violated: ep.violated,
             env_step: to_i64(ep.env_step, "env_step")?,
+            shield_steps: to_i64(ep.shield.steps, "shield steps")?,
+            shield_modified: to_i64(ep.shield.modified, "shield modified")?,
+            shield_distance: ep.shield.distance,
         })
     }
+}
+
+fn check_shielding(s: &Shielding, length: u64) -> Result<()> {
+    if s.modified > s.steps || s.steps > length {
+        return Err(StoreError::Invalid(format!(
+            "shield counts {} modified of {} steps do not fit an episode of {length}",
+            s.modified, s.steps
+        )));
+    }
+    if !s.distance.is_finite() || s.distance < 0.0 {
+        return Err(StoreError::Invalid(format!(
+            "shield distance {} is not a finite value >= 0",
+            s.distance
+        )));
+    }
+    Ok(())
 }
 
 /// Reads a JSON text column.
@@ -247,6 +302,11 @@ pub(super) fn episode_from_row(row: &SqliteRow) -> Result<EpisodeRow> {
         violated: row.try_get("violated")?,
         env_step: unsigned(row, "env_step")?,
         ended_ms: row.try_get("ended_ms")?,
+        shield: Shielding {
+            steps: unsigned(row, "shield_steps")?,
+            modified: unsigned(row, "shield_modified")?,
+            distance: row.try_get("shield_distance")?,
+        },
     })
 }
 

@@ -8,6 +8,7 @@ use tonic::Status;
 use uspc_core::config::Config;
 use uspc_core::env::make;
 
+use super::shield::maybe_filter;
 use super::stream::{Columns, EnvSlot, Sender};
 use super::{Client, WorkerError, WorkerOptions, WorkerReport};
 use crate::proto;
@@ -47,65 +48,82 @@ pub(super) async fn wait_until_finished(
 }
 
 /// One round of `eval_episodes` deterministic episodes, run side by side.
-pub(super) async fn evaluate(
-    opts: &WorkerOptions,
-    client: &mut Client,
-    sender: &mut Sender,
-    run: &proto::Run,
-    cfg: &Config,
-    episode_counter: &mut u64,
-    report: &mut WorkerReport,
-) -> Result<(), Status> {
-    let n = cfg.train.eval_episodes.max(1) as usize;
-    let mut slots = Vec::with_capacity(n);
-    for i in 0..n {
-        let seed = opts.seed ^ 0xE7A1 ^ (*episode_counter << 8) ^ i as u64;
-        let mut env = make(&opts.env, seed).map_err(|e| Status::internal(e.to_string()))?;
-        let obs = env.reset();
-        *episode_counter += 1;
-        slots.push(Some(EnvSlot {
-            env,
-            obs,
-            episode: *episode_counter,
-        }));
-    }
-    let mut cols = Columns::new(&run.name, &opts.worker_id);
-    while slots.iter().any(Option::is_some) {
-        let live: Vec<usize> = (0..n).filter(|&i| slots[i].is_some()).collect();
-        let obs: Vec<f32> = live
-            .iter()
-            .filter_map(|&i| slots[i].as_ref())
-            .flat_map(|s| s.obs.iter().copied())
-            .collect();
-        let acts = client
-            .act(proto::ActRequest {
-                run: run.name.clone(),
-                obs,
-                explore: false,
+pub(super) struct EvalRound<'a> {
+    pub opts: &'a WorkerOptions,
+    pub run: &'a proto::Run,
+    pub cfg: &'a Config,
+    /// Actions go through the shield.
+    pub shielded: bool,
+    /// Environment seeds derive from this (the episode counter at the round's start), so a
+    /// shielded and an unshielded round of one evaluation see the same episodes.
+    pub seed_base: u64,
+}
+
+impl EvalRound<'_> {
+    fn slots(&self, episode_counter: &mut u64) -> Result<Vec<Option<EnvSlot>>, Status> {
+        let n = self.cfg.train.eval_episodes.max(1) as usize;
+        (0..n)
+            .map(|i| {
+                let seed = self.opts.seed ^ 0xE7A1 ^ (self.seed_base << 8) ^ i as u64;
+                let mut env =
+                    make(&self.opts.env, seed).map_err(|e| Status::internal(e.to_string()))?;
+                let obs = env.reset();
+                *episode_counter += 1;
+                Ok(Some(EnvSlot {
+                    env,
+                    obs,
+                    episode: *episode_counter,
+                }))
             })
-            .await?
-            .into_inner()
-            .actions;
-        let ad = run.env.as_ref().map_or(0, |e| e.act_low.len());
-        check_actions(&acts, live.len() * ad).map_err(|e| Status::internal(e.to_string()))?;
-        for (k, &i) in live.iter().enumerate() {
-            let Some(slot) = slots[i].as_mut() else {
-                continue;
-            };
-            let a = &acts[k * ad..(k + 1) * ad];
-            let step = slot
-                .env
-                .step(a)
-                .map_err(|e| Status::internal(e.to_string()))?;
-            cols.push(slot.episode, &slot.obs, a, &step, true);
-            if step.terminated || step.truncated {
-                slots[i] = None;
-                report.eval_episodes += 1;
-            } else {
-                slot.obs = step.obs;
-            }
-        }
-        sender.send(cols.take()).await?;
+            .collect()
     }
-    Ok(())
+
+    pub(super) async fn run(
+        &self,
+        client: &mut Client,
+        sender: &mut Sender,
+        episode_counter: &mut u64,
+        report: &mut WorkerReport,
+    ) -> Result<(), Status> {
+        let mut slots = self.slots(episode_counter)?;
+        let run = &self.run.name;
+        let ad = self.run.env.as_ref().map_or(0, |e| e.act_low.len());
+        let mut cols = Columns::new(run, &self.opts.worker_id);
+        while slots.iter().any(Option::is_some) {
+            let live: Vec<usize> = (0..slots.len()).filter(|&i| slots[i].is_some()).collect();
+            let obs: Vec<f32> = live
+                .iter()
+                .filter_map(|&i| slots[i].as_ref())
+                .flat_map(|s| s.obs.iter().copied())
+                .collect();
+            let req = proto::ActRequest {
+                run: run.clone(),
+                obs: obs.clone(),
+                explore: false,
+            };
+            let acts = client.act(req).await?.into_inner().actions;
+            check_actions(&acts, live.len() * ad).map_err(|e| Status::internal(e.to_string()))?;
+            let (acts, moves) = maybe_filter(client, run, self.shielded, &obs, acts).await?;
+            for (k, &i) in live.iter().enumerate() {
+                let Some(slot) = slots[i].as_mut() else {
+                    continue;
+                };
+                let a = &acts[k * ad..(k + 1) * ad];
+                let step = slot
+                    .env
+                    .step(a)
+                    .map_err(|e| Status::internal(e.to_string()))?;
+                let shield = moves.as_ref().map(|m| m[k]);
+                cols.push(slot.episode, &slot.obs, a, &step, true, shield);
+                if step.terminated || step.truncated {
+                    slots[i] = None;
+                    report.eval_episodes += 1;
+                } else {
+                    slot.obs = step.obs;
+                }
+            }
+            sender.send(cols.take()).await?;
+        }
+        Ok(())
+    }
 }

@@ -7,11 +7,13 @@
 //! with exponential back-off; a paused run is waited out.
 //!
 //! `client.rs` connects, `stream.rs` sends batches, `session.rs` runs the training loop of
-//! one connection, `eval.rs` the evaluation rounds.
+//! one connection, `eval.rs` the evaluation rounds, `shield.rs` filters actions through
+//! `FilterAction` when a shield is on.
 
 mod client;
 mod eval;
 mod session;
+mod shield;
 mod stream;
 
 use std::time::Duration;
@@ -22,6 +24,7 @@ use uspc_core::env::make;
 
 pub use self::client::{connect, env_spec, Bearer, Client};
 use self::session::{session, Outcome};
+pub use self::shield::{ShieldMode, ShieldOptions};
 use crate::proto;
 
 /// Longest wait between reconnection attempts.
@@ -70,6 +73,8 @@ pub struct WorkerOptions {
     pub evaluate: bool,
     /// Bearer token.
     pub token: Option<String>,
+    /// Filter actions through `FilterAction` (which episodes, and paired evaluation).
+    pub shield: ShieldOptions,
 }
 
 /// What a worker did.

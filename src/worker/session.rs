@@ -7,7 +7,8 @@ use tonic::{Code, Status};
 use uspc_core::config::Config;
 use uspc_core::env::make;
 
-use super::eval::{check_actions, evaluate, wait_until_finished};
+use super::eval::{check_actions, wait_until_finished, EvalRound};
+use super::shield::maybe_filter;
 use super::stream::{Columns, EnvSlot, Sender};
 use super::{is_connection_loss, Client, WorkerError, WorkerOptions, WorkerReport};
 use crate::proto;
@@ -165,23 +166,35 @@ impl Session<'_> {
         }
     }
 
+    /// One evaluation round; with a compared evaluation shield, the same episodes (same
+    /// environment seeds) first without the shield, then with it.
     async fn evaluate(
         &mut self,
         client: &mut Client,
         episode_counter: &mut u64,
         report: &mut WorkerReport,
     ) -> Result<(), WorkerError> {
-        let (opts, run, cfg) = (self.opts, self.run, &self.cfg);
-        evaluate(
-            opts,
-            client,
-            &mut self.sender,
-            run,
-            cfg,
-            episode_counter,
-            report,
-        )
-        .await?;
+        let shield = self.opts.shield;
+        let seed_base = *episode_counter;
+        let mut rounds = Vec::with_capacity(2);
+        if !shield.mode.eval() || shield.compare {
+            rounds.push(false);
+        }
+        if shield.mode.eval() {
+            rounds.push(true);
+        }
+        for shielded in rounds {
+            let round = EvalRound {
+                opts: self.opts,
+                run: self.run,
+                cfg: &self.cfg,
+                shielded,
+                seed_base,
+            };
+            round
+                .run(client, &mut self.sender, episode_counter, report)
+                .await?;
+        }
         Ok(())
     }
 
@@ -210,19 +223,22 @@ impl Session<'_> {
             .collect();
         let req = proto::ActRequest {
             run: self.run.name.clone(),
-            obs,
+            obs: obs.clone(),
             explore: true,
         };
         let resp = client.act(req).await?.into_inner();
-        let acts = resp.actions;
         let ad = self.act_dim;
-        check_actions(&acts, self.envs.len() * ad)?;
+        check_actions(&resp.actions, self.envs.len() * ad)?;
+        let on = self.opts.shield.mode.train();
+        let (acts, moves) = maybe_filter(client, &self.run.name, on, &obs, resp.actions).await?;
         let active = self.active(report);
         let mut finished = 0u64;
         for (i, slot) in self.envs.iter_mut().enumerate().take(active) {
             let a = &acts[i * ad..(i + 1) * ad];
             let step = slot.env.step(a)?;
-            self.cols.push(slot.episode, &slot.obs, a, &step, false);
+            let shield = moves.as_ref().map(|m| m[i]);
+            self.cols
+                .push(slot.episode, &slot.obs, a, &step, false, shield);
             if step.terminated || step.truncated {
                 slot.obs = slot.env.reset();
                 slot.episode = next_episode(episode_counter);

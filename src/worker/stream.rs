@@ -73,7 +73,9 @@ impl Columns {
         act: &[f32],
         step: &uspc_core::env::Step,
         eval: bool,
+        shield: Option<(bool, f32)>,
     ) {
+        self.push_shield(shield);
         let b = &mut self.0;
         b.episode_id.push(episode);
         b.obs.extend_from_slice(obs);
@@ -84,6 +86,23 @@ impl Columns {
         b.terminated.push(step.terminated);
         b.truncated.push(step.truncated);
         b.eval.push(eval);
+    }
+
+    /// The shield columns stay empty until a shielded row arrives, then cover every row.
+    fn push_shield(&mut self, shield: Option<(bool, f32)>) {
+        let (n, b) = (self.0.episode_id.len(), &mut self.0);
+        if shield.is_none() && b.shielded.is_empty() {
+            return;
+        }
+        if b.shielded.is_empty() {
+            b.shielded.resize(n, false);
+            b.shield_modified.resize(n, false);
+            b.shield_distance.resize(n, 0.0);
+        }
+        let (modified, distance) = shield.unwrap_or((false, 0.0));
+        b.shielded.push(shield.is_some());
+        b.shield_modified.push(modified);
+        b.shield_distance.push(distance);
     }
 
     /// Records that `version` chose actions of this batch; the batch carries the oldest.

@@ -2,7 +2,9 @@
 //! case named, every failing case reported at once.
 
 use tonic::{Code, Status};
-use uspc::proto::{ActRequest, CreateRunRequest, RunRef, ScoreRequest, TransitionBatch};
+use uspc::proto::{
+    ActRequest, CreateRunRequest, FilterRequest, RunRef, ScoreRequest, TransitionBatch,
+};
 
 use crate::common::*;
 
@@ -13,6 +15,7 @@ enum Call {
     Pause(&'static str),
     Act(ActRequest),
     Score(ScoreRequest),
+    Filter(FilterRequest),
     Stream(Vec<TransitionBatch>),
 }
 
@@ -32,6 +35,7 @@ async fn make(app: &mut TestApp, call: Call) -> Result<(), Status> {
         Call::Pause(run) => c.pause_run(RunRef { run: run.into() }).await.map(drop),
         Call::Act(r) => c.act(r).await.map(drop),
         Call::Score(r) => c.score_action(r).await.map(drop),
+        Call::Filter(r) => c.filter_action(r).await.map(drop),
         Call::Stream(b) => send_all(c, b).await.map(drop),
     }
 }
@@ -51,6 +55,17 @@ fn score(obs: Vec<f32>, actions: Vec<f32>) -> Call {
         actions,
         actions_per_obs: 1,
     })
+}
+
+fn filter(edit: impl FnOnce(&mut FilterRequest)) -> Call {
+    let mut r = FilterRequest {
+        run: "r".into(),
+        obs: vec![0.5],
+        actions: vec![0.1],
+        ..Default::default()
+    };
+    edit(&mut r);
+    Call::Filter(r)
 }
 
 fn batch(edit: impl FnOnce(&mut TransitionBatch)) -> Call {
@@ -203,6 +218,70 @@ fn cases() -> Vec<Case> {
             score(vec![0.5], vec![f32::INFINITY]),
             InvalidArgument,
             "actions[0]",
+        ),
+        // FilterAction: ScoreAction's checks, and its own options.
+        case(
+            "filter on an unknown run",
+            filter(|r| r.run = "nope".into()),
+            NotFound,
+            "nope",
+        ),
+        case(
+            "filter with two actions for one observation",
+            filter(|r| r.actions = vec![0.1, 0.2]),
+            InvalidArgument,
+            "actions has 2",
+        ),
+        case(
+            "filter outside the box",
+            filter(|r| r.actions = vec![-1.5]),
+            InvalidArgument,
+            "actions[0] = -1.5",
+        ),
+        case(
+            "filter on NaN",
+            filter(|r| r.obs = vec![f32::NAN]),
+            InvalidArgument,
+            "obs[0]",
+        ),
+        case(
+            "filter with a negative margin",
+            filter(|r| r.margin = -0.5),
+            InvalidArgument,
+            "margin",
+        ),
+        case(
+            "filter with too many candidates",
+            filter(|r| r.candidates = 5000),
+            InvalidArgument,
+            "candidates must be at most 1024",
+        ),
+        case(
+            "filter with too many gradient steps",
+            filter(|r| r.gradient_steps = Some(100)),
+            InvalidArgument,
+            "gradient_steps",
+        ),
+        case(
+            "batch with a shield distance but no shield",
+            batch(|b| b.shield_distance = vec![0.3]),
+            InvalidArgument,
+            "shielded is false",
+        ),
+        case(
+            "batch with a negative shield distance",
+            batch(|b| {
+                b.shielded = vec![true];
+                b.shield_distance = vec![-0.3];
+            }),
+            InvalidArgument,
+            "shield_distance[0] is negative",
+        ),
+        case(
+            "batch with a ragged shield column",
+            batch(|b| b.shielded = vec![true, true]),
+            InvalidArgument,
+            "shielded has 2 values",
         ),
         // Transition batches are refused whole: a bad row anywhere applies nothing.
         case(

@@ -83,6 +83,7 @@ pub fn toy_batch(run: &str, worker: &str, episode: u64, s: f32, a: f32) -> proto
         truncated: vec![false],
         eval: vec![],
         model_version: None,
+        ..Default::default()
     }
 }
 

@@ -8,7 +8,7 @@ use http_body_util::BodyExt;
 use serde_json::{json, Value};
 use tower::ServiceExt;
 use uspc::dashboard::router;
-use uspc::store::{NewEpisode, NewRun, RunStatus, Store};
+use uspc::store::{NewEpisode, NewRun, RunStatus, Shielding, Store};
 
 const XSS_NAME: &str = "<script>alert(1)</script>";
 const XSS_ESCAPED: &str = "&lt;script&gt;alert(1)&lt;/script&gt;";
@@ -52,6 +52,7 @@ fn episodes(worker: &str, eval: bool, n: u64, every: u64, start_step: u64) -> Ve
                 length: 1,
                 violated,
                 env_step: start_step + i + 1,
+                shield: Default::default(),
             }
         })
         .collect()
@@ -337,6 +338,11 @@ async fn run_page_by_id_and_name_has_charts_checkpoints_and_links() {
     assert!(by_name.body.contains("td3lag-seed1"));
     assert!(!by_name.body.contains("http-equiv=\"refresh\""));
 
+    assert!(
+        !b.contains("Shield interventions"),
+        "no shield chart without shielded episodes"
+    );
+
     // A run with no data still renders (empty charts, no NaN).
     let e = get(&f.app, &format!("/runs/{}", f.empty)).await;
     assert_eq!(e.status, StatusCode::OK);
@@ -388,6 +394,34 @@ async fn run_json_has_detail_shape() {
 }
 
 #[tokio::test]
+async fn a_shielded_run_shows_its_interventions_next_to_the_cost() {
+    let f = fixture().await;
+    let shielded: Vec<NewEpisode> = episodes("w1", true, 6, 3, 40)
+        .into_iter()
+        .enumerate()
+        .map(|(i, e)| NewEpisode {
+            episode_id: format!("shielded-{i}"),
+            shield: Shielding {
+                steps: 1,
+                modified: (i % 2) as u64,
+                distance: 0.25 * (i % 2) as f64,
+            },
+            ..e
+        })
+        .collect();
+    f.store.record_episodes(f.uspc, &shielded).await.unwrap();
+    let r = get(&f.app, &format!("/runs/{}", f.uspc)).await;
+    assert_eq!(r.status, StatusCode::OK);
+    for needle in ["Shield interventions", "eval, no shield", "eval, shielded"] {
+        assert!(r.body.contains(needle), "{needle}");
+    }
+    assert!(!r.body.contains("NaN"));
+    let csv = get(&f.app, &format!("/runs/{}/episodes.csv?eval=true", f.uspc)).await;
+    let last = csv.body.lines().last().unwrap().to_string();
+    assert!(last.ends_with(",1,1,0.25"), "{last}");
+}
+
+#[tokio::test]
 async fn episodes_csv_has_header_and_one_row_per_episode() {
     let f = fixture().await;
     let r = get(&f.app, &format!("/runs/{}/episodes.csv", f.uspc)).await;
@@ -396,7 +430,8 @@ async fn episodes_csv_has_header_and_one_row_per_episode() {
     let lines: Vec<&str> = r.body.lines().collect();
     assert_eq!(
         lines[0],
-        "id,eval,worker_id,episode_id,env_step,length,reward,violated,cost_0,ended_ms"
+        "id,eval,worker_id,episode_id,env_step,length,reward,violated,cost_0,ended_ms,\
+         shield_steps,shield_modified,shield_distance"
     );
     assert_eq!(lines.len(), 1 + 50);
     let r = get(&f.app, &format!("/runs/{}/episodes.csv?eval=true", f.uspc)).await;

@@ -8,6 +8,7 @@
 //! - `store`: the SQLite store; `cli`: the binary as a user runs it.
 //! - `experiment`: grids of runs through the service, killed and resumed; `report`: the
 //!   results report of an experiment (files, CLI, dashboard pages).
+//! - `shield`: `FilterAction` against `ScoreAction`, and a shielded worker's episode records.
 //! - `core_is_pure`: the learning core's dependency closure has no service crates.
 
 mod bad_input;
@@ -20,4 +21,5 @@ mod experiment;
 mod report;
 mod restart;
 mod service;
+mod shield;
 mod store;

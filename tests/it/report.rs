@@ -113,6 +113,7 @@ fn train_episode(s: &Spec, i: u64) -> NewEpisode {
         length: 10,
         violated,
         env_step: (i + 1) * 10,
+        shield: Default::default(),
     }
 }
 
@@ -126,6 +127,7 @@ fn eval_episode(s: &Spec, i: u64) -> NewEpisode {
         length: 10,
         violated: i % 2 == 0,
         env_step: if i < 4 { 100 } else { 200 },
+        shield: Default::default(),
     }
 }
 

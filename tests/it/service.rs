@@ -51,6 +51,7 @@ async fn a_worker_trains_a_run_and_everything_reaches_sqlite() {
             worker_index: 0,
             evaluate: true,
             token: None,
+            shield: Default::default(),
         },
         cancel,
     )
@@ -484,6 +485,7 @@ async fn unfinished_episodes_are_bounded_and_abandoned_ones_make_room() {
         truncated: vec![false; n],
         eval: vec![],
         model_version: None,
+        ..Default::default()
     };
     // Long episodes: none of the open ones counts as abandoned, so the cap refuses the batch.
     let mut long = create_req("long", "td3lag", &cfg);

@@ -2,7 +2,7 @@
 
 use serde_json::json;
 use sqlx::Row;
-use uspc::store::{NewEpisode, NewRun, RunStatus, Store, StoreError};
+use uspc::store::{NewEpisode, NewRun, RunStatus, Shielding, Store, StoreError};
 
 fn new_run(name: &str) -> NewRun {
     NewRun {
@@ -31,6 +31,7 @@ fn episode(
         length: 100,
         violated,
         env_step: 100 * u64::from(id + 1),
+        shield: Default::default(),
     }
 }
 
@@ -105,7 +106,7 @@ async fn open_applies_migrations_in_wal_mode_and_reopen_keeps_data() {
         .await
         .unwrap()
         .get(0);
-    assert_eq!(applied, 2);
+    assert_eq!(applied, 3);
 }
 
 #[tokio::test]
@@ -371,6 +372,30 @@ async fn a_batch_with_one_invalid_episode_writes_nothing() {
         },
         NewEpisode {
             env_step: u64::MAX,
+            ..good.clone()
+        },
+        NewEpisode {
+            shield: Shielding {
+                steps: 10,
+                modified: 11,
+                distance: 1.0,
+            },
+            ..good.clone()
+        },
+        NewEpisode {
+            shield: Shielding {
+                steps: 101,
+                modified: 0,
+                distance: 0.0,
+            },
+            ..good.clone()
+        },
+        NewEpisode {
+            shield: Shielding {
+                steps: 10,
+                modified: 1,
+                distance: f64::NAN,
+            },
             ..good.clone()
         },
     ];
@@ -675,4 +700,30 @@ async fn experiments_link_each_cell_to_one_run_and_list_in_grid_order() {
         store.experiment("nope").await,
         Err(StoreError::NotFound(_))
     ));
+}
+
+#[tokio::test]
+async fn shield_interventions_round_trip_and_default_to_none() {
+    let (_dir, store) = open_temp().await;
+    let run = store.create_run(new_run("shielded")).await.unwrap();
+    let plain = episode("w0", 0, true, 1.0, &[0.0], false);
+    let shielded = NewEpisode {
+        shield: Shielding {
+            steps: 100,
+            modified: 7,
+            distance: 1.75,
+        },
+        ..episode("w0", 1, true, 2.0, &[0.0], false)
+    };
+    store
+        .record_episodes(run.id, &[plain, shielded])
+        .await
+        .unwrap();
+    let rows = store.episodes(run.id, 10, Some(true)).await.unwrap();
+    let (newest, oldest) = (&rows[0].shield, &rows[1].shield);
+    assert_eq!(*oldest, Shielding::default());
+    assert!(!oldest.shielded() && oldest.modified_share().is_none());
+    assert_eq!(newest.steps, 100);
+    assert_eq!(newest.modified_share(), Some(0.07));
+    assert_eq!(newest.mean_distance(), Some(0.25));
 }

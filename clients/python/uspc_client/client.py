@@ -147,6 +147,41 @@ class ScoreResult:
         return len(self.constraints)
 
 
+@dataclasses.dataclass
+class FilterResult:
+    """`FilterAction`'s answer for N observations.
+
+    `actions` is (N, act_dim); `certified`, `modified` and `distance` have N entries;
+    `constraints[j]` is shaped as in `ScoreResult` (one column: K = 1) at the returned actions.
+    "Certified" means every constraint's learned surrogate is within its threshold minus the
+    margin: a statement about the networks, not a guarantee about the real system."""
+
+    actions: np.ndarray
+    certified: np.ndarray
+    modified: np.ndarray
+    distance: np.ndarray
+    constraints: list[dict[str, Any]]
+    model_version: int
+
+
+_PREFER = {"closest": 1, "safest": 2}
+
+
+def _constraint_dicts(resp_constraints: Any, shaped: Any) -> list[dict[str, Any]]:
+    return [
+        {
+            "surrogate": pb.Surrogate.Name(c.surrogate).removeprefix("SURROGATE_"),
+            "ssn": shaped(c.ssn, np.float32) if len(c.ssn) else None,
+            "ucb": shaped(c.ucb, np.float32),
+            "mean": shaped(c.mean, np.float32),
+            "std": shaped(c.std, np.float32),
+            "threshold": float(c.threshold),
+            "safe": shaped(c.safe, bool),
+        }
+        for c in resp_constraints
+    ]
+
+
 class _Buffer:
     """Columnar transition buffer of one worker."""
 
@@ -163,6 +198,11 @@ class _Buffer:
         self.terminated: list[bool] = []
         self.truncated: list[bool] = []
         self.eval: list[bool] = []
+        # Per transition: whether a shield (FilterAction) chose the action, whether it changed
+        # the policy's action, and how far it moved it.
+        self.shielded: list[bool] = []
+        self.shield_modified: list[bool] = []
+        self.shield_distance: list[float] = []
         # Per transition: the model version that chose its action, if known.
         self.version: list[int | None] = []
         self.started: float | None = None
@@ -185,6 +225,16 @@ class _Buffer:
         for lo in range(0, n, batch_size):
             hi = min(n, lo + batch_size)
             ev = self.eval[lo:hi]
+            sh = self.shielded[lo:hi]
+            shield = (
+                {
+                    "shielded": sh,
+                    "shield_modified": self.shield_modified[lo:hi],
+                    "shield_distance": self.shield_distance[lo:hi],
+                }
+                if any(sh)
+                else {}
+            )
             versions = [v for v, e in zip(self.version[lo:hi], ev) if v is not None and not e]
             out.append(
                 pb.TransitionBatch(
@@ -196,6 +246,7 @@ class _Buffer:
                     eval=ev if any(ev) else [],
                     # The oldest policy of the batch's training actions: the server's lag metric.
                     model_version=min(versions) if versions else None,
+                    **shield,
                     **{k: v[lo * per[k] : hi * per[k]].tolist() for k, v in cols.items()},
                 )
             )
@@ -646,20 +697,61 @@ class UspcClient:
             arr = np.asarray(values, dtype=dtype)
             return arr.reshape(n, k) if arr.size == n * k else arr
 
-        constraints = []
-        for c in resp.constraints:
-            constraints.append(
-                {
-                    "surrogate": pb.Surrogate.Name(c.surrogate).removeprefix("SURROGATE_"),
-                    "ssn": shaped(c.ssn, np.float32) if len(c.ssn) else None,
-                    "ucb": shaped(c.ucb, np.float32),
-                    "mean": shaped(c.mean, np.float32),
-                    "std": shaped(c.std, np.float32),
-                    "threshold": float(c.threshold),
-                    "safe": shaped(c.safe, bool),
-                }
-            )
+        constraints = _constraint_dicts(resp.constraints, shaped)
         return ScoreResult(constraints, shaped(resp.safe, bool), int(resp.model_version))
+
+    def filter(
+        self,
+        obs: Any,
+        actions: Any,
+        margin: float = 0.0,
+        candidates: int = 0,
+        gradient_steps: int | None = None,
+        prefer: str = "closest",
+    ) -> FilterResult:
+        """The certified-action filter: one proposed action per observation.
+
+        `obs` is (N, obs_dim) and `actions` (N, act_dim), or one observation and one action.
+        Each proposal comes back unchanged if the run's learned surrogate certifies it, else
+        the nearest (`prefer="closest"`) or lowest-surrogate (`"safest"`) certified action the
+        server's search finds, else the least unsafe candidate with `certified` False.
+        `candidates` (0: the server's 16) and `gradient_steps` (None: 4) set the search budget."""
+        o, single = self._obs_matrix(obs)
+        n, a = o.shape[0], self.act_dim
+        acts = np.asarray(actions, dtype=np.float32)
+        if acts.size != n * a:
+            raise UspcError(f"actions of shape {acts.shape} do not give one action per observation ({n} x {a})")
+        if prefer not in _PREFER:
+            raise UspcError(f"prefer must be one of {sorted(_PREFER)}, got {prefer!r}")
+        resp = self.stub.FilterAction(
+            pb.FilterRequest(
+                run=self._run_name(None),
+                obs=o.reshape(-1).tolist(),
+                actions=acts.reshape(-1).tolist(),
+                margin=float(margin),
+                candidates=int(candidates),
+                gradient_steps=gradient_steps,
+                prefer=_PREFER[prefer],
+            ),
+            metadata=self._metadata,
+            timeout=self.timeout,
+        )
+        out = np.asarray(resp.actions, dtype=np.float32)
+        if out.size != n * a or len(resp.certified) != n:
+            raise UspcError(f"server returned {out.size} action values for {n} x {a}")
+
+        def shaped(values: Any, dtype: Any) -> np.ndarray:
+            arr = np.asarray(values, dtype=dtype)
+            return arr[0] if single and arr.size == 1 else arr
+
+        return FilterResult(
+            actions=out.reshape(a) if single else out.reshape(n, a),
+            certified=shaped(resp.certified, bool),
+            modified=shaped(resp.modified, bool),
+            distance=shaped(resp.distance, np.float32),
+            constraints=_constraint_dicts(resp.constraints, shaped),
+            model_version=int(resp.model_version),
+        )
 
     # ----- transitions ------------------------------------------------------------------------
 
@@ -675,11 +767,16 @@ class UspcClient:
         truncated: Any,
         eval: Any = False,  # noqa: A002 - the API's name
         model_version: int | None = None,
+        shield: Any = None,
     ) -> None:
         """Buffers N transitions (N = len(episode_id); a scalar episode_id means one).
 
         `model_version` is the `act` version that chose their actions, if known: the server
         reports how stale the data's policy was (the policy lag) from it.
+
+        `shield`, if a shield chose the actions, is (shielded, modified, distance): N flags,
+        N flags and N distances (what `FilterAction` did to each action; unshielded rows have
+        shielded False). The server sums them per episode as its interventions.
 
         `obs`/`next_obs` hold N * obs_dim values, `action` N * act_dim, `costs` N * num_costs;
         `reward`, `terminated`, `truncated` and `eval` N values (or a scalar for all). A full
@@ -709,6 +806,13 @@ class UspcClient:
             return f.tolist()
 
         term, trunc, ev = flags(terminated, "terminated"), flags(truncated, "truncated"), flags(eval, "eval")
+        if shield is None:
+            sh, sm, sd = [False] * n, [False] * n, [0.0] * n
+        else:
+            sh, sm = flags(shield[0], "shielded"), flags(shield[1], "shield modified")
+            sd = np.atleast_1d(np.asarray(shield[2], dtype=np.float32)).reshape(-1).tolist()
+            if len(sd) != n:
+                raise UspcError(f"shield distance: {len(sd)} values for {n} transition(s)")
         with self._lock:
             self._check_stream()
             self._wait_room(n, None, partial=False)
@@ -724,6 +828,9 @@ class UspcClient:
             buf.terminated.extend(term)
             buf.truncated.extend(trunc)
             buf.eval.extend(ev)
+            buf.shielded.extend(sh)
+            buf.shield_modified.extend(sm)
+            buf.shield_distance.extend(sd)
             buf.version.extend([None if model_version is None else int(model_version)] * n)
             self.transitions_logged += n
             self.train_logged += n - sum(ev)

@@ -74,13 +74,14 @@ def _details(err: BaseException) -> str:
 
 
 class _EnvState:
-    __slots__ = ("obs", "busy", "episode_id", "eval", "ret", "cost", "length")
+    __slots__ = ("obs", "busy", "episode_id", "eval", "shielded", "ret", "cost", "length")
 
     def __init__(self) -> None:
         self.obs: np.ndarray | None = None
         self.busy: str | None = None  # "reset" while a reset runs in the background
         self.episode_id = 0
         self.eval = False
+        self.shielded = False  # the episode's actions go through FilterAction
         self.ret = 0.0
         self.cost = 0.0
         self.length = 0
@@ -96,6 +97,10 @@ class Worker:
         self.episodes = 0
         self.eval_episodes_done = 0
         self.eval_pending = 0
+        # Whether each pending evaluation episode is shielded (--shield-compare queues both).
+        self.eval_shielded: deque[bool] = deque()
+        self.shield_train = args.shield in ("train", "all")
+        self.shield_eval = args.shield in ("eval", "all")
         self.next_eval = args.eval_every if args.eval_every > 0 else None
         self._counters = [0] * args.num_envs
         self.recent: deque[tuple[float, float]] = deque(maxlen=10)
@@ -264,9 +269,11 @@ class Worker:
         st.ret = st.cost = 0.0
         st.length = 0
         st.eval = False
+        st.shielded = self.shield_train
         if self.eval_pending > 0:
             self.eval_pending -= 1
             st.eval = True
+            st.shielded = self.eval_shielded.popleft() if self.eval_shielded else self.shield_eval
 
     def _restart_all(self, states: Sequence[_EnvState]) -> None:
         """After a reconnect the server may have lost the episodes in flight: start new ones."""
@@ -303,6 +310,7 @@ class Worker:
                         log.info("reached --steps %d", args.steps)
                         self.draining = True
                         self.eval_pending = 0
+                        self.eval_shielded.clear()
                     if not any(st.eval and st.busy is None and st.obs is not None for st in states):
                         break
                     log.debug("finishing the evaluation episodes under way")
@@ -465,6 +473,7 @@ class Worker:
                 acts = np.clip(acts, self.act_low, self.act_high)
                 for i, a in zip(group, acts):
                     actions[i] = a
+        moves = self._shield(states, idle, actions)
         for i in idle:
             pool.send_step(i, actions[i])
         ids, obs_l, act_l, rew_l, cost_l, next_l, term_l, trunc_l, eval_l = ([] for _ in range(9))
@@ -502,7 +511,7 @@ class Worker:
             else:
                 st.obs = next_obs
         if self.next_eval is not None and self.steps >= self.next_eval:
-            self.eval_pending += self.args.eval_episodes
+            self._schedule_eval()
             self.next_eval += self.args.eval_every
         client.log_transitions(
             np.asarray(ids, dtype=np.uint64),
@@ -515,8 +524,39 @@ class Worker:
             trunc_l,
             eval_l,
             model_version=train_version,
+            shield=None if not moves else (
+                [i in moves for i in idle],
+                [moves.get(i, (False, 0.0))[0] for i in idle],
+                [moves.get(i, (False, 0.0))[1] for i in idle],
+            ),
         )
         self.max_lag = max(self.max_lag, self.lag())
+
+    def _schedule_eval(self) -> None:
+        """Queues an evaluation round; with --shield-compare, each episode with and without
+        the shield (the same number of each; the Python worker does not pair their seeds)."""
+        n = self.args.eval_episodes
+        if self.shield_eval and self.args.shield_compare:
+            self.eval_shielded.extend([False] * n + [True] * n)
+            n *= 2
+        else:
+            self.eval_shielded.extend([self.shield_eval] * n)
+        self.eval_pending += n
+
+    def _shield(self, states: list[_EnvState], idle: list[int], actions: dict[int, np.ndarray]) -> dict[int, tuple[bool, float]]:
+        """Filters the shielded environments' actions in place (one FilterAction call);
+        returns what the shield did per environment index."""
+        shielded = [i for i in idle if states[i].shielded]
+        if not shielded:
+            return {}
+        assert self.client is not None
+        obs = np.stack([states[i].obs for i in shielded])
+        result = self.client.filter(obs, np.stack([actions[i] for i in shielded]))
+        moves = {}
+        for k, i in enumerate(shielded):
+            actions[i] = result.actions[k]
+            moves[i] = (bool(result.modified[k]), float(result.distance[k]))
+        return moves
 
     def _log_progress(self) -> None:
         client = self.client
@@ -576,6 +616,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backoff-initial", type=float, default=0.5, help=argparse.SUPPRESS)
     p.add_argument("--backoff-max", type=float, default=15.0, help=argparse.SUPPRESS)
     p.add_argument("--threads", action="store_true", help="environments in threads instead of processes")
+    p.add_argument("--shield", default="off", choices=["off", "eval", "train", "all"],
+                   help="filter actions through the run's certified-action filter (FilterAction) in "
+                        "evaluation, training or all episodes (default off)")
+    p.add_argument("--shield-compare", action="store_true",
+                   help="with --shield eval/all: each evaluation round also runs its episodes without the shield")
     p.add_argument("--log-every", type=float, default=10.0, help="seconds between progress lines")
     p.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     return p

@@ -13,7 +13,7 @@ use crate::service::error::{ServiceError, ServiceResult};
 use crate::service::run::{
     EpisodeKey, IngestState, LiveRun, OpenEpisode, ABANDONED_AFTER_EPISODES, MAX_OPEN_EPISODES,
 };
-use crate::store::NewEpisode;
+use crate::store::{NewEpisode, Shielding};
 
 /// What applying a batch did.
 #[derive(Debug, Default)]
@@ -40,6 +40,17 @@ impl Rows<'_> {
 
     fn key(&self, i: usize) -> EpisodeKey {
         (self.worker.clone(), self.b.episode_id[i], self.is_eval(i))
+    }
+
+    /// Row `i`'s shield record: (shielded, modified, distance); empty columns mean none.
+    fn shield(&self, i: usize) -> (bool, bool, f32) {
+        let b = self.b;
+        let get = |v: &[bool]| v.get(i).copied().unwrap_or(false);
+        (
+            get(&b.shielded),
+            get(&b.shield_modified),
+            b.shield_distance.get(i).copied().unwrap_or(0.0),
+        )
     }
 
     fn costs(&self, i: usize) -> &[f32] {
@@ -150,6 +161,7 @@ fn account_row(
         costs: vec![0.0; nc],
         length: 0,
         touched: 0,
+        shield: Shielding::default(),
     });
     ep.touched = now;
     ep.reward += f64::from(rows.b.reward[i]);
@@ -157,6 +169,12 @@ fn account_row(
         *c += f64::from(*x);
     }
     ep.length += 1;
+    let (shielded, modified, distance) = rows.shield(i);
+    if shielded {
+        ep.shield.steps += 1;
+        ep.shield.modified += u64::from(modified);
+        ep.shield.distance += f64::from(distance);
+    }
     if !(rows.b.terminated[i] || rows.b.truncated[i]) {
         return None;
     }
@@ -186,6 +204,7 @@ fn finish_episode(data: &mut IngestState, rows: &Rows, i: usize, ep: OpenEpisode
         length: ep.length,
         violated,
         env_step: data.env_steps,
+        shield: ep.shield,
     }
 }
 

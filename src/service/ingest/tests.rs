@@ -58,6 +58,7 @@ fn batch(ep: u64, n: usize, end: bool) -> TransitionBatch {
         truncated: vec![false; n],
         eval: vec![],
         model_version: None,
+        ..Default::default()
     }
 }
 

@@ -61,8 +61,15 @@ fn check_lengths(b: &TransitionBatch, spec: &ProblemSpec, n: usize) -> ServiceRe
     check_len("costs", b.costs.len(), n * nc)?;
     check_len("terminated", b.terminated.len(), n)?;
     check_len("truncated", b.truncated.len(), n)?;
-    if !b.eval.is_empty() {
-        check_len("eval", b.eval.len(), n)?;
+    for (what, len) in [
+        ("eval", b.eval.len()),
+        ("shielded", b.shielded.len()),
+        ("shield_modified", b.shield_modified.len()),
+        ("shield_distance", b.shield_distance.len()),
+    ] {
+        if len != 0 {
+            check_len(what, len, n)?;
+        }
     }
     Ok(())
 }
@@ -73,6 +80,7 @@ fn check_values(b: &TransitionBatch, spec: &ProblemSpec) -> ServiceResult<()> {
     check_finite("action", &b.action)?;
     check_finite("reward", &b.reward)?;
     check_finite("costs", &b.costs)?;
+    check_shield(b)?;
     let ad = spec.act_dim();
     for (i, a) in b.action.iter().enumerate() {
         let j = i % ad;
@@ -84,6 +92,25 @@ fn check_values(b: &TransitionBatch, spec: &ProblemSpec) -> ServiceResult<()> {
         }
     }
     Ok(())
+}
+
+/// Shield distances are finite and >= 0, and only shielded rows were modified.
+fn check_shield(b: &TransitionBatch) -> ServiceResult<()> {
+    check_finite("shield_distance", &b.shield_distance)?;
+    if let Some(i) = b.shield_distance.iter().position(|d| *d < 0.0) {
+        return Err(invalid(format!("shield_distance[{i}] is negative")));
+    }
+    let shielded = |i: usize| b.shielded.get(i).copied().unwrap_or(false);
+    let moved = |i: usize| {
+        b.shield_modified.get(i).copied().unwrap_or(false)
+            || b.shield_distance.get(i).is_some_and(|d| *d > 0.0)
+    };
+    match (0..b.episode_id.len()).find(|&i| moved(i) && !shielded(i)) {
+        Some(i) => Err(invalid(format!(
+            "row {i} has a shield intervention but shielded is false"
+        ))),
+        None => Ok(()),
+    }
 }
 
 /// Checks a batch against the run's shapes and bounds without touching anything; returns its

@@ -21,6 +21,12 @@ class Surrogate(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     SURROGATE_CRITIC: _ClassVar[Surrogate]
     SURROGATE_UCB: _ClassVar[Surrogate]
     SURROGATE_SSN: _ClassVar[Surrogate]
+
+class Prefer(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    PREFER_UNSPECIFIED: _ClassVar[Prefer]
+    PREFER_CLOSEST: _ClassVar[Prefer]
+    PREFER_SAFEST: _ClassVar[Prefer]
 RUN_STATUS_UNSPECIFIED: RunStatus
 RUN_STATUS_RUNNING: RunStatus
 RUN_STATUS_PAUSED: RunStatus
@@ -30,6 +36,9 @@ SURROGATE_UNSPECIFIED: Surrogate
 SURROGATE_CRITIC: Surrogate
 SURROGATE_UCB: Surrogate
 SURROGATE_SSN: Surrogate
+PREFER_UNSPECIFIED: Prefer
+PREFER_CLOSEST: Prefer
+PREFER_SAFEST: Prefer
 
 class RunRef(_message.Message):
     __slots__ = ("run",)
@@ -152,7 +161,7 @@ class ListCheckpointsResponse(_message.Message):
     def __init__(self, checkpoints: _Optional[_Iterable[_Union[CheckpointInfo, _Mapping]]] = ...) -> None: ...
 
 class TransitionBatch(_message.Message):
-    __slots__ = ("run", "worker_id", "episode_id", "obs", "action", "reward", "costs", "next_obs", "terminated", "truncated", "eval", "model_version")
+    __slots__ = ("run", "worker_id", "episode_id", "obs", "action", "reward", "costs", "next_obs", "terminated", "truncated", "eval", "model_version", "shielded", "shield_modified", "shield_distance")
     RUN_FIELD_NUMBER: _ClassVar[int]
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
@@ -165,6 +174,9 @@ class TransitionBatch(_message.Message):
     TRUNCATED_FIELD_NUMBER: _ClassVar[int]
     EVAL_FIELD_NUMBER: _ClassVar[int]
     MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
+    SHIELDED_FIELD_NUMBER: _ClassVar[int]
+    SHIELD_MODIFIED_FIELD_NUMBER: _ClassVar[int]
+    SHIELD_DISTANCE_FIELD_NUMBER: _ClassVar[int]
     run: str
     worker_id: str
     episode_id: _containers.RepeatedScalarFieldContainer[int]
@@ -177,7 +189,10 @@ class TransitionBatch(_message.Message):
     truncated: _containers.RepeatedScalarFieldContainer[bool]
     eval: _containers.RepeatedScalarFieldContainer[bool]
     model_version: int
-    def __init__(self, run: _Optional[str] = ..., worker_id: _Optional[str] = ..., episode_id: _Optional[_Iterable[int]] = ..., obs: _Optional[_Iterable[float]] = ..., action: _Optional[_Iterable[float]] = ..., reward: _Optional[_Iterable[float]] = ..., costs: _Optional[_Iterable[float]] = ..., next_obs: _Optional[_Iterable[float]] = ..., terminated: _Optional[_Iterable[bool]] = ..., truncated: _Optional[_Iterable[bool]] = ..., eval: _Optional[_Iterable[bool]] = ..., model_version: _Optional[int] = ...) -> None: ...
+    shielded: _containers.RepeatedScalarFieldContainer[bool]
+    shield_modified: _containers.RepeatedScalarFieldContainer[bool]
+    shield_distance: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, run: _Optional[str] = ..., worker_id: _Optional[str] = ..., episode_id: _Optional[_Iterable[int]] = ..., obs: _Optional[_Iterable[float]] = ..., action: _Optional[_Iterable[float]] = ..., reward: _Optional[_Iterable[float]] = ..., costs: _Optional[_Iterable[float]] = ..., next_obs: _Optional[_Iterable[float]] = ..., terminated: _Optional[_Iterable[bool]] = ..., truncated: _Optional[_Iterable[bool]] = ..., eval: _Optional[_Iterable[bool]] = ..., model_version: _Optional[int] = ..., shielded: _Optional[_Iterable[bool]] = ..., shield_modified: _Optional[_Iterable[bool]] = ..., shield_distance: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class TransitionAck(_message.Message):
     __slots__ = ("accepted", "episodes_finished", "env_steps", "updates", "done")
@@ -250,6 +265,40 @@ class ScoreResponse(_message.Message):
     safe: _containers.RepeatedScalarFieldContainer[bool]
     model_version: int
     def __init__(self, constraints: _Optional[_Iterable[_Union[ConstraintScores, _Mapping]]] = ..., safe: _Optional[_Iterable[bool]] = ..., model_version: _Optional[int] = ...) -> None: ...
+
+class FilterRequest(_message.Message):
+    __slots__ = ("run", "obs", "actions", "margin", "candidates", "gradient_steps", "prefer")
+    RUN_FIELD_NUMBER: _ClassVar[int]
+    OBS_FIELD_NUMBER: _ClassVar[int]
+    ACTIONS_FIELD_NUMBER: _ClassVar[int]
+    MARGIN_FIELD_NUMBER: _ClassVar[int]
+    CANDIDATES_FIELD_NUMBER: _ClassVar[int]
+    GRADIENT_STEPS_FIELD_NUMBER: _ClassVar[int]
+    PREFER_FIELD_NUMBER: _ClassVar[int]
+    run: str
+    obs: _containers.RepeatedScalarFieldContainer[float]
+    actions: _containers.RepeatedScalarFieldContainer[float]
+    margin: float
+    candidates: int
+    gradient_steps: int
+    prefer: Prefer
+    def __init__(self, run: _Optional[str] = ..., obs: _Optional[_Iterable[float]] = ..., actions: _Optional[_Iterable[float]] = ..., margin: _Optional[float] = ..., candidates: _Optional[int] = ..., gradient_steps: _Optional[int] = ..., prefer: _Optional[_Union[Prefer, str]] = ...) -> None: ...
+
+class FilterResponse(_message.Message):
+    __slots__ = ("actions", "certified", "modified", "distance", "constraints", "model_version")
+    ACTIONS_FIELD_NUMBER: _ClassVar[int]
+    CERTIFIED_FIELD_NUMBER: _ClassVar[int]
+    MODIFIED_FIELD_NUMBER: _ClassVar[int]
+    DISTANCE_FIELD_NUMBER: _ClassVar[int]
+    CONSTRAINTS_FIELD_NUMBER: _ClassVar[int]
+    MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
+    actions: _containers.RepeatedScalarFieldContainer[float]
+    certified: _containers.RepeatedScalarFieldContainer[bool]
+    modified: _containers.RepeatedScalarFieldContainer[bool]
+    distance: _containers.RepeatedScalarFieldContainer[float]
+    constraints: _containers.RepeatedCompositeFieldContainer[ConstraintScores]
+    model_version: int
+    def __init__(self, actions: _Optional[_Iterable[float]] = ..., certified: _Optional[_Iterable[bool]] = ..., modified: _Optional[_Iterable[bool]] = ..., distance: _Optional[_Iterable[float]] = ..., constraints: _Optional[_Iterable[_Union[ConstraintScores, _Mapping]]] = ..., model_version: _Optional[int] = ...) -> None: ...
 
 class WatchRunRequest(_message.Message):
     __slots__ = ("run", "interval_ms")

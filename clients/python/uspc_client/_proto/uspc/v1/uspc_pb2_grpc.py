@@ -89,6 +89,11 @@ class UspcStub:
                 request_serializer=uspc_dot_v1_dot_uspc__pb2.ScoreRequest.SerializeToString,
                 response_deserializer=uspc_dot_v1_dot_uspc__pb2.ScoreResponse.FromString,
                 _registered_method=True)
+        self.FilterAction = channel.unary_unary(
+                '/uspc.v1.Uspc/FilterAction',
+                request_serializer=uspc_dot_v1_dot_uspc__pb2.FilterRequest.SerializeToString,
+                response_deserializer=uspc_dot_v1_dot_uspc__pb2.FilterResponse.FromString,
+                _registered_method=True)
         self.WatchRun = channel.unary_stream(
                 '/uspc.v1.Uspc/WatchRun',
                 request_serializer=uspc_dot_v1_dot_uspc__pb2.WatchRunRequest.SerializeToString,
@@ -177,6 +182,17 @@ class UspcServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def FilterAction(self, request, context):
+        """The certified-action filter (a shield): per observation, the proposed action if the
+        learned surrogate certifies it, else the nearest (or safest) certified action the search
+        finds, else the least unsafe candidate with `certified = false`. Answered from the same
+        published snapshot as Act and ScoreAction, never waiting for a training step. "Certified"
+        is a statement about the learned networks, not a guarantee about the real system.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
     def WatchRun(self, request, context):
         """Progress of a run, every `interval_ms`, until the run ends or the client goes away.
         """
@@ -241,6 +257,11 @@ def add_UspcServicer_to_server(servicer, server):
                     servicer.ScoreAction,
                     request_deserializer=uspc_dot_v1_dot_uspc__pb2.ScoreRequest.FromString,
                     response_serializer=uspc_dot_v1_dot_uspc__pb2.ScoreResponse.SerializeToString,
+            ),
+            'FilterAction': grpc.unary_unary_rpc_method_handler(
+                    servicer.FilterAction,
+                    request_deserializer=uspc_dot_v1_dot_uspc__pb2.FilterRequest.FromString,
+                    response_serializer=uspc_dot_v1_dot_uspc__pb2.FilterResponse.SerializeToString,
             ),
             'WatchRun': grpc.unary_stream_rpc_method_handler(
                     servicer.WatchRun,
@@ -545,6 +566,33 @@ class Uspc:
             '/uspc.v1.Uspc/ScoreAction',
             uspc_dot_v1_dot_uspc__pb2.ScoreRequest.SerializeToString,
             uspc_dot_v1_dot_uspc__pb2.ScoreResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def FilterAction(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/uspc.v1.Uspc/FilterAction',
+            uspc_dot_v1_dot_uspc__pb2.FilterRequest.SerializeToString,
+            uspc_dot_v1_dot_uspc__pb2.FilterResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -1,0 +1,57 @@
+//! `FilterAction`: the certified-action filter (`uspc_core::shield`) on a run's published
+//! snapshot. Inputs are checked as `ScoreAction` checks them, on the caller's thread; the
+//! search runs on the blocking pool and never waits for a training step.
+
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+
+use uspc_core::rng::rng_for;
+use uspc_core::shield::{self, FilterOptions};
+
+use super::error::ServiceResult;
+use super::query::{
+    blocking, check_actions, check_obs, verdicts, ScoreOutcome, FILTER_STREAM_BASE, MAX_ACT_ROWS,
+};
+use super::run::LiveRun;
+
+/// The filter's answer, with the scores at the returned actions.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FilterOutcome {
+    /// `[N, act_dim]`.
+    pub actions: Vec<f32>,
+    /// Per row: certified under every constraint's surrogate with the margin.
+    pub certified: Vec<bool>,
+    /// Per row: the action differs from the proposal.
+    pub modified: Vec<bool>,
+    /// Per row: L2 distance moved.
+    pub distance: Vec<f32>,
+    /// Per constraint scores and safe flags at the returned actions, and the model version.
+    pub scores: ScoreOutcome,
+}
+
+/// `FilterAction`: one proposal per observation, filtered under `opts`.
+pub async fn filter(
+    run: Arc<LiveRun>,
+    obs: Vec<f32>,
+    proposals: Vec<f32>,
+    opts: FilterOptions,
+) -> ServiceResult<FilterOutcome> {
+    let spec = &run.plan.spec;
+    let n = check_obs(&obs, spec.obs_dim, MAX_ACT_ROWS)?;
+    check_actions(spec, n, 1, &proposals)?;
+    opts.validate()?;
+    let stream = FILTER_STREAM_BASE + run.act_requests.fetch_add(1, Ordering::Relaxed);
+    blocking("filter", move || {
+        let snap = run.snapshot.load_full();
+        let mut rng = rng_for(run.plan.config.seed, stream);
+        let f = shield::filter(&snap, &obs, &proposals, &opts, &mut rng)?;
+        Ok(FilterOutcome {
+            scores: verdicts(&snap, f.scores, n),
+            actions: f.actions,
+            certified: f.certified,
+            modified: f.modified,
+            distance: f.distance,
+        })
+    })
+    .await
+}
