@@ -64,7 +64,9 @@ impl EvalRound<'_> {
         let n = self.cfg.train.eval_episodes.max(1) as usize;
         (0..n)
             .map(|i| {
-                let seed = self.opts.seed ^ 0xE7A1 ^ (self.seed_base << 8) ^ i as u64;
+                // The seeds evaluation rounds had before shields existed, from the round's base.
+                let k = self.seed_base + i as u64;
+                let seed = self.opts.seed ^ 0xE7A1 ^ (k << 8) ^ i as u64;
                 let mut env =
                     make(&self.opts.env, seed).map_err(|e| Status::internal(e.to_string()))?;
                 let obs = env.reset();
