@@ -11,7 +11,7 @@ use uspc::cli::{grid_bar, print_cells, show_grid};
 use uspc::cli::{
     BenchArgs, Cli, Command, DiagnoseArgs, ExperimentArgs, ServeArgs, TrainArgs, WorkerArgs,
 };
-use uspc::experiment::{run as run_experiment, ExperimentSpec, RunnerOptions};
+use uspc::experiment::{run as run_experiment, ExperimentSpec, RayOptions, RunnerOptions};
 use uspc::server::ServeOptions;
 use uspc::store::Store;
 use uspc::train::{annotated_config, resolve_config, ConfigLayers, TrainJob};
@@ -176,6 +176,10 @@ async fn experiment(args: ExperimentArgs) -> Result<()> {
         url,
         parallel: args.parallel,
         log_dir: args.data_dir.join("experiment-logs"),
+        ray: args.ray.clone().map(|address| RayOptions {
+            address,
+            workers: args.ray_workers.max(1),
+        }),
     };
     let bar = grid_bar(args.quiet)?;
     let outcome =

@@ -29,7 +29,9 @@ else
 fi
 
 GRPC_TOOLS="grpcio-tools==1.85.1"
-REQ_311=("gymnasium" "pytest" "pyyaml" "$GRPC_TOOLS")
+# Ray (the package's `ray` extra, pinned in pyproject.toml) on 3.11 only: tests/test_ray.py
+# skips, saying so, where it is not installed.
+REQ_311=("gymnasium" "pytest" "pyyaml" "$GRPC_TOOLS" "$PKG[ray]")
 REQ_310=("safety-gymnasium==1.0.0" "pytest" "$GRPC_TOOLS")
 
 PYENV_DIR="$( (command -v pyenv >/dev/null 2>&1 && pyenv root) || echo "${PYENV_ROOT:-$HOME/.pyenv}")"
@@ -77,7 +79,7 @@ setup_venv() {
     --force-reinstall "$PKG"
   rm -rf "$PKG/build" "$PKG"/*.egg-info
   "$venv/bin/python" -m pip freeze --disable-pip-version-check 2>/dev/null \
-    | grep -iE '^(grpcio|grpcio-tools|protobuf|numpy|gymnasium|safety-gymnasium|mujoco|pytest|uspc-client)[=@ ]' \
+    | grep -iE '^(grpcio|grpcio-tools|protobuf|numpy|gymnasium|safety-gymnasium|mujoco|pytest|ray|uspc-client)[=@ ]' \
     | sed "s/^/   $name: /"
 }
 

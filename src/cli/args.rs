@@ -92,6 +92,13 @@ pub struct ExperimentArgs {
     /// latest checkpoint).
     #[arg(long, default_value_t = 30)]
     pub checkpoint_secs: u64,
+    /// Place the Python workers (Gymnasium cells) on this Ray cluster (`local` starts a Ray
+    /// runtime on this machine); the server must be reachable from every Ray node.
+    #[arg(long)]
+    pub ray: Option<String>,
+    /// Worker actors per run on the Ray cluster.
+    #[arg(long, default_value_t = 2, requires = "ray")]
+    pub ray_workers: usize,
     /// No progress bar.
     #[arg(long)]
     pub quiet: bool,

@@ -10,7 +10,7 @@ mod runner;
 mod spec;
 
 pub use self::runner::{
-    run, CellOutcome, ExperimentOutcome, GridProgress, RunnerOptions,
+    run, CellOutcome, ExperimentOutcome, GridProgress, RayOptions, RunnerOptions,
 };
 pub use self::spec::{ExperimentSpec, PlannedRun, PythonWorker, BASE_VARIANT};
 

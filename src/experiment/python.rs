@@ -67,6 +67,10 @@ fn command(
     if spec.shield_compare {
         cmd.arg("--shield-compare");
     }
+    if let Some(ray) = &opts.ray {
+        cmd.args(["--ray", &ray.address])
+            .args(["--workers", &ray.workers.to_string()]);
+    }
     cmd.args(&spec.python.args)
         .stdin(Stdio::null())
         .kill_on_drop(true);

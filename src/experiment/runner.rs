@@ -27,6 +27,17 @@ pub struct RunnerOptions {
     pub parallel: usize,
     /// Where the Python workers' logs go.
     pub log_dir: PathBuf,
+    /// Place the Python workers on this Ray cluster (`local` starts one), if any.
+    pub ray: Option<RayOptions>,
+}
+
+/// Python workers on a Ray cluster: `uspc-worker --ray ADDRESS --workers N`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RayOptions {
+    /// The cluster's address, or `local`.
+    pub address: String,
+    /// Worker actors per run.
+    pub workers: usize,
 }
 
 /// How a cell ended.

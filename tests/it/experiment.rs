@@ -36,6 +36,7 @@ async fn a_tiny_grid_runs_every_cell_and_a_rerun_skips_them() {
         url: format!("http://{}", app.server.grpc_addr),
         parallel: 2,
         log_dir: app.dir.path().join("logs"),
+        ray: None,
     };
     let store = app.server.registry().store().clone();
     let (_tx, cancel) = tokio::sync::watch::channel(false);

@@ -26,7 +26,9 @@ __all__ = ["make_env", "extract_cost", "CostReader", "EnvPool", "EnvError"]
 
 def make_env(env_id: str, **kwargs: Any) -> Any:
     """`safety_gymnasium.make` for Safety-Gymnasium ids (`Safety...`), else `gymnasium.make`
-    (which also takes `module:EnvId` to import a module that registers the environment)."""
+    (which also takes `module:EnvId` to import a module that registers the environment). This
+    package's own environments (Toy1dCost-v0, PendulumCost-v1) are known by their plain ids,
+    so experiment files, whose env names cannot hold a colon, can name them."""
     if env_id.startswith("Safety") and ":" not in env_id:
         try:
             sg = importlib.import_module("safety_gymnasium")
@@ -38,6 +40,7 @@ def make_env(env_id: str, **kwargs: Any) -> Any:
         return sg.make(env_id, **kwargs)
     import gymnasium
 
+    importlib.import_module("uspc_client.cost_envs")
     return gymnasium.make(env_id, **kwargs)
 
 

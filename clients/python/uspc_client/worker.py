@@ -623,6 +623,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --shield eval/all: each evaluation round also runs its episodes without the shield")
     p.add_argument("--log-every", type=float, default=10.0, help="seconds between progress lines")
     p.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
+    ray = p.add_argument_group("Ray cluster", "N worker actors on a Ray cluster (uspc_client.ray; pip install "
+                                              "'./clients/python[ray]'); the other flags apply to each actor")
+    ray.add_argument("--ray", metavar="ADDRESS", default=None,
+                     help="Ray cluster address (auto, HOST:6379 of `ray start --head`), or local: start a Ray "
+                          "runtime on this machine")
+    ray.add_argument("--workers", type=int, default=None,
+                     help="worker actors (default 1); --steps is split among them, actor 0 evaluates")
+    ray.add_argument("--ray-num-cpus", type=float, default=1.0, help="CPUs Ray reserves per actor (default 1)")
+    ray.add_argument("--ray-max-restarts", type=int, default=3,
+                     help="times Ray restarts an actor whose process died (default 3; -1: no limit)")
     return p
 
 
@@ -639,6 +649,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         format="%(asctime)s %(name)s %(levelname)s %(message)s",
     )
     logging.captureWarnings(True)
+    if args.ray is not None or args.workers is not None:
+        from .ray import run_cli  # Ray is an optional extra: imported only for --ray
+
+        return run_cli(args)
     worker = Worker(args)
     interrupts = 0
 
