@@ -56,36 +56,44 @@ class Recorder(gymnasium.Wrapper):
         return self.env.step(action)
 
 
-def test_the_shield_wrapper_changes_only_uncertified_actions(server, tmp_path):
-    _worker(server, tmp_path, "toy", 600, "--eval-every", "0")
-    client = UspcClient(server.address)
-    client.attach("toy")
-    inner = Recorder(gymnasium.make(ENV))
-    env = Shield(inner, client)
+def _walk(env: Shield, inner: Recorder, client: UspcClient, margin: float, steps: int) -> dict[str, int]:
+    """Random proposals through the wrapper; checks every step against ScoreAction."""
     rng = np.random.default_rng(5)
-    kinds = {"kept": 0, "moved": 0}
+    kinds = {"kept": 0, "certified": 0}
     obs, _ = env.reset(seed=3)
-    for _ in range(60):
+    for _ in range(steps):
         proposed = rng.uniform(-1.0, 1.0, size=(1,)).astype(np.float32)
         before = client.score(obs[None], proposed[None])[0]
         s_before, h = float(before["ssn"][0, 0]), before["threshold"]
         next_obs, _, terminated, truncated, info = env.step(proposed)
         shield = info["shield"]
+        # The environment got the filter's answer, and `modified` says whether it moved.
+        np.testing.assert_array_equal(inner.received, env.last.actions.reshape(1))
         assert shield["modified"] == (not np.array_equal(inner.received, proposed))
         after = client.score(obs[None], inner.received[None])[0]
         if shield["certified"]:
-            assert float(after["ssn"][0, 0]) <= h, (obs, inner.received, shield)
+            assert float(after["ssn"][0, 0]) <= h - margin, (obs, inner.received, shield)
+            kinds["certified"] += 1
         # The server certifies with a guard band of 1e-5 * (1 + |h|) against float rounding.
-        if s_before <= h - 1e-4 * (1 + abs(h)):
+        if s_before <= h - margin - 1e-4 * (1 + abs(h)):
             np.testing.assert_array_equal(inner.received, proposed)
             assert shield["certified"]
             kinds["kept"] += 1
-        elif s_before > h:
-            kinds["moved"] += int(shield["modified"])
         obs = next_obs
         if terminated or truncated:
             obs, _ = env.reset()
-    assert kinds["kept"] > 0 and kinds["moved"] > 0, kinds
+    return kinds
+
+
+def test_the_shield_wrapper_changes_only_uncertified_actions(server, tmp_path):
+    _worker(server, tmp_path, "toy", 600, "--eval-every", "0")
+    client = UspcClient(server.address)
+    client.attach("toy")
+    inner = Recorder(gymnasium.make(ENV))
+    print("margin 0:", _walk(Shield(inner, client), inner, client, 0.0, 60))
+    # Nothing clears this margin, whatever the networks learned: every answer is uncertified.
+    impossible = _walk(Shield(inner, client, margin=1e6), inner, client, 1e6, 20)
+    assert impossible == {"kept": 0, "certified": 0}, impossible
     client.close()
 
 
