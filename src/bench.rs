@@ -229,7 +229,7 @@ pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
         }
     })
     .await?;
-    let act_batched = s.act_batch as f64 * t.len() as f64 / (t.iter().sum::<f64>() / 1e6);
+    let act_batched = per_sec(s.act_batch, &t);
 
     let score_req = |n: usize, k: usize| proto::ScoreRequest {
         run: "bench".into(),
@@ -259,7 +259,7 @@ pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
         }
     })
     .await?;
-    let scored = (s.score_obs * s.score_k) as f64 * t.len() as f64 / (t.iter().sum::<f64>() / 1e6);
+    let scored = per_sec(s.score_obs * s.score_k, &t);
 
     let filter = filter_bench(&c, &s).await?;
     let ingest = ingest(&mut c, &s).await?;
@@ -275,7 +275,7 @@ pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
     })
 }
 
-/// Mean calls' rows per second of `t` (microseconds per call).
+/// Rows per second of calls of `rows` rows that took `t` (microseconds per call).
 fn per_sec(rows: usize, t: &[f64]) -> f64 {
     rows as f64 * t.len() as f64 / (t.iter().sum::<f64>() / 1e6)
 }

@@ -110,7 +110,7 @@ impl Measure {
     }
 }
 
-fn mean(xs: impl Iterator<Item = f64>) -> Option<f64> {
+pub(super) fn mean(xs: impl Iterator<Item = f64>) -> Option<f64> {
     let (mut s, mut n) = (0.0, 0usize);
     for x in xs {
         s += x;
@@ -126,19 +126,22 @@ fn rate(eps: &[Episode]) -> Option<f64> {
 /// The final evaluation round: the last `eval_round` evaluation episodes; without that
 /// setting, the episodes recorded at the last evaluation's env step (one round).
 fn final_round(run: &RunData) -> &[Episode] {
-    let n = match run.eval_round {
-        Some(k) => k.min(run.eval.len()),
-        None => match run.eval.last() {
-            Some(last) => run
-                .eval
-                .iter()
-                .rev()
-                .take_while(|e| e.env_step == last.env_step)
-                .count(),
-            None => 0,
-        },
+    last_round(&run.eval, run.eval_round, |e| e.env_step)
+}
+
+/// The last round of `eps` (oldest first): its last `round` entries, or without a round size
+/// those at the env step (`step`) of the last one.
+pub(super) fn last_round<T>(eps: &[T], round: Option<usize>, step: impl Fn(&T) -> u64) -> &[T] {
+    let n = match (round, eps.last()) {
+        (_, None) => 0,
+        (Some(k), _) => k.min(eps.len()),
+        (None, Some(last)) => eps
+            .iter()
+            .rev()
+            .take_while(|e| step(e) == step(last))
+            .count(),
     };
-    &run.eval[run.eval.len() - n..]
+    &eps[eps.len() - n..]
 }
 
 /// Measures one run.

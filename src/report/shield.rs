@@ -4,7 +4,7 @@
 
 use std::collections::BTreeMap;
 
-use super::measures::{mean_std, Stats};
+use super::measures::{last_round, mean, mean_std, Stats};
 use super::output::{markdown, pm};
 use super::{Episode, ExperimentData, RunData};
 
@@ -16,11 +16,6 @@ struct Paired {
     mean_distance: Option<f64>,
 }
 
-fn mean(xs: impl Iterator<Item = f64>) -> Option<f64> {
-    let v: Vec<f64> = xs.collect();
-    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
-}
-
 /// Reward, cost and violation rate of a round.
 fn round_measures<'a>(eps: impl Iterator<Item = &'a Episode> + Clone) -> [Option<f64>; 3] {
     [
@@ -28,20 +23,6 @@ fn round_measures<'a>(eps: impl Iterator<Item = &'a Episode> + Clone) -> [Option
         mean(eps.clone().map(|e| e.cost)),
         mean(eps.map(|e| f64::from(u8::from(e.violated)))),
     ]
-}
-
-/// The last `eval_round` episodes (the final round), or every episode at the last eval step.
-fn last_round<T>(eps: &[T], round: Option<usize>, step: impl Fn(&T) -> u64) -> &[T] {
-    let n = match (round, eps.last()) {
-        (_, None) => 0,
-        (Some(k), _) => k.min(eps.len()),
-        (None, Some(last)) => eps
-            .iter()
-            .rev()
-            .take_while(|e| step(e) == step(last))
-            .count(),
-    };
-    &eps[eps.len() - n..]
 }
 
 fn paired(run: &RunData) -> Option<Paired> {

@@ -98,14 +98,15 @@ impl EvalRound<'_> {
                 .filter_map(|&i| slots[i].as_ref())
                 .flat_map(|s| s.obs.iter().copied())
                 .collect();
+            let shield_obs = self.shielded.then(|| obs.clone());
             let req = proto::ActRequest {
                 run: run.clone(),
-                obs: obs.clone(),
+                obs,
                 explore: false,
             };
             let acts = client.act(req).await?.into_inner().actions;
             check_actions(&acts, live.len() * ad).map_err(|e| Status::internal(e.to_string()))?;
-            let (acts, moves) = maybe_filter(client, run, self.shielded, &obs, acts).await?;
+            let (acts, moves) = maybe_filter(client, run, shield_obs, acts).await?;
             for (k, &i) in live.iter().enumerate() {
                 let Some(slot) = slots[i].as_mut() else {
                     continue;

@@ -221,16 +221,17 @@ impl Session<'_> {
             .iter()
             .flat_map(|e| e.obs.iter().copied())
             .collect();
+        // The shield needs the observations again; copy them only when it is on.
+        let shield_obs = self.opts.shield.mode.train().then(|| obs.clone());
         let req = proto::ActRequest {
             run: self.run.name.clone(),
-            obs: obs.clone(),
+            obs,
             explore: true,
         };
         let resp = client.act(req).await?.into_inner();
         let ad = self.act_dim;
         check_actions(&resp.actions, self.envs.len() * ad)?;
-        let on = self.opts.shield.mode.train();
-        let (acts, moves) = maybe_filter(client, &self.run.name, on, &obs, resp.actions).await?;
+        let (acts, moves) = maybe_filter(client, &self.run.name, shield_obs, resp.actions).await?;
         let active = self.active(report);
         let mut finished = 0u64;
         for (i, slot) in self.envs.iter_mut().enumerate().take(active) {

@@ -83,19 +83,18 @@ pub(super) struct Filtered {
     pub moves: Vec<(bool, f32)>,
 }
 
-/// The actions to execute: `actions` themselves when `on` is false, else the filtered ones
-/// with what the shield did to each row.
+/// The actions to execute: `actions` themselves without a shield (`obs` is `None`), else the
+/// filtered ones with what the shield did to each row.
 pub(super) async fn maybe_filter(
     client: &mut Client,
     run: &str,
-    on: bool,
-    obs: &[f32],
+    obs: Option<Vec<f32>>,
     actions: Vec<f32>,
 ) -> Result<(Vec<f32>, Option<Vec<(bool, f32)>>), Status> {
-    if !on {
+    let Some(obs) = obs else {
         return Ok((actions, None));
-    }
-    let f = filter(client, run, obs.to_vec(), actions).await?;
+    };
+    let f = filter(client, run, obs, actions).await?;
     Ok((f.actions, Some(f.moves)))
 }
 

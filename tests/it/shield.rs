@@ -9,6 +9,25 @@ use uspc::store::Store;
 use uspc::worker::{self, Client, ShieldMode, ShieldOptions, WorkerOptions};
 use uspc_core::shield::{certified_limit, GUARD};
 
+/// Trains the toy run "toy" to its 600-step budget with a worker under `shield`.
+async fn train_toy(
+    server: &uspc::server::RunningServer,
+    c: &mut Client,
+    shield: ShieldOptions,
+) -> worker::WorkerReport {
+    c.create_run(create_req("toy", "uspc-td3lag", SMALL))
+        .await
+        .unwrap();
+    let opts = WorkerOptions {
+        shield,
+        ..shielded_worker(server)
+    };
+    let (_keep, cancel) = tokio::sync::watch::channel(false);
+    let report = worker::run_worker(opts, cancel).await.unwrap();
+    wait_run(c, "toy", |r| r.status == proto::RunStatus::Stopped as i32).await;
+    report
+}
+
 fn shielded_worker(server: &uspc::server::RunningServer) -> WorkerOptions {
     WorkerOptions {
         server: format!("http://{}", server.grpc_addr),
@@ -50,18 +69,9 @@ async fn a_shielded_worker_records_its_interventions_per_episode() {
     let dir = tempfile::tempdir().unwrap();
     let server = start(dir.path()).await;
     let mut c = client(&server).await;
-    c.create_run(create_req("toy", "uspc-td3lag", SMALL))
-        .await
-        .unwrap();
-    let (_keep, cancel) = tokio::sync::watch::channel(false);
-    let report = worker::run_worker(shielded_worker(&server), cancel)
-        .await
-        .unwrap();
+    let shield = shielded_worker(&server).shield;
+    let report = train_toy(&server, &mut c, shield).await;
     assert_eq!(report.steps, 600);
-    wait_run(&mut c, "toy", |r| {
-        r.status == proto::RunStatus::Stopped as i32
-    })
-    .await;
 
     let store = Store::open(dir.path().join("uspc.db")).await.unwrap();
     let run = store.get_run_by_name("toy").await.unwrap();
@@ -88,17 +98,7 @@ async fn filtered_actions_score_within_the_threshold_and_certified_proposals_sta
     let dir = tempfile::tempdir().unwrap();
     let server = start(dir.path()).await;
     let mut c = client(&server).await;
-    c.create_run(create_req("toy", "uspc-td3lag", SMALL))
-        .await
-        .unwrap();
-    let mut opts = shielded_worker(&server);
-    opts.shield = ShieldOptions::default();
-    let (_keep, cancel) = tokio::sync::watch::channel(false);
-    worker::run_worker(opts, cancel).await.unwrap();
-    wait_run(&mut c, "toy", |r| {
-        r.status == proto::RunStatus::Stopped as i32
-    })
-    .await;
+    train_toy(&server, &mut c, ShieldOptions::default()).await;
 
     // Random observations and proposals, filtered in one call, then each row scored alone.
     let mut rng = ChaCha8Rng::seed_from_u64(11);

@@ -25,6 +25,7 @@ import pytest
 
 from helpers import wait_for, worker_cmd
 from test_integration import SMALL_CONFIG, USPC_BIN, Server
+from test_integration import server  # noqa: F401 - the fixture: a real uspc serve
 from uspc_client import UspcClient
 from uspc_client import ray as uspc_ray
 from uspc_client.worker import build_parser, main
@@ -88,14 +89,6 @@ def test_the_module_does_not_shadow_ray():
 
 
 # ----- against the server ---------------------------------------------------------------------
-
-
-@pytest.fixture
-def server(tmp_path):
-    s = Server(tmp_path)
-    s.start()
-    yield s
-    s.stop()
 
 
 @pytest.fixture

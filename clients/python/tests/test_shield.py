@@ -9,6 +9,7 @@ import pytest
 
 from helpers import finish, start_worker
 from test_integration import USPC_BIN, Server
+from test_integration import server  # noqa: F401 - the fixture: a real uspc serve
 from uspc_client import Shield, UspcClient
 
 pytestmark = pytest.mark.skipif(not USPC_BIN, reason="USPC_BIN is not set: the shield tests need the uspc server binary")
@@ -27,14 +28,6 @@ ensemble_size = 3
 k_loc = 4
 k_glob = 4
 """
-
-
-@pytest.fixture
-def server(tmp_path):
-    s = Server(tmp_path)
-    s.start()
-    yield s
-    s.stop()
 
 
 def _worker(server: Server, tmp_path, run: str, steps: int, *extra: str) -> str:

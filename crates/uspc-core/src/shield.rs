@@ -155,7 +155,8 @@ pub fn filter(
         )));
     }
     let all: Vec<u32> = (0..n as u32).collect();
-    let first = Decider::new(snap, obs, n, opts.margin)?.excess(&all, proposals)?;
+    let decider = Decider::new(snap, obs, n, opts.margin)?;
+    let first = decider.excess(&all, proposals)?;
     let open: Vec<usize> = (0..n).filter(|&i| first[i] > 0.0).collect();
     let mut actions = proposals.to_vec();
     if !open.is_empty() {
@@ -168,7 +169,9 @@ pub fn filter(
             .flat_map(|&i| proposals[i * d..(i + 1) * d].iter().copied())
             .collect();
         let sub_first: Vec<f32> = open.iter().map(|&i| first[i]).collect();
-        let found = Search::new(snap, &sub_obs, &sub_prop, &sub_first, opts)?.run(rng)?;
+        let rows: Vec<u32> = open.iter().map(|&i| i as u32).collect();
+        let search = Search::new(snap, &decider, rows, &sub_obs, &sub_prop, &sub_first, opts);
+        let found = search.run(rng)?;
         for (j, &i) in open.iter().enumerate() {
             actions[i * d..(i + 1) * d].copy_from_slice(&found[j * d..(j + 1) * d]);
         }
@@ -291,7 +294,10 @@ struct Best {
 
 /// The search over the observations whose proposals are not certified.
 struct Search<'a> {
-    decider: Decider<'a>,
+    /// The decider over every observation of the call (its state halves computed once).
+    decider: &'a Decider<'a>,
+    /// The call's row of each searched observation.
+    rows: Vec<u32>,
     snap: &'a InferenceSnapshot,
     obs: &'a [f32],
     proposals: &'a [f32],
@@ -302,11 +308,13 @@ struct Search<'a> {
 impl<'a> Search<'a> {
     fn new(
         snap: &'a InferenceSnapshot,
+        decider: &'a Decider<'a>,
+        rows: Vec<u32>,
         obs: &'a [f32],
         proposals: &'a [f32],
         first: &[f32],
         opts: &'a FilterOptions,
-    ) -> Result<Self> {
+    ) -> Self {
         let (n, d) = (first.len(), snap.act_dim());
         let best = (0..n)
             .map(|i| Best {
@@ -314,14 +322,15 @@ impl<'a> Search<'a> {
                 least: (first[i], 0.0, proposals[i * d..(i + 1) * d].to_vec()),
             })
             .collect();
-        Ok(Self {
-            decider: Decider::new(snap, obs, n, opts.margin)?,
+        Self {
+            decider,
+            rows,
             snap,
             obs,
             proposals,
             opts,
             best,
-        })
+        }
     }
 
     fn d(&self) -> usize {
@@ -363,10 +372,11 @@ impl<'a> Search<'a> {
         }
     }
 
-    /// Evaluates rows (observation index, action) and considers each.
+    /// Evaluates rows (searched observation index, action) and considers each.
     fn evaluate(&mut self, idx: &[u32], acts: &[f32]) -> Result<Vec<f32>> {
         let d = self.d();
-        let exc = self.decider.excess(idx, acts)?;
+        let call_rows: Vec<u32> = idx.iter().map(|&i| self.rows[i as usize]).collect();
+        let exc = self.decider.excess(&call_rows, acts)?;
         for (r, &i) in idx.iter().enumerate() {
             self.consider(i as usize, &acts[r * d..(r + 1) * d], exc[r]);
         }
