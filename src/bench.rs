@@ -340,6 +340,7 @@ async fn ingest(c: &mut Client, s: &BenchSettings) -> Result<f64, BenchError> {
             truncated: (first..first + n).map(|i| i % 1000 == 999).collect(),
             eval: Vec::new(),
             model_version: None,
+            seq: b as u64 + 1,
             ..Default::default()
         }
     };

@@ -12,4 +12,5 @@ pub mod server;
 pub mod service;
 pub mod store;
 pub mod train;
+pub mod wal;
 pub mod worker;

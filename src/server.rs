@@ -16,7 +16,10 @@ use tonic::{Request, Status};
 use crate::proto;
 use crate::service::learner_thread::CheckpointPolicy;
 use crate::service::{Registry, ServiceConfig, UspcService};
-use crate::store::{Store, StoreError};
+use crate::store::{Retention, Store, StoreError};
+
+/// Checkpoints a run keeps by default: enough to step back past a bad one.
+pub const DEFAULT_KEEP_CHECKPOINTS: usize = 5;
 
 /// How long shutdown waits for open calls to finish before going on.
 const DRAIN_TIMEOUT: Duration = Duration::from_secs(10);
@@ -57,6 +60,19 @@ pub struct ServeOptions {
     pub max_message_bytes: usize,
     /// Largest estimated memory of one run.
     pub max_run_bytes: u64,
+    /// When an ack may be sent.
+    pub durability: Durability,
+    /// Which checkpoints each run keeps.
+    pub retention: Retention,
+}
+
+/// When a transition batch is acknowledged.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Durability {
+    /// After its transition log record is on disk: a crash loses nothing acknowledged.
+    Ack,
+    /// At once: a crash loses what arrived since the run's last checkpoint.
+    Checkpoint,
 }
 
 impl ServeOptions {
@@ -74,6 +90,11 @@ impl ServeOptions {
             },
             max_message_bytes: 64 << 20,
             max_run_bytes: 8 << 30,
+            durability: Durability::Ack,
+            retention: Retention {
+                keep: DEFAULT_KEEP_CHECKPOINTS,
+                milestone_every: 0,
+            },
         }
     }
 }
@@ -182,6 +203,8 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
             data_dir: opts.data_dir.clone(),
             checkpoints: opts.checkpoints,
             max_run_bytes: opts.max_run_bytes,
+            durable_acks: opts.durability == Durability::Ack,
+            retention: opts.retention,
         },
         shutdown_rx.clone(),
     ));

@@ -7,8 +7,9 @@ use std::time::Duration;
 use clap::{Parser, Subcommand};
 
 use crate::bench::BenchSettings;
-use crate::server::ServeOptions;
+use crate::server::{Durability, ServeOptions, DEFAULT_KEEP_CHECKPOINTS};
 use crate::service::learner_thread::CheckpointPolicy;
+use crate::store::Retention;
 use crate::worker::{ShieldMode, ShieldOptions, WorkerOptions};
 
 #[derive(Parser, Debug)]
@@ -236,6 +237,18 @@ pub struct ServeArgs {
     /// Largest estimated memory of one run (replay buffer and networks), in GiB.
     #[arg(long, env = "USPC_MAX_RUN_GIB", default_value_t = 8)]
     pub max_run_gib: u64,
+    /// When a transition batch is acknowledged: `ack` once its transition log record is on
+    /// disk (nothing acknowledged is lost in a crash), `checkpoint` at once (a crash loses
+    /// what arrived since the run's last checkpoint).
+    #[arg(long, env = "USPC_DURABILITY", value_enum, default_value_t = Durability::Ack)]
+    pub durability: Durability,
+    /// Checkpoints each run keeps, newest first (0 keeps all); older ones are deleted and
+    /// their space returned to the file system.
+    #[arg(long, env = "USPC_KEEP_CHECKPOINTS", default_value_t = DEFAULT_KEEP_CHECKPOINTS)]
+    pub keep_checkpoints: usize,
+    /// Also keep the first checkpoint past every multiple of this many updates (0: none).
+    #[arg(long, env = "USPC_CHECKPOINT_MILESTONES", default_value_t = 0)]
+    pub checkpoint_milestones: u64,
 }
 
 #[derive(clap::Args, Debug)]
@@ -299,6 +312,11 @@ impl ServeArgs {
         };
         opts.max_message_bytes = self.max_message_mib.max(1) << 20;
         opts.max_run_bytes = self.max_run_gib.max(1) << 30;
+        opts.durability = self.durability;
+        opts.retention = Retention {
+            keep: self.keep_checkpoints,
+            milestone_every: self.checkpoint_milestones,
+        };
         opts
     }
 }

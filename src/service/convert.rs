@@ -96,7 +96,7 @@ pub fn overlay_live(m: &mut proto::Run, run: &LiveRun) {
     m.loaded = true;
     m.status = status_to_proto(run.status()) as i32;
     m.env_steps = d.env_steps.max(m.env_steps);
-    m.updates = run.updates.load(Ordering::Acquire).max(m.updates);
+    m.updates = run.updates_recorded.load(Ordering::Acquire).max(m.updates);
     m.episodes = d.stats.train.max(m.episodes);
     m.eval_episodes = d.stats.eval.max(m.eval_episodes);
     m.violation_rate = d.stats.violation_rate(false);
@@ -120,7 +120,7 @@ pub fn progress(run: &LiveRun) -> proto::Progress {
         run: run.plan.name.clone(),
         status: status_to_proto(run.status()) as i32,
         env_steps: d.env_steps,
-        updates: run.updates.load(Ordering::Acquire),
+        updates: run.updates_recorded.load(Ordering::Acquire),
         episodes: d.stats.train,
         eval_episodes: d.stats.eval,
         violation_rate: d.stats.violation_rate(false),

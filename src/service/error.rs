@@ -39,6 +39,9 @@ pub enum ServiceError {
     /// The learning core refused or failed.
     #[error(transparent)]
     Core(#[from] uspc_core::Error),
+    /// The run's transition log failed (INTERNAL): its run takes nothing more.
+    #[error(transparent)]
+    Wal(#[from] crate::wal::WalError),
     /// A status the transport produced about the client's own messages (e.g. one too large),
     /// passed through as it is.
     #[error("{}", .0.message())]
@@ -86,6 +89,7 @@ impl From<ServiceError> for Status {
                 Status::invalid_argument(e.to_string())
             }
             E::Core(other) => internal(&other),
+            E::Wal(e) => internal(&e),
             E::Wire(s) => s,
         }
     }

@@ -4,6 +4,8 @@
 //!   from checkpoints at start-up, commands, shutdown);
 //! - [`grpc`]: the `uspc.v1.Uspc` handlers ([`UspcService`]), thin;
 //! - [`ingest`]: `StreamTransitions` (pacing, validation, all-or-nothing apply, acks);
+//! - [`durable`]: the ingest state checkpoints keep and the transition log's replay at
+//!   start-up (exactly-once across crashes);
 //! - [`query`]: `Act` and `ScoreAction` on the published snapshot;
 //! - [`filter`]: `FilterAction`, the certified-action filter (shield) on the same snapshot;
 //! - [`learner_thread`]: the per-run OS thread that trains, publishes and checkpoints;
@@ -21,6 +23,7 @@
 //! learner threads, never on a tokio worker.
 
 pub mod convert;
+pub mod durable;
 pub mod error;
 pub mod filter;
 pub mod grpc;

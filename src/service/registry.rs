@@ -15,12 +15,14 @@ use uspc_core::config::{Algorithm, Config};
 use uspc_core::replay::{ReplayBuffer, ReplayDims};
 
 use super::convert;
+use super::durable::{self, IngestImage};
 use super::error::{ServiceError, ServiceResult};
 use super::learner_thread::{CheckpointPolicy, Control, LearnerThread};
 use super::plan::{self, EnvSpecJson, RunPlan};
 use super::run::{EpisodeStats, IngestState, LiveRun};
 use crate::proto;
-use crate::store::{CheckpointMeta, NewRun, RunRow, RunStatus, Store, StoreError};
+use crate::store::{CheckpointMeta, NewRun, Retention, RunRow, RunStatus, Store, StoreError};
+use crate::wal::Wal;
 
 /// How long a run command (pause, checkpoint, stop) may wait for its learner.
 const COMMAND_TIMEOUT: Duration = Duration::from_secs(120);
@@ -34,6 +36,11 @@ pub struct ServiceConfig {
     pub checkpoints: CheckpointPolicy,
     /// Largest estimated memory of one run.
     pub max_run_bytes: u64,
+    /// Whether an ack waits for the transition log to reach the disk (`--durability ack`);
+    /// otherwise what arrived since the last checkpoint is lost in a crash.
+    pub durable_acks: bool,
+    /// Which checkpoints each run keeps.
+    pub retention: Retention,
 }
 
 /// A run this server holds in memory.
@@ -163,14 +170,14 @@ impl Registry {
         Ok(())
     }
 
-    fn start(
-        &self,
-        id: i64,
-        plan: RunPlan,
-        agent: Agent,
-        data: IngestState,
-        status: RunStatus,
-    ) -> ServiceResult<Arc<RunHandle>> {
+    fn start(&self, id: i64, plan: RunPlan, parts: Parts) -> ServiceResult<Arc<RunHandle>> {
+        let Parts {
+            agent,
+            data,
+            status,
+            wal,
+            skipped_updates,
+        } = parts;
         let snapshot = agent.inference_snapshot()?;
         let shared = Arc::new(LiveRun::new(
             id,
@@ -178,7 +185,8 @@ impl Registry {
             data,
             snapshot,
             status,
-            agent.updates(),
+            agent.updates() + skipped_updates,
+            (wal, self.cfg.durable_acks),
         ));
         shared.live().lambdas = agent.lambdas();
         let (tx, rx) = std::sync::mpsc::channel();
@@ -189,6 +197,8 @@ impl Registry {
             rt: self.rt.clone(),
             data_dir: self.cfg.data_dir.clone(),
             checkpoints: self.cfg.checkpoints,
+            retention: self.cfg.retention,
+            skipped_updates,
             control: rx,
         }
         .spawn()
@@ -241,7 +251,15 @@ impl Registry {
             })
             .await?;
         let data = fresh_data(buffer, &plan, EpisodeStats::default(), 0);
-        self.start(row.id, plan, agent, data, RunStatus::Running)?;
+        let wal = self.fresh_wal(row.id).await?;
+        let parts = Parts {
+            agent,
+            data,
+            status: RunStatus::Running,
+            wal,
+            skipped_updates: 0,
+        };
+        self.start(row.id, plan, parts)?;
         tracing::info!(run = %row.name, id = row.id, "created run");
         self.run_message(row).await
     }
@@ -268,48 +286,68 @@ impl Registry {
         self.load_inner(row, false).await
     }
 
-    /// Loads a stored run from its latest checkpoint; `serve_only` skips the replay buffer
-    /// (a one-slot one stands in), for finished runs that only answer queries.
+    /// Loads a stored run from its latest checkpoint and replays its transition log after it;
+    /// `serve_only` skips the replay buffer (a one-slot one stands in), for finished runs that
+    /// only answer queries.
     async fn load_inner(&self, row: &RunRow, serve_only: bool) -> ServiceResult<()> {
-        let env: EnvSpecJson = serde_json::from_value(row.env_spec.clone())
-            .map_err(|e| ServiceError::internal("stored env spec", e))?;
-        let config: Config = serde_json::from_value(row.config.clone())
-            .map_err(|e| ServiceError::internal("stored config", e))?;
-        let algorithm = Algorithm::from_name(&row.algorithm)?;
-        let plan = plan::plan_from_parts(row.name.clone(), algorithm, env, config, u64::MAX)?;
+        let plan = stored_plan(row)?;
         let ckpt = self.store.latest_checkpoint(row.id).await?;
+        let stored = row.env_steps;
         let built = plan.clone();
-        let (agent, buffer, ckpt_steps) = tokio::task::spawn_blocking(move || {
-            let Some(ckpt) = ckpt else {
-                let agent =
-                    Agent::new(built.algorithm, built.config.clone(), built.spec.clone())?;
-                return Ok::<_, uspc_core::Error>((agent, new_buffer(&built)?, 0));
-            };
-            let agent = Agent::from_checkpoint(&ckpt.learner)?;
-            if serve_only {
-                let mut tiny = built.clone();
-                tiny.config.train.buffer_capacity = 1;
-                return Ok((agent, new_buffer(&tiny)?, ckpt.meta.env_step));
-            }
-            let buffer = match ckpt.meta.replay_path.as_deref().map(std::fs::read) {
-                Some(Ok(bytes)) => ReplayBuffer::from_safetensors(&bytes)?,
-                Some(Err(e)) => {
-                    tracing::warn!(run = %built.name, error = %e, "replay file unreadable; starting with an empty buffer");
-                    new_buffer(&built)?
-                }
-                None => new_buffer(&built)?,
-            };
-            Ok((agent, buffer, ckpt.meta.env_step))
+        let restored =
+            tokio::task::spawn_blocking(move || restore(&built, ckpt.as_ref(), serve_only, stored))
+                .await
+                .map_err(|e| ServiceError::internal("loading the learner", e))??;
+        let Restored {
+            agent,
+            mut data,
+            floor,
+            update_step,
+        } = restored;
+        let dir = durable::wal_dir(&self.cfg.data_dir, row.id);
+        let spec = plan.spec.clone();
+        let (replayed, mut data) = tokio::task::spawn_blocking(move || {
+            let r = durable::replay(&dir, floor, &mut data, &spec);
+            r.map(|r| (r, data))
         })
         .await
-        .map_err(|e| ServiceError::internal("loading the learner", e))??;
-        let stats = self.stored_stats(row, &plan).await?;
-        // Counters never go backwards: the stored count can be ahead of the checkpoint.
-        let env_steps = row.env_steps.max(ckpt_steps);
-        let data = fresh_data(buffer, &plan, stats, env_steps);
-        self.start(row.id, plan, agent, data, row.status)?;
-        tracing::info!(run = %row.name, env_steps, "resumed run");
+        .map_err(|e| ServiceError::internal("replaying the transition log", e))??;
+        let env_steps = data.env_steps;
+        // The replayed batches' episodes may be in the store already: recording is idempotent.
+        self.store
+            .record_episodes_at(row.id, &replayed.finished, env_steps)
+            .await?;
+        data.stats = self.stored_stats(row, &plan).await?;
+        data.pending_costs.shrink_to_fit();
+        // Counters never go backwards: updates a crash lost are counted, not redone.
+        let updates = row.updates.max(update_step).max(agent.updates());
+        self.store
+            .update_counters(row.id, env_steps, updates)
+            .await?;
+        let parts = Parts {
+            skipped_updates: updates - agent.updates(),
+            agent,
+            data,
+            status: row.status,
+            wal: replayed.wal,
+        };
+        self.start(row.id, plan, parts)?;
+        tracing::info!(run = %row.name, env_steps, replayed = replayed.batches, "resumed run");
         Ok(())
+    }
+
+    /// A new run's transition log, empty: a deleted run's id can come back, its log must not.
+    async fn fresh_wal(&self, id: i64) -> ServiceResult<Wal> {
+        let dir = durable::wal_dir(&self.cfg.data_dir, id);
+        tokio::task::spawn_blocking(move || {
+            if dir.exists() {
+                std::fs::remove_dir_all(&dir)
+                    .map_err(|e| ServiceError::internal("clearing an old transition log", e))?;
+            }
+            Ok(Wal::open(&dir, 1, |_| Ok(()))?)
+        })
+        .await
+        .map_err(|e| ServiceError::internal("opening the transition log", e))?
     }
 
     async fn stored_stats(&self, row: &RunRow, plan: &RunPlan) -> ServiceResult<EpisodeStats> {
@@ -421,6 +459,86 @@ fn check_attach(row: &RunRow, plan: &RunPlan) -> ServiceResult<()> {
     }
 }
 
+/// What a live run is started from.
+struct Parts {
+    agent: Agent,
+    data: IngestState,
+    status: RunStatus,
+    wal: Wal,
+    skipped_updates: u64,
+}
+
+/// A run rebuilt from its checkpoint, before its log is replayed.
+struct Restored {
+    agent: Agent,
+    data: IngestState,
+    /// The first log record the checkpoint lacks.
+    floor: u64,
+    /// The checkpoint's update count.
+    update_step: u64,
+}
+
+/// The plan a stored run was created with.
+fn stored_plan(row: &RunRow) -> ServiceResult<RunPlan> {
+    let env: EnvSpecJson = serde_json::from_value(row.env_spec.clone())
+        .map_err(|e| ServiceError::internal("stored env spec", e))?;
+    let config: Config = serde_json::from_value(row.config.clone())
+        .map_err(|e| ServiceError::internal("stored config", e))?;
+    let algorithm = Algorithm::from_name(&row.algorithm)?;
+    plan::plan_from_parts(row.name.clone(), algorithm, env, config, u64::MAX)
+}
+
+/// The learner, buffer and ingest state of `ckpt` (a new learner and empty state without
+/// one). Blocking: it deserialises networks and buffers.
+fn restore(
+    plan: &RunPlan,
+    ckpt: Option<&crate::store::CheckpointRow>,
+    serve_only: bool,
+    stored_env_steps: u64,
+) -> ServiceResult<Restored> {
+    let Some(ckpt) = ckpt else {
+        let agent = Agent::new(plan.algorithm, plan.config.clone(), plan.spec.clone())?;
+        let data = fresh_data(new_buffer(plan)?, plan, EpisodeStats::default(), 0);
+        return Ok(Restored {
+            agent,
+            data,
+            floor: 1,
+            update_step: 0,
+        });
+    };
+    let agent = Agent::from_checkpoint(&ckpt.learner)?;
+    let buffer = if serve_only {
+        let mut tiny = plan.clone();
+        tiny.config.train.buffer_capacity = 1;
+        new_buffer(&tiny)?
+    } else {
+        match ckpt.meta.replay_path.as_deref().map(std::fs::read) {
+            Some(Ok(bytes)) => ReplayBuffer::from_safetensors(&bytes)?,
+            Some(Err(e)) => {
+                tracing::warn!(run = %plan.name, error = %e, "replay file unreadable; starting with an empty buffer");
+                new_buffer(plan)?
+            }
+            None => new_buffer(plan)?,
+        }
+    };
+    // Without an ingest state (a checkpoint from before the log) the stored count can be ahead
+    // of the checkpoint's, and counters never go backwards.
+    let steps = ckpt.meta.env_step.max(stored_env_steps);
+    let mut data = fresh_data(buffer, plan, EpisodeStats::default(), steps);
+    let mut floor = 1;
+    if let Some(json) = &ckpt.ingest {
+        let image = IngestImage::parse(json)?;
+        floor = image.wal_next;
+        image.restore(&mut data);
+    }
+    Ok(Restored {
+        agent,
+        data,
+        floor,
+        update_step: ckpt.meta.update_step,
+    })
+}
+
 pub(crate) fn new_buffer(plan: &RunPlan) -> uspc_core::Result<ReplayBuffer> {
     let dims = ReplayDims {
         obs_dim: plan.spec.obs_dim,
@@ -449,5 +567,8 @@ pub(crate) fn fresh_data(
         next_stream: 0,
         pending_costs: Vec::new(),
         stats,
+        workers: HashMap::new(),
+        batches: 0,
+        unrecorded: Vec::new(),
     }
 }

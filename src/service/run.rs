@@ -19,7 +19,8 @@ use uspc_core::snapshot::InferenceSnapshot;
 use uspc_core::UpdateStats;
 
 use super::plan::RunPlan;
-use crate::store::{RunStatus, Shielding};
+use crate::store::{NewEpisode, RunStatus, Shielding};
+use crate::wal::Wal;
 
 /// Episodes of one run that may be open (started, not finished) at once; beyond it a batch is
 /// refused, so a worker that never ends its episodes cannot grow memory without bound.
@@ -142,6 +143,13 @@ pub struct IngestState {
     pub pending_costs: Vec<Vec<f64>>,
     /// Finished-episode statistics.
     pub stats: EpisodeStats,
+    /// Each worker's last applied batch `seq`: a batch at or below it is a resend.
+    pub workers: HashMap<Arc<str>, u64>,
+    /// Batches applied since the server loaded the run (to tell whether anything changed).
+    pub batches: u64,
+    /// Finished episodes the store failed to take; the next checkpoint records them first,
+    /// so dropping the log records they came from never loses them.
+    pub unrecorded: Vec<NewEpisode>,
 }
 
 /// The learner's latest numbers, for progress messages.
@@ -204,8 +212,16 @@ pub struct LiveRun {
     pub data_cv: Condvar,
     /// Wakes inserters blocked by the rate limiter or waiting on a status change.
     pub progress: Notify,
-    /// Learner updates done (mirrors the learner, for pacing without its lock).
+    /// Learner updates done (mirrors the learner, for pacing without its lock), counting
+    /// those a crash lost since the last checkpoint, which are not redone.
     pub updates: AtomicU64,
+    /// The update count last stored in SQLite: what clients are shown, so a count they saw
+    /// is never taken back by a crash.
+    pub updates_recorded: AtomicU64,
+    /// The run's transition log (see `crate::wal`).
+    pub wal: Wal,
+    /// Whether an ack waits for the log to reach the disk (`--durability ack`).
+    pub durable_acks: bool,
     /// Seeds each exploration request's noise stream.
     pub act_requests: AtomicU64,
     live: Mutex<LiveStats>,
@@ -237,6 +253,7 @@ impl LiveRun {
         snapshot: InferenceSnapshot,
         status: RunStatus,
         updates: u64,
+        log: (Wal, bool),
     ) -> Self {
         Self {
             id,
@@ -247,6 +264,9 @@ impl LiveRun {
             data_cv: Condvar::new(),
             progress: Notify::new(),
             updates: AtomicU64::new(updates),
+            updates_recorded: AtomicU64::new(updates),
+            wal: log.0,
+            durable_acks: log.1,
             act_requests: AtomicU64::new(0),
             live: Mutex::new(LiveStats::default()),
             status: Mutex::new((status, None)),

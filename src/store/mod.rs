@@ -7,6 +7,7 @@
 //! milliseconds, JSON columns hold `serde_json` text, and counters are `u64` in Rust but stored
 //! as SQLite's signed 64-bit INTEGER (values above `i64::MAX` are refused as invalid).
 
+mod checkpoints;
 mod experiments;
 mod rows;
 
@@ -15,10 +16,12 @@ use std::str::FromStr;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use sqlx::sqlite::{
-    SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous,
+    SqliteAutoVacuum, SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions,
+    SqliteSynchronous,
 };
 use sqlx::Row;
 
+pub use checkpoints::{NewCheckpoint, Retention, SavedCheckpoint};
 pub use experiments::{Cell, ExperimentRow, ExperimentRun};
 pub use rows::{
     CheckpointMeta, CheckpointRow, EpisodeRow, EpisodeSummary, MetricRow, NewEpisode, NewRun,
@@ -128,11 +131,14 @@ impl Store {
             // drop the last commits, which the next checkpoint and re-sent episodes cover.
             .synchronous(SqliteSynchronous::Normal)
             .foreign_keys(true)
+            // Deleted checkpoints give their pages back to the file system (Retention).
+            .auto_vacuum(SqliteAutoVacuum::Incremental)
             .busy_timeout(BUSY_TIMEOUT);
         let pool = SqlitePoolOptions::new()
             .max_connections(MAX_CONNECTIONS)
             .connect_with(options)
             .await?;
+        convert_to_incremental_vacuum(&pool).await?;
         MIGRATOR.run(&pool).await?;
         Ok(Store { pool })
     }
@@ -281,6 +287,17 @@ impl Store {
     /// `eval_episodes` counters grow by the number actually inserted. The whole batch is
     /// validated first: one invalid episode refuses the batch and writes nothing.
     pub async fn record_episodes(&self, run_id: i64, episodes: &[NewEpisode]) -> Result<u64> {
+        self.record_episodes_at(run_id, episodes, 0).await
+    }
+
+    /// [`Store::record_episodes`], raising the run's `env_steps` to `env_steps` in the same
+    /// transaction, so the counter and the episodes it counted are stored together.
+    pub async fn record_episodes_at(
+        &self,
+        run_id: i64,
+        episodes: &[NewEpisode],
+        env_steps: u64,
+    ) -> Result<u64> {
         let mut prepared = Vec::with_capacity(episodes.len());
         for (i, ep) in episodes.iter().enumerate() {
             prepared.push(rows::PreparedEpisode::new(ep).map_err(|e| match e {
@@ -333,10 +350,13 @@ impl Store {
             }
         }
         sqlx::query(
-            "UPDATE runs SET episodes = episodes + ?, eval_episodes = eval_episodes + ? WHERE id = ?",
+            "UPDATE runs SET episodes = episodes + ?, eval_episodes = eval_episodes + ?,
+               env_steps = MAX(env_steps, ?)
+             WHERE id = ?",
         )
         .bind(to_i64(new_train, "episode count")?)
         .bind(to_i64(new_eval, "episode count")?)
+        .bind(to_i64(env_steps, "env_steps")?)
         .bind(run_id)
         .execute(&mut *tx)
         .await?;
@@ -469,87 +489,9 @@ impl Store {
         rows.iter().map(rows::metric_from_row).collect()
     }
 
-    /// Saves a checkpoint (the learner's safetensors bytes, and the path of the replay buffer
-    /// file saved beside the database, if any), sets the run's `last_checkpoint_ms`, and
-    /// returns the checkpoint's id.
-    pub async fn save_checkpoint(
-        &self,
-        run_id: i64,
-        update_step: u64,
-        env_step: u64,
-        learner: &[u8],
-        replay_path: Option<&str>,
-    ) -> Result<i64> {
-        if learner.is_empty() {
-            return Err(StoreError::Invalid("learner checkpoint is empty".into()));
-        }
-        if replay_path.is_some_and(|p| p.trim().is_empty()) {
-            return Err(StoreError::Invalid("replay path is empty".into()));
-        }
-        let update_step = to_i64(update_step, "update_step")?;
-        let env_step = to_i64(env_step, "env_step")?;
-        let bytes = i64::try_from(learner.len())
-            .map_err(|_| StoreError::Invalid("learner checkpoint too large".into()))?;
-        let now = now_ms();
-        let mut tx = self.pool.begin().await?;
-        // Write first (see record_episodes): takes the write lock and detects an unknown run.
-        let touched =
-            sqlx::query("UPDATE runs SET last_checkpoint_ms = ?, updated_ms = ? WHERE id = ?")
-                .bind(now)
-                .bind(now)
-                .bind(run_id)
-                .execute(&mut *tx)
-                .await?;
-        if touched.rows_affected() == 0 {
-            return Err(StoreError::NotFound(format!("run {run_id}")));
-        }
-        let row = sqlx::query(
-            "INSERT INTO checkpoints (run_id, update_step, env_step, created_ms, learner, replay_path, bytes)
-             VALUES (?, ?, ?, ?, ?, ?, ?)
-             RETURNING id",
-        )
-        .bind(run_id)
-        .bind(update_step)
-        .bind(env_step)
-        .bind(now)
-        .bind(learner)
-        .bind(replay_path)
-        .bind(bytes)
-        .fetch_one(&mut *tx)
-        .await?;
-        let id: i64 = row.try_get("id")?;
-        tx.commit().await?;
-        Ok(id)
-    }
-
-    /// The run's newest checkpoint with its learner bytes; `None` if it has none.
-    pub async fn latest_checkpoint(&self, run_id: i64) -> Result<Option<CheckpointRow>> {
-        self.ensure_run(run_id).await?;
-        let row = sqlx::query(&format!(
-            "SELECT {CHECKPOINT_META_COLUMNS}, learner FROM checkpoints
-             WHERE run_id = ? ORDER BY id DESC LIMIT 1"
-        ))
-        .bind(run_id)
-        .fetch_optional(&self.pool)
-        .await?;
-        row.as_ref().map(rows::checkpoint_from_row).transpose()
-    }
-
-    /// The run's checkpoints, oldest first, without their learner bytes.
-    pub async fn list_checkpoints(&self, run_id: i64) -> Result<Vec<CheckpointMeta>> {
-        self.ensure_run(run_id).await?;
-        let rows = sqlx::query(&format!(
-            "SELECT {CHECKPOINT_META_COLUMNS} FROM checkpoints WHERE run_id = ? ORDER BY id"
-        ))
-        .bind(run_id)
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(rows::checkpoint_meta_from_row).collect()
-    }
-
     /// [`StoreError::NotFound`] unless the run exists, so per-run reads of an unknown run are
     /// not mistaken for an empty history.
-    async fn ensure_run(&self, run_id: i64) -> Result<()> {
+    pub(crate) async fn ensure_run(&self, run_id: i64) -> Result<()> {
         sqlx::query("SELECT 1 FROM runs WHERE id = ?")
             .bind(run_id)
             .fetch_optional(&self.pool)
@@ -559,16 +501,32 @@ impl Store {
     }
 }
 
+/// A database created before auto-vacuum was configured keeps its mode until rebuilt: one
+/// `VACUUM` converts it (once; it rewrites the file).
+async fn convert_to_incremental_vacuum(pool: &SqlitePool) -> Result<()> {
+    let mode: i64 = sqlx::query_scalar("PRAGMA auto_vacuum")
+        .fetch_one(pool)
+        .await?;
+    if mode == 0 {
+        tracing::info!("converting the database to incremental auto-vacuum (one VACUUM)");
+        sqlx::query("PRAGMA auto_vacuum = INCREMENTAL")
+            .execute(pool)
+            .await?;
+        sqlx::query("VACUUM").execute(pool).await?;
+    }
+    Ok(())
+}
+
 /// Columns read into a [`RunRow`].
 const RUN_COLUMNS: &str = "id, name, algorithm, env_spec, config, seed, status, created_ms, \
      updated_ms, env_steps, updates, episodes, eval_episodes, last_checkpoint_ms";
 
 /// Columns read into a [`CheckpointMeta`].
-const CHECKPOINT_META_COLUMNS: &str =
+pub(crate) const CHECKPOINT_META_COLUMNS: &str =
     "id, run_id, update_step, env_step, created_ms, replay_path, bytes";
 
 /// Milliseconds since the unix epoch; a clock before 1970 reads as 0 rather than failing.
-fn now_ms() -> i64 {
+pub(crate) fn now_ms() -> i64 {
     SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .map(|d| i64::try_from(d.as_millis()).unwrap_or(i64::MAX))
@@ -576,7 +534,7 @@ fn now_ms() -> i64 {
 }
 
 /// A `u64` as SQLite's signed INTEGER, or [`StoreError::Invalid`] above `i64::MAX`.
-fn to_i64(value: u64, what: &str) -> Result<i64> {
+pub(crate) fn to_i64(value: u64, what: &str) -> Result<i64> {
     i64::try_from(value)
         .map_err(|_| StoreError::Invalid(format!("{what} {value} exceeds i64::MAX")))
 }

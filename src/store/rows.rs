@@ -187,6 +187,8 @@ pub struct CheckpointRow {
     pub meta: CheckpointMeta,
     /// The learner's safetensors bytes, as saved.
     pub learner: Vec<u8>,
+    /// The ingest state it was taken at (JSON, the service's), if it recorded one.
+    pub ingest: Option<String>,
 }
 
 /// A validated [`NewEpisode`] in the types bound to the insert.
@@ -340,5 +342,6 @@ pub(super) fn checkpoint_from_row(row: &SqliteRow) -> Result<CheckpointRow> {
     Ok(CheckpointRow {
         meta: checkpoint_meta_from_row(row)?,
         learner: row.try_get("learner")?,
+        ingest: row.try_get("ingest")?,
     })
 }

@@ -108,6 +108,7 @@ pub async fn run_worker(
     let mut report = WorkerReport::default();
     let mut backoff = Duration::from_millis(100);
     let mut episode_counter = 0u64;
+    let outbox = stream::SharedOutbox::default();
     loop {
         if *cancel.borrow() {
             return Ok(report);
@@ -151,6 +152,7 @@ pub async fn run_worker(
             &mut report,
             &mut episode_counter,
             &mut cancel,
+            &outbox,
         )
         .await
         {

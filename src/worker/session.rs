@@ -9,7 +9,7 @@ use uspc_core::env::make;
 
 use super::eval::{check_actions, wait_until_finished, EvalRound};
 use super::shield::maybe_filter;
-use super::stream::{Columns, EnvSlot, Sender};
+use super::stream::{Columns, EnvSlot, Sender, SharedOutbox};
 use super::{is_connection_loss, Client, WorkerError, WorkerOptions, WorkerReport};
 use crate::proto;
 
@@ -103,12 +103,16 @@ pub(super) async fn session(
     report: &mut WorkerReport,
     episode_counter: &mut u64,
     cancel: &mut watch::Receiver<bool>,
+    outbox: &SharedOutbox,
 ) -> Result<Outcome, WorkerError> {
     let cfg = Config::default().with_toml(&run.config_toml)?;
     let envs = make_pool(opts, report.reconnects, episode_counter)?;
     check_pool(opts, run, &envs)?;
-    let sender = match Sender::open(client).await {
-        Ok(s) => s,
+    let sender = match Sender::open(client, outbox).await {
+        Ok((s, resent)) => {
+            report.steps += resent;
+            s
+        }
         Err(s) => return outcome_of(s),
     };
     let env_steps_seen = run.env_steps;

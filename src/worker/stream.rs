@@ -1,6 +1,9 @@
 //! The transition stream of a worker: batches built column by column, sent on one
 //! bidirectional `StreamTransitions` call, each send waiting for its ack (so the server's
-//! back-pressure paces the environments).
+//! back-pressure paces the environments); numbered per worker id, and the unacknowledged
+//! batch resent after a reconnect (exactly once: the server skips a `seq` it has applied).
+
+use std::sync::{Arc, Mutex};
 
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -10,26 +13,88 @@ use uspc_core::env::Env;
 use super::Client;
 use crate::proto;
 
+/// The batch numbering of one worker id, and the batch sent but not yet acknowledged, kept
+/// across reconnections: a batch whose ack was lost is sent again, with its `seq`, and the
+/// server applies it at most once.
+#[derive(Debug, Default)]
+pub(super) struct Outbox {
+    last_seq: u64,
+    unacked: Option<proto::TransitionBatch>,
+}
+
+/// The outbox of a worker, shared by its successive streams.
+pub(super) type SharedOutbox = Arc<Mutex<Outbox>>;
+
+fn relock(o: &SharedOutbox) -> std::sync::MutexGuard<'_, Outbox> {
+    o.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 /// A bidirectional transition stream with one ack per batch.
 pub(super) struct Sender {
     tx: mpsc::Sender<proto::TransitionBatch>,
     acks: Streaming<proto::TransitionAck>,
+    outbox: SharedOutbox,
 }
 
 impl Sender {
-    pub(super) async fn open(client: &mut Client) -> Result<Self, Status> {
+    /// Opens a stream and first resends the batch the last one left unacknowledged; the
+    /// training steps that resend delivered, if any.
+    pub(super) async fn open(
+        client: &mut Client,
+        outbox: &SharedOutbox,
+    ) -> Result<(Self, u64), Status> {
         let (tx, rx) = mpsc::channel(2);
         let acks = client
             .stream_transitions(ReceiverStream::new(rx))
             .await?
             .into_inner();
-        Ok(Self { tx, acks })
+        let mut s = Self {
+            tx,
+            acks,
+            outbox: outbox.clone(),
+        };
+        let pending = relock(outbox).unacked.clone();
+        let Some(batch) = pending else {
+            return Ok((s, 0));
+        };
+        let steps = batch.eval.iter().filter(|e| !**e).count() as u64
+            + if batch.eval.is_empty() {
+                batch.episode_id.len() as u64
+            } else {
+                0
+            };
+        s.deliver(batch).await?;
+        Ok((s, steps))
     }
 
+    /// Numbers `batch` and sends it; returns its ack.
     pub(super) async fn send(
+        &mut self,
+        mut batch: proto::TransitionBatch,
+    ) -> Result<proto::TransitionAck, Status> {
+        {
+            let mut o = relock(&self.outbox);
+            o.last_seq += 1;
+            batch.seq = o.last_seq;
+            o.unacked = Some(batch.clone());
+        }
+        let ack = self.deliver(batch).await?;
+        if ack.duplicate {
+            // A batch sent for the first time cannot have been applied: another worker (or
+            // an earlier life of this one) used the same id.
+            return Err(Status::already_exists(
+                "the server had applied this batch number from this worker id already: \
+                 worker ids must not be reused (pick a fresh --worker-id)",
+            ));
+        }
+        Ok(ack)
+    }
+
+    async fn deliver(
         &mut self,
         batch: proto::TransitionBatch,
     ) -> Result<proto::TransitionAck, Status> {
+        let seq = batch.seq;
         if self.tx.send(batch).await.is_err() {
             // The call ended: its status says why.
             return Err(match self.acks.message().await {
@@ -38,7 +103,13 @@ impl Sender {
             });
         }
         match self.acks.message().await? {
-            Some(ack) => Ok(ack),
+            Some(ack) => {
+                let mut o = relock(&self.outbox);
+                if o.unacked.as_ref().is_some_and(|b| b.seq == seq) {
+                    o.unacked = None;
+                }
+                Ok(ack)
+            }
             None => Err(Status::unavailable(
                 "transition stream ended without an ack",
             )),

@@ -68,7 +68,13 @@ pub fn create_req(name: &str, algo: &str, config: &str) -> proto::CreateRunReque
     }
 }
 
-/// A one-transition toy-1d batch: observation `s`, action `a`, its own episode.
+/// A fresh batch number: increasing over the test binary, so increasing per worker.
+pub fn next_seq() -> u64 {
+    static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1
+}
+
+/// A one-transition toy-1d batch: observation `s`, action `a`, its own episode, a fresh seq.
 pub fn toy_batch(run: &str, worker: &str, episode: u64, s: f32, a: f32) -> proto::TransitionBatch {
     proto::TransitionBatch {
         run: run.into(),
@@ -83,6 +89,7 @@ pub fn toy_batch(run: &str, worker: &str, episode: u64, s: f32, a: f32) -> proto
         truncated: vec![false],
         eval: vec![],
         model_version: None,
+        seq: next_seq(),
         ..Default::default()
     }
 }

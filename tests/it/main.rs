@@ -3,7 +3,8 @@
 //!
 //! - `service`: the gRPC service over loopback, real SQLite files; `bad_input`: every refusal,
 //!   table-driven. `common` has the `TestApp` harness.
-//! - `restart`: `uspc serve` child processes killed, restarted, shut down by SIGTERM.
+//! - `restart`: `uspc serve` child processes killed, restarted, shut down by SIGTERM;
+//!   `chaos`: kill -9 at random points under a streaming client, exactly-once afterwards.
 //! - `dashboard`: the axum router; `browser`: the dashboard in headless Chromium.
 //! - `store`: the SQLite store; `cli`: the binary as a user runs it.
 //! - `experiment`: grids of runs through the service, killed and resumed; `report`: the
@@ -13,6 +14,7 @@
 
 mod bad_input;
 mod browser;
+mod chaos;
 mod cli;
 mod common;
 mod core_is_pure;

@@ -11,9 +11,9 @@ use uspc::proto;
 use uspc::store::Store;
 use uspc::worker;
 
-struct Serve {
-    child: Child,
-    url: String,
+pub struct Serve {
+    pub child: Child,
+    pub url: String,
 }
 
 impl Drop for Serve {
@@ -24,7 +24,7 @@ impl Drop for Serve {
 }
 
 /// Starts `uspc serve` on ports the OS picks and reads the bound address it prints.
-fn serve(dir: &Path, extra: &[&str]) -> Serve {
+pub fn serve(dir: &Path, extra: &[&str]) -> Serve {
     let mut child = Command::new(env!("CARGO_BIN_EXE_uspc"))
         .arg("serve")
         .args(["--grpc", "127.0.0.1:0", "--http", "127.0.0.1:0"])

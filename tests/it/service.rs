@@ -485,6 +485,7 @@ async fn unfinished_episodes_are_bounded_and_abandoned_ones_make_room() {
         truncated: vec![false; n],
         eval: vec![],
         model_version: None,
+        seq: next_seq(),
         ..Default::default()
     };
     // Long episodes: none of the open ones counts as abandoned, so the cap refuses the batch.

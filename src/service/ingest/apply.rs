@@ -4,6 +4,7 @@
 use std::collections::HashMap;
 use std::sync::Arc;
 
+use prost::Message;
 use uspc_core::replay::Transition;
 use uspc_core::ProblemSpec;
 
@@ -24,6 +25,10 @@ pub struct Applied {
     pub finished: Vec<NewEpisode>,
     /// Training env steps after the batch.
     pub env_steps: u64,
+    /// The batch had been applied before (same worker, `seq` not above its last).
+    pub duplicate: bool,
+    /// Its record in the transition log, when acks wait for the disk.
+    pub lsn: Option<u64>,
 }
 
 /// A batch with its worker, read by index.
@@ -105,20 +110,23 @@ impl NewStreams {
 }
 
 /// Refuses a batch that would leave more than [`MAX_OPEN_EPISODES`] episodes open, after
-/// forgetting abandoned ones (their workers reconnected or quit mid-episode).
+/// forgetting abandoned ones (their workers reconnected or quit mid-episode). A refused batch
+/// forgets nothing: only applied batches change the state, so replaying the transition log
+/// rebuilds it exactly.
 fn make_room(data: &mut IngestState, starting: usize, episode_len: usize) -> ServiceResult<()> {
-    if data.open.len() + starting > MAX_OPEN_EPISODES {
-        let horizon = ABANDONED_AFTER_EPISODES.saturating_mul(episode_len as u64);
-        let now = data.env_steps;
-        data.open
-            .retain(|_, e| now.saturating_sub(e.touched) <= horizon);
+    if data.open.len() + starting <= MAX_OPEN_EPISODES {
+        return Ok(());
     }
-    if data.open.len() + starting > MAX_OPEN_EPISODES {
+    let horizon = ABANDONED_AFTER_EPISODES.saturating_mul(episode_len as u64);
+    let now = data.env_steps;
+    let live = |e: &OpenEpisode| now.saturating_sub(e.touched) <= horizon;
+    if data.open.values().filter(|e| live(e)).count() + starting > MAX_OPEN_EPISODES {
         return Err(ServiceError::ResourceExhausted(format!(
             "the run would have more than {MAX_OPEN_EPISODES} unfinished episodes; end episodes \
              with terminated or truncated"
         )));
     }
+    data.open.retain(|_, e| live(e));
     Ok(())
 }
 
@@ -209,30 +217,64 @@ fn finish_episode(data: &mut IngestState, rows: &Rows, i: usize, ep: OpenEpisode
 }
 
 /// Validates and applies `b` to `run`: training transitions go to the replay buffer, every
-/// transition to its episode's returns; finished episodes are returned for the store. On any
-/// error nothing is changed (beyond forgetting abandoned episodes to make room).
+/// transition to its episode's returns; finished episodes are returned for the store. The
+/// applied batch is appended to the run's transition log under the same lock, so the log's
+/// order is the order of application. On any error nothing is changed. A batch whose `seq`
+/// this worker has had applied already changes nothing and comes back as a duplicate.
 pub fn apply(run: &LiveRun, b: &TransitionBatch) -> ServiceResult<Applied> {
     let spec = &run.plan.spec;
     let n = validate(b, spec)?;
-    let rows = Rows {
-        b,
-        worker: Arc::from(b.worker_id.as_str()),
-        spec,
-    };
+    run.wal.healthy()?;
+    let payload = run.durable_acks.then(|| b.encode_to_vec());
     let mut data = run.lock_ingest();
-    let streams = NewStreams::assign(&data, &rows, n);
-    make_room(&mut data, streams.streams.len(), spec.episode_len)?;
-    store_training(&mut data, &rows, n, &streams)?;
-    data.next_stream = streams.next;
-    let finished = (0..n)
-        .filter_map(|i| account_row(&mut data, &rows, i, &streams))
-        .collect();
-    let env_steps = data.env_steps;
+    let mut applied = apply_to(&mut data, spec, b, n)?;
+    if let (Some(p), false) = (&payload, applied.duplicate) {
+        // The state has the batch; a log that cannot take it must stop the run, or a resend
+        // would be acknowledged as a duplicate of data that is not on disk.
+        match run.wal.append(p) {
+            Ok(lsn) => applied.lsn = Some(lsn),
+            Err(e) => {
+                drop(data);
+                run.set_status(crate::store::RunStatus::Failed, Some(e.to_string()));
+                return Err(ServiceError::internal("appending to the transition log", e));
+            }
+        }
+    }
     drop(data);
     run.data_cv.notify_all();
+    Ok(applied)
+}
+
+/// Applies a validated batch of `n` transitions to `data` (also what replaying the log does).
+pub fn apply_to(
+    data: &mut IngestState,
+    spec: &ProblemSpec,
+    b: &TransitionBatch,
+    n: usize,
+) -> ServiceResult<Applied> {
+    let worker: Arc<str> = Arc::from(b.worker_id.as_str());
+    if data.workers.get(&worker).is_some_and(|&last| b.seq <= last) {
+        return Ok(Applied {
+            duplicate: true,
+            env_steps: data.env_steps,
+            ..Applied::default()
+        });
+    }
+    let rows = Rows { b, worker, spec };
+    let streams = NewStreams::assign(data, &rows, n);
+    make_room(data, streams.streams.len(), spec.episode_len)?;
+    store_training(data, &rows, n, &streams)?;
+    data.next_stream = streams.next;
+    let finished = (0..n)
+        .filter_map(|i| account_row(data, &rows, i, &streams))
+        .collect();
+    data.workers.insert(rows.worker.clone(), b.seq);
+    data.batches += 1;
     Ok(Applied {
         accepted: n as u64,
         finished,
-        env_steps,
+        env_steps: data.env_steps,
+        duplicate: false,
+        lsn: None,
     })
 }

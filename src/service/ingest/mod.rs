@@ -15,7 +15,7 @@ use std::time::Duration;
 use tokio::sync::{mpsc, watch};
 use tonic::{Status, Streaming};
 
-pub use self::apply::{apply, Applied};
+pub use self::apply::{apply, apply_to, Applied};
 pub use self::validate::{validate, MAX_BATCH_TRANSITIONS, MAX_WORKER_CHARS};
 use super::error::{ServiceError, ServiceResult};
 use super::registry::Registry;
@@ -95,34 +95,92 @@ fn check_accepts(run: &LiveRun, batch: &proto::TransitionBatch) -> ServiceResult
     Ok(())
 }
 
-/// Applies one batch and records its finished episodes; the ack to send.
+/// Applies one batch, waits for its log record to reach the disk (with `--durability ack`)
+/// and records its finished episodes with the step counter; the ack to send.
 async fn ingest_batch(
     reg: &Registry,
     run: &Arc<LiveRun>,
     batch: proto::TransitionBatch,
 ) -> ServiceResult<proto::TransitionAck> {
+    if is_resend(run, &batch) {
+        return resend_ack(run, batch).await;
+    }
     check_accepts(run, &batch)?;
     let trains = batch.eval.is_empty() || batch.eval.iter().any(|e| !e);
     let version = batch.model_version.filter(|_| trains);
+    let seq = batch.seq;
     let r = run.clone();
-    let applied = tokio::task::spawn_blocking(move || apply(&r, &batch))
-        .await
-        .map_err(|e| ServiceError::internal("ingest", e))??;
-    if let Some(v) = version {
+    let applied = tokio::task::spawn_blocking(move || {
+        let applied = apply(&r, &batch)?;
+        if let Some(lsn) = applied.lsn {
+            r.wal.sync_through(lsn)?;
+        }
+        Ok::<_, ServiceError>(applied)
+    })
+    .await
+    .map_err(|e| ServiceError::internal("ingest", e))??;
+    if let (Some(v), false) = (version, applied.duplicate) {
         let lag = run.updates.load(Ordering::Acquire).saturating_sub(v);
         run.live().lag_window.record(lag);
     }
     if !applied.finished.is_empty() {
-        reg.store()
-            .record_episodes(run.id, &applied.finished)
-            .await?;
+        let stored = reg
+            .store()
+            .record_episodes_at(run.id, &applied.finished, applied.env_steps)
+            .await;
+        if let Err(e) = stored {
+            // Applied and logged, so a resend would be acked as a duplicate: keep the
+            // episodes for the next checkpoint to record.
+            run.lock_ingest().unrecorded.extend(applied.finished);
+            return Err(e.into());
+        }
     }
     Ok(proto::TransitionAck {
         accepted: applied.accepted,
         episodes_finished: applied.finished.len() as u64,
         env_steps: applied.env_steps,
-        updates: run.updates.load(Ordering::Acquire),
+        updates: run.updates_recorded.load(Ordering::Acquire),
         done: run.budget_reached(applied.env_steps),
+        duplicate: applied.duplicate,
+        seq,
+    })
+}
+
+/// Whether this worker's `seq` was applied already (a resend after a reconnect).
+fn is_resend(run: &LiveRun, b: &proto::TransitionBatch) -> bool {
+    if b.seq == 0 {
+        return false; // refused by validation
+    }
+    let d = run.lock_ingest();
+    d.workers
+        .get(b.worker_id.as_str())
+        .is_some_and(|&last| b.seq <= last)
+}
+
+/// Acknowledges a (valid) resend without applying it, once everything logged so far is on
+/// disk (the original may still be on its way there, on the stream the worker lost).
+async fn resend_ack(
+    run: &Arc<LiveRun>,
+    batch: proto::TransitionBatch,
+) -> ServiceResult<proto::TransitionAck> {
+    let (r, seq) = (run.clone(), batch.seq);
+    tokio::task::spawn_blocking(move || {
+        validate(&batch, &r.plan.spec)?;
+        if r.durable_acks {
+            r.wal.sync_through(r.wal.next_lsn().saturating_sub(1))?;
+        }
+        Ok::<_, ServiceError>(())
+    })
+    .await
+    .map_err(|e| ServiceError::internal("ingest", e))??;
+    let env_steps = run.lock_ingest().env_steps;
+    Ok(proto::TransitionAck {
+        env_steps,
+        updates: run.updates_recorded.load(Ordering::Acquire),
+        done: run.budget_reached(env_steps),
+        duplicate: true,
+        seq,
+        ..Default::default()
     })
 }
 

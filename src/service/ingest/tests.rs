@@ -36,7 +36,10 @@ fn live_run() -> LiveRun {
         0,
     );
     let snap = agent.inference_snapshot().unwrap();
-    LiveRun::new(1, plan, data, snap, RunStatus::Running, 0)
+    // The log lives as long as the test binary; its directory is the OS's to clean.
+    let dir = tempfile::tempdir().unwrap().keep();
+    let wal = crate::wal::Wal::open(&dir, 1, |_| Ok(())).unwrap();
+    LiveRun::new(1, plan, data, snap, RunStatus::Running, 0, (wal, true))
 }
 
 /// `n` transitions of episode `ep`, the last one ending it when `end`.
@@ -45,9 +48,11 @@ fn batch(ep: u64, n: usize, end: bool) -> TransitionBatch {
     if end {
         terminated[n - 1] = true;
     }
+    static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     TransitionBatch {
         run: "r".into(),
         worker_id: "w".into(),
+        seq: SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1,
         episode_id: vec![ep; n],
         obs: vec![0.5; n],
         action: vec![0.25; n],

@@ -49,6 +49,11 @@ fn check_size(b: &TransitionBatch) -> ServiceResult<usize> {
             "worker_id must be 1 to {MAX_WORKER_CHARS} characters"
         )));
     }
+    if b.seq == 0 {
+        return Err(invalid(
+            "seq is 0: number each worker's batches 1, 2, 3, ... (a resend keeps its seq)".into(),
+        ));
+    }
     Ok(n)
 }
 

@@ -1,79 +1,120 @@
-//! Checkpoints: the learner's bytes to SQLite, the replay buffer to a file in the data
-//! directory (written atomically), and pruning of replay files older checkpoints no longer need.
+//! Checkpoints: the learner's bytes and the ingest state to SQLite, the replay buffer to a file
+//! in the data directory (written atomically and flushed), the transition log truncated to
+//! what follows, and pruning of checkpoints and replay files retention no longer keeps.
 
+use std::io::Write;
 use std::path::Path;
+use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 use super::{Clock, LearnerThread};
+use crate::service::durable::IngestImage;
 use crate::service::error::{ServiceError, ServiceResult};
-use crate::store::CheckpointMeta;
+use crate::store::{CheckpointMeta, NewCheckpoint};
 
 /// Replay files kept per run (the latest checkpoints').
 const REPLAY_FILES_KEPT: usize = 2;
 
 impl LearnerThread {
+    /// Saves the learner, the replay buffer and the ingest state, taken at one point of the
+    /// transition log, then drops the log before that point and the checkpoints retention no
+    /// longer keeps.
     pub(super) fn checkpoint(&mut self, clock: &mut Clock) -> ServiceResult<CheckpointMeta> {
         let learner = self.agent.to_checkpoint()?;
-        let (replay, steps) = {
-            let d = self.run.lock_ingest();
-            (d.buffer.to_safetensors()?, d.env_steps)
+        let (replay, image, unrecorded, batches) = {
+            let mut d = self.run.lock_ingest();
+            // Under the ingest lock no batch is between its apply and its log record.
+            let wal_next = self.run.wal.roll()?;
+            let image = IngestImage::capture(&d, wal_next);
+            let replay = d.buffer.to_safetensors()?;
+            (replay, image, std::mem::take(&mut d.unrecorded), d.batches)
         };
-        let updates = self.agent.updates();
+        let steps = image.env_steps();
+        let updates = self.total_updates();
         let dir = self.data_dir.join(format!("run-{}", self.run.id));
         let path = dir.join(format!("replay-u{updates}-e{steps}.safetensors"));
-        write_atomically(&dir, &path, &replay)
+        write_durably(&dir, &path, &replay)
             .map_err(|e| ServiceError::internal(&format!("writing {}", path.display()), e))?;
         let path_text = path.to_string_lossy().to_string();
-        let store = &self.store;
-        let id = self.run.id;
-        let metas = self.rt.block_on(async {
-            store
-                .save_checkpoint(id, updates, steps, &learner, Some(&path_text))
-                .await?;
-            store.update_counters(id, steps, updates).await?;
-            store.list_checkpoints(id).await
+        let json = image.to_json()?;
+        let saved = self.rt.block_on(async {
+            if !unrecorded.is_empty() {
+                let r = self
+                    .store
+                    .record_episodes_at(self.run.id, &unrecorded, steps)
+                    .await;
+                if let Err(e) = r {
+                    self.run.lock_ingest().unrecorded.extend(unrecorded);
+                    return Err(e);
+                }
+            }
+            let c = NewCheckpoint {
+                update_step: updates,
+                env_step: steps,
+                learner: &learner,
+                replay_path: Some(&path_text),
+                ingest: Some(&json),
+            };
+            self.store
+                .save_checkpoint_kept(self.run.id, c, self.retention)
+                .await
         })?;
-        let meta = metas
-            .last()
-            .cloned()
-            .ok_or_else(|| ServiceError::Internal("checkpoint row missing after insert".into()))?;
-        prune_replay_files(&dir, &metas);
+        self.run.wal.remove_before(image.wal_next)?;
+        prune_replay_files(&dir, &path_text, &saved.removed);
+        self.run
+            .updates_recorded
+            .fetch_max(updates, Ordering::AcqRel);
+        let meta = saved.meta;
         self.run.live().last_checkpoint_ms = Some(meta.created_ms);
         clock.checkpoint_at = Instant::now();
         clock.checkpoint_updates = updates;
         clock.checkpoint_steps = steps;
+        clock.checkpoint_batches = batches;
         tracing::debug!(run = %self.run.plan.name, updates, steps, "checkpoint");
         Ok(meta)
     }
 }
 
-fn write_atomically(dir: &Path, path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+/// Writes `bytes` to `path` through a temporary file, flushed to disk before the rename and
+/// the rename flushed after, so the checkpoint row never names a file a crash could lose.
+fn write_durably(dir: &Path, path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     std::fs::create_dir_all(dir)?;
     let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes)?;
-    std::fs::rename(&tmp, path)
+    let mut f = std::fs::File::create(&tmp)?;
+    f.write_all(bytes)?;
+    f.sync_all()?;
+    std::fs::rename(&tmp, path)?;
+    std::fs::File::open(dir)?.sync_all()
 }
 
-/// Deletes replay files of all but the newest checkpoints (the rows stay, without a usable
-/// buffer file; a resume only reads the latest).
-fn prune_replay_files(dir: &Path, metas: &[CheckpointMeta]) {
-    let keep: Vec<&str> = metas
-        .iter()
-        .rev()
-        .take(REPLAY_FILES_KEPT)
-        .filter_map(|m| m.replay_path.as_deref())
-        .collect();
+/// Deletes the replay files of checkpoints retention removed, and those of all but the newest
+/// [`REPLAY_FILES_KEPT`] checkpoints: their rows stay (the learner, for milestones) without a
+/// usable buffer file; a resume only reads the latest.
+fn prune_replay_files(dir: &Path, newest: &str, removed: &[CheckpointMeta]) {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return;
     };
-    for e in entries.flatten() {
-        let p = e.path();
-        let is_replay = p
-            .file_name()
-            .and_then(|n| n.to_str())
-            .is_some_and(|n| n.starts_with("replay-") && n.ends_with(".safetensors"));
-        if is_replay && !keep.contains(&p.to_string_lossy().as_ref()) {
-            if let Err(err) = std::fs::remove_file(&p) {
+    let mut replays: Vec<(std::time::SystemTime, std::path::PathBuf)> = entries
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("replay-") && n.ends_with(".safetensors"))
+        })
+        .filter_map(|p| Some((std::fs::metadata(&p).ok()?.modified().ok()?, p)))
+        .collect();
+    replays.sort();
+    let keep_from = replays.len().saturating_sub(REPLAY_FILES_KEPT);
+    let removed: Vec<&str> = removed
+        .iter()
+        .filter_map(|m| m.replay_path.as_deref())
+        .collect();
+    for (i, (_, p)) in replays.iter().enumerate() {
+        let text = p.to_string_lossy();
+        let old = i < keep_from || removed.contains(&text.as_ref());
+        if old && text != newest {
+            if let Err(err) = std::fs::remove_file(p) {
                 tracing::warn!(path = %p.display(), %err, "could not prune replay file");
             }
         }

@@ -20,7 +20,7 @@ impl LearnerThread {
             let d = self.run.lock_ingest();
             (d.env_steps, d.buffer.len())
         };
-        let updates = self.agent.updates();
+        let updates = self.total_updates();
         let sps = (steps - clock.metrics_steps.min(steps)) as f64 / elapsed;
         let ups = (updates - clock.metrics_updates.min(updates)) as f64 / elapsed;
         clock.metrics_at = Instant::now();
@@ -72,6 +72,9 @@ impl LearnerThread {
                 .await?;
             store.update_counters(self.run.id, steps, updates).await
         })?;
+        self.run
+            .updates_recorded
+            .fetch_max(updates, std::sync::atomic::Ordering::AcqRel);
         Ok(())
     }
 

@@ -23,7 +23,7 @@ use uspc_core::UpdateStats;
 
 use super::error::ServiceResult;
 use super::run::LiveRun;
-use crate::store::{CheckpointMeta, RunStatus, Store};
+use crate::store::{CheckpointMeta, Retention, RunStatus, Store};
 
 /// How often the learner writes metrics and counters.
 const METRICS_EVERY: Duration = Duration::from_secs(1);
@@ -72,6 +72,11 @@ pub struct LearnerThread {
     pub data_dir: PathBuf,
     /// Checkpoint cadence.
     pub checkpoints: CheckpointPolicy,
+    /// Which checkpoints are kept.
+    pub retention: Retention,
+    /// Updates a crash lost (done after the last checkpoint): counted, not redone, so the
+    /// update counter never goes back and a restart brings no catch-up burst.
+    pub skipped_updates: u64,
     /// Commands.
     pub control: Receiver<Control>,
 }
@@ -90,6 +95,7 @@ struct Clock {
     checkpoint_at: Instant,
     checkpoint_updates: u64,
     checkpoint_steps: u64,
+    checkpoint_batches: u64,
     published_at: Instant,
     unpublished: bool,
 }
@@ -134,10 +140,11 @@ impl LearnerThread {
         let mut clock = Clock {
             metrics_at: now,
             metrics_steps: steps,
-            metrics_updates: self.agent.updates(),
+            metrics_updates: self.total_updates(),
             checkpoint_at: now,
-            checkpoint_updates: self.agent.updates(),
+            checkpoint_updates: self.total_updates(),
             checkpoint_steps: steps,
+            checkpoint_batches: self.run.lock_ingest().batches,
             published_at: now,
             unpublished: false,
         };
@@ -174,7 +181,7 @@ impl LearnerThread {
                 let owed = self
                     .run
                     .limiter
-                    .updates_owed(d.env_steps, self.agent.updates());
+                    .updates_owed(d.env_steps, self.total_updates());
                 (owed, std::mem::take(&mut d.pending_costs), d.env_steps)
             };
             for c in &costs {
@@ -200,7 +207,7 @@ impl LearnerThread {
             let stats = self.agent.update(&batch)?;
             self.run
                 .updates
-                .store(self.agent.updates(), Ordering::Release);
+                .store(self.total_updates(), Ordering::Release);
             clock.unpublished = true;
             if owed == 1 || clock.published_at.elapsed() >= PUBLISH_EVERY {
                 self.publish(&mut clock)?;
@@ -236,8 +243,12 @@ impl LearnerThread {
                 return Ok(Flow::Exit);
             }
             Control::Shutdown(reply) => {
-                // A finished run was checkpointed when it ended; nothing has changed since.
-                if matches!(self.run.status(), RunStatus::Stopped | RunStatus::Failed) {
+                // A finished run was checkpointed when it ended, and one whose counters have
+                // not moved since its last checkpoint has nothing new to keep (what ingest
+                // changed without moving them is in the transition log).
+                if matches!(self.run.status(), RunStatus::Stopped | RunStatus::Failed)
+                    || self.unchanged_since_checkpoint(clock)
+                {
                     let _ = reply.send(());
                     return Ok(Flow::Exit);
                 }
@@ -248,6 +259,16 @@ impl LearnerThread {
             }
         }
         Ok(Flow::Continue)
+    }
+
+    /// Updates done, with those a crash lost.
+    fn total_updates(&self) -> u64 {
+        self.agent.updates() + self.skipped_updates
+    }
+
+    fn unchanged_since_checkpoint(&self, clock: &Clock) -> bool {
+        self.total_updates() == clock.checkpoint_updates
+            && self.run.lock_ingest().batches == clock.checkpoint_batches
     }
 
     fn set_status(&self, status: RunStatus) -> ServiceResult<()> {
@@ -262,7 +283,7 @@ impl LearnerThread {
         self.write_metrics(clock, None)?;
         self.checkpoint(clock)?;
         self.set_status(RunStatus::Stopped)?;
-        tracing::info!(run = %self.run.plan.name, updates = self.agent.updates(), "run finished its step budget");
+        tracing::info!(run = %self.run.plan.name, updates = self.total_updates(), "run finished its step budget");
         Ok(())
     }
 
@@ -284,7 +305,7 @@ impl LearnerThread {
             self.write_metrics(clock, stats.as_ref())?;
         }
         let p = self.checkpoints;
-        let updates = self.agent.updates();
+        let updates = self.total_updates();
         let steps = self.run.lock_ingest().env_steps;
         let by_count = p.every_updates > 0 && updates >= clock.checkpoint_updates + p.every_updates;
         let changed = updates != clock.checkpoint_updates || steps != clock.checkpoint_steps;

@@ -223,6 +223,25 @@ impl ReplayBuffer {
         &self.dims
     }
 
+    /// The transition stored in `slot` (`0..len`, physical order), for checks of what a
+    /// buffer holds (e.g. that a crash neither lost nor doubled an acknowledged transition).
+    pub fn get(&self, slot: usize) -> Option<Transition<'_>> {
+        if slot >= self.len {
+            return None;
+        }
+        let d = &self.dims;
+        let (od, ad, nc) = (d.obs_dim, d.act_dim, d.num_costs);
+        Some(Transition {
+            obs: &self.obs[slot * od..(slot + 1) * od],
+            act: &self.act[slot * ad..(slot + 1) * ad],
+            reward: self.reward[slot],
+            costs: &self.costs[slot * nc..(slot + 1) * nc],
+            next_obs: &self.next_obs[slot * od..(slot + 1) * od],
+            terminated: self.terminated[slot] != 0,
+            truncated: self.truncated[slot] != 0,
+        })
+    }
+
     /// Transitions ever pushed, including overwritten ones (for step accounting on resume).
     pub fn total_inserted(&self) -> u64 {
         self.total_inserted

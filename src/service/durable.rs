@@ -1,0 +1,196 @@
+//! What makes acknowledged data survive a crash, on the service's side: the ingest state a
+//! checkpoint keeps beside the learner and the replay buffer ([`IngestImage`]: open episodes,
+//! each worker's last applied `seq`, the transition log position), and rebuilding a run's
+//! state at start-up by replaying the log after it ([`replay`]). The log itself is
+//! `crate::wal`.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use prost::Message;
+use serde::{Deserialize, Serialize};
+use uspc_core::ProblemSpec;
+
+use super::error::{ServiceError, ServiceResult};
+use super::ingest::{apply_to, validate};
+use super::run::{IngestState, OpenEpisode};
+use crate::proto::TransitionBatch;
+use crate::store::{NewEpisode, Shielding};
+use crate::wal::{Record, Wal, WalError};
+
+/// Layout version of [`IngestImage`].
+const IMAGE_VERSION: u32 = 1;
+
+/// A run's transition log directory.
+pub fn wal_dir(data_dir: &Path, run_id: i64) -> PathBuf {
+    data_dir.join(format!("run-{run_id}")).join("wal")
+}
+
+/// An open episode as a checkpoint keeps it; floats as their bits, so a restored return is
+/// the same number, not one a decimal round trip moved by an ulp.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct OpenImage {
+    worker: String,
+    episode: u64,
+    eval: bool,
+    stream: u32,
+    reward_bits: u64,
+    cost_bits: Vec<u64>,
+    length: u64,
+    touched: u64,
+    shield_steps: u64,
+    shield_modified: u64,
+    shield_distance_bits: u64,
+}
+
+/// The ingest state beside a checkpoint's replay buffer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct IngestImage {
+    version: u32,
+    env_steps: u64,
+    next_stream: u32,
+    open: Vec<OpenImage>,
+    workers: Vec<(String, u64)>,
+    pending_cost_bits: Vec<Vec<u64>>,
+    /// The first log record this state does not include.
+    pub wal_next: u64,
+}
+
+fn bits(xs: &[f64]) -> Vec<u64> {
+    xs.iter().map(|x| x.to_bits()).collect()
+}
+
+fn floats(xs: &[u64]) -> Vec<f64> {
+    xs.iter().map(|&x| f64::from_bits(x)).collect()
+}
+
+impl IngestImage {
+    /// The state of `data`, which includes every log record before `wal_next`.
+    pub fn capture(data: &IngestState, wal_next: u64) -> Self {
+        let open = data
+            .open
+            .iter()
+            .map(|((w, id, eval), e)| OpenImage {
+                worker: w.to_string(),
+                episode: *id,
+                eval: *eval,
+                stream: e.stream,
+                reward_bits: e.reward.to_bits(),
+                cost_bits: bits(&e.costs),
+                length: e.length,
+                touched: e.touched,
+                shield_steps: e.shield.steps,
+                shield_modified: e.shield.modified,
+                shield_distance_bits: e.shield.distance.to_bits(),
+            })
+            .collect();
+        Self {
+            version: IMAGE_VERSION,
+            env_steps: data.env_steps,
+            next_stream: data.next_stream,
+            open,
+            workers: data
+                .workers
+                .iter()
+                .map(|(w, s)| (w.to_string(), *s))
+                .collect(),
+            pending_cost_bits: data.pending_costs.iter().map(|c| bits(c)).collect(),
+            wal_next,
+        }
+    }
+
+    /// Training steps the state holds.
+    pub fn env_steps(&self) -> u64 {
+        self.env_steps
+    }
+
+    /// Parses a stored image.
+    pub fn parse(json: &str) -> ServiceResult<Self> {
+        let image: Self = serde_json::from_str(json)
+            .map_err(|e| ServiceError::internal("stored ingest state", e))?;
+        if image.version != IMAGE_VERSION {
+            return Err(ServiceError::Internal(format!(
+                "stored ingest state has version {}, this build reads {IMAGE_VERSION}",
+                image.version
+            )));
+        }
+        Ok(image)
+    }
+
+    /// As JSON for the store.
+    pub fn to_json(&self) -> ServiceResult<String> {
+        serde_json::to_string(self).map_err(|e| ServiceError::internal("ingest state", e))
+    }
+
+    /// Puts this state into `data` (whose buffer is the checkpoint's).
+    pub fn restore(self, data: &mut IngestState) {
+        data.env_steps = self.env_steps;
+        data.next_stream = self.next_stream;
+        data.pending_costs = self.pending_cost_bits.iter().map(|c| floats(c)).collect();
+        data.workers = self
+            .workers
+            .into_iter()
+            .map(|(w, s)| (Arc::from(w.as_str()), s))
+            .collect();
+        data.open = self
+            .open
+            .into_iter()
+            .map(|o| {
+                let key = (Arc::from(o.worker.as_str()), o.episode, o.eval);
+                let ep = OpenEpisode {
+                    stream: o.stream,
+                    reward: f64::from_bits(o.reward_bits),
+                    costs: floats(&o.cost_bits),
+                    length: o.length,
+                    touched: o.touched,
+                    shield: Shielding {
+                        steps: o.shield_steps,
+                        modified: o.shield_modified,
+                        distance: f64::from_bits(o.shield_distance_bits),
+                    },
+                };
+                (key, ep)
+            })
+            .collect();
+    }
+}
+
+/// What replaying a run's log did.
+#[derive(Debug)]
+pub struct Replayed {
+    /// The open log, appended to from here on.
+    pub wal: Wal,
+    /// Episodes the replayed batches finished (the store may have them already).
+    pub finished: Vec<NewEpisode>,
+    /// Batches applied again.
+    pub batches: u64,
+}
+
+/// Opens a run's log and applies every record from `floor` on to `data`, in log order.
+pub fn replay(
+    dir: &Path,
+    floor: u64,
+    data: &mut IngestState,
+    spec: &ProblemSpec,
+) -> ServiceResult<Replayed> {
+    let (mut finished, mut batches) = (Vec::new(), 0);
+    let wal = Wal::open(dir, floor, |r: Record| {
+        let b = TransitionBatch::decode(r.payload.as_slice()).map_err(|e| replay_error(&r, e))?;
+        let n = validate(&b, spec).map_err(|e| replay_error(&r, e))?;
+        let applied = apply_to(data, spec, &b, n).map_err(|e| replay_error(&r, e))?;
+        finished.extend(applied.finished);
+        batches += u64::from(!applied.duplicate);
+        Ok(())
+    })?;
+    Ok(Replayed {
+        wal,
+        finished,
+        batches,
+    })
+}
+
+/// A logged batch that no longer applies: the log and the checkpoint disagree, which the
+/// service must not paper over.
+fn replay_error(r: &Record, e: impl std::fmt::Display) -> WalError {
+    WalError::Replay(format!("record {}: {e}", r.lsn))
+}
