@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod cli;
+pub mod codec;
 pub mod dashboard;
 pub mod diagnose;
 pub mod experiment;

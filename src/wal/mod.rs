@@ -220,6 +220,11 @@ impl Wal {
         })
     }
 
+    /// The directory of its segments.
+    pub fn dir(&self) -> &Path {
+        &self.dir
+    }
+
     /// The LSN the next append gets.
     pub fn next_lsn(&self) -> u64 {
         relock(&self.writer).next

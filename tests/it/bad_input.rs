@@ -401,3 +401,91 @@ async fn bad_input_gets_a_clear_status_and_changes_nothing() {
     assert_eq!(names.len(), 2, "no refused run was created: {names:?}");
     app.shutdown().await;
 }
+
+/// Sends raw bytes as a gRPC message, so the server's decoder sees garbage.
+#[derive(Clone, Copy, Default)]
+struct Raw;
+
+struct RawCoder;
+
+impl tonic::codec::Codec for Raw {
+    type Encode = Vec<u8>;
+    type Decode = Vec<u8>;
+    type Encoder = RawCoder;
+    type Decoder = RawCoder;
+    fn encoder(&mut self) -> RawCoder {
+        RawCoder
+    }
+    fn decoder(&mut self) -> RawCoder {
+        RawCoder
+    }
+}
+
+impl tonic::codec::Encoder for RawCoder {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn encode(
+        &mut self,
+        item: Vec<u8>,
+        buf: &mut tonic::codec::EncodeBuf<'_>,
+    ) -> Result<(), tonic::Status> {
+        bytes::BufMut::put_slice(buf, &item);
+        Ok(())
+    }
+}
+
+impl tonic::codec::Decoder for RawCoder {
+    type Item = Vec<u8>;
+    type Error = tonic::Status;
+    fn decode(
+        &mut self,
+        buf: &mut tonic::codec::DecodeBuf<'_>,
+    ) -> Result<Option<Vec<u8>>, tonic::Status> {
+        let n = bytes::Buf::remaining(buf);
+        Ok(Some(bytes::Buf::copy_to_bytes(buf, n).to_vec()))
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn undecodable_messages_are_invalid_argument() {
+    use prost::Message;
+    let app = TestApp::spawn().await;
+    let url = format!("http://{}", app.server.grpc_addr);
+    let channel = tonic::transport::Channel::from_shared(url)
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut grpc = tonic::client::Grpc::new(channel);
+    let create = create_req("x", "td3lag", SMALL).encode_to_vec();
+    let cases: [(&str, &'static str, Vec<u8>); 3] = [
+        ("garbage", "/uspc.v1.Uspc/GetRun", vec![0xff; 7]),
+        (
+            "truncated",
+            "/uspc.v1.Uspc/CreateRun",
+            create[..create.len() / 2].to_vec(),
+        ),
+        ("bad wire type", "/uspc.v1.Uspc/ListRuns", vec![0x0f, 0x01]),
+    ];
+    let mut failures = Vec::new();
+    for (name, path, bytes) in cases {
+        grpc.ready().await.unwrap();
+        let path = http::uri::PathAndQuery::from_static(path);
+        match grpc.unary(tonic::Request::new(bytes), path, Raw).await {
+            Err(s) if s.code() == Code::InvalidArgument => {}
+            other => failures.push(format!("{name}: {:?}", other.map(|r| r.into_inner()))),
+        }
+    }
+    grpc.ready().await.unwrap();
+    let path = http::uri::PathAndQuery::from_static("/uspc.v1.Uspc/StreamTransitions");
+    let stream = tokio_stream::iter(vec![vec![0xffu8; 9]]);
+    let resp = grpc.streaming(tonic::Request::new(stream), path, Raw).await;
+    let code = match resp {
+        Ok(r) => r.into_inner().message().await.err().map(|s| s.code()),
+        Err(s) => Some(s.code()),
+    };
+    if code != Some(Code::InvalidArgument) {
+        failures.push(format!("stream: {code:?}"));
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+}

@@ -170,3 +170,152 @@ fn a_batch_split_differently_gives_the_same_state() {
     }
     assert_eq!(state(&one), state(&two));
 }
+
+#[test]
+fn a_resent_seq_is_acked_as_a_duplicate_and_changes_nothing() {
+    let run = live_run();
+    let b = batch(3, 2, true);
+    apply(&run, &b).unwrap();
+    let before = state(&run);
+    let again = apply(&run, &b).unwrap();
+    assert!(again.duplicate);
+    assert_eq!((again.accepted, again.finished.len()), (0, 0));
+    assert_eq!(state(&run), before, "nothing applied twice");
+    let mut zero = batch(4, 1, true);
+    zero.seq = 0;
+    assert!(apply(&run, &zero).is_err(), "seq 0 is refused");
+}
+
+#[test]
+fn replaying_the_log_rebuilds_the_state_exactly() {
+    let run = live_run();
+    for (ep, n, end) in [(1, 2, false), (2, 1, true), (1, 2, true), (3, 1, false)] {
+        apply(&run, &batch(ep, n, end)).unwrap();
+    }
+    let (want, spec) = (state(&run), run.plan.spec.clone());
+    // Replay a copy of the run's log into a second, empty run's state.
+    let dir = tempfile::tempdir().unwrap();
+    let fresh = live_run();
+    let mut data = fresh.lock_ingest();
+    for e in std::fs::read_dir(run.wal.dir()).unwrap() {
+        let p = e.unwrap().path();
+        std::fs::copy(&p, dir.path().join(p.file_name().unwrap())).unwrap();
+    }
+    let r = crate::service::durable::replay(dir.path(), 1, &mut data, &spec).unwrap();
+    assert_eq!(r.batches, 4);
+    drop(data);
+    assert_eq!(state(&fresh), want);
+}
+
+mod properties {
+    use proptest::prelude::*;
+    use prost::Message;
+
+    use super::*;
+    use crate::service::ingest::validate;
+
+    fn floats() -> impl Strategy<Value = f32> {
+        prop_oneof![
+            8 => -2.0f32..2.0,
+            1 => Just(f32::NAN),
+            1 => Just(f32::INFINITY),
+        ]
+    }
+
+    /// A batch whose every column has an arbitrary length and arbitrary values.
+    fn any_batch() -> impl Strategy<Value = TransitionBatch> {
+        let col = |n| prop::collection::vec(floats(), 0..n);
+        let flags = |n| prop::collection::vec(any::<bool>(), 0..n);
+        (
+            (prop::collection::vec(0u64..4, 0..5), col(6), col(6), col(6)),
+            (col(6), col(6), flags(5), flags(5), flags(5)),
+            (0u64..3, "[a-z]{0,3}"),
+        )
+            .prop_map(
+                |(
+                    (ids, obs, action, reward),
+                    (costs, next_obs, term, trunc, eval),
+                    (seq, worker),
+                )| {
+                    TransitionBatch {
+                        run: "r".into(),
+                        worker_id: worker,
+                        seq,
+                        episode_id: ids,
+                        obs,
+                        action,
+                        reward,
+                        costs,
+                        next_obs,
+                        terminated: term,
+                        truncated: trunc,
+                        eval,
+                        ..Default::default()
+                    }
+                },
+            )
+    }
+
+    /// What the proto and toy-1d's spec (obs 1, action 1 in [-1, 1], one cost) demand.
+    fn well_formed(b: &TransitionBatch) -> bool {
+        let n = b.episode_id.len();
+        let all_finite = [&b.obs, &b.action, &b.reward, &b.costs, &b.next_obs]
+            .iter()
+            .all(|c| c.iter().all(|x| x.is_finite()));
+        n > 0
+            && !b.worker_id.is_empty()
+            && b.seq > 0
+            && [
+                b.obs.len(),
+                b.action.len(),
+                b.reward.len(),
+                b.costs.len(),
+                b.next_obs.len(),
+            ]
+            .iter()
+            .all(|&l| l == n)
+            && b.terminated.len() == n
+            && b.truncated.len() == n
+            && (b.eval.is_empty() || b.eval.len() == n)
+            && all_finite
+            && b.action.iter().all(|a| (-1.0..=1.0).contains(a))
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(256))]
+
+        /// Validation accepts exactly the well-formed batches, and a refused batch changes
+        /// nothing.
+        #[test]
+        fn validation_accepts_exactly_the_well_formed(b in any_batch()) {
+            let run = live_run();
+            let before = state(&run);
+            let ok = validate(&b, &run.plan.spec).is_ok();
+            prop_assert_eq!(ok, well_formed(&b));
+            match apply(&run, &b) {
+                Ok(a) => prop_assert_eq!(a.accepted as usize, b.episode_id.len()),
+                Err(_) => prop_assert_eq!(state(&run), before),
+            }
+        }
+
+        /// Arbitrary bytes never panic the decoder or the checks behind it.
+        #[test]
+        fn arbitrary_bytes_decode_or_fail_cleanly(bytes in prop::collection::vec(any::<u8>(), 0..200)) {
+            if let Ok(b) = TransitionBatch::decode(bytes.as_slice()) {
+                let run = live_run();
+                let _ = apply(&run, &b);
+            }
+        }
+
+        /// A well-formed batch survives its own encoding cut anywhere: the prefix decodes to
+        /// an error or to some batch, never to a panic.
+        #[test]
+        fn truncated_encodings_fail_cleanly(b in any_batch(), cut in any::<prop::sample::Index>()) {
+            let bytes = b.encode_to_vec();
+            let cut = cut.index(bytes.len() + 1);
+            if let Ok(partial) = TransitionBatch::decode(&bytes[..cut]) {
+                let _ = validate(&partial, &live_run().plan.spec);
+            }
+        }
+    }
+}
