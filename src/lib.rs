@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod cli;
+pub mod csv_safe;
 pub mod dashboard;
 pub mod diagnose;
 pub mod experiment;

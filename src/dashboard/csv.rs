@@ -1,10 +1,13 @@
-//! CSV export of a run's episodes and metrics (RFC 4180 quoting, oldest row first).
+//! CSV export of a run's episodes and metrics (RFC 4180 quoting, oldest row first). Text cells
+//! (worker and episode ids, metric names and string values) go through
+//! [`text_cell`] so no cell starts a spreadsheet formula; numbers are written as they are.
 
 use std::collections::BTreeSet;
 use std::fmt::Write;
 
 use serde_json::Value;
 
+use crate::csv_safe::text_cell;
 use crate::store::{EpisodeRow, MetricRow};
 
 /// One field, quoted when it holds a comma, quote or line break (quotes doubled).
@@ -67,8 +70,8 @@ pub fn episodes(rows: &[EpisodeRow], num_costs: usize) -> String {
         let fields = [
             r.id.to_string(),
             r.eval.to_string(),
-            r.worker_id.clone(),
-            r.episode_id.clone(),
+            text_cell(&r.worker_id).into_owned(),
+            text_cell(&r.episode_id).into_owned(),
             r.env_step.to_string(),
             r.length.to_string(),
             r.reward.to_string(),
@@ -111,8 +114,8 @@ pub fn metrics(rows: &[MetricRow]) -> String {
         .into_iter()
         .map(String::from)
         .chain(columns.iter().map(|(k, i)| match i {
-            Some(i) => format!("{k}_{i}"),
-            None => k.clone(),
+            Some(i) => text_cell(&format!("{k}_{i}")).into_owned(),
+            None => text_cell(k).into_owned(),
         }));
     push_row(&mut out, header);
     let mut sorted: Vec<&MetricRow> = rows.iter().collect();
@@ -139,17 +142,18 @@ pub fn metrics(rows: &[MetricRow]) -> String {
     out
 }
 
-/// A JSON value as CSV text: numbers and strings bare, null or missing empty, the rest JSON.
+/// A JSON value as CSV text: numbers bare, strings spreadsheet-safe, null or missing empty,
+/// the rest JSON.
 fn value_text(v: Option<&Value>) -> String {
     match v {
         None | Some(Value::Null) => String::new(),
-        Some(Value::String(s)) => s.clone(),
+        Some(Value::String(s)) => text_cell(s).into_owned(),
         Some(Value::Number(n)) => n.to_string(),
         Some(Value::Bool(b)) => b.to_string(),
         Some(other) => {
             let mut s = String::new();
             let _ = write!(s, "{other}");
-            s
+            text_cell(&s).into_owned()
         }
     }
 }
@@ -157,6 +161,7 @@ fn value_text(v: Option<&Value>) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use serde_json::json;
 
     #[test]
     fn fields_are_quoted_only_when_needed() {
@@ -164,5 +169,44 @@ mod tests {
         assert_eq!(field("a,b"), "\"a,b\"");
         assert_eq!(field("say \"hi\""), "\"say \"\"hi\"\"\"");
         assert_eq!(field("two\nlines"), "\"two\nlines\"");
+    }
+
+    #[test]
+    fn metric_values_escape_text_but_keep_numbers() {
+        let cases = [
+            (json!(-0.5), "-0.5"),
+            (json!(-3), "-3"),
+            (json!("=cmd|' /C calc'!A0"), "'=cmd|' /C calc'!A0"),
+            (json!("-x"), "'-x"),
+            (json!(true), "true"),
+        ];
+        for (v, want) in cases {
+            assert_eq!(value_text(Some(&v)), want, "{v}");
+        }
+    }
+
+    #[test]
+    fn episode_rows_escape_ids_and_keep_negative_rewards() {
+        let row = EpisodeRow {
+            id: 1,
+            run_id: 1,
+            worker_id: "=HYPERLINK(\"http://evil\",\"x\")".into(),
+            episode_id: "@ep".into(),
+            eval: false,
+            reward: -0.5,
+            costs: vec![-1.0],
+            length: 1,
+            violated: false,
+            env_step: 1,
+            ended_ms: 0,
+            shield: Default::default(),
+        };
+        let out = episodes(&[row], 0);
+        let line = out.lines().nth(1).unwrap();
+        assert!(
+            line.starts_with("1,false,\"'=HYPERLINK(\"\"http://evil\"\",\"\"x\"\")\",'@ep,"),
+            "{line}"
+        );
+        assert!(line.contains(",-0.5,false,-1,"), "{line}");
     }
 }

@@ -6,6 +6,7 @@ use super::compare::{Comparison, Interval};
 use super::measures::{GroupSummary, Measure, RunMeasures, Stats, FINAL_WINDOW};
 use super::plots::ROLLING_WINDOW;
 use super::{Analysis, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED};
+use crate::csv_safe::text_cell;
 
 /// How to read results.json's numbers (also its `note`).
 pub const NOTE: &str = "Per run: reward and cost are means over the last n_episodes (at most \
@@ -129,10 +130,11 @@ pub fn results_csv(a: &Analysis) -> Result<String, String> {
     }
     w.write_record(&header).map_err(|e| e.to_string())?;
     for g in &a.groups {
+        // Env, algorithm and variant names come from the experiment file: text cells.
         let mut row = vec![
-            g.key.env.clone(),
-            g.key.algorithm.clone(),
-            g.key.variant.clone(),
+            text_cell(&g.key.env).into_owned(),
+            text_cell(&g.key.algorithm).into_owned(),
+            text_cell(&g.key.variant).into_owned(),
             g.n().to_string(),
         ];
         for m in Measure::ALL {
