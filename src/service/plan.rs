@@ -97,7 +97,9 @@ fn invalid(msg: impl Into<String>) -> ServiceError {
     ServiceError::InvalidArgument(msg.into())
 }
 
-/// Checks a run name: 1 to [`MAX_NAME_CHARS`] characters, no control characters.
+/// Checks a run name: 1 to [`MAX_NAME_CHARS`] characters, no control characters, no leading
+/// or trailing whitespace (it would look like another name), not all digits (it would look like
+/// a run id on the dashboard).
 pub fn check_name(name: &str) -> ServiceResult<()> {
     let n = name.chars().count();
     if n == 0 || n > MAX_NAME_CHARS {
@@ -107,6 +109,16 @@ pub fn check_name(name: &str) -> ServiceResult<()> {
     }
     if name.chars().any(char::is_control) {
         return Err(invalid("run name must not contain control characters"));
+    }
+    if name.starts_with(char::is_whitespace) || name.ends_with(char::is_whitespace) {
+        return Err(invalid(format!(
+            "run name {name:?} must not start or end with whitespace"
+        )));
+    }
+    if name.chars().all(|c| c.is_ascii_digit()) {
+        return Err(invalid(format!(
+            "run name {name:?} must not be all digits (it would read as a run id)"
+        )));
     }
     Ok(())
 }

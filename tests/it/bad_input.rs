@@ -160,6 +160,30 @@ fn cases() -> Vec<Case> {
             "run name",
         ),
         case(
+            "all-digit name (reads as a run id)",
+            create(|r| r.name = "123".into()),
+            InvalidArgument,
+            "digits",
+        ),
+        case(
+            "name with a leading space",
+            create(|r| r.name = " r2".into()),
+            InvalidArgument,
+            "whitespace",
+        ),
+        case(
+            "name with a trailing space",
+            create(|r| r.name = "r2 ".into()),
+            InvalidArgument,
+            "whitespace",
+        ),
+        case(
+            "name with a control character",
+            create(|r| r.name = "r\u{7}2".into()),
+            InvalidArgument,
+            "control",
+        ),
+        case(
             "attach with another algorithm",
             create(|r| {
                 r.name = "r".into();
