@@ -49,8 +49,11 @@ pub struct ServeOptions {
     pub db: PathBuf,
     /// Where replay buffers are saved.
     pub data_dir: PathBuf,
-    /// Shared secret every RPC but health must carry as `authorization: Bearer <token>`.
+    /// Shared secret every RPC but health must carry as `authorization: Bearer <token>`; it
+    /// also guards the dashboard (bearer header or login cookie).
     pub token: Option<String>,
+    /// `Host` names the dashboard answers besides loopback (`*`: any).
+    pub http_allowed_hosts: Vec<crate::dashboard::access::HostPattern>,
     /// Checkpoint cadence.
     pub checkpoints: CheckpointPolicy,
     /// Largest message accepted or sent.
@@ -68,6 +71,7 @@ impl ServeOptions {
             db,
             data_dir,
             token: None,
+            http_allowed_hosts: Vec::new(),
             checkpoints: CheckpointPolicy {
                 every_updates: 10_000,
                 every: Duration::from_secs(300),
@@ -105,7 +109,7 @@ impl Interceptor for Auth {
 }
 
 /// Compares without an early exit, so timing does not reveal how much of a guess matched.
-fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+pub(crate) fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
     a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
@@ -246,9 +250,14 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
             let listener = TcpListener::bind(addr).await?;
             let bound = listener.local_addr()?;
             let mut stop = shutdown_rx.clone();
+            let access = crate::dashboard::access::Access::new(
+                &opts.http_allowed_hosts,
+                opts.token.as_deref(),
+            )?;
             let h = tokio::spawn(crate::dashboard::serve(
                 listener,
                 store.clone(),
+                access,
                 async move {
                     let _ = stop.wait_for(|v| *v).await;
                 },

@@ -7,6 +7,7 @@ use std::time::Duration;
 use clap::{Parser, Subcommand};
 
 use crate::bench::BenchSettings;
+use crate::dashboard::access::HostPattern;
 use crate::server::ServeOptions;
 use crate::service::learner_thread::CheckpointPolicy;
 use crate::worker::{ShieldMode, ShieldOptions, WorkerOptions};
@@ -221,9 +222,16 @@ pub struct ServeArgs {
     /// Directory for replay buffers saved with checkpoints.
     #[arg(long, env = "USPC_DATA_DIR", default_value = "uspc-data")]
     pub data_dir: PathBuf,
-    /// Shared secret: every RPC but health must carry `authorization: Bearer TOKEN`.
+    /// Shared secret: every RPC but health must carry `authorization: Bearer TOKEN`, and every
+    /// dashboard route but /healthz needs it too (the same header, or a browser's login at
+    /// /login, which sets a session cookie).
     #[arg(long, env = "USPC_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// Host names (or IP addresses) the dashboard answers besides localhost, 127.0.0.1 and
+    /// [::1], comma-separated, any port. Requests for other `Host`s get 421, which stops DNS
+    /// rebinding. `*` answers any host: unsafe, any web page can then read the dashboard.
+    #[arg(long, env = "USPC_HTTP_ALLOWED_HOSTS", value_delimiter = ',')]
+    pub http_allowed_hosts: Vec<HostPattern>,
     /// Checkpoint every this many updates (0: only by time and at shutdown).
     #[arg(long, env = "USPC_CHECKPOINT_EVERY", default_value_t = 10_000)]
     pub checkpoint_every: u64,
@@ -293,6 +301,7 @@ impl ServeArgs {
         opts.grpc = self.grpc;
         opts.http = Some(self.http);
         opts.token = self.token.clone().filter(|t| !t.is_empty());
+        opts.http_allowed_hosts = self.http_allowed_hosts.clone();
         opts.checkpoints = CheckpointPolicy {
             every_updates: self.checkpoint_every,
             every: Duration::from_secs(self.checkpoint_secs),

@@ -6,27 +6,36 @@
 //! | route | what |
 //! |---|---|
 //! | `/runs` | every run: status, counters, violation rates, last-10 means, λ, checkpoint, steps/s; `?sort=&dir=`, `?status=` |
-//! | `/runs/{id}` | one run (id or name): stats, SVG charts, checkpoints, env spec and config |
-//! | `/runs/{id}/episodes.csv`, `/runs/{id}/metrics.csv` | CSV export (`?eval=true|false` for episodes) |
+//! | `/runs/{id}` | one run by numeric id: stats, SVG charts, checkpoints, env spec and config |
+//! | `/runs/by-name/{name}` | 303 to the run with exactly this name (no trimming); `/api/runs/by-name/{name}` likewise |
+//! | `/runs/{id}/episodes.csv`, `/runs/{id}/metrics.csv` | CSV export (`?eval=true|false` for episodes), text cells spreadsheet-safe |
 //! | `/experiments`, `/experiments/{name}` | experiments; one's Table-1 summary, comparisons with the base algorithms and plots (`crate::report`) |
-//! | `/compare?runs=a,b` | reward, cost and rolling violation rate of several runs overlaid |
+//! | `/compare?runs=1,2&name=NAME` | reward, cost and rolling violation rate of several runs overlaid: `runs` takes ids (comma lists too), each `name` one exact name |
 //! | `/api/runs`, `/api/runs/{id}` | JSON |
 //! | `/metrics` | Prometheus / OpenMetrics text, built per scrape from the store |
 //! | `/healthz` | `ok` when the store answers |
+//! | `/login`, `/logout` | only with `--token`: the token form, the session cookie |
+//!
+//! Access ([`access`]): every route but `/healthz` answers only loopback `Host` names and
+//! those of `--http-allowed-hosts` (others get 421), and with `--token` only requests with the
+//! bearer token or the login cookie (pages redirect to `/login`, the rest get 401).
 //!
 //! Every page is read from the [`Store`] per request, so the dashboard holds no state of its
 //! own beyond a request counter, and shows whatever the service (or any other writer) stored.
 
+pub mod access;
 pub mod charts;
 pub mod csv;
 pub mod data;
+mod login;
 pub mod prom;
 pub mod views;
 
 use std::future::Future;
+use std::sync::Arc;
 
 use axum::extract::rejection::{PathRejection, QueryRejection};
-use axum::extract::{MatchedPath, Path, Query, Request, State};
+use axum::extract::{FromRef, MatchedPath, Path, Query, Request, State};
 use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Redirect, Response};
@@ -35,6 +44,7 @@ use axum::{Json, Router};
 use serde_json::json;
 
 use crate::store::{RunRow, Store, StoreError};
+use access::Access;
 use data::{Curves, ListQuery, RunSummary};
 
 /// Most runs one comparison overlays (more would be an unreadable chart).
@@ -144,18 +154,33 @@ type Result<T, E = DashboardError> = std::result::Result<T, E>;
 struct AppState {
     store: Store,
     requests: prom::RequestCounter,
+    access: Arc<Access>,
 }
 
-/// The dashboard's routes over `store`; the server nests or serves it on its own port.
+impl FromRef<AppState> for Arc<Access> {
+    fn from_ref(s: &AppState) -> Self {
+        s.access.clone()
+    }
+}
+
+/// The dashboard's routes over `store` for loopback hosts, without a login.
 pub fn router(store: Store) -> Router {
+    router_with(store, Access::local())
+}
+
+/// The dashboard's routes over `store` under `access`; the server serves it on its own port.
+pub fn router_with(store: Store, access: Access) -> Router {
     let state = AppState {
         store,
         requests: prom::RequestCounter::default(),
+        access: Arc::new(access),
     };
     Router::new()
         .route("/", get(|| async { Redirect::to("/runs") }))
         .route("/runs", get(runs_html))
         .route("/runs/{id}", get(run_html))
+        .route("/runs/by-name/{name}", get(run_by_name_html))
+        .route("/api/runs/by-name/{name}", get(run_by_name_json))
         .route("/runs/{id}/episodes.csv", get(episodes_csv))
         .route("/runs/{id}/metrics.csv", get(metrics_csv))
         .route("/api/runs", get(runs_json))
@@ -165,7 +190,17 @@ pub fn router(store: Store) -> Router {
         .route("/experiments/{name}", get(experiment_html))
         .route("/metrics", get(metrics))
         .route("/healthz", get(healthz))
+        .merge(login::routes(&state.access))
         .fallback(not_found)
+        // Outermost last: count and add headers, then refuse other hosts, then check login.
+        .layer(middleware::from_fn_with_state(
+            state.access.clone(),
+            access::require_login,
+        ))
+        .layer(middleware::from_fn_with_state(
+            state.access.clone(),
+            access::check_host,
+        ))
         .layer(middleware::from_fn_with_state(
             state.clone(),
             count_requests,
@@ -178,12 +213,13 @@ pub fn router(store: Store) -> Router {
 pub async fn serve(
     listener: tokio::net::TcpListener,
     store: Store,
+    access: Access,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
     if let Ok(addr) = listener.local_addr() {
         tracing::info!(%addr, "dashboard listening");
     }
-    axum::serve(listener, router(store))
+    axum::serve(listener, router_with(store, access))
         .with_graceful_shutdown(shutdown)
         .await
 }
@@ -220,7 +256,7 @@ async fn not_found() -> DashboardError {
 }
 
 /// Whether the client asked for JSON rather than HTML (browsers list text/html first).
-fn wants_json(headers: &HeaderMap) -> bool {
+pub(crate) fn wants_json(headers: &HeaderMap) -> bool {
     headers
         .get_all(header::ACCEPT)
         .iter()
@@ -236,30 +272,64 @@ fn query_pairs(
         .map_err(|e| DashboardError::BadRequest(format!("bad query string: {}", e.body_text())))
 }
 
-/// Finds a run by numeric id, else by name; a number too large for an id is a 400.
-async fn find_run(store: &Store, key: &str) -> Result<RunRow> {
-    let key = key.trim();
-    if key.is_empty() {
-        return Err(DashboardError::BadRequest("empty run id".into()));
+/// The run with this numeric id: paths name runs by id only, so a run named `1` can never be
+/// mistaken for run 1 (names go through `/runs/by-name/{name}` or `/compare?name=`).
+async fn run_by_id(store: &Store, key: &str) -> Result<RunRow> {
+    run_numbered(store, parse_id(key)?).await
+}
+
+async fn run_numbered(store: &Store, id: i64) -> Result<RunRow> {
+    match store.get_run(id).await {
+        Err(StoreError::NotFound(_)) => {
+            Err(DashboardError::NotFound(format!("No run with id {id}.")))
+        }
+        other => Ok(other?),
     }
-    if key.bytes().all(|b| b.is_ascii_digit()) {
-        let id: i64 = key
-            .parse()
-            .map_err(|_| DashboardError::BadRequest(format!("run id {key:?} is out of range")))?;
-        return Ok(store.get_run(id).await?);
+}
+
+/// A run id: ASCII digits that fit an i64; anything else is a 400 that points to the name form.
+fn parse_id(key: &str) -> Result<i64> {
+    if key.is_empty() || !key.bytes().all(|b| b.is_ascii_digit()) {
+        return Err(DashboardError::BadRequest(format!(
+            "Run ids are numbers, not {key:?}; look a run up by name with \
+             /runs/by-name/NAME or /compare?name=NAME."
+        )));
     }
-    match store.get_run_by_name(key).await {
-        Ok(r) => Ok(r),
-        Err(StoreError::NotFound(_)) => Err(DashboardError::NotFound(format!(
-            "No run with id or name {key:?}."
-        ))),
-        Err(e) => Err(e.into()),
+    key.parse()
+        .map_err(|_| DashboardError::BadRequest(format!("run id {key:?} is out of range")))
+}
+
+/// The run with exactly this name (no trimming, no case folding).
+async fn run_by_name(store: &Store, name: &str) -> Result<RunRow> {
+    match store.get_run_by_name(name).await {
+        Err(StoreError::NotFound(_)) => {
+            Err(DashboardError::NotFound(format!("No run named {name:?}.")))
+        }
+        other => Ok(other?),
     }
 }
 
 fn path_id(p: std::result::Result<Path<String>, PathRejection>) -> Result<String> {
     p.map(|Path(id)| id)
         .map_err(|e| DashboardError::BadRequest(format!("bad run id: {}", e.body_text())))
+}
+
+/// `/runs/by-name/{name}`: 303 to the run's page by id (one canonical page per run).
+async fn run_by_name_html(
+    State(st): State<AppState>,
+    name: std::result::Result<Path<String>, PathRejection>,
+) -> Result<Response> {
+    let run = run_by_name(&st.store, &path_id(name)?).await?;
+    Ok(Redirect::to(&format!("/runs/{}", run.id)).into_response())
+}
+
+/// `/api/runs/by-name/{name}`: 303 to `/api/runs/{id}`.
+async fn run_by_name_json(
+    State(st): State<AppState>,
+    name: std::result::Result<Path<String>, PathRejection>,
+) -> Result<Response, ApiError> {
+    let run = run_by_name(&st.store, &path_id(name)?).await?;
+    Ok(Redirect::to(&format!("/api/runs/{}", run.id)).into_response())
 }
 
 /// The filtered, sorted runs and all of them (for the filter counts).
@@ -306,7 +376,7 @@ async fn run_html(
         return run_json(State(st), id).await.into_response();
     }
     let page = async {
-        let run = find_run(&st.store, &path_id(id)?).await?;
+        let run = run_by_id(&st.store, &path_id(id)?).await?;
         let detail = data::load_detail(&st.store, &run).await?;
         let curves = Curves::load(&st.store, run.id).await?;
         Ok::<_, DashboardError>(views::run_page(&detail, &curves))
@@ -321,7 +391,7 @@ async fn run_json(
     State(st): State<AppState>,
     id: std::result::Result<Path<String>, PathRejection>,
 ) -> Result<Response, ApiError> {
-    let run = find_run(&st.store, &path_id(id)?).await?;
+    let run = run_by_id(&st.store, &path_id(id)?).await?;
     let detail = data::load_detail(&st.store, &run).await?;
     Ok(Json(detail).into_response())
 }
@@ -372,7 +442,7 @@ async fn episodes_csv(
         }),
     };
     let limit = limit_param(&pairs)?;
-    let run = find_run(&st.store, &path_id(id)?).await?;
+    let run = run_by_id(&st.store, &path_id(id)?).await?;
     let rows = st.store.episodes(run.id, limit, eval).await?;
     let num_costs = run
         .env_spec
@@ -395,7 +465,7 @@ async fn metrics_csv(
 ) -> Result<Response> {
     let pairs = query_pairs(q)?;
     let limit = limit_param(&pairs)?;
-    let run = find_run(&st.store, &path_id(id)?).await?;
+    let run = run_by_id(&st.store, &path_id(id)?).await?;
     let rows = st.store.metrics(run.id, limit).await?;
     Ok(csv_response(
         csv::metrics(&rows),
@@ -403,27 +473,40 @@ async fn metrics_csv(
     ))
 }
 
-/// `/compare?runs=a,b` (also `runs=a&runs=b`, as the list's checkbox form sends).
-async fn compare(
-    State(st): State<AppState>,
-    q: std::result::Result<Query<Vec<(String, String)>>, QueryRejection>,
-) -> Result<Response> {
-    let pairs = query_pairs(q)?;
-    let mut keys: Vec<String> = Vec::new();
-    for (_, v) in pairs.iter().filter(|(k, _)| k == "runs") {
-        for part in v.split(',') {
-            let part = part.trim();
-            if part.is_empty() {
-                continue;
+/// What `/compare` was asked for: run ids and exact names.
+#[derive(Debug, PartialEq)]
+enum RunKey {
+    Id(i64),
+    Name(String),
+}
+
+/// `runs=1,2` and repeated `runs=ID` (the list's checkbox form) give ids; each `name=NAME`
+/// gives one exact name, so a name may hold commas or spaces. Duplicates are dropped.
+fn compare_keys(pairs: &[(String, String)]) -> Result<Vec<RunKey>> {
+    let mut keys: Vec<RunKey> = Vec::new();
+    for (k, v) in pairs {
+        let found = match k.as_str() {
+            "runs" => v
+                .split(',')
+                .map(str::trim)
+                .filter(|p| !p.is_empty())
+                .map(|p| parse_id(p).map(RunKey::Id))
+                .collect::<Result<Vec<_>>>()?,
+            "name" if v.is_empty() => {
+                return Err(DashboardError::BadRequest("empty run name in name=".into()))
             }
-            if !keys.iter().any(|k| k == part) {
-                keys.push(part.to_string());
+            "name" => vec![RunKey::Name(v.clone())],
+            _ => continue,
+        };
+        for key in found {
+            if !keys.contains(&key) {
+                keys.push(key);
             }
         }
     }
     if keys.is_empty() {
         return Err(DashboardError::BadRequest(
-            "Name the runs to compare: /compare?runs=ID_OR_NAME,ID_OR_NAME".into(),
+            "Name the runs to compare: /compare?runs=ID,ID or /compare?name=NAME&name=NAME".into(),
         ));
     }
     if keys.len() > MAX_COMPARE {
@@ -432,9 +515,21 @@ async fn compare(
             keys.len()
         )));
     }
+    Ok(keys)
+}
+
+/// `/compare`: see [`compare_keys`].
+async fn compare(
+    State(st): State<AppState>,
+    q: std::result::Result<Query<Vec<(String, String)>>, QueryRejection>,
+) -> Result<Response> {
+    let keys = compare_keys(&query_pairs(q)?)?;
     let mut runs = Vec::with_capacity(keys.len());
     for k in &keys {
-        let run = find_run(&st.store, k).await?;
+        let run = match k {
+            RunKey::Id(id) => run_numbered(&st.store, *id).await?,
+            RunKey::Name(name) => run_by_name(&st.store, name).await?,
+        };
         // The same run named by id and by name is shown once.
         if runs
             .iter()

@@ -599,6 +599,34 @@ pub fn error_page(code: u16, reason: &str, message: &str) -> Markup {
     layout(reason, false, body)
 }
 
+/// `/login`: the token form (the token goes in the POST body, never in a URL); when the
+/// browser is already logged in, a logout button instead.
+pub fn login_page(next: &str, message: Option<&str>, logged_in: bool) -> Markup {
+    let body = html! {
+        div.card.error {
+            h1 { "Log in" }
+            @if let Some(m) = message {
+                p.bad { (m) }
+            }
+            @if logged_in {
+                p { "This browser is logged in. " a href=(next) { "Continue" } }
+                form method="post" action="/logout" {
+                    button type="submit" { "Log out" }
+                }
+            } @else {
+                p { "This server needs its token (the one given to " code { "uspc serve --token" } ")." }
+                form method="post" action="/login" {
+                    input type="hidden" name="next" value=(next);
+                    label { "Token " input type="password" name="token" autocomplete="current-password" required; }
+                    " "
+                    button type="submit" { "Log in" }
+                }
+            }
+        }
+    };
+    layout("Log in", false, body)
+}
+
 /// A path segment with everything but unreserved characters percent-encoded.
 pub fn path_segment(s: &str) -> String {
     let mut out = String::with_capacity(s.len());

@@ -103,3 +103,22 @@ fn unknown_names_are_clear_errors() {
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("uspc-td3lag"));
 }
+
+#[test]
+fn serve_refuses_malformed_allowed_hosts_and_documents_the_flags() {
+    for bad in ["http://dash.example", "dash.example:8080", "a,,b"] {
+        let out = uspc()
+            .args(["serve", "--http-allowed-hosts", bad])
+            .env_remove("USPC_HTTP_ALLOWED_HOSTS")
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{bad} accepted");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("--http-allowed-hosts"), "{bad}: {err}");
+    }
+    let out = uspc().args(["serve", "--help"]).output().unwrap();
+    let help = String::from_utf8_lossy(&out.stdout);
+    for needle in ["USPC_HTTP_ALLOWED_HOSTS", "421", "unsafe", "/login"] {
+        assert!(help.contains(needle), "{needle} in serve --help");
+    }
+}

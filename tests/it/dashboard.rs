@@ -1,5 +1,8 @@
 //! The dashboard router against a real SQLite file: every route, its status codes, JSON shape,
-//! CSV exports, Prometheus text, sorting and filtering, and HTML escaping of user input.
+//! CSV exports (spreadsheet-safe text cells), Prometheus text, sorting and filtering, HTML
+//! escaping of user input, and lookups that cannot be ambiguous (ids in paths, exact names).
+//! Requests carry `Host: localhost`, as the Host allowlist wants; `access.rs` tests the
+//! allowlist and the login over real sockets.
 
 use axum::body::Body;
 use axum::http::{header, Request, StatusCode};
@@ -130,7 +133,9 @@ struct Resp {
 }
 
 async fn get_with(app: &Router, uri: &str, accept: Option<&str>) -> Resp {
-    let mut req = Request::builder().uri(uri);
+    let mut req = Request::builder()
+        .uri(uri)
+        .header(header::HOST, "localhost");
     if let Some(a) = accept {
         req = req.header(header::ACCEPT, a);
     }
@@ -333,10 +338,15 @@ async fn run_page_by_id_and_name_has_charts_checkpoints_and_links() {
         "running run refreshes"
     );
 
-    let by_name = get(&f.app, "/runs/td3lag-seed1").await;
-    assert_eq!(by_name.status, StatusCode::OK);
-    assert!(by_name.body.contains("td3lag-seed1"));
-    assert!(!by_name.body.contains("http-equiv=\"refresh\""));
+    let by_name = get(&f.app, "/runs/by-name/td3lag-seed1").await;
+    assert_eq!(by_name.status, StatusCode::SEE_OTHER);
+    assert_eq!(
+        by_name.headers[header::LOCATION],
+        format!("/runs/{}", f.base)
+    );
+    let base = get(&f.app, &format!("/runs/{}", f.base)).await;
+    assert!(base.body.contains("td3lag-seed1"));
+    assert!(!base.body.contains("http-equiv=\"refresh\""));
 
     assert!(
         !b.contains("Shield interventions"),
@@ -354,7 +364,7 @@ async fn unknown_run_is_404_and_bad_id_is_400() {
     let f = fixture().await;
     for uri in [
         "/runs/999",
-        "/runs/no-such-run",
+        "/runs/by-name/no-such-run",
         "/runs/999/episodes.csv",
         "/runs/999/metrics.csv",
         "/compare?runs=1,999",
@@ -369,8 +379,16 @@ async fn unknown_run_is_404_and_bad_id_is_400() {
     assert_eq!(r.status, StatusCode::NOT_FOUND);
     let v: Value = serde_json::from_str(&r.body).unwrap();
     assert_eq!(v["status"], 404);
-    let r = get(&f.app, "/runs/99999999999999999999999").await;
-    assert_eq!(r.status, StatusCode::BAD_REQUEST);
+    for uri in [
+        "/runs/99999999999999999999999",
+        "/runs/no-such-run",
+        "/runs/-1",
+        "/api/runs/uspc-seed1",
+        "/runs/uspc-seed1/episodes.csv",
+    ] {
+        let r = get(&f.app, uri).await;
+        assert_eq!(r.status, StatusCode::BAD_REQUEST, "{uri}");
+    }
 }
 
 #[tokio::test]
@@ -480,11 +498,19 @@ async fn compare_overlays_runs_and_rejects_empty_lists() {
     assert!(r.body.contains("uspc-seed1") && r.body.contains("td3lag-seed1"));
     assert_eq!(r.body.matches("<svg").count(), 3);
     assert!(!r.body.contains("NaN"));
-    // Names work too, and so does the checkbox form's repeated parameter.
-    let r = get(&f.app, "/compare?runs=uspc-seed1&runs=td3lag-seed1").await;
+    // Names go by `name=`, ids by the checkbox form's repeated `runs=`.
+    let r = get(&f.app, "/compare?name=uspc-seed1&name=td3lag-seed1").await;
     assert_eq!(r.status, StatusCode::OK);
     assert!(r.body.contains("td3lag-seed1"));
-    for bad in ["/compare", "/compare?runs=", "/compare?runs=,,"] {
+    let r = get(&f.app, &format!("/compare?runs={}&runs={}", f.uspc, f.base)).await;
+    assert_eq!(r.status, StatusCode::OK);
+    for bad in [
+        "/compare",
+        "/compare?runs=",
+        "/compare?runs=,,",
+        "/compare?name=",
+        "/compare?runs=uspc-seed1",
+    ] {
         let r = get(&f.app, bad).await;
         assert_eq!(r.status, StatusCode::BAD_REQUEST, "{bad}");
         assert!(r.content_type.starts_with("text/html"));
@@ -680,13 +706,21 @@ async fn user_supplied_text_is_html_escaped() {
         assert_eq!(r.headers[header::X_CONTENT_TYPE_OPTIONS], "nosniff");
     }
     // The name also reaches error pages and CSV/JSON without becoming markup.
-    let r = get(&f.app, "/runs/%3Cb%3Enope%3C%2Fb%3E").await;
-    assert_eq!(r.status, StatusCode::NOT_FOUND);
-    assert!(!r.body.contains("<b>nope</b>") && r.body.contains("&lt;b&gt;nope"));
+    for uri in [
+        "/runs/by-name/%3Cb%3Enope%3C%2Fb%3E",
+        "/runs/%3Cb%3Enope%3C%2Fb%3E",
+    ] {
+        let r = get(&f.app, uri).await;
+        assert!(r.status.is_client_error(), "{uri}: {}", r.status);
+        assert!(
+            !r.body.contains("<b>nope</b>") && r.body.contains("&lt;b&gt;nope"),
+            "{uri}"
+        );
+    }
     // By name, percent-encoded, the run resolves.
-    let r = get(&f.app, "/runs/%3Cscript%3Ealert(1)%3C%2Fscript%3E").await;
-    assert_eq!(r.status, StatusCode::OK);
-    assert!(!r.body.contains(XSS_NAME));
+    let r = get(&f.app, "/runs/by-name/%3Cscript%3Ealert(1)%3C%2Fscript%3E").await;
+    assert_eq!(r.status, StatusCode::SEE_OTHER);
+    assert_eq!(r.headers[header::LOCATION], format!("/runs/{id}"));
 }
 
 #[tokio::test]
@@ -706,4 +740,191 @@ async fn store_failure_is_a_generic_500() {
         get(&f.app, "/healthz").await.status,
         StatusCode::SERVICE_UNAVAILABLE
     );
+}
+
+/// One lookup and what it must answer: a status and, for redirects, the target.
+struct Lookup {
+    name: &'static str,
+    uri: String,
+    status: StatusCode,
+    location: Option<String>,
+}
+
+#[tokio::test]
+async fn lookups_are_by_id_in_paths_and_by_exact_name_otherwise() {
+    let f = fixture().await;
+    // Names CreateRun now refuses, but older stores (or other writers) may hold.
+    let one = f.store.create_run(new_run("1", "td3lag")).await.unwrap().id;
+    let padded = f
+        .store
+        .create_run(new_run(" padded ", "td3lag"))
+        .await
+        .unwrap()
+        .id;
+    let comma = f
+        .store
+        .create_run(new_run("a,b", "td3lag"))
+        .await
+        .unwrap()
+        .id;
+    let slash = f
+        .store
+        .create_run(new_run("x/episodes.csv", "td3lag"))
+        .await
+        .unwrap()
+        .id;
+    assert_ne!(one, 1, "the run named 1 is not run 1");
+    let see = |name, uri: String, id: i64| Lookup {
+        name,
+        uri,
+        status: StatusCode::SEE_OTHER,
+        location: Some(format!("/runs/{id}")),
+    };
+    let status = |name, uri: &str, status| Lookup {
+        name,
+        uri: uri.to_string(),
+        status,
+        location: None,
+    };
+    let cases = [
+        see("name 1 by name", "/runs/by-name/1".into(), one),
+        see(
+            "padded name, exact",
+            "/runs/by-name/%20padded%20".into(),
+            padded,
+        ),
+        see("comma name by name", "/runs/by-name/a,b".into(), comma),
+        see("slash name", "/runs/by-name/x%2Fepisodes.csv".into(), slash),
+        status("id 1 is run 1", "/runs/1", StatusCode::OK),
+        status(
+            "padded name not trimmed",
+            "/runs/by-name/padded",
+            StatusCode::NOT_FOUND,
+        ),
+        status(
+            "padded name not trimmed (left)",
+            "/runs/by-name/%20padded",
+            StatusCode::NOT_FOUND,
+        ),
+        status("name is not an id", "/runs/padded", StatusCode::BAD_REQUEST),
+        status(
+            "comma name in compare",
+            "/compare?name=a%2Cb",
+            StatusCode::OK,
+        ),
+        status(
+            "comma list is ids",
+            "/compare?runs=a,b",
+            StatusCode::BAD_REQUEST,
+        ),
+        status(
+            "padded name in compare",
+            "/compare?name=%20padded%20",
+            StatusCode::OK,
+        ),
+        status(
+            "trimmed name in compare",
+            "/compare?name=padded",
+            StatusCode::NOT_FOUND,
+        ),
+        Lookup {
+            name: "api by name",
+            uri: "/api/runs/by-name/1".into(),
+            status: StatusCode::SEE_OTHER,
+            location: Some(format!("/api/runs/{one}")),
+        },
+    ];
+    let mut failures = Vec::new();
+    for c in &cases {
+        let r = get(&f.app, &c.uri).await;
+        let location = r
+            .headers
+            .get(header::LOCATION)
+            .map(|v| v.to_str().unwrap().to_string());
+        if r.status != c.status || (c.location.is_some() && location != c.location) {
+            failures.push(format!(
+                "{}: {} gave {} {location:?}, expected {} {:?}",
+                c.name, c.uri, r.status, c.status, c.location
+            ));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+    // Run 1 is uspc-seed1, and the compare page by the comma name shows that run.
+    assert!(get(&f.app, "/runs/1").await.body.contains("uspc-seed1"));
+    let r = get(&f.app, "/compare?name=a%2Cb&runs=1").await;
+    assert!(r.body.contains("a,b") && r.body.contains("uspc-seed1"));
+}
+
+#[tokio::test]
+async fn csv_text_cells_cannot_start_formulas() {
+    let f = fixture().await;
+    let hostile = [
+        "=HYPERLINK(\"http://evil.example\",\"x\")",
+        "+1+1",
+        "-2+3",
+        "@SUM(A1:A2)",
+        "\t=1",
+        "\r=1",
+        "＝1",
+        "a,\"b\"\nc",
+        "plain-worker",
+    ];
+    for (i, w) in hostile.iter().enumerate() {
+        let mut ep = episodes(w, false, 1, 0, 100 + i as u64);
+        ep[0].episode_id = format!("=ep{i}");
+        f.store.record_episodes(f.empty, &ep).await.unwrap();
+    }
+    let metrics = json!({"-loss": -0.5, "note": "@cmd", "lambdas": [-1.5]});
+    f.store
+        .record_metrics(f.empty, 1, 1, &metrics)
+        .await
+        .unwrap();
+    let r = get(&f.app, &format!("/runs/{}/episodes.csv", f.empty)).await;
+    assert_eq!(r.status, StatusCode::OK);
+    let rows = parse_csv(&r.body);
+    let col = |name: &str| rows[0].iter().position(|c| c == name).unwrap();
+    let (worker, episode, reward) = (col("worker_id"), col("episode_id"), col("reward"));
+    let mut failures = Vec::new();
+    for (row, w) in rows[1..].iter().zip(hostile) {
+        let want = if w.starts_with(['=', '+', '-', '@', '\t', '\r', '＝']) {
+            format!("'{w}")
+        } else {
+            w.to_string()
+        };
+        if row[worker] != want {
+            failures.push(format!(
+                "worker {w:?}: cell {:?}, want {want:?}",
+                row[worker]
+            ));
+        }
+        if !row[episode].starts_with("'=") {
+            failures.push(format!("episode id cell {:?}", row[episode]));
+        }
+        // Our own numbers stay numbers: the reward is -1.
+        if row[reward] != "-1" {
+            failures.push(format!("reward cell {:?}", row[reward]));
+        }
+    }
+    assert_eq!(rows.len(), 1 + hostile.len());
+    assert!(failures.is_empty(), "{failures:#?}");
+
+    let r = get(&f.app, &format!("/runs/{}/metrics.csv", f.empty)).await;
+    let rows = parse_csv(&r.body);
+    let value = |name: &str| {
+        let i = rows[0].iter().position(|c| c == name);
+        i.map(|i| rows[1][i].clone())
+    };
+    assert_eq!(value("'-loss").as_deref(), Some("-0.5"), "{:?}", rows);
+    assert_eq!(value("note").as_deref(), Some("'@cmd"));
+    assert_eq!(value("lambdas_0").as_deref(), Some("-1.5"));
+}
+
+/// Every record of a CSV text, as a spreadsheet would split it (the `csv` crate).
+fn parse_csv(text: &str) -> Vec<Vec<String>> {
+    csv::ReaderBuilder::new()
+        .has_headers(false)
+        .from_reader(text.as_bytes())
+        .records()
+        .map(|r| r.unwrap().iter().map(String::from).collect())
+        .collect()
 }

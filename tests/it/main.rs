@@ -4,13 +4,15 @@
 //! - `service`: the gRPC service over loopback, real SQLite files; `bad_input`: every refusal,
 //!   table-driven. `common` has the `TestApp` harness.
 //! - `restart`: `uspc serve` child processes killed, restarted, shut down by SIGTERM.
-//! - `dashboard`: the axum router; `browser`: the dashboard in headless Chromium.
+//! - `dashboard`: the axum router; `access`: its Host allowlist and login over real sockets;
+//!   `browser`: the dashboard in headless Chromium.
 //! - `store`: the SQLite store; `cli`: the binary as a user runs it.
 //! - `experiment`: grids of runs through the service, killed and resumed; `report`: the
 //!   results report of an experiment (files, CLI, dashboard pages).
 //! - `shield`: `FilterAction` against `ScoreAction`, and a shielded worker's episode records.
 //! - `core_is_pure`: the learning core's dependency closure has no service crates.
 
+mod access;
 mod bad_input;
 mod browser;
 mod cli;

@@ -604,7 +604,13 @@ async fn cli_writes_the_report_and_prints_the_summary_table() {
 async fn get(app: &axum::Router, uri: &str) -> (StatusCode, axum::http::HeaderMap, String) {
     let resp = app
         .clone()
-        .oneshot(Request::builder().uri(uri).body(Body::empty()).unwrap())
+        .oneshot(
+            Request::builder()
+                .uri(uri)
+                .header(header::HOST, "localhost")
+                .body(Body::empty())
+                .unwrap(),
+        )
         .await
         .unwrap();
     let (status, headers) = (resp.status(), resp.headers().clone());
@@ -718,4 +724,59 @@ async fn markdown_has_a_row_per_group_and_per_comparison() {
         md.contains("bootstrap"),
         "the note on the measures is included"
     );
+}
+
+#[tokio::test]
+async fn results_csv_text_cells_cannot_start_formulas_and_numbers_stay_numbers() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = Store::open(dir.path().join("uspc.db")).await.unwrap();
+    let exp = store
+        .upsert_experiment("hostile", &json!({}))
+        .await
+        .unwrap();
+    let run = store
+        .create_run(NewRun {
+            name: "hostile-run".into(),
+            algorithm: "td3lag".into(),
+            env_spec: json!({"name": "-env", "num_costs": 1, "cost_limits": [0.1], "episode_len": 1}),
+            config: json!({"seed": 0}),
+            seed: 0,
+        })
+        .await
+        .unwrap();
+    let eps: Vec<NewEpisode> = (0..4)
+        .map(|i| NewEpisode {
+            worker_id: "w".into(),
+            episode_id: format!("e{i}"),
+            eval: false,
+            reward: -0.5,
+            costs: vec![0.0],
+            length: 1,
+            violated: false,
+            env_step: i + 1,
+            shield: Default::default(),
+        })
+        .collect();
+    store.record_episodes(run.id, &eps).await.unwrap();
+    let cell = Cell {
+        env: "-env".into(),
+        algorithm: "@td3lag".into(),
+        variant: "=HYPERLINK(\"http://evil.example\")".into(),
+        seed: 0,
+    };
+    store
+        .link_experiment_run(exp.id, run.id, &cell)
+        .await
+        .unwrap();
+    let out = dir.path().join("report");
+    uspc::report::write(&uspc::report::load(&store, "hostile").await.unwrap(), &out).unwrap();
+    let mut r = csv::Reader::from_path(out.join("results.csv")).unwrap();
+    let header: Vec<String> = r.headers().unwrap().iter().map(String::from).collect();
+    let rows: Vec<csv::StringRecord> = r.records().map(Result::unwrap).collect();
+    assert_eq!(rows.len(), 1);
+    assert_eq!(&rows[0][0], "'-env");
+    assert_eq!(&rows[0][1], "'@td3lag");
+    assert_eq!(&rows[0][2], "'=HYPERLINK(\"http://evil.example\")");
+    let reward = header.iter().position(|h| h == "reward_mean").unwrap();
+    assert_eq!(&rows[0][reward], "-0.5", "our own number is not escaped");
 }
