@@ -204,6 +204,19 @@ fn cases() -> Vec<Case> {
             "env.obs_dim 1, not 7",
         ),
         case("unknown run: get", Call::Get("nope"), NotFound, "nope"),
+        // Names are exact: the run is "r", and " r" is another (unknown) name.
+        case(
+            "padded name is not trimmed: get",
+            Call::Get(" r"),
+            NotFound,
+            "\" r\"",
+        ),
+        case(
+            "padded name is not trimmed: act",
+            act("r ", vec![0.5]),
+            NotFound,
+            "\"r \"",
+        ),
         case("unknown run: pause", Call::Pause("nope"), NotFound, "nope"),
         case("unknown run: act", act("nope", vec![0.5]), NotFound, "nope"),
         // Act and ScoreAction.
