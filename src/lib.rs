@@ -4,6 +4,7 @@
 pub mod bench;
 pub mod cli;
 pub mod codec;
+pub mod csv_safe;
 pub mod dashboard;
 pub mod diagnose;
 pub mod experiment;

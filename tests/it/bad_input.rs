@@ -160,6 +160,30 @@ fn cases() -> Vec<Case> {
             "run name",
         ),
         case(
+            "all-digit name (reads as a run id)",
+            create(|r| r.name = "123".into()),
+            InvalidArgument,
+            "digits",
+        ),
+        case(
+            "name with a leading space",
+            create(|r| r.name = " r2".into()),
+            InvalidArgument,
+            "whitespace",
+        ),
+        case(
+            "name with a trailing space",
+            create(|r| r.name = "r2 ".into()),
+            InvalidArgument,
+            "whitespace",
+        ),
+        case(
+            "name with a control character",
+            create(|r| r.name = "r\u{7}2".into()),
+            InvalidArgument,
+            "control",
+        ),
+        case(
             "attach with another algorithm",
             create(|r| {
                 r.name = "r".into();
@@ -180,6 +204,19 @@ fn cases() -> Vec<Case> {
             "env.obs_dim 1, not 7",
         ),
         case("unknown run: get", Call::Get("nope"), NotFound, "nope"),
+        // Names are exact: the run is "r", and " r" is another (unknown) name.
+        case(
+            "padded name is not trimmed: get",
+            Call::Get(" r"),
+            NotFound,
+            "\" r\"",
+        ),
+        case(
+            "padded name is not trimmed: act",
+            act("r ", vec![0.5]),
+            NotFound,
+            "\"r \"",
+        ),
         case("unknown run: pause", Call::Pause("nope"), NotFound, "nope"),
         case("unknown run: act", act("nope", vec![0.5]), NotFound, "nope"),
         // Act and ScoreAction.
