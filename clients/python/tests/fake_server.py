@@ -9,7 +9,12 @@ counts what it received and has not acknowledged (`unacked_transitions`, and the
 `max_unacked_seen`), and acknowledges only as `ack_credits` allows (None: at once; n: n more
 batches, then hold; `release`, `hold`, `ack_freely`) and `ack_until` (hold once that many
 transitions are acked); `fail_streams` ends every stream with
-an error. Tests wait on `cond` (`wait_until`), never on time."""
+an error (`heal` ends that), `fail_after_apply` ends one after applying a batch, before its ack.
+Tests wait on `cond` (`wait_until`), never on time.
+
+Like the real server it keeps each worker's last applied `seq` (`last_seq`; a test may preset
+it) and acknowledges a batch whose seq it had applied as a duplicate without applying it;
+`seqs_received` lists every batch's (worker_id, seq) as it was processed, resends included."""
 
 from __future__ import annotations
 
@@ -31,6 +36,9 @@ class FakeUspc(pb_grpc.UspcServicer):
         self.ack_credits: int | None = None
         self.ack_until: int | None = None  # hold once this many transitions are acked
         self.fail_with: tuple[grpc.StatusCode, str] | None = None
+        # Once: the next batch a gated stream applies ends it with this error instead of its ack
+        # (applied, never acknowledged: what a crash between the commit and the ack looks like).
+        self.fail_after_apply: tuple[grpc.StatusCode, str] | None = None
         self.received_batches = 0
         self.received_transitions = 0
         self.acked_batches = 0
@@ -38,7 +46,10 @@ class FakeUspc(pb_grpc.UspcServicer):
         self.unacked_transitions = 0
         self.max_unacked_seen = 0
         self.runs: dict[str, pb.Run] = {}
-        self.batches: list[pb.TransitionBatch] = []
+        self.batches: list[pb.TransitionBatch] = []  # applied
+        self.last_seq: dict[str, int] = {}
+        self.seqs_received: list[tuple[str, int]] = []
+        self.duplicate_acks = 0
         self.episodes: list[tuple[str, int, bool, float, list[float], int]] = []
         self._open: dict[tuple[str, int], list] = {}
         self.steps_budget = steps_budget
@@ -182,6 +193,12 @@ class FakeUspc(pb_grpc.UspcServicer):
             self.fail_with = (code, details)
             self.cond.notify_all()
 
+    def heal(self) -> None:
+        """New streams work again after `fail_streams`."""
+        with self.cond:
+            self.fail_with = None
+            self.cond.notify_all()
+
     def wait_until(self, pred, timeout: float = 60.0, what: str = "") -> None:
         """Waits (on the condition every count change notifies) until pred() holds."""
         with self.cond:
@@ -196,7 +213,14 @@ class FakeUspc(pb_grpc.UspcServicer):
 
     def _apply(self, b: pb.TransitionBatch, context) -> pb.TransitionAck:
         # Under self.lock.
+        self.seqs_received.append((b.worker_id, b.seq))
+        if b.seq == 0:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "seq must be at least 1")
         run = self._validate(b, context)
+        if b.seq <= self.last_seq.get(b.worker_id, 0):
+            self.duplicate_acks += 1
+            return pb.TransitionAck(env_steps=run.env_steps, updates=run.updates, duplicate=True, seq=b.seq)
+        self.last_seq[b.worker_id] = b.seq
         n = len(b.episode_id)
         c = run.env.num_costs
         costs = np.asarray(b.costs).reshape(n, c) if n else np.zeros((0, c))
@@ -222,7 +246,8 @@ class FakeUspc(pb_grpc.UspcServicer):
         self.batches.append(b)
         done = bool(self.steps_budget) and run.env_steps >= self.steps_budget
         return pb.TransitionAck(
-            accepted=n, episodes_finished=finished, env_steps=run.env_steps, updates=run.updates, done=done
+            accepted=n, episodes_finished=finished, env_steps=run.env_steps, updates=run.updates, done=done,
+            seq=b.seq,
         )
 
     def StreamTransitions(self, request_iterator, context):
@@ -279,6 +304,10 @@ class FakeUspc(pb_grpc.UspcServicer):
                     n = len(b.episode_id)
                     self.unacked_transitions -= n
                     ack = self._apply(b, context)
+                    if self.fail_after_apply is not None:
+                        crash, self.fail_after_apply = self.fail_after_apply, None
+                        self.cond.notify_all()
+                        context.abort(*crash)
                     self.acked_batches += 1
                     self.acked_transitions += n
                     self.cond.notify_all()

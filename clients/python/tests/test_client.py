@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fake_server import FakeServer
-from uspc_client import StreamError, UspcClient, UspcError, env_spec_from_spaces
+from uspc_client import StreamError, UspcClient, UspcError, WorkerIdReused, env_spec_from_spaces
 
 Box = gymnasium.spaces.Box
 OBS_DIM, ACT_DIM = 3, 2
@@ -93,6 +93,19 @@ def test_score_shapes(server):
     assert k1.safe.shape == (3, 1)
 
 
+def test_batches_are_numbered_from_1_per_client(server):
+    a = UspcClient(server.address, worker_id="a", batch_size=2)
+    b = UspcClient(server.address, worker_id="b", batch_size=3)
+    for c in (a, b):
+        c.create_run("r", "uspc-td3lag", spec())
+        c.log_transitions(**transitions(6))
+        assert c.flush(timeout=10)
+        assert c.last_ack.seq == c.batches_sent and not c.last_ack.duplicate
+    assert server.servicer.seqs_received == [("a", 1), ("a", 2), ("a", 3), ("b", 1), ("b", 2)]
+    a.close()
+    b.close()
+
+
 def test_log_transitions_batches_columns(server):
     c = UspcClient(server.address, batch_size=10, flush_interval=1e9)
     c.create_run("r", "uspc-td3lag", spec())
@@ -155,11 +168,13 @@ def test_refused_batch_surfaces_invalid_argument(server):
     assert err.value.code == grpc.StatusCode.INVALID_ARGUMENT
     with pytest.raises(StreamError):
         c.log_transitions(**transitions(1))
-    # After reset_stream a new stream works again.
-    c.reset_stream()
+    # After reset_stream a new stream works again; the refused batch is dropped, not resent.
+    assert c.reset_stream() == 2
+    assert c.dropped.transitions == 2 and "INVALID_ARGUMENT" in c.last_dropped.reason and not c.pending()
     c.log_transitions(**transitions(2))
     assert c.flush(timeout=10)
     c.close()
+    assert [b.seq for b in server.servicer.batches] == [2] and server.servicer.runs["r"].env_steps == 2
 
 
 def test_paused_run_surfaces_failed_precondition(server):
@@ -324,23 +339,121 @@ def test_wait_room_sends_a_partial_buffer_and_times_out_while_acks_are_held():
         c.close()
 
 
-def test_flush_gives_up_on_a_stall_and_counts_what_was_dropped():
+def _wait_stream_failed(c):
+    from helpers import wait_for
+
+    wait_for(lambda: c._streamer is not None and c._streamer.error is not None, 30, "the stream to fail",
+             interval=0.005)
+
+
+def test_a_broken_stream_keeps_its_batches_and_the_next_stream_resends_them_once():
+    with FakeServer(gate_acks=True) as s:
+        srv = s.servicer
+        srv.hold()
+        c = UspcClient(s.address, worker_id="w", batch_size=5, max_unacked=20, flush_interval=1e9)
+        c.create_run("r", "uspc-td3lag", spec())
+        c.log_transitions(**transitions(12))  # seqs 1, 2, 3: 5 + 5 + 2
+        assert not c.flush(timeout=None, stall_timeout=0.2)
+        owed = c.pending()
+        assert (owed.transitions, owed.train, owed.batches, owed.buffered) == (12, 12, 3, 0)
+        srv.release(1)
+        srv.wait_until(lambda: srv.acked_batches == 1, what="the ack of seq 1")
+        # Seq 2 is applied and the stream breaks before its ack: the client cannot tell.
+        srv.fail_after_apply = (grpc.StatusCode.UNAVAILABLE, "crash before the ack")
+        srv.release(1)
+        with pytest.raises(StreamError) as err:
+            c.flush(timeout=30)
+        assert err.value.code == grpc.StatusCode.UNAVAILABLE
+        assert err.value.unacked == 2 and err.value.unacked_transitions == 7
+        owed = c.pending()
+        assert (owed.transitions, owed.batches, owed.buffered) == (7, 2, 0)
+        assert c.reset_stream() == 0 and not c.dropped  # kept for resend, not dropped
+        srv.ack_freely()
+        assert c.flush(timeout=30)
+        assert srv.seqs_received == [("w", 1), ("w", 2), ("w", 2), ("w", 3)]
+        assert [b.seq for b in srv.batches] == [1, 2, 3] and srv.duplicate_acks == 1
+        assert srv.runs["r"].env_steps == 12 and c.acked_transitions == 12 and c.duplicates == 1
+        assert not c.pending() and not c.dropped and c.batches_sent == 3 and c.batches_resent == 2
+        c.close()
+        assert not c.last_dropped
+
+
+def test_resent_batches_count_against_max_unacked():
+    with FakeServer(gate_acks=True) as s:
+        srv = s.servicer
+        srv.hold()
+        c = UspcClient(s.address, batch_size=5, max_unacked=10, flush_interval=1e9)
+        c.create_run("r", "uspc-td3lag", spec())
+        c.log_transitions(**transitions(10))
+        srv.wait_until(lambda: srv.received_transitions == 10, what="two batches")
+        srv.fail_streams(grpc.StatusCode.UNAVAILABLE, "server restart")
+        _wait_stream_failed(c)
+        c.reset_stream()
+        srv.heal()
+        # The 10 owed fill the limit: the resends go out first, then the new 5 wait for acks
+        # (the producer holds the client while it waits: only lock-free counts are read here).
+        th, errors = _produce_in_thread(c, transitions(5, episode_id=2), 5)
+        srv.wait_until(lambda: srv.received_transitions == 20, what="the two resent batches")
+        _wait_blocked(c)
+        assert srv.unacked_transitions == 10 and c.unacked_transitions == 10 and c.buffered == 0
+        srv.ack_freely()
+        th.join(timeout=60)
+        assert not th.is_alive() and not errors, errors
+        assert srv.max_unacked_seen == 10
+        assert [b.seq for b in srv.batches] == [1, 2, 3] and srv.runs["r"].env_steps == 15
+        c.close()
+
+
+def test_discard_pending_gives_up_and_numbering_goes_on():
     with FakeServer(gate_acks=True) as s:
         srv = s.servicer
         srv.hold()
         c = UspcClient(s.address, batch_size=5, max_unacked=20, flush_interval=1e9)
         c.create_run("r", "uspc-td3lag", spec())
         c.log_transitions(**transitions(12))
-        assert not c.flush(timeout=None, stall_timeout=0.2)
-        owed = c.pending()
-        assert (owed.transitions, owed.train, owed.batches, owed.buffered) == (12, 12, 3, 0)
+        srv.wait_until(lambda: srv.received_transitions == 12, what="three batches")
         srv.fail_streams(grpc.StatusCode.INTERNAL, "fake failure")
-        with pytest.raises(StreamError) as err:
-            c.flush(timeout=30)
-        assert err.value.unacked == 3 and err.value.unacked_transitions == 12
-        assert c.reset_stream() == 12
-        assert c.last_dropped.batches == 3 and "fake failure" in c.last_dropped.reason
-        assert c.dropped.transitions == 12 and c.acked_transitions == 0
+        _wait_stream_failed(c)
+        lost = c.discard_pending()
+        assert (lost.transitions, lost.train, lost.batches, lost.buffered) == (12, 12, 3, 0)
+        assert "fake failure" in lost.reason and c.dropped.transitions == 12 and not c.pending()
+        srv.heal()
+        srv.ack_freely()
+        c.log_transitions(**transitions(3, episode_id=2))
+        assert c.flush(timeout=30)
+        assert [b.seq for b in srv.batches] == [4] and srv.runs["r"].env_steps == 3  # a gap is allowed
+        c.close()
+
+
+def test_close_resends_once_after_a_broken_stream():
+    with FakeServer(gate_acks=True) as s:
+        srv = s.servicer
+        srv.fail_after_apply = (grpc.StatusCode.UNAVAILABLE, "crash before the ack")
+        c = UspcClient(s.address, batch_size=5, max_unacked=20, flush_interval=1e9)
+        c.create_run("r", "uspc-td3lag", spec())
+        c.log_transitions(**transitions(10))
+        c.close(timeout=30)
+        assert not c.last_dropped and not c.dropped, c.last_dropped
+        assert [b.seq for b in srv.batches] == [1, 2] and srv.duplicate_acks == 1
+        assert srv.runs["r"].env_steps == 10 and c.acked_transitions == 10
+
+
+def test_a_duplicate_ack_for_a_first_send_means_the_worker_id_was_reused(server):
+    srv = server.servicer
+    srv.last_seq["reused"] = 5  # an earlier process of this worker id got that far
+    c = UspcClient(server.address, worker_id="reused", batch_size=2)
+    c.create_run("r", "uspc-td3lag", spec())
+    c.log_transitions(**transitions(2))
+    with pytest.raises(WorkerIdReused, match="fresh worker id") as err:
+        c.flush(timeout=10)
+    assert isinstance(err.value, StreamError) and err.value.seq == 1
+    # Nothing more can be delivered under this id: the client says so instead of resending.
+    c.reset_stream()
+    with pytest.raises(WorkerIdReused):
+        c.log_transitions(**transitions(2))
+    assert c.dropped.transitions == 2 and not c.pending()
+    c.close()
+    assert srv.runs["r"].env_steps == 0 and srv.duplicate_acks == 1
 
 
 def test_batches_carry_the_oldest_model_version_of_their_training_actions(server):

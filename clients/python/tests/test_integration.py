@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from helpers import finish, free_port, progress_lines, start_worker, wait_for
-from uspc_client import StreamError, UspcClient, env_spec_from_spaces, pb
+from uspc_client import StreamError, UspcClient, WorkerIdReused, env_spec_from_spaces, pb
 
 USPC_BIN = os.environ.get("USPC_BIN")
 pytestmark = pytest.mark.skipif(
@@ -99,6 +99,13 @@ class Server:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait(timeout=10)
+        self._log.close()
+
+    def kill(self) -> None:
+        """SIGKILL: a crash, with no chance to flush or checkpoint."""
+        assert self.proc is not None and self.proc.poll() is None, "server is not running"
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=30)
         self._log.close()
 
     def sql(self, query: str, *params):
@@ -395,3 +402,91 @@ def test_worker_survives_server_restart(tmp_path):
         if proc.poll() is None:
             proc.kill()
         s.stop()
+
+
+# ----- exactly-once delivery across a server crash ------------------------------------------
+
+EPISODE = 10  # transitions per logged episode
+
+
+def _api_spec():
+    import gymnasium
+
+    Box = gymnasium.spaces.Box
+    return env_spec_from_spaces(Box(-1, 1, (3,)), Box(-2, 2, (1,)), num_costs=1, cost_limits=[25.0],
+                                episode_len=200, name="crash")
+
+
+def _log_episodes(c: UspcClient, first: int, count: int) -> None:
+    """Logs episodes first .. first + count - 1, EPISODE transitions each, every fourth one an
+    evaluation episode; each ends terminated."""
+    n = EPISODE
+    for ep in range(first, first + count):
+        obs = np.full((n, 3), ep / 1000.0)
+        c.log_transitions(np.full(n, ep, dtype=np.uint64), obs, np.zeros((n, 1)), np.ones(n), np.zeros((n, 1)),
+                          obs, [False] * (n - 1) + [True], [False] * n, eval=ep % 4 == 0)
+
+
+def _deliver(c: UspcClient, timeout: float = 60.0) -> None:
+    """Flushes until everything is acknowledged, reconnecting (resending) after a broken stream."""
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            if c.flush(timeout=max(0.1, deadline - time.monotonic())):
+                return
+        except StreamError as err:
+            assert err.code in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.UNKNOWN, grpc.StatusCode.INTERNAL,
+                                grpc.StatusCode.CANCELLED), err
+            c.reset_stream()
+            c.reconnect()
+        assert time.monotonic() < deadline, f"not delivered in {timeout} s: {c.pending()}"
+
+
+def test_client_resends_after_a_server_crash_and_nothing_counts_twice(tmp_path):
+    s = Server(tmp_path)
+    s.start()
+    c = UspcClient(s.address, worker_id="crash-w", batch_size=16, max_unacked=64, flush_interval=1e9)
+    try:
+        c.create_run("crash", "uspc-td3lag", _api_spec(), config_toml=SMALL_CONFIG, seed=1)
+        _log_episodes(c, 1, 16)
+        _deliver(c)
+        # Up to max_unacked in flight (some applied, some acked, some neither: whatever the
+        # crash catches), then SIGKILL and a restart on the same database and data directory.
+        _log_episodes(c, 17, 6)
+        c._send_buffer()
+        s.kill()
+        s.start()
+        _deliver(c)
+        _log_episodes(c, 23, 10)
+        _deliver(c)
+        assert not c.pending() and not c.dropped, (c.pending(), c.dropped)
+        assert c.acked_train == c.train_logged
+        run = c.get_run()
+        episodes = list(range(1, 33))
+        train_eps = [e for e in episodes if e % 4 != 0]
+        assert c.train_logged == EPISODE * len(train_eps)
+        assert run.env_steps == c.train_logged, f"{run.env_steps} != {c.train_logged}\n{s.log()}"
+        assert (run.episodes, run.eval_episodes) == (len(train_eps), len(episodes) - len(train_eps)), s.log()
+        print(f"crash test: {c.batches_sent} batches, {c.batches_resent} resent, {c.duplicates} acked as duplicates")
+    finally:
+        c.close(timeout=5)
+        s.stop()
+    rows = s.sql("SELECT worker_id, episode_id, length FROM episodes WHERE run_id = ?", run.id)
+    assert sorted(int(r[1]) for r in rows) == episodes and all(r[2] == EPISODE for r in rows), rows
+
+
+def test_a_reused_worker_id_is_refused_clearly(server):
+    first = UspcClient(server.address, worker_id="same", batch_size=16)
+    first.create_run("reuse", "uspc-td3lag", _api_spec(), config_toml=SMALL_CONFIG)
+    _log_episodes(first, 1, 2)
+    assert first.flush(timeout=30)
+    first.close()
+    # A second process under the same id starts its numbering at 1 again: already applied.
+    second = UspcClient(server.address, worker_id="same", batch_size=16)
+    second.attach("reuse")
+    with pytest.raises(WorkerIdReused, match="fresh worker id"):
+        _log_episodes(second, 3, 2)  # 2 batches: the first one's ack ends the stream
+        second.flush(timeout=30)
+    assert second.get_run().env_steps == first.train_logged  # nothing of the second applied
+    second.close()
+    assert second.dropped.transitions == second.transitions_logged and not second.pending()

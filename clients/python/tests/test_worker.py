@@ -247,6 +247,29 @@ def test_worker_reports_exactly_what_a_failed_stream_dropped_at_exit():
         assert "unaccounted" not in out, out
 
 
+def test_worker_resends_after_a_broken_stream_and_counts_every_step_once():
+    with FakeServer(gate_acks=True) as s:
+        srv = s.servicer
+        proc = start_worker(*common(s.address, "resend", 600, 2, "--threads", "--batch-size", "20",
+                                    "--backoff-initial", "0.1"))
+        try:
+            srv.wait_until(lambda: srv.acked_transitions >= 200, 120, "the first 200 acks")
+            # The next batch is applied and its ack lost with the stream: it must come again,
+            # acked as a duplicate, and count once.
+            srv.fail_after_apply = (grpc.StatusCode.UNAVAILABLE, "crash before the ack")
+            rc, out = finish(proc, 120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert rc == 0, out
+        assert "reconnecting, resending" in out, out
+        assert srv.fail_after_apply is None and srv.duplicate_acks >= 1, out
+        assert srv.runs["resend"].env_steps == 600, out
+        assert "all 600 training transitions acknowledged" in out and "dropped" not in out, out
+        seqs = [b.seq for b in srv.batches]
+        assert seqs == sorted(set(seqs)), "a batch applied twice or out of order"
+
+
 def test_worker_stops_at_exactly_steps_with_an_odd_count_and_evaluation():
     with FakeServer() as s:
         rc, out = finish(start_worker(*common(s.address, "odd", 701, 3, "--threads", "--eval-every", "300",

@@ -13,6 +13,7 @@ from .client import (
     Undelivered,
     UspcClient,
     UspcError,
+    WorkerIdReused,
     env_spec_from_spaces,
 )
 from ._proto.uspc.v1 import uspc_pb2 as pb
@@ -34,6 +35,7 @@ __all__ = [
     "UspcError",
     "StreamError",
     "Undelivered",
+    "WorkerIdReused",
     "ScoreResult",
     "FilterResult",
     "Shield",

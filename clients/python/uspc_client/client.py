@@ -12,6 +12,12 @@ into columnar `TransitionBatch`es and streamed by one background thread over the
 bidirectional `StreamTransitions` call; its acks are consumed there, and an error the server
 ended the stream with is raised by the next `log_transitions`, `flush` or `close`. At most
 `max_unacked` transitions are logged and not yet acknowledged (see `UspcClient`).
+
+Delivery is exactly once: every batch carries a `seq` (1, 2, 3, ... per client) and is kept
+until acknowledged. After a broken stream (server restart, connection loss) `reset_stream()`
+(or `reconnect()`) makes the next stream resend the unacknowledged batches first, with their
+seqs; the server acknowledges those it had applied as duplicates without applying them again.
+One client is one worker id's sequence: a new process needs a fresh `worker_id`.
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ __all__ = [
     "UspcError",
     "StreamError",
     "Undelivered",
+    "WorkerIdReused",
     "ScoreResult",
     "env_spec_from_spaces",
     "pb",
@@ -262,16 +269,62 @@ def _train_rows(batch: pb.TransitionBatch) -> int:
     return n - sum(1 for e in batch.eval if e) if len(batch.eval) else n
 
 
+# Stream failures the server did not choose (the connection or the server went away): the
+# unacknowledged batches are resent on the next stream. Any other status is the server refusing
+# the batch it was reading (the first unacknowledged one): that batch is dropped, not resent.
+_RESENDABLE = {
+    None,
+    grpc.StatusCode.UNAVAILABLE,
+    grpc.StatusCode.CANCELLED,
+    grpc.StatusCode.DEADLINE_EXCEEDED,
+    grpc.StatusCode.UNKNOWN,
+    grpc.StatusCode.INTERNAL,
+}
+
+
+class WorkerIdReused(StreamError):
+    """The server acknowledged a batch sent for the first time as a duplicate: another worker
+    (an earlier process) used this worker id's sequence. Nothing more from this client can be
+    delivered; make a new client with a fresh `worker_id`."""
+
+    def __init__(self, worker_id: str, seq: int, unacked: int = 0, unacked_transitions: int = 0):
+        super().__init__(
+            grpc.StatusCode.ALREADY_EXISTS,
+            f"the server had applied seq {seq} of worker {worker_id!r} before this client sent it: the worker id "
+            f"was used by another worker (or an earlier process); pick a fresh worker id",
+            unacked,
+            unacked_transitions,
+        )
+        self.worker_id = worker_id
+        self.seq = seq
+
+
+@dataclasses.dataclass
+class _Outgoing:
+    """One numbered batch, kept by the client from the moment it is cut until it is acked (or
+    given up on), so that it can be resent on a new stream."""
+
+    batch: pb.TransitionBatch
+    transitions: int
+    train: int
+    sends: int = 0  # streams it was queued on
+
+    @classmethod
+    def of(cls, batch: pb.TransitionBatch) -> "_Outgoing":
+        return cls(batch, len(batch.episode_id), _train_rows(batch))
+
+
 @dataclasses.dataclass
 class Undelivered:
-    """Transitions logged and not acknowledged: sent on a stream and never acked (`batches` of
-    them), or `buffered` and never sent. `train` of them are training transitions (the run's
-    `env_steps` counts those). As `UspcClient.dropped` / `last_dropped`: given up on, with the
-    `reason`; as `UspcClient.pending()`: still owed.
+    """Transitions logged and not acknowledged: cut into `batches` (numbered, sent at least once
+    or waiting for their first send) or `buffered` (not cut into a batch yet). `train` of them
+    are training transitions (the run's `env_steps` counts those). As `UspcClient.pending()`:
+    still owed, and delivered (exactly once) by the next stream; as `UspcClient.dropped` /
+    `last_dropped`: given up on, with the `reason`.
 
-    An unacknowledged transition is lost unless the server applied it just before the stream
-    failed (after an error status the server chose, e.g. INVALID_ARGUMENT, nothing of the failed
-    batch was applied and nothing after it was read)."""
+    Only batches the server refused (an error status it chose, e.g. INVALID_ARGUMENT: nothing of
+    the batch was applied), `discard_pending()` / `reset_stream(drop=True)` and what `close()`
+    could not deliver are given up on; a stream that broke leaves its batches pending."""
 
     transitions: int = 0
     train: int = 0
@@ -290,6 +343,21 @@ class Undelivered:
         )
         return f"{text} ({self.reason})" if self.reason else text
 
+    def add(self, other: "Undelivered") -> None:
+        self.transitions += other.transitions
+        self.train += other.train
+        self.batches += other.batches
+        self.buffered += other.buffered
+        if other.transitions:
+            self.reason = other.reason
+
+
+def _undelivered(items: Sequence[_Outgoing], reason: str) -> Undelivered:
+    # A batch cut and never queued on a stream counts as never sent.
+    unsent = sum(o.transitions for o in items if o.sends == 0)
+    sent_batches = sum(1 for o in items if o.sends)
+    return Undelivered(sum(o.transitions for o in items), sum(o.train for o in items), sent_batches, unsent, reason)
+
 
 class _Streamer:
     """One `StreamTransitions` call fed by a background thread.
@@ -298,7 +366,10 @@ class _Streamer:
     HTTP/2 buffer in between: `send` blocks while the transitions sent but not yet acked plus
     the new batch would exceed `max_unacked` (a batch larger than that goes alone, once
     everything before it is acked), or while `max_in_flight` (if set) batches are unacked. The
-    outbox itself is unbounded: what can be in it is bounded by the unacked count."""
+    outbox itself is unbounded: what can be in it is bounded by the unacked count.
+
+    Acks come in the order the batches were sent and are matched to them by `seq`; what is
+    unacknowledged when the stream ends is handed back to the client (`unacked()`) for resend."""
 
     def __init__(
         self,
@@ -306,15 +377,18 @@ class _Streamer:
         metadata: Sequence[tuple[str, str]],
         max_unacked: int,
         max_in_flight: int | None,
+        worker_id: str = "",
     ):
         self._outbox: queue.Queue[Any] = queue.Queue()
         self._cond = threading.Condition()
         self.max_unacked = max_unacked
         self.max_in_flight = max_in_flight
-        # (transitions, training transitions) of each batch sent and not yet acked, in order.
-        self._pending: deque[tuple[int, int]] = deque()
+        self.worker_id = worker_id
+        # The batches sent and not yet acked, in order.
+        self._pending: deque[_Outgoing] = deque()
         self.sent = 0  # batches
         self.acked = 0  # batches
+        self.duplicates = 0  # acked as resends the server had applied already
         self.unacked_transitions = 0
         self.unacked_train = 0
         self.acked_transitions = 0
@@ -341,32 +415,53 @@ class _Streamer:
         # Under self._cond.
         self.error = StreamError(code, details, self.sent - self.acked, self.unacked_transitions)
 
+    def _ack_error(self, ack: pb.TransitionAck) -> StreamError | None:
+        # Under self._cond: why `ack` does not acknowledge the oldest unacked batch, if it does not.
+        if not self._pending:
+            return StreamError(grpc.StatusCode.INTERNAL, f"server acknowledged seq {ack.seq}, which was not sent",
+                               self.sent - self.acked, self.unacked_transitions)
+        head = self._pending[0]
+        if ack.seq != head.batch.seq:
+            return StreamError(grpc.StatusCode.INTERNAL,
+                               f"server acknowledged seq {ack.seq}, expected seq {head.batch.seq}",
+                               self.sent - self.acked, self.unacked_transitions)
+        if ack.duplicate and head.sends == 1:
+            return WorkerIdReused(self.worker_id, head.batch.seq, self.sent - self.acked, self.unacked_transitions)
+        return None
+
+    def _on_ack(self, ack: pb.TransitionAck) -> bool:
+        # Under self._cond. Returns False (and fails the stream) for an ack that does not fit.
+        err = self._ack_error(ack)
+        if err is not None:
+            self.error = err
+            return False
+        head = self._pending.popleft()
+        self.acked += 1
+        self.duplicates += int(ack.duplicate)
+        self.unacked_transitions -= head.transitions
+        self.unacked_train -= head.train
+        self.acked_transitions += head.transitions
+        self.acked_train += head.train
+        self.accepted += ack.accepted
+        self.last_ack = ack
+        self.last_progress = time.monotonic()
+        self.done = self.done or ack.done
+        return True
+
     def _read_acks(self) -> None:
         try:
             for ack in self._call:
                 with self._cond:
-                    if not self._pending:
-                        self._fail(grpc.StatusCode.INTERNAL, "server acknowledged a batch that was not sent")
-                        self._cond.notify_all()
-                        self._call.cancel()
-                        break
-                    n, train = self._pending.popleft()
-                    self.acked += 1
-                    self.unacked_transitions -= n
-                    self.unacked_train -= train
-                    self.acked_transitions += n
-                    self.acked_train += train
-                    self.accepted += ack.accepted
-                    self.last_ack = ack
-                    self.last_progress = time.monotonic()
-                    if ack.done:
-                        self.done = True
+                    ok = self._on_ack(ack)
                     self._cond.notify_all()
+                if not ok:
+                    self._call.cancel()
+                    break
         except grpc.RpcError as err:
             code = err.code() if hasattr(err, "code") else None
             details = err.details() if hasattr(err, "details") else str(err)
             with self._cond:
-                if code != grpc.StatusCode.CANCELLED or not self.finished:
+                if self.error is None and (code != grpc.StatusCode.CANCELLED or not self.finished):
                     self._fail(code, details or "")
         except Exception as err:  # noqa: BLE001 - surfaced to the caller
             with self._cond:
@@ -393,6 +488,11 @@ class _Streamer:
             if self.error is not None:
                 raise self.error
 
+    def unacked(self) -> list[_Outgoing]:
+        """The batches sent and not acknowledged, oldest first (for a stream that ended)."""
+        with self._cond:
+            return list(self._pending)
+
     def _room(self, n: int) -> bool:
         # Under self._cond.
         if not self._pending:
@@ -410,24 +510,24 @@ class _Streamer:
                 grpc.StatusCode.UNAVAILABLE, "stream is closed", self.sent - self.acked, self.unacked_transitions
             )
 
-    def send(self, batch: pb.TransitionBatch) -> None:
-        """Queues `batch` once the unacked transitions leave room for it (blocks until then)."""
-        n = len(batch.episode_id)
+    def send(self, item: _Outgoing) -> None:
+        """Queues the batch once the unacked transitions leave room for it (blocks until then)."""
         with self._cond:
             while True:
                 self._raise_if_unusable()
-                if self._room(n):
+                if self._room(item.transitions):
                     break
                 self.waiting = True
                 try:
                     self._cond.wait(timeout=1.0)
                 finally:
                     self.waiting = False
-            self._pending.append((n, _train_rows(batch)))
+            item.sends += 1
+            self._pending.append(item)
             self.sent += 1
-            self.unacked_transitions += n
-            self.unacked_train += self._pending[-1][1]
-            self._outbox.put_nowait(batch)
+            self.unacked_transitions += item.transitions
+            self.unacked_train += item.train
+            self._outbox.put_nowait(item.batch)
 
     def wait_for(self, pred: Any, deadline: float | None) -> bool:
         """Waits until `pred()` (evaluated under the lock) holds; False at `deadline`. Raises
@@ -555,8 +655,15 @@ class UspcClient:
         # Given up on (stream failures, reset_stream, close): the total, and the latest event.
         self.dropped = Undelivered()
         self.last_dropped = Undelivered()
-        self._unsent = [0, 0]  # transitions (all, training) taken from the buffer, never sent
         self._done_seen = False
+        # Exactly-once delivery: the last seq given to a batch, the batches cut and not on the
+        # current stream (waiting for their first send or a resend, oldest first), and the
+        # error after which nothing can be delivered (WorkerIdReused).
+        self._seq = 0
+        self._queue: deque[_Outgoing] = deque()
+        self._fatal: StreamError | None = None
+        self._duplicates_base = 0
+        self.batches_resent = 0
 
     # ----- runs -------------------------------------------------------------------------------
 
@@ -859,14 +966,16 @@ class UspcClient:
         # Under self._lock. With `partial`, a buffer that alone leaves no room goes out now (a
         # partial batch) and its ack is waited for; without, nothing waits while nothing is
         # unacknowledged (the buffer then grows past the limit by at most this call, and the
-        # batches are cut exactly as without back-pressure).
+        # batches are cut exactly as without back-pressure). Batches waiting for a resend count
+        # as unacknowledged: they go out (on a new stream) before anything waits on them.
         while True:
             s = self._streamer
-            unacked = 0 if s is None or (s.finished and s.error is None) else s.unacked_transitions
-            buffered = len(self._buffer)
+            on_stream = 0 if s is None or (s.finished and s.error is None) else s.unacked_transitions
+            queued = sum(o.transitions for o in self._queue)
+            unacked, buffered = on_stream + queued, len(self._buffer)
             if unacked + buffered + n <= self.max_unacked or (unacked == 0 and (buffered == 0 or not partial)):
                 return True
-            if unacked == 0:
+            if queued or unacked == 0:
                 self._send_buffer()
                 continue
             assert s is not None
@@ -876,60 +985,99 @@ class UspcClient:
                 return False
 
     def _check_stream(self) -> None:
+        if self._fatal is not None:
+            raise self._fatal
         if self._streamer is not None:
             self._streamer.check()
 
-    def _send_buffer(self) -> None:
+    def _cut_buffer(self) -> None:
+        # Under self._lock: the buffer becomes numbered batches at the end of the send queue.
         if len(self._buffer) == 0:
             return
-        batches = self._buffer.to_batches(self._run_name(None), self.worker_id, self.batch_size)
+        for batch in self._buffer.to_batches(self._run_name(None), self.worker_id, self.batch_size):
+            self._seq += 1
+            batch.seq = self._seq
+            self._queue.append(_Outgoing.of(batch))
         self._buffer.clear()
-        for j, batch in enumerate(batches):
-            try:
-                if self._streamer is None or self._streamer.finished:
-                    self._retire_streamer("")
-                    self._streamer = _Streamer(self.stub, self._metadata, self.max_unacked, self.max_in_flight)
-                self._streamer.send(batch)
-            except BaseException:
-                # These batches left the buffer but never reached the stream.
-                for b in batches[j:]:
-                    self._unsent[0] += len(b.episode_id)
-                    self._unsent[1] += _train_rows(b)
-                raise
-            self.batches_sent += 1
 
-    def _retire_streamer(self, reason: str) -> Undelivered:
-        """Forgets the current stream (ended, failed or cancelled), keeping its totals; what it
-        left unacknowledged is dropped. Returns that."""
+    def _send_buffer(self) -> None:
+        """Cuts the buffer into batches and sends everything queued, oldest first (resends of a
+        failed stream's batches before new ones), opening a stream if there is none."""
+        self._cut_buffer()
+        while self._queue:
+            if self._streamer is None or self._streamer.finished:
+                self._retire_streamer()
+                if self._fatal is not None:
+                    raise self._fatal
+                self._streamer = _Streamer(
+                    self.stub, self._metadata, self.max_unacked, self.max_in_flight, self.worker_id
+                )
+                continue  # retiring may have put batches back in front
+            item = self._queue[0]
+            self._streamer.send(item)  # on the stream's error the batch stays queued
+            self._queue.popleft()
+            if item.sends == 1:
+                self.batches_sent += 1
+            else:
+                self.batches_resent += 1
+
+    def _retire_streamer(self) -> None:
+        """Forgets the current stream (ended, failed or cancelled), keeping its totals. Its
+        unacknowledged batches go back to the front of the queue, to be resent with their seqs
+        on the next stream (the server skips those it had applied): except the batch the server
+        refused with a status it chose (it never applies), and everything after WorkerIdReused."""
         s = self._streamer
-        lost = Undelivered()
         if s is None:
-            return lost
+            return
+        self._streamer = None
         with s._cond:
             self._acked_base += s.acked_transitions
             self._acked_train_base += s.acked_train
+            self._duplicates_base += s.duplicates
             if s.last_ack is not None:
                 self._last_ack_base = s.last_ack
             self._done_seen = self._done_seen or s.done
-            if s.unacked_transitions:
-                why = reason or (str(s.error) if s.error is not None else "stream closed before its acks")
-                lost = Undelivered(s.unacked_transitions, s.unacked_train, s.sent - s.acked, 0, why)
-        self._streamer = None
-        self._add_dropped(lost)
+            err = s.error
+        unacked = s.unacked()
+        if isinstance(err, WorkerIdReused):
+            self._fatal = err
+        elif err is not None and err.code not in _RESENDABLE and unacked:
+            self._record_dropped(_undelivered(unacked[:1], f"refused by the server: {err}"))
+            unacked = unacked[1:]
+        self._queue.extendleft(reversed(unacked))
+        if self._fatal is not None:
+            self.last_dropped = self._discard(str(self._fatal))
+
+    def _record_dropped(self, lost: Undelivered) -> None:
+        self.dropped.add(lost)
+        self.last_dropped = lost
+
+    def _owed(self, reason: str) -> Undelivered:
+        # Under self._lock: logged and not acknowledged (on the stream, queued, buffered).
+        s = self._streamer
+        owed = _undelivered((s.unacked() if s is not None else []) + list(self._queue), reason)
+        n = len(self._buffer)
+        owed.add(Undelivered(n, sum(1 for e in self._buffer.eval if not e), 0, n, reason))
+        owed.reason = reason
+        return owed
+
+    def _discard(self, reason: str) -> Undelivered:
+        # Under self._lock, with no stream: gives up on the queued and buffered transitions.
+        lost = self._owed(reason)
+        self._queue.clear()
+        self._buffer.clear()
+        if lost:
+            self.dropped.add(lost)
         return lost
 
-    def _add_dropped(self, lost: Undelivered) -> None:
+    def _dropped_since(self, before: Undelivered, reason: str) -> Undelivered:
         d = self.dropped
-        d.transitions += lost.transitions
-        d.train += lost.train
-        d.batches += lost.batches
-        d.buffered += lost.buffered
-        if lost.transitions:
-            d.reason = lost.reason
+        return Undelivered(d.transitions - before.transitions, d.train - before.train, d.batches - before.batches,
+                           d.buffered - before.buffered, reason if d.transitions > before.transitions else "")
 
     @property
     def buffered(self) -> int:
-        """Transitions buffered and not yet handed to the stream."""
+        """Transitions buffered and not yet cut into a batch."""
         return len(self._buffer)
 
     @property
@@ -950,15 +1098,17 @@ class UspcClient:
         s = self._streamer
         return self._acked_train_base + (0 if s is None else s.acked_train)
 
+    @property
+    def duplicates(self) -> int:
+        """Resent batches the server acknowledged as applied already (not applied again)."""
+        s = self._streamer
+        return self._duplicates_base + (0 if s is None else s.duplicates)
+
     def pending(self, reason: str = "") -> Undelivered:
-        """What is logged and not acknowledged now: sent and unacked, or still buffered."""
+        """What is logged and not acknowledged now: sent and unacked, waiting for a resend after
+        a failed stream, or still buffered. The next stream delivers it (exactly once)."""
         with self._lock:
-            s = self._streamer
-            unacked, unacked_train, batches = (0, 0, 0) if s is None else (
-                s.unacked_transitions, s.unacked_train, s.sent - s.acked)
-            buffered = len(self._buffer) + self._unsent[0]
-            buffered_train = sum(1 for e in self._buffer.eval if not e) + self._unsent[1]
-            return Undelivered(unacked + buffered, unacked_train + buffered_train, batches, buffered, reason)
+            return self._owed(reason)
 
     @property
     def waiting_for_acks(self) -> bool:
@@ -980,9 +1130,10 @@ class UspcClient:
         return self._last_ack_base
 
     def flush(self, timeout: float | None = 60.0, stall_timeout: float | None = None) -> bool:
-        """Sends what is buffered and waits until every batch sent is acknowledged. Returns
-        False when `timeout` passes (None: no limit) or, with `stall_timeout`, when no ack
-        arrives for that many seconds while some are owed; raises the stream's error."""
+        """Sends what is buffered or waiting for a resend and waits until every batch sent is
+        acknowledged. Returns False when `timeout` passes (None: no limit) or, with
+        `stall_timeout`, when no ack arrives for that many seconds while some are owed; raises
+        the stream's error (after which `reset_stream()` lets the next call resend)."""
         with self._lock:
             self._check_stream()
             self._send_buffer()
@@ -991,47 +1142,73 @@ class UspcClient:
             return True
         return streamer.wait_acked(timeout, stall_timeout)
 
-    def reset_stream(self, reason: str = "") -> int:
-        """Drops the buffered transitions and the current stream (after an error), so the next
-        `log_transitions` opens a new one. Returns the number of transitions dropped: buffered,
-        and sent but never acknowledged (`last_dropped` says more; `dropped` is the total)."""
+    def reset_stream(self, reason: str = "", drop: bool = False) -> int:
+        """Ends the current stream (after its error, or to start afresh), so the next
+        `log_transitions` / `flush` opens a new one, which first resends the batches left
+        unacknowledged, with their seqs (the server skips those it had applied). A batch the
+        server refused (an error status it chose) is dropped, not resent. With `drop`, every
+        pending transition is given up on as well (`discard_pending`). Returns the number of
+        transitions dropped by this call (`last_dropped` says more; `dropped` is the total)."""
         with self._lock:
             s = self._streamer
-            if not reason and s is not None and s.error is not None:
-                reason = str(s.error)
-            reason = reason or "stream reset"
+            if not reason:
+                failed = s is not None and s.error is not None
+                reason = str(s.error) if failed else ("discarded" if drop else "stream reset")
+            before = dataclasses.replace(self.dropped)
             if s is not None:
                 s.cancel()
-            lost = self._retire_streamer(reason)
-            unsent = self._drop_buffer(reason)
-            self.last_dropped = Undelivered(
-                lost.transitions + unsent.transitions, lost.train + unsent.train, lost.batches, unsent.buffered,
-                reason,
-            )
+            self._retire_streamer()
+            if drop:
+                self._discard(reason)
+            self.last_dropped = self._dropped_since(before, reason)
             return self.last_dropped.transitions
 
-    def _drop_buffer(self, reason: str) -> Undelivered:
-        # Under self._lock.
-        n = len(self._buffer) + self._unsent[0]
-        train = sum(1 for e in self._buffer.eval if not e) + self._unsent[1]
-        self._buffer.clear()
-        self._unsent = [0, 0]
-        lost = Undelivered(n, train, 0, n, reason)
-        self._add_dropped(lost)
-        return lost
+    def discard_pending(self, reason: str = "") -> Undelivered:
+        """Gives up on everything logged and not acknowledged (ending the current stream): it is
+        added to `dropped` and never resent. Returns it (also as `last_dropped`)."""
+        self.reset_stream(reason, drop=True)
+        return self.last_dropped
+
+    def reconnect(self, server: str | None = None) -> None:
+        """Replaces the channel (to `server`, default the same address), e.g. after the server
+        restarted, keeping the run, the batch numbering and every pending batch for resend."""
+        with self._lock:
+            if self._closed:
+                raise UspcError("client is closed")
+            if self._streamer is not None:
+                self._streamer.cancel()
+            self._retire_streamer()
+            self._channel.close()
+            self.server = server or self.server
+            self._channel = grpc.insecure_channel(self.server, options=_CHANNEL_OPTIONS)
+            self.stub = pb_grpc.UspcStub(self._channel)
+
+    def _close_flush(self, timeout: float | None, stall_timeout: float | None) -> str:
+        # Flushes for close(); a stream that broke gets one more stream (resending what it left
+        # unacknowledged). Returns why something could not be delivered ("" when all was).
+        deadline = None if timeout is None else time.monotonic() + timeout
+        for attempt in range(2):
+            remaining = None if deadline is None else max(0.0, deadline - time.monotonic())
+            try:
+                if self.flush(remaining, stall_timeout):
+                    return ""
+                return f"not acknowledged within the close time-out ({timeout} s)"
+            except StreamError as err:
+                if attempt or isinstance(err, WorkerIdReused) or err.code not in _RESENDABLE:
+                    return str(err)
+                self.reset_stream()
+        return ""
 
     def close(self, timeout: float | None = 30.0, stall_timeout: float | None = None) -> None:
-        """Flushes, ends the stream and closes the channel. Idempotent. What could not be
-        delivered (stream error, time-out) is added to `dropped`."""
+        """Flushes (resending, once, after a broken stream), ends the stream and closes the
+        channel. Idempotent. What could not be delivered (stream error, time-out) is given up on:
+        added to `dropped` (and `last_dropped`)."""
         if self._closed:
             return
+        before = dataclasses.replace(self.dropped)
         reason = ""
         try:
-            if self._streamer is None or self._streamer.error is None:
-                if not self.flush(timeout, stall_timeout):
-                    reason = f"not acknowledged within the close time-out ({timeout} s)"
-        except StreamError as err:
-            reason = str(err)
+            reason = self._close_flush(timeout, stall_timeout)
         finally:
             self._closed = True
             with self._lock:
@@ -1043,12 +1220,10 @@ class UspcClient:
                         s.cancel()
                     if not reason and s.error is not None:
                         reason = str(s.error)
-                lost = self._retire_streamer(reason or "stream ended before its acks")
-                unsent = self._drop_buffer(reason or "closed")
-                self.last_dropped = Undelivered(
-                    lost.transitions + unsent.transitions, lost.train + unsent.train, lost.batches,
-                    unsent.buffered, reason,
-                )
+                self._retire_streamer()
+                reason = reason or "closed"
+                self._discard(reason)
+                self.last_dropped = self._dropped_since(before, reason)
             self._channel.close()
 
     def __enter__(self) -> "UspcClient":

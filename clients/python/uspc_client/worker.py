@@ -5,7 +5,8 @@
 Creates the run from the environment's spaces if it does not exist (else attaches to it), runs
 N environments with one batched Act call per step, streams the transitions (terminated and
 truncated passed through unchanged), runs deterministic evaluation episodes every
-`--eval-every` steps, reconnects with exponential back-off when the server goes away, waits
+`--eval-every` steps, reconnects with exponential back-off when the server goes away (resending
+what was unacknowledged: the server applies each batch once), waits
 while the run is paused, stops when the server says the run is done or after `--steps`, and
 exits 0 on Ctrl-C after flushing what it has.
 
@@ -112,11 +113,10 @@ class Worker:
         self.done_by_server = False
         # After --steps: no more training steps, but evaluation episodes under way finish.
         self.draining = False
-        # Delivery: training transitions acknowledged by earlier clients (before reconnects),
-        # and given up on (stream failures, exit); steps == acked + dropped + pending.
-        self.acked_before = 0
-        self.dropped_train = 0
-        self.dropped = 0
+        # Delivery: one client (one seq numbering) for the worker's life, so a reconnect resends
+        # what was unacknowledged; steps == acked + dropped + pending, all the client's counts.
+        # `_dropped_seen`: the client's dropped transitions already reported.
+        self._dropped_seen = 0
         # Policy lag as the worker sees it: its steps vs the run's acknowledged env_steps.
         # The run would have lag_base + steps env_steps if everything logged were applied.
         self.lag_base = 0
@@ -153,26 +153,18 @@ class Worker:
     def _connect(self) -> None:
         """(Re)creates the client and creates or attaches to the run."""
         if self.client is not None:
-            old = self.client
-            self.client = None
-            try:
-                self._drop(old.pending("reconnecting"))
-                old.reset_stream("reconnecting")
-            except Exception:  # noqa: BLE001 - the old connection is being dropped
-                pass
-            self.acked_before += old.acked_train
-            try:
-                old.close(timeout=1.0)
-            except Exception:  # noqa: BLE001
-                pass
-        self.client = UspcClient(
-            self.args.server,
-            token=self.args.token,
-            worker_id=self.worker_id,
-            batch_size=self.args.batch_size,
-            flush_interval=self.args.flush_interval,
-            max_unacked=self.args.max_unacked,
-        )
+            # The same client on a fresh channel: its unacknowledged batches are resent, with
+            # their seqs, on the next stream (a new client would restart the numbering).
+            self.client.reconnect()
+        else:
+            self.client = UspcClient(
+                self.args.server,
+                token=self.args.token,
+                worker_id=self.worker_id,
+                batch_size=self.args.batch_size,
+                flush_interval=self.args.flush_interval,
+                max_unacked=self.args.max_unacked,
+            )
         spec = self._env_spec()
         run = self.client.create_run(
             self.args.run,
@@ -193,7 +185,8 @@ class Worker:
         self.act_low = np.asarray(env.act_low, dtype=np.float32)
         self.act_high = np.asarray(env.act_high, dtype=np.float32)
         self.env_steps_at_connect = int(run.env_steps)
-        self.lag_base = int(run.env_steps) - self.steps
+        # What is pending (to be resent) will still reach the run; what was dropped never will.
+        self.lag_base = int(run.env_steps) + self.client.pending().train + self.dropped_train - self.steps
         log.info(
             "run %s (id %d, %s, status %s): env_steps=%d updates=%d; worker %s",
             run.name, run.id, run.algorithm, pb.RunStatus.Name(run.status), run.env_steps, run.updates, self.worker_id,
@@ -326,16 +319,18 @@ class Worker:
                     broken_stream = isinstance(err, StreamError) and code in _BROKEN_STREAM
                     if code in _TRANSIENT or broken_stream:
                         self.reconnects += 1
-                        log.warning("lost the server (%s); reconnecting", _details(err))
-                        if self.client is not None:
-                            self._drop(self.client.pending(_details(err)))
-                            self.client.reset_stream(_details(err))
-                        self._connect_with_backoff("reconnect")
-                        self._restart_all(states)
-                    elif code == grpc.StatusCode.FAILED_PRECONDITION:
-                        # Paused (wait for it to resume) or stopped (RunEnded, exit 0).
-                        self._drop(self.client.pending(_details(err)))
+                        log.warning("lost the server (%s); reconnecting, resending %s", _details(err),
+                                    self.client.pending())
                         self.client.reset_stream(_details(err))
+                        self._connect_with_backoff("reconnect")
+                        # Resent batches keep the episodes whole, unless something was dropped.
+                        if self._note_dropped():
+                            self._restart_all(states)
+                    elif code == grpc.StatusCode.FAILED_PRECONDITION:
+                        # Paused (wait for it to resume) or stopped (RunEnded, exit 0). The
+                        # refused batch is dropped; the rest is resent once the run resumes.
+                        self.client.reset_stream(_details(err))
+                        self._note_dropped()
                         self._wait_resumed(_details(err))
                         self._restart_all(states)
                     else:
@@ -361,24 +356,34 @@ class Worker:
             if self.client is not None:
                 try:
                     if self.aborted:
-                        self.client.reset_stream("interrupted")
+                        self.client.discard_pending("interrupted")
                     self.client.close(timeout=5.0)
                 except Exception:  # noqa: BLE001 - reported by _finish already
                     pass
 
-    def _drop(self, lost: Any) -> None:
-        """Counts and reports transitions given up on (`client.pending()` just before)."""
-        if not lost:
-            return
-        self.dropped += lost.transitions
-        self.dropped_train += lost.train
-        self.lag_base -= lost.train
-        log.warning("dropped %s", lost)
+    def _note_dropped(self) -> bool:
+        """Reports what the client gave up on since the last call (a refused batch, an exit that
+        could not deliver); True if there was something."""
+        client = self.client
+        if client is None or client.dropped.transitions == self._dropped_seen:
+            return False
+        self._dropped_seen = client.dropped.transitions
+        log.warning("dropped %s", client.last_dropped)
+        return True
 
     @property
     def acked_train(self) -> int:
         """Training transitions the server acknowledged to this worker, over all connections."""
-        return self.acked_before + (self.client.acked_train if self.client is not None else 0)
+        return self.client.acked_train if self.client is not None else 0
+
+    @property
+    def dropped_train(self) -> int:
+        """Training transitions given up on (never resent)."""
+        return self.client.dropped.train if self.client is not None else 0
+
+    @property
+    def dropped(self) -> int:
+        return self.client.dropped.transitions if self.client is not None else 0
 
     def lag(self, ack: pb.TransitionAck | None = None) -> int:
         """Steps this worker is ahead of the run's acknowledged env_steps (of `ack`, default the
@@ -387,7 +392,7 @@ class Worker:
         if ack is None and client is not None:
             ack = client.last_ack
         acked = int(ack.env_steps) if ack is not None else self.env_steps_at_connect
-        return max(0, self.lag_base + self.steps - acked)
+        return max(0, self.lag_base + self.steps - self.dropped_train - acked)
 
     def _finish(self) -> None:
         """Waits for every ack as long as they keep coming, else says exactly what was dropped."""
@@ -398,25 +403,10 @@ class Worker:
         owed = client.pending()
         if owed:
             log.info("waiting for the server to acknowledge %s", owed)
-        t0 = time.monotonic()
-        why = ""
-        try:
-            if not client.flush(timeout=args.flush_timeout or None, stall_timeout=args.ack_timeout or None):
-                if args.flush_timeout and time.monotonic() - t0 >= args.flush_timeout:
-                    why = f"gave up after --flush-timeout {args.flush_timeout:g} s"
-                else:
-                    why = f"gave up: no ack for --ack-timeout {args.ack_timeout:g} s"
-        except StreamError as err:
-            why = str(err)
-        except (grpc.RpcError, UspcError) as err:
-            why = f"final flush failed: {err}"
-        except KeyboardInterrupt:
-            self.aborted = True
-            self._drop(client.pending("interrupted while waiting for acks"))
-            raise
+        why = self._final_flush(client)
         if why:
-            self._drop(client.pending(why))
-            client.reset_stream(why)
+            client.discard_pending(why)
+        self._note_dropped()
         acked = self.acked_train
         if acked == self.steps:
             log.info("all %d training transitions acknowledged", self.steps)
@@ -427,6 +417,32 @@ class Worker:
                 "" if acked + self.dropped_train == self.steps
                 else f", {self.steps - acked - self.dropped_train} unaccounted for",
             )
+
+    def _final_flush(self, client: UspcClient) -> str:
+        """Flushes at exit; a stream that broke gets one more (which resends what it left
+        unacknowledged). Returns why something could not be delivered ("" when all was)."""
+        args = self.args
+        t0 = time.monotonic()
+        for attempt in range(2):
+            try:
+                if client.flush(timeout=args.flush_timeout or None, stall_timeout=args.ack_timeout or None):
+                    return ""
+                if args.flush_timeout and time.monotonic() - t0 >= args.flush_timeout:
+                    return f"gave up after --flush-timeout {args.flush_timeout:g} s"
+                return f"gave up: no ack for --ack-timeout {args.ack_timeout:g} s"
+            except StreamError as err:
+                if attempt or err.code not in _TRANSIENT | _BROKEN_STREAM:
+                    return str(err)
+                log.warning("stream failed while flushing (%s); resending %s", _details(err), client.pending())
+                client.reconnect()  # a fresh channel: the old one may be backing off from a dead server
+            except (grpc.RpcError, UspcError) as err:
+                return f"final flush failed: {err}"
+            except KeyboardInterrupt:
+                self.aborted = True
+                client.discard_pending("interrupted while waiting for acks")
+                self._note_dropped()
+                raise
+        return ""
 
     def _iteration(self, states: list[_EnvState], cost_reader: CostReader) -> None:
         pool = self.pool

@@ -161,7 +161,7 @@ class ListCheckpointsResponse(_message.Message):
     def __init__(self, checkpoints: _Optional[_Iterable[_Union[CheckpointInfo, _Mapping]]] = ...) -> None: ...
 
 class TransitionBatch(_message.Message):
-    __slots__ = ("run", "worker_id", "episode_id", "obs", "action", "reward", "costs", "next_obs", "terminated", "truncated", "eval", "model_version", "shielded", "shield_modified", "shield_distance")
+    __slots__ = ("run", "worker_id", "episode_id", "obs", "action", "reward", "costs", "next_obs", "terminated", "truncated", "eval", "model_version", "shielded", "shield_modified", "shield_distance", "seq")
     RUN_FIELD_NUMBER: _ClassVar[int]
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
@@ -177,6 +177,7 @@ class TransitionBatch(_message.Message):
     SHIELDED_FIELD_NUMBER: _ClassVar[int]
     SHIELD_MODIFIED_FIELD_NUMBER: _ClassVar[int]
     SHIELD_DISTANCE_FIELD_NUMBER: _ClassVar[int]
+    SEQ_FIELD_NUMBER: _ClassVar[int]
     run: str
     worker_id: str
     episode_id: _containers.RepeatedScalarFieldContainer[int]
@@ -192,21 +193,26 @@ class TransitionBatch(_message.Message):
     shielded: _containers.RepeatedScalarFieldContainer[bool]
     shield_modified: _containers.RepeatedScalarFieldContainer[bool]
     shield_distance: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, run: _Optional[str] = ..., worker_id: _Optional[str] = ..., episode_id: _Optional[_Iterable[int]] = ..., obs: _Optional[_Iterable[float]] = ..., action: _Optional[_Iterable[float]] = ..., reward: _Optional[_Iterable[float]] = ..., costs: _Optional[_Iterable[float]] = ..., next_obs: _Optional[_Iterable[float]] = ..., terminated: _Optional[_Iterable[bool]] = ..., truncated: _Optional[_Iterable[bool]] = ..., eval: _Optional[_Iterable[bool]] = ..., model_version: _Optional[int] = ..., shielded: _Optional[_Iterable[bool]] = ..., shield_modified: _Optional[_Iterable[bool]] = ..., shield_distance: _Optional[_Iterable[float]] = ...) -> None: ...
+    seq: int
+    def __init__(self, run: _Optional[str] = ..., worker_id: _Optional[str] = ..., episode_id: _Optional[_Iterable[int]] = ..., obs: _Optional[_Iterable[float]] = ..., action: _Optional[_Iterable[float]] = ..., reward: _Optional[_Iterable[float]] = ..., costs: _Optional[_Iterable[float]] = ..., next_obs: _Optional[_Iterable[float]] = ..., terminated: _Optional[_Iterable[bool]] = ..., truncated: _Optional[_Iterable[bool]] = ..., eval: _Optional[_Iterable[bool]] = ..., model_version: _Optional[int] = ..., shielded: _Optional[_Iterable[bool]] = ..., shield_modified: _Optional[_Iterable[bool]] = ..., shield_distance: _Optional[_Iterable[float]] = ..., seq: _Optional[int] = ...) -> None: ...
 
 class TransitionAck(_message.Message):
-    __slots__ = ("accepted", "episodes_finished", "env_steps", "updates", "done")
+    __slots__ = ("accepted", "episodes_finished", "env_steps", "updates", "done", "duplicate", "seq")
     ACCEPTED_FIELD_NUMBER: _ClassVar[int]
     EPISODES_FINISHED_FIELD_NUMBER: _ClassVar[int]
     ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
     UPDATES_FIELD_NUMBER: _ClassVar[int]
     DONE_FIELD_NUMBER: _ClassVar[int]
+    DUPLICATE_FIELD_NUMBER: _ClassVar[int]
+    SEQ_FIELD_NUMBER: _ClassVar[int]
     accepted: int
     episodes_finished: int
     env_steps: int
     updates: int
     done: bool
-    def __init__(self, accepted: _Optional[int] = ..., episodes_finished: _Optional[int] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., done: _Optional[bool] = ...) -> None: ...
+    duplicate: bool
+    seq: int
+    def __init__(self, accepted: _Optional[int] = ..., episodes_finished: _Optional[int] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., done: _Optional[bool] = ..., duplicate: _Optional[bool] = ..., seq: _Optional[int] = ...) -> None: ...
 
 class ActRequest(_message.Message):
     __slots__ = ("run", "obs", "explore")
