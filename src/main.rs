@@ -196,12 +196,18 @@ async fn experiment(args: ExperimentArgs) -> Result<()> {
 }
 
 async fn bench(args: BenchArgs) -> Result<()> {
-    let settings = args.settings().map_err(anyhow::Error::msg)?;
-    let r = uspc::bench::run(settings).await?;
-    println!("{r}");
+    let json = if let Some(secs) = args.soak {
+        let r = uspc::bench::soak::run(uspc::bench::soak::SoakSettings::new(secs)).await?;
+        println!("{r}");
+        serde_json::to_string_pretty(&r)?
+    } else {
+        let settings = args.settings().map_err(anyhow::Error::msg)?;
+        let r = uspc::bench::run(settings).await?;
+        println!("{r}");
+        serde_json::to_string_pretty(&r)?
+    };
     if let Some(p) = &args.json {
-        std::fs::write(p, serde_json::to_string_pretty(&r)?)
-            .with_context(|| format!("writing {}", p.display()))?;
+        std::fs::write(p, json).with_context(|| format!("writing {}", p.display()))?;
     }
     Ok(())
 }

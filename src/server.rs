@@ -70,7 +70,8 @@ pub struct ServeOptions {
 }
 
 /// When a transition batch is acknowledged.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Durability {
     /// After its transition log record is on disk: a crash loses nothing acknowledged.
     Ack,

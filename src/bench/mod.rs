@@ -7,16 +7,20 @@
 //! - `FilterAction`: single-observation latency and batched filtered actions/s, in the two
 //!   extreme cases: every proposal certified (the filter scores it and returns it) and none
 //!   certifiable (margin 1e6: the whole search runs, every candidate, every gradient step).
-//! - `StreamTransitions`: transitions/s ingested (validated, stored, episodes accounted) by a
-//!   run whose learner is held in warm-up, so ingest is measured alone.
+//! - `StreamTransitions`: transitions/s ingested (validated, logged, stored, episodes
+//!   accounted) by a run whose learner is held in warm-up, so ingest is measured alone, and
+//!   the ack latency of 1000-transition batches (`ingest.rs`).
+//! - `--soak`: resident memory over minutes of mixed load (`soak.rs`).
 
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
-use tokio_stream::wrappers::ReceiverStream;
+
+mod ingest;
+pub mod soak;
 
 use crate::proto;
-use crate::server::{ServeOptions, ServerError};
+use crate::server::{Durability, ServeOptions, ServerError};
 use crate::worker::{self, Client, WorkerError};
 
 /// What can go wrong in a benchmark.
@@ -61,6 +65,8 @@ pub struct BenchSettings {
     pub ingest_total: usize,
     /// Seconds per measurement.
     pub seconds: f64,
+    /// When the server acknowledges a batch.
+    pub durability: Durability,
 }
 
 impl BenchSettings {
@@ -78,6 +84,7 @@ impl BenchSettings {
             ingest_batch: 4096,
             ingest_total: 2_000_000,
             seconds: 3.0,
+            durability: Durability::Ack,
         }
     }
 
@@ -118,6 +125,8 @@ pub struct BenchReport {
     pub filter: FilterBench,
     /// Transitions ingested per second.
     pub ingest_transitions_per_sec: f64,
+    /// Ack latency of 1000-transition batches sent one at a time.
+    pub ingest_ack_1k: Latency,
 }
 
 /// `FilterAction`: proposals already certified, and a search that finds nothing.
@@ -133,7 +142,7 @@ pub struct FilterBench {
     pub batched_search_per_sec: f64,
 }
 
-fn latency(mut us: Vec<f64>) -> Latency {
+pub(crate) fn latency(mut us: Vec<f64>) -> Latency {
     us.sort_by(f64::total_cmp);
     let at = |q: f64| us[((us.len() - 1) as f64 * q).round() as usize];
     Latency {
@@ -143,7 +152,7 @@ fn latency(mut us: Vec<f64>) -> Latency {
     }
 }
 
-fn pseudo(i: usize) -> f32 {
+pub(crate) fn pseudo(i: usize) -> f32 {
     // Deterministic, cheap, in [-1, 1).
     ((i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as f32 / (1u64 << 23) as f32 - 1.0
 }
@@ -166,11 +175,9 @@ where
 /// Runs every measurement against a fresh in-process server.
 pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
     let dir = tempfile::tempdir()?;
-    let server = crate::server::start(ServeOptions::local(
-        dir.path().join("b.db"),
-        dir.path().join("d"),
-    ))
-    .await?;
+    let mut opts = ServeOptions::local(dir.path().join("b.db"), dir.path().join("d"));
+    opts.durability = s.durability;
+    let server = crate::server::start(opts).await?;
     let url = format!("http://{}", server.grpc_addr);
     let mut c = worker::connect(&url, None).await?;
     let hidden = format!("{:?}", s.hidden);
@@ -262,7 +269,8 @@ pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
     let scored = per_sec(s.score_obs * s.score_k, &t);
 
     let filter = filter_bench(&c, &s).await?;
-    let ingest = ingest(&mut c, &s).await?;
+    let ingest = ingest::throughput(&mut c, &s).await?;
+    let ingest_ack_1k = ingest::ack_latency(&mut c, &s).await?;
     server.shutdown().await?;
     Ok(BenchReport {
         settings: s,
@@ -272,6 +280,7 @@ pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
         score_batched_actions_per_sec: scored,
         filter,
         ingest_transitions_per_sec: ingest,
+        ingest_ack_1k,
     })
 }
 
@@ -321,56 +330,6 @@ async fn filter_bench(c: &Client, s: &BenchSettings) -> Result<FilterBench, Benc
     })
 }
 
-/// Streams `ingest_total` transitions in episodes of 1000 steps, 8 batches in flight.
-async fn ingest(c: &mut Client, s: &BenchSettings) -> Result<f64, BenchError> {
-    let n = s.ingest_batch;
-    let batches = s.ingest_total.div_ceil(n);
-    let make = |b: usize| {
-        let first = b * n;
-        proto::TransitionBatch {
-            run: "bench".into(),
-            worker_id: "bench".into(),
-            episode_id: (first..first + n).map(|i| (i / 1000) as u64).collect(),
-            obs: (0..n * s.obs_dim).map(|i| pseudo(i + b)).collect(),
-            action: (0..n * s.act_dim).map(|i| pseudo(i + 3 * b)).collect(),
-            reward: (0..n).map(|i| pseudo(i + 5 * b)).collect(),
-            costs: (0..n).map(|i| (i % 7 == 0) as u8 as f32).collect(),
-            next_obs: (0..n * s.obs_dim).map(|i| pseudo(i + b + 1)).collect(),
-            terminated: vec![false; n],
-            truncated: (first..first + n).map(|i| i % 1000 == 999).collect(),
-            eval: Vec::new(),
-            model_version: None,
-            seq: b as u64 + 1,
-            ..Default::default()
-        }
-    };
-    // Batches are built before the clock starts: the client's own work is not the server's.
-    let prepared: Vec<_> = (0..batches).map(make).collect();
-    let (tx, rx) = tokio::sync::mpsc::channel(8);
-    let started = Instant::now();
-    let mut acks = c
-        .stream_transitions(ReceiverStream::new(rx))
-        .await?
-        .into_inner();
-    let feeder = tokio::spawn(async move {
-        for b in prepared {
-            if tx.send(b).await.is_err() {
-                break;
-            }
-        }
-    });
-    let mut accepted = 0u64;
-    while let Some(a) = acks.message().await? {
-        accepted += a.accepted;
-        if accepted as usize >= batches * n {
-            break;
-        }
-    }
-    let secs = started.elapsed().as_secs_f64();
-    feeder.abort();
-    Ok(accepted as f64 / secs)
-}
-
 impl std::fmt::Display for BenchReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let (r, s) = (self, &self.settings);
@@ -415,10 +374,16 @@ impl std::fmt::Display for BenchReport {
             "FilterAction, {} obs: {:.0} filtered actions/s certified, {:.0} searched",
             s.filter_batch, fb.batched_certified_per_sec, fb.batched_search_per_sec
         )?;
+        writeln!(
+            f,
+            "StreamTransitions, {}/batch: {:.0} transitions/s (durability {:?})",
+            s.ingest_batch, r.ingest_transitions_per_sec, s.durability
+        )?;
+        let a = &r.ingest_ack_1k;
         write!(
             f,
-            "StreamTransitions, {}/batch: {:.0} transitions/s",
-            s.ingest_batch, r.ingest_transitions_per_sec
+            "StreamTransitions, 1000/batch, one in flight: ack p50 {:.0} us, p99 {:.0} us ({} batches)",
+            a.p50_us, a.p99_us, a.calls
         )
     }
 }

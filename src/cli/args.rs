@@ -154,6 +154,14 @@ pub struct BenchArgs {
     /// Observations per batched FilterAction.
     #[arg(long, default_value_t = 256)]
     pub filter_batch: usize,
+    /// When the benchmark's server acknowledges a batch (see `uspc serve --durability`).
+    #[arg(long, value_enum, default_value_t = Durability::Ack)]
+    pub durability: Durability,
+    /// Instead of the measurements above: SECS of mixed load (32 streaming clients on 4
+    /// runs with full buffers, a ScoreAction flood, checkpoints), reporting the slope of
+    /// resident memory after the first quarter.
+    #[arg(long, value_name = "SECS")]
+    pub soak: Option<f64>,
     /// Also write the report as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -376,6 +384,7 @@ impl BenchArgs {
         s.score_obs = self.score_obs.max(1);
         s.score_k = self.score_k.max(1);
         s.filter_batch = self.filter_batch.max(1);
+        s.durability = self.durability;
         Ok(s)
     }
 }
