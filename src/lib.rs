@@ -11,5 +11,6 @@ pub mod report;
 pub mod server;
 pub mod service;
 pub mod store;
+pub mod tls;
 pub mod train;
 pub mod worker;

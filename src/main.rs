@@ -134,6 +134,7 @@ async fn train(args: TrainArgs) -> Result<()> {
         envs_per_worker: args.envs_per_worker,
         attach: false,
         shield: Default::default(),
+        tls_ca: None,
         config,
     };
     let bar = progress_bar(job.config.train.steps, args.quiet)?;
@@ -174,6 +175,7 @@ async fn experiment(args: ExperimentArgs) -> Result<()> {
     };
     let opts = RunnerOptions {
         url,
+        tls_ca: args.tls_ca.clone(),
         parallel: args.parallel,
         log_dir: args.data_dir.join("experiment-logs"),
         ray: args.ray.clone().map(|address| RayOptions {

@@ -17,6 +17,7 @@ use crate::proto;
 use crate::service::learner_thread::CheckpointPolicy;
 use crate::service::{Registry, ServiceConfig, UspcService};
 use crate::store::{Store, StoreError};
+use crate::tls::{ServerTls, TlsError, TlsFiles};
 
 /// How long shutdown waits for open calls to finish before going on.
 const DRAIN_TIMEOUT: Duration = Duration::from_secs(10);
@@ -36,6 +37,9 @@ pub enum ServerError {
     /// The gRPC server failed.
     #[error("grpc: {0}")]
     Transport(#[from] tonic::transport::Error),
+    /// The TLS certificate or key (`--tls-cert`, `--tls-key`) is unusable.
+    #[error("tls: {0}")]
+    Tls(#[from] TlsError),
 }
 
 /// Server settings (the `uspc serve` flags).
@@ -57,6 +61,8 @@ pub struct ServeOptions {
     pub max_message_bytes: usize,
     /// Largest estimated memory of one run.
     pub max_run_bytes: u64,
+    /// Serve gRPC and HTTP over TLS with this certificate and key; none for plain h2c / http.
+    pub tls: Option<TlsFiles>,
 }
 
 impl ServeOptions {
@@ -74,6 +80,7 @@ impl ServeOptions {
             },
             max_message_bytes: 64 << 20,
             max_run_bytes: 8 << 30,
+            tls: None,
         }
     }
 }
@@ -173,6 +180,8 @@ impl RunningServer {
 
 /// Opens the store, resumes stored runs and starts serving.
 pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
+    // Before anything else: a bad certificate must not leave a half-started server.
+    let tls = opts.tls.as_ref().map(ServerTls::load).transpose()?;
     std::fs::create_dir_all(&opts.data_dir)?;
     let store = Store::open(&opts.db).await?;
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
@@ -214,7 +223,11 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
     let mut stop = shutdown_rx.clone();
     // Large flow-control windows: batches of thousands of transitions are megabytes, and the
     // HTTP/2 default of 64 KiB would make every batch wait on window updates.
-    let router = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = &tls {
+        builder = builder.tls_config(tls.grpc())?;
+    }
+    let router = builder
         .tcp_nodelay(true)
         .initial_stream_window_size(Some(8 << 20))
         .initial_connection_window_size(Some(32 << 20))
@@ -249,6 +262,7 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
             let h = tokio::spawn(crate::dashboard::serve(
                 listener,
                 store.clone(),
+                tls.as_ref().map(ServerTls::http),
                 async move {
                     let _ = stop.wait_for(|v| *v).await;
                 },

@@ -3,6 +3,7 @@
 //! the summary is read back from the run and its stored evaluation episodes. `uspc train`
 //! runs this against an in-process server.
 
+use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use tokio::sync::watch;
@@ -132,6 +133,8 @@ pub struct TrainJob {
     pub attach: bool,
     /// The evaluating worker's shield (training workers filter too when it covers training).
     pub shield: ShieldOptions,
+    /// CA certificate (PEM) of an `https://` server (`uspc experiment --server --tls-ca`).
+    pub tls_ca: Option<PathBuf>,
 }
 
 /// How a job ended.
@@ -164,6 +167,7 @@ impl TrainJob {
             worker_index: i as u64,
             evaluate: i == 0,
             token: None,
+            tls_ca: self.tls_ca.clone(),
             shield: self.shield,
         })
     }
@@ -199,7 +203,7 @@ impl TrainJob {
         on_progress: impl FnMut(&proto::Progress) + Send + 'static,
         cancel: watch::Receiver<bool>,
     ) -> Result<TrainOutcome, TrainError> {
-        let mut client = worker::connect(url, None).await?;
+        let mut client = worker::connect_with_ca(url, None, self.tls_ca.as_deref()).await?;
         let run = self.create(&mut client).await?;
         self.train(client, &run, url, store, on_progress, cancel)
             .await

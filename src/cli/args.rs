@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 use crate::bench::BenchSettings;
 use crate::server::ServeOptions;
 use crate::service::learner_thread::CheckpointPolicy;
+use crate::tls::TlsFiles;
 use crate::worker::{ShieldMode, ShieldOptions, WorkerOptions};
 
 #[derive(Parser, Debug)]
@@ -85,6 +86,10 @@ pub struct ExperimentArgs {
     /// Use the running server at this URL (its --db must be given too) instead of starting one.
     #[arg(long)]
     pub server: Option<String>,
+    /// With --server: trust this CA certificate (PEM) for the server's TLS certificate (a bare
+    /// `host:port` then means `https://`); the experiment's workers get it too.
+    #[arg(long, env = "USPC_TLS_CA", requires = "server")]
+    pub tls_ca: Option<PathBuf>,
     /// Serve the dashboard here while the experiment runs (e.g. 127.0.0.1:8080).
     #[arg(long)]
     pub http: Option<SocketAddr>,
@@ -236,6 +241,12 @@ pub struct ServeArgs {
     /// Largest estimated memory of one run (replay buffer and networks), in GiB.
     #[arg(long, env = "USPC_MAX_RUN_GIB", default_value_t = 8)]
     pub max_run_gib: u64,
+    /// Serve gRPC and the dashboard over TLS with this certificate chain (PEM, leaf first).
+    #[arg(long, env = "USPC_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// The private key (PEM) of --tls-cert.
+    #[arg(long, env = "USPC_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -276,6 +287,11 @@ pub struct WorkerArgs {
     /// Bearer token.
     #[arg(long, env = "USPC_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// Trust this CA certificate (PEM) for the server's TLS certificate; a bare `host:port`
+    /// then means `https://`. Without it, `https://` servers are checked against the system's
+    /// roots.
+    #[arg(long, env = "USPC_TLS_CA")]
+    pub tls_ca: Option<PathBuf>,
     /// Filter actions through the run's certified-action filter (FilterAction) before they
     /// reach the environment: off, eval, train or all.
     #[arg(long, default_value_t = ShieldMode::Off)]
@@ -299,6 +315,11 @@ impl ServeArgs {
         };
         opts.max_message_bytes = self.max_message_mib.max(1) << 20;
         opts.max_run_bytes = self.max_run_gib.max(1) << 30;
+        opts.tls = self
+            .tls_cert
+            .clone()
+            .zip(self.tls_key.clone())
+            .map(|(cert, key)| TlsFiles { cert, key });
         opts
     }
 }
@@ -327,6 +348,7 @@ impl WorkerArgs {
             worker_index: 0,
             evaluate: !self.no_eval,
             token: self.token.clone(),
+            tls_ca: self.tls_ca.clone(),
             shield: ShieldOptions {
                 mode: self.shield,
                 compare: self.shield_compare,

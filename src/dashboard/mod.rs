@@ -173,19 +173,25 @@ pub fn router(store: Store) -> Router {
         .with_state(state)
 }
 
-/// Serves the dashboard on `listener` until `shutdown` completes, then finishes the requests
-/// in flight (graceful shutdown).
+/// Serves the dashboard on `listener` (over TLS when `tls` is given) until `shutdown`
+/// completes, then finishes the requests in flight (graceful shutdown).
 pub async fn serve(
     listener: tokio::net::TcpListener,
     store: Store,
+    tls: Option<axum_server::tls_rustls::RustlsConfig>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
     if let Ok(addr) = listener.local_addr() {
-        tracing::info!(%addr, "dashboard listening");
+        tracing::info!(%addr, tls = tls.is_some(), "dashboard listening");
     }
-    axum::serve(listener, router(store))
-        .with_graceful_shutdown(shutdown)
-        .await
+    match tls {
+        Some(tls) => crate::tls::serve_https(listener, router(store), tls, shutdown).await,
+        None => {
+            axum::serve(listener, router(store))
+                .with_graceful_shutdown(shutdown)
+                .await
+        }
+    }
 }
 
 /// Pages need no script, no remote asset and no framing; forbidding them means even a markup

@@ -67,6 +67,10 @@ fn command(
     if spec.shield_compare {
         cmd.arg("--shield-compare");
     }
+    // With a CA the worker takes the bare host:port as TLS, as `uspc worker` does.
+    if let Some(ca) = &opts.tls_ca {
+        cmd.arg("--tls-ca").arg(ca);
+    }
     if let Some(ray) = &opts.ray {
         cmd.args(["--ray", &ray.address])
             .args(["--workers", &ray.workers.to_string()]);

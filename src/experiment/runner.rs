@@ -4,7 +4,7 @@
 //! (the server resumed it at start-up).
 
 use std::collections::{HashMap, VecDeque};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -21,8 +21,10 @@ use crate::worker::{self, ShieldOptions};
 /// Where and how to run.
 #[derive(Debug, Clone)]
 pub struct RunnerOptions {
-    /// The server's gRPC URL (`http://host:port`).
+    /// The server's gRPC URL (`http://host:port`, `https://host:port`).
     pub url: String,
+    /// CA certificate (PEM) of an `https://` server; the Python workers get it too.
+    pub tls_ca: Option<PathBuf>,
     /// Cells run at the same time.
     pub parallel: usize,
     /// Where the Python workers' logs go.
@@ -112,6 +114,7 @@ async fn run_builtin(
     spec: &ExperimentSpec,
     p: &PlannedRun,
     url: &str,
+    tls_ca: Option<&Path>,
     store: &Store,
     experiment_id: i64,
     cancel: watch::Receiver<bool>,
@@ -128,8 +131,9 @@ async fn run_builtin(
             mode: spec.shield,
             compare: spec.shield_compare,
         },
+        tls_ca: tls_ca.map(Path::to_path_buf),
     };
-    let mut client = worker::connect(url, None).await?;
+    let mut client = worker::connect_with_ca(url, None, tls_ca).await?;
     let run = job.create(&mut client).await?;
     store
         .link_experiment_run(experiment_id, run.id, &p.cell)
@@ -153,6 +157,7 @@ async fn run_cell(
             &ctx.spec,
             p,
             &ctx.opts.url,
+            ctx.opts.tls_ca.as_deref(),
             &ctx.store,
             ctx.experiment_id,
             cancel,

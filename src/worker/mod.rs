@@ -16,13 +16,14 @@ mod session;
 mod shield;
 mod stream;
 
+use std::path::PathBuf;
 use std::time::Duration;
 
 use tokio::sync::watch;
 use tonic::{Code, Status};
 use uspc_core::env::make;
 
-pub use self::client::{connect, env_spec, Bearer, Client};
+pub use self::client::{connect, connect_with_ca, env_spec, Bearer, Client};
 use self::session::{session, Outcome};
 pub use self::shield::{ShieldMode, ShieldOptions};
 use crate::proto;
@@ -42,6 +43,9 @@ pub enum WorkerError {
     /// An environment or the run's config misbehaved.
     #[error("{0}")]
     Core(#[from] uspc_core::Error),
+    /// The CA file (`--tls-ca`) is unusable; retrying cannot fix it.
+    #[error("tls: {0}")]
+    Tls(#[from] crate::tls::TlsError),
 }
 
 /// Settings of one worker.
@@ -73,6 +77,9 @@ pub struct WorkerOptions {
     pub evaluate: bool,
     /// Bearer token.
     pub token: Option<String>,
+    /// CA certificate (PEM) the server's certificate must chain to; none: the system's roots
+    /// for `https://`.
+    pub tls_ca: Option<PathBuf>,
     /// Filter actions through `FilterAction` (which episodes, and paired evaluation).
     pub shield: ShieldOptions,
 }
@@ -113,7 +120,9 @@ pub async fn run_worker(
             return Ok(report);
         }
         let attempt = async {
-            let mut client = connect(&opts.server, opts.token.as_deref()).await?;
+            let mut client =
+                connect_with_ca(&opts.server, opts.token.as_deref(), opts.tls_ca.as_deref())
+                    .await?;
             let run = client
                 .create_run(proto::CreateRunRequest {
                     name: opts.run.clone(),

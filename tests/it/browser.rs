@@ -188,6 +188,7 @@ async fn train(server: &RunningServer, name: &str, algo: &str, seed: u64) -> i64
             worker_index: 0,
             evaluate: true,
             token: None,
+            tls_ca: None,
             shield: Default::default(),
         },
         cancel,
@@ -239,6 +240,7 @@ async fn browser_renders_runs_table_and_run_page_of_a_real_seeded_run() {
             worker_index: 0,
             evaluate: true,
             token: None,
+            tls_ca: None,
             shield: Default::default(),
         };
         worker::run_worker(opts, cancel).await.unwrap();

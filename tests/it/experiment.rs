@@ -34,6 +34,7 @@ async fn a_tiny_grid_runs_every_cell_and_a_rerun_skips_them() {
     let spec = ExperimentSpec::parse(&spec_text("tiny", 300, "[0, 1]")).unwrap();
     let opts = RunnerOptions {
         url: format!("http://{}", app.server.grpc_addr),
+        tls_ca: None,
         parallel: 2,
         log_dir: app.dir.path().join("logs"),
         ray: None,

@@ -51,6 +51,7 @@ async fn a_worker_trains_a_run_and_everything_reaches_sqlite() {
             worker_index: 0,
             evaluate: true,
             token: None,
+            tls_ca: None,
             shield: Default::default(),
         },
         cancel,

@@ -43,6 +43,7 @@ fn shielded_worker(server: &uspc::server::RunningServer) -> WorkerOptions {
         worker_index: 0,
         evaluate: true,
         token: None,
+        tls_ca: None,
         shield: ShieldOptions {
             mode: ShieldMode::All,
             compare: true,
