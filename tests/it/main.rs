@@ -8,6 +8,8 @@
 //! - `store`: the SQLite store; `cli`: the binary as a user runs it.
 //! - `experiment`: grids of runs through the service, killed and resumed; `report`: the
 //!   results report of an experiment (files, CLI, dashboard pages).
+//! - `tls`: TLS on both ports over real sockets, with and without the CA, with the token;
+//!   bad PEM files at start-up; `uspc worker --tls-ca`.
 //! - `shield`: `FilterAction` against `ScoreAction`, and a shielded worker's episode records.
 //! - `core_is_pure`: the learning core's dependency closure has no service crates.
 
@@ -23,3 +25,4 @@ mod restart;
 mod service;
 mod shield;
 mod store;
+mod tls;
