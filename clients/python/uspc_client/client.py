@@ -17,6 +17,7 @@ ended the stream with is raised by the next `log_transitions`, `flush` or `close
 from __future__ import annotations
 
 import dataclasses
+import os
 import queue
 import threading
 import time
@@ -51,6 +52,44 @@ _CHANNEL_OPTIONS = [
 
 class UspcError(RuntimeError):
     """A client-side error: misuse, or a server reply that does not fit the run."""
+
+
+def _ca_pem(tls_ca: str | os.PathLike | bytes) -> bytes:
+    """The CA certificate's PEM bytes, from the bytes themselves or a file."""
+    if isinstance(tls_ca, bytes):
+        pem = tls_ca
+        where = "tls_ca bytes"
+    else:
+        where = os.fspath(tls_ca)
+        try:
+            with open(where, "rb") as f:
+                pem = f.read()
+        except OSError as err:
+            raise UspcError(f"reading the TLS CA {where}: {err.strerror or err}") from err
+    # gRPC would only fail later, at every handshake, with a vaguer message.
+    if b"-----BEGIN CERTIFICATE-----" not in pem:
+        raise UspcError(f"{where}: no PEM certificate (`BEGIN CERTIFICATE`)")
+    return pem
+
+
+def open_channel(server: str, tls_ca: str | os.PathLike | bytes | None = None) -> grpc.Channel:
+    """A channel to `server`: `https://host:port` is TLS (trusting `tls_ca`, else gRPC's default
+    roots), `http://host:port` plaintext, and a bare `host:port` TLS exactly when `tls_ca` is
+    given (as `uspc worker --tls-ca` takes it). A CA with `http://` is refused, not ignored: the
+    token would travel in clear text."""
+    scheme, sep, target = server.partition("://")
+    if not sep:
+        scheme, target = ("https" if tls_ca is not None else "http"), server
+    target = target.rstrip("/")
+    if scheme == "http" and tls_ca is None:
+        return grpc.insecure_channel(target, options=_CHANNEL_OPTIONS)
+    if scheme not in ("http", "https"):
+        raise UspcError(f"{server}: the scheme must be http:// or https://")
+    if scheme == "http":
+        raise UspcError(f"{server}: a TLS CA is given, so the address must be https:// or host:port")
+    roots = None if tls_ca is None else _ca_pem(tls_ca)
+    creds = grpc.ssl_channel_credentials(root_certificates=roots)
+    return grpc.secure_channel(target, creds, options=_CHANNEL_OPTIONS)
 
 
 class StreamError(UspcError):
@@ -488,7 +527,10 @@ class _Streamer:
 class UspcClient:
     """A connection to a uspc server, bound to one run once `create_run` or `attach` was called.
 
-    `server` is `host:port`; `token` adds `authorization: Bearer <token>` to every call.
+    `server` is `host:port`, `http://host:port` or `https://host:port`; `token` adds
+    `authorization: Bearer <token>` to every call. `tls_ca` (a PEM file's path, or its bytes)
+    is the CA that signed the server's TLS certificate (`uspc serve --tls-cert`): with it a bare
+    `host:port` is TLS too; `https://` without it trusts gRPC's default roots.
     `batch_size` transitions (or `flush_interval` seconds of them) make one streamed batch.
 
     Back-pressure is counted in transitions the server has not acknowledged, not in buffered
@@ -508,6 +550,7 @@ class UspcClient:
         server: str,
         token: str | None = None,
         *,
+        tls_ca: str | os.PathLike | bytes | None = None,
         worker_id: str | None = None,
         batch_size: int = 256,
         flush_interval: float = 1.0,
@@ -538,7 +581,7 @@ class UspcClient:
         self._metadata: tuple[tuple[str, str], ...] = (
             (("authorization", f"Bearer {token}"),) if token else ()
         )
-        self._channel = grpc.insecure_channel(server, options=_CHANNEL_OPTIONS)
+        self._channel = open_channel(server, tls_ca)
         self.stub = pb_grpc.UspcStub(self._channel)
         self.run: pb.Run | None = None
         self._buffer = _Buffer()

@@ -168,6 +168,7 @@ class Worker:
         self.client = UspcClient(
             self.args.server,
             token=self.args.token,
+            tls_ca=self.args.tls_ca,
             worker_id=self.worker_id,
             batch_size=self.args.batch_size,
             flush_interval=self.args.flush_interval,
@@ -574,6 +575,16 @@ class Worker:
         )
 
 
+def _readable_file(path: str) -> str:
+    """A path argparse accepts only if it can be read: a bad --tls-ca is a usage error at start,
+    not a traceback from the first connection."""
+    try:
+        with open(path, "rb"):
+            return path
+    except OSError as err:
+        raise argparse.ArgumentTypeError(f"{path}: {err.strerror or err}") from err
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="uspc-worker",
@@ -594,6 +605,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "small (the paper's with 64-wide networks and 16 + 16 anchors)")
     p.add_argument("--seed", type=int, default=None, help="run seed, and environment i's first reset seed + i")
     p.add_argument("--token", default=env("USPC_TOKEN"), help="bearer token (env USPC_TOKEN)")
+    p.add_argument("--tls-ca", type=_readable_file, default=env("USPC_TLS_CA"),
+                   help="CA certificate (PEM) of a TLS server (`uspc serve --tls-cert`); a bare host:port then "
+                   "means TLS, as does an https:// --server (env USPC_TLS_CA)")
     p.add_argument("--cost-key", default="cost", help="info key of the cost for 5-tuple environments (default cost)")
     p.add_argument("--cost-limit", type=float, nargs="+", default=None, help="episode cost limit(s) (default 25)")
     p.add_argument("--num-costs", type=int, default=1, help="constraints per step (default 1)")
