@@ -32,7 +32,8 @@ RUN apt-get update \
     && chown -R uspc:uspc /data
 COPY --from=builder /usr/local/bin/uspc /usr/local/bin/uspc
 COPY --from=probe /go/bin/grpc-health-probe /usr/local/bin/grpc_health_probe
-# Every flag of `uspc serve` has an environment variable; USPC_TOKEN (unset here) turns on auth.
+# Every flag of `uspc serve` has an environment variable; USPC_TOKEN (unset here) turns on auth,
+# USPC_TLS_CERT and USPC_TLS_KEY (paths of mounted PEM files) turn on TLS on both ports.
 ENV USPC_GRPC=0.0.0.0:50051 \
     USPC_HTTP=0.0.0.0:8080 \
     USPC_DB=/data/uspc.db \
@@ -41,7 +42,9 @@ VOLUME ["/data"]
 WORKDIR /data
 USER 10001:10001
 EXPOSE 50051 8080
+# With TLS the probe speaks TLS without checking the name: it dials 127.0.0.1, which the
+# certificate (issued for the public name) need not list; it checks liveness, not identity.
 HEALTHCHECK --interval=10s --timeout=3s --start-period=10s --retries=3 \
-    CMD ["/bin/sh", "-c", "grpc_health_probe -addr=127.0.0.1:${USPC_GRPC##*:} || exit 1"]
+    CMD ["/bin/sh", "-c", "grpc_health_probe -addr=127.0.0.1:${USPC_GRPC##*:} ${USPC_TLS_CERT:+-tls -tls-no-verify} || exit 1"]
 ENTRYPOINT ["uspc"]
 CMD ["serve"]

@@ -14,6 +14,10 @@ services:
     environment:
       # Passed through only when set in the shell (or an .env file): then every RPC needs it.
       - USPC_TOKEN
+      # TLS on both ports when set: paths inside the container (mount the PEM files, e.g. a
+      # `volumes:` entry `./tls:/tls:ro`); the certificate must name `server` for the workers.
+      - USPC_TLS_CERT
+      - USPC_TLS_KEY
     ports:
       - "127.0.0.1:50051:50051"
       - "127.0.0.1:8080:8080"
@@ -37,6 +41,8 @@ services:
       - "${USPC_NUM_ENVS:-4}"
     environment:
       - USPC_TOKEN
+      # The CA of the server's certificate (a mounted path): `server:50051` then means TLS.
+      - USPC_TLS_CA
     depends_on:
       server:
         condition: service_healthy
