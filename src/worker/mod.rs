@@ -43,9 +43,16 @@ pub enum WorkerError {
     /// An environment or the run's config misbehaved.
     #[error("{0}")]
     Core(#[from] uspc_core::Error),
-    /// The CA file (`--tls-ca`) is unusable; retrying cannot fix it.
+    /// The CA file (`--tls-ca`) is unusable; retrying cannot fix it. Boxed: the paths it
+    /// names would make every `Result` of the worker (and of what wraps it) large.
     #[error("tls: {0}")]
-    Tls(#[from] crate::tls::TlsError),
+    Tls(Box<crate::tls::TlsError>),
+}
+
+impl From<crate::tls::TlsError> for WorkerError {
+    fn from(e: crate::tls::TlsError) -> Self {
+        WorkerError::Tls(Box::new(e))
+    }
 }
 
 /// Settings of one worker.

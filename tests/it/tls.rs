@@ -147,8 +147,12 @@ async fn the_bearer_token_is_still_checked_over_tls() {
 
 /// One HTTP/1.1 GET of `/healthz` over TLS trusting `roots`: the response text.
 async fn https_healthz(port: u16, roots: RootCertStore) -> std::io::Result<String> {
-    // ring is the one provider built in, so rustls' process default is it.
-    let config = ClientConfig::builder()
+    // ring, as in the server (rustls deprecates it for lacking post-quantum key exchange).
+    #[allow(deprecated)]
+    let ring = Arc::new(tokio_rustls::rustls::crypto::ring::default_provider());
+    let config = ClientConfig::builder_with_provider(ring)
+        .with_safe_default_protocol_versions()
+        .map_err(std::io::Error::other)?
         .with_root_certificates(roots)
         .with_no_client_auth();
     let tcp = TcpStream::connect(("127.0.0.1", port)).await?;
@@ -333,5 +337,39 @@ async fn the_worker_binary_trains_through_tls_with_its_ca_flag() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success());
     assert!(err.contains("missing-ca.pem"), "{err}");
+    server.shutdown().await.unwrap();
+}
+
+/// `uspc experiment --server https://... --tls-ca`: the runner's client and its loopback
+/// workers all reach a TLS server, and the cell trains to its budget.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_experiment_trains_through_a_tls_server_with_the_ca() {
+    use uspc::experiment::{run, CellOutcome, ExperimentSpec, RunnerOptions};
+
+    let pki = Pki::new();
+    let dir = tempfile::tempdir().unwrap();
+    let server = start_tls(dir.path(), &pki, None).await;
+    let spec = ExperimentSpec::parse(
+        "name = \"tls\"\nenvs = [\"toy-1d\"]\nalgorithms = [\"td3\"]\nseeds = [0]\nsteps = 120\n\
+         [config]\ntrain = { start_steps = 50, update_after = 50, batch_size = 16, eval_every = 60, eval_episodes = 2 }\n\
+         td3 = { hidden = [16, 16] }\n",
+    )
+    .unwrap();
+    let opts = RunnerOptions {
+        url: format!("https://localhost:{}", server.grpc_addr.port()),
+        tls_ca: Some(pki.path("ca.pem")),
+        parallel: 1,
+        log_dir: dir.path().join("logs"),
+        ray: None,
+    };
+    let store = server.registry().store().clone();
+    let (_keep, cancel) = tokio::sync::watch::channel(false);
+    let out = run(&spec, &store, &opts, |_| {}, cancel).await.unwrap();
+    for (name, o) in &out.cells {
+        assert_eq!(o, &CellOutcome::Finished, "{name}");
+    }
+    let runs = store.list_runs().await.unwrap();
+    assert_eq!(runs.len(), 1);
+    assert_eq!(runs[0].env_steps, 120);
     server.shutdown().await.unwrap();
 }
