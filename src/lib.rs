@@ -13,6 +13,7 @@ pub mod report;
 pub mod server;
 pub mod service;
 pub mod store;
+pub mod tls;
 pub mod train;
 pub mod wal;
 pub mod worker;

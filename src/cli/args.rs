@@ -11,6 +11,7 @@ use crate::dashboard::access::HostPattern;
 use crate::server::{Durability, ServeOptions, DEFAULT_KEEP_CHECKPOINTS};
 use crate::service::learner_thread::CheckpointPolicy;
 use crate::store::Retention;
+use crate::tls::TlsFiles;
 use crate::worker::{ShieldMode, ShieldOptions, WorkerOptions};
 
 #[derive(Parser, Debug)]
@@ -87,6 +88,10 @@ pub struct ExperimentArgs {
     /// Use the running server at this URL (its --db must be given too) instead of starting one.
     #[arg(long)]
     pub server: Option<String>,
+    /// With --server: trust this CA certificate (PEM) for the server's TLS certificate (a bare
+    /// `host:port` then means `https://`); the experiment's workers get it too.
+    #[arg(long, env = "USPC_TLS_CA", requires = "server")]
+    pub tls_ca: Option<PathBuf>,
     /// Serve the dashboard here while the experiment runs (e.g. 127.0.0.1:8080).
     #[arg(long)]
     pub http: Option<SocketAddr>,
@@ -265,6 +270,12 @@ pub struct ServeArgs {
     /// Also keep the first checkpoint past every multiple of this many updates (0: none).
     #[arg(long, env = "USPC_CHECKPOINT_MILESTONES", default_value_t = 0)]
     pub checkpoint_milestones: u64,
+    /// Serve gRPC and the dashboard over TLS with this certificate chain (PEM, leaf first).
+    #[arg(long, env = "USPC_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<PathBuf>,
+    /// The private key (PEM) of --tls-cert.
+    #[arg(long, env = "USPC_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -305,6 +316,11 @@ pub struct WorkerArgs {
     /// Bearer token.
     #[arg(long, env = "USPC_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// Trust this CA certificate (PEM) for the server's TLS certificate; a bare `host:port`
+    /// then means `https://`. Without it, `https://` servers are checked against the system's
+    /// roots.
+    #[arg(long, env = "USPC_TLS_CA")]
+    pub tls_ca: Option<PathBuf>,
     /// Filter actions through the run's certified-action filter (FilterAction) before they
     /// reach the environment: off, eval, train or all.
     #[arg(long, default_value_t = ShieldMode::Off)]
@@ -334,6 +350,11 @@ impl ServeArgs {
             keep: self.keep_checkpoints,
             milestone_every: self.checkpoint_milestones,
         };
+        opts.tls = self
+            .tls_cert
+            .clone()
+            .zip(self.tls_key.clone())
+            .map(|(cert, key)| TlsFiles { cert, key });
         opts
     }
 }
@@ -362,6 +383,7 @@ impl WorkerArgs {
             worker_index: 0,
             evaluate: !self.no_eval,
             token: self.token.clone(),
+            tls_ca: self.tls_ca.clone(),
             shield: ShieldOptions {
                 mode: self.shield,
                 compare: self.shield_compare,
