@@ -23,7 +23,13 @@ use crate::restart::serve;
 const ROWS: u64 = 5;
 /// Batches the client delivers in all.
 const BATCHES: u64 = 500;
-const KILLS: usize = 5;
+/// Kills per run of the test (`USPC_CHAOS_KILLS` raises it, e.g. to 20 as a benchmark).
+fn kills() -> usize {
+    std::env::var("USPC_CHAOS_KILLS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(5)
+}
 const EPISODE_LEN: u64 = 3;
 
 /// Batch `i` of the client: transitions `i*ROWS ..`, transition `t` with reward `t`.
@@ -127,8 +133,9 @@ async fn acknowledged_data_survives_kill_9_exactly_once() {
     eprintln!("chaos seed {seed}");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut seen = (0, 0, 0);
-    for kill in 0..KILLS {
-        let at = (kill + 1) * BATCHES as usize / (KILLS + 2) + rng.random_range(0..30);
+    let n = kills();
+    for kill in 0..n {
+        let at = (kill + 1) * BATCHES as usize / (n + 2) + rng.random_range(0..10);
         until_acked(&log, at).await;
         tokio::time::sleep(Duration::from_millis(rng.random_range(0..40))).await;
         if let Some(now) = counters(&server.url).await {

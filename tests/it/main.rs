@@ -4,7 +4,8 @@
 //! - `service`: the gRPC service over loopback, real SQLite files; `bad_input`: every refusal,
 //!   table-driven. `common` has the `TestApp` harness.
 //! - `restart`: `uspc serve` child processes killed, restarted, shut down by SIGTERM;
-//!   `chaos`: kill -9 at random points under a streaming client, exactly-once afterwards.
+//!   `chaos`: kill -9 at random points under a streaming client, exactly-once afterwards;
+//!   `durability`: the transition log, checkpoint retention and resends over restarts.
 //! - `dashboard`: the axum router; `access`: its Host allowlist and login over real sockets;
 //!   `browser`: the dashboard in headless Chromium.
 //! - `store`: the SQLite store; `cli`: the binary as a user runs it.
@@ -23,6 +24,7 @@ mod cli;
 mod common;
 mod core_is_pure;
 mod dashboard;
+mod durability;
 mod experiment;
 mod report;
 mod restart;

@@ -1,0 +1,116 @@
+//! What the transition log and checkpoint retention keep on disk: old checkpoints deleted and
+//! their space returned, the log cut at each checkpoint, no checkpoint at a shutdown that has
+//! nothing new, and a resend after a restart acknowledged without being applied again.
+
+use uspc::proto;
+use uspc::store::Retention;
+
+use crate::common::*;
+use crate::restart::serve;
+
+fn wal_bytes(dir: &std::path::Path) -> u64 {
+    let wal = dir.join("data").join("run-1").join("wal");
+    std::fs::read_dir(wal)
+        .unwrap()
+        .map(|e| e.unwrap().metadata().unwrap().len())
+        .sum()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn retention_keeps_the_newest_checkpoints_and_returns_their_space() {
+    let mut app = TestApp::spawn_with(|o| {
+        o.retention = Retention {
+            keep: 2,
+            milestone_every: 0,
+        };
+    })
+    .await;
+    let cfg = SMALL.replace("steps = 600", "steps = 100000");
+    app.create("r", "td3lag", &cfg).await;
+    for round in 0..5u64 {
+        let batches = (0..20).map(|i| toy_batch("r", "w", round * 100 + i, 0.5, 0.1));
+        app.send(batches.collect()).await.unwrap();
+        assert!(wal_bytes(app.dir.path()) > 8, "round {round}: logged");
+        app.client
+            .checkpoint(proto::RunRef { run: "r".into() })
+            .await
+            .unwrap();
+        assert_eq!(
+            wal_bytes(app.dir.path()),
+            8,
+            "round {round}: the checkpoint holds the log's records; one empty segment is left"
+        );
+    }
+    let store = app.store().await;
+    let row = store.get_run_by_name("r").await.unwrap();
+    let kept = store.list_checkpoints(row.id).await.unwrap();
+    assert_eq!(kept.len(), 2, "{kept:?}");
+    assert_eq!(kept[1].env_step, 100);
+    let replays = std::fs::read_dir(app.dir.path().join("data").join("run-1"))
+        .unwrap()
+        .filter(|e| {
+            let name = e.as_ref().unwrap().file_name();
+            name.to_string_lossy().starts_with("replay-")
+        })
+        .count();
+    assert_eq!(replays, 2, "replay files of deleted checkpoints are gone");
+    let free: i64 = sqlx::query_scalar("PRAGMA freelist_count")
+        .fetch_one(store.pool())
+        .await
+        .unwrap();
+    assert_eq!(
+        free, 0,
+        "deleted checkpoints' pages went back to the file system"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_shutdown_with_nothing_new_writes_no_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = SMALL.replace("steps = 600", "steps = 100000");
+    let server = start(dir.path()).await;
+    let mut c = client(&server).await;
+    c.create_run(create_req("s", "td3lag", &cfg)).await.unwrap();
+    let batches = (0..30).map(|i| toy_batch("s", "w", i, 0.5, 0.1)).collect();
+    send_all(&mut c, batches).await.unwrap();
+    server.shutdown().await.unwrap();
+    let count = || async {
+        let store = uspc::store::Store::open(dir.path().join("uspc.db"))
+            .await
+            .unwrap();
+        let id = store.get_run_by_name("s").await.unwrap().id;
+        store.list_checkpoints(id).await.unwrap().len()
+    };
+    let first = count().await;
+    assert_eq!(first, 1, "the shutdown kept what had arrived");
+    // Restarted and shut down again without a batch or an update in between.
+    let server = start(dir.path()).await;
+    server.shutdown().await.unwrap();
+    assert_eq!(count().await, first, "nothing new, no checkpoint");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_resend_after_kill_9_is_acknowledged_without_being_applied() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = SMALL.replace("steps = 600", "steps = 100000");
+    let flags = ["--checkpoint-every", "0", "--checkpoint-secs", "0"];
+    let mut first = serve(dir.path(), &flags);
+    let mut c = uspc::worker::connect(&first.url, None).await.unwrap();
+    c.create_run(create_req("d", "td3lag", &cfg)).await.unwrap();
+    let batches: Vec<_> = (0..10).map(|i| toy_batch("d", "w", i, 0.5, 0.1)).collect();
+    send_all(&mut c, batches.clone()).await.unwrap();
+    // No checkpoint was ever taken: what comes back after the kill comes from the log.
+    first.child.kill().unwrap();
+    first.child.wait().unwrap();
+    let second = serve(dir.path(), &flags);
+    let mut c = uspc::worker::connect(&second.url, None).await.unwrap();
+    let run = get_run(&mut c, "d").await;
+    assert_eq!((run.env_steps, run.episodes, run.replay_size), (10, 10, 10));
+    let acks = send_all(&mut c, batches[5..].to_vec()).await.unwrap();
+    assert!(
+        acks.iter().all(|a| a.duplicate && a.accepted == 0),
+        "{acks:?}"
+    );
+    let run = get_run(&mut c, "d").await;
+    assert_eq!((run.env_steps, run.episodes), (10, 10));
+}
