@@ -142,6 +142,7 @@ impl Store {
                 .await?;
         }
         tx.commit().await?;
+        self.flush_to_disk().await?;
         if !doomed.is_empty() {
             self.reclaim().await?;
         }
@@ -154,6 +155,16 @@ impl Store {
             .filter(|m| doomed.contains(&m.id))
             .collect();
         Ok(SavedCheckpoint { meta, removed })
+    }
+
+    /// Makes every commit so far durable. The store runs with `synchronous = NORMAL`, where a
+    /// power loss can drop the last commits; a checkpoint's row must survive one, since the
+    /// transition log it replaces is deleted next. A checkpoint of SQLite's WAL syncs it first.
+    async fn flush_to_disk(&self) -> Result<()> {
+        sqlx::query("PRAGMA wal_checkpoint(PASSIVE)")
+            .execute(&self.pool)
+            .await?;
+        Ok(())
     }
 
     /// Returns freed pages to the file system (the database is opened with incremental

@@ -163,6 +163,8 @@ async fn acknowledged_data_survives_kill_9_exactly_once() {
         .expect("the client finished")
         .unwrap();
 
+    let dups = log.lock().unwrap().iter().filter(|a| a.duplicate).count();
+    eprintln!("{n} kills, {dups} resends acknowledged as duplicates");
     check_acks(&log.lock().unwrap());
     let (env_steps, _, episodes) = counters(&server.url).await.unwrap();
     assert_eq!(

@@ -110,30 +110,23 @@ async fn ingest_batch(
     let version = batch.model_version.filter(|_| trains);
     let seq = batch.seq;
     let r = run.clone();
-    let applied = tokio::task::spawn_blocking(move || {
-        let applied = apply(&r, &batch)?;
-        if let Some(lsn) = applied.lsn {
-            r.wal.sync_through(lsn)?;
-        }
-        Ok::<_, ServiceError>(applied)
-    })
-    .await
-    .map_err(|e| ServiceError::internal("ingest", e))??;
+    let applied = tokio::task::spawn_blocking(move || apply(&r, &batch))
+        .await
+        .map_err(|e| ServiceError::internal("ingest", e))??;
     if let (Some(v), false) = (version, applied.duplicate) {
         let lag = run.updates.load(Ordering::Acquire).saturating_sub(v);
         run.live().lag_window.record(lag);
     }
-    if !applied.finished.is_empty() {
-        let stored = reg
-            .store()
-            .record_episodes_at(run.id, &applied.finished, applied.env_steps)
-            .await;
-        if let Err(e) = stored {
-            // Applied and logged, so a resend would be acked as a duplicate: keep the
-            // episodes for the next checkpoint to record.
-            run.lock_ingest().unrecorded.extend(applied.finished);
-            return Err(e.into());
-        }
+    // The log flush and the episodes' SQLite commit are independent: both must finish
+    // before the ack, neither needs the other (a crash between them leaves the batch
+    // unacknowledged, and its resend is applied or skipped by seq, its episodes by key).
+    let (synced, stored) = tokio::join!(flush(run, applied.lsn), record(reg, run, &applied));
+    synced?;
+    if let Err(e) = stored {
+        // Applied and logged, so a resend would be acked as a duplicate: keep the episodes
+        // for the next checkpoint to record.
+        run.lock_ingest().unrecorded.extend(applied.finished);
+        return Err(e.into());
     }
     Ok(proto::TransitionAck {
         accepted: applied.accepted,
@@ -144,6 +137,32 @@ async fn ingest_batch(
         duplicate: applied.duplicate,
         seq,
     })
+}
+
+/// Waits until the log holds `lsn` on disk (nothing to wait for without a record).
+async fn flush(run: &Arc<LiveRun>, lsn: Option<u64>) -> ServiceResult<()> {
+    let Some(lsn) = lsn else {
+        return Ok(());
+    };
+    let r = run.clone();
+    tokio::task::spawn_blocking(move || r.wal.sync_through(lsn))
+        .await
+        .map_err(|e| ServiceError::internal("ingest", e))??;
+    Ok(())
+}
+
+/// Records a batch's finished episodes with the step counter they were counted at.
+async fn record(
+    reg: &Registry,
+    run: &LiveRun,
+    applied: &Applied,
+) -> Result<u64, crate::store::StoreError> {
+    if applied.finished.is_empty() {
+        return Ok(0);
+    }
+    reg.store()
+        .record_episodes_at(run.id, &applied.finished, applied.env_steps)
+        .await
 }
 
 /// Whether this worker's `seq` was applied already (a resend after a reconnect).
