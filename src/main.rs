@@ -199,7 +199,10 @@ async fn experiment(args: ExperimentArgs) -> Result<()> {
 
 async fn bench(args: BenchArgs) -> Result<()> {
     let json = if let Some(secs) = args.soak {
-        let r = uspc::bench::soak::run(uspc::bench::soak::SoakSettings::new(secs)).await?;
+        let mut settings = uspc::bench::soak::SoakSettings::new(secs);
+        settings.clients = args.soak_clients;
+        settings.scorers = args.soak_scorers;
+        let r = uspc::bench::soak::run(settings).await?;
         println!("{r}");
         serde_json::to_string_pretty(&r)?
     } else {

@@ -167,6 +167,12 @@ pub struct BenchArgs {
     /// resident memory after the first quarter.
     #[arg(long, value_name = "SECS")]
     pub soak: Option<f64>,
+    /// Streaming clients of the soak (spread over its 4 runs).
+    #[arg(long, default_value_t = 32)]
+    pub soak_clients: usize,
+    /// ScoreAction callers of the soak.
+    #[arg(long, default_value_t = 4)]
+    pub soak_scorers: usize,
     /// Also write the report as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,

@@ -136,6 +136,9 @@ impl Store {
             .busy_timeout(BUSY_TIMEOUT);
         let pool = SqlitePoolOptions::new()
             .max_connections(MAX_CONNECTIONS)
+            // Opened up front: each connection's page cache is part of the server's steady
+            // memory, not growth that appears under the first heavy load.
+            .min_connections(MAX_CONNECTIONS)
             .connect_with(options)
             .await?;
         convert_to_incremental_vacuum(&pool).await?;
