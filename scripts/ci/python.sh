@@ -87,7 +87,11 @@ run_tests() {
   local name="$1" venv="$CACHE/.venv-$1"
   echo "== $name: pytest clients/python/tests"
   # From the tests folder, so `uspc_client` is the installed package, not the source tree.
-  (cd "$PKG/tests" && "$venv/bin/python" -m pytest -p no:cacheprovider -q -rs .)
+  # The Ray tests start Ray runtimes from the test process: in their own process, apart from
+  # the threads, channels and servers the other tests leave behind (inside one process their
+  # raylet twice failed to start in the full suite, never alone).
+  (cd "$PKG/tests" && "$venv/bin/python" -m pytest -p no:cacheprovider -q -rs \
+      --ignore=test_ray.py . && "$venv/bin/python" -m pytest -p no:cacheprovider -q -rs test_ray.py)
 }
 
 STACKS="${USPC_PY_STACKS:-311 310}"

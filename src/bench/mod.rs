@@ -172,6 +172,39 @@ where
     Ok(us)
 }
 
+/// A box-action task with one cost (limit 25) for benchmarks.
+pub(crate) fn bench_env(name: &str, obs: usize, act: usize, episode_len: u32) -> proto::EnvSpec {
+    proto::EnvSpec {
+        name: name.into(),
+        obs_dim: obs as u32,
+        act_low: vec![-1.0; act],
+        act_high: vec![1.0; act],
+        num_costs: 1,
+        cost_limits: vec![25.0],
+        episode_len,
+    }
+}
+
+/// Creates a uspc-td3lag run (seed 0) for a benchmark.
+pub(crate) async fn create_uspc_run(
+    c: &mut Client,
+    name: String,
+    env: proto::EnvSpec,
+    config_toml: String,
+) -> Result<(), BenchError> {
+    c.create_run(proto::CreateRunRequest {
+        name,
+        algorithm: "uspc-td3lag".into(),
+        env: Some(env),
+        config_toml,
+        seed: Some(0),
+        get_if_exists: false,
+        preset: String::new(),
+    })
+    .await?;
+    Ok(())
+}
+
 /// Runs every measurement against a fresh in-process server.
 pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
     let dir = tempfile::tempdir()?;
@@ -188,25 +221,8 @@ pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
         s.ingest_total.min(1_000_000),
         s.ensemble
     );
-    let env = proto::EnvSpec {
-        name: "bench".into(),
-        obs_dim: s.obs_dim as u32,
-        act_low: vec![-1.0; s.act_dim],
-        act_high: vec![1.0; s.act_dim],
-        num_costs: 1,
-        cost_limits: vec![25.0],
-        episode_len: 1000,
-    };
-    c.create_run(proto::CreateRunRequest {
-        name: "bench".into(),
-        algorithm: "uspc-td3lag".into(),
-        env: Some(env),
-        config_toml: config,
-        seed: Some(0),
-        get_if_exists: false,
-        preset: String::new(),
-    })
-    .await?;
+    let env = bench_env("bench", s.obs_dim, s.act_dim, 1000);
+    create_uspc_run(&mut c, "bench".into(), env, config).await?;
 
     let obs = |n: usize| (0..n * s.obs_dim).map(pseudo).collect::<Vec<f32>>();
     let act_req = |n: usize| proto::ActRequest {

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 use tokio_stream::wrappers::ReceiverStream;
 
-use super::{pseudo, BenchError};
+use super::{bench_env, create_uspc_run, pseudo, BenchError};
 use crate::proto;
 use crate::server::ServeOptions;
 use crate::service::learner_thread::CheckpointPolicy;
@@ -102,26 +102,8 @@ async fn create(c: &mut Client, name: String, buffer: usize) -> Result<(), Bench
          buffer_capacity = {buffer}\nbatch_size = 64\n[td3]\nhidden = [32, 32]\n\
          [uspc]\nssn_hidden = [32, 32]\nensemble_size = 3\nk_loc = 4\nk_glob = 4\n"
     );
-    let env = proto::EnvSpec {
-        name: "soak".into(),
-        obs_dim: OBS as u32,
-        act_low: vec![-1.0; ACT],
-        act_high: vec![1.0; ACT],
-        num_costs: 1,
-        cost_limits: vec![25.0],
-        episode_len: 100,
-    };
-    c.create_run(proto::CreateRunRequest {
-        name,
-        algorithm: "uspc-td3lag".into(),
-        env: Some(env),
-        config_toml: config,
-        seed: Some(0),
-        get_if_exists: false,
-        preset: String::new(),
-    })
-    .await?;
-    Ok(())
+    let env = bench_env("soak", OBS, ACT, 100);
+    create_uspc_run(c, name, env, config).await
 }
 
 /// Batch `seq` of a client: 64 transitions, episodes of 100 steps.

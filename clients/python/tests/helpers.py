@@ -50,3 +50,24 @@ def progress_lines(out: str) -> list[tuple[int, int, int, int, int]]:
     """(steps, acknowledged server env_steps, lag, max lag, limit) of each of the worker's
     progress lines that has an ack."""
     return [tuple(int(g) for g in m.groups()) for m in _PROGRESS.finditer(out)]
+
+
+def wait_serving(proc: subprocess.Popen, client, timeout: float, log, what: str = "uspc serve") -> None:
+    """Polls ListRuns through `client` until the server answers; raises with the server's
+    `log()` if it exits or `timeout` passes first. Closes the client."""
+    import grpc
+
+    deadline = time.monotonic() + timeout
+    try:
+        while True:
+            if proc.poll() is not None:
+                raise AssertionError(f"uspc serve exited with {proc.returncode}\n{log()}")
+            try:
+                client.list_runs()
+                return
+            except grpc.RpcError as err:
+                if time.monotonic() > deadline:
+                    raise AssertionError(f"{what} not ready in {timeout} s ({err.code()})\n{log()}")
+                time.sleep(0.2)
+    finally:
+        client.close()

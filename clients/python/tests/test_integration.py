@@ -17,7 +17,7 @@ import grpc
 import numpy as np
 import pytest
 
-from helpers import finish, free_port, progress_lines, start_worker, wait_for
+from helpers import finish, free_port, progress_lines, start_worker, wait_for, wait_serving
 from uspc_client import StreamError, UspcClient, WorkerIdReused, env_spec_from_spaces, pb
 
 USPC_BIN = os.environ.get("USPC_BIN")
@@ -67,21 +67,8 @@ class Server:
             cmd += ["--token", self.token]
         self._log = open(self.log_path, "ab")
         self.proc = subprocess.Popen(cmd, stdout=self._log, stderr=subprocess.STDOUT)
-        deadline = time.monotonic() + ready_timeout
         client = UspcClient(self.address, token=self.token, timeout=2.0)
-        try:
-            while True:
-                if self.proc.poll() is not None:
-                    raise AssertionError(f"uspc serve exited with {self.proc.returncode}\n{self.log()}")
-                try:
-                    client.list_runs()
-                    return
-                except grpc.RpcError as err:
-                    if time.monotonic() > deadline:
-                        raise AssertionError(f"uspc serve not ready in {ready_timeout} s ({err.code()})\n{self.log()}")
-                    time.sleep(0.2)
-        finally:
-            client.close()
+        wait_serving(self.proc, client, ready_timeout, self.log)
 
     def log(self, tail: int = 8000) -> str:
         try:

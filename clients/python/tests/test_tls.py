@@ -16,7 +16,7 @@ from pathlib import Path
 import grpc
 import pytest
 
-from helpers import finish, free_port, start_worker
+from helpers import finish, free_port, start_worker, wait_serving
 from uspc_client import UspcClient, UspcError
 
 USPC_BIN = os.environ.get("USPC_BIN")
@@ -48,20 +48,7 @@ class TlsServer:
 
     def wait_ready(self, timeout: float = 60.0) -> None:
         client = UspcClient(self.https, token=TOKEN, tls_ca=CA, timeout=2.0)
-        deadline = time.monotonic() + timeout
-        try:
-            while True:
-                if self.proc.poll() is not None:
-                    raise AssertionError(f"uspc serve exited with {self.proc.returncode}\n{self.log()}")
-                try:
-                    client.list_runs()
-                    return
-                except grpc.RpcError as err:
-                    if time.monotonic() > deadline:
-                        raise AssertionError(f"TLS server not ready ({err.code()})\n{self.log()}")
-                    time.sleep(0.2)
-        finally:
-            client.close()
+        wait_serving(self.proc, client, timeout, self.log, what="TLS server")
 
     @property
     def https(self) -> str:
