@@ -108,6 +108,12 @@ pub struct Latency {
     pub calls: usize,
 }
 
+impl std::fmt::Display for Latency {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "p50 {:.0} us, p99 {:.0} us", self.p50_us, self.p99_us)
+    }
+}
+
 /// Results.
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchReport {
@@ -356,8 +362,8 @@ impl std::fmt::Display for BenchReport {
         )?;
         writeln!(
             f,
-            "Act, 1 observation:           p50 {:.0} us, p99 {:.0} us ({} calls)",
-            r.act_single.p50_us, r.act_single.p99_us, r.act_single.calls
+            "Act, 1 observation:           {} ({} calls)",
+            r.act_single, r.act_single.calls
         )?;
         writeln!(
             f,
@@ -366,8 +372,8 @@ impl std::fmt::Display for BenchReport {
         )?;
         writeln!(
             f,
-            "ScoreAction, 1 action:        p50 {:.0} us, p99 {:.0} us ({} calls)",
-            r.score_single.p50_us, r.score_single.p99_us, r.score_single.calls
+            "ScoreAction, 1 action:        {} ({} calls)",
+            r.score_single, r.score_single.calls
         )?;
         writeln!(
             f,
@@ -377,13 +383,13 @@ impl std::fmt::Display for BenchReport {
         let fb = &r.filter;
         writeln!(
             f,
-            "FilterAction, 1 obs, certified: p50 {:.0} us, p99 {:.0} us ({} calls)",
-            fb.single_certified.p50_us, fb.single_certified.p99_us, fb.single_certified.calls
+            "FilterAction, 1 obs, certified: {} ({} calls)",
+            fb.single_certified, fb.single_certified.calls
         )?;
         writeln!(
             f,
-            "FilterAction, 1 obs, search:    p50 {:.0} us, p99 {:.0} us ({} calls)",
-            fb.single_search.p50_us, fb.single_search.p99_us, fb.single_search.calls
+            "FilterAction, 1 obs, search:    {} ({} calls)",
+            fb.single_search, fb.single_search.calls
         )?;
         writeln!(
             f,
@@ -398,8 +404,8 @@ impl std::fmt::Display for BenchReport {
         let a = &r.ingest_ack_1k;
         write!(
             f,
-            "StreamTransitions, 1000/batch, one in flight: ack p50 {:.0} us, p99 {:.0} us ({} batches)",
-            a.p50_us, a.p99_us, a.calls
+            "StreamTransitions, 1000/batch, one in flight: ack {} ({} batches)",
+            a, a.calls
         )
     }
 }

@@ -152,6 +152,13 @@ pub struct IngestState {
     pub unrecorded: Vec<NewEpisode>,
 }
 
+impl IngestState {
+    /// Whether `worker`'s batch `seq` was applied already (a resend).
+    pub fn applied_already(&self, worker: &str, seq: u64) -> bool {
+        self.workers.get(worker).is_some_and(|&last| seq <= last)
+    }
+}
+
 /// The learner's latest numbers, for progress messages.
 #[derive(Debug, Clone, Default)]
 pub struct LiveStats {

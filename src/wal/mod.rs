@@ -321,18 +321,6 @@ impl Wal {
         }
         Ok(freed)
     }
-
-    /// Bytes the log's segments take on disk.
-    pub fn disk_bytes(&self) -> u64 {
-        segments(&self.dir)
-            .map(|s| {
-                s.iter()
-                    .filter_map(|(_, p)| std::fs::metadata(p).ok())
-                    .map(|m| m.len())
-                    .sum()
-            })
-            .unwrap_or(0)
-    }
 }
 
 #[cfg(test)]

@@ -252,14 +252,14 @@ pub fn apply_to(
     b: &TransitionBatch,
     n: usize,
 ) -> ServiceResult<Applied> {
-    let worker: Arc<str> = Arc::from(b.worker_id.as_str());
-    if data.workers.get(&worker).is_some_and(|&last| b.seq <= last) {
+    if data.applied_already(&b.worker_id, b.seq) {
         return Ok(Applied {
             duplicate: true,
             env_steps: data.env_steps,
             ..Applied::default()
         });
     }
+    let worker: Arc<str> = Arc::from(b.worker_id.as_str());
     let rows = Rows { b, worker, spec };
     let streams = NewStreams::assign(data, &rows, n);
     make_room(data, streams.streams.len(), spec.episode_len)?;

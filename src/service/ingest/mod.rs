@@ -170,10 +170,7 @@ fn is_resend(run: &LiveRun, b: &proto::TransitionBatch) -> bool {
     if b.seq == 0 {
         return false; // refused by validation
     }
-    let d = run.lock_ingest();
-    d.workers
-        .get(b.worker_id.as_str())
-        .is_some_and(|&last| b.seq <= last)
+    run.lock_ingest().applied_already(&b.worker_id, b.seq)
 }
 
 /// Acknowledges a (valid) resend without applying it, once everything logged so far is on
