@@ -163,7 +163,8 @@ impl TrainJob {
             seed: self.config.seed,
             num_envs: self.envs_per_worker.max(1),
             steps: None,
-            worker_id: format!("train-worker-{i}"),
+            // A resumed job's workers start their batch numbering again, so under new ids.
+            worker_id: worker::fresh_worker_id(&format!("train-worker-{i}")),
             worker_index: i as u64,
             evaluate: i == 0,
             token: None,

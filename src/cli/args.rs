@@ -313,7 +313,8 @@ pub struct WorkerArgs {
     /// Stop after this many training steps from this worker.
     #[arg(long)]
     pub steps: Option<u64>,
-    /// Worker id (default: uspc-worker-PID-TIME).
+    /// Worker id, new for each process: a restarted worker under an old id is refused (default:
+    /// uspc-worker-PID-RANDOM).
     #[arg(long)]
     pub worker_id: Option<String>,
     /// Do not run evaluation rounds.
@@ -368,13 +369,10 @@ impl ServeArgs {
 impl WorkerArgs {
     /// The worker's settings, with the run's config overrides as TOML text.
     pub fn options(&self, config_toml: String) -> WorkerOptions {
-        let worker_id = self.worker_id.clone().unwrap_or_else(|| {
-            let ms = std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map(|d| d.as_millis())
-                .unwrap_or(0);
-            format!("uspc-worker-{}-{ms}", std::process::id())
-        });
+        let worker_id = self
+            .worker_id
+            .clone()
+            .unwrap_or_else(|| crate::worker::fresh_worker_id("uspc-worker"));
         WorkerOptions {
             server: self.server.clone(),
             run: self.run.clone(),

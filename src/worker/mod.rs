@@ -91,6 +91,17 @@ pub struct WorkerOptions {
     pub shield: ShieldOptions,
 }
 
+/// A worker id no earlier process used: `PREFIX-PID-RANDOM`. A worker id names one sequence of
+/// batches (the server keeps its last `seq`), so a new process, which starts at `seq` 1, needs a
+/// new id; a restarted one would otherwise be refused as a reused id.
+pub fn fresh_worker_id(prefix: &str) -> String {
+    format!(
+        "{prefix}-{}-{:016x}",
+        std::process::id(),
+        rand::random::<u64>()
+    )
+}
+
 /// What a worker did.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct WorkerReport {

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import secrets
 import signal
 import socket
 import sys
@@ -92,7 +93,9 @@ class Worker:
     def __init__(self, args: argparse.Namespace):
         self.args = args
         self.stop = threading.Event()
-        self.worker_id = args.worker_id or f"{socket.gethostname()}-{os.getpid()}"
+        # A new process starts its batch numbering at 1, so it needs an id no earlier process
+        # used; a pid alone repeats (containers restart as pid 1).
+        self.worker_id = args.worker_id or f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(8)}"
         self.steps = 0  # training transitions logged by this worker (what --steps counts)
         self.eval_steps = 0
         self.episodes = 0
@@ -630,7 +633,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episode-len", type=int, default=None, help="episode length (default: the env's time limit)")
     p.add_argument("--eval-every", type=int, default=10_000, help="training steps between evaluations (0: never)")
     p.add_argument("--eval-episodes", type=int, default=1, help="deterministic episodes per evaluation")
-    p.add_argument("--worker-id", default=None, help="default hostname-pid")
+    p.add_argument("--worker-id", default=None, help="new for each process (default hostname-pid-random)")
     p.add_argument("--batch-size", type=int, default=256, help="transitions per streamed batch")
     p.add_argument("--flush-interval", type=float, default=1.0, help="seconds before a partial batch is sent")
     p.add_argument("--max-unacked", type=int, default=None,
