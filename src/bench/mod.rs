@@ -10,13 +10,15 @@
 //! - `StreamTransitions`: transitions/s ingested (validated, logged, stored, episodes
 //!   accounted) by a run whose learner is held in warm-up, so ingest is measured alone, and
 //!   the ack latency of 1000-transition batches (`ingest.rs`).
-//! - `--soak`: resident memory over minutes of mixed load (`soak.rs`).
+//! - `--soak`: resident memory over minutes of mixed load (`soak.rs`), broken down by who holds
+//!   it (`memory.rs`).
 
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
 mod ingest;
+pub mod memory;
 pub mod soak;
 
 use crate::proto;

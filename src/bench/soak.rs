@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 use tokio_stream::wrappers::ReceiverStream;
 
+use super::memory::MemorySample;
 use super::{bench_env, create_uspc_run, pseudo, BenchError};
 use crate::proto;
 use crate::server::ServeOptions;
@@ -49,10 +50,12 @@ impl SoakSettings {
 pub struct SoakReport {
     /// What was run.
     pub settings: SoakSettings,
-    /// (seconds since start, RSS MiB), one per second.
-    pub samples: Vec<(f64, f64)>,
+    /// Memory, one reading per second.
+    pub samples: Vec<MemorySample>,
     /// RSS slope after the warm-up (first quarter), MiB per minute.
     pub slope_mib_per_min: f64,
+    /// The same slope of each part of the memory, MiB per minute (threads: per minute).
+    pub slopes: MemorySample,
     /// Transitions acknowledged in all.
     pub transitions: u64,
     /// ScoreAction calls answered.
@@ -65,16 +68,6 @@ const ROWS: usize = 64;
 
 fn run_name(i: usize) -> String {
     format!("soak-{i}")
-}
-
-/// Resident set size of this process, MiB (Linux; 0 elsewhere).
-fn rss_mib() -> f64 {
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmRSS:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<f64>().ok())
-        .map_or(0.0, |kb| kb / 1024.0)
 }
 
 /// Least-squares slope of y over x.
@@ -230,20 +223,17 @@ pub async fn run(s: SoakSettings) -> Result<SoakReport, BenchError> {
     let (start, mut samples) = (Instant::now(), Vec::new());
     while start.elapsed().as_secs_f64() < s.seconds {
         tokio::time::sleep(Duration::from_secs(1)).await;
-        samples.push((start.elapsed().as_secs_f64(), rss_mib()));
+        samples.push(MemorySample::now(start.elapsed().as_secs_f64()));
     }
     stop.store(true, Ordering::Relaxed);
     for t in tasks {
         t.await.map_err(std::io::Error::other)??;
     }
     server.shutdown().await?;
-    let after_warmup: Vec<_> = samples
-        .iter()
-        .copied()
-        .filter(|p| p.0 >= s.seconds / 4.0)
-        .collect();
+    let slopes = slopes_after(&samples, s.seconds / 4.0);
     Ok(SoakReport {
-        slope_mib_per_min: slope(&after_warmup) * 60.0,
+        slope_mib_per_min: slopes.rss,
+        slopes,
         settings: s,
         samples,
         transitions: acked.load(Ordering::Relaxed),
@@ -251,11 +241,33 @@ pub async fn run(s: SoakSettings) -> Result<SoakReport, BenchError> {
     })
 }
 
+/// Per-minute slope of each field over the samples from `warmup` seconds on.
+fn slopes_after(samples: &[MemorySample], warmup: f64) -> MemorySample {
+    let late: Vec<_> = samples.iter().filter(|m| m.t >= warmup).collect();
+    let per_min = |f: fn(&MemorySample) -> f64| {
+        let points: Vec<_> = late.iter().map(|m| (m.t, f(m))).collect();
+        slope(&points) * 60.0
+    };
+    MemorySample {
+        t: warmup,
+        rss: per_min(|m| m.rss),
+        threads: per_min(|m| m.threads as f64).round().max(0.0) as u64,
+        rss_anon: per_min(|m| m.rss_anon),
+        rss_file: per_min(|m| m.rss_file),
+        rss_shmem: per_min(|m| m.rss_shmem),
+        libc_heap: per_min(|m| m.libc_heap),
+        libc_free: per_min(|m| m.libc_free),
+        sqlite: per_min(|m| m.sqlite),
+    }
+}
+
 impl std::fmt::Display for SoakReport {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let s = &self.settings;
-        let first = self.samples.first().map_or(0.0, |p| p.1);
-        let last = self.samples.last().map_or(0.0, |p| p.1);
+        let (first, last) = (
+            self.samples.first().copied().unwrap_or_default(),
+            self.samples.last().copied().unwrap_or_default(),
+        );
         writeln!(
             f,
             "soak {:.0} s: {} runs, {} streaming clients, {} ScoreAction callers",
@@ -266,11 +278,24 @@ impl std::fmt::Display for SoakReport {
             "{} transitions acknowledged, {} ScoreAction calls",
             self.transitions, self.score_calls
         )?;
-        write!(
+        writeln!(
             f,
-            "RSS {first:.1} -> {last:.1} MiB; slope after the first quarter {:.2} MiB/min",
-            self.slope_mib_per_min
-        )
+            "MiB, start -> end (slope after the first quarter, per minute):"
+        )?;
+        let d = &self.slopes;
+        let rows = [
+            ("RSS", first.rss, last.rss, d.rss),
+            ("  anonymous", first.rss_anon, last.rss_anon, d.rss_anon),
+            ("  file pages", first.rss_file, last.rss_file, d.rss_file),
+            ("  shared", first.rss_shmem, last.rss_shmem, d.rss_shmem),
+            ("glibc heap", first.libc_heap, last.libc_heap, d.libc_heap),
+            ("  of it free", first.libc_free, last.libc_free, d.libc_free),
+            ("  SQLite live", first.sqlite, last.sqlite, d.sqlite),
+        ];
+        for (name, a, b, per_min) in rows {
+            writeln!(f, "  {name:<20} {a:8.1} -> {b:8.1}  ({per_min:+.2}/min)")?;
+        }
+        write!(f, "  threads {} -> {}", first.threads, last.threads)
     }
 }
 
