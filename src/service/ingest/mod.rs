@@ -10,7 +10,7 @@ mod tests;
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use tokio::sync::{mpsc, watch};
 use tonic::{Status, Streaming};
@@ -110,9 +110,11 @@ async fn ingest_batch(
     let version = batch.model_version.filter(|_| trains);
     let seq = batch.seq;
     let r = run.clone();
+    let started = Instant::now();
     let applied = tokio::task::spawn_blocking(move || apply(&r, &batch))
         .await
         .map_err(|e| ServiceError::internal("ingest", e))??;
+    let applied_in = started.elapsed();
     if let (Some(v), false) = (version, applied.duplicate) {
         let lag = run.updates.load(Ordering::Acquire).saturating_sub(v);
         run.live().lag_window.record(lag);
@@ -120,7 +122,22 @@ async fn ingest_batch(
     // The log flush and the episodes' SQLite commit are independent: both must finish
     // before the ack, neither needs the other (a crash between them leaves the batch
     // unacknowledged, and its resend is applied or skipped by seq, its episodes by key).
-    let (synced, stored) = tokio::join!(flush(run, applied.lsn), record(reg, run, &applied));
+    let ((synced, flushed_in), (stored, stored_in)) = tokio::join!(
+        timed(started, flush(run, applied.lsn)),
+        timed(started, record(reg, run, &applied))
+    );
+    if started.elapsed() >= SLOW_ACK {
+        // Where a slow ack's time went (each stage's end, from the batch's start).
+        tracing::debug!(
+            run = run.id,
+            seq,
+            rows = applied.accepted,
+            ?applied_in,
+            ?flushed_in,
+            ?stored_in,
+            "slow ack"
+        );
+    }
     synced?;
     if let Err(e) = stored {
         // Applied and logged, so a resend would be acked as a duplicate: keep the episodes
@@ -137,6 +154,15 @@ async fn ingest_batch(
         duplicate: applied.duplicate,
         seq,
     })
+}
+
+/// An ack slower than this is logged (at debug) with the time of each stage.
+const SLOW_ACK: Duration = Duration::from_millis(8);
+
+/// `f`'s output and when it came, measured from `since`.
+async fn timed<T>(since: Instant, f: impl std::future::Future<Output = T>) -> (T, Duration) {
+    let out = f.await;
+    (out, since.elapsed())
 }
 
 /// Waits until the log holds `lsn` on disk (nothing to wait for without a record).
