@@ -4,10 +4,13 @@
 //! - mimalloc is the global allocator (declared here, so every binary linking the core gets
 //!   it): candle allocates a fresh buffer for every op's output, and glibc malloc returns large
 //!   blocks to the OS and page-faults them back on the next op (measured 2-2.7x slower steps).
-//! - mimalloc's purging is turned off for the same reason: with it on, freed large pages are
-//!   decommitted after 10 ms and re-zeroed by the kernel on reuse, which profiled at a third
-//!   of a TD3-Lag step. Setting `MIMALLOC_PURGE_DELAY` in the environment leaves mimalloc's
-//!   own purging settings in force instead.
+//! - mimalloc returns freed pages to the OS only after they sat unused for a second, not the
+//!   default 10 ms: with 10 ms, the learner's freed large buffers were decommitted between
+//!   steps and re-zeroed by the kernel on reuse, which profiled at a third of a TD3-Lag step.
+//!   Never purging (as before) was as fast but let a server's RSS grow under load by every
+//!   thread's freed pages (`uspc bench --soak`: 8.3 MiB/min, against 1.1 with the second's
+//!   delay); update steps measured the same with both. Setting `MIMALLOC_PURGE_DELAY` in the
+//!   environment leaves mimalloc's own reading of it in force.
 //! - candle asks for its thread count on every matmul; without `RAYON_NUM_THREADS` set that
 //!   re-reads /proc/cpuinfo each time, so it is set once here.
 
@@ -16,23 +19,20 @@ use std::sync::Once;
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-// mimalloc's option ids (mimalloc.h, v2 and v3 agree on these).
-const MI_OPTION_PURGE_DECOMMITS: i32 = 5;
+// mimalloc's option id (mimalloc.h, v2 and v3 agree on it).
 const MI_OPTION_PURGE_DELAY: i32 = 15;
+
+/// Milliseconds a freed page stays committed before mimalloc may return it.
+const PURGE_DELAY_MS: std::ffi::c_long = 1000;
 
 static INIT: Once = Once::new();
 
 /// Applies the settings above; later calls do nothing.
 pub fn init() {
     INIT.call_once(|| {
-        // An operator who sets mimalloc's own variable (e.g. a memory-bound server that
-        // prefers returning freed pages to learner speed) gets mimalloc's reading of it.
         if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
-            // SAFETY: mi_option_set only stores an integer option; valid ids, any time.
-            unsafe {
-                libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1);
-                libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DECOMMITS, 0);
-            }
+            // SAFETY: mi_option_set only stores an integer option; a valid id, any time.
+            unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, PURGE_DELAY_MS) };
         }
         if std::env::var_os("RAYON_NUM_THREADS").is_none() {
             let n = std::thread::available_parallelism()

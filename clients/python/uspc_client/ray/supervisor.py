@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import secrets
 import socket
 import time
 from dataclasses import dataclass, field
@@ -108,7 +109,8 @@ class RayWorkers:
         self.max_restarts = int(max_restarts)
         self.poll_interval = poll_interval
         self.restart_timeout = restart_timeout
-        self.base_id = args.worker_id or f"{socket.gethostname()}-{os.getpid()}"
+        # New per supervisor process, like a worker's own default (a pid alone repeats).
+        self.base_id = args.worker_id or f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(4)}"
         self.config_text = read_config(args.config)
         self.slots = [ActorSlot(i, share(args.steps, workers, i)) for i in range(workers)]
         self.run_known = False  # some life has stepped: the run exists
