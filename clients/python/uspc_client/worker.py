@@ -89,13 +89,18 @@ class _EnvState:
         self.length = 0
 
 
+def fresh_worker_id() -> str:
+    """`HOST-PID-RANDOM`, an id no earlier process used: a new process starts its batch
+    numbering at 1, so an old id would be refused as reused; a pid alone repeats (containers
+    restart as pid 1)."""
+    return f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(8)}"
+
+
 class Worker:
     def __init__(self, args: argparse.Namespace):
         self.args = args
         self.stop = threading.Event()
-        # A new process starts its batch numbering at 1, so it needs an id no earlier process
-        # used; a pid alone repeats (containers restart as pid 1).
-        self.worker_id = args.worker_id or f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(8)}"
+        self.worker_id = args.worker_id or fresh_worker_id()
         self.steps = 0  # training transitions logged by this worker (what --steps counts)
         self.eval_steps = 0
         self.episodes = 0

@@ -8,13 +8,11 @@ from __future__ import annotations
 
 import argparse
 import logging
-import os
-import secrets
-import socket
 import time
 from dataclasses import dataclass, field
 from typing import Any
 
+from ..worker import fresh_worker_id
 from .actor import WorkerActor
 from .plan import life_args, life_worker_id, read_config, share
 
@@ -109,8 +107,7 @@ class RayWorkers:
         self.max_restarts = int(max_restarts)
         self.poll_interval = poll_interval
         self.restart_timeout = restart_timeout
-        # New per supervisor process, like a worker's own default (a pid alone repeats).
-        self.base_id = args.worker_id or f"{socket.gethostname()}-{os.getpid()}-{secrets.token_hex(4)}"
+        self.base_id = args.worker_id or fresh_worker_id()
         self.config_text = read_config(args.config)
         self.slots = [ActorSlot(i, share(args.steps, workers, i)) for i in range(workers)]
         self.run_known = False  # some life has stepped: the run exists
