@@ -82,6 +82,7 @@ pub fn minimize<F: Objective + ?Sized>(
     let mut iterations = 0;
     let mut converged = false;
     let mut pg = projected_grad_norm(&x, &ev.grad, lo, hi);
+    let mut prev_grad: Option<Vec<f64>> = None;
     loop {
         if pg <= stop.tol * (1.0 + ev.value.abs()) {
             converged = true;
@@ -97,10 +98,19 @@ pub fn minimize<F: Objective + ?Sized>(
                 let d = scaled_gradient_direction(&x, &ev, lo, hi);
                 line_search(f, &x, &ev, pg, &d, lo, hi)
             });
+        let ridge = prev_grad
+            .as_deref()
+            .and_then(|gp| ridge_direction(&x, &ev, gp, lo, hi))
+            .and_then(|d| line_search(f, &x, &ev, pg, &d, lo, hi));
+        let step = match (step, ridge) {
+            (Some(a), Some(b)) => Some(if b.1.value < a.1.value { b } else { a }),
+            (a, b) => a.or(b),
+        };
         let Some((xn, evn)) = step else {
             // No descent left at f64 resolution: report the point as not converged.
             break;
         };
+        prev_grad = Some(std::mem::take(&mut ev.grad));
         x = xn;
         ev = evn;
         iterations += 1;
@@ -230,6 +240,43 @@ fn scaled_gradient_direction(x: &[f64], ev: &Eval, lo: &[f64], hi: &[f64]) -> Ve
             }
         })
         .collect()
+}
+
+/// Direction along a kink, tried when the last step flipped the gradient (`g . g_prev < 0`).
+///
+/// Where the curvature sits in a band far thinner than any step (a tiny temperature makes the
+/// objective piecewise linear to f64), Newton and scaled-gradient steps zigzag across the kink
+/// and crawl along it. The least-norm convex combination of the two gradients is the descent
+/// direction along the ridge (a two-element bundle, as in bundle methods for nonsmooth
+/// problems); it is scaled like [`scaled_gradient_direction`].
+fn ridge_direction(x: &[f64], ev: &Eval, gp: &[f64], lo: &[f64], hi: &[f64]) -> Option<Vec<f64>> {
+    let active = active_set(x, &ev.grad, lo, hi);
+    let free = |j: &usize| !active[*j];
+    let n = x.len();
+    let dot = |a: &[f64], b: &[f64]| (0..n).filter(free).map(|j| a[j] * b[j]).sum::<f64>();
+    let g = &ev.grad;
+    if dot(g, gp) >= 0.0 {
+        return None;
+    }
+    // min_t |t g + (1 - t) gp|^2 over [0, 1].
+    let diff: Vec<f64> = g.iter().zip(gp).map(|(a, b)| a - b).collect();
+    let dd = dot(&diff, &diff);
+    let t = if dd > 0.0 {
+        (-dot(gp, &diff) / dd).clamp(0.0, 1.0)
+    } else {
+        return None;
+    };
+    let mut d = scaled_gradient_direction(x, ev, lo, hi);
+    let scale = (0..n)
+        .map(|j| ev.hess[j][j].abs())
+        .fold(0.0_f64, f64::max)
+        .max(1.0);
+    for j in (0..n).filter(free) {
+        let gb = t * g[j] + (1.0 - t) * gp[j];
+        d[j] = -gb / ev.hess[j][j].max(1e-12 * scale);
+    }
+    let slope: f64 = d.iter().zip(g).map(|(a, b)| a * b).sum();
+    (slope < 0.0 && d.iter().all(|v| v.is_finite())).then_some(d)
 }
 
 /// Solves `a y = b` for symmetric `a` by Cholesky; `None` if `a` is not clearly positive

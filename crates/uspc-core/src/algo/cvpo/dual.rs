@@ -1096,14 +1096,78 @@ mod tests {
             })
     }
 
+    /// Weak duality: if some target meets every constraint, g >= its E[q] >= mean_b min_k q,
+    /// so a dual value below this proves the problem infeasible.
+    fn feasible_floor(d: &Data) -> f64 {
+        let per_state =
+            d.q.chunks(d.samples)
+                .map(|qs| qs.iter().copied().fold(f32::INFINITY, f32::min) as f64);
+        per_state.sum::<f64>() / d.states as f64
+    }
+
+    /// Problems CI's random cases found (2026-12-17): two constraints each satisfiable alone
+    /// but not together, and a KL bound too loose to bind, so eta sits at its floor and the
+    /// dual is piecewise linear to f64. Newton zigzagged across the kink and used every
+    /// iteration; the ridge step goes along it, and the first now converges. The second
+    /// still crawls at the box (2 such cases in 200k random problems) but proves itself
+    /// infeasible.
+    #[test]
+    fn jointly_infeasible_constraints_at_the_eta_floor_converge_towards_the_box() {
+        let cases = [
+            (
+                "two states, two samples",
+                true,
+                Data {
+                    q: vec![0.05218824, 0.087769896, -0.0705874, 0.09358852],
+                    c: vec![
+                        vec![1.1560597, 0.44848657, 0.91425586, 0.77403474],
+                        vec![1.0691049, 1.9488759, 1.7559018, 1.633493],
+                    ],
+                    states: 2,
+                    samples: 2,
+                    eps: 0.9708695303830512,
+                    h: vec![0.6273307536418189, 1.5672148250138282],
+                },
+            ),
+            (
+                "larger q spread",
+                false,
+                Data {
+                    q: vec![3.205756, -0.60533553, -3.3396904, -4.739571],
+                    c: vec![
+                        vec![0.69405985, 0.37724853, 0.54988813, 1.1818912],
+                        vec![0.79952574, 1.8165269, 1.7079334, 1.5915055],
+                    ],
+                    states: 2,
+                    samples: 2,
+                    eps: 0.5550002910196329,
+                    h: vec![0.7496825084477146, 1.2197323496934556],
+                },
+            ),
+        ];
+        let s = DualSettings::default();
+        for (name, converges, d) in cases {
+            let sol = solve(&d.problem(), None, &s).unwrap();
+            assert_eq!(sol.converged, converges, "{name}: {sol:?}");
+            assert!(sol.value < feasible_floor(&d), "{name}: {sol:?}");
+            assert!(
+                sol.lambdas.iter().any(|&l| l > 0.1 * s.lambda_max),
+                "{name}: {sol:?}"
+            );
+        }
+    }
+
     proptest! {
         #[test]
         fn solve_beats_random_feasible_points(d in small_problem(), seed in any::<u64>()) {
             let p = d.problem();
             let s = DualSettings::default();
             let sol = solve(&p, None, &s).unwrap();
-            prop_assert!(sol.converged, "{:?}", sol);
-            prop_assert!(sol.iterations < s.max_iters);
+            // A jointly infeasible problem has no minimum: lambda heads for the box, where
+            // the crawl may use every iteration. The value then proves the infeasibility.
+            if !(sol.converged && sol.iterations < s.max_iters) {
+                prop_assert!(sol.value < feasible_floor(&d), "{:?}", sol);
+            }
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
             let slack = 1e-9 * (1.0 + sol.value.abs());
             for _ in 0..200 {
