@@ -141,6 +141,8 @@ pub struct SsnTargets {
     pub y: Vec<f32>,
     /// Anchors that S_target deemed safe, over the batch.
     pub safe_anchors: usize,
+    /// Anchors over the batch (queries included): B x (1 + K_loc + K_glob).
+    pub anchors: usize,
     /// Queries with no safe anchor (fallback target).
     pub fallbacks: usize,
     /// Rows the ensemble was evaluated on.
@@ -151,6 +153,14 @@ pub struct SsnTargets {
     pub mean_std: f32,
     /// Mean over queries of UCB at the query.
     pub mean_ucb: f32,
+}
+
+impl SsnTargets {
+    /// Share of the anchors S_target deemed safe: the share whose UCB the step had to
+    /// evaluate (besides the queries).
+    pub fn safe_share(&self) -> f64 {
+        self.safe_anchors as f64 / self.anchors.max(1) as f64
+    }
 }
 
 /// Algorithm 1, lines 9-14, for `b` queries with `a` anchors each.
@@ -189,6 +199,7 @@ pub fn targets(
     let mut res = SsnTargets {
         y: vec![0.0; b],
         safe_anchors,
+        anchors: b * a,
         evaluated_rows: n,
         ..Default::default()
     };

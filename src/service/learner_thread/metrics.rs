@@ -56,6 +56,15 @@ impl LearnerThread {
                 .collect::<Vec<_>>()
                 .into();
             values["mean_s"] = s.heads.iter().map(|h| h.mean_s).collect::<Vec<_>>().into();
+            // USPC heads only: how much of Algorithm 1's anchor work S_target let through.
+            let shares: Vec<f64> = s
+                .heads
+                .iter()
+                .filter_map(|h| h.targets.as_ref().map(|t| t.safe_share()))
+                .collect();
+            if !shares.is_empty() {
+                values["safe_anchor_share"] = shares.into();
+            }
         }
         if let Some(mean) = lag.mean() {
             values["policy_lag_mean"] = mean.into();

@@ -259,6 +259,7 @@ fn no_safe_anchor_falls_back_to_ucb_of_the_query() {
     let t = run(&c, &members, &p);
     assert_eq!(t.fallbacks, c.b);
     assert_eq!(t.safe_anchors, 0);
+    assert_eq!((t.anchors, t.safe_share()), (c.b * c.a, 0.0));
     assert_eq!(t.evaluated_rows, c.b, "only the queries need the ensemble");
     for i in 0..c.b {
         let (_, _, ucb) = members.stats(c.states[i], anchor(&c, i, 0), p.beta, p.eps);
@@ -283,6 +284,12 @@ fn only_safe_anchors_are_evaluated() {
         .count();
     assert_eq!(t.evaluated_rows, c.b + safe_non_query);
     assert!(t.evaluated_rows < c.b * c.a);
+    let safe_all = (0..c.b)
+        .flat_map(|i| (0..c.a).map(move |j| (i, j)))
+        .filter(|&(i, j)| safe(&c, i, j, 0.5))
+        .count();
+    assert_eq!(t.safe_anchors, safe_all);
+    assert_eq!(t.safe_share(), safe_all as f64 / (c.b * c.a) as f64);
 }
 
 #[test]
