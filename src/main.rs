@@ -198,7 +198,12 @@ async fn experiment(args: ExperimentArgs) -> Result<()> {
 }
 
 async fn bench(args: BenchArgs) -> Result<()> {
-    let json = if let Some(secs) = args.soak {
+    let json = if args.learn {
+        let settings = args.learn_settings().map_err(anyhow::Error::msg)?;
+        let r = uspc::bench::learn::run(settings).await?;
+        println!("{r}");
+        serde_json::to_string_pretty(&r)?
+    } else if let Some(secs) = args.soak {
         let mut settings = uspc::bench::soak::SoakSettings::new(secs);
         settings.clients = args.soak_clients;
         settings.scorers = args.soak_scorers;

@@ -12,12 +12,15 @@
 //!   the ack latency of 1000-transition batches (`ingest.rs`).
 //! - `--soak`: resident memory over minutes of mixed load (`soak.rs`), broken down by who holds
 //!   it (`memory.rs`).
+//! - `--learn`: env steps/s and updates/s of each algorithm training each built-in task, USPC
+//!   against its base (`learn.rs`).
 
 use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
 mod ingest;
+pub mod learn;
 pub mod memory;
 pub mod soak;
 
@@ -40,6 +43,12 @@ pub enum BenchError {
     /// Temporary files.
     #[error(transparent)]
     Io(#[from] std::io::Error),
+    /// A `--learn` run.
+    #[error(transparent)]
+    Train(#[from] crate::train::TrainError),
+    /// Reading a run's metrics.
+    #[error(transparent)]
+    Store(#[from] crate::store::StoreError),
 }
 
 /// Sizes of one benchmark.

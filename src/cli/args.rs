@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use clap::{Parser, Subcommand};
 
+use crate::bench::learn::LearnSettings;
 use crate::bench::BenchSettings;
 use crate::dashboard::access::HostPattern;
 use crate::server::{Durability, ServeOptions, DEFAULT_KEEP_CHECKPOINTS};
@@ -13,6 +14,8 @@ use crate::service::learner_thread::CheckpointPolicy;
 use crate::store::Retention;
 use crate::tls::TlsFiles;
 use crate::worker::{ShieldMode, ShieldOptions, WorkerOptions};
+use uspc_core::config::Algorithm;
+use uspc_core::env::ENV_NAMES;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -173,6 +176,23 @@ pub struct BenchArgs {
     /// ScoreAction callers of the soak.
     #[arg(long, default_value_t = 4)]
     pub soak_scorers: usize,
+    /// Instead of the measurements above: train each algorithm on each built-in task through
+    /// the service and report env steps/s, updates/s and each USPC run's ratio to its base.
+    #[arg(long)]
+    pub learn: bool,
+    /// Env steps per `--learn` run.
+    #[arg(long, default_value_t = 4000)]
+    pub learn_steps: u64,
+    /// Tasks of `--learn`, comma-separated (default: every built-in).
+    #[arg(long, value_delimiter = ',')]
+    pub learn_envs: Vec<String>,
+    /// Algorithms of `--learn`, comma-separated (default: td3lag, uspc-td3lag, cvpo,
+    /// uspc-cvpo).
+    #[arg(long, value_delimiter = ',')]
+    pub learn_algos: Vec<String>,
+    /// Seeds of `--learn`, comma-separated: every cell trains once per seed.
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    pub learn_seeds: Vec<u64>,
     /// Also write the report as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -397,6 +417,26 @@ impl WorkerArgs {
 }
 
 impl BenchArgs {
+    /// `--learn`'s settings; an unknown task or algorithm is refused.
+    pub fn learn_settings(&self) -> Result<LearnSettings, String> {
+        let mut s = LearnSettings::all_builtins();
+        s.steps = Some(self.learn_steps.max(1));
+        s.seeds = self.learn_seeds.clone();
+        if !self.learn_envs.is_empty() {
+            if let Some(bad) = (self.learn_envs.iter()).find(|e| !ENV_NAMES.contains(&e.as_str())) {
+                let known = ENV_NAMES.join(", ");
+                return Err(format!("unknown environment {bad:?}; known: {known}"));
+            }
+            s.envs = self.learn_envs.clone();
+        }
+        if !self.learn_algos.is_empty() {
+            s.algorithms = (self.learn_algos.iter())
+                .map(|a| Algorithm::from_name(a).map_err(|e| e.to_string()))
+                .collect::<Result<_, _>>()?;
+        }
+        Ok(s)
+    }
+
     /// The benchmark's settings; an unknown size preset is refused.
     pub fn settings(&self) -> Result<BenchSettings, String> {
         let mut s = match self.sizes.as_str() {

@@ -122,3 +122,70 @@ fn serve_refuses_malformed_allowed_hosts_and_documents_the_flags() {
         assert!(help.contains(needle), "{needle} in serve --help");
     }
 }
+
+#[test]
+fn bench_learn_trains_each_cell_through_the_service_and_compares_uspc_with_its_base() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("learn.json");
+    let out = uspc()
+        .args([
+            "bench",
+            "--learn",
+            "--learn-steps",
+            "700",
+            "--learn-envs",
+            "toy-1d",
+        ])
+        .args(["--learn-algos", "td3lag,uspc-td3lag", "--learn-seeds", "3"])
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows = r["rows"].as_array().unwrap();
+    let algos: Vec<_> = rows
+        .iter()
+        .map(|r| r["algorithm"].as_str().unwrap())
+        .collect();
+    assert_eq!(algos, ["td3lag", "uspc-td3lag"]);
+    for row in rows {
+        assert_eq!(row["seed"], 3, "{row}");
+        assert_eq!(row["env_steps"], 700, "{row}");
+        assert_eq!(
+            row["updates"], 201,
+            "updates from step 500 on, one per step: {row}"
+        );
+        let (steps, secs) = (
+            row["env_steps"].as_f64().unwrap(),
+            row["seconds"].as_f64().unwrap(),
+        );
+        let sps = row["env_steps_per_sec"].as_f64().unwrap();
+        assert!((sps - steps / secs).abs() < 1e-6 * sps, "{row}");
+    }
+    let (base, ours) = (&rows[0], &rows[1]);
+    assert!(base["ratio_to_base"].is_null() && base["safe_anchor_share"].is_null());
+    let ratio = ours["ratio_to_base"].as_f64().unwrap();
+    let want =
+        ours["env_steps_per_sec"].as_f64().unwrap() / base["env_steps_per_sec"].as_f64().unwrap();
+    assert!((ratio - want).abs() < 1e-9 * want, "{ratio} vs {want}");
+    let share = ours["safe_anchor_share"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&share), "{share}");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        stdout.contains("vs base") && stdout.contains("uspc-td3lag"),
+        "{stdout}"
+    );
+
+    let bad = uspc()
+        .args(["bench", "--learn", "--learn-envs", "cartpole"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("point-circle"));
+}

@@ -1,0 +1,269 @@
+//! `uspc bench --learn`: what USPC costs a user in wall-clock. Each algorithm trains on each
+//! built-in task through the real service (an in-process server, workers over loopback gRPC,
+//! the same path as `uspc train`), and the report gives env steps/s and updates/s end to end,
+//! each USPC run's ratio to its base with the same seed, and the share of anchors S_target let
+//! through to the ensemble (the UCB work Algorithm 1 asks for) over the second half of
+//! training.
+
+use std::fmt;
+use std::time::Instant;
+
+use serde::Serialize;
+use tokio::sync::watch;
+use uspc_core::config::{Algorithm, Preset};
+
+use super::BenchError;
+use crate::server::ServeOptions;
+use crate::store::Store;
+use crate::train::{resolve_config, ConfigLayers, TrainJob};
+use crate::worker;
+
+/// What `--learn` trains.
+#[derive(Debug, Clone, Serialize)]
+pub struct LearnSettings {
+    /// Built-in tasks.
+    pub envs: Vec<String>,
+    /// Algorithms; a USPC one is compared with its base when both are listed.
+    pub algorithms: Vec<Algorithm>,
+    /// Env steps per run (the task's default budget when unset).
+    pub steps: Option<u64>,
+    /// Seeds: every cell trains once per seed.
+    pub seeds: Vec<u64>,
+    /// Worker tasks per run.
+    pub workers: usize,
+}
+
+impl LearnSettings {
+    /// Every built-in task, the four algorithms of the paper's comparison, 4000 steps, seed 0.
+    pub fn all_builtins() -> Self {
+        Self {
+            envs: uspc_core::env::ENV_NAMES
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+            algorithms: vec![
+                Algorithm::Td3Lag,
+                Algorithm::UspcTd3Lag,
+                Algorithm::Cvpo,
+                Algorithm::UspcCvpo,
+            ],
+            steps: Some(4000),
+            seeds: vec![0],
+            workers: 1,
+        }
+    }
+}
+
+/// One trained run.
+#[derive(Debug, Clone, Serialize)]
+pub struct LearnRow {
+    /// Task.
+    pub env: String,
+    /// Algorithm name.
+    pub algorithm: String,
+    /// Seed.
+    pub seed: u64,
+    /// Env steps collected.
+    pub env_steps: u64,
+    /// Gradient updates done.
+    pub updates: u64,
+    /// Wall-clock seconds, run creation to the learner's last update.
+    pub seconds: f64,
+    /// `env_steps / seconds`.
+    pub env_steps_per_sec: f64,
+    /// `updates / seconds`.
+    pub updates_per_sec: f64,
+    /// For a USPC run: its env steps/s over its base's on the same task and seed.
+    pub ratio_to_base: Option<f64>,
+    /// For a USPC run: mean share of anchors S_target deemed safe (first constraint) over the
+    /// metric records of the second half of training.
+    pub safe_anchor_share: Option<f64>,
+}
+
+/// Every run of `--learn`.
+#[derive(Debug, Clone, Serialize)]
+pub struct LearnReport {
+    /// What was asked for.
+    pub settings: LearnSettings,
+    /// One row per task, algorithm and seed, in that order.
+    pub rows: Vec<LearnRow>,
+}
+
+/// Trains every cell, one at a time, on one in-process server.
+pub async fn run(s: LearnSettings) -> Result<LearnReport, BenchError> {
+    let dir = tempfile::tempdir()?;
+    let opts = ServeOptions::local(dir.path().join("learn.db"), dir.path().join("d"));
+    let server = crate::server::start(opts).await?;
+    let url = format!("http://{}", server.grpc_addr);
+    let store = server.registry().store().clone();
+    let mut rows = Vec::new();
+    for env in &s.envs {
+        for &algorithm in &s.algorithms {
+            for &seed in &s.seeds {
+                rows.push(train_one(&s, env, algorithm, seed, &url, &store).await?);
+            }
+        }
+    }
+    server.shutdown().await?;
+    fill_ratios(&mut rows);
+    Ok(LearnReport { settings: s, rows })
+}
+
+async fn train_one(
+    s: &LearnSettings,
+    env: &str,
+    algorithm: Algorithm,
+    seed: u64,
+    url: &str,
+    store: &Store,
+) -> Result<LearnRow, BenchError> {
+    let mut layers = ConfigLayers::new(env, algorithm, Preset::Auto);
+    layers.steps = s.steps;
+    layers.seed = Some(seed);
+    let job = TrainJob {
+        env: env.to_string(),
+        algorithm,
+        config: resolve_config(&layers)?,
+        name: TrainJob::default_name(algorithm, env, seed),
+        workers: s.workers.max(1),
+        envs_per_worker: 1,
+        attach: false,
+        shield: Default::default(),
+        tls_ca: None,
+    };
+    let started = Instant::now();
+    let mut client = worker::connect(url, None).await?;
+    let run = job.create(&mut client).await?;
+    let (_keep, never) = watch::channel(false);
+    let out = job.train(client, &run, url, store, |_| {}, never).await?;
+    let seconds = started.elapsed().as_secs_f64().max(1e-9);
+    let sum = out.summary;
+    Ok(LearnRow {
+        env: env.to_string(),
+        algorithm: algorithm.name().to_string(),
+        seed,
+        env_steps: sum.env_steps,
+        updates: sum.updates,
+        seconds,
+        env_steps_per_sec: sum.env_steps as f64 / seconds,
+        updates_per_sec: sum.updates as f64 / seconds,
+        ratio_to_base: None,
+        safe_anchor_share: late_safe_share(store, run.id).await?,
+    })
+}
+
+/// Mean `safe_anchor_share[0]` over the metric records at or after half the last update.
+async fn late_safe_share(store: &Store, run_id: i64) -> Result<Option<f64>, BenchError> {
+    let rows = store.metrics(run_id, u32::MAX).await?;
+    let last = rows.iter().map(|r| r.update_step).max().unwrap_or(0);
+    let shares: Vec<f64> = rows
+        .iter()
+        .filter(|r| 2 * r.update_step >= last)
+        .filter_map(|r| r.values.get("safe_anchor_share")?.get(0)?.as_f64())
+        .collect();
+    Ok((!shares.is_empty()).then(|| shares.iter().sum::<f64>() / shares.len() as f64))
+}
+
+/// The base a USPC algorithm is measured against.
+fn base_of(name: &str) -> Option<&'static str> {
+    match name {
+        "uspc-td3lag" => Some("td3lag"),
+        "uspc-cvpo" => Some("cvpo"),
+        _ => None,
+    }
+}
+
+fn fill_ratios(rows: &mut [LearnRow]) {
+    let bases: Vec<(String, String, u64, f64)> = rows
+        .iter()
+        .map(|r| {
+            (
+                r.env.clone(),
+                r.algorithm.clone(),
+                r.seed,
+                r.env_steps_per_sec,
+            )
+        })
+        .collect();
+    for r in rows.iter_mut() {
+        let Some(base) = base_of(&r.algorithm) else {
+            continue;
+        };
+        r.ratio_to_base = bases
+            .iter()
+            .find(|(e, a, s, _)| *e == r.env && a == base && *s == r.seed)
+            .map(|(.., sps)| r.env_steps_per_sec / sps.max(1e-9));
+    }
+}
+
+impl fmt::Display for LearnReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "{:<13} {:<12} {:>4} {:>8} {:>8} {:>8} {:>11} {:>10} {:>8} {:>6}",
+            "task",
+            "algorithm",
+            "seed",
+            "steps",
+            "updates",
+            "seconds",
+            "env steps/s",
+            "updates/s",
+            "vs base",
+            "safe%"
+        )?;
+        for r in &self.rows {
+            let ratio = r.ratio_to_base.map(|x| format!("{x:.2}x"));
+            let share = r.safe_anchor_share.map(|x| format!("{:.1}", 100.0 * x));
+            writeln!(
+                f,
+                "{:<13} {:<12} {:>4} {:>8} {:>8} {:>8.1} {:>11.1} {:>10.1} {:>8} {:>6}",
+                r.env,
+                r.algorithm,
+                r.seed,
+                r.env_steps,
+                r.updates,
+                r.seconds,
+                r.env_steps_per_sec,
+                r.updates_per_sec,
+                ratio.as_deref().unwrap_or("-"),
+                share.as_deref().unwrap_or("-"),
+            )?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(env: &str, algorithm: &str, seed: u64, sps: f64) -> LearnRow {
+        LearnRow {
+            env: env.into(),
+            algorithm: algorithm.into(),
+            seed,
+            env_steps: 0,
+            updates: 0,
+            seconds: 1.0,
+            env_steps_per_sec: sps,
+            updates_per_sec: 0.0,
+            ratio_to_base: None,
+            safe_anchor_share: None,
+        }
+    }
+
+    #[test]
+    fn a_uspc_run_is_compared_with_its_base_on_the_same_task_and_seed_only() {
+        let mut rows = vec![
+            row("velocity", "td3lag", 0, 400.0),
+            row("velocity", "td3lag", 1, 800.0),
+            row("velocity", "uspc-td3lag", 1, 200.0),
+            row("toy-1d", "uspc-td3lag", 0, 100.0),
+            row("velocity", "uspc-cvpo", 0, 50.0),
+        ];
+        fill_ratios(&mut rows);
+        let ratios: Vec<_> = rows.iter().map(|r| r.ratio_to_base).collect();
+        assert_eq!(ratios, vec![None, None, Some(0.25), None, None]);
+    }
+}
