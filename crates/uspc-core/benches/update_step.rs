@@ -3,9 +3,12 @@
 //! at FSRL's CVPO sizes and its large-budget ones. Besides criterion's statistics it prints
 //! ms/step and GFLOP/s (FLOPs counted by the learner: anchor evaluation exactly; TD3's training
 //! passes as forward + 2x backward; CVPO's E-step and training passes are not counted, so its
-//! GFLOP/s is a lower bound).
+//! GFLOP/s is a lower bound). The machine's GEMM peak is measured first, in the same run
+//! (1024^3 f32 on every core, the kernels the learner calls), and each shape's GFLOP/s is also
+//! given as a share of it.
 //!
-//! `cargo bench -p uspc-core --bench update_step`
+//! `cargo bench -p uspc-core --bench update_step`; `UPDATE_STEP_SHAPES=small,fsrl` keeps only
+//! the shapes whose first word is listed (all by default).
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -70,6 +73,16 @@ fn shapes() -> Vec<Shape> {
     ]
 }
 
+/// The shapes `UPDATE_STEP_SHAPES` (comma-separated first words) asks for, or all of them.
+fn chosen_shapes() -> Vec<Shape> {
+    let wanted = std::env::var("UPDATE_STEP_SHAPES").unwrap_or_default();
+    let wanted: Vec<&str> = wanted.split(',').filter(|w| !w.is_empty()).collect();
+    shapes()
+        .into_iter()
+        .filter(|s| wanted.is_empty() || wanted.iter().any(|w| s.name.starts_with(w)))
+        .collect()
+}
+
 fn setup(shape: &Shape, algo: Algorithm) -> (Agent, ReplayBuffer, Batch) {
     let spec = ProblemSpec {
         obs_dim: shape.obs,
@@ -114,7 +127,48 @@ fn setup(shape: &Shape, algo: Algorithm) -> (Agent, ReplayBuffer, Batch) {
     (learner, buffer, batch)
 }
 
-fn report(shape: &Shape, algo: Algorithm) {
+/// GFLOP/s of a 1024 x 1024 x 1024 f32 GEMM on rayon's pool, best of a few for ~1 s.
+fn gemm_peak() -> f64 {
+    let n = 1024;
+    let a = vec![0.5f32; n * n];
+    let b = vec![0.25f32; n * n];
+    let mut c = vec![0f32; n * n];
+    let threads = rayon::current_num_threads();
+    let mut best = 0.0f64;
+    let start = Instant::now();
+    while start.elapsed().as_secs_f64() < 1.0 {
+        let t = Instant::now();
+        // SAFETY: a, b and c hold n*n contiguous row-major f32 values and do not overlap.
+        unsafe {
+            gemm::gemm(
+                n,
+                n,
+                n,
+                c.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                a.as_ptr(),
+                1,
+                n as isize,
+                b.as_ptr(),
+                1,
+                n as isize,
+                0.0f32,
+                1.0f32,
+                false,
+                false,
+                false,
+                gemm::Parallelism::Rayon(threads),
+            );
+        }
+        best = best.max(2.0 * (n * n * n) as f64 / t.elapsed().as_secs_f64() / 1e9);
+    }
+    black_box(&c);
+    best
+}
+
+fn report(shape: &Shape, algo: Algorithm, peak: f64) {
     let (mut learner, mut buffer, mut batch) = setup(shape, algo);
     for _ in 0..5 {
         buffer.sample_into(&mut batch).expect("sample");
@@ -138,27 +192,34 @@ fn report(shape: &Shape, algo: Algorithm) {
     }
     let secs = t.elapsed().as_secs_f64();
     let flops = (learner.flops() - flops0) as f64 / n as f64;
+    let gflops = flops / 1e9 / (secs / n as f64);
     println!(
-        "{:<12} {:<58} {:>8.2} ms/step {:>7.2} GFLOP/step {:>7.1} GFLOP/s  safe anchors {:>5.1}%",
+        "{:<12} {:<58} {:>8.2} ms/step {:>7.2} GFLOP/step {:>7.1} GFLOP/s ({:>4.1}% of peak)  safe anchors {:>5.1}%",
         algo.name(),
         shape.name,
         1e3 * secs / n as f64,
         flops / 1e9,
-        flops / 1e9 / (secs / n as f64),
+        gflops,
+        100.0 * gflops / peak,
         100.0 * safe / n as f64
     );
 }
 
 fn bench(c: &mut Criterion) {
     uspc_core::runtime::init();
-    for shape in shapes() {
+    let peak = gemm_peak();
+    println!(
+        "GEMM peak (1024^3 f32, {} threads): {peak:.1} GFLOP/s",
+        rayon::current_num_threads()
+    );
+    for shape in chosen_shapes() {
         for &algo in &shape.algos {
-            report(&shape, algo);
+            report(&shape, algo, peak);
         }
     }
     let mut g = c.benchmark_group("update_step");
     g.sample_size(10);
-    for shape in shapes() {
+    for shape in chosen_shapes() {
         for &algo in &shape.algos {
             let (mut learner, mut buffer, mut batch) = setup(&shape, algo);
             let id = format!(
