@@ -1,5 +1,6 @@
 //! The anchor-evaluation hot path alone: one 256x256 MLP on B x 65 = 16,640 state-action rows
-//! (paper sizes), through candle's layer-by-layer forward and through the fused, chunked
+//! (paper sizes), and one 64x64 MLP on 128 x 33 = 4,224 rows (the built-in tasks' sizes),
+//! through candle's layer-by-layer forward and through the fused, chunked
 //! [`HostMlp::forward_split`]. Prints GFLOP/s of each.
 //!
 //! `cargo bench -p uspc-core --bench anchor_eval`
@@ -12,7 +13,16 @@ use uspc_core::rng::{fill_uniform, rng_for};
 
 fn main() -> uspc_core::Result<()> {
     uspc_core::runtime::init();
-    let (b, a, od, ad, h) = (256usize, 65usize, 28usize, 2usize, 256usize);
+    // (name, B, anchors per state, obs, act, hidden)
+    for shape in [("paper", 256, 65, 28, 2, 256), ("small", 128, 33, 7, 2, 64)] {
+        measure(shape)?;
+    }
+    Ok(())
+}
+
+fn measure(
+    (shape, b, a, od, ad, h): (&str, usize, usize, usize, usize, usize),
+) -> uspc_core::Result<()> {
     let rows = b * a;
     let mut rng = rng_for(0, 0);
     let net = Mlp::new(&[od + ad, h, h, 1], &mut rng, &Device::Cpu)?;
@@ -30,7 +40,7 @@ fn main() -> uspc_core::Result<()> {
     }
     let xt = Tensor::from_vec(x, (rows, od + ad), &Device::Cpu)?;
     let flops = 2.0 * rows as f64 * host.macs_per_row() as f64;
-    let reps = 20;
+    let reps = if h >= 256 { 20 } else { 200 };
     let mut out = vec![0f32; rows];
     for (name, f) in [
         (
@@ -53,7 +63,7 @@ fn main() -> uspc_core::Result<()> {
         }
         let s = t.elapsed().as_secs_f64() / reps as f64;
         println!(
-            "{name:<20} {:>7.2} ms  {:>6.1} GFLOP/s (full-input FLOPs {:.2} G)",
+            "{shape:<6} {name:<20} {:>7.2} ms  {:>6.1} GFLOP/s (full-input FLOPs {:.2} G)",
             1e3 * s,
             flops / 1e9 / s,
             flops / 1e9
