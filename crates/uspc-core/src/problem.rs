@@ -108,6 +108,19 @@ pub struct Scores {
     pub threshold_q: f32,
 }
 
+impl Scores {
+    /// The scores of rows `rows` alone (a request's share of a gathered query).
+    pub fn slice(&self, rows: std::ops::Range<usize>) -> Scores {
+        Scores {
+            mean: self.mean[rows.clone()].to_vec(),
+            std: self.std[rows.clone()].to_vec(),
+            ucb: self.ucb[rows.clone()].to_vec(),
+            ssn: self.ssn.as_ref().map(|s| s[rows].to_vec()),
+            threshold_q: self.threshold_q,
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -6,6 +6,8 @@
 //! [`PolicySnapshot`] is its acting half (the trainer holds one on its own): the actor's host
 //! copy, the action box and a [`PolicyHead`] saying how the actor's outputs become actions.
 
+use std::ops::Range;
+
 use crate::config::SurrogateKind;
 use crate::error::{Error, Result};
 use crate::nn::ensemble_stats_host;
@@ -78,28 +80,21 @@ impl PolicySnapshot {
         matches!(self.head, PolicyHead::Gaussian { .. })
     }
 
-    /// Raw network outputs, `[N, width]`.
-    fn raw(&self, obs: &[f32]) -> Result<(Vec<f32>, usize, usize, usize)> {
-        let (n, d, width) = self.dims(obs)?;
+    /// The network's outputs for `[N, obs]` observations: computed once, then turned into
+    /// actions for any range of its rows ([`Self::act_rows`], [`Self::explore_rows`]), so
+    /// callers that gather several requests into one pass answer each from its own rows.
+    pub fn outputs(&self, obs: &[f32]) -> Result<PolicyOutputs> {
+        let (n, _, width) = self.dims(obs)?;
         let mut raw = vec![0f32; n * width];
         self.net.forward(obs, n, &mut raw)?;
-        Ok((raw, n, d, width))
+        Ok(PolicyOutputs { raw, n, width })
     }
 
     /// Deterministic actions (the policy mean) for `[N, obs]` observations into `out`
     /// (`[N, act]`).
     pub fn act(&self, obs: &[f32], out: &mut [f32]) -> Result<()> {
-        let (raw, n, d, width) = self.raw(obs)?;
-        if out.len() != n * d {
-            return Err(Error::Input("act: output buffer has the wrong size".into()));
-        }
-        for i in 0..n {
-            for j in 0..d {
-                let (l, h) = (self.low[j], self.high[j]);
-                out[i * d + j] = (l + h) / 2.0 + (h - l) / 2.0 * raw[i * width + j].tanh();
-            }
-        }
-        Ok(())
+        let o = self.outputs(obs)?;
+        self.act_rows(&o, 0..o.n, out)
     }
 
     /// Exploration actions: a Gaussian policy samples its own distribution; a deterministic
@@ -111,25 +106,47 @@ impl PolicySnapshot {
         rng: &mut CoreRng,
         out: &mut [f32],
     ) -> Result<()> {
-        let (raw, n, d, width) = self.raw(obs)?;
-        if out.len() != n * d {
-            return Err(Error::Input(
-                "explore: output buffer has the wrong size".into(),
-            ));
-        }
-        let mut noise = vec![0f32; n * d];
-        fill_normal(rng, &mut noise);
-        for i in 0..n {
+        let o = self.outputs(obs)?;
+        self.explore_rows(&o, 0..o.n, sigma, rng, out)
+    }
+
+    /// [`Self::act`] for rows `rows` of `o` into `out` (`[rows.len(), act]`).
+    pub fn act_rows(&self, o: &PolicyOutputs, rows: Range<usize>, out: &mut [f32]) -> Result<()> {
+        let (d, width) = self.check_rows(o, &rows, out)?;
+        for (i, r) in rows.enumerate() {
             for j in 0..d {
                 let (l, h) = (self.low[j], self.high[j]);
-                let mean = (l + h) / 2.0 + (h - l) / 2.0 * raw[i * width + j].tanh();
+                out[i * d + j] = (l + h) / 2.0 + (h - l) / 2.0 * o.raw[r * width + j].tanh();
+            }
+        }
+        Ok(())
+    }
+
+    /// [`Self::explore`] for rows `rows` of `o`, drawing `rows.len() * act` normals from
+    /// `rng` in row order (as `explore` on those observations alone would).
+    pub fn explore_rows(
+        &self,
+        o: &PolicyOutputs,
+        rows: Range<usize>,
+        sigma: f32,
+        rng: &mut CoreRng,
+        out: &mut [f32],
+    ) -> Result<()> {
+        let (d, width) = self.check_rows(o, &rows, out)?;
+        let mut noise = vec![0f32; rows.len() * d];
+        fill_normal(rng, &mut noise);
+        for (i, r) in rows.enumerate() {
+            for j in 0..d {
+                let (l, h) = (self.low[j], self.high[j]);
+                let raw = &o.raw[r * width..(r + 1) * width];
+                let mean = (l + h) / 2.0 + (h - l) / 2.0 * raw[j].tanh();
                 let z = noise[i * d + j];
                 let a = match self.head {
                     PolicyHead::Gaussian {
                         log_std_min,
                         log_std_max,
                     } => {
-                        let ls = raw[i * width + d + j].clamp(log_std_min, log_std_max);
+                        let ls = raw[d + j].clamp(log_std_min, log_std_max);
                         mean + (h - l) / 2.0 * ls.exp() * z
                     }
                     // Same arithmetic as before Gaussian policies existed: runs stay comparable.
@@ -139,6 +156,38 @@ impl PolicySnapshot {
             }
         }
         Ok(())
+    }
+
+    fn check_rows(
+        &self,
+        o: &PolicyOutputs,
+        rows: &Range<usize>,
+        out: &[f32],
+    ) -> Result<(usize, usize)> {
+        let d = self.low.len();
+        if rows.end > o.n || rows.start > rows.end || o.width != self.head.outputs(d) {
+            return Err(Error::Input("act: rows outside the policy outputs".into()));
+        }
+        if out.len() != rows.len() * d {
+            return Err(Error::Input("act: output buffer has the wrong size".into()));
+        }
+        Ok((d, o.width))
+    }
+}
+
+/// A policy network's raw outputs for a batch of observations (see
+/// [`PolicySnapshot::outputs`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct PolicyOutputs {
+    raw: Vec<f32>,
+    n: usize,
+    width: usize,
+}
+
+impl PolicyOutputs {
+    /// Observations they were computed for.
+    pub fn rows(&self) -> usize {
+        self.n
     }
 }
 
@@ -299,6 +348,57 @@ mod tests {
                 .enumerate()
                 .all(|(j, x)| p.low[j] <= *x && *x <= p.high[j])
         })
+    }
+
+    #[test]
+    fn rows_of_one_gathered_pass_answer_like_each_request_alone() {
+        for (name, head, outputs) in [
+            ("deterministic", PolicyHead::Deterministic, 2),
+            ("gaussian", GAUSSIAN, 4),
+        ] {
+            let p = policy(head, outputs);
+            // Three requests of 1, 4 and 2 observations gathered into one pass of 7.
+            let all = obs(7);
+            let o = p.outputs(&all).unwrap();
+            assert_eq!(o.rows(), 7);
+            for (i, rows) in [0..1, 1..5, 5..7].into_iter().enumerate() {
+                let mine = &all[rows.start * 3..rows.end * 3];
+                let (mut alone, mut gathered) =
+                    (vec![0f32; rows.len() * 2], vec![0f32; rows.len() * 2]);
+                p.act(mine, &mut alone).unwrap();
+                p.act_rows(&o, rows.clone(), &mut gathered).unwrap();
+                assert_close(&alone, &gathered, &format!("{name}: act of request {i}"));
+                p.explore(mine, 0.3, &mut rng_for(9, i as u64), &mut alone)
+                    .unwrap();
+                let mut rng = rng_for(9, i as u64);
+                p.explore_rows(&o, rows.clone(), 0.3, &mut rng, &mut gathered)
+                    .unwrap();
+                assert_close(
+                    &alone,
+                    &gathered,
+                    &format!("{name}: explore of request {i}"),
+                );
+            }
+            let mut out = vec![0f32; 4];
+            assert!(
+                p.act_rows(&o, 6..8, &mut out).is_err(),
+                "{name}: rows past the pass"
+            );
+            assert!(
+                p.act_rows(&o, 0..3, &mut out).is_err(),
+                "{name}: wrong output size"
+            );
+        }
+    }
+
+    /// Equal up to float summation order (a row's GEMM tile depends on the batch).
+    fn assert_close(a: &[f32], b: &[f32], what: &str) {
+        for (x, y) in a.iter().zip(b) {
+            assert!(
+                (x - y).abs() <= 1e-5 * (1.0 + x.abs()),
+                "{what}: {a:?} vs {b:?}"
+            );
+        }
     }
 
     #[test]
