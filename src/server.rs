@@ -14,6 +14,7 @@ use tonic::service::Interceptor;
 use tonic::{Request, Status};
 
 use crate::proto;
+use crate::service::gather::Batching;
 use crate::service::learner_thread::CheckpointPolicy;
 use crate::service::{Registry, ServiceConfig, UspcService};
 use crate::store::{Retention, Store, StoreError};
@@ -73,6 +74,8 @@ pub struct ServeOptions {
     pub durability: Durability,
     /// Which checkpoints each run keeps.
     pub retention: Retention,
+    /// How concurrent `Act` / `ScoreAction` calls of a run are gathered into one pass.
+    pub batching: Batching,
 }
 
 /// When a transition batch is acknowledged.
@@ -107,6 +110,7 @@ impl ServeOptions {
                 keep: DEFAULT_KEEP_CHECKPOINTS,
                 milestone_every: 0,
             },
+            batching: Batching::default(),
         }
     }
 }
@@ -219,6 +223,7 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
             max_run_bytes: opts.max_run_bytes,
             durable_acks: opts.durability == Durability::Ack,
             retention: opts.retention,
+            batching: opts.batching,
         },
         shutdown_rx.clone(),
     ));

@@ -10,6 +10,7 @@ use crate::bench::learn::LearnSettings;
 use crate::bench::BenchSettings;
 use crate::dashboard::access::HostPattern;
 use crate::server::{Durability, ServeOptions, DEFAULT_KEEP_CHECKPOINTS};
+use crate::service::gather::Batching;
 use crate::service::learner_thread::CheckpointPolicy;
 use crate::store::Retention;
 use crate::tls::TlsFiles;
@@ -176,6 +177,11 @@ pub struct BenchArgs {
     /// ScoreAction callers of the soak.
     #[arg(long, default_value_t = 4)]
     pub soak_scorers: usize,
+    /// Instead of the measurements above: this many single-observation clients at once
+    /// (comma-separated counts), Act then ScoreAction, with the server gathering concurrent
+    /// calls into one pass and without.
+    #[arg(long, value_delimiter = ',')]
+    pub concurrent: Vec<usize>,
     /// Instead of the measurements above: train each algorithm on each built-in task through
     /// the service and report env steps/s, updates/s and each USPC run's ratio to its base.
     #[arg(long)]
@@ -293,6 +299,13 @@ pub struct ServeArgs {
     /// their space returned to the file system.
     #[arg(long, env = "USPC_KEEP_CHECKPOINTS", default_value_t = DEFAULT_KEEP_CHECKPOINTS)]
     pub keep_checkpoints: usize,
+    /// Most rows one gathered inference pass takes: concurrent Act / ScoreAction calls of a
+    /// run are answered together (0: every call alone).
+    #[arg(long, default_value_t = 4096)]
+    pub infer_batch_rows: usize,
+    /// Microseconds a gathered pass waits for more calls (0: only those already queued).
+    #[arg(long, default_value_t = 0)]
+    pub infer_batch_wait_us: u64,
     /// Also keep the first checkpoint past every multiple of this many updates (0: none).
     #[arg(long, env = "USPC_CHECKPOINT_MILESTONES", default_value_t = 0)]
     pub checkpoint_milestones: u64,
@@ -376,6 +389,10 @@ impl ServeArgs {
         opts.retention = Retention {
             keep: self.keep_checkpoints,
             milestone_every: self.checkpoint_milestones,
+        };
+        opts.batching = Batching {
+            max_rows: self.infer_batch_rows,
+            wait: Duration::from_micros(self.infer_batch_wait_us),
         };
         opts.tls = self
             .tls_cert

@@ -6,7 +6,9 @@
 //! - [`ingest`]: `StreamTransitions` (pacing, validation, all-or-nothing apply, acks);
 //! - [`durable`]: the ingest state checkpoints keep and the transition log's replay at
 //!   start-up (exactly-once across crashes);
-//! - [`query`]: `Act` and `ScoreAction` on the published snapshot;
+//! - [`query`]: `Act` and `ScoreAction` on the published snapshot, checked;
+//! - [`gather`]: cross-worker batching: concurrent `Act` / `ScoreAction` calls of a run
+//!   answered by one pass on its gathering thread;
 //! - [`filter`]: `FilterAction`, the certified-action filter (shield) on the same snapshot;
 //! - [`learner_thread`]: the per-run OS thread that trains, publishes and checkpoints;
 //! - [`run`]: [`run::LiveRun`], the state handlers and the learner thread share;
@@ -26,6 +28,7 @@ pub mod convert;
 pub mod durable;
 pub mod error;
 pub mod filter;
+pub mod gather;
 pub mod grpc;
 pub mod ingest;
 pub mod learner_thread;
@@ -33,6 +36,8 @@ pub mod plan;
 pub mod query;
 pub mod registry;
 pub mod run;
+#[cfg(test)]
+pub(crate) mod testutil;
 
 pub use self::error::{ServiceError, ServiceResult};
 pub use self::grpc::UspcService;

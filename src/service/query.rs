@@ -1,16 +1,17 @@
 //! Inference queries on a run's published snapshot: `Act` (warm-up, exploration or the
 //! deterministic policy) and `ScoreAction` (every constraint's surrogate against its
 //! threshold). Requests are checked here, on the caller's thread; the network passes run on
-//! the blocking pool and never wait for a training step.
+//! the run's gathering thread ([`super::gather`]) or the blocking pool, and never wait for a
+//! training step.
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
 use uspc_core::config::SurrogateKind;
-use uspc_core::rng::{fill_uniform_box, rng_for};
 use uspc_core::{InferenceSnapshot, ProblemSpec, Scores};
 
 use super::error::{ServiceError, ServiceResult};
+use super::gather::{self, ActCall, ScoreCall};
 use super::run::LiveRun;
 
 /// Most observations one `Act` call may carry.
@@ -126,39 +127,21 @@ pub fn check_actions(spec: &ProblemSpec, n: usize, k: usize, actions: &[f32]) ->
     Ok(())
 }
 
-/// `Act`: actions for `obs` from the published policy.
+/// `Act`: actions for `obs` from the published policy (gathered with other callers' by
+/// [`super::gather`]).
 pub async fn act(run: Arc<LiveRun>, obs: Vec<f32>, explore: bool) -> ServiceResult<Actions> {
     let spec = &run.plan.spec;
-    let n = check_obs(&obs, spec.obs_dim, MAX_ACT_ROWS)?;
+    let rows = check_obs(&obs, spec.obs_dim, MAX_ACT_ROWS)?;
     let env_steps = run.lock_ingest().env_steps;
     let mode = ActMode::choose(explore, env_steps, run.plan.config.train.start_steps);
     let stream = ACT_STREAM_BASE + run.act_requests.fetch_add(1, Ordering::Relaxed);
-    blocking("act", move || act_now(&run, &obs, n, mode, stream)).await
-}
-
-fn act_now(
-    run: &LiveRun,
-    obs: &[f32],
-    n: usize,
-    mode: ActMode,
-    stream: u64,
-) -> uspc_core::Result<Actions> {
-    let snap = run.snapshot.load_full();
-    let spec = &run.plan.spec;
-    let mut out = vec![0f32; n * spec.act_dim()];
-    let mut rng = rng_for(run.plan.config.seed, stream);
-    match mode {
-        ActMode::Warmup => fill_uniform_box(&mut rng, &spec.act_low, &spec.act_high, &mut out),
-        ActMode::Explore => {
-            let sigma = run.plan.config.td3.exploration_noise as f32;
-            snap.policy.explore(obs, sigma, &mut rng, &mut out)?;
-        }
-        ActMode::Deterministic => snap.policy.act(obs, &mut out)?,
-    }
-    Ok(Actions {
-        actions: out,
-        model_version: snap.version,
-    })
+    let call = ActCall {
+        obs,
+        rows,
+        mode,
+        stream,
+    };
+    gather::act(run, call).await
 }
 
 /// `ScoreAction`: every constraint's surrogate at `k` actions per observation.
@@ -172,19 +155,13 @@ pub async fn score(
     let n = check_obs(&obs, spec.obs_dim, MAX_SCORE_ROWS)?;
     let k = actions_per_obs.max(1) as usize;
     check_actions(spec, n, k, &actions)?;
-    blocking("score", move || score_now(&run, &obs, &actions, k)).await
-}
-
-fn score_now(
-    run: &LiveRun,
-    obs: &[f32],
-    actions: &[f32],
-    k: usize,
-) -> uspc_core::Result<ScoreOutcome> {
-    let snap = run.snapshot.load_full();
-    let scores = snap.score(obs, actions, k)?;
-    let rows = obs.len() / run.plan.spec.obs_dim * k;
-    Ok(verdicts(&snap, scores, rows))
+    let call = ScoreCall {
+        obs,
+        actions,
+        k,
+        rows: n * k,
+    };
+    gather::score(run, call).await
 }
 
 /// Each constraint's safe flags (surrogate <= threshold) from its scores at `rows` rows.

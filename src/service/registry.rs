@@ -17,6 +17,7 @@ use uspc_core::replay::{ReplayBuffer, ReplayDims};
 use super::convert;
 use super::durable::{self, IngestImage};
 use super::error::{ServiceError, ServiceResult};
+use super::gather::Batching;
 use super::learner_thread::{CheckpointPolicy, Control, LearnerThread};
 use super::plan::{self, EnvSpecJson, RunPlan};
 use super::run::{EpisodeStats, IngestState, LiveRun};
@@ -41,6 +42,8 @@ pub struct ServiceConfig {
     pub durable_acks: bool,
     /// Which checkpoints each run keeps.
     pub retention: Retention,
+    /// How concurrent inference calls of a run are gathered.
+    pub batching: Batching,
 }
 
 /// A run this server holds in memory.
@@ -179,15 +182,18 @@ impl Registry {
             skipped_updates,
         } = parts;
         let snapshot = agent.inference_snapshot()?;
-        let shared = Arc::new(LiveRun::new(
-            id,
-            plan,
-            data,
-            snapshot,
-            status,
-            agent.updates() + skipped_updates,
-            (wal, self.cfg.durable_acks),
-        ));
+        let shared = Arc::new(
+            LiveRun::new(
+                id,
+                plan,
+                data,
+                snapshot,
+                status,
+                agent.updates() + skipped_updates,
+                (wal, self.cfg.durable_acks),
+            )
+            .with_batching(self.cfg.batching),
+        );
         shared.live().lambdas = agent.lambdas();
         let (tx, rx) = std::sync::mpsc::channel();
         let thread = LearnerThread {

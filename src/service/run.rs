@@ -18,6 +18,7 @@ use uspc_core::replay::ReplayBuffer;
 use uspc_core::snapshot::InferenceSnapshot;
 use uspc_core::UpdateStats;
 
+use super::gather::{Batching, Gatherer};
 use super::plan::RunPlan;
 use crate::store::{NewEpisode, RunStatus, Shielding};
 use crate::wal::Wal;
@@ -231,6 +232,8 @@ pub struct LiveRun {
     pub durable_acks: bool,
     /// Seeds each exploration request's noise stream.
     pub act_requests: AtomicU64,
+    /// Gathers concurrent inference calls into shared passes.
+    pub gather: Gatherer,
     live: Mutex<LiveStats>,
     status: Mutex<(RunStatus, Option<String>)>,
 }
@@ -275,9 +278,16 @@ impl LiveRun {
             wal: log.0,
             durable_acks: log.1,
             act_requests: AtomicU64::new(0),
+            gather: Gatherer::new(Batching::default()),
             live: Mutex::new(LiveStats::default()),
             status: Mutex::new((status, None)),
         }
+    }
+
+    /// The same run with inference gathered per `b` (before its first call).
+    pub fn with_batching(mut self, b: Batching) -> Self {
+        self.gather = Gatherer::new(b);
+        self
     }
 
     /// Locks the buffer and accounting.

@@ -14,6 +14,8 @@
 //! - `tls`: TLS on both ports over real sockets, with and without the CA, with the token;
 //!   bad PEM files at start-up; `uspc worker --tls-ca`.
 //! - `shield`: `FilterAction` against `ScoreAction`, and a shielded worker's episode records.
+//! - `gather`: concurrent `Act` / `ScoreAction` calls gathered into shared passes, each
+//!   answer against the same call to a server that answers alone.
 //! - `core_is_pure`: the learning core's dependency closure has no service crates.
 
 mod access;
@@ -26,6 +28,7 @@ mod core_is_pure;
 mod dashboard;
 mod durability;
 mod experiment;
+mod gather;
 mod report;
 mod restart;
 mod service;

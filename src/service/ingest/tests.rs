@@ -1,46 +1,9 @@
 //! `apply`'s all-or-nothing rule on a real run state (toy-1d's shapes), no server.
 
-use uspc_core::agent::Agent;
-
 use super::apply;
-use crate::proto::{self, TransitionBatch};
-use crate::service::plan::{plan_run, RunPlan};
-use crate::service::registry::{fresh_data, new_buffer};
-use crate::service::run::{EpisodeStats, LiveRun};
-use crate::store::RunStatus;
-
-fn live_run() -> LiveRun {
-    let req = proto::CreateRunRequest {
-        name: "r".into(),
-        algorithm: "td3lag".into(),
-        env: Some(proto::EnvSpec {
-            name: "toy-1d".into(),
-            obs_dim: 1,
-            act_low: vec![-1.0],
-            act_high: vec![1.0],
-            num_costs: 1,
-            cost_limits: vec![0.1],
-            episode_len: 3,
-        }),
-        config_toml: "[train]\nbuffer_capacity = 64\n[td3]\nhidden = [8]".into(),
-        seed: Some(1),
-        get_if_exists: false,
-        preset: String::new(),
-    };
-    let plan: RunPlan = plan_run(&req, u64::MAX).unwrap();
-    let agent = Agent::new(plan.algorithm, plan.config.clone(), plan.spec.clone()).unwrap();
-    let data = fresh_data(
-        new_buffer(&plan).unwrap(),
-        &plan,
-        EpisodeStats::default(),
-        0,
-    );
-    let snap = agent.inference_snapshot().unwrap();
-    // The log lives as long as the test binary; its directory is the OS's to clean.
-    let dir = tempfile::tempdir().unwrap().keep();
-    let wal = crate::wal::Wal::open(&dir, 1, |_| Ok(())).unwrap();
-    LiveRun::new(1, plan, data, snap, RunStatus::Running, 0, (wal, true))
-}
+use crate::proto::TransitionBatch;
+use crate::service::run::LiveRun;
+use crate::service::testutil::live_run;
 
 /// `n` transitions of episode `ep`, the last one ending it when `end`.
 fn batch(ep: u64, n: usize, end: bool) -> TransitionBatch {

@@ -1,0 +1,87 @@
+//! Cross-worker batching over real gRPC: many clients at once against a server that gathers
+//! their calls, each answer compared with the same call to a server that answers every call
+//! alone (same run, same seed, so the same weights).
+
+use tokio::task::JoinSet;
+use uspc::proto;
+use uspc::service::gather::Batching;
+
+use crate::common::{client, create_req, options, SMALL};
+
+async fn server(dir: &std::path::Path, batching: Batching) -> uspc::server::RunningServer {
+    let mut o = options(dir);
+    o.batching = batching;
+    let s = uspc::server::start(o).await.unwrap();
+    let mut c = client(&s).await;
+    c.create_run(create_req("g", "uspc-td3lag", SMALL))
+        .await
+        .unwrap();
+    s
+}
+
+fn act(i: usize) -> proto::ActRequest {
+    let n = 1 + i % 3;
+    proto::ActRequest {
+        run: "g".into(),
+        obs: (0..n).map(|j| ((i * 7 + j) as f32 * 0.37).sin()).collect(),
+        explore: false,
+    }
+}
+
+fn score(i: usize) -> proto::ScoreRequest {
+    let k = 1 + i % 2;
+    proto::ScoreRequest {
+        run: "g".into(),
+        obs: vec![(i as f32 * 0.21).cos()],
+        actions: (0..k).map(|j| ((i + j) as f32 * 0.53).sin()).collect(),
+        actions_per_obs: k as u32,
+    }
+}
+
+fn close(a: &[f32], b: &[f32]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-5)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_calls_get_the_answers_they_get_alone() {
+    let (d1, d2) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let gathered = server(d1.path(), Batching::default()).await;
+    let alone = server(d2.path(), Batching::off()).await;
+    let mut tasks = JoinSet::new();
+    for w in 0..16 {
+        let mut c = client(&gathered).await;
+        tasks.spawn(async move {
+            let mut got = Vec::new();
+            for r in 0..8 {
+                let i = w * 8 + r;
+                let a = c.act(act(i)).await.unwrap().into_inner();
+                let s = c.score_action(score(i)).await.unwrap().into_inner();
+                got.push((i, a, s));
+            }
+            got
+        });
+    }
+    let mut c = client(&alone).await;
+    let mut checked = 0;
+    while let Some(r) = tasks.join_next().await {
+        for (i, a, s) in r.unwrap() {
+            let want_a = c.act(act(i)).await.unwrap().into_inner();
+            assert!(
+                close(&a.actions, &want_a.actions),
+                "act {i}: {a:?} vs {want_a:?}"
+            );
+            let want_s = c.score_action(score(i)).await.unwrap().into_inner();
+            assert_eq!(s.safe, want_s.safe, "score {i}");
+            let (g, w) = (&s.constraints[0], &want_s.constraints[0]);
+            assert!(
+                close(&g.mean, &w.mean) && close(&g.ucb, &w.ucb),
+                "score {i}"
+            );
+            assert!(close(&g.ssn, &w.ssn), "score {i}");
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 128);
+    gathered.shutdown().await.unwrap();
+    alone.shutdown().await.unwrap();
+}
