@@ -198,7 +198,12 @@ async fn experiment(args: ExperimentArgs) -> Result<()> {
 }
 
 async fn bench(args: BenchArgs) -> Result<()> {
-    let json = if args.learn {
+    let json = if !args.concurrent.is_empty() {
+        let settings = args.settings().map_err(anyhow::Error::msg)?;
+        let r = uspc::bench::concurrent::run(settings, &args.concurrent).await?;
+        println!("{r}");
+        serde_json::to_string_pretty(&r)?
+    } else if args.learn {
         let settings = args.learn_settings().map_err(anyhow::Error::msg)?;
         let r = uspc::bench::learn::run(settings).await?;
         println!("{r}");

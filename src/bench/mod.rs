@@ -12,6 +12,8 @@
 //!   the ack latency of 1000-transition batches (`ingest.rs`).
 //! - `--soak`: resident memory over minutes of mixed load (`soak.rs`), broken down by who holds
 //!   it (`memory.rs`).
+//! - `--concurrent 1,8,32`: N single-observation clients at once, with the server gathering
+//!   their calls into shared passes and without (`concurrent.rs`).
 //! - `--learn`: env steps/s and updates/s of each algorithm training each built-in task, USPC
 //!   against its base (`learn.rs`).
 
@@ -19,6 +21,7 @@ use std::time::{Duration, Instant};
 
 use serde::Serialize;
 
+pub mod concurrent;
 mod ingest;
 pub mod learn;
 pub mod memory;

@@ -1,0 +1,158 @@
+//! `uspc bench --concurrent 1,8,32`: N clients, each on its own connection, each sending
+//! single-observation `Act` (then single-action `ScoreAction`) calls back to back, against a
+//! server that gathers concurrent calls into one pass ([`crate::service::gather`]) and one
+//! that answers each alone. Reports calls/s over all clients and the latency percentiles.
+
+use std::fmt;
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use tokio::task::JoinSet;
+
+use super::{bench_env, create_uspc_run, latency, pseudo, BenchError, BenchSettings, Latency};
+use crate::proto;
+use crate::server::ServeOptions;
+use crate::service::gather::Batching;
+use crate::worker;
+
+/// One (call, clients, batching) measurement.
+#[derive(Debug, Clone, Serialize)]
+pub struct ConcurrentRow {
+    /// `Act` or `ScoreAction`.
+    pub call: &'static str,
+    /// Concurrent clients.
+    pub clients: usize,
+    /// Whether the server gathered calls.
+    pub batching: bool,
+    /// Calls answered per second, all clients together.
+    pub calls_per_sec: f64,
+    /// Per-call latency over every client.
+    pub latency: Latency,
+}
+
+/// Every measurement, and each gathered row's throughput over the matching unbatched one.
+#[derive(Debug, Clone, Serialize)]
+pub struct ConcurrentReport {
+    /// Network sizes and seconds per measurement.
+    pub settings: BenchSettings,
+    /// Rows in order: batching off then on, per call, per client count.
+    pub rows: Vec<ConcurrentRow>,
+}
+
+/// Measures every client count with batching off, then on (a fresh server each).
+pub async fn run(s: BenchSettings, clients: &[usize]) -> Result<ConcurrentReport, BenchError> {
+    let mut rows = Vec::new();
+    for batching in [Batching::off(), Batching::default()] {
+        let dir = tempfile::tempdir()?;
+        let mut opts = ServeOptions::local(dir.path().join("b.db"), dir.path().join("d"));
+        opts.batching = batching;
+        let server = crate::server::start(opts).await?;
+        let url = format!("http://{}", server.grpc_addr);
+        let mut c = worker::connect(&url, None).await?;
+        let hidden = format!("{:?}", s.hidden);
+        let config = format!(
+            "[train]\nsteps = 1000000000\nupdate_after = 1000000000\n\
+             [td3]\nhidden = {hidden}\n[uspc]\nssn_hidden = {hidden}\nensemble_size = {}\n",
+            s.ensemble
+        );
+        let env = bench_env("bench", s.obs_dim, s.act_dim, 1000);
+        create_uspc_run(&mut c, "bench".into(), env, config).await?;
+        for call in ["Act", "ScoreAction"] {
+            for &n in clients {
+                let us = flood(&url, &s, call, n.max(1)).await?;
+                rows.push(ConcurrentRow {
+                    call,
+                    clients: n.max(1),
+                    batching: batching.max_rows > 0,
+                    calls_per_sec: us.len() as f64 / s.seconds,
+                    latency: latency(us),
+                });
+            }
+        }
+        server.shutdown().await?;
+    }
+    Ok(ConcurrentReport { settings: s, rows })
+}
+
+/// `n` clients calling back to back for `s.seconds`; every call's latency, microseconds.
+async fn flood(
+    url: &str,
+    s: &BenchSettings,
+    call: &'static str,
+    n: usize,
+) -> Result<Vec<f64>, BenchError> {
+    let end = Instant::now() + Duration::from_secs_f64(s.seconds);
+    let mut tasks = JoinSet::new();
+    for i in 0..n {
+        let mut c = worker::connect(url, None).await?;
+        let obs: Vec<f32> = (0..s.obs_dim).map(|j| pseudo(i * 131 + j)).collect();
+        let act: Vec<f32> = (0..s.act_dim).map(|j| pseudo(i * 17 + j + 5)).collect();
+        tasks.spawn(async move {
+            let mut us = Vec::new();
+            while Instant::now() < end {
+                let t = Instant::now();
+                if call == "Act" {
+                    let req = proto::ActRequest {
+                        run: "bench".into(),
+                        obs: obs.clone(),
+                        explore: false,
+                    };
+                    c.act(req).await?;
+                } else {
+                    let req = proto::ScoreRequest {
+                        run: "bench".into(),
+                        obs: obs.clone(),
+                        actions: act.clone(),
+                        actions_per_obs: 1,
+                    };
+                    c.score_action(req).await?;
+                }
+                us.push(t.elapsed().as_secs_f64() * 1e6);
+            }
+            Ok::<_, BenchError>(us)
+        });
+    }
+    let mut all = Vec::new();
+    while let Some(r) = tasks.join_next().await {
+        all.extend(r.map_err(std::io::Error::other)??);
+    }
+    Ok(all)
+}
+
+impl fmt::Display for ConcurrentReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let s = &self.settings;
+        writeln!(
+            f,
+            "networks {:?}, {} critics, obs {}, act {}; single-observation calls, {} s each",
+            s.hidden, s.ensemble, s.obs_dim, s.act_dim, s.seconds
+        )?;
+        writeln!(
+            f,
+            "{:<12} {:>7} {:>9} {:>10} {:>9} {:>9} {:>9}",
+            "call", "clients", "batching", "calls/s", "p50 us", "p99 us", "vs off"
+        )?;
+        for r in &self.rows {
+            let off = self
+                .rows
+                .iter()
+                .find(|o| !o.batching && o.call == r.call && o.clients == r.clients);
+            let gain = match (r.batching, off) {
+                (true, Some(o)) => format!("{:.2}x", r.calls_per_sec / o.calls_per_sec.max(1e-9)),
+                _ => "-".into(),
+            };
+            writeln!(
+                f,
+                "{:<12} {:>7} {:>9} {:>10.0} {:>9.0} {:>9.0} {:>9}",
+                r.call,
+                r.clients,
+                if r.batching { "on" } else { "off" },
+                r.calls_per_sec,
+                r.latency.p50_us,
+                r.latency.p99_us,
+                gain
+            )?;
+        }
+        Ok(())
+    }
+}
