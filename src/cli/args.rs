@@ -301,10 +301,10 @@ pub struct ServeArgs {
     pub keep_checkpoints: usize,
     /// Most rows one gathered inference pass takes: concurrent Act / ScoreAction calls of a
     /// run are answered together (0: every call alone).
-    #[arg(long, default_value_t = 4096)]
+    #[arg(long, env = "USPC_INFER_BATCH_ROWS", default_value_t = 4096)]
     pub infer_batch_rows: usize,
     /// Microseconds a gathered pass waits for more calls (0: only those already queued).
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, env = "USPC_INFER_BATCH_WAIT_US", default_value_t = 0)]
     pub infer_batch_wait_us: u64,
     /// Also keep the first checkpoint past every multiple of this many updates (0: none).
     #[arg(long, env = "USPC_CHECKPOINT_MILESTONES", default_value_t = 0)]
