@@ -20,7 +20,9 @@ use uspc_core::env::ENV_NAMES;
 use uspc_core::trainer::Trainer;
 
 fn main() -> Result<()> {
-    uspc_core::runtime::init();
+    let cli = Cli::parse();
+    // Before any thread exists: the pool size is read once, at the pool's first use.
+    uspc_core::runtime::init_with_threads(cli.threads);
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("USPC_LOG")
@@ -28,7 +30,7 @@ fn main() -> Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
-    match Cli::parse().command {
+    match cli.command {
         Command::Train(args) if args.in_process => train_in_process(args),
         Command::Train(args) => runtime()?.block_on(train(args)),
         Command::Serve(args) => runtime()?.block_on(serve(args)),

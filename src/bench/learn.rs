@@ -3,13 +3,16 @@
 //! the same path as `uspc train`), and the report gives env steps/s and updates/s end to end,
 //! each USPC run's ratio to its base with the same seed, and the share of anchors S_target let
 //! through to the ensemble (the UCB work Algorithm 1 asks for) over the second half of
-//! training.
+//! training. With `parallel > 1` the seeds of a cell train that many at a time on the one
+//! server, and the report adds their aggregate updates/s and the slowest and fastest run's
+//! (several runs sharing the process's thread pool, `--threads`).
 
 use std::fmt;
 use std::time::Instant;
 
 use serde::Serialize;
 use tokio::sync::watch;
+use tokio::task::JoinSet;
 use uspc_core::config::{Algorithm, Preset};
 
 use super::BenchError;
@@ -31,6 +34,8 @@ pub struct LearnSettings {
     pub seeds: Vec<u64>,
     /// Worker tasks per run.
     pub workers: usize,
+    /// Runs of one cell (its seeds) trained at once.
+    pub parallel: usize,
 }
 
 impl LearnSettings {
@@ -50,6 +55,7 @@ impl LearnSettings {
             steps: Some(4000),
             seeds: vec![0],
             workers: 1,
+            parallel: 1,
         }
     }
 }
@@ -63,6 +69,8 @@ pub struct LearnRow {
     pub algorithm: String,
     /// Seed.
     pub seed: u64,
+    /// Runs training at the same time as this one (itself included).
+    pub concurrent: usize,
     /// Env steps collected.
     pub env_steps: u64,
     /// Gradient updates done.
@@ -80,6 +88,25 @@ pub struct LearnRow {
     pub safe_anchor_share: Option<f64>,
 }
 
+/// Runs of one cell that trained at the same time.
+#[derive(Debug, Clone, Serialize)]
+pub struct LearnGroup {
+    /// Task.
+    pub env: String,
+    /// Algorithm name.
+    pub algorithm: String,
+    /// Runs trained at once.
+    pub runs: usize,
+    /// Wall-clock seconds until the last of them finished.
+    pub seconds: f64,
+    /// Their updates over `seconds`.
+    pub aggregate_updates_per_sec: f64,
+    /// The slowest run's updates/s.
+    pub min_run_updates_per_sec: f64,
+    /// The fastest run's updates/s.
+    pub max_run_updates_per_sec: f64,
+}
+
 /// Every run of `--learn`.
 #[derive(Debug, Clone, Serialize)]
 pub struct LearnReport {
@@ -87,26 +114,68 @@ pub struct LearnReport {
     pub settings: LearnSettings,
     /// One row per task, algorithm and seed, in that order.
     pub rows: Vec<LearnRow>,
+    /// With `parallel > 1`: one per group of runs trained at once.
+    pub groups: Vec<LearnGroup>,
 }
 
-/// Trains every cell, one at a time, on one in-process server.
+/// Trains every cell on one in-process server, `parallel` seeds at a time.
 pub async fn run(s: LearnSettings) -> Result<LearnReport, BenchError> {
     let dir = tempfile::tempdir()?;
     let opts = ServeOptions::local(dir.path().join("learn.db"), dir.path().join("d"));
     let server = crate::server::start(opts).await?;
     let url = format!("http://{}", server.grpc_addr);
     let store = server.registry().store().clone();
-    let mut rows = Vec::new();
+    let (mut rows, mut groups) = (Vec::new(), Vec::new());
     for env in &s.envs {
         for &algorithm in &s.algorithms {
-            for &seed in &s.seeds {
-                rows.push(train_one(&s, env, algorithm, seed, &url, &store).await?);
+            for seeds in s.seeds.chunks(s.parallel.max(1)) {
+                let started = Instant::now();
+                let mut runs = JoinSet::new();
+                let at_once = seeds.len();
+                for &seed in seeds {
+                    let (s, env, url, store) = (s.clone(), env.clone(), url.clone(), store.clone());
+                    runs.spawn(async move {
+                        train_one(&s, &env, algorithm, seed, at_once, &url, &store).await
+                    });
+                }
+                let mut done = Vec::new();
+                while let Some(r) = runs.join_next().await {
+                    done.push(r.map_err(std::io::Error::other)??);
+                }
+                done.sort_by_key(|r| r.seed);
+                if seeds.len() > 1 {
+                    groups.push(group(
+                        env,
+                        algorithm,
+                        &done,
+                        started.elapsed().as_secs_f64(),
+                    ));
+                }
+                rows.extend(done);
             }
         }
     }
     server.shutdown().await?;
     fill_ratios(&mut rows);
-    Ok(LearnReport { settings: s, rows })
+    Ok(LearnReport {
+        settings: s,
+        rows,
+        groups,
+    })
+}
+
+fn group(env: &str, algorithm: Algorithm, runs: &[LearnRow], seconds: f64) -> LearnGroup {
+    let ups = runs.iter().map(|r| r.updates_per_sec);
+    LearnGroup {
+        env: env.to_string(),
+        algorithm: algorithm.name().to_string(),
+        runs: runs.len(),
+        seconds,
+        aggregate_updates_per_sec: runs.iter().map(|r| r.updates as f64).sum::<f64>()
+            / seconds.max(1e-9),
+        min_run_updates_per_sec: ups.clone().fold(f64::INFINITY, f64::min),
+        max_run_updates_per_sec: ups.fold(0.0, f64::max),
+    }
 }
 
 async fn train_one(
@@ -114,6 +183,7 @@ async fn train_one(
     env: &str,
     algorithm: Algorithm,
     seed: u64,
+    concurrent: usize,
     url: &str,
     store: &Store,
 ) -> Result<LearnRow, BenchError> {
@@ -142,6 +212,7 @@ async fn train_one(
         env: env.to_string(),
         algorithm: algorithm.name().to_string(),
         seed,
+        concurrent,
         env_steps: sum.env_steps,
         updates: sum.updates,
         seconds,
@@ -230,6 +301,22 @@ impl fmt::Display for LearnReport {
                 share.as_deref().unwrap_or("-"),
             )?;
         }
+        if !self.groups.is_empty() {
+            writeln!(f, "runs trained at once:")?;
+        }
+        for g in &self.groups {
+            writeln!(
+                f,
+                "{:<13} {:<12} {} runs: {:.1} updates/s together in {:.1} s (each {:.1}-{:.1})",
+                g.env,
+                g.algorithm,
+                g.runs,
+                g.aggregate_updates_per_sec,
+                g.seconds,
+                g.min_run_updates_per_sec,
+                g.max_run_updates_per_sec
+            )?;
+        }
         Ok(())
     }
 }
@@ -243,6 +330,7 @@ mod tests {
             env: env.into(),
             algorithm: algorithm.into(),
             seed,
+            concurrent: 1,
             env_steps: 0,
             updates: 0,
             seconds: 1.0,

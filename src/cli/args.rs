@@ -27,6 +27,10 @@ use uspc_core::env::ENV_NAMES;
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
+    /// Threads every learner and inference pass of this process shares (default: every
+    /// core); several runs on one server take turns on them.
+    #[arg(long, global = true, env = "USPC_THREADS")]
+    pub threads: Option<usize>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -199,6 +203,9 @@ pub struct BenchArgs {
     /// Seeds of `--learn`, comma-separated: every cell trains once per seed.
     #[arg(long, value_delimiter = ',', default_value = "0")]
     pub learn_seeds: Vec<u64>,
+    /// Seeds of one `--learn` cell trained at once, on the one server.
+    #[arg(long, default_value_t = 1)]
+    pub learn_parallel: usize,
     /// Also write the report as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -439,6 +446,7 @@ impl BenchArgs {
         let mut s = LearnSettings::all_builtins();
         s.steps = Some(self.learn_steps.max(1));
         s.seeds = self.learn_seeds.clone();
+        s.parallel = self.learn_parallel.max(1);
         if !self.learn_envs.is_empty() {
             if let Some(bad) = (self.learn_envs.iter()).find(|e| !ENV_NAMES.contains(&e.as_str())) {
                 let known = ENV_NAMES.join(", ");

@@ -29,7 +29,19 @@ static INIT: Once = Once::new();
 
 /// Applies the settings above; later calls do nothing.
 pub fn init() {
+    init_with_threads(None);
+}
+
+/// [`init`] with the size of the thread pool every learner and inference pass shares
+/// (rayon's global pool, which candle's matmuls use too): `threads` if given, else
+/// `RAYON_NUM_THREADS` if set, else every core. Learners calling into one pool queue their
+/// work in one FIFO, so several runs take turns on the cores instead of each spawning its own
+/// threads. Only the first call in a process has an effect.
+pub fn init_with_threads(threads: Option<usize>) {
     INIT.call_once(|| {
+        if let Some(n) = threads {
+            std::env::set_var("RAYON_NUM_THREADS", n.max(1).to_string());
+        }
         if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
             // SAFETY: mi_option_set only stores an integer option; a valid id, any time.
             unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, PURGE_DELAY_MS) };
