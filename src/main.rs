@@ -200,7 +200,12 @@ async fn experiment(args: ExperimentArgs) -> Result<()> {
 }
 
 async fn bench(args: BenchArgs) -> Result<()> {
-    let json = if !args.concurrent.is_empty() {
+    let json = if let Some(url) = &args.ingest_server {
+        let settings = args.settings().map_err(anyhow::Error::msg)?;
+        let r = uspc::bench::ingest::remote(url, &settings).await?;
+        println!("{r}");
+        serde_json::to_string_pretty(&r)?
+    } else if !args.concurrent.is_empty() {
         let settings = args.settings().map_err(anyhow::Error::msg)?;
         let r = uspc::bench::concurrent::run(settings, &args.concurrent).await?;
         println!("{r}");

@@ -9,7 +9,8 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 use tokio::task::JoinSet;
 
-use super::{bench_env, create_uspc_run, latency, pseudo, BenchError, BenchSettings, Latency};
+use super::{bench_config, bench_env, create_uspc_run, latency, pseudo};
+use super::{BenchError, BenchSettings, Latency};
 use crate::proto;
 use crate::server::ServeOptions;
 use crate::service::gather::Batching;
@@ -49,14 +50,8 @@ pub async fn run(s: BenchSettings, clients: &[usize]) -> Result<ConcurrentReport
         let server = crate::server::start(opts).await?;
         let url = format!("http://{}", server.grpc_addr);
         let mut c = worker::connect(&url, None).await?;
-        let hidden = format!("{:?}", s.hidden);
-        let config = format!(
-            "[train]\nsteps = 1000000000\nupdate_after = 1000000000\n\
-             [td3]\nhidden = {hidden}\n[uspc]\nssn_hidden = {hidden}\nensemble_size = {}\n",
-            s.ensemble
-        );
         let env = bench_env("bench", s.obs_dim, s.act_dim, 1000);
-        create_uspc_run(&mut c, "bench".into(), env, config).await?;
+        create_uspc_run(&mut c, "bench".into(), env, bench_config(&s)).await?;
         for call in ["Act", "ScoreAction"] {
             for &n in clients {
                 let us = flood(&url, &s, call, n.max(1)).await?;

@@ -5,15 +5,64 @@ use std::time::Instant;
 
 use tokio_stream::wrappers::ReceiverStream;
 
-use super::{latency, pseudo, BenchError, BenchSettings, Latency};
+use serde::Serialize;
+
+use super::{bench_config, bench_env, create_uspc_run, latency, pseudo};
+use super::{BenchError, BenchSettings, Latency};
 use crate::proto;
-use crate::worker::Client;
+use crate::worker::{self, Client};
+
+/// `uspc bench --ingest-server URL`: ingest alone, against a server in another process (as
+/// workers are), on a fresh run of its own.
+#[derive(Debug, Clone, Serialize)]
+pub struct RemoteIngest {
+    /// The server measured.
+    pub server: String,
+    /// The run created for it.
+    pub run: String,
+    /// Transitions ingested per second, 8 batches in flight.
+    pub transitions_per_sec: f64,
+    /// Ack latency of 1000-transition batches sent one at a time.
+    pub ack_1k: Latency,
+}
+
+/// Measures ingest on the server at `url` (a run named `bench-ingest-PID-RANDOM` is left there).
+pub async fn remote(url: &str, s: &BenchSettings) -> Result<RemoteIngest, BenchError> {
+    let mut c = worker::connect(url, None).await?;
+    let run = worker::fresh_worker_id("bench-ingest");
+    let env = bench_env("bench", s.obs_dim, s.act_dim, 1000);
+    create_uspc_run(&mut c, run.clone(), env, bench_config(s)).await?;
+    let transitions_per_sec = throughput(&mut c, s, &run).await?;
+    let ack_1k = ack_latency(&mut c, s, &run).await?;
+    Ok(RemoteIngest {
+        server: url.to_string(),
+        run,
+        transitions_per_sec,
+        ack_1k,
+    })
+}
+
+impl std::fmt::Display for RemoteIngest {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(f, "server {} (run {})", self.server, self.run)?;
+        writeln!(
+            f,
+            "StreamTransitions: {:.0} transitions/s",
+            self.transitions_per_sec
+        )?;
+        write!(
+            f,
+            "StreamTransitions, 1000/batch, one in flight: ack {} ({} batches)",
+            self.ack_1k, self.ack_1k.calls
+        )
+    }
+}
 
 /// Batch `b` of `n` transitions from `worker`, in episodes of 1000 steps.
-fn make(s: &BenchSettings, worker: &str, n: usize, b: usize) -> proto::TransitionBatch {
+fn make(s: &BenchSettings, run: &str, worker: &str, n: usize, b: usize) -> proto::TransitionBatch {
     let first = b * n;
     proto::TransitionBatch {
-        run: "bench".into(),
+        run: run.into(),
         worker_id: worker.into(),
         episode_id: (first..first + n).map(|i| (i / 1000) as u64).collect(),
         obs: (0..n * s.obs_dim).map(|i| pseudo(i + b)).collect(),
@@ -31,11 +80,15 @@ fn make(s: &BenchSettings, worker: &str, n: usize, b: usize) -> proto::Transitio
 }
 
 /// Streams `ingest_total` transitions in batches of `ingest_batch`, 8 batches in flight.
-pub(super) async fn throughput(c: &mut Client, s: &BenchSettings) -> Result<f64, BenchError> {
+pub(super) async fn throughput(
+    c: &mut Client,
+    s: &BenchSettings,
+    run: &str,
+) -> Result<f64, BenchError> {
     let n = s.ingest_batch;
     let batches = s.ingest_total.div_ceil(n);
     // Batches are built before the clock starts: the client's own work is not the server's.
-    let prepared: Vec<_> = (0..batches).map(|b| make(s, "bench", n, b)).collect();
+    let prepared: Vec<_> = (0..batches).map(|b| make(s, run, "bench", n, b)).collect();
     let (tx, rx) = tokio::sync::mpsc::channel(8);
     let started = Instant::now();
     let mut acks = c
@@ -62,14 +115,20 @@ pub(super) async fn throughput(c: &mut Client, s: &BenchSettings) -> Result<f64,
 }
 
 /// Sends 1000-transition batches one at a time for `seconds`, timing each ack.
-pub(super) async fn ack_latency(c: &mut Client, s: &BenchSettings) -> Result<Latency, BenchError> {
+pub(super) async fn ack_latency(
+    c: &mut Client,
+    s: &BenchSettings,
+    run: &str,
+) -> Result<Latency, BenchError> {
     const ROWS: usize = 1000;
     let (tx, rx) = tokio::sync::mpsc::channel(1);
     let mut acks = c
         .stream_transitions(ReceiverStream::new(rx))
         .await?
         .into_inner();
-    let prepared: Vec<_> = (0..64).map(|b| make(s, "bench-ack", ROWS, b)).collect();
+    let prepared: Vec<_> = (0..64)
+        .map(|b| make(s, run, "bench-ack", ROWS, b))
+        .collect();
     let (start, mut us) = (Instant::now(), Vec::new());
     let mut b = 0;
     while start.elapsed().as_secs_f64() < s.seconds || us.len() < 10 {

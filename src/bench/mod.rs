@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 
 pub mod concurrent;
-mod ingest;
+pub mod ingest;
 pub mod learn;
 pub mod memory;
 pub mod soak;
@@ -205,6 +205,19 @@ pub(crate) fn bench_env(name: &str, obs: usize, act: usize, episode_len: u32) ->
     }
 }
 
+/// A run config for the benchmark's sizes whose learner never leaves warm-up, so the server's
+/// work is the measured call's alone.
+pub(crate) fn bench_config(s: &BenchSettings) -> String {
+    let hidden = format!("{:?}", s.hidden);
+    format!(
+        "[train]\nsteps = 1000000000\nupdate_after = 1000000000\nstart_steps = 0\n\
+         buffer_capacity = {}\n[td3]\nhidden = {hidden}\n[uspc]\nssn_hidden = {hidden}\n\
+         ensemble_size = {}\n",
+        s.ingest_total.min(1_000_000),
+        s.ensemble
+    )
+}
+
 /// Creates a uspc-td3lag run (seed 0) for a benchmark.
 pub(crate) async fn create_uspc_run(
     c: &mut Client,
@@ -233,16 +246,8 @@ pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
     let server = crate::server::start(opts).await?;
     let url = format!("http://{}", server.grpc_addr);
     let mut c = worker::connect(&url, None).await?;
-    let hidden = format!("{:?}", s.hidden);
-    let config = format!(
-        "[train]\nsteps = 1000000000\nupdate_after = 1000000000\nstart_steps = 0\n\
-         buffer_capacity = {}\n[td3]\nhidden = {hidden}\n[uspc]\nssn_hidden = {hidden}\n\
-         ensemble_size = {}\n",
-        s.ingest_total.min(1_000_000),
-        s.ensemble
-    );
     let env = bench_env("bench", s.obs_dim, s.act_dim, 1000);
-    create_uspc_run(&mut c, "bench".into(), env, config).await?;
+    create_uspc_run(&mut c, "bench".into(), env, bench_config(&s)).await?;
 
     let obs = |n: usize| (0..n * s.obs_dim).map(pseudo).collect::<Vec<f32>>();
     let act_req = |n: usize| proto::ActRequest {
@@ -305,8 +310,8 @@ pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
     let scored = per_sec(s.score_obs * s.score_k, &t);
 
     let filter = filter_bench(&c, &s).await?;
-    let ingest = ingest::throughput(&mut c, &s).await?;
-    let ingest_ack_1k = ingest::ack_latency(&mut c, &s).await?;
+    let ingest = ingest::throughput(&mut c, &s, "bench").await?;
+    let ingest_ack_1k = ingest::ack_latency(&mut c, &s, "bench").await?;
     server.shutdown().await?;
     Ok(BenchReport {
         settings: s,

@@ -181,6 +181,10 @@ pub struct BenchArgs {
     /// ScoreAction callers of the soak.
     #[arg(long, default_value_t = 4)]
     pub soak_scorers: usize,
+    /// Instead of the measurements above: ingest alone (throughput and 1000-row ack latency)
+    /// against the server at this URL, running in another process as workers do.
+    #[arg(long, value_name = "URL")]
+    pub ingest_server: Option<String>,
     /// Instead of the measurements above: this many single-observation clients at once
     /// (comma-separated counts), Act then ScoreAction, with the server gathering concurrent
     /// calls into one pass and without.
