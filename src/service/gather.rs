@@ -134,52 +134,31 @@ impl Gatherer {
 
 /// `Act` through the run's gatherer (or alone when batching is off or unavailable).
 pub async fn act(run: Arc<LiveRun>, call: ActCall) -> ServiceResult<Actions> {
-    let call = if run.gather.enabled() {
-        let (tx, rx) = oneshot::channel();
-        match run.gather.submit(&run, Job::Act(call, tx)) {
-            Ok(()) => return answer(rx, "act").await,
-            Err(Job::Act(call, _)) => call,
-            Err(Job::Score(..)) => return Err(ServiceError::internal("act", "job mix-up")),
-        }
-    } else {
-        call
-    };
-    alone("act", move || {
-        let snap = run.snapshot.load_full();
-        act_batch(&run, &snap, &[&call])
-    })
-    .await
+    let (tx, rx) = oneshot::channel();
+    dispatch(run, Job::Act(call, tx), "act").await?;
+    answer(rx, "act").await
 }
 
 /// `ScoreAction` through the run's gatherer (or alone when batching is off or unavailable).
 pub async fn score(run: Arc<LiveRun>, call: ScoreCall) -> ServiceResult<ScoreOutcome> {
-    let call = if run.gather.enabled() {
-        let (tx, rx) = oneshot::channel();
-        match run.gather.submit(&run, Job::Score(call, tx)) {
-            Ok(()) => return answer(rx, "score").await,
-            Err(Job::Score(call, _)) => call,
-            Err(Job::Act(..)) => return Err(ServiceError::internal("score", "job mix-up")),
-        }
-    } else {
-        call
-    };
-    alone("score", move || {
-        let snap = run.snapshot.load_full();
-        score_batch(&snap, &[&call])
-    })
-    .await
+    let (tx, rx) = oneshot::channel();
+    dispatch(run, Job::Score(call, tx), "score").await?;
+    answer(rx, "score").await
 }
 
-/// One call as a batch of one, on the blocking pool.
-async fn alone<T: Send + 'static>(
-    what: &'static str,
-    f: impl FnOnce() -> Vec<ServiceResult<T>> + Send + 'static,
-) -> ServiceResult<T> {
-    tokio::task::spawn_blocking(f)
+/// Queues `job` to the run's thread, or answers it as a batch of one on the blocking pool.
+async fn dispatch(run: Arc<LiveRun>, job: Job, what: &'static str) -> ServiceResult<()> {
+    let job = if run.gather.enabled() {
+        match run.gather.submit(&run, job) {
+            Ok(()) => return Ok(()),
+            Err(job) => job,
+        }
+    } else {
+        job
+    };
+    tokio::task::spawn_blocking(move || run_batch(&run, vec![job]))
         .await
-        .map_err(|e| ServiceError::internal(what, e))?
-        .pop()
-        .unwrap_or_else(|| Err(ServiceError::internal(what, "no answer")))
+        .map_err(|e| ServiceError::internal(what, e))
 }
 
 async fn answer<T>(
