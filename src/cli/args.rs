@@ -42,7 +42,9 @@ pub enum Command {
     Serve(ServeArgs),
     /// Drive built-in environments against a running service.
     Worker(WorkerArgs),
-    /// Measure Act, ScoreAction and StreamTransitions through gRPC on loopback.
+    /// Measure Act, ScoreAction, FilterAction and StreamTransitions through gRPC on loopback;
+    /// or memory under load (--soak), batching across clients (--concurrent), ingest into a
+    /// running server (--ingest-server), training end to end (--learn).
     Bench(BenchArgs),
     /// Run a grid of runs (envs x algorithms x variants x seeds) from an experiment file;
     /// again, it skips finished runs and continues interrupted ones.

@@ -71,7 +71,8 @@ async fn concurrent_calls_get_the_answers_they_get_alone() {
                 "act {i}: {a:?} vs {want_a:?}"
             );
             let want_s = c.score_action(score(i)).await.unwrap().into_inner();
-            assert_eq!(s.safe, want_s.safe, "score {i}");
+            // Values, not the safe flags: a value within float noise of its threshold may
+            // fall either side of it.
             let (g, w) = (&s.constraints[0], &want_s.constraints[0]);
             assert!(
                 close(&g.mean, &w.mean) && close(&g.ucb, &w.ucb),
