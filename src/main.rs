@@ -207,7 +207,11 @@ async fn bench(args: BenchArgs) -> Result<()> {
         serde_json::to_string_pretty(&r)?
     } else if !args.concurrent.is_empty() {
         let settings = args.settings().map_err(anyhow::Error::msg)?;
-        let r = uspc::bench::concurrent::run(settings, &args.concurrent).await?;
+        let on = uspc::service::gather::Batching {
+            wait: std::time::Duration::from_micros(args.gather_wait_us),
+            ..Default::default()
+        };
+        let r = uspc::bench::concurrent::run(settings, &args.concurrent, on).await?;
         println!("{r}");
         serde_json::to_string_pretty(&r)?
     } else if args.learn {

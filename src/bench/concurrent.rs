@@ -40,10 +40,14 @@ pub struct ConcurrentReport {
     pub rows: Vec<ConcurrentRow>,
 }
 
-/// Measures every client count with batching off, then on (a fresh server each).
-pub async fn run(s: BenchSettings, clients: &[usize]) -> Result<ConcurrentReport, BenchError> {
+/// Measures every client count with batching off, then as `on` says (a fresh server each).
+pub async fn run(
+    s: BenchSettings,
+    clients: &[usize],
+    on: Batching,
+) -> Result<ConcurrentReport, BenchError> {
     let mut rows = Vec::new();
-    for batching in [Batching::off(), Batching::default()] {
+    for batching in [Batching::off(), on] {
         let dir = tempfile::tempdir()?;
         let mut opts = ServeOptions::local(dir.path().join("b.db"), dir.path().join("d"));
         opts.batching = batching;

@@ -192,6 +192,10 @@ pub struct BenchArgs {
     /// calls into one pass and without.
     #[arg(long, value_delimiter = ',')]
     pub concurrent: Vec<usize>,
+    /// With --concurrent: microseconds the batching server's first call waits for company
+    /// (`uspc serve --infer-batch-wait-us`).
+    #[arg(long, default_value_t = 0)]
+    pub gather_wait_us: u64,
     /// Instead of the measurements above: train each algorithm on each built-in task through
     /// the service and report env steps/s, updates/s and each USPC run's ratio to its base.
     #[arg(long)]
