@@ -245,25 +245,17 @@ fn base_of(name: &str) -> Option<&'static str> {
 }
 
 fn fill_ratios(rows: &mut [LearnRow]) {
-    let bases: Vec<(String, String, u64, f64)> = rows
+    let ratios: Vec<Option<f64>> = rows
         .iter()
         .map(|r| {
-            (
-                r.env.clone(),
-                r.algorithm.clone(),
-                r.seed,
-                r.env_steps_per_sec,
-            )
+            let base = base_of(&r.algorithm)?;
+            rows.iter()
+                .find(|b| b.env == r.env && b.algorithm == base && b.seed == r.seed)
+                .map(|b| r.env_steps_per_sec / b.env_steps_per_sec.max(1e-9))
         })
         .collect();
-    for r in rows.iter_mut() {
-        let Some(base) = base_of(&r.algorithm) else {
-            continue;
-        };
-        r.ratio_to_base = bases
-            .iter()
-            .find(|(e, a, s, _)| *e == r.env && a == base && *s == r.seed)
-            .map(|(.., sps)| r.env_steps_per_sec / sps.max(1e-9));
+    for (r, ratio) in rows.iter_mut().zip(ratios) {
+        r.ratio_to_base = ratio;
     }
 }
 

@@ -9,6 +9,7 @@
 //! paid per batch. Every request keeps its own exploration stream, so its actions are what it
 //! would get alone up to float summation order.
 
+use std::borrow::Cow;
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
@@ -245,10 +246,11 @@ fn act_batch(
 ) -> Vec<ServiceResult<Actions>> {
     let spec = &run.plan.spec;
     let ad = spec.act_dim();
-    let obs: Vec<f32> = (calls.iter())
-        .filter(|c| c.mode != ActMode::Warmup)
-        .flat_map(|c| c.obs.iter().copied())
-        .collect();
+    let obs = joined(
+        (calls.iter())
+            .filter(|c| c.mode != ActMode::Warmup)
+            .map(|c| &c.obs[..]),
+    );
     let outputs = (!obs.is_empty()).then(|| snap.policy.outputs(&obs));
     let mut first = 0;
     calls
@@ -282,18 +284,34 @@ fn act_batch(
         .collect()
 }
 
+/// The calls' inputs end to end; a lone call's are borrowed, not copied.
+fn joined<'a>(mut parts: impl Iterator<Item = &'a [f32]>) -> Cow<'a, [f32]> {
+    let Some(first) = parts.next() else {
+        return Cow::Borrowed(&[]);
+    };
+    match parts.next() {
+        None => Cow::Borrowed(first),
+        Some(second) => {
+            let mut all = [first, second].concat();
+            parts.for_each(|p| all.extend_from_slice(p));
+            Cow::Owned(all)
+        }
+    }
+}
+
 /// Scores for calls that all have the same candidate count: one pass over their rows.
 fn score_batch(snap: &InferenceSnapshot, calls: &[&ScoreCall]) -> Vec<ServiceResult<ScoreOutcome>> {
     let k = calls.first().map_or(1, |c| c.k);
-    let obs: Vec<f32> = calls.iter().flat_map(|c| c.obs.iter().copied()).collect();
-    let acts: Vec<f32> = calls
-        .iter()
-        .flat_map(|c| c.actions.iter().copied())
-        .collect();
+    let obs = joined(calls.iter().map(|c| &c.obs[..]));
+    let acts = joined(calls.iter().map(|c| &c.actions[..]));
     let all = match snap.score(&obs, &acts, k) {
         Ok(s) => s,
         Err(e) => return calls.iter().map(|_| Err(shared_failure(&e))).collect(),
     };
+    if let [c] = calls {
+        // A lone call owns every row: no slicing copy.
+        return vec![Ok(verdicts(snap, all, c.rows))];
+    }
     let mut first = 0;
     calls
         .iter()

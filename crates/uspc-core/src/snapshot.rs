@@ -115,8 +115,7 @@ impl PolicySnapshot {
         let (d, width) = self.check_rows(o, &rows, out)?;
         for (i, r) in rows.enumerate() {
             for j in 0..d {
-                let (l, h) = (self.low[j], self.high[j]);
-                out[i * d + j] = (l + h) / 2.0 + (h - l) / 2.0 * o.raw[r * width + j].tanh();
+                out[i * d + j] = self.squash(j, o.raw[r * width + j]);
             }
         }
         Ok(())
@@ -139,7 +138,7 @@ impl PolicySnapshot {
             for j in 0..d {
                 let (l, h) = (self.low[j], self.high[j]);
                 let raw = &o.raw[r * width..(r + 1) * width];
-                let mean = (l + h) / 2.0 + (h - l) / 2.0 * raw[j].tanh();
+                let mean = self.squash(j, raw[j]);
                 let z = noise[i * d + j];
                 let a = match self.head {
                     PolicyHead::Gaussian {
@@ -156,6 +155,12 @@ impl PolicySnapshot {
             }
         }
         Ok(())
+    }
+
+    /// The mean action of dimension `j` for raw output `u`: tanh into the box.
+    fn squash(&self, j: usize, u: f32) -> f32 {
+        let (l, h) = (self.low[j], self.high[j]);
+        (l + h) / 2.0 + (h - l) / 2.0 * u.tanh()
     }
 
     fn check_rows(

@@ -225,8 +225,21 @@ fn newton_direction(x: &[f64], ev: &Eval, lo: &[f64], hi: &[f64]) -> Option<Vec<
 
 /// Fallback direction: the gradient scaled by the Hessian diagonal, always a descent direction.
 fn scaled_gradient_direction(x: &[f64], ev: &Eval, lo: &[f64], hi: &[f64]) -> Vec<f64> {
-    let n = x.len();
     let active = active_set(x, &ev.grad, lo, hi);
+    scaled_direction(x, ev, &active, &ev.grad, lo, hi)
+}
+
+/// `-step` scaled by the Hessian diagonal on the free variables, and straight onto its bound
+/// for each variable in `active`.
+fn scaled_direction(
+    x: &[f64],
+    ev: &Eval,
+    active: &[bool],
+    step: &[f64],
+    lo: &[f64],
+    hi: &[f64],
+) -> Vec<f64> {
+    let n = x.len();
     let scale = (0..n)
         .map(|j| ev.hess[j][j].abs())
         .fold(0.0_f64, f64::max)
@@ -236,7 +249,7 @@ fn scaled_gradient_direction(x: &[f64], ev: &Eval, lo: &[f64], hi: &[f64]) -> Ve
             if active[j] {
                 snap(x[j], ev.grad[j], lo[j], hi[j])
             } else {
-                -ev.grad[j] / ev.hess[j][j].max(1e-12 * scale)
+                -step[j] / ev.hess[j][j].max(1e-12 * scale)
             }
         })
         .collect()
@@ -266,15 +279,12 @@ fn ridge_direction(x: &[f64], ev: &Eval, gp: &[f64], lo: &[f64], hi: &[f64]) -> 
     } else {
         return None;
     };
-    let mut d = scaled_gradient_direction(x, ev, lo, hi);
-    let scale = (0..n)
-        .map(|j| ev.hess[j][j].abs())
-        .fold(0.0_f64, f64::max)
-        .max(1.0);
-    for j in (0..n).filter(free) {
-        let gb = t * g[j] + (1.0 - t) * gp[j];
-        d[j] = -gb / ev.hess[j][j].max(1e-12 * scale);
-    }
+    let bundle: Vec<f64> = g
+        .iter()
+        .zip(gp)
+        .map(|(a, b)| t * a + (1.0 - t) * b)
+        .collect();
+    let d = scaled_direction(x, ev, &active, &bundle, lo, hi);
     let slope: f64 = d.iter().zip(g).map(|(a, b)| a * b).sum();
     (slope < 0.0 && d.iter().all(|v| v.is_finite())).then_some(d)
 }
