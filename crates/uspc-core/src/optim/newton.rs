@@ -91,15 +91,16 @@ pub fn minimize<F: Objective + ?Sized>(
         if iterations >= stop.max_iters {
             break;
         }
-        let newton = newton_direction(&x, &ev, lo, hi);
+        let (newton, damped) = newton_direction(&x, &ev, lo, hi);
         let step = newton
             .and_then(|d| line_search(f, &x, &ev, pg, &d, lo, hi))
             .or_else(|| {
                 let d = scaled_gradient_direction(&x, &ev, lo, hi);
                 line_search(f, &x, &ev, pg, &d, lo, hi)
             });
-        let ridge = prev_grad
-            .as_deref()
+        // Only where Newton sees no curvature: elsewhere its steps stay exactly as they were.
+        let ridge = (prev_grad.as_deref())
+            .filter(|_| damped)
             .and_then(|gp| ridge_direction(&x, &ev, gp, lo, hi))
             .and_then(|d| line_search(f, &x, &ev, pg, &d, lo, hi));
         let step = match (step, ridge) {
@@ -175,8 +176,9 @@ fn snap(x: f64, g: f64, lo: f64, hi: f64) -> f64 {
 }
 
 /// Damped Newton direction on the free variables; `None` if no damping made the reduced
-/// Hessian positive definite or the result is not a descent direction.
-fn newton_direction(x: &[f64], ev: &Eval, lo: &[f64], hi: &[f64]) -> Option<Vec<f64>> {
+/// Hessian positive definite or the result is not a descent direction. The flag says whether
+/// the reduced Hessian needed damping (it has no usable curvature somewhere).
+fn newton_direction(x: &[f64], ev: &Eval, lo: &[f64], hi: &[f64]) -> (Option<Vec<f64>>, bool) {
     let n = x.len();
     let active = active_set(x, &ev.grad, lo, hi);
     let free: Vec<usize> = (0..n).filter(|&j| !active[j]).collect();
@@ -196,7 +198,9 @@ fn newton_direction(x: &[f64], ev: &Eval, lo: &[f64], hi: &[f64]) -> Option<Vec<
         let rhs: Vec<f64> = free.iter().map(|&j| -ev.grad[j]).collect();
         // Levenberg damping: none first (pure Newton near the optimum), then growing.
         let mut solved = None;
+        let mut damped = false;
         for t in 0..8 {
+            damped = t > 0;
             let mu = if t == 0 {
                 0.0
             } else {
@@ -214,12 +218,22 @@ fn newton_direction(x: &[f64], ev: &Eval, lo: &[f64], hi: &[f64]) -> Option<Vec<
                 break;
             }
         }
-        let sol = solved?;
+        let Some(sol) = solved else {
+            return (None, true);
+        };
         for (&j, v) in free.iter().zip(sol) {
             d[j] = v;
         }
+        if damped {
+            return (descent(d, &ev.grad), true);
+        }
     }
-    let slope: f64 = d.iter().zip(&ev.grad).map(|(a, b)| a * b).sum();
+    (descent(d, &ev.grad), false)
+}
+
+/// `d` if it is finite and points downhill along `g`.
+fn descent(d: Vec<f64>, g: &[f64]) -> Option<Vec<f64>> {
+    let slope: f64 = d.iter().zip(g).map(|(a, b)| a * b).sum();
     (slope < 0.0 && d.iter().all(|v| v.is_finite())).then_some(d)
 }
 
@@ -255,7 +269,8 @@ fn scaled_direction(
         .collect()
 }
 
-/// Direction along a kink, tried when the last step flipped the gradient (`g . g_prev < 0`).
+/// Direction along a kink, tried when the reduced Hessian needed damping and the last step
+/// flipped the gradient (`g . g_prev < 0`).
 ///
 /// Where the curvature sits in a band far thinner than any step (a tiny temperature makes the
 /// objective piecewise linear to f64), Newton and scaled-gradient steps zigzag across the kink

@@ -1108,9 +1108,8 @@ mod tests {
     /// Problems CI's random cases found (2026-12-17): two constraints each satisfiable alone
     /// but not together, and a KL bound too loose to bind, so eta sits at its floor and the
     /// dual is piecewise linear to f64. Newton zigzagged across the kink and used every
-    /// iteration; the ridge step goes along it, and the first now converges. The second
-    /// still crawls at the box (2 such cases in 200k random problems) but proves itself
-    /// infeasible.
+    /// iteration; the ridge step (tried only where Newton sees no curvature) goes along it,
+    /// and both now converge, towards the box, proving themselves infeasible.
     #[test]
     fn jointly_infeasible_constraints_at_the_eta_floor_converge_towards_the_box() {
         let cases = [
@@ -1131,7 +1130,7 @@ mod tests {
             ),
             (
                 "larger q spread",
-                false,
+                true,
                 Data {
                     q: vec![3.205756, -0.60533553, -3.3396904, -4.739571],
                     c: vec![
