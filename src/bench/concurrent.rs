@@ -1,5 +1,6 @@
 //! `uspc bench --concurrent 1,8,32`: N clients, each on its own connection, each sending
-//! single-observation `Act` (then single-action `ScoreAction`) calls back to back, against a
+//! single-observation `Act` (then single-action `ScoreAction`, then single-proposal
+//! `FilterAction` with the default search) calls back to back, against a
 //! server that gathers concurrent calls into one pass ([`crate::service::gather`]) and one
 //! that answers each alone. Reports calls/s over all clients and the latency percentiles.
 
@@ -19,7 +20,7 @@ use crate::worker;
 /// One (call, clients, batching) measurement.
 #[derive(Debug, Clone, Serialize)]
 pub struct ConcurrentRow {
-    /// `Act` or `ScoreAction`.
+    /// `Act`, `ScoreAction` or `FilterAction`.
     pub call: &'static str,
     /// Concurrent clients.
     pub clients: usize,
@@ -56,7 +57,7 @@ pub async fn run(
         let mut c = worker::connect(&url, None).await?;
         let env = bench_env("bench", s.obs_dim, s.act_dim, 1000);
         create_uspc_run(&mut c, "bench".into(), env, bench_config(&s)).await?;
-        for call in ["Act", "ScoreAction"] {
+        for call in ["Act", "ScoreAction", "FilterAction"] {
             for &n in clients {
                 let us = flood(&url, &s, call, n.max(1)).await?;
                 rows.push(ConcurrentRow {
@@ -90,21 +91,33 @@ async fn flood(
             let mut us = Vec::new();
             while Instant::now() < end {
                 let t = Instant::now();
-                if call == "Act" {
-                    let req = proto::ActRequest {
-                        run: "bench".into(),
-                        obs: obs.clone(),
-                        explore: false,
-                    };
-                    c.act(req).await?;
-                } else {
-                    let req = proto::ScoreRequest {
-                        run: "bench".into(),
-                        obs: obs.clone(),
-                        actions: act.clone(),
-                        actions_per_obs: 1,
-                    };
-                    c.score_action(req).await?;
+                match call {
+                    "Act" => {
+                        let req = proto::ActRequest {
+                            run: "bench".into(),
+                            obs: obs.clone(),
+                            explore: false,
+                        };
+                        c.act(req).await?;
+                    }
+                    "ScoreAction" => {
+                        let req = proto::ScoreRequest {
+                            run: "bench".into(),
+                            obs: obs.clone(),
+                            actions: act.clone(),
+                            actions_per_obs: 1,
+                        };
+                        c.score_action(req).await?;
+                    }
+                    _ => {
+                        let req = proto::FilterRequest {
+                            run: "bench".into(),
+                            obs: obs.clone(),
+                            actions: act.clone(),
+                            ..Default::default()
+                        };
+                        c.filter_action(req).await?;
+                    }
                 }
                 us.push(t.elapsed().as_secs_f64() * 1e6);
             }

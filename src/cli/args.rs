@@ -188,7 +188,7 @@ pub struct BenchArgs {
     #[arg(long, value_name = "URL")]
     pub ingest_server: Option<String>,
     /// Instead of the measurements above: this many single-observation clients at once
-    /// (comma-separated counts), Act then ScoreAction, with the server gathering concurrent
+    /// (comma-separated counts), Act, ScoreAction then FilterAction, with the server gathering concurrent
     /// calls into one pass and without.
     #[arg(long, value_delimiter = ',')]
     pub concurrent: Vec<usize>,
@@ -316,8 +316,9 @@ pub struct ServeArgs {
     /// their space returned to the file system.
     #[arg(long, env = "USPC_KEEP_CHECKPOINTS", default_value_t = DEFAULT_KEEP_CHECKPOINTS)]
     pub keep_checkpoints: usize,
-    /// Most rows one gathered inference pass takes: concurrent Act / ScoreAction calls of a
-    /// run are answered together (0: every call alone).
+    /// Most rows one gathered inference pass takes: concurrent Act / ScoreAction /
+    /// FilterAction calls of a run are answered together (0: every call alone; a filter call
+    /// counts its sampled candidates).
     #[arg(long, env = "USPC_INFER_BATCH_ROWS", default_value_t = 4096)]
     pub infer_batch_rows: usize,
     /// Microseconds a gathered pass waits for more calls (0: only those already queued).

@@ -1,16 +1,18 @@
 //! `FilterAction`: the certified-action filter (`uspc_core::shield`) on a run's published
 //! snapshot. Inputs are checked as `ScoreAction` checks them, on the caller's thread; the
-//! search runs on the blocking pool and never waits for a training step.
+//! search runs on the run's gathering thread ([`super::gather`], one search for every call
+//! queued with the same options) or the blocking pool, and never waits for a training step.
 
 use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
-use uspc_core::rng::rng_for;
-use uspc_core::shield::{self, FilterOptions};
+use uspc_core::shield::{FilterOptions, Filtered};
+use uspc_core::InferenceSnapshot;
 
 use super::error::ServiceResult;
+use super::gather::{self, FilterCall};
 use super::query::{
-    blocking, check_actions, check_obs, verdicts, ScoreOutcome, FILTER_STREAM_BASE, MAX_ACT_ROWS,
+    check_actions, check_obs, verdicts, ScoreOutcome, FILTER_STREAM_BASE, MAX_ACT_ROWS,
 };
 use super::run::LiveRun;
 
@@ -29,6 +31,19 @@ pub struct FilterOutcome {
     pub scores: ScoreOutcome,
 }
 
+impl FilterOutcome {
+    /// The filter's answer for `n` rows, with `ScoreAction`'s verdicts at its actions.
+    pub fn new(snap: &InferenceSnapshot, f: Filtered, n: usize) -> Self {
+        Self {
+            scores: verdicts(snap, f.scores, n),
+            actions: f.actions,
+            certified: f.certified,
+            modified: f.modified,
+            distance: f.distance,
+        }
+    }
+}
+
 /// `FilterAction`: one proposal per observation, filtered under `opts`.
 pub async fn filter(
     run: Arc<LiveRun>,
@@ -41,17 +56,12 @@ pub async fn filter(
     check_actions(spec, n, 1, &proposals)?;
     opts.validate()?;
     let stream = FILTER_STREAM_BASE + run.act_requests.fetch_add(1, Ordering::Relaxed);
-    blocking("filter", move || {
-        let snap = run.snapshot.load_full();
-        let mut rng = rng_for(run.plan.config.seed, stream);
-        let f = shield::filter(&snap, &obs, &proposals, &opts, &mut rng)?;
-        Ok(FilterOutcome {
-            scores: verdicts(&snap, f.scores, n),
-            actions: f.actions,
-            certified: f.certified,
-            modified: f.modified,
-            distance: f.distance,
-        })
-    })
-    .await
+    let call = FilterCall {
+        obs,
+        proposals,
+        opts,
+        n,
+        stream,
+    };
+    gather::filter(run, call).await
 }

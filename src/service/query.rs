@@ -193,17 +193,6 @@ pub(super) fn verdicts(snap: &InferenceSnapshot, scores: Vec<Scores>, rows: usiz
     }
 }
 
-/// Runs candle work on the blocking pool, never on a runtime worker.
-pub(super) async fn blocking<T: Send + 'static>(
-    what: &'static str,
-    f: impl FnOnce() -> uspc_core::Result<T> + Send + 'static,
-) -> ServiceResult<T> {
-    tokio::task::spawn_blocking(f)
-        .await
-        .map_err(|e| ServiceError::internal(what, e))?
-        .map_err(ServiceError::from)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;

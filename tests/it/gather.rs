@@ -86,3 +86,72 @@ async fn concurrent_calls_get_the_answers_they_get_alone() {
     gathered.shutdown().await.unwrap();
     alone.shutdown().await.unwrap();
 }
+
+fn filter(i: usize) -> proto::FilterRequest {
+    let n = 1 + i % 3;
+    proto::FilterRequest {
+        run: "g".into(),
+        obs: (0..n).map(|j| ((i * 5 + j) as f32 * 0.41).sin()).collect(),
+        actions: (0..n).map(|j| ((i * 3 + j) as f32 * 0.77).cos()).collect(),
+        // Two sets of options, so the gatherer runs one search per set.
+        margin: if i % 2 == 0 { 0.0 } else { 0.05 },
+        ..Default::default()
+    }
+}
+
+/// Concurrent `FilterAction` calls through the gatherer: each answer belongs to its call (one
+/// action per proposal, the distance from that proposal), and every certified action scores
+/// within its threshold less the call's margin when scored alone. (Each call's candidate
+/// stream is numbered by arrival, so answers are not compared across servers here; the
+/// gathered search against each call alone is `gather::tests`.)
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_filter_calls_each_get_their_own_answer() {
+    let dir = tempfile::tempdir().unwrap();
+    let gathered = server(dir.path(), Batching::default()).await;
+    let mut tasks = JoinSet::new();
+    for w in 0..16 {
+        let mut c = client(&gathered).await;
+        tasks.spawn(async move {
+            let mut got = Vec::new();
+            for r in 0..4 {
+                let i = w * 4 + r;
+                got.push((i, c.filter_action(filter(i)).await.unwrap().into_inner()));
+            }
+            got
+        });
+    }
+    let mut c = client(&gathered).await;
+    let mut checked = 0;
+    while let Some(r) = tasks.join_next().await {
+        for (i, f) in r.unwrap() {
+            let req = filter(i);
+            assert_eq!(f.actions.len(), req.actions.len(), "call {i}");
+            for (r, (a, p)) in f.actions.iter().zip(&req.actions).enumerate() {
+                assert!(
+                    (f.distance[r] - (a - p).abs()).abs() < 1e-6,
+                    "call {i} row {r}"
+                );
+                assert_eq!(f.modified[r], a != p, "call {i} row {r}");
+            }
+            let s = c
+                .score_action(proto::ScoreRequest {
+                    run: "g".into(),
+                    obs: req.obs.clone(),
+                    actions: f.actions.clone(),
+                    actions_per_obs: 1,
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            let k = &s.constraints[0];
+            for (r, &cert) in f.certified.iter().enumerate() {
+                if cert {
+                    assert!(k.ssn[r] <= k.threshold - req.margin, "call {i} row {r}");
+                }
+            }
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 64);
+    gathered.shutdown().await.unwrap();
+}

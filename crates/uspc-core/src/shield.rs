@@ -132,6 +132,29 @@ pub struct Filtered {
     pub scores: Vec<Scores>,
 }
 
+impl Filtered {
+    /// The answer for rows `rows` alone (one call's share of a gathered pass).
+    pub fn slice(&self, rows: std::ops::Range<usize>) -> Filtered {
+        let d = self.actions.len() / self.certified.len().max(1);
+        Filtered {
+            actions: self.actions[rows.start * d..rows.end * d].to_vec(),
+            certified: self.certified[rows.clone()].to_vec(),
+            modified: self.modified[rows.clone()].to_vec(),
+            distance: self.distance[rows.clone()].to_vec(),
+            scores: self.scores.iter().map(|s| s.slice(rows.clone())).collect(),
+        }
+    }
+}
+
+/// One call's share of a gathered search: its next `rows` observations draw their
+/// candidates from its own stream, so each call gets what it would get alone.
+pub struct CallRows<'r> {
+    /// Observations of this call (consecutive, in call order).
+    pub rows: usize,
+    /// The call's random stream.
+    pub rng: &'r mut CoreRng,
+}
+
 /// Filters `proposals` (`[N, act_dim]`, inside the box) for `obs` (`[N, obs_dim]`).
 pub fn filter(
     snap: &InferenceSnapshot,
@@ -139,6 +162,19 @@ pub fn filter(
     proposals: &[f32],
     opts: &FilterOptions,
     rng: &mut CoreRng,
+) -> Result<Filtered> {
+    let rows = obs.len() / snap.obs_dim.max(1);
+    filter_calls(snap, obs, proposals, opts, &mut [CallRows { rows, rng }])
+}
+
+/// [`filter`] for several calls' rows end to end in one search (cross-worker batching);
+/// `calls` cover the rows in order.
+pub fn filter_calls(
+    snap: &InferenceSnapshot,
+    obs: &[f32],
+    proposals: &[f32],
+    opts: &FilterOptions,
+    calls: &mut [CallRows<'_>],
 ) -> Result<Filtered> {
     opts.validate()?;
     let (od, d) = (snap.obs_dim, snap.act_dim());
@@ -152,6 +188,11 @@ pub fn filter(
         return Err(Error::Input(format!(
             "filter: expected {n} proposals of size {d}, got {} floats",
             proposals.len()
+        )));
+    }
+    if calls.iter().map(|c| c.rows).sum::<usize>() != n {
+        return Err(Error::Input(format!(
+            "filter: the calls' rows must add up to the {n} observations"
         )));
     }
     let all: Vec<u32> = (0..n as u32).collect();
@@ -171,7 +212,7 @@ pub fn filter(
         let sub_first: Vec<f32> = open.iter().map(|&i| first[i]).collect();
         let rows: Vec<u32> = open.iter().map(|&i| i as u32).collect();
         let search = Search::new(snap, &decider, rows, &sub_obs, &sub_prop, &sub_first, opts);
-        let found = search.run(rng)?;
+        let found = search.run(calls)?;
         for (j, &i) in open.iter().enumerate() {
             actions[i * d..(i + 1) * d].copy_from_slice(&found[j * d..(j + 1) * d]);
         }
@@ -338,8 +379,8 @@ impl<'a> Search<'a> {
     }
 
     /// The chosen action of every observation, `[n, act_dim]`.
-    fn run(mut self, rng: &mut CoreRng) -> Result<Vec<f32>> {
-        self.sampled(rng)?;
+    fn run(mut self, calls: &mut [CallRows<'_>]) -> Result<Vec<f32>> {
+        self.sampled(calls)?;
         self.gradient_steps()?;
         if self.opts.prefer == Prefer::Closest {
             self.bisect()?;
@@ -383,8 +424,12 @@ impl<'a> Search<'a> {
         Ok(exc)
     }
 
-    /// The policy's action, K local and K global candidates per observation.
-    fn sampled(&mut self, rng: &mut CoreRng) -> Result<()> {
+    /// The policy's action, K local and K global candidates per observation, each drawn
+    /// from its call's stream.
+    fn sampled(&mut self, calls: &mut [CallRows<'_>]) -> Result<()> {
+        let owner: Vec<usize> = (calls.iter().enumerate())
+            .flat_map(|(c, call)| std::iter::repeat_n(c, call.rows))
+            .collect();
         let (n, d, k) = (self.best.len(), self.d(), self.opts.candidates);
         let (low, high) = (&self.snap.policy.low, &self.snap.policy.high);
         let per = 1 + 2 * k;
@@ -395,6 +440,7 @@ impl<'a> Search<'a> {
         for i in 0..n {
             let rows = &mut acts[i * per * d..(i + 1) * per * d];
             rows[..d].copy_from_slice(&policy[i * d..(i + 1) * d]);
+            let rng = &mut *calls[owner[self.rows[i] as usize]].rng;
             fill_normal(rng, &mut noise);
             for (r, z) in noise.chunks(d.max(1)).enumerate() {
                 for j in 0..d {

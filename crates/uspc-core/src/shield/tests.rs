@@ -275,3 +275,55 @@ proptest! {
         }
     }
 }
+
+/// Three calls gathered into one search: each call's answer is what it gets alone (its own
+/// candidate stream, its own rows), up to the float order of the shared passes.
+#[test]
+fn gathered_calls_get_what_each_gets_alone() {
+    let snap = random_snap(11, 0.0);
+    let calls: [(&str, Vec<f32>, Vec<f32>); 3] = [
+        ("two rows", vec![0.5, -1.5], vec![0.9, 1.9, -0.8, 0.1]),
+        ("one row", vec![1.2], vec![0.0, 1.0]),
+        (
+            "three rows",
+            vec![-0.3, 0.8, 1.9],
+            vec![0.2, 0.4, -1.0, 2.0, 1.0, 0.0],
+        ),
+    ];
+    let opts = FilterOptions::default();
+    let alone: Vec<Filtered> = (calls.iter().enumerate())
+        .map(|(c, (_, o, p))| filter(&snap, o, p, &opts, &mut rng_for(5, c as u64)).unwrap())
+        .collect();
+    // The search itself is under test, not only certified proposals coming back.
+    assert!(alone.iter().any(|f| f.modified.contains(&true)));
+    let obs: Vec<f32> = calls.iter().flat_map(|c| c.1.clone()).collect();
+    let props: Vec<f32> = calls.iter().flat_map(|c| c.2.clone()).collect();
+    let mut rngs: Vec<CoreRng> = (0..3).map(|c| rng_for(5, c)).collect();
+    let mut shares: Vec<CallRows> = (rngs.iter_mut().zip(&calls))
+        .map(|(rng, c)| CallRows {
+            rows: c.1.len(),
+            rng,
+        })
+        .collect();
+    let all = filter_calls(&snap, &obs, &props, &opts, &mut shares).unwrap();
+    let mut first = 0;
+    for ((name, o, _), alone) in calls.iter().zip(&alone) {
+        let got = all.slice(first..first + o.len());
+        first += o.len();
+        assert_eq!(got.certified, alone.certified, "{name}");
+        assert_eq!(got.modified, alone.modified, "{name}");
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-4);
+        assert!(
+            close(&got.actions, &alone.actions),
+            "{name}: {got:?} vs {alone:?}"
+        );
+        assert!(close(&got.distance, &alone.distance), "{name}");
+    }
+    // Rows that do not add up are refused.
+    let mut rng = rng_for(5, 0);
+    let short = &mut [CallRows {
+        rows: 2,
+        rng: &mut rng,
+    }];
+    assert!(filter_calls(&snap, &obs, &props, &opts, short).is_err());
+}
