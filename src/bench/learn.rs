@@ -86,6 +86,9 @@ pub struct LearnRow {
     /// For a USPC run: mean share of anchors S_target deemed safe (first constraint) over the
     /// metric records of the second half of training.
     pub safe_anchor_share: Option<f64>,
+    /// For a USPC run: mean share of the rows Algorithm 1 asked the ensemble for that were
+    /// copies of an identical corner anchor (computed once), same records.
+    pub duplicate_anchor_share: Option<f64>,
 }
 
 /// Runs of one cell that trained at the same time.
@@ -219,20 +222,21 @@ async fn train_one(
         env_steps_per_sec: sum.env_steps as f64 / seconds,
         updates_per_sec: sum.updates as f64 / seconds,
         ratio_to_base: None,
-        safe_anchor_share: late_safe_share(store, run.id).await?,
+        safe_anchor_share: late_mean(store, run.id, "safe_anchor_share").await?,
+        duplicate_anchor_share: late_mean(store, run.id, "duplicate_anchor_share").await?,
     })
 }
 
-/// Mean `safe_anchor_share[0]` over the metric records at or after half the last update.
-async fn late_safe_share(store: &Store, run_id: i64) -> Result<Option<f64>, BenchError> {
+/// Mean of metric `key`'s first value over the records at or after half the last update.
+async fn late_mean(store: &Store, run_id: i64, key: &str) -> Result<Option<f64>, BenchError> {
     let rows = store.metrics(run_id, u32::MAX).await?;
     let last = rows.iter().map(|r| r.update_step).max().unwrap_or(0);
-    let shares: Vec<f64> = rows
+    let values: Vec<f64> = rows
         .iter()
         .filter(|r| 2 * r.update_step >= last)
-        .filter_map(|r| r.values.get("safe_anchor_share")?.get(0)?.as_f64())
+        .filter_map(|r| r.values.get(key)?.get(0)?.as_f64())
         .collect();
-    Ok((!shares.is_empty()).then(|| shares.iter().sum::<f64>() / shares.len() as f64))
+    Ok((!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64))
 }
 
 /// The base a USPC algorithm is measured against.
@@ -263,7 +267,7 @@ impl fmt::Display for LearnReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(
             f,
-            "{:<13} {:<12} {:>4} {:>8} {:>8} {:>8} {:>11} {:>10} {:>8} {:>6}",
+            "{:<13} {:<12} {:>4} {:>8} {:>8} {:>8} {:>11} {:>10} {:>8} {:>6} {:>6}",
             "task",
             "algorithm",
             "seed",
@@ -273,14 +277,16 @@ impl fmt::Display for LearnReport {
             "env steps/s",
             "updates/s",
             "vs base",
-            "safe%"
+            "safe%",
+            "twin%"
         )?;
         for r in &self.rows {
             let ratio = r.ratio_to_base.map(|x| format!("{x:.2}x"));
             let share = r.safe_anchor_share.map(|x| format!("{:.1}", 100.0 * x));
+            let twins = r.duplicate_anchor_share.map(|x| format!("{:.1}", 100.0 * x));
             writeln!(
                 f,
-                "{:<13} {:<12} {:>4} {:>8} {:>8} {:>8.1} {:>11.1} {:>10.1} {:>8} {:>6}",
+                "{:<13} {:<12} {:>4} {:>8} {:>8} {:>8.1} {:>11.1} {:>10.1} {:>8} {:>6} {:>6}",
                 r.env,
                 r.algorithm,
                 r.seed,
@@ -291,6 +297,7 @@ impl fmt::Display for LearnReport {
                 r.updates_per_sec,
                 ratio.as_deref().unwrap_or("-"),
                 share.as_deref().unwrap_or("-"),
+                twins.as_deref().unwrap_or("-"),
             )?;
         }
         if !self.groups.is_empty() {
@@ -330,6 +337,7 @@ mod tests {
             updates_per_sec: 0.0,
             ratio_to_base: None,
             safe_anchor_share: None,
+            duplicate_anchor_share: None,
         }
     }
 

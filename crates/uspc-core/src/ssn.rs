@@ -9,7 +9,9 @@
 //!
 //! Only the safe anchors (and the query, for the fallback) need their UCB, so [`targets`] asks
 //! its evaluator for exactly those rows: an exact saving that grows as the SSN learns where
-//! the unsafe actions are.
+//! the unsafe actions are. Anchors clamped onto the same corner of the box are one action, so
+//! [`Corners`] evaluates each such action once per query and copies its outputs: another exact
+//! saving, large where the policy saturates (a tanh actor at a bound, toy-1d's one dimension).
 
 use crate::error::{Error, Result};
 use crate::nn::ensemble_stats_host;
@@ -145,8 +147,11 @@ pub struct SsnTargets {
     pub anchors: usize,
     /// Queries with no safe anchor (fallback target).
     pub fallbacks: usize,
-    /// Rows the ensemble was evaluated on.
+    /// Rows the ensemble was asked for (safe anchors and queries).
     pub evaluated_rows: usize,
+    /// Of those, rows that repeat an earlier corner anchor of the same query, whose outputs
+    /// were copied rather than computed (set by the caller's evaluator, see [`Corners`]).
+    pub duplicate_rows: usize,
     /// Mean over queries of the ensemble mean at the query.
     pub mean_q: f32,
     /// Mean over queries of the ensemble std at the query.
@@ -161,6 +166,89 @@ impl SsnTargets {
     pub fn safe_share(&self) -> f64 {
         self.safe_anchors as f64 / self.anchors.max(1) as f64
     }
+
+    /// Share of the rows asked for that were copies of an identical corner anchor.
+    pub fn duplicate_share(&self) -> f64 {
+        self.duplicate_rows as f64 / self.evaluated_rows.max(1) as f64
+    }
+}
+
+/// Which rows of an anchor set to compute and where each row's outputs come from: an anchor
+/// whose every coordinate sits on a bound of the box (what clamping makes) and equals an
+/// earlier such anchor of the same query is the same action, so it takes that row's outputs.
+/// Other anchors are continuous draws and are always computed (a coincidence among them is
+/// only evaluated twice, which is still exact).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Corners {
+    /// Flat anchor indices to compute, in order.
+    pub unique: Vec<u32>,
+    /// Per requested row, its position in `unique`.
+    pub source: Vec<u32>,
+}
+
+impl Corners {
+    /// Dedups `rows` (flat indices into `anchors`, `[_, a, d]`, grouped by query in
+    /// increasing order, as [`targets`] asks for them) against the box `low`/`high`.
+    pub fn of(rows: &[u32], anchors: &[f32], a: usize, low: &[f32], high: &[f32]) -> Self {
+        let d = low.len();
+        let mut out = Corners {
+            unique: Vec::with_capacity(rows.len()),
+            source: Vec::with_capacity(rows.len()),
+        };
+        // (corner as bits, position in `unique`) of the current query's corner anchors.
+        let mut seen: Vec<(u64, u32)> = Vec::new();
+        let mut query = usize::MAX;
+        for &r in rows {
+            if r as usize / a != query {
+                query = r as usize / a;
+                seen.clear();
+            }
+            let x = &anchors[r as usize * d..(r as usize + 1) * d];
+            let corner = (d <= 64).then(|| corner_bits(x, low, high)).flatten();
+            let twin = corner.and_then(|c| seen.iter().find(|s| s.0 == c).map(|s| s.1));
+            match twin {
+                Some(pos) => out.source.push(pos),
+                None => {
+                    let pos = out.unique.len() as u32;
+                    if let Some(c) = corner {
+                        seen.push((c, pos));
+                    }
+                    out.unique.push(r);
+                    out.source.push(pos);
+                }
+            }
+        }
+        out
+    }
+
+    /// Rows whose outputs are copies.
+    pub fn duplicates(&self) -> usize {
+        self.source.len() - self.unique.len()
+    }
+
+    /// Spreads `computed` (`[members, unique]`, member-major) over the requested rows:
+    /// `out` is `[members, rows]`.
+    pub fn spread(&self, computed: &[f32], out: &mut [f32]) {
+        let (u, n) = (self.unique.len(), self.source.len());
+        for (dst, src) in out.chunks_mut(n.max(1)).zip(computed.chunks(u.max(1))) {
+            for (o, &s) in dst.iter_mut().zip(&self.source) {
+                *o = src[s as usize];
+            }
+        }
+    }
+}
+
+/// Bit k set when coordinate k is at `high[k]`, clear at `low[k]`; None off the corners.
+fn corner_bits(x: &[f32], low: &[f32], high: &[f32]) -> Option<u64> {
+    let mut bits = 0u64;
+    for (k, ((&v, &lo), &hi)) in x.iter().zip(low).zip(high).enumerate() {
+        if v == hi {
+            bits |= 1 << k;
+        } else if v != lo {
+            return None;
+        }
+    }
+    Some(bits)
 }
 
 /// Algorithm 1, lines 9-14, for `b` queries with `a` anchors each.

@@ -25,7 +25,8 @@ use crate::optim::{Adam, AdamConfig};
 use crate::problem::{ProblemSpec, Scores};
 use crate::rng::CoreRng;
 use crate::ssn::{
-    sample_anchors, sample_anchors_from_policy, targets, AnchorSpec, SsnTargets, TargetParams,
+    sample_anchors, sample_anchors_from_policy, targets, AnchorSpec, Corners, SsnTargets,
+    TargetParams,
 };
 
 /// Settings a head needs, resolved from the run's config.
@@ -181,21 +182,25 @@ impl CostHead {
         }
         scratch.index_for(b, a);
         let s_host = ssn.target.to_host()?;
-        let part = s_host.state_part(obs, b)?;
+        let s_part = s_host.state_part(obs, b)?;
         scratch.s_vals.resize(b * a, 0.0);
-        s_host.forward_split(
-            &part,
-            &scratch.state_idx,
+        let s_dups = eval_anchors(
+            &[&s_host],
+            std::slice::from_ref(&s_part),
+            &scratch.all_rows,
             &scratch.anchors,
+            (a, spec),
             &mut scratch.s_vals,
         )?;
         let members: Vec<HostMlp> = self.critics.to_host()?;
+        let nets: Vec<&HostMlp> = members.iter().collect();
         let parts = members
             .iter()
             .map(|m| m.state_part(obs, b))
             .collect::<Result<Vec<_>>>()?;
         let anchors = &scratch.anchors;
-        let t = targets(
+        let mut duplicates = 0;
+        let mut t = targets(
             b,
             a,
             anchors,
@@ -203,27 +208,17 @@ impl CostHead {
             &self.cfg.target,
             members.len(),
             |rows, out| {
-                let n = rows.len();
-                let idx: Vec<u32> = rows.iter().map(|&r| r / a as u32).collect();
-                let mut acts = Vec::with_capacity(n * d);
-                for &r in rows {
-                    acts.extend_from_slice(&anchors[r as usize * d..(r as usize + 1) * d]);
-                }
-                for (m, (net, part)) in members.iter().zip(&parts).enumerate() {
-                    net.forward_split(part, &idx, &acts, &mut out[m * n..(m + 1) * n])?;
-                }
+                duplicates = eval_anchors(&nets, &parts, rows, anchors, (a, spec), out)?;
                 Ok(())
             },
         )?;
-        scratch.flops += 2
-            * (b * a * (d * s_host.layers()[0].dout)
-                + (s_host.macs_per_row() - s_host.layers()[0].din * s_host.layers()[0].dout)
-                    * b
-                    * a) as u64;
-        let m0 = &members[0];
-        let per_row =
-            d * m0.layers()[0].dout + m0.macs_per_row() - m0.layers()[0].din * m0.layers()[0].dout;
-        scratch.flops += 2 * (members.len() * t.evaluated_rows * per_row) as u64;
+        t.duplicate_rows = duplicates;
+        let s0 = &s_host.layers()[0];
+        let s_per_row = d * s0.dout + s_host.macs_per_row() - s0.din * s0.dout;
+        scratch.flops += 2 * ((b * a - s_dups) * s_per_row) as u64;
+        let m0 = &members[0].layers()[0];
+        let per_row = d * m0.dout + members[0].macs_per_row() - m0.din * m0.dout;
+        scratch.flops += 2 * (members.len() * (t.evaluated_rows - duplicates) * per_row) as u64;
         let y = Tensor::from_slice(&t.y, (b, 1), x.device())?;
         let s = ssn.net.forward(x)?;
         let mean_s = s.mean_all()?.to_scalar::<f32>()?;
@@ -378,18 +373,45 @@ pub struct SsnScratch {
     pub anchors: Vec<f32>,
     /// S_target at every anchor.
     pub s_vals: Vec<f32>,
-    /// Row -> state index, `[B * A]`.
-    pub state_idx: Vec<u32>,
+    /// Every flat anchor index, `0..B * A`.
+    pub all_rows: Vec<u32>,
     /// FLOPs spent on anchor evaluation since creation.
     pub flops: u64,
 }
 
 impl SsnScratch {
     fn index_for(&mut self, b: usize, a: usize) {
-        if self.state_idx.len() != b * a {
-            self.state_idx = (0..b * a).map(|r| (r / a) as u32).collect();
+        if self.all_rows.len() != b * a {
+            self.all_rows = (0..(b * a) as u32).collect();
         }
     }
+}
+
+/// `nets` (with their state halves `parts`) at the anchors `rows` (flat indices into the
+/// `[B, a, act_dim]` anchors): `out` is `[nets, rows]`, member-major. Corner twins
+/// ([`Corners`]) are computed once and copied; returns how many rows were copies.
+fn eval_anchors(
+    nets: &[&HostMlp],
+    parts: &[Vec<f32>],
+    rows: &[u32],
+    anchors: &[f32],
+    (a, spec): (usize, &AnchorSpec),
+    out: &mut [f32],
+) -> Result<usize> {
+    let d = spec.act_dim();
+    let corners = Corners::of(rows, anchors, a, &spec.low, &spec.high);
+    let u = corners.unique.len();
+    let idx: Vec<u32> = corners.unique.iter().map(|&r| r / a as u32).collect();
+    let mut acts = Vec::with_capacity(u * d);
+    for &r in &corners.unique {
+        acts.extend_from_slice(&anchors[r as usize * d..(r as usize + 1) * d]);
+    }
+    let mut computed = vec![0f32; nets.len() * u];
+    for ((net, part), dst) in nets.iter().zip(parts).zip(computed.chunks_mut(u.max(1))) {
+        net.forward_split(part, &idx, &acts, dst)?;
+    }
+    corners.spread(&computed, out);
+    Ok(corners.duplicates())
 }
 
 /// Convenience for callers: `[obs, act]` rows.

@@ -64,6 +64,11 @@ impl LearnerThread {
                 .collect();
             if !shares.is_empty() {
                 values["safe_anchor_share"] = shares.into();
+                // And how much of it was corner twins, computed once.
+                let twins: Vec<f64> = (s.heads.iter())
+                    .filter_map(|h| h.targets.as_ref().map(|t| t.duplicate_share()))
+                    .collect();
+                values["duplicate_anchor_share"] = twins.into();
             }
         }
         if let Some(mean) = lag.mean() {

@@ -4,7 +4,7 @@
 use proptest::prelude::*;
 use uspc_core::nn::ensemble_stats_host;
 use uspc_core::rng::rng_for;
-use uspc_core::ssn::{sample_anchors, targets, AnchorSpec, TargetParams};
+use uspc_core::ssn::{sample_anchors, targets, AnchorSpec, Corners, TargetParams};
 
 const D: usize = 2;
 
@@ -300,4 +300,147 @@ fn single_member_std_is_the_floor() {
     // Unbiased variance: values 1, 3 -> var 2.
     let (_, std, _) = ensemble_stats_host([1.0f32, 3.0].into_iter(), 0.0, 0.0);
     assert!((std - 2f32.sqrt()).abs() < 1e-6);
+}
+
+/// Anchors around a saturated policy (at a corner of the box, wide local noise), so many are
+/// clamped onto the same corner; S_target random.
+fn saturated_case(seed: u64, b: usize, k: usize, unsafe_frac: f32) -> Case {
+    let spec = AnchorSpec {
+        low: vec![-1.0; D],
+        high: vec![1.0; D],
+        local_sigma: vec![0.5; D],
+        k_loc: k,
+        k_glob: k,
+    };
+    let mut rng = rng_for(seed, 2);
+    let mut query = vec![0f32; b * D];
+    uspc_core::rng::fill_uniform(&mut rng, -1.0, 1.0, &mut query);
+    // Every other query sits on the policy's corner too, as a clamped exploration action does.
+    for i in (0..b).step_by(2) {
+        query[i * D..i * D + D].copy_from_slice(&[1.0, -1.0]);
+    }
+    let policy: Vec<f32> = (0..b).flat_map(|_| [1.0, -1.0]).collect();
+    let mut anchors = Vec::new();
+    sample_anchors(&mut rng, &spec, &query, &policy, &mut anchors).unwrap();
+    let a = spec.per_query();
+    let mut states = vec![0f32; b];
+    uspc_core::rng::fill_uniform(&mut rng, -1.0, 1.0, &mut states);
+    let mut s_target = vec![0f32; b * a];
+    uspc_core::rng::fill_uniform(&mut rng, 0.0, 1.0, &mut s_target);
+    for v in &mut s_target {
+        *v = if *v < unsafe_frac { 1.0 } else { 0.0 };
+    }
+    Case {
+        b,
+        a,
+        states,
+        anchors,
+        s_target,
+    }
+}
+
+/// `run`, with the evaluator computing each corner twin once and copying it (what the
+/// learner does); also checks that every copy is of an identical action of the same query.
+fn run_deduped(
+    c: &Case,
+    members: &Members,
+    p: &TargetParams,
+) -> (uspc_core::ssn::SsnTargets, usize) {
+    let m = members.c.len();
+    let mut dups = 0;
+    let t = targets(c.b, c.a, &c.anchors, &c.s_target, p, m, |rows, out| {
+        let corners = Corners::of(rows, &c.anchors, c.a, &[-1.0; D], &[1.0; D]);
+        let u = corners.unique.len();
+        let mut computed = vec![0f32; m * u];
+        for (r, &row) in corners.unique.iter().enumerate() {
+            let row = row as usize;
+            for mm in 0..m {
+                computed[mm * u + r] =
+                    members.value(mm, c.states[row / c.a], &c.anchors[row * D..row * D + D]);
+            }
+        }
+        for (r, &src) in corners.source.iter().enumerate() {
+            let (row, twin) = (rows[r] as usize, corners.unique[src as usize] as usize);
+            assert_eq!(row / c.a, twin / c.a, "a copy crosses queries");
+            assert_eq!(
+                &c.anchors[row * D..row * D + D],
+                &c.anchors[twin * D..twin * D + D],
+                "a copy of a different action"
+            );
+        }
+        corners.spread(&computed, out);
+        dups = corners.duplicates();
+        Ok(())
+    })
+    .unwrap();
+    (t, dups)
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+
+    /// Computing each corner twin once changes no target, bit for bit, whatever the share of
+    /// unsafe anchors and L; around a saturated policy it saves rows.
+    #[test]
+    fn corner_twins_computed_once_give_the_same_targets(
+        seed in 0u64..10_000,
+        unsafe_frac in 0.0f32..1.0,
+        lipschitz in 0.0f32..3.0,
+        saturated in proptest::bool::ANY,
+    ) {
+        let members = Members::new(4, 1.0, seed);
+        let c = if saturated {
+            saturated_case(seed, 16, 8, unsafe_frac)
+        } else {
+            case(seed, 16, 8, unsafe_frac)
+        };
+        let p = TargetParams { h_q: 0.5, lipschitz, beta: 2.0, eps: 1e-3 };
+        let full = run(&c, &members, &p);
+        let (deduped, dups) = run_deduped(&c, &members, &p);
+        prop_assert_eq!(&full.y, &deduped.y);
+        prop_assert_eq!(full.evaluated_rows, deduped.evaluated_rows);
+        if saturated && unsafe_frac < 0.5 {
+            prop_assert!(dups > 0, "a saturated policy's clamped anchors coincide");
+        }
+    }
+}
+
+/// Which anchors `Corners` merges, case by case (1-D box [-1, 1] unless named; 3 anchors per
+/// query).
+#[test]
+fn corners_merge_only_identical_clamped_actions_of_one_query() {
+    type Row = (&'static str, usize, Vec<f32>, Vec<u32>, Vec<u32>);
+    // (name, act dim, anchors [2 queries x 3 anchors x d], expected unique, expected source)
+    let cases: Vec<Row> = vec![
+        (
+            "1-D: both bounds, each once per query",
+            1,
+            vec![1.0, 1.0, -1.0, -1.0, 1.0, -1.0],
+            vec![0, 2, 3, 4],
+            vec![0, 0, 1, 2, 3, 2],
+        ),
+        (
+            "interior actions are never merged, even when equal",
+            1,
+            vec![0.5, 0.5, 0.5, 0.2, 0.2, 1.0],
+            vec![0, 1, 2, 3, 4, 5],
+            vec![0, 1, 2, 3, 4, 5],
+        ),
+        (
+            "2-D: the same corner merges, another corner or an edge does not",
+            2,
+            vec![
+                1.0, -1.0, 1.0, -1.0, -1.0, -1.0, 1.0, 0.3, 1.0, 0.3, -1.0, 1.0,
+            ],
+            vec![0, 2, 3, 4, 5],
+            vec![0, 0, 1, 2, 3, 4],
+        ),
+    ];
+    for (name, d, anchors, unique, source) in cases {
+        let rows: Vec<u32> = (0..6).collect();
+        let c = Corners::of(&rows, &anchors, 3, &vec![-1.0; d], &vec![1.0; d]);
+        assert_eq!(c.unique, unique, "case {name}: unique");
+        assert_eq!(c.source, source, "case {name}: source");
+        assert_eq!(c.duplicates(), 6 - unique.len(), "case {name}");
+    }
 }
