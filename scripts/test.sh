@@ -21,10 +21,18 @@ wait_for() {
   fi
 }
 
+# Where CI's minutes go: each phase's end, in seconds since the start.
+phase() { echo "test.sh: $1 done at ${SECONDS}s" >&2; }
+
 cargo fmt --all -- --check
 cargo clippy --workspace --all-targets --locked -- -D warnings
+phase clippy
 cargo test --workspace --locked --no-run
+phase "test build"
 wait_for "$chromium_pid" "installing chromium" .cache/chromium-install.log
 cargo test --workspace --locked
+phase "Rust tests"
 wait_for "$python_pid" "setting up the Python venvs" .cache/python-setup.log
+phase "Python setup"
 ./scripts/ci/python.sh target/debug/uspc
+phase "Python tests"

@@ -283,7 +283,9 @@ impl fmt::Display for LearnReport {
         for r in &self.rows {
             let ratio = r.ratio_to_base.map(|x| format!("{x:.2}x"));
             let share = r.safe_anchor_share.map(|x| format!("{:.1}", 100.0 * x));
-            let twins = r.duplicate_anchor_share.map(|x| format!("{:.1}", 100.0 * x));
+            let twins = r
+                .duplicate_anchor_share
+                .map(|x| format!("{:.1}", 100.0 * x));
             writeln!(
                 f,
                 "{:<13} {:<12} {:>4} {:>8} {:>8} {:>8.1} {:>11.1} {:>10.1} {:>8} {:>6} {:>6}",

@@ -7,8 +7,14 @@
 //! (1024^3 f32 on every core, the kernels the learner calls), and each shape's GFLOP/s is also
 //! given as a share of it.
 //!
+//! The shapes above measure fresh learners on random data, where S_target deems every anchor
+//! safe. The `trained` shapes are the realistic case: td3lag and uspc-td3lag trained in
+//! process on each built-in task (its own sizes, `UPDATE_STEP_TRAIN_STEPS` env steps, default
+//! 4000, seed 0), then timed on their own replay data, with the safe-anchor and corner-twin
+//! shares that training left.
+//!
 //! `cargo bench -p uspc-core --bench update_step`; `UPDATE_STEP_SHAPES=small,fsrl` keeps only
-//! the shapes whose first word is listed (all by default).
+//! the shapes whose first word is listed (all by default, `trained` included).
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -18,7 +24,11 @@ use rand::{Rng, SeedableRng};
 use uspc_core::agent::Agent;
 use uspc_core::config::{Algorithm, Config};
 use uspc_core::replay::{Batch, ReplayBuffer, ReplayDims, Transition};
+use uspc_core::trainer::Trainer;
 use uspc_core::ProblemSpec;
+
+/// The built-in tasks the `trained` shapes learn on.
+const TASKS: [&str; 4] = ["toy-1d", "point-circle", "velocity", "point-goal"];
 
 struct Shape {
     name: &'static str,
@@ -73,14 +83,16 @@ fn shapes() -> Vec<Shape> {
     ]
 }
 
-/// The shapes `UPDATE_STEP_SHAPES` (comma-separated first words) asks for, or all of them.
-fn chosen_shapes() -> Vec<Shape> {
+/// Whether `UPDATE_STEP_SHAPES` (comma-separated first words) asks for shapes named `name`
+/// (all are asked for when it is unset).
+fn wanted(name: &str) -> bool {
     let wanted = std::env::var("UPDATE_STEP_SHAPES").unwrap_or_default();
     let wanted: Vec<&str> = wanted.split(',').filter(|w| !w.is_empty()).collect();
-    shapes()
-        .into_iter()
-        .filter(|s| wanted.is_empty() || wanted.iter().any(|w| s.name.starts_with(w)))
-        .collect()
+    wanted.is_empty() || wanted.iter().any(|w| name.starts_with(w))
+}
+
+fn chosen_shapes() -> Vec<Shape> {
+    shapes().into_iter().filter(|s| wanted(s.name)).collect()
 }
 
 fn setup(shape: &Shape, algo: Algorithm) -> (Agent, ReplayBuffer, Batch) {
@@ -179,30 +191,62 @@ fn report(shape: &Shape, algo: Algorithm, peak: f64) {
     } else {
         200
     };
+    let label = format!("{:<12} {:<58}", algo.name(), shape.name);
+    time_updates(&label, (&mut learner, &mut buffer, &mut batch), n, peak);
+}
+
+/// Times `n` updates and prints ms/step, GFLOP/s and the anchor shares.
+fn time_updates(label: &str, (learner, buffer, batch): Parts<'_>, n: usize, peak: f64) {
     let flops0 = learner.flops();
     let t = Instant::now();
-    let mut safe = 0.0;
+    let (mut safe, mut twins) = (0.0, 0.0);
     for _ in 0..n {
-        learner.sample(&mut buffer, &mut batch).expect("sample");
-        let s = learner.update(&batch).expect("update");
+        learner.sample(buffer, batch).expect("sample");
+        let s = learner.update(batch).expect("update");
         if let Some(t) = &s.heads[0].targets {
-            let a = shape.cfg.uspc.k_loc + shape.cfg.uspc.k_glob + 1;
-            safe += t.safe_anchors as f64 / (batch.size * a) as f64;
+            safe += t.safe_share();
+            twins += t.duplicate_share();
         }
     }
     let secs = t.elapsed().as_secs_f64();
     let flops = (learner.flops() - flops0) as f64 / n as f64;
     let gflops = flops / 1e9 / (secs / n as f64);
     println!(
-        "{:<12} {:<58} {:>8.2} ms/step {:>7.2} GFLOP/step {:>7.1} GFLOP/s ({:>4.1}% of peak)  safe anchors {:>5.1}%",
-        algo.name(),
-        shape.name,
+        "{label} {:>8.2} ms/step {:>7.2} GFLOP/step {:>7.1} GFLOP/s ({:>4.1}% of peak)  safe anchors {:>5.1}%  corner twins {:>5.1}%",
         1e3 * secs / n as f64,
         flops / 1e9,
         gflops,
         100.0 * gflops / peak,
-        100.0 * safe / n as f64
+        100.0 * safe / n as f64,
+        100.0 * twins / n as f64
     );
+}
+
+type Parts<'a> = (&'a mut Agent, &'a mut ReplayBuffer, &'a mut Batch);
+
+/// The realistic case: each algorithm trained on each built-in task, then timed.
+fn report_trained(peak: f64) {
+    let steps: u64 = std::env::var("UPDATE_STEP_TRAIN_STEPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(4000);
+    for task in TASKS {
+        for algo in [Algorithm::Td3Lag, Algorithm::UspcTd3Lag] {
+            let mut cfg = Config::for_env(task);
+            cfg.seed = 0;
+            cfg.train.steps = steps;
+            cfg.train.eval_every = 0;
+            let mut trainer = Trainer::new(task, algo, cfg).expect("trainer");
+            trainer.run(steps, |_| {}).expect("train");
+            let (mut learner, mut buffer, mut batch) = trainer.into_parts();
+            let label = format!(
+                "{:<12} trained {task} ({steps} steps, built-in sizes)",
+                algo.name()
+            );
+            let label = format!("{label:<71}");
+            time_updates(&label, (&mut learner, &mut buffer, &mut batch), 200, peak);
+        }
+    }
 }
 
 fn bench(c: &mut Criterion) {
@@ -216,6 +260,9 @@ fn bench(c: &mut Criterion) {
         for &algo in &shape.algos {
             report(&shape, algo, peak);
         }
+    }
+    if wanted("trained") {
+        report_trained(peak);
     }
     let mut g = c.benchmark_group("update_step");
     g.sample_size(10);

@@ -196,6 +196,12 @@ impl Trainer {
         self.last_update.as_ref()
     }
 
+    /// The learner, its replay buffer and its batch, to go on updating without the env (the
+    /// update-step bench times a trained learner on its own data).
+    pub fn into_parts(self) -> (Agent, ReplayBuffer, Batch) {
+        (self.learner, self.buffer, self.batch)
+    }
+
     fn explore(&mut self, obs: &[f32], out: &mut [f32]) -> Result<()> {
         let cfg = self.learner.config();
         let s = self.env.spec();
