@@ -170,8 +170,10 @@ pub async fn filter(run: Arc<LiveRun>, call: FilterCall) -> ServiceResult<Filter
 }
 
 /// Queues `job` to the run's thread, or answers it as a batch of one on the blocking pool.
+/// A call that fills a gathered pass by itself gains nothing from company and would hold the
+/// run's thread (and every small call queued behind it), so it runs alone too.
 async fn dispatch(run: Arc<LiveRun>, job: Job, what: &'static str) -> ServiceResult<()> {
-    let job = if run.gather.enabled() {
+    let job = if run.gather.enabled() && job.rows() < run.gather.settings.max_rows {
         match run.gather.submit(&run, job) {
             Ok(()) => return Ok(()),
             Err(job) => job,

@@ -164,3 +164,21 @@ fn gathered_filter_calls_get_what_each_gets_alone() {
         assert!(close(&got.distance, &alone.distance), "{name}");
     }
 }
+
+/// A call as large as a whole gathered pass runs alone on the blocking pool, so it never
+/// holds the run's inference thread; smaller calls go to that thread.
+#[tokio::test]
+async fn a_call_that_fills_a_pass_alone_bypasses_the_thread() {
+    let run = Arc::new(live_run());
+    let max = run.gather.settings.max_rows;
+    let big = score_call(vec![0.1; max], vec![0.2; max], 1);
+    let got = score(run.clone(), big).await.unwrap();
+    assert_eq!(got.safe.len(), max);
+    assert!(
+        run.gather.queue.get().is_none(),
+        "the big call went to the thread"
+    );
+    let small = score_call(vec![0.1], vec![0.2], 1);
+    assert_eq!(score(run.clone(), small).await.unwrap().safe.len(), 1);
+    assert!(run.gather.queue.get().is_some(), "a small call is gathered");
+}
