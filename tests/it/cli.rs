@@ -176,6 +176,10 @@ fn bench_learn_trains_each_cell_through_the_service_and_compares_uspc_with_its_b
     assert!((ratio - want).abs() < 1e-9 * want, "{ratio} vs {want}");
     let share = ours["safe_anchor_share"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&share), "{share}");
+    // toy-1d has one action dimension, so every clamped anchor is a corner twin candidate.
+    let twins = ours["duplicate_anchor_share"].as_f64().unwrap();
+    assert!((0.0..1.0).contains(&twins), "{twins}");
+    assert!(base["duplicate_anchor_share"].is_null());
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         stdout.contains("vs base") && stdout.contains("uspc-td3lag"),
