@@ -62,25 +62,40 @@ struct Case {
     s_target: Vec<f32>,
 }
 
-fn case(seed: u64, b: usize, k: usize, unsafe_frac: f32) -> Case {
-    let spec = AnchorSpec {
+fn spec(k: usize, sigma: f32) -> AnchorSpec {
+    AnchorSpec {
         low: vec![-1.0; D],
         high: vec![1.0; D],
-        local_sigma: vec![0.3; D],
+        local_sigma: vec![sigma; D],
         k_loc: k,
         k_glob: k,
-    };
+    }
+}
+
+fn case(seed: u64, b: usize, k: usize, unsafe_frac: f32) -> Case {
     let mut rng = rng_for(seed, 1);
     let mut query = vec![0f32; b * D];
     let mut policy = vec![0f32; b * D];
     uspc_core::rng::fill_uniform(&mut rng, -1.0, 1.0, &mut query);
     uspc_core::rng::fill_uniform(&mut rng, -1.0, 1.0, &mut policy);
+    anchored(rng, &spec(k, 0.3), &query, &policy, unsafe_frac)
+}
+
+/// Anchors for `query` around `policy`, random states, and an arbitrary S_target: each
+/// anchor is unsafe (value 1 > h = 0.5) with probability `unsafe_frac`.
+fn anchored(
+    mut rng: uspc_core::rng::CoreRng,
+    spec: &AnchorSpec,
+    query: &[f32],
+    policy: &[f32],
+    unsafe_frac: f32,
+) -> Case {
+    let b = query.len() / D;
     let mut anchors = Vec::new();
-    sample_anchors(&mut rng, &spec, &query, &policy, &mut anchors).unwrap();
+    sample_anchors(&mut rng, spec, query, policy, &mut anchors).unwrap();
     let a = spec.per_query();
     let mut states = vec![0f32; b];
     uspc_core::rng::fill_uniform(&mut rng, -1.0, 1.0, &mut states);
-    // S_target is arbitrary: each anchor is unsafe (value 1 > h = 0.5) with probability unsafe_frac.
     let mut s_target = vec![0f32; b * a];
     uspc_core::rng::fill_uniform(&mut rng, 0.0, 1.0, &mut s_target);
     for v in &mut s_target {
@@ -305,13 +320,6 @@ fn single_member_std_is_the_floor() {
 /// Anchors around a saturated policy (at a corner of the box, wide local noise), so many are
 /// clamped onto the same corner; S_target random.
 fn saturated_case(seed: u64, b: usize, k: usize, unsafe_frac: f32) -> Case {
-    let spec = AnchorSpec {
-        low: vec![-1.0; D],
-        high: vec![1.0; D],
-        local_sigma: vec![0.5; D],
-        k_loc: k,
-        k_glob: k,
-    };
     let mut rng = rng_for(seed, 2);
     let mut query = vec![0f32; b * D];
     uspc_core::rng::fill_uniform(&mut rng, -1.0, 1.0, &mut query);
@@ -320,23 +328,7 @@ fn saturated_case(seed: u64, b: usize, k: usize, unsafe_frac: f32) -> Case {
         query[i * D..i * D + D].copy_from_slice(&[1.0, -1.0]);
     }
     let policy: Vec<f32> = (0..b).flat_map(|_| [1.0, -1.0]).collect();
-    let mut anchors = Vec::new();
-    sample_anchors(&mut rng, &spec, &query, &policy, &mut anchors).unwrap();
-    let a = spec.per_query();
-    let mut states = vec![0f32; b];
-    uspc_core::rng::fill_uniform(&mut rng, -1.0, 1.0, &mut states);
-    let mut s_target = vec![0f32; b * a];
-    uspc_core::rng::fill_uniform(&mut rng, 0.0, 1.0, &mut s_target);
-    for v in &mut s_target {
-        *v = if *v < unsafe_frac { 1.0 } else { 0.0 };
-    }
-    Case {
-        b,
-        a,
-        states,
-        anchors,
-        s_target,
-    }
+    anchored(rng, &spec(k, 0.5), &query, &policy, unsafe_frac)
 }
 
 /// `run`, with the evaluator computing each corner twin once and copying it (what the
