@@ -198,13 +198,15 @@ impl Corners {
         // (corner as bits, position in `unique`) of the current query's corner anchors.
         let mut seen: Vec<(u64, u32)> = Vec::new();
         let mut query = usize::MAX;
+        // A corner is one bit per dimension of a u64; wider boxes are never deduplicated.
+        let corners_fit = d <= 64;
         for &r in rows {
             if r as usize / a != query {
                 query = r as usize / a;
                 seen.clear();
             }
             let x = &anchors[r as usize * d..(r as usize + 1) * d];
-            let corner = (d <= 64).then(|| corner_bits(x, low, high)).flatten();
+            let corner = corners_fit.then(|| corner_bits(x, low, high)).flatten();
             let twin = corner.and_then(|c| seen.iter().find(|s| s.0 == c).map(|s| s.1));
             match twin {
                 Some(pos) => out.source.push(pos),

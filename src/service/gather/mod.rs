@@ -122,14 +122,14 @@ impl Gatherer {
         }
     }
 
-    /// Whether calls are gathered at all.
-    pub fn enabled(&self) -> bool {
-        self.settings.max_rows > 0
-    }
-
-    /// Queues `job`; gives it back if the thread could not be started or has stopped, so the
-    /// caller answers the call itself.
+    /// Queues `job`; gives it back for the caller to answer alone when batching is off, when
+    /// the call fills a gathered pass by itself (it gains nothing from company and would hold
+    /// the thread that every small call queued behind it waits on), or when the thread could
+    /// not be started or has stopped.
     fn submit(&self, run: &Arc<LiveRun>, job: Job) -> Result<(), Job> {
+        if job.rows() >= self.settings.max_rows {
+            return Err(job);
+        }
         let queue = self.queue.get_or_init(|| self.start(&run.plan.name));
         queue.send((run.clone(), job)).map_err(|e| (e.0).1)
     }
@@ -170,16 +170,9 @@ pub async fn filter(run: Arc<LiveRun>, call: FilterCall) -> ServiceResult<Filter
 }
 
 /// Queues `job` to the run's thread, or answers it as a batch of one on the blocking pool.
-/// A call that fills a gathered pass by itself gains nothing from company and would hold the
-/// run's thread (and every small call queued behind it), so it runs alone too.
 async fn dispatch(run: Arc<LiveRun>, job: Job, what: &'static str) -> ServiceResult<()> {
-    let job = if run.gather.enabled() && job.rows() < run.gather.settings.max_rows {
-        match run.gather.submit(&run, job) {
-            Ok(()) => return Ok(()),
-            Err(job) => job,
-        }
-    } else {
-        job
+    let Err(job) = run.gather.submit(&run, job) else {
+        return Ok(());
     };
     tokio::task::spawn_blocking(move || run_batch(&run, vec![job]))
         .await

@@ -3,6 +3,8 @@
 
 use std::borrow::Cow;
 
+use tokio::sync::oneshot;
+
 use uspc_core::rng::{fill_uniform_box, rng_for, CoreRng};
 use uspc_core::shield::{self, CallRows};
 use uspc_core::InferenceSnapshot;
@@ -35,35 +37,32 @@ pub(super) fn run_batch(run: &LiveRun, jobs: Vec<Job>) {
             Job::Filter(c, tx) => filters.push((c, tx)),
         }
     }
-    if !acts.is_empty() {
-        let calls: Vec<&ActCall> = acts.iter().map(|(c, _)| c).collect();
-        let answers = act_batch(run, &snap, &calls);
-        for ((_, tx), a) in acts.into_iter().zip(answers) {
-            let _ = tx.send(a);
-        }
-    }
-    let mut ks: Vec<usize> = scores.iter().map(|(c, _)| c.k).collect();
-    ks.sort_unstable();
-    ks.dedup();
-    for k in ks {
-        let (same, rest): (Vec<_>, Vec<_>) = scores.into_iter().partition(|(c, _)| c.k == k);
-        scores = rest;
-        let calls: Vec<&ScoreCall> = same.iter().map(|(c, _)| c).collect();
-        let answers = score_batch(&snap, &calls);
-        for ((_, tx), a) in same.into_iter().zip(answers) {
-            let _ = tx.send(a);
-        }
-    }
-    while !filters.is_empty() {
-        let first = filters.remove(0);
-        let (mut same, rest): (Vec<_>, Vec<_>) = filters
-            .into_iter()
-            .partition(|(c, _)| c.opts == first.0.opts);
-        same.insert(0, first);
-        filters = rest;
-        let calls: Vec<&FilterCall> = same.iter().map(|(c, _)| c).collect();
-        let answers = filter_batch(run, &snap, &calls);
-        for ((_, tx), a) in same.into_iter().zip(answers) {
+    answer_in_groups(acts, |_, _| true, |calls| act_batch(run, &snap, calls));
+    answer_in_groups(scores, |a, b| a.k == b.k, |calls| score_batch(&snap, calls));
+    answer_in_groups(
+        filters,
+        |a, b| a.opts == b.opts,
+        |calls| filter_batch(run, &snap, calls),
+    );
+}
+
+/// Answers `queued` calls group by group, in order of first arrival: the calls `same` puts
+/// together share one `pass`, and each answer goes back to its caller.
+fn answer_in_groups<C, T>(
+    mut queued: Vec<(C, oneshot::Sender<ServiceResult<T>>)>,
+    same: impl Fn(&C, &C) -> bool,
+    mut pass: impl FnMut(&[&C]) -> Vec<ServiceResult<T>>,
+) {
+    while !queued.is_empty() {
+        let first = queued.remove(0);
+        let (mut group, rest): (Vec<_>, Vec<_>) =
+            queued.into_iter().partition(|(c, _)| same(c, &first.0));
+        group.insert(0, first);
+        queued = rest;
+        let calls: Vec<&C> = group.iter().map(|(c, _)| c).collect();
+        let answers = pass(&calls);
+        for ((_, tx), a) in group.into_iter().zip(answers) {
+            // A caller that went away needs no answer.
             let _ = tx.send(a);
         }
     }

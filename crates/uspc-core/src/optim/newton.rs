@@ -299,9 +299,7 @@ fn ridge_direction(x: &[f64], ev: &Eval, gp: &[f64], lo: &[f64], hi: &[f64]) -> 
         .zip(gp)
         .map(|(a, b)| t * a + (1.0 - t) * b)
         .collect();
-    let d = scaled_direction(x, ev, &active, &bundle, lo, hi);
-    let slope: f64 = d.iter().zip(g).map(|(a, b)| a * b).sum();
-    (slope < 0.0 && d.iter().all(|v| v.is_finite())).then_some(d)
+    descent(scaled_direction(x, ev, &active, &bundle, lo, hi), g)
 }
 
 /// Solves `a y = b` for symmetric `a` by Cholesky; `None` if `a` is not clearly positive
