@@ -211,7 +211,13 @@ async fn bench(args: BenchArgs) -> Result<()> {
             wait: std::time::Duration::from_micros(args.gather_wait_us),
             ..Default::default()
         };
-        let r = uspc::bench::concurrent::run(settings, &args.concurrent, on).await?;
+        let r = match args.concurrent_servers.as_slice() {
+            [] => uspc::bench::concurrent::run(settings, &args.concurrent, on).await?,
+            [off, on] => {
+                uspc::bench::concurrent::remote(settings, &args.concurrent, off, on).await?
+            }
+            _ => anyhow::bail!("--concurrent-servers takes two URLs: OFF_URL,ON_URL"),
+        };
         println!("{r}");
         serde_json::to_string_pretty(&r)?
     } else if args.learn {

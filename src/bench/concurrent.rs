@@ -54,29 +54,64 @@ pub async fn run(
         opts.batching = batching;
         let server = crate::server::start(opts).await?;
         let url = format!("http://{}", server.grpc_addr);
-        let mut c = worker::connect(&url, None).await?;
-        let env = bench_env("bench", s.obs_dim, s.act_dim, 1000);
-        create_uspc_run(&mut c, "bench".into(), env, bench_config(&s)).await?;
-        for call in ["Act", "ScoreAction", "FilterAction"] {
-            for &n in clients {
-                let us = flood(&url, &s, call, n.max(1)).await?;
-                rows.push(ConcurrentRow {
-                    call,
-                    clients: n.max(1),
-                    batching: batching.max_rows > 0,
-                    calls_per_sec: us.len() as f64 / s.seconds,
-                    latency: latency(us),
-                });
-            }
-        }
+        let batching = batching.max_rows > 0;
+        rows.extend(measure(&url, "bench".into(), &s, clients, batching).await?);
         server.shutdown().await?;
     }
     Ok(ConcurrentReport { settings: s, rows })
 }
 
+/// The same measurements against two running servers in other processes, `off` answering
+/// each call alone (`uspc serve --infer-batch-rows 0`) and `on` gathering them, so clients
+/// and server can be given cores of their own. Each gets a fresh run, stopped afterwards.
+pub async fn remote(
+    s: BenchSettings,
+    clients: &[usize],
+    off: &str,
+    on: &str,
+) -> Result<ConcurrentReport, BenchError> {
+    let mut rows = Vec::new();
+    for (url, batching) in [(off, false), (on, true)] {
+        let run = worker::fresh_worker_id("bench-concurrent");
+        let measured = measure(url, run.clone(), &s, clients, batching).await;
+        let mut c = worker::connect(url, None).await?;
+        c.stop_run(proto::RunRef { run }).await?;
+        rows.extend(measured?);
+    }
+    Ok(ConcurrentReport { settings: s, rows })
+}
+
+/// Creates `run` on the server at `url` and floods it with each call at each client count.
+async fn measure(
+    url: &str,
+    run: String,
+    s: &BenchSettings,
+    clients: &[usize],
+    batching: bool,
+) -> Result<Vec<ConcurrentRow>, BenchError> {
+    let mut c = worker::connect(url, None).await?;
+    let env = bench_env("bench", s.obs_dim, s.act_dim, 1000);
+    create_uspc_run(&mut c, run.clone(), env, bench_config(s)).await?;
+    let mut rows = Vec::new();
+    for call in ["Act", "ScoreAction", "FilterAction"] {
+        for &n in clients {
+            let us = flood(url, &run, s, call, n.max(1)).await?;
+            rows.push(ConcurrentRow {
+                call,
+                clients: n.max(1),
+                batching,
+                calls_per_sec: us.len() as f64 / s.seconds,
+                latency: latency(us),
+            });
+        }
+    }
+    Ok(rows)
+}
+
 /// `n` clients calling back to back for `s.seconds`; every call's latency, microseconds.
 async fn flood(
     url: &str,
+    run: &str,
     s: &BenchSettings,
     call: &'static str,
     n: usize,
@@ -87,6 +122,7 @@ async fn flood(
         let mut c = worker::connect(url, None).await?;
         let obs: Vec<f32> = (0..s.obs_dim).map(|j| pseudo(i * 131 + j)).collect();
         let act: Vec<f32> = (0..s.act_dim).map(|j| pseudo(i * 17 + j + 5)).collect();
+        let run = run.to_string();
         tasks.spawn(async move {
             let mut us = Vec::new();
             while Instant::now() < end {
@@ -94,7 +130,7 @@ async fn flood(
                 match call {
                     "Act" => {
                         let req = proto::ActRequest {
-                            run: "bench".into(),
+                            run: run.clone(),
                             obs: obs.clone(),
                             explore: false,
                         };
@@ -102,7 +138,7 @@ async fn flood(
                     }
                     "ScoreAction" => {
                         let req = proto::ScoreRequest {
-                            run: "bench".into(),
+                            run: run.clone(),
                             obs: obs.clone(),
                             actions: act.clone(),
                             actions_per_obs: 1,
@@ -111,7 +147,7 @@ async fn flood(
                     }
                     _ => {
                         let req = proto::FilterRequest {
-                            run: "bench".into(),
+                            run: run.clone(),
                             obs: obs.clone(),
                             actions: act.clone(),
                             ..Default::default()

@@ -26,20 +26,30 @@ pub struct RemoteIngest {
     pub ack_1k: Latency,
 }
 
-/// Measures ingest on the server at `url` (a run named `bench-ingest-PID-RANDOM` is left there).
+/// Measures ingest on the server at `url` on a run named `bench-ingest-PID-RANDOM`, stopped
+/// afterwards so it holds no learner (its record and transitions stay, as any run's do).
 pub async fn remote(url: &str, s: &BenchSettings) -> Result<RemoteIngest, BenchError> {
     let mut c = worker::connect(url, None).await?;
     let run = worker::fresh_worker_id("bench-ingest");
     let env = bench_env("bench", s.obs_dim, s.act_dim, 1000);
     create_uspc_run(&mut c, run.clone(), env, bench_config(s)).await?;
-    let transitions_per_sec = throughput(&mut c, s, &run).await?;
-    let ack_1k = ack_latency(&mut c, s, &run).await?;
+    let measured = measure(&mut c, s, &run).await;
+    c.stop_run(proto::RunRef { run: run.clone() }).await?;
+    let (transitions_per_sec, ack_1k) = measured?;
     Ok(RemoteIngest {
         server: url.to_string(),
         run,
         transitions_per_sec,
         ack_1k,
     })
+}
+
+async fn measure(
+    c: &mut Client,
+    s: &BenchSettings,
+    run: &str,
+) -> Result<(f64, Latency), BenchError> {
+    Ok((throughput(c, s, run).await?, ack_latency(c, s, run).await?))
 }
 
 impl std::fmt::Display for RemoteIngest {

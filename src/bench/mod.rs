@@ -13,7 +13,8 @@
 //! - `--soak`: resident memory over minutes of mixed load (`soak.rs`), broken down by who holds
 //!   it (`memory.rs`).
 //! - `--concurrent 1,8,32`: N single-observation clients at once, with the server gathering
-//!   their calls into shared passes and without (`concurrent.rs`).
+//!   their calls into shared passes and without (`concurrent.rs`); `--concurrent-servers`
+//!   measures two servers running in other processes instead.
 //! - `--learn`: env steps/s and updates/s of each algorithm training each built-in task, USPC
 //!   against its base (`learn.rs`).
 

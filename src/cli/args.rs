@@ -192,6 +192,11 @@ pub struct BenchArgs {
     /// calls into one pass and without.
     #[arg(long, value_delimiter = ',')]
     pub concurrent: Vec<usize>,
+    /// With --concurrent: measure two running servers instead of starting its own, the first
+    /// answering each call alone (`uspc serve --infer-batch-rows 0`), the second gathering
+    /// them; so the clients and the server can each be pinned to cores of their own.
+    #[arg(long, value_delimiter = ',', value_name = "OFF_URL,ON_URL")]
+    pub concurrent_servers: Vec<String>,
     /// With --concurrent: microseconds the batching server's first call waits for company
     /// (`uspc serve --infer-batch-wait-us`).
     #[arg(long, default_value_t = 0)]
@@ -488,5 +493,17 @@ impl BenchArgs {
         s.filter_batch = self.filter_batch.max(1);
         s.durability = self.durability;
         Ok(s)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::CommandFactory;
+
+    /// clap checks a definition only when it parses in a debug build; this checks every
+    /// subcommand's at once (value names against argument counts, conflicts, defaults).
+    #[test]
+    fn the_command_line_definition_is_consistent() {
+        super::Cli::command().debug_assert();
     }
 }

@@ -114,3 +114,22 @@ async fn a_resend_after_kill_9_is_acknowledged_without_being_applied() {
     let run = get_run(&mut c, "d").await;
     assert_eq!((run.env_steps, run.episodes), (10, 10));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn remote_ingest_bench_counts_every_transition_and_stops_its_run() {
+    let mut app = TestApp::spawn().await;
+    let mut s = uspc::bench::BenchSettings::small();
+    s.hidden = vec![16, 16];
+    (s.ingest_batch, s.ingest_total, s.seconds) = (500, 3000, 0.1);
+    let url = format!("http://{}", app.server.grpc_addr);
+    let r = uspc::bench::ingest::remote(&url, &s).await.unwrap();
+    let run = app
+        .client
+        .get_run(proto::RunRef { run: r.run.clone() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(run.status, proto::RunStatus::Stopped as i32, "{run:?}");
+    let acked = 3000 + 1000 * r.ack_1k.calls as u64;
+    assert_eq!(run.env_steps, acked, "every acknowledged transition, once");
+}

@@ -155,3 +155,38 @@ async fn concurrent_filter_calls_each_get_their_own_answer() {
     assert_eq!(checked, 64);
     gathered.shutdown().await.unwrap();
 }
+
+/// The runs named `prefix-…` on `server`, with their statuses.
+async fn runs_named(server: &uspc::server::RunningServer, prefix: &str) -> Vec<(String, i32)> {
+    let mut c = client(server).await;
+    let runs = c.list_runs(proto::ListRunsRequest {}).await.unwrap();
+    let runs = runs.into_inner().runs.into_iter();
+    runs.filter(|r| r.name.starts_with(prefix))
+        .map(|r| (r.name, r.status))
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn remote_concurrent_bench_measures_both_servers_and_stops_its_runs() {
+    let (d_off, d_on) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let off = server(d_off.path(), Batching::off()).await;
+    let on = server(d_on.path(), Batching::default()).await;
+    let mut s = uspc::bench::BenchSettings::small();
+    s.hidden = vec![16, 16];
+    s.seconds = 0.2;
+    let url = |srv: &uspc::server::RunningServer| format!("http://{}", srv.grpc_addr);
+    let r = uspc::bench::concurrent::remote(s, &[1, 3], &url(&off), &url(&on))
+        .await
+        .unwrap();
+    assert_eq!(r.rows.len(), 12, "2 servers x 3 calls x 2 client counts");
+    for (i, row) in r.rows.iter().enumerate() {
+        let what = format!("row {i}: {} x{}", row.call, row.clients);
+        assert_eq!(row.batching, i >= 6, "{what}: the second server gathers");
+        assert!(row.calls_per_sec > 0.0 && row.latency.calls > 0, "{what}");
+    }
+    for srv in [&off, &on] {
+        let runs = runs_named(srv, "bench-concurrent").await;
+        assert_eq!(runs.len(), 1, "one bench run per server: {runs:?}");
+        assert_eq!(runs[0].1, proto::RunStatus::Stopped as i32, "{runs:?}");
+    }
+}
