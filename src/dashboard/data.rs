@@ -433,12 +433,42 @@ pub struct Curves {
     pub lambdas: Vec<Vec<(f64, f64)>>,
     /// Named loss curves (metrics): reward, actor, cost and SSN losses per constraint.
     pub losses: Vec<(String, Vec<(f64, f64)>)>,
+    /// USPC's SSN target per constraint (metrics): the share of anchors S_target deemed safe,
+    /// and the share that were corner twins computed once; empty for other algorithms.
+    pub anchors: Vec<(String, Vec<(f64, f64)>)>,
     /// Evaluation episode cost (summed over constraints) without and with a shield.
     pub eval_cost: Vec<(f64, f64)>,
     pub eval_cost_shielded: Vec<(f64, f64)>,
     /// Share of actions the shield changed, per shielded episode (training and evaluation).
     pub shield_train: Vec<(f64, f64)>,
     pub shield_eval: Vec<(f64, f64)>,
+}
+
+/// One curve per constraint of the array metric `key` (labelled `key[i]` when there are
+/// several), against env steps; none when no row has it.
+fn per_constraint(ms: &[&MetricRow], key: &str) -> Vec<(String, Vec<(f64, f64)>)> {
+    let n = ms
+        .iter()
+        .map(|m| f64_array(&m.values, key).len())
+        .max()
+        .unwrap_or(0);
+    (0..n)
+        .map(|i| {
+            let pts = ms
+                .iter()
+                .filter_map(|m| {
+                    let y = *f64_array(&m.values, key).get(i)?;
+                    Some((m.env_step as f64, y))
+                })
+                .collect();
+            let label = if n == 1 {
+                key.to_string()
+            } else {
+                format!("{key}[{i}]")
+            };
+            (label, pts)
+        })
+        .collect()
 }
 
 impl Curves {
@@ -470,29 +500,10 @@ impl Curves {
                 losses.push((key.to_string(), pts));
             }
         }
-        for key in ["cost_loss", "ssn_loss"] {
-            let n = ms
-                .iter()
-                .map(|m| f64_array(&m.values, key).len())
-                .max()
-                .unwrap_or(0);
-            for i in 0..n {
-                let pts: Vec<(f64, f64)> = ms
-                    .iter()
-                    .filter_map(|m| {
-                        f64_array(&m.values, key)
-                            .get(i)
-                            .map(|y| (m.env_step as f64, *y))
-                    })
-                    .collect();
-                let label = if n == 1 {
-                    key.to_string()
-                } else {
-                    format!("{key}[{i}]")
-                };
-                losses.push((label, pts));
-            }
-        }
+        losses.extend(per_constraint(&ms, "cost_loss"));
+        losses.extend(per_constraint(&ms, "ssn_loss"));
+        let mut anchors = per_constraint(&ms, "safe_anchor_share");
+        anchors.extend(per_constraint(&ms, "duplicate_anchor_share"));
         Curves {
             reward: train.iter().map(|e| (step_x(e), e.reward)).collect(),
             eval_reward: eps
@@ -525,6 +536,7 @@ impl Curves {
                 })
                 .collect(),
             losses,
+            anchors,
             eval_cost: eval_costs(&eps, false),
             eval_cost_shielded: eval_costs(&eps, true),
             shield_train: shield_shares(&eps, false),

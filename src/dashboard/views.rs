@@ -373,6 +373,18 @@ pub fn run_charts(c: &Curves, cost_limits: &[f64]) -> Markup {
         y_range: Some((0.0, 1.0)),
         ..Chart::default()
     });
+    let anchors = (!c.anchors.is_empty()).then(|| Chart {
+        title: "SSN target anchors".into(),
+        x_label: x.clone(),
+        y_label: "share of anchors".into(),
+        series: c
+            .anchors
+            .iter()
+            .map(|(n, p)| Series::new(n.clone(), p.clone()))
+            .collect(),
+        y_range: Some((0.0, 1.0)),
+        ..Chart::default()
+    });
     let charts = [
         Chart {
             title: "Episode reward".into(),
@@ -419,6 +431,7 @@ pub fn run_charts(c: &Curves, cost_limits: &[f64]) -> Markup {
         @for c in charts.iter().take(2) { (charts::render(c)) }
         @if let Some(s) = &shield { (charts::render(s)) }
         @for c in charts.iter().skip(2) { (charts::render(c)) }
+        @if let Some(a) = &anchors { (charts::render(a)) }
     } }
 }
 

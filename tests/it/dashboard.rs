@@ -94,7 +94,8 @@ async fn fixture() -> Fixture {
             "reward_loss": 0.5 / (i + 1) as f64, "actor_loss": if i == 0 { Value::Null } else { json!(-0.1) },
             "cost_loss": [0.2], "ssn_loss": [0.05], "mean_s": [0.01], "mean_ucb": [0.1],
             "mean_std": [0.02], "lambdas": [0.1 * i as f64], "replay_size": 8 * i,
-            "env_steps_per_sec": 123.5, "updates_per_sec": 99.0
+            "env_steps_per_sec": 123.5, "updates_per_sec": 99.0,
+            "safe_anchor_share": [0.9 - 0.1 * i as f64], "duplicate_anchor_share": [0.05]
         });
         store.record_metrics(uspc, i * 6, i * 8, &v).await.unwrap();
     }
@@ -347,6 +348,17 @@ async fn run_page_by_id_and_name_has_charts_checkpoints_and_links() {
     let base = get(&f.app, &format!("/runs/{}", f.base)).await;
     assert!(base.body.contains("td3lag-seed1"));
     assert!(!base.body.contains("http-equiv=\"refresh\""));
+    for needle in [
+        "SSN target anchors",
+        "safe_anchor_share",
+        "duplicate_anchor_share",
+    ] {
+        assert!(b.contains(needle), "USPC run shows {needle}");
+        assert!(
+            !base.body.contains(needle),
+            "a run without SSN metrics has no {needle}"
+        );
+    }
 
     assert!(
         !b.contains("Shield interventions"),
