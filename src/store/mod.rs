@@ -19,7 +19,7 @@ use sqlx::sqlite::{
     SqliteAutoVacuum, SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions,
     SqliteSynchronous,
 };
-use sqlx::Row;
+use sqlx::{Connection, Row};
 
 pub use checkpoints::{NewCheckpoint, Retention, SavedCheckpoint};
 pub use experiments::{Cell, ExperimentRow, ExperimentRun};
@@ -49,6 +49,24 @@ pub enum StoreError {
     /// A JSON column could not be written or read.
     #[error("json: {0}")]
     Json(#[from] serde_json::Error),
+}
+
+impl StoreError {
+    /// SQLite's `SQLITE_BUSY` or `SQLITE_LOCKED`: another connection held a lock.
+    fn is_busy(&self) -> bool {
+        let db = match self {
+            StoreError::Db(e) => e,
+            StoreError::Migrate(
+                sqlx::migrate::MigrateError::Execute(e)
+                | sqlx::migrate::MigrateError::ExecuteMigration(e, _),
+            ) => e,
+            _ => return false,
+        };
+        // Extended codes (e.g. 517, SQLITE_BUSY_SNAPSHOT) carry the primary one in the low byte.
+        let code = db.as_database_error().and_then(|d| d.code());
+        let primary = code.and_then(|c| c.parse::<i32>().ok()).map(|c| c & 0xff);
+        matches!(primary, Some(5 | 6))
+    }
 }
 
 /// Result of every store operation.
@@ -110,6 +128,9 @@ static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 /// Connections in the pool: SQLite has one writer at a time, so more mostly helps readers.
 const MAX_CONNECTIONS: u32 = 8;
 
+/// Attempts [`Store::open`] makes while the file is busy (about 3 s of pauses in all).
+const OPEN_TRIES: usize = 20;
+
 /// How long a statement waits for another connection's write lock before failing.
 const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
 
@@ -122,9 +143,28 @@ pub struct Store {
 impl Store {
     /// Opens (creating if missing) the database file at `path` in WAL mode and applies any
     /// migrations it lacks.
+    ///
+    /// Another process opening the same fresh file at the same moment can make SQLite refuse
+    /// the switch to WAL with `SQLITE_BUSY` without waiting (two readers upgrading their
+    /// locks); such an open is retried a few times before the error is returned.
     pub async fn open(path: impl AsRef<Path>) -> Result<Store> {
+        let mut pause = Duration::from_millis(10);
+        for _ in 1..OPEN_TRIES {
+            match Self::open_once(path.as_ref()).await {
+                Err(e) if e.is_busy() => {
+                    tracing::debug!("database busy while opening ({e}); retrying");
+                    tokio::time::sleep(pause).await;
+                    pause = (pause * 2).min(Duration::from_millis(200));
+                }
+                done => return done,
+            }
+        }
+        Self::open_once(path.as_ref()).await
+    }
+
+    async fn open_once(path: &Path) -> Result<Store> {
         let options = SqliteConnectOptions::new()
-            .filename(path.as_ref())
+            .filename(path)
             .create_if_missing(true)
             .journal_mode(SqliteJournalMode::Wal)
             // NORMAL is durable across application crashes in WAL mode; only a power loss can
@@ -142,7 +182,7 @@ impl Store {
             .connect_with(options)
             .await?;
         convert_to_incremental_vacuum(&pool).await?;
-        MIGRATOR.run(&pool).await?;
+        migrate(&pool).await?;
         Ok(Store { pool })
     }
 
@@ -506,6 +546,17 @@ impl Store {
 
 /// A database created before auto-vacuum was configured keeps its mode until rebuilt: one
 /// `VACUUM` converts it (once; it rewrites the file).
+/// Applies the migrations the database lacks while holding its write lock, so a second
+/// process opening the same fresh file waits and then finds them applied (sqlx's SQLite
+/// migrator takes no lock of its own, and both would otherwise apply the same migration).
+async fn migrate(pool: &SqlitePool) -> Result<()> {
+    let mut conn = pool.acquire().await?;
+    let mut tx = conn.begin_with("BEGIN IMMEDIATE").await?;
+    MIGRATOR.run(&mut *tx).await?;
+    tx.commit().await?;
+    Ok(())
+}
+
 async fn convert_to_incremental_vacuum(pool: &SqlitePool) -> Result<()> {
     let mode: i64 = sqlx::query_scalar("PRAGMA auto_vacuum")
         .fetch_one(pool)

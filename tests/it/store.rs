@@ -727,3 +727,27 @@ async fn shield_interventions_round_trip_and_default_to_none() {
     assert_eq!(newest.modified_share(), Some(0.07));
     assert_eq!(newest.mean_distance(), Some(0.25));
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn processes_opening_a_fresh_database_at_once_both_migrate_it() {
+    // Two stores are two connection pools, as two processes (a server and an experiment
+    // reading its results) would have.
+    for round in 0..64 {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("fresh.db");
+        let (a, b) = tokio::join!(Store::open(&path), Store::open(&path));
+        let (a, b) = (a.unwrap_or_else(|e| panic!("round {round}, first: {e}")), b);
+        let b = b.unwrap_or_else(|e| panic!("round {round}, second: {e}"));
+        let run = a.create_run(new_run("r")).await.unwrap();
+        assert_eq!(b.get_run_by_name("r").await.unwrap().id, run.id);
+        let applied: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM _sqlx_migrations")
+            .fetch_one(b.pool())
+            .await
+            .unwrap();
+        let sql = std::fs::read_dir("migrations").unwrap().filter(|e| {
+            let p = e.as_ref().unwrap().path();
+            p.extension().is_some_and(|x| x == "sql")
+        });
+        assert_eq!(applied as usize, sql.count(), "round {round}");
+    }
+}
