@@ -137,6 +137,7 @@ async fn train(args: TrainArgs) -> Result<()> {
         attach: false,
         shield: Default::default(),
         tls_ca: None,
+        token: None,
         config,
     };
     let bar = progress_bar(job.config.train.steps, args.quiet)?;
@@ -178,6 +179,7 @@ async fn experiment(args: ExperimentArgs) -> Result<()> {
     let opts = RunnerOptions {
         url,
         tls_ca: args.tls_ca.clone(),
+        token: args.token.clone().filter(|t| !t.is_empty()),
         parallel: args.parallel,
         log_dir: args.data_dir.join("experiment-logs"),
         ray: args.ray.clone().map(|address| RayOptions {

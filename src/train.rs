@@ -135,6 +135,8 @@ pub struct TrainJob {
     pub shield: ShieldOptions,
     /// CA certificate (PEM) of an `https://` server (`uspc experiment --server --tls-ca`).
     pub tls_ca: Option<PathBuf>,
+    /// Bearer token of a server that wants one.
+    pub token: Option<String>,
 }
 
 /// How a job ended.
@@ -167,7 +169,7 @@ impl TrainJob {
             worker_id: worker::fresh_worker_id(&format!("train-worker-{i}")),
             worker_index: i as u64,
             evaluate: i == 0,
-            token: None,
+            token: self.token.clone(),
             tls_ca: self.tls_ca.clone(),
             shield: self.shield,
         })
@@ -204,7 +206,8 @@ impl TrainJob {
         on_progress: impl FnMut(&proto::Progress) + Send + 'static,
         cancel: watch::Receiver<bool>,
     ) -> Result<TrainOutcome, TrainError> {
-        let mut client = worker::connect_with_ca(url, None, self.tls_ca.as_deref()).await?;
+        let token = self.token.as_deref();
+        let mut client = worker::connect_with_ca(url, token, self.tls_ca.as_deref()).await?;
         let run = self.create(&mut client).await?;
         self.train(client, &run, url, store, on_progress, cancel)
             .await

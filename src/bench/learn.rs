@@ -203,6 +203,7 @@ async fn train_one(
         attach: false,
         shield: Default::default(),
         tls_ca: None,
+        token: None,
     };
     let started = Instant::now();
     let mut client = worker::connect(url, None).await?;

@@ -102,6 +102,10 @@ pub struct ExperimentArgs {
     /// `host:port` then means `https://`); the experiment's workers get it too.
     #[arg(long, env = "USPC_TLS_CA", requires = "server")]
     pub tls_ca: Option<PathBuf>,
+    /// With --server: bearer token of a server started with one; the experiment's workers
+    /// get it too.
+    #[arg(long, env = "USPC_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
     /// Serve the dashboard here while the experiment runs (e.g. 127.0.0.1:8080).
     #[arg(long)]
     pub http: Option<SocketAddr>,

@@ -71,6 +71,10 @@ fn command(
     if let Some(ca) = &opts.tls_ca {
         cmd.arg("--tls-ca").arg(ca);
     }
+    // In the environment, not the command line, where other users' `ps` would show it.
+    if let Some(token) = &opts.token {
+        cmd.env("USPC_TOKEN", token);
+    }
     if let Some(ray) = &opts.ray {
         cmd.args(["--ray", &ray.address])
             .args(["--workers", &ray.workers.to_string()]);

@@ -4,7 +4,7 @@
 //! (the server resumed it at start-up).
 
 use std::collections::{HashMap, VecDeque};
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -25,6 +25,8 @@ pub struct RunnerOptions {
     pub url: String,
     /// CA certificate (PEM) of an `https://` server; the Python workers get it too.
     pub tls_ca: Option<PathBuf>,
+    /// Bearer token of a server that wants one; the Python workers get it in `USPC_TOKEN`.
+    pub token: Option<String>,
     /// Cells run at the same time.
     pub parallel: usize,
     /// Where the Python workers' logs go.
@@ -113,8 +115,7 @@ async fn triage(
 async fn run_builtin(
     spec: &ExperimentSpec,
     p: &PlannedRun,
-    url: &str,
-    tls_ca: Option<&Path>,
+    opts: &RunnerOptions,
     store: &Store,
     experiment_id: i64,
     cancel: watch::Receiver<bool>,
@@ -131,9 +132,11 @@ async fn run_builtin(
             mode: spec.shield,
             compare: spec.shield_compare,
         },
-        tls_ca: tls_ca.map(Path::to_path_buf),
+        tls_ca: opts.tls_ca.clone(),
+        token: opts.token.clone(),
     };
-    let mut client = worker::connect_with_ca(url, None, tls_ca).await?;
+    let (url, ca) = (&opts.url, opts.tls_ca.as_deref());
+    let mut client = worker::connect_with_ca(url, opts.token.as_deref(), ca).await?;
     let run = job.create(&mut client).await?;
     store
         .link_experiment_run(experiment_id, run.id, &p.cell)
@@ -156,8 +159,7 @@ async fn run_cell(
         run_builtin(
             &ctx.spec,
             p,
-            &ctx.opts.url,
-            ctx.opts.tls_ca.as_deref(),
+            &ctx.opts,
             &ctx.store,
             ctx.experiment_id,
             cancel,

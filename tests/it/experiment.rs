@@ -35,6 +35,7 @@ async fn a_tiny_grid_runs_every_cell_and_a_rerun_skips_them() {
     let opts = RunnerOptions {
         url: format!("http://{}", app.server.grpc_addr),
         tls_ca: None,
+        token: None,
         parallel: 2,
         log_dir: app.dir.path().join("logs"),
         ray: None,
@@ -182,4 +183,40 @@ fn every_shipped_experiment_file_plans() {
         n += 1;
     }
     assert!(n >= 3, "the experiments/ files were found");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_grid_against_a_server_with_a_token_runs_with_it_and_fails_without() {
+    const TOKEN: &str = "experiment-test-token-0123456789abcdef";
+    let app = TestApp::spawn_with(|o| o.token = Some(TOKEN.into())).await;
+    let store = app.server.registry().store().clone();
+    let opts = RunnerOptions {
+        url: format!("http://{}", app.server.grpc_addr),
+        tls_ca: None,
+        token: None,
+        parallel: 1,
+        log_dir: app.dir.path().join("logs"),
+        ray: None,
+    };
+    let (_tx, cancel) = tokio::sync::watch::channel(false);
+    let spec = ExperimentSpec::parse(&spec_text("no-token", 100, "[0]")).unwrap();
+    let out = run(&spec, &store, &opts, |_| {}, cancel.clone())
+        .await
+        .unwrap();
+    for (name, o) in &out.cells {
+        assert!(
+            matches!(o, CellOutcome::Failed(_)),
+            "{name} without the token: {o:?}"
+        );
+    }
+    let with = RunnerOptions {
+        token: Some(TOKEN.into()),
+        ..opts
+    };
+    let spec = ExperimentSpec::parse(&spec_text("token", 100, "[0]")).unwrap();
+    let out = run(&spec, &store, &with, |_| {}, cancel).await.unwrap();
+    assert_eq!(out.cells.len(), 4);
+    for (name, o) in &out.cells {
+        assert_eq!(o, &CellOutcome::Finished, "{name} with the token");
+    }
 }

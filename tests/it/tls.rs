@@ -358,6 +358,7 @@ async fn an_experiment_trains_through_a_tls_server_with_the_ca() {
     let opts = RunnerOptions {
         url: format!("https://localhost:{}", server.grpc_addr.port()),
         tls_ca: Some(pki.path("ca.pem")),
+        token: None,
         parallel: 1,
         log_dir: dir.path().join("logs"),
         ray: None,
