@@ -75,10 +75,33 @@ pub async fn connect_with_ca(
     if url.starts_with("https://") {
         endpoint = endpoint.tls_config(tls.config()).map_err(bad)?;
     }
-    let channel = endpoint.connect().await.map_err(bad)?;
+    let channel = endpoint
+        .connect()
+        .await
+        .map_err(|e| match certificate_error(&e) {
+            Some(why) => WorkerError::Certificate(format!("{url}: {why}")),
+            None => bad(e),
+        })?;
     Ok(UspcClient::with_interceptor(channel, Bearer::new(token)?)
         .max_decoding_message_size(64 << 20)
         .max_encoding_message_size(64 << 20))
+}
+
+/// The rustls certificate error somewhere in a failed connect's causes (tokio-rustls wraps it
+/// in an `io::Error`), if that is why it failed.
+fn certificate_error(e: &(dyn std::error::Error + 'static)) -> Option<String> {
+    let mut cause = Some(e);
+    while let Some(c) = cause {
+        let tls = c.downcast_ref::<rustls::Error>().or_else(|| {
+            let inner = c.downcast_ref::<std::io::Error>()?.get_ref()?;
+            inner.downcast_ref::<rustls::Error>()
+        });
+        if let Some(err @ rustls::Error::InvalidCertificate(_)) = tls {
+            return Some(err.to_string());
+        }
+        cause = c.source();
+    }
+    None
 }
 
 /// The URL with its scheme; a CA with `http://` is refused rather than silently ignored

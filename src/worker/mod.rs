@@ -47,6 +47,10 @@ pub enum WorkerError {
     /// names would make every `Result` of the worker (and of what wraps it) large.
     #[error("tls: {0}")]
     Tls(Box<crate::tls::TlsError>),
+    /// The server's TLS certificate is not one this client trusts (another CA, expired, for
+    /// another name): a configuration error, reported rather than retried on a first connect.
+    #[error("the server's TLS certificate is not trusted: {0}")]
+    Certificate(String),
 }
 
 impl From<crate::tls::TlsError> for WorkerError {
@@ -134,6 +138,7 @@ pub async fn run_worker(
     let mut backoff = Duration::from_millis(100);
     let mut episode_counter = 0u64;
     let outbox = stream::SharedOutbox::default();
+    let mut connected = false;
     loop {
         if *cancel.borrow() {
             return Ok(report);
@@ -164,6 +169,14 @@ pub async fn run_worker(
                 report.reconnects += 1;
                 continue;
             }
+            // Once connected, a refused certificate is more likely a server mid-rotation than a
+            // wrong --tls-ca: keep trying, loudly.
+            Err(WorkerError::Certificate(e)) if connected => {
+                tracing::warn!(error = %e, "server certificate refused; retrying");
+                sleep_or_cancel(&mut backoff, &mut cancel).await;
+                report.reconnects += 1;
+                continue;
+            }
             Err(WorkerError::Rpc(s)) if is_connection_loss(&s) => {
                 sleep_or_cancel(&mut backoff, &mut cancel).await;
                 report.reconnects += 1;
@@ -172,6 +185,7 @@ pub async fn run_worker(
             Err(e) => return Err(e),
         };
         backoff = Duration::from_millis(100);
+        connected = true;
         match session(
             &opts,
             &mut client,

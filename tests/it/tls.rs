@@ -93,27 +93,30 @@ async fn grpc_over_tls_answers_only_clients_that_trust_its_ca() {
     let by_name = format!("https://localhost:{port}");
     let ca = pki.path("ca.pem");
     let other = pki.path("other-ca.pem");
-    let cases: [(&str, &str, Option<&Path>, bool); 6] = [
-        ("trusts the CA", &https, Some(&ca), true),
-        ("trusts the CA, by host name", &by_name, Some(&ca), true),
+    // Some(untrusted): refused, and whether as an untrusted certificate (not retried).
+    let cases: [(&str, &str, Option<&Path>, Option<bool>); 6] = [
+        ("trusts the CA", &https, Some(&ca), None),
+        ("trusts the CA, by host name", &by_name, Some(&ca), None),
         (
             "bare host:port with the CA means https",
             &https[8..],
             Some(&ca),
-            true,
+            None,
         ),
-        ("system roots only", &https, None, false),
-        ("trusts another CA", &https, Some(&other), false),
+        ("system roots only", &https, None, Some(true)),
+        ("trusts another CA", &https, Some(&other), Some(true)),
         (
             "plaintext h2c to the TLS port",
             &format!("http://127.0.0.1:{port}"),
             None,
-            false,
+            Some(false),
         ),
     ];
-    for (name, url, ca, ok) in cases {
+    for (name, url, ca, refused) in cases {
         let got = list_runs(url, None, ca).await;
-        assert_eq!(got.is_ok(), ok, "{name}: {got:?}");
+        let untrusted = matches!(got, Err(WorkerError::Certificate(_)));
+        assert_eq!(got.is_err(), refused.is_some(), "{name}: {got:?}");
+        assert_eq!(untrusted, refused == Some(true), "{name}: {got:?}");
     }
     server.shutdown().await.unwrap();
 }
@@ -372,5 +375,44 @@ async fn an_experiment_trains_through_a_tls_server_with_the_ca() {
     let runs = store.list_runs().await.unwrap();
     assert_eq!(runs.len(), 1);
     assert_eq!(runs[0].env_steps, 120);
+    server.shutdown().await.unwrap();
+}
+
+/// A worker given the wrong CA says so and stops, rather than retrying as if the server
+/// were down (the returned error is the proof; the timeout only keeps a regression from
+/// hanging the suite).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_worker_that_does_not_trust_the_certificate_stops_saying_why() {
+    let pki = Pki::new();
+    let dir = tempfile::tempdir().unwrap();
+    let server = start_tls(dir.path(), &pki, None).await;
+    let opts = worker::WorkerOptions {
+        server: format!("https://localhost:{}", server.grpc_addr.port()),
+        run: "untrusted".into(),
+        env: "toy-1d".into(),
+        algorithm: "td3lag".into(),
+        config_toml: String::new(),
+        preset: String::new(),
+        seed: 0,
+        num_envs: 1,
+        steps: Some(10),
+        worker_id: "w-untrusted".into(),
+        worker_index: 0,
+        evaluate: false,
+        token: None,
+        tls_ca: Some(pki.path("other-ca.pem")),
+        shield: Default::default(),
+    };
+    let (_keep, cancel) = tokio::sync::watch::channel(false);
+    let run = worker::run_worker(opts, cancel);
+    let got = tokio::time::timeout(std::time::Duration::from_secs(120), run)
+        .await
+        .expect("the worker returns instead of reconnecting forever");
+    match got {
+        Err(WorkerError::Certificate(why)) => {
+            assert!(why.contains("invalid peer certificate"), "{why}")
+        }
+        other => panic!("want an untrusted-certificate error, got {other:?}"),
+    }
     server.shutdown().await.unwrap();
 }
