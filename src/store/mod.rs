@@ -13,7 +13,7 @@ mod rows;
 
 use std::path::Path;
 use std::str::FromStr;
-use std::time::{Duration, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use sqlx::sqlite::{
     SqliteAutoVacuum, SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions,
@@ -128,8 +128,8 @@ static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations");
 /// Connections in the pool: SQLite has one writer at a time, so more mostly helps readers.
 const MAX_CONNECTIONS: u32 = 8;
 
-/// Attempts [`Store::open`] makes while the file is busy (about 3 s of pauses in all).
-const OPEN_TRIES: usize = 20;
+/// How long [`Store::open`] keeps retrying while the file is busy, whatever each try took.
+const OPEN_PATIENCE: Duration = Duration::from_secs(3);
 
 /// How long a statement waits for another connection's write lock before failing.
 const BUSY_TIMEOUT: Duration = Duration::from_secs(5);
@@ -146,12 +146,12 @@ impl Store {
     ///
     /// Another process opening the same fresh file at the same moment can make SQLite refuse
     /// the switch to WAL with `SQLITE_BUSY` without waiting (two readers upgrading their
-    /// locks); such an open is retried a few times before the error is returned.
+    /// locks); such an open is retried for up to 3 s before the error is returned.
     pub async fn open(path: impl AsRef<Path>) -> Result<Store> {
-        let mut pause = Duration::from_millis(10);
-        for _ in 1..OPEN_TRIES {
+        let (started, mut pause) = (Instant::now(), Duration::from_millis(10));
+        loop {
             match Self::open_once(path.as_ref()).await {
-                Err(e) if e.is_busy() => {
+                Err(e) if e.is_busy() && started.elapsed() < OPEN_PATIENCE => {
                     tracing::debug!("database busy while opening ({e}); retrying");
                     tokio::time::sleep(pause).await;
                     pause = (pause * 2).min(Duration::from_millis(200));
@@ -159,7 +159,6 @@ impl Store {
                 done => return done,
             }
         }
-        Self::open_once(path.as_ref()).await
     }
 
     async fn open_once(path: &Path) -> Result<Store> {
