@@ -167,3 +167,14 @@ def test_the_worker_refuses_an_unreadable_ca_file_at_start():
                                   "--tls-ca", str(TLS / "missing.pem")), 60)
     assert rc == 2, out
     assert "--tls-ca" in out and "missing.pem" in out, out
+
+
+@needs_server
+def test_the_worker_stops_at_start_when_it_does_not_trust_the_certificate(tls_server):
+    args = ["--server", f"127.0.0.1:{tls_server.grpc_port}", "--run", "untrusted",
+            "--env", "uspc_client.cost_envs:Toy1dCost-v0", "--cost-limit", "0.1", "--algo", "td3",
+            "--steps", "10", "--tls-ca", str(OTHER_CA)]
+    # Without the check it would retry for --reconnect-timeout (300 s) and miss this bound.
+    rc, out = finish(start_worker(*args, env={"USPC_TOKEN": TOKEN}), 120)
+    assert rc == 1, out
+    assert "certificate is not trusted" in out, out

@@ -216,6 +216,11 @@ class Worker:
             except grpc.RpcError as err:
                 if _code(err) not in _TRANSIENT:
                     raise Fatal(f"{self.args.server}: {_details(err)}") from err
+                # A certificate the CA did not sign is a wrong --tls-ca at start (fail now); after
+                # that the server may be mid-rotation, so it is retried like an outage.
+                if reason == "start" and "CERTIFICATE_VERIFY_FAILED" in _details(err):
+                    raise Fatal(f"{self.args.server}: the server's TLS certificate is not trusted "
+                                f"({_details(err)})") from err
                 if time.monotonic() + delay > deadline:
                     raise Fatal(
                         f"server {self.args.server} unreachable for {self.args.reconnect_timeout:.0f} s "
