@@ -197,6 +197,12 @@ impl TrainJob {
             .into_inner())
     }
 
+    /// A client of the server at `url` with this job's token and CA, as its workers connect.
+    pub async fn connect(&self, url: &str) -> Result<worker::Client, WorkerError> {
+        let (token, ca) = (self.token.as_deref(), self.tls_ca.as_deref());
+        worker::connect_with_ca(url, token, ca).await
+    }
+
     /// Trains on the server at `url` (whose record is `store`) until the run's budget is
     /// collected or `cancel` turns true, calling `on_progress` with each `WatchRun` message.
     pub async fn run(
@@ -206,8 +212,7 @@ impl TrainJob {
         on_progress: impl FnMut(&proto::Progress) + Send + 'static,
         cancel: watch::Receiver<bool>,
     ) -> Result<TrainOutcome, TrainError> {
-        let token = self.token.as_deref();
-        let mut client = worker::connect_with_ca(url, token, self.tls_ca.as_deref()).await?;
+        let mut client = self.connect(url).await?;
         let run = self.create(&mut client).await?;
         self.train(client, &run, url, store, on_progress, cancel)
             .await

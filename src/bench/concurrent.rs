@@ -54,8 +54,9 @@ pub async fn run(
         opts.batching = batching;
         let server = crate::server::start(opts).await?;
         let url = format!("http://{}", server.grpc_addr);
+        let mut c = worker::connect(&url, None).await?;
         let batching = batching.max_rows > 0;
-        rows.extend(measure(&url, "bench".into(), &s, clients, batching).await?);
+        rows.extend(measure(&mut c, &url, "bench".into(), &s, clients, batching).await?);
         server.shutdown().await?;
     }
     Ok(ConcurrentReport { settings: s, rows })
@@ -73,25 +74,26 @@ pub async fn remote(
     let mut rows = Vec::new();
     for (url, batching) in [(off, false), (on, true)] {
         let run = worker::fresh_worker_id("bench-concurrent");
-        let measured = measure(url, run.clone(), &s, clients, batching).await;
         let mut c = worker::connect(url, None).await?;
+        let measured = measure(&mut c, url, run.clone(), &s, clients, batching).await;
         c.stop_run(proto::RunRef { run }).await?;
         rows.extend(measured?);
     }
     Ok(ConcurrentReport { settings: s, rows })
 }
 
-/// Creates `run` on the server at `url` and floods it with each call at each client count.
+/// Creates `run` through `c` and floods the server at `url` with each call at each client
+/// count.
 async fn measure(
+    c: &mut worker::Client,
     url: &str,
     run: String,
     s: &BenchSettings,
     clients: &[usize],
     batching: bool,
 ) -> Result<Vec<ConcurrentRow>, BenchError> {
-    let mut c = worker::connect(url, None).await?;
     let env = bench_env("bench", s.obs_dim, s.act_dim, 1000);
-    create_uspc_run(&mut c, run.clone(), env, bench_config(s)).await?;
+    create_uspc_run(c, run.clone(), env, bench_config(s)).await?;
     let mut rows = Vec::new();
     for call in ["Act", "ScoreAction", "FilterAction"] {
         for &n in clients {

@@ -19,7 +19,6 @@ use super::BenchError;
 use crate::server::ServeOptions;
 use crate::store::Store;
 use crate::train::{resolve_config, ConfigLayers, TrainJob};
-use crate::worker;
 
 /// What `--learn` trains.
 #[derive(Debug, Clone, Serialize)]
@@ -206,7 +205,7 @@ async fn train_one(
         token: None,
     };
     let started = Instant::now();
-    let mut client = worker::connect(url, None).await?;
+    let mut client = job.connect(url).await?;
     let run = job.create(&mut client).await?;
     let (_keep, never) = watch::channel(false);
     let out = job.train(client, &run, url, store, |_| {}, never).await?;

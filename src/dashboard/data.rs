@@ -447,19 +447,16 @@ pub struct Curves {
 /// One curve per constraint of the array metric `key` (labelled `key[i]` when there are
 /// several), against env steps; none when no row has it.
 fn per_constraint(ms: &[&MetricRow], key: &str) -> Vec<(String, Vec<(f64, f64)>)> {
-    let n = ms
+    let rows: Vec<(f64, Vec<f64>)> = ms
         .iter()
-        .map(|m| f64_array(&m.values, key).len())
-        .max()
-        .unwrap_or(0);
+        .map(|m| (m.env_step as f64, f64_array(&m.values, key)))
+        .collect();
+    let n = rows.iter().map(|(_, v)| v.len()).max().unwrap_or(0);
     (0..n)
         .map(|i| {
-            let pts = ms
+            let pts = rows
                 .iter()
-                .filter_map(|m| {
-                    let y = *f64_array(&m.values, key).get(i)?;
-                    Some((m.env_step as f64, y))
-                })
+                .filter_map(|(x, v)| Some((*x, *v.get(i)?)))
                 .collect();
             let label = if n == 1 {
                 key.to_string()

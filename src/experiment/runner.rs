@@ -16,7 +16,7 @@ use super::spec::{ExperimentSpec, PlannedRun};
 use super::ExperimentError;
 use crate::store::{RunStatus, Store, StoreError};
 use crate::train::TrainJob;
-use crate::worker::{self, ShieldOptions};
+use crate::worker::ShieldOptions;
 
 /// Where and how to run.
 #[derive(Debug, Clone)]
@@ -135,13 +135,14 @@ async fn run_builtin(
         tls_ca: opts.tls_ca.clone(),
         token: opts.token.clone(),
     };
-    let (url, ca) = (&opts.url, opts.tls_ca.as_deref());
-    let mut client = worker::connect_with_ca(url, opts.token.as_deref(), ca).await?;
+    let mut client = job.connect(&opts.url).await?;
     let run = job.create(&mut client).await?;
     store
         .link_experiment_run(experiment_id, run.id, &p.cell)
         .await?;
-    let outcome = job.train(client, &run, url, store, |_| {}, cancel).await?;
+    let outcome = job
+        .train(client, &run, &opts.url, store, |_| {}, cancel)
+        .await?;
     Ok(if outcome.interrupted {
         CellOutcome::Interrupted
     } else {

@@ -543,8 +543,6 @@ impl Store {
     }
 }
 
-/// A database created before auto-vacuum was configured keeps its mode until rebuilt: one
-/// `VACUUM` converts it (once; it rewrites the file).
 /// Applies the migrations the database lacks while holding its write lock, so a second
 /// process opening the same fresh file waits and then finds them applied (sqlx's SQLite
 /// migrator takes no lock of its own, and both would otherwise apply the same migration).
@@ -556,6 +554,8 @@ async fn migrate(pool: &SqlitePool) -> Result<()> {
     Ok(())
 }
 
+/// A database created before auto-vacuum was configured keeps its mode until rebuilt: one
+/// `VACUUM` converts it (once; it rewrites the file).
 async fn convert_to_incremental_vacuum(pool: &SqlitePool) -> Result<()> {
     let mode: i64 = sqlx::query_scalar("PRAGMA auto_vacuum")
         .fetch_one(pool)
