@@ -28,18 +28,23 @@ fn spec_text(name: &str, steps: u64, seeds: &str) -> String {
     )
 }
 
+/// Options for running a grid through `app`'s server with `parallel` cells at a time.
+fn runner_options(app: &TestApp, parallel: usize) -> RunnerOptions {
+    RunnerOptions {
+        url: format!("http://{}", app.server.grpc_addr),
+        tls_ca: None,
+        token: None,
+        parallel,
+        log_dir: app.dir.path().join("logs"),
+        ray: None,
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_tiny_grid_runs_every_cell_and_a_rerun_skips_them() {
     let app = TestApp::spawn().await;
     let spec = ExperimentSpec::parse(&spec_text("tiny", 300, "[0, 1]")).unwrap();
-    let opts = RunnerOptions {
-        url: format!("http://{}", app.server.grpc_addr),
-        tls_ca: None,
-        token: None,
-        parallel: 2,
-        log_dir: app.dir.path().join("logs"),
-        ray: None,
-    };
+    let opts = runner_options(&app, 2);
     let store = app.server.registry().store().clone();
     let (_tx, cancel) = tokio::sync::watch::channel(false);
     let mut last = None;
@@ -190,14 +195,7 @@ async fn a_grid_against_a_server_with_a_token_runs_with_it_and_fails_without() {
     const TOKEN: &str = "experiment-test-token-0123456789abcdef";
     let app = TestApp::spawn_with(|o| o.token = Some(TOKEN.into())).await;
     let store = app.server.registry().store().clone();
-    let opts = RunnerOptions {
-        url: format!("http://{}", app.server.grpc_addr),
-        tls_ca: None,
-        token: None,
-        parallel: 1,
-        log_dir: app.dir.path().join("logs"),
-        ray: None,
-    };
+    let opts = runner_options(&app, 1);
     let (_tx, cancel) = tokio::sync::watch::channel(false);
     let spec = ExperimentSpec::parse(&spec_text("no-token", 100, "[0]")).unwrap();
     let out = run(&spec, &store, &opts, |_| {}, cancel.clone())
