@@ -13,8 +13,15 @@
 //! 4000, seed 0), then timed on their own replay data, with the safe-anchor and corner-twin
 //! shares that training left.
 //!
+//! The `epoch` shapes time one on-policy epoch update (`Learner::update_epoch`) of ppo-lag and
+//! cpo at point-goal's sizes (obs and act of the built-in task, OmniSafe's [64, 64] tanh
+//! networks) on random epochs of 1000 (the built-in epoch) and 20000 (OmniSafe's) transitions
+//! in paths of 500 steps. PPO-Lag runs all 40 passes (its KL early stop off) so the work is
+//! fixed; CPO does its one trust-region step (15 CG iterations, up to 20 line-search trials)
+//! and 10 critic passes. `scripts/bench/onpolicy_torch.py` does the same work in PyTorch.
+//!
 //! `cargo bench -p uspc-core --bench update_step`; `UPDATE_STEP_SHAPES=small,fsrl` keeps only
-//! the shapes whose first word is listed (all by default, `trained` included).
+//! the shapes whose first word is listed (all by default, `trained` and `epoch` included).
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -22,6 +29,7 @@ use std::time::Instant;
 use criterion::{criterion_group, criterion_main, Criterion};
 use rand::{Rng, SeedableRng};
 use uspc_core::agent::Agent;
+use uspc_core::algo::onpolicy::{Rollout, RolloutBuilder};
 use uspc_core::config::{Algorithm, Config};
 use uspc_core::replay::{Batch, ReplayBuffer, ReplayDims, Transition};
 use uspc_core::trainer::Trainer;
@@ -249,6 +257,79 @@ fn report_trained(peak: f64) {
     }
 }
 
+/// A random epoch of `n` transitions for `spec`, in truncated paths of 500 steps.
+fn random_epoch(spec: &ProblemSpec, n: usize, seed: u64) -> Rollout {
+    let dims = ReplayDims {
+        obs_dim: spec.obs_dim,
+        act_dim: spec.act_dim(),
+        num_costs: spec.num_costs,
+    };
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut b = RolloutBuilder::new(dims);
+    for i in 0..n {
+        let obs: Vec<f32> = (0..spec.obs_dim)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let next: Vec<f32> = (0..spec.obs_dim)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let act: Vec<f32> = (0..spec.act_dim())
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let costs = [(rng.random::<f32>() < 0.1) as u8 as f32];
+        let t = Transition {
+            obs: &obs,
+            act: &act,
+            reward: rng.random_range(-1.0..1.0),
+            costs: &costs,
+            next_obs: &next,
+            terminated: false,
+            truncated: i % 500 == 499,
+        };
+        b.push(0u32, &t).expect("push");
+    }
+    b.take()
+}
+
+/// One on-policy epoch update of ppo-lag and cpo at point-goal's sizes (see the module docs).
+fn report_epochs() {
+    let env = uspc_core::env::make("point-goal", 0).expect("env");
+    let e = env.spec();
+    let spec = ProblemSpec {
+        obs_dim: e.obs_dim,
+        act_low: e.act_low.clone(),
+        act_high: e.act_high.clone(),
+        num_costs: 1,
+        episode_len: e.max_episode_steps,
+        cost_limits: vec![25.0],
+    };
+    for n in [1_000usize, 20_000] {
+        for algo in [Algorithm::PpoLag, Algorithm::Cpo] {
+            let mut cfg = Config::paper_for("point-goal", algo);
+            cfg.onpolicy.steps_per_epoch = n as u64;
+            cfg.onpolicy.kl_early_stop = false;
+            let mut learner = Agent::new(algo, cfg, spec.clone()).expect("learner");
+            learner.record_episode_costs(&[30.0]).expect("costs");
+            let epoch = random_epoch(&spec, n, 1);
+            let reps = if n > 5_000 { 3 } else { 10 };
+            let mut times = Vec::with_capacity(reps);
+            for _ in 0..reps {
+                let t = Instant::now();
+                black_box(learner.update_epoch(&epoch).expect("epoch"));
+                times.push(t.elapsed().as_secs_f64());
+            }
+            times.sort_by(f64::total_cmp);
+            println!(
+                "{:<12} epoch {n:>5} transitions (obs{}, act{}, 64x64 tanh) {:>9.1} ms/epoch (median of {reps})",
+                algo.name(),
+                spec.obs_dim,
+                spec.act_dim(),
+                1e3 * times[reps / 2]
+            );
+        }
+    }
+}
+
 fn bench(c: &mut Criterion) {
     uspc_core::runtime::init();
     let peak = gemm_peak();
@@ -263,6 +344,9 @@ fn bench(c: &mut Criterion) {
     }
     if wanted("trained") {
         report_trained(peak);
+    }
+    if wanted("epoch") {
+        report_epochs();
     }
     let mut g = c.benchmark_group("update_step");
     g.sample_size(10);

@@ -5,6 +5,7 @@
 use std::ops::{Deref, DerefMut};
 
 use crate::algo::cvpo::learner::CvpoLearner;
+use crate::algo::onpolicy::OnPolicyLearner;
 use crate::algo::td3lag::Td3Learner;
 use crate::algo::Learner;
 use crate::config::{Algorithm, Config};
@@ -19,12 +20,16 @@ pub enum Agent {
     Td3(Box<Td3Learner>),
     /// `cvpo`, `ucb-cvpo`, `uspc-cvpo`.
     Cvpo(Box<CvpoLearner>),
+    /// `ppo`, `ppo-lag`, `cppo-pid`, `cpo`.
+    OnPolicy(Box<OnPolicyLearner>),
 }
 
 impl Agent {
     /// Fresh networks for `algo`.
     pub fn new(algo: Algorithm, cfg: Config, spec: ProblemSpec) -> Result<Self> {
-        Ok(if algo.is_cvpo() {
+        Ok(if algo.is_on_policy() {
+            Agent::OnPolicy(Box::new(OnPolicyLearner::new(algo, cfg, spec)?))
+        } else if algo.is_cvpo() {
             Agent::Cvpo(Box::new(CvpoLearner::new(algo, cfg, spec)?))
         } else {
             Agent::Td3(Box::new(Td3Learner::new(algo, cfg, spec)?))
@@ -34,7 +39,9 @@ impl Agent {
     /// Restores either family, by the algorithm named in the checkpoint.
     pub fn from_checkpoint(bytes: &[u8]) -> Result<Self> {
         let algo = crate::checkpoint::algorithm_of(bytes)?;
-        Ok(if algo.is_cvpo() {
+        Ok(if algo.is_on_policy() {
+            Agent::OnPolicy(Box::new(OnPolicyLearner::from_checkpoint(bytes)?))
+        } else if algo.is_cvpo() {
             Agent::Cvpo(Box::new(CvpoLearner::from_checkpoint(bytes)?))
         } else {
             Agent::Td3(Box::new(Td3Learner::from_checkpoint(bytes)?))
@@ -49,6 +56,7 @@ impl Deref for Agent {
         match self {
             Agent::Td3(l) => l.as_ref(),
             Agent::Cvpo(l) => l.as_ref(),
+            Agent::OnPolicy(l) => l.as_ref(),
         }
     }
 }
@@ -58,6 +66,7 @@ impl DerefMut for Agent {
         match self {
             Agent::Td3(l) => l.as_mut(),
             Agent::Cvpo(l) => l.as_mut(),
+            Agent::OnPolicy(l) => l.as_mut(),
         }
     }
 }
@@ -71,10 +80,20 @@ mod tests {
     #[test]
     fn the_algorithm_picks_the_family_on_creation_and_restore() {
         for (name, algo) in Algorithm::ALL {
-            let agent = Agent::new(algo, tiny_config(1), tiny_spec()).unwrap();
+            // CPO's step has one cost direction: one constraint.
+            let spec = match algo {
+                Algorithm::Cpo => ProblemSpec {
+                    num_costs: 1,
+                    cost_limits: vec![5.0],
+                    ..tiny_spec()
+                },
+                _ => tiny_spec(),
+            };
+            let agent = Agent::new(algo, tiny_config(1), spec).unwrap();
             let family_ok = match &agent {
-                Agent::Td3(_) => !algo.is_cvpo(),
+                Agent::Td3(_) => !algo.is_cvpo() && !algo.is_on_policy(),
                 Agent::Cvpo(_) => algo.is_cvpo(),
+                Agent::OnPolicy(_) => algo.is_on_policy(),
             };
             assert!(family_ok, "{name}: wrong family");
             assert_eq!(agent.algorithm(), algo, "{name}");

@@ -197,6 +197,7 @@ mod tests {
                 head: PolicyHead::Deterministic,
                 low: vec![-1.0],
                 high: vec![1.0],
+                obs_norm: None,
             },
             heads: vec![HeadSnapshot {
                 kind: SurrogateKind::Ssn,

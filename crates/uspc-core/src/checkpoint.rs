@@ -15,6 +15,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::algo::cvpo::learner::CvpoLearner;
 use crate::algo::cvpo::mstep::MStep;
+use crate::algo::onpolicy::normalizer::ObsNormalizer;
+use crate::algo::onpolicy::OnPolicyLearner;
 use crate::algo::td3lag::Td3Learner;
 use crate::algo::{Learner, LearnerBase, RewardCritics};
 use crate::config::{Algorithm, Config};
@@ -45,6 +47,16 @@ struct Header {
     /// CVPO's dual warm start and M-step multiplier state (CVPO variants only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     cvpo: Option<CvpoState>,
+    /// The normaliser and CPO's last dual (on-policy learners only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    onpolicy: Option<OnPolicyState>,
+}
+
+/// The non-tensor state of an on-policy learner besides its multipliers.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct OnPolicyState {
+    normalizer: ObsNormalizer,
+    cpo_nu: f64,
 }
 
 /// The non-tensor state of a CVPO learner.
@@ -292,6 +304,7 @@ fn checkpoint_of<L: Checkpointed>(
         lagrange,
         rng: RngState::capture(&b.rng),
         cvpo,
+        onpolicy: None,
     };
     encode(tensors, &header)
 }
@@ -344,10 +357,11 @@ impl Td3Learner {
     /// Rebuilds a TD3-family learner from its [`crate::algo::Learner::to_checkpoint`] bytes.
     pub fn from_checkpoint(bytes: &[u8]) -> Result<Self> {
         let mut header = read_header(bytes)?;
-        if header.algorithm.is_cvpo() {
-            return Err(Error::Checkpoint(
-                "a CVPO checkpoint; use Agent::from_checkpoint".into(),
-            ));
+        if header.algorithm.is_cvpo() || header.algorithm.is_on_policy() {
+            return Err(Error::Checkpoint(format!(
+                "a {} checkpoint; use Agent::from_checkpoint",
+                header.algorithm.name()
+            )));
         }
         let mut learner = rebuild(bytes, &header, Td3Learner::new)?;
         check_multiplier_count(header.lagrange.len(), &learner.base)?;
@@ -382,6 +396,92 @@ impl CvpoLearner {
         learner.lambdas = state.lambdas;
         learner.mstep = state.mstep;
         restore_counters(&mut learner.base, &header)?;
+        Ok(learner)
+    }
+}
+
+impl OnPolicyLearner {
+    /// Every parameter: `actor.*` (mean layers, `actor.log_std`), `reward.*`, `cost{i}.*`.
+    fn named_params(&self) -> Vec<(String, &Var)> {
+        let mut v = self.actor.named_vars("actor");
+        v.extend(self.reward.named_vars("reward"));
+        for (i, c) in self.costs.iter().enumerate() {
+            v.extend(c.named_vars(&format!("cost{i}")));
+        }
+        v
+    }
+
+    /// Every optimizer: `opt.actor`, `opt.reward`, `opt.cost{i}`.
+    fn optimizers(&self) -> Vec<(String, &Adam)> {
+        let mut v = vec![
+            ("opt.actor".to_string(), &self.actor_opt),
+            ("opt.reward".to_string(), &self.reward.opt),
+        ];
+        for (i, c) in self.costs.iter().enumerate() {
+            v.push((format!("opt.cost{i}"), &c.opt));
+        }
+        v
+    }
+
+    fn optimizers_mut(&mut self) -> Vec<(String, &mut Adam)> {
+        let mut v = vec![
+            ("opt.actor".to_string(), &mut self.actor_opt),
+            ("opt.reward".to_string(), &mut self.reward.opt),
+        ];
+        for (i, c) in self.costs.iter_mut().enumerate() {
+            v.push((format!("opt.cost{i}"), &mut c.opt));
+        }
+        v
+    }
+
+    /// The bytes of [`crate::algo::Learner::to_checkpoint`]: networks, Adam moments,
+    /// normaliser, multipliers, generator position, version.
+    pub(crate) fn checkpoint_bytes(&self) -> Result<Vec<u8>> {
+        let (tensors, optimizer_steps) = collect_state(self.named_params(), self.optimizers());
+        let b = &self.base;
+        let header = Header {
+            format: FORMAT.into(),
+            algorithm: b.algo,
+            config: b.cfg.clone(),
+            spec: b.spec.clone(),
+            updates: b.updates,
+            optimizer_steps,
+            lagrange: self.lagrange.clone(),
+            rng: RngState::capture(&b.rng),
+            cvpo: None,
+            onpolicy: Some(OnPolicyState {
+                normalizer: self.normalizer.clone(),
+                cpo_nu: self.cpo_nu,
+            }),
+        };
+        encode(tensors, &header)
+    }
+
+    /// Rebuilds an on-policy learner from its [`crate::algo::Learner::to_checkpoint`] bytes.
+    pub fn from_checkpoint(bytes: &[u8]) -> Result<Self> {
+        let mut header = read_header(bytes)?;
+        let state = header
+            .onpolicy
+            .clone()
+            .ok_or_else(|| Error::Checkpoint("not an on-policy checkpoint".into()))?;
+        let st = TensorFile::parse(bytes, None)?;
+        let mut learner =
+            OnPolicyLearner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
+        let device = learner.base.device.clone();
+        let params = owned(learner.named_params());
+        restore(
+            &st,
+            &device,
+            params,
+            learner.optimizers_mut(),
+            &header.optimizer_steps,
+        )?;
+        check_multiplier_count(header.lagrange.len(), &learner.base)?;
+        learner.lagrange = std::mem::take(&mut header.lagrange);
+        learner.normalizer = state.normalizer;
+        learner.cpo_nu = state.cpo_nu;
+        restore_counters(&mut learner.base, &header)?;
+        learner.decay_lr();
         Ok(learner)
     }
 }

@@ -29,6 +29,14 @@ pub enum Algorithm {
     UcbCvpo,
     /// CVPO whose E-step uses the safe set network (USPC-CVPO).
     UspcCvpo,
+    /// PPO, ignoring costs (the unsafe on-policy reference; OmniSafe's PPO).
+    Ppo,
+    /// PPO with a Lagrange multiplier trained by Adam (OmniSafe's PPOLag).
+    PpoLag,
+    /// PPO with the PID Lagrangian (Stooke et al. 2020; OmniSafe's CPPOPID).
+    CppoPid,
+    /// Constrained Policy Optimization (Achiam et al. 2017; OmniSafe's CPO).
+    Cpo,
 }
 
 /// The cost term a Lagrangian algorithm puts in its actor loss.
@@ -45,7 +53,7 @@ pub enum SurrogateKind {
 
 impl Algorithm {
     /// Every algorithm, by CLI name.
-    pub const ALL: [(&'static str, Algorithm); 7] = [
+    pub const ALL: [(&'static str, Algorithm); 11] = [
         ("td3", Algorithm::Td3),
         ("td3lag", Algorithm::Td3Lag),
         ("ucb-td3lag", Algorithm::UcbTd3Lag),
@@ -53,6 +61,10 @@ impl Algorithm {
         ("cvpo", Algorithm::Cvpo),
         ("ucb-cvpo", Algorithm::UcbCvpo),
         ("uspc-cvpo", Algorithm::UspcCvpo),
+        ("ppo", Algorithm::Ppo),
+        ("ppo-lag", Algorithm::PpoLag),
+        ("cppo-pid", Algorithm::CppoPid),
+        ("cpo", Algorithm::Cpo),
     ];
 
     /// Looks an algorithm up by its CLI name.
@@ -81,10 +93,14 @@ impl Algorithm {
             .unwrap_or("?")
     }
 
-    /// The surrogate this algorithm trains.
+    /// The surrogate this algorithm trains (the on-policy family's is a state-value cost
+    /// critic, counted as `critic`).
     pub fn surrogate(self) -> SurrogateKind {
         match self {
             Algorithm::Td3 | Algorithm::Td3Lag | Algorithm::Cvpo => SurrogateKind::Critic,
+            Algorithm::Ppo | Algorithm::PpoLag | Algorithm::CppoPid | Algorithm::Cpo => {
+                SurrogateKind::Critic
+            }
             Algorithm::UcbTd3Lag | Algorithm::UcbCvpo => SurrogateKind::Ucb,
             Algorithm::UspcTd3Lag | Algorithm::UspcCvpo => SurrogateKind::Ssn,
         }
@@ -98,9 +114,18 @@ impl Algorithm {
         )
     }
 
-    /// Whether costs enter the actor loss (false only for plain TD3).
+    /// Whether this is an on-policy learner (epochs of fresh data, a state-value cost critic
+    /// V_c(s) rather than Q_c(s, a)).
+    pub fn is_on_policy(self) -> bool {
+        matches!(
+            self,
+            Algorithm::Ppo | Algorithm::PpoLag | Algorithm::CppoPid | Algorithm::Cpo
+        )
+    }
+
+    /// Whether costs enter the actor loss (false for plain TD3 and PPO).
     pub fn constrained(self) -> bool {
-        self != Algorithm::Td3
+        !matches!(self, Algorithm::Td3 | Algorithm::Ppo)
     }
 }
 
@@ -161,6 +186,23 @@ pub struct Td3Config {
     pub max_grad_norm: Option<f64>,
 }
 
+/// How a Lagrange multiplier moves (see [`crate::lagrange`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LagrangeMethod {
+    /// Adam on `-lambda (J_c - h)` (OmniSafe's `Lagrange`, as its TD3Lag and PPOLag).
+    #[default]
+    Adam,
+    /// A PID controller on `J_c - h` (OmniSafe's `PIDLagrangian`, as its TD3PID and CPPOPID).
+    Pid,
+}
+
+/// OmniSafe TD3Lag's and TD3PID's lambda warm-up in env steps. Their `_update` moves the
+/// multiplier only when `epoch > warmup_epochs`, epochs counted from 0, so `warmup_epochs` 100
+/// of `steps_per_epoch` 2000 freeze it for the first 101 epochs: 202000 steps. Only the update
+/// waits: the actor loss uses lambda (its initial value) throughout.
+pub const OMNISAFE_LAMBDA_WARMUP_STEPS: u64 = 202_000;
+
 /// Lagrange multipliers (one per constraint).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -175,6 +217,56 @@ pub struct LagrangeConfig {
     pub cost_window: usize,
     /// Episode cost limits h, one per constraint; default: the environment's (25 in the paper).
     pub cost_limits: Option<Vec<f64>>,
+    /// `adam` or `pid` (default `adam`, OmniSafe's TD3Lag). With `pid`, `lr` is unused, `max`
+    /// is refused, and `init` seeds the integral term while lambda starts at 0 (OmniSafe's
+    /// `_cost_penalty`). The paper preset's `pid_*` gains are TD3PID's for the task, but its
+    /// actor lr stays TD3Lag's: for TD3PID's, set `td3.actor_lr = 1e-4` too (the Circle1 and
+    /// Goal1 tasks share TD3Lag's 5e-6).
+    pub method: LagrangeMethod,
+    /// Proportional gain, on the EMA of `J_c - h` (OmniSafe TD3PID `pid_kp`: 1e-6).
+    pub pid_kp: f64,
+    /// Integral gain (TD3PID `pid_ki`: 1e-7).
+    pub pid_ki: f64,
+    /// Derivative gain, on the rise of the EMA of J_c (TD3PID `pid_kd`: 1e-7).
+    pub pid_kd: f64,
+    /// Multiplier updates between the two EMA costs the derivative compares (TD3PID
+    /// `pid_d_delay`: 10).
+    pub pid_d_delay: usize,
+    /// EMA rate of the P term: `P <- a P + (1 - a) (J_c - h)` (`pid_delta_p_ema_alpha`: 0.95).
+    pub pid_delta_p_ema_alpha: f64,
+    /// EMA rate of the D term's cost: `C <- a C + (1 - a) J_c` (`pid_delta_d_ema_alpha`: 0.95).
+    pub pid_delta_d_ema_alpha: f64,
+    /// OmniSafe's `sum_norm` (TD3PID and CPPOPID: true). In its `pid_update` the flag's only
+    /// effect is to switch the `pid_penalty_max` clamp off.
+    pub pid_sum_norm: bool,
+    /// OmniSafe's `diff_norm` (false): clamps the integral and lambda to `[0, 1]` and switches
+    /// the `pid_penalty_max` clamp off.
+    pub pid_diff_norm: bool,
+    /// Upper clamp of lambda, applied only when `pid_sum_norm` and `pid_diff_norm` are both
+    /// false, as in OmniSafe (`penalty_max`: 100; inactive under its own `sum_norm` True).
+    pub pid_penalty_max: f64,
+    /// Env steps (transitions collected) during which lambda does not update; it first moves
+    /// at the update after step `warmup_steps`. 0 (none) is the default, OmniSafe's on-policy
+    /// choice, and what a config saved before this key reads as; [`Config::paper`] sets
+    /// [`OMNISAFE_LAMBDA_WARMUP_STEPS`] (TD3Lag / TD3PID `warmup_epochs` 100).
+    pub warmup_steps: u64,
+}
+
+impl LagrangeConfig {
+    /// The `pid_*` keys as the multiplier's gains.
+    pub fn pid_gains(&self) -> crate::lagrange::PidGains {
+        crate::lagrange::PidGains {
+            kp: self.pid_kp,
+            ki: self.pid_ki,
+            kd: self.pid_kd,
+            d_delay: self.pid_d_delay,
+            delta_p_ema_alpha: self.pid_delta_p_ema_alpha,
+            delta_d_ema_alpha: self.pid_delta_d_ema_alpha,
+            sum_norm: self.pid_sum_norm,
+            diff_norm: self.pid_diff_norm,
+            penalty_max: self.pid_penalty_max,
+        }
+    }
 }
 
 /// USPC's own settings (the paper's Table 2) and the ensemble shared with the UCB ablation.
@@ -265,6 +357,109 @@ impl Default for CvpoConfig {
     }
 }
 
+/// The on-policy family (`ppo`, `ppo-lag`, `cppo-pid`, `cpo`). The defaults are OmniSafe 0.5's
+/// `configs/on-policy/PPOLag.yaml` (shared by PPO and CPPOPID); [`Config::paper_for`] takes
+/// `CPO.yaml`'s four differences for `cpo` (10 update iterations, batch 128, target KL 0.01,
+/// critic lr 1e-3). The multipliers are `[lagrange]`'s, set to the on-policy values there.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OnPolicyConfig {
+    /// Transitions per epoch: one policy version collects them, then the learner updates
+    /// (`steps_per_epoch`: 20000).
+    pub steps_per_epoch: u64,
+    /// Passes over the epoch's data (`update_iters`: 40; CPO 10, for its critics only).
+    pub update_iters: usize,
+    /// Minibatch size of those passes (`batch_size`: 64; CPO 128).
+    pub batch_size: usize,
+    /// KL bound: PPO stops its passes early past it, CPO's step is sized to it (`target_kl`:
+    /// 0.02; CPO 0.01).
+    pub target_kl: f64,
+    /// Stop the PPO passes once the epoch's KL exceeds `target_kl` (`kl_early_stop`: true).
+    pub kl_early_stop: bool,
+    /// PPO's ratio clip (`clip`: 0.2).
+    pub clip: f64,
+    /// Entropy bonus of the PPO loss (`entropy_coef`: 0).
+    pub entropy_coef: f64,
+    /// Discount of reward and cost returns; the cost GAE uses it too, as OmniSafe's buffer does
+    /// (`gamma`: 0.99; `cost_gamma` is never passed to the on-policy buffer).
+    pub gamma: f64,
+    /// GAE lambda of the reward advantages (`lam`: 0.95).
+    pub lam: f64,
+    /// GAE lambda of the cost advantages (`lam_c`: 0.95).
+    pub lam_c: f64,
+    /// Actor and critic hidden sizes, tanh (`hidden_sizes`: [64, 64], `activation`: tanh).
+    pub hidden: Vec<usize>,
+    /// Actor Adam learning rate (`actor.lr`: 3e-4; CPO has no actor optimizer).
+    pub actor_lr: f64,
+    /// Critic Adam learning rate (`critic.lr`: 3e-4; CPO 1e-3).
+    pub critic_lr: f64,
+    /// Actor learning rate decays linearly to 0 over the run's epochs (`linear_lr_decay`).
+    pub linear_lr_decay: bool,
+    /// Gradient clipping by global norm (`max_grad_norm`: 40).
+    pub max_grad_norm: f64,
+    /// L2 penalty on critic weights (`critic_norm_coef`: 0.001).
+    pub critic_norm_coef: f64,
+    /// Running mean/std observation normalisation, part of the policy (`obs_normalize`).
+    pub obs_normalize: bool,
+    /// Clip of normalised observations (the `ObsNormalize` wrapper's `Normalizer(clip=5)`).
+    pub obs_clip: f64,
+    /// Conjugate-gradient iterations of CPO (`cg_iters`: 15).
+    pub cg_iters: usize,
+    /// Damping added to CPO's Fisher-vector products (`cg_damping`: 0.1).
+    pub cg_damping: f64,
+    /// Backtracking steps of CPO's line search (`_update_actor` passes `total_steps=20`).
+    pub line_search_steps: usize,
+    /// Backtracking decay of CPO's line search (0.8).
+    pub line_search_decay: f64,
+    /// CPO's dual formulas in its cases 1 and 2: `exact` solves the step's quadratic
+    /// subproblem; `omnisafe` is `CPO._step_direction` verbatim, whose `nu` and region bound use
+    /// `r = g·H⁻¹b` with the sign of the loss gradient while its `g` is the reward gradient
+    /// (see `algo::onpolicy::cpo_step`).
+    pub cpo_dual: CpoDual,
+}
+
+/// Which dual formulas CPO's cases 1 and 2 use (see [`OnPolicyConfig::cpo_dual`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CpoDual {
+    /// The solution of the quadratic subproblem (Achiam et al. 2017, Theorem 2, in OmniSafe's
+    /// sign convention).
+    #[default]
+    Exact,
+    /// OmniSafe 0.5's arithmetic, kept for comparison.
+    Omnisafe,
+}
+
+impl Default for OnPolicyConfig {
+    fn default() -> Self {
+        Self {
+            steps_per_epoch: 20_000,
+            update_iters: 40,
+            batch_size: 64,
+            target_kl: 0.02,
+            kl_early_stop: true,
+            clip: 0.2,
+            entropy_coef: 0.0,
+            gamma: 0.99,
+            lam: 0.95,
+            lam_c: 0.95,
+            hidden: vec![64, 64],
+            actor_lr: 3e-4,
+            critic_lr: 3e-4,
+            linear_lr_decay: true,
+            max_grad_norm: 40.0,
+            critic_norm_coef: 0.001,
+            obs_normalize: true,
+            obs_clip: 5.0,
+            cg_iters: 15,
+            cg_damping: 0.1,
+            line_search_steps: 20,
+            line_search_decay: 0.8,
+            cpo_dual: CpoDual::Exact,
+        }
+    }
+}
+
 /// Where a run's defaults come from, before any override.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -332,6 +527,8 @@ pub struct Config {
     pub uspc: UspcConfig,
     /// CVPO (used by the `*cvpo` algorithms only).
     pub cvpo: CvpoConfig,
+    /// The on-policy family (`ppo`, `ppo-lag`, `cppo-pid`, `cpo` only).
+    pub onpolicy: OnPolicyConfig,
 }
 
 impl Default for TrainConfig {
@@ -376,6 +573,17 @@ impl Default for LagrangeConfig {
             max: None,
             cost_window: 10,
             cost_limits: None,
+            method: LagrangeMethod::Adam,
+            pid_kp: 1e-6,
+            pid_ki: 1e-7,
+            pid_kd: 1e-7,
+            pid_d_delay: 10,
+            pid_delta_p_ema_alpha: 0.95,
+            pid_delta_d_ema_alpha: 0.95,
+            pid_sum_norm: true,
+            pid_diff_norm: false,
+            pid_penalty_max: 100.0,
+            warmup_steps: 0,
         }
     }
 }
@@ -412,15 +620,20 @@ const MAX_MEMBERS: usize = 64;
 const MAX_ANCHORS: usize = 4096;
 
 impl Config {
-    /// The paper's configuration: OmniSafe TD3Lag defaults and Table 2.
+    /// The paper's configuration: OmniSafe TD3Lag defaults (its lambda warm-up included) and
+    /// Table 2.
     pub fn paper() -> Self {
         Self {
             seed: 0,
             train: TrainConfig::default(),
             td3: Td3Config::default(),
-            lagrange: LagrangeConfig::default(),
+            lagrange: LagrangeConfig {
+                warmup_steps: OMNISAFE_LAMBDA_WARMUP_STEPS,
+                ..LagrangeConfig::default()
+            },
             uspc: UspcConfig::default(),
             cvpo: CvpoConfig::default(),
+            onpolicy: OnPolicyConfig::default(),
         }
     }
 
@@ -428,7 +641,9 @@ impl Config {
     /// L = 10 for the velocity tasks (L = 2 elsewhere), then the framework the paper took the
     /// algorithm's other settings from (its Appendix C):
     /// - TD3 family, OmniSafe: the per-task TD3Lag settings for the Circle and Goal tasks (actor
-    ///   lr 5e-6, critic lr 1e-3, lambda init 0, lambda lr 5e-7);
+    ///   lr 5e-6, critic lr 1e-3, lambda init 0, lambda lr 5e-7) and TD3PID's PID gains there
+    ///   (Kp 5e-7, Ki 1e-8, Kd 1e-8; used with `lagrange.method = "pid"`); the lambda
+    ///   warm-up of [`Config::paper`];
     /// - CVPO family, FSRL's training config (see [`CvpoConfig`]): E-step KL 0.02, one M-step
     ///   iteration, one reward critic, 0.2 updates per step; for `Safety*` ids its
     ///   `MujocoBaseCfg`, gamma 0.995 and n = 3.
@@ -436,6 +651,10 @@ impl Config {
         let mut c = Self::paper();
         if env_id.contains("Velocity") {
             c.uspc.lipschitz = 10.0;
+        }
+        if algo.is_on_policy() {
+            c.on_policy_paper(algo);
+            return c;
         }
         if algo.is_cvpo() {
             c.cvpo.estep_kl = 0.02;
@@ -456,14 +675,91 @@ impl Config {
             c.td3.critic_lr = 1e-3;
             c.lagrange.init = 0.0;
             c.lagrange.lr = 5e-7;
+            c.lagrange.pid_kp = 5e-7;
+            c.lagrange.pid_ki = 1e-8;
+            c.lagrange.pid_kd = 1e-8;
         }
         c
+    }
+
+    /// OmniSafe 0.5's on-policy values of the shared sections (`configs/on-policy/*.yaml`):
+    /// 1e7 steps, no uniform warm-up, the multiplier's `lagrangian_multiplier_init` 0.001 and
+    /// `lambda_lr` 0.035, `J_c` over the logger's `window_lens` of 100 episodes; CPO's four
+    /// differences from PPOLag.yaml in `[onpolicy]`.
+    fn on_policy_paper(&mut self, algo: Algorithm) {
+        self.train.steps = 10_000_000;
+        self.train.start_steps = 0;
+        self.train.update_after = 0;
+        self.lagrange.init = 0.001;
+        self.lagrange.lr = 0.035;
+        self.lagrange.cost_window = 100;
+        // OmniSafe's on-policy algorithms have no lambda warm-up.
+        self.lagrange.warmup_steps = 0;
+        self.lagrange.method = LagrangeMethod::Adam;
+        if algo == Algorithm::CppoPid {
+            self.cppo_pid_gains();
+        }
+        if algo == Algorithm::Cpo {
+            let o = &mut self.onpolicy;
+            o.update_iters = 10;
+            o.batch_size = 128;
+            o.target_kl = 0.01;
+            o.critic_lr = 1e-3;
+            o.kl_early_stop = false;
+        }
+    }
+
+    /// CPPOPID.yaml's `lagrange_cfgs`: Kp 0.1, Ki 0.01, Kd 0.01, d_delay 10, EMA rates 0.95 /
+    /// 0.95, `sum_norm` true, `diff_norm` false, `penalty_max` 100, initial integral 0.001.
+    fn cppo_pid_gains(&mut self) {
+        let l = &mut self.lagrange;
+        l.method = LagrangeMethod::Pid;
+        l.pid_kp = 0.1;
+        l.pid_ki = 0.01;
+        l.pid_kd = 0.01;
+        l.pid_d_delay = 10;
+        l.pid_delta_p_ema_alpha = 0.95;
+        l.pid_delta_d_ema_alpha = 0.95;
+        l.pid_sum_norm = true;
+        l.pid_diff_norm = false;
+        l.pid_penalty_max = 100.0;
+        l.init = 0.001;
+    }
+
+    /// A built-in task's on-policy settings, on top of [`Config::for_env`] (which already
+    /// holds the epoch length): the paper's on-policy values ([`Config::on_policy_paper`])
+    /// where they concern the algorithm, with the step budget, evaluation and cost limits of
+    /// the task, and two scaled quantities:
+    /// - `J_c` over 10 episodes (100 on toy-1d), as the task's off-policy runs: OmniSafe's 100
+    ///   episodes span 5 of its epochs of 20 episodes, 10 span 5 epochs of 2 here;
+    /// - lambda lr 0.1 instead of 0.035: Adam moves lambda by about its rate per epoch, and
+    ///   OmniSafe's 500 epochs become 8-60 here (the grid's budgets), so 0.035 could not
+    ///   bring lambda past 1 where `(A_r - lambda A_c) / (1 + lambda)` starts to weigh the cost
+    ///   advantage (standardised `A_r`) as much as the reward.
+    fn on_policy_builtin(&mut self, env: &str, algo: Algorithm) {
+        let (steps, eval_every, eval_episodes) = (
+            self.train.steps,
+            self.train.eval_every,
+            self.train.eval_episodes,
+        );
+        let window = if env == "toy-1d" { 100 } else { 10 };
+        self.on_policy_paper(algo);
+        self.train.steps = steps;
+        self.train.eval_every = eval_every;
+        self.train.eval_episodes = eval_episodes;
+        self.lagrange.cost_window = window;
+        self.lagrange.lr = 0.1;
     }
 
     /// The defaults of a preset for a task and algorithm: see [`Preset`].
     pub fn preset(preset: Preset, env: &str, algo: Algorithm) -> Self {
         let builtin = crate::env::ENV_NAMES.contains(&env);
         match (preset, builtin) {
+            (Preset::Auto | Preset::Small, true) if algo.is_on_policy() => {
+                let mut c = Self::for_env(env);
+                c.on_policy_builtin(env, algo);
+                c
+            }
             (Preset::Auto | Preset::Small, true) => Self::for_env(env),
             (Preset::Auto, false) | (Preset::Paper, _) => Self::paper_for(env, algo),
             (Preset::Small, false) => {
@@ -502,12 +798,21 @@ impl Config {
     ///   them, and 0.01 drove lambda to 50 within ten episodes and then back to 0 (td3lag seed
     ///   0: 18.3% violating training episodes and eval reward 2.0 at 60000 steps, against 11.7%
     ///   and 12.8 with 1e-3; `tests/core/point_goal.rs`).
+    /// - the multipliers: no warm-up (200k steps would outlast every built-in run), and PID
+    ///   gains in OmniSafe's proportions to the task's Adam rate (see `set_builtin_pid_gains`).
+    ///
+    /// On-policy epochs (`onpolicy.steps_per_epoch`, OmniSafe 20000 = 20 episodes of 1000
+    /// steps): 1000 steps on point-circle, point-goal (2 episodes of 500) and velocity (5 of
+    /// 200), 200 on toy-1d (200 one-step episodes), so the grid's budgets of 4000-10000 steps
+    /// give 8-20 policy versions; the rest of `[onpolicy]` is OmniSafe's.
     pub fn for_env(env: &str) -> Self {
         let mut c = Self::paper();
         c.shrink_networks();
+        c.onpolicy.steps_per_epoch = if env == "toy-1d" { 200 } else { 1_000 };
         c.td3.critic_lr = 1e-3;
         c.lagrange.init = 0.0;
         c.lagrange.lr = 0.01;
+        c.lagrange.warmup_steps = 0;
         c.train.eval_episodes = 3;
         match env {
             "toy-1d" => {
@@ -547,7 +852,23 @@ impl Config {
                 c.train.eval_every = 10_000;
             }
         }
+        c.set_builtin_pid_gains(builtin_cost_limit(env));
         c
+    }
+
+    /// PID gains for a built-in task whose episode cost limit is `h`, set from its Adam rate
+    /// `lagrange.lr` in TD3PID's proportions to TD3Lag (Kp = lr / 10, Ki = Kd = lr / 100 at
+    /// OmniSafe's h = 25: 1e-6 and 1e-7 for its lr 1e-5), scaled by 25 / h: the PID terms act
+    /// on `J_c - h` in cost units while an Adam step is unit-free, so a task whose costs are
+    /// k times smaller needs k times the gains for lambda to move as fast. Chosen by this rule,
+    /// not tuned on results: point-circle (lr 0.01, h 25) Kp 1e-3, Ki = Kd 1e-4; velocity (0.01,
+    /// 10) 2.5e-3, 2.5e-4; point-goal (1e-3, 10) 2.5e-4, 2.5e-5; toy-1d (0.05, 0.1) 1.25, 0.125.
+    /// The other PID keys keep TD3PID's values.
+    fn set_builtin_pid_gains(&mut self, h: f64) {
+        let scaled = self.lagrange.lr * 25.0 / h;
+        self.lagrange.pid_kp = scaled / 10.0;
+        self.lagrange.pid_ki = scaled / 100.0;
+        self.lagrange.pid_kd = scaled / 100.0;
     }
 
     /// Applies the keys of a TOML document on top of `self`.
@@ -573,6 +894,7 @@ impl Config {
         check_rates(d, l, u)?;
         check_lagrange(l)?;
         check_cvpo(&self.cvpo)?;
+        check_onpolicy(&self.onpolicy)?;
         check_uspc(u)?;
         check_thresholds(l, u)
     }
@@ -608,6 +930,15 @@ impl Config {
                 .collect()),
         }
     }
+}
+
+/// The first default episode cost limit of built-in task `env`; OmniSafe's 25 for any other.
+fn builtin_cost_limit(env: &str) -> f64 {
+    crate::env::make(env, 0)
+        .ok()
+        .and_then(|e| e.spec().cost_limits.first().copied())
+        .filter(|h| pos(*h))
+        .unwrap_or(25.0)
 }
 
 /// A refusal of config key `key`.
@@ -728,6 +1059,39 @@ fn check_lagrange(l: &LagrangeConfig) -> Result<()> {
     if l.cost_window == 0 || l.cost_window > 100_000 {
         return bad("lagrange.cost_window", "must be in 1..=100000");
     }
+    if l.method == LagrangeMethod::Pid && l.max.is_some() {
+        return bad(
+            "lagrange.max",
+            "clamps the adam multiplier only; method pid clamps with lagrange.pid_penalty_max",
+        );
+    }
+    check_pid(l)
+}
+
+/// The `pid_*` keys of `[lagrange]`, checked whichever method runs (a preset carries them).
+fn check_pid(l: &LagrangeConfig) -> Result<()> {
+    for (key, x) in [
+        ("lagrange.pid_kp", l.pid_kp),
+        ("lagrange.pid_ki", l.pid_ki),
+        ("lagrange.pid_kd", l.pid_kd),
+        ("lagrange.pid_penalty_max", l.pid_penalty_max),
+    ] {
+        if !nonneg(x) {
+            return bad(key, "must be finite and >= 0");
+        }
+    }
+    for (key, a) in [
+        ("lagrange.pid_delta_p_ema_alpha", l.pid_delta_p_ema_alpha),
+        ("lagrange.pid_delta_d_ema_alpha", l.pid_delta_d_ema_alpha),
+    ] {
+        // 1 would freeze the average at its start, 0, for good.
+        if !(a.is_finite() && (0.0..1.0).contains(&a)) {
+            return bad(key, "must be in [0, 1)");
+        }
+    }
+    if l.pid_d_delay == 0 || l.pid_d_delay > 100_000 {
+        return bad("lagrange.pid_d_delay", "must be in 1..=100000");
+    }
     Ok(())
 }
 
@@ -769,6 +1133,69 @@ fn check_cvpo(cv: &CvpoConfig) -> Result<()> {
     {
         return bad(
             "cvpo.hidden",
+            &format!("needs 1..={MAX_LAYERS} layers of width 1..={MAX_WIDTH}"),
+        );
+    }
+    Ok(())
+}
+
+/// Every value of `[onpolicy]`.
+fn check_onpolicy(o: &OnPolicyConfig) -> Result<()> {
+    if o.steps_per_epoch == 0 || o.steps_per_epoch > MAX_BUFFER as u64 {
+        return bad(
+            "onpolicy.steps_per_epoch",
+            &format!("must be in 1..={MAX_BUFFER}"),
+        );
+    }
+    for (key, n, max) in [
+        ("onpolicy.update_iters", o.update_iters, 10_000),
+        ("onpolicy.batch_size", o.batch_size, MAX_BATCH),
+        ("onpolicy.cg_iters", o.cg_iters, 1_000),
+        ("onpolicy.line_search_steps", o.line_search_steps, 1_000),
+    ] {
+        if n == 0 || n > max {
+            return bad(key, &format!("must be in 1..={max}"));
+        }
+    }
+    for (key, x) in [
+        ("onpolicy.gamma", o.gamma),
+        ("onpolicy.lam", o.lam),
+        ("onpolicy.lam_c", o.lam_c),
+    ] {
+        if !unit(x) {
+            return bad(key, "must be in [0, 1]");
+        }
+    }
+    for (key, x) in [
+        ("onpolicy.target_kl", o.target_kl),
+        ("onpolicy.clip", o.clip),
+        ("onpolicy.actor_lr", o.actor_lr),
+        ("onpolicy.critic_lr", o.critic_lr),
+        ("onpolicy.max_grad_norm", o.max_grad_norm),
+        ("onpolicy.obs_clip", o.obs_clip),
+    ] {
+        if !pos(x) {
+            return bad(key, "must be finite and > 0");
+        }
+    }
+    for (key, x) in [
+        ("onpolicy.entropy_coef", o.entropy_coef),
+        ("onpolicy.critic_norm_coef", o.critic_norm_coef),
+        ("onpolicy.cg_damping", o.cg_damping),
+    ] {
+        if !nonneg(x) {
+            return bad(key, "must be finite and >= 0");
+        }
+    }
+    if !(o.line_search_decay > 0.0 && o.line_search_decay < 1.0) {
+        return bad("onpolicy.line_search_decay", "must be in (0, 1)");
+    }
+    if o.hidden.is_empty()
+        || o.hidden.len() > MAX_LAYERS
+        || o.hidden.iter().any(|&h| h == 0 || h > MAX_WIDTH)
+    {
+        return bad(
+            "onpolicy.hidden",
             &format!("needs 1..={MAX_LAYERS} layers of width 1..={MAX_WIDTH}"),
         );
     }
@@ -999,6 +1426,167 @@ mod tests {
     }
 
     #[test]
+    fn the_td3_paper_preset_warms_lambda_up_and_carries_td3pids_gains() {
+        // (id, Kp, Ki, Kd): TD3PID.yaml's defaults, and its Circle1 / Goal1 overrides.
+        let cases = [
+            ("Pendulum-v1", 1e-6, 1e-7, 1e-7),
+            ("SafetyPointButton1-v0", 1e-6, 1e-7, 1e-7),
+            ("SafetyPointGoal1-v0", 5e-7, 1e-8, 1e-8),
+            ("SafetyCarCircle1-v0", 5e-7, 1e-8, 1e-8),
+        ];
+        for (id, kp, ki, kd) in cases {
+            for algo in [Algorithm::Td3Lag, Algorithm::UspcTd3Lag] {
+                let l = Config::paper_for(id, algo).lagrange;
+                assert_eq!(
+                    l.method,
+                    LagrangeMethod::Adam,
+                    "{id} {algo:?}: default method"
+                );
+                assert_eq!(l.warmup_steps, 202_000, "{id} {algo:?}: warm-up");
+                assert_eq!(
+                    (l.pid_kp, l.pid_ki, l.pid_kd),
+                    (kp, ki, kd),
+                    "{id} {algo:?}"
+                );
+                let others = (
+                    l.pid_d_delay,
+                    l.pid_delta_p_ema_alpha,
+                    l.pid_delta_d_ema_alpha,
+                );
+                assert_eq!(others, (10, 0.95, 0.95), "{id} {algo:?}");
+                let norms = (l.pid_sum_norm, l.pid_diff_norm, l.pid_penalty_max);
+                assert_eq!(norms, (true, false, 100.0), "{id} {algo:?}");
+            }
+        }
+        let pid = Config::paper_for("SafetyPointGoal1-v0", Algorithm::Td3Lag)
+            .with_toml("[lagrange]\nmethod = \"pid\"\n")
+            .unwrap();
+        assert_eq!(pid.lagrange.method, LagrangeMethod::Pid);
+        assert_eq!(
+            pid.lagrange.pid_kp, 5e-7,
+            "the override keeps the task's gains"
+        );
+    }
+
+    #[test]
+    fn builtin_tasks_have_no_warmup_and_pid_gains_in_proportion_to_their_rates() {
+        // (env, Adam lr, cost limit, Kp, Ki = Kd): Kp = lr * 25 / h / 10, Ki = lr * 25 / h / 100.
+        let cases = [
+            ("point-circle", 0.01, 25.0, 1e-3, 1e-4),
+            ("velocity", 0.01, 10.0, 2.5e-3, 2.5e-4),
+            ("point-goal", 1e-3, 10.0, 2.5e-4, 2.5e-5),
+            ("toy-1d", 0.05, 0.1, 1.25, 0.125),
+        ];
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-12 * b;
+        for (env, lr, h, kp, ki) in cases {
+            let l = Config::for_env(env).lagrange;
+            let spec_h = crate::env::make(env, 0).unwrap().spec().cost_limits[0];
+            assert_eq!(spec_h, h, "{env}: the env's cost limit");
+            assert_eq!((l.lr, l.warmup_steps), (lr, 0), "{env}: rate, warm-up");
+            assert!(close(l.pid_kp, kp), "{env}: Kp {}", l.pid_kp);
+            assert!(
+                close(l.pid_ki, ki) && close(l.pid_kd, ki),
+                "{env}: Ki {} Kd {}",
+                l.pid_ki,
+                l.pid_kd
+            );
+        }
+    }
+
+    #[test]
+    fn lagrange_keys_round_trip_through_toml() {
+        let text = "[lagrange]\nmethod = \"pid\"\npid_kp = 0.5\npid_ki = 0.25\npid_kd = 0.125\n\
+                    pid_d_delay = 3\npid_delta_p_ema_alpha = 0.5\npid_delta_d_ema_alpha = 0.0\n\
+                    pid_sum_norm = false\npid_diff_norm = true\npid_penalty_max = 7.0\n\
+                    warmup_steps = 1234\n";
+        let c = Config::for_env("toy-1d").with_toml(text).unwrap();
+        let l = &c.lagrange;
+        assert_eq!(l.method, LagrangeMethod::Pid);
+        assert_eq!(
+            (l.pid_kp, l.pid_ki, l.pid_kd, l.pid_d_delay),
+            (0.5, 0.25, 0.125, 3)
+        );
+        assert_eq!(
+            (l.pid_delta_p_ema_alpha, l.pid_delta_d_ema_alpha),
+            (0.5, 0.0)
+        );
+        assert_eq!(
+            (l.pid_sum_norm, l.pid_diff_norm, l.pid_penalty_max),
+            (false, true, 7.0)
+        );
+        assert_eq!(l.warmup_steps, 1234);
+        assert_eq!(l.cost_window, 100, "untouched keys keep the env default");
+        let saved = toml::to_string(&c).unwrap();
+        assert_eq!(
+            Config::paper().with_toml(&saved).unwrap(),
+            c,
+            "TOML round trip"
+        );
+        let json = serde_json::to_string(&c).unwrap();
+        assert_eq!(
+            serde_json::from_str::<Config>(&json).unwrap(),
+            c,
+            "JSON round trip"
+        );
+    }
+
+    #[test]
+    fn a_lagrange_section_saved_before_the_pid_keys_reads_as_adam_without_warmup() {
+        let old =
+            r#"{"init": 0.0, "lr": 0.1, "max": null, "cost_window": 10, "cost_limits": null}"#;
+        let l: LagrangeConfig = serde_json::from_str(old).unwrap();
+        assert_eq!((l.method, l.warmup_steps), (LagrangeMethod::Adam, 0));
+    }
+
+    #[test]
+    fn bad_lagrange_keys_are_refused_by_name() {
+        let base = Config::for_env("point-circle");
+        let cases = [
+            ("unknown method", "method = \"pd\"", "method"),
+            ("misspelt key", "pid_kpp = 1.0", "pid_kpp"),
+            ("negative Kp", "pid_kp = -1.0", "lagrange.pid_kp"),
+            ("infinite Ki", "pid_ki = inf", "lagrange.pid_ki"),
+            ("NaN Kd", "pid_kd = nan", "lagrange.pid_kd"),
+            ("zero delay", "pid_d_delay = 0", "lagrange.pid_d_delay"),
+            ("negative delay", "pid_d_delay = -2", "pid_d_delay"),
+            (
+                "P rate 1",
+                "pid_delta_p_ema_alpha = 1.0",
+                "lagrange.pid_delta_p_ema_alpha",
+            ),
+            (
+                "D rate < 0",
+                "pid_delta_d_ema_alpha = -0.1",
+                "lagrange.pid_delta_d_ema_alpha",
+            ),
+            (
+                "negative penalty max",
+                "pid_penalty_max = -1.0",
+                "lagrange.pid_penalty_max",
+            ),
+            ("norm not a bool", "pid_sum_norm = 1", "pid_sum_norm"),
+            ("negative warm-up", "warmup_steps = -1", "warmup_steps"),
+            (
+                "max with pid",
+                "method = \"pid\"\nmax = 2.0",
+                "lagrange.max",
+            ),
+        ];
+        for (name, body, key) in cases {
+            let e = base
+                .with_toml(&format!("[lagrange]\n{body}\n"))
+                .map(|_| ())
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains(key), "{name}: {e}");
+        }
+        assert!(
+            base.with_toml("[lagrange]\nmax = 2.0\n").is_ok(),
+            "max with adam"
+        );
+    }
+
+    #[test]
     fn fsrl_threshold_conversion() {
         // T = 1: the episode limit is the per-step limit.
         assert!((episode_threshold_to_q(0.1, 0.99, 1) - 0.1).abs() < 1e-12);
@@ -1018,7 +1606,7 @@ mod tests {
             assert_eq!(Algorithm::from_name(name).unwrap(), a);
             assert_eq!(a.name(), name);
         }
-        assert!(Algorithm::from_name("ppo")
+        assert!(Algorithm::from_name("sac")
             .unwrap_err()
             .to_string()
             .contains("uspc-td3lag"));

@@ -1,18 +1,23 @@
-//! The Lagrange multiplier of one constraint, as OmniSafe's `Lagrange`: a scalar parameter
-//! trained by Adam on `-lambda * (J_c - h)`, then clamped to `[0, max]`.
+//! The Lagrange multiplier of one constraint, moved one of two ways:
+//! - OmniSafe's `Lagrange` (`common/lagrange.py`): a scalar parameter trained by Adam on
+//!   `-lambda * (J_c - h)`, then clamped to `[0, max]`;
+//! - OmniSafe's `PIDLagrangian` (`common/pid_lagrange.py`, Stooke et al. 2020): a PID controller
+//!   on the violation `J_c - h` (see [`PidGains`] and [`Lagrange::update`]).
 
 use std::collections::VecDeque;
 
 use serde::{Deserialize, Serialize};
+
+use crate::config::{LagrangeConfig, LagrangeMethod};
 
 /// Multiplier state; all of it is saved in checkpoints.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Lagrange {
     /// Current value, >= 0.
     pub lambda: f64,
-    /// Adam's learning rate.
+    /// Adam's learning rate (0 and unused for PID).
     pub lr: f64,
-    /// Upper clamp, if any.
+    /// Upper clamp of the Adam multiplier, if any (PID: `PidGains::penalty_max`).
     pub max: Option<f64>,
     /// Episode cost limit h.
     pub cost_limit: f64,
@@ -26,6 +31,80 @@ pub struct Lagrange {
     window: VecDeque<f64>,
     /// How many episodes J_c averages over (OmniSafe: 10).
     window_len: usize,
+    /// The PID controller; `None` is Adam, and what a checkpoint saved before the PID existed
+    /// reads as (not written when `None`, so an Adam multiplier saves as it always did).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pid: Option<Pid>,
+}
+
+/// The constants of OmniSafe's `PIDLagrangian` (names without its `pid_` prefix).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PidGains {
+    /// Proportional gain, on the EMA of the violation.
+    pub kp: f64,
+    /// Integral gain.
+    pub ki: f64,
+    /// Derivative gain, on the rise of the EMA cost over `d_delay` updates.
+    pub kd: f64,
+    /// Updates between the two EMA costs the derivative compares (>= 1).
+    pub d_delay: usize,
+    /// EMA rate of the P term's violation.
+    pub delta_p_ema_alpha: f64,
+    /// EMA rate of the D term's cost.
+    pub delta_d_ema_alpha: f64,
+    /// OmniSafe's `sum_norm`: in its `pid_update` it only turns the `penalty_max` clamp off.
+    pub sum_norm: bool,
+    /// OmniSafe's `diff_norm`: clamps the integral and lambda to `[0, 1]` (and turns the
+    /// `penalty_max` clamp off).
+    pub diff_norm: bool,
+    /// Upper clamp of lambda when neither norm is set.
+    pub penalty_max: f64,
+}
+
+/// PID controller state, OmniSafe's `PIDLagrangian` fields.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct Pid {
+    gains: PidGains,
+    /// Integral term `_pid_i`.
+    pid_i: f64,
+    /// EMA of the violation `_delta_p`.
+    delta_p: f64,
+    /// EMA of J_c `_cost_d`.
+    cost_d: f64,
+    /// The last `d_delay` values of `cost_d`, oldest first (`_cost_ds`, starts as `[0]`).
+    cost_ds: VecDeque<f64>,
+}
+
+impl Pid {
+    /// OmniSafe's `pid_update(J_c)`, operation for operation; returns the new lambda.
+    fn update(&mut self, jc: f64, cost_limit: f64) -> f64 {
+        let g = &self.gains;
+        let delta = jc - cost_limit;
+        self.pid_i = (self.pid_i + delta * g.ki).max(0.0);
+        if g.diff_norm {
+            self.pid_i = self.pid_i.clamp(0.0, 1.0);
+        }
+        let a_p = g.delta_p_ema_alpha;
+        self.delta_p = self.delta_p * a_p + (1.0 - a_p) * delta;
+        let a_d = g.delta_d_ema_alpha;
+        self.cost_d = self.cost_d * a_d + (1.0 - a_d) * jc;
+        let oldest = self.cost_ds.front().copied().unwrap_or(0.0);
+        let pid_d = (self.cost_d - oldest).max(0.0);
+        let pid_o = g.kp * self.delta_p + self.pid_i + g.kd * pid_d;
+        let mut penalty = pid_o.max(0.0);
+        if g.diff_norm {
+            penalty = penalty.min(1.0);
+        }
+        if !(g.diff_norm || g.sum_norm) {
+            penalty = penalty.min(g.penalty_max);
+        }
+        // A deque of maxlen d_delay: the append drops the oldest once full.
+        if self.cost_ds.len() >= g.d_delay {
+            self.cost_ds.pop_front();
+        }
+        self.cost_ds.push_back(self.cost_d);
+        penalty
+    }
 }
 
 impl Lagrange {
@@ -41,6 +120,41 @@ impl Lagrange {
             step: 0,
             window: VecDeque::with_capacity(window_len),
             window_len: window_len.max(1),
+            pid: None,
+        }
+    }
+
+    /// A PID multiplier. As OmniSafe's, `init` seeds the integral term and lambda starts at 0
+    /// (its `_cost_penalty`), so lambda stays 0 until the first update.
+    pub fn pid(gains: PidGains, init: f64, cost_limit: f64, window_len: usize) -> Self {
+        let d_delay = gains.d_delay.max(1);
+        let pid = Pid {
+            gains: PidGains { d_delay, ..gains },
+            pid_i: init,
+            delta_p: 0.0,
+            cost_d: 0.0,
+            cost_ds: VecDeque::from([0.0]),
+        };
+        Self {
+            pid: Some(pid),
+            ..Self::new(0.0, 0.0, None, cost_limit, window_len)
+        }
+    }
+
+    /// The multiplier `cfg.method` selects, starting from `init` (the TD3 learner passes 0 for
+    /// unconstrained TD3).
+    pub fn from_config(cfg: &LagrangeConfig, init: f64, cost_limit: f64) -> Self {
+        match cfg.method {
+            LagrangeMethod::Adam => Self::new(init, cfg.lr, cfg.max, cost_limit, cfg.cost_window),
+            LagrangeMethod::Pid => Self::pid(cfg.pid_gains(), init, cost_limit, cfg.cost_window),
+        }
+    }
+
+    /// Which update this multiplier runs.
+    pub fn method(&self) -> LagrangeMethod {
+        match self.pid {
+            Some(_) => LagrangeMethod::Pid,
+            None => LagrangeMethod::Adam,
         }
     }
 
@@ -58,11 +172,19 @@ impl Lagrange {
             .then(|| self.window.iter().sum::<f64>() / self.window.len() as f64)
     }
 
-    /// One Adam step on `-lambda * (J_c - h)`; no-op before the first episode.
+    /// One step of the method on J_c; no-op before the first episode.
     pub fn update(&mut self) {
         let Some(jc) = self.mean_episode_cost() else {
             return;
         };
+        match self.pid.as_mut() {
+            Some(pid) => self.lambda = pid.update(jc, self.cost_limit),
+            None => self.adam_step(jc),
+        }
+    }
+
+    /// One Adam step on `-lambda * (J_c - h)`, then the clamp to `[0, max]`.
+    fn adam_step(&mut self, jc: f64) {
         let g = -(jc - self.cost_limit);
         let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8f64);
         self.step += 1;
@@ -112,5 +234,208 @@ mod tests {
         l.update();
         l.update();
         assert_eq!(l.lambda, 5.5);
+    }
+
+    /// The gains of the hand-computed sequences: Kp 0.1, Ki 0.01, Kd 0.01, d_delay 2, EMA
+    /// rates 0.5 (halving keeps the arithmetic exact by hand), no norms, penalty_max 100.
+    fn gains() -> PidGains {
+        PidGains {
+            kp: 0.1,
+            ki: 0.01,
+            kd: 0.01,
+            d_delay: 2,
+            delta_p_ema_alpha: 0.5,
+            delta_d_ema_alpha: 0.5,
+            sum_norm: false,
+            diff_norm: false,
+            penalty_max: 100.0,
+        }
+    }
+
+    #[test]
+    fn pid_follows_omnisafes_update_step_by_step() {
+        // h = 10, one-episode window (J_c = the last episode's cost), integral seeded at 0.05.
+        let mut l = Lagrange::pid(gains(), 0.05, 10.0, 1);
+        assert_eq!((l.lambda, l.method()), (0.0, LagrangeMethod::Pid));
+        l.update();
+        assert_eq!(l.lambda, 0.0, "no episode yet: no update");
+        // Each row: J_c, then (pid_i, delta_p, cost_d, lambda) after the update, where
+        // delta = J_c - 10, pid_i = max(0, pid_i + 0.01 delta), delta_p = 0.5 delta_p + 0.5 delta,
+        // cost_d = 0.5 cost_d + 0.5 J_c, D = max(0, cost_d - cost_ds[0]),
+        // lambda = max(0, 0.1 delta_p + pid_i + 0.01 D); cost_ds starts [0], keeps 2.
+        let steps = [
+            // delta 10: i = 0.05 + 0.1; p = 5; d = 10; D = 10 - 0; 0.5 + 0.15 + 0.1.
+            (20.0, 0.15, 5.0, 10.0, 0.75),
+            // delta 20: i = 0.35; p = 2.5 + 10; d = 5 + 15; D = 20 - 0 (ds [0, 10]);
+            // 1.25 + 0.35 + 0.2.
+            (30.0, 0.35, 12.5, 20.0, 1.8),
+            // delta 0: i = 0.35; p = 6.25; d = 10 + 5; D = 15 - 10 (ds [10, 20]);
+            // 0.625 + 0.35 + 0.05.
+            (10.0, 0.35, 6.25, 15.0, 1.025),
+            // delta -10: i = 0.25; p = 3.125 - 5; d = 7.5; D = max(0, 7.5 - 20) = 0
+            // (ds [20, 15]); -0.1875 + 0.25.
+            (0.0, 0.25, -1.875, 7.5, 0.0625),
+            // i = 0.15; p = -0.9375 - 5; d = 3.75; D = 0; -0.59375 + 0.15 < 0: clamped to 0.
+            (0.0, 0.15, -5.9375, 3.75, 0.0),
+            // i = 0.05; p = -2.96875 - 5; d = 1.875; D = 0; lambda 0.
+            (0.0, 0.05, -7.96875, 1.875, 0.0),
+            // i = max(0, 0.05 - 0.1) = 0: the integral is clamped; p = -3.984375 - 5;
+            // d = 0.9375; D = 0 (ds [3.75, 1.875]); lambda 0.
+            (0.0, 0.0, -8.984375, 0.9375, 0.0),
+            // delta 30: i = 0.3; p = -4.4921875 + 15; d = 0.46875 + 20;
+            // D = 20.46875 - 1.875 (ds [1.875, 0.9375]); 1.05078125 + 0.3 + 0.1859375.
+            (40.0, 0.3, 10.5078125, 20.46875, 1.53671875),
+        ];
+        for (k, (jc, i, p, d, lambda)) in steps.into_iter().enumerate() {
+            l.record_episode(jc);
+            l.update();
+            let Some(pid) = &l.pid else {
+                panic!("step {k}: not a PID multiplier");
+            };
+            let got = [pid.pid_i, pid.delta_p, pid.cost_d, l.lambda];
+            for (name, g, w) in [("pid_i", got[0], i), ("delta_p", got[1], p)]
+                .into_iter()
+                .chain([("cost_d", got[2], d), ("lambda", got[3], lambda)])
+            {
+                assert!(
+                    (g - w).abs() < 1e-12,
+                    "step {k} (J_c {jc}): {name} {g}, want {w}"
+                );
+            }
+        }
+        // The very double OmniSafe's own `pid_update` gives on these inputs.
+        assert_eq!(l.lambda, 1.5367187500000001);
+    }
+
+    #[test]
+    fn pid_clamps_as_omnisafe_does_for_each_norm() {
+        // One update at J_c = 20 gives 0.75 (the first step above); at J_c = 210, delta 200:
+        // pid_i 0.05 + 2 = 2.05 (1 under diff_norm), then 0.1 * 100 + 1 + 0.01 * 105 = 12.05.
+        let cases = [
+            ("no norm: penalty_max clamps", false, false, 20.0, 0.5, 0.15),
+            (
+                "sum_norm: penalty_max is off",
+                true,
+                false,
+                20.0,
+                0.75,
+                0.15,
+            ),
+            (
+                "diff_norm: [0, 1], not penalty_max",
+                false,
+                true,
+                210.0,
+                1.0,
+                1.0,
+            ),
+            (
+                "diff_norm below 1: unclamped",
+                false,
+                true,
+                20.0,
+                0.75,
+                0.15,
+            ),
+            ("both norms: [0, 1]", true, true, 210.0, 1.0, 1.0),
+        ];
+        for (name, sum_norm, diff_norm, jc, want, want_i) in cases {
+            let g = PidGains {
+                sum_norm,
+                diff_norm,
+                penalty_max: 0.5,
+                ..gains()
+            };
+            let mut l = Lagrange::pid(g, 0.05, 10.0, 1);
+            l.record_episode(jc);
+            l.update();
+            let pid_i = l.pid.as_ref().map(|p| p.pid_i);
+            assert!(
+                (l.lambda - want).abs() < 1e-12,
+                "{name}: lambda {}",
+                l.lambda
+            );
+            assert!(
+                pid_i.is_some_and(|i| (i - want_i).abs() < 1e-12),
+                "{name}: pid_i {pid_i:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn a_d_delay_of_one_compares_with_the_previous_update() {
+        // maxlen 1: cost_ds holds only the last cost_d, so D is the rise over one update.
+        let mut l = Lagrange::pid(
+            PidGains {
+                d_delay: 1,
+                kp: 0.0,
+                ki: 0.0,
+                ..gains()
+            },
+            0.0,
+            0.0,
+            1,
+        );
+        // cost_d 10 (D = 10 - 0 = 10, lambda 0.1), then 15 (D = 15 - 10 = 5, lambda 0.05).
+        for (jc, want) in [(20.0, 0.1), (20.0, 0.05)] {
+            l.record_episode(jc);
+            l.update();
+            assert!(
+                (l.lambda - want).abs() < 1e-12,
+                "lambda {}, want {want}",
+                l.lambda
+            );
+        }
+    }
+
+    #[test]
+    fn multipliers_round_trip_through_json_and_old_adam_state_still_reads() {
+        // Dyadic values only: serde_json's default float parsing may miss by one ulp.
+        let g = PidGains {
+            kp: 0.5,
+            ki: 0.25,
+            kd: 0.125,
+            ..gains()
+        };
+        let mut pid = Lagrange::pid(g, 0.5, 10.0, 3);
+        pid.record_episode(30.0);
+        pid.update();
+        let mut adam = Lagrange::new(0.5, 0.125, Some(3.0), 10.0, 3);
+        adam.record_episode(30.0);
+        for (name, l) in [("pid", &pid), ("adam", &adam)] {
+            let text = serde_json::to_string(l).unwrap();
+            let back: Lagrange = serde_json::from_str(&text).unwrap();
+            assert_eq!(&back, l, "{name}");
+        }
+        let adam_json = serde_json::to_value(&adam).unwrap();
+        assert!(
+            adam_json.get("pid").is_none(),
+            "Adam state writes no pid key"
+        );
+        // The field set of a checkpoint saved before the PID existed.
+        let old = r#"{"lambda":0.25,"lr":0.1,"max":null,"cost_limit":25.0,"m":0.5,"v":0.25,
+            "step":3,"window":[30.0,20.0],"window_len":10}"#;
+        let old: Lagrange = serde_json::from_str(old).unwrap();
+        assert_eq!(
+            (old.method(), old.lambda, old.step),
+            (LagrangeMethod::Adam, 0.25, 3)
+        );
+    }
+
+    #[test]
+    fn from_config_selects_the_method() {
+        let mut cfg = LagrangeConfig::default();
+        let adam = Lagrange::from_config(&cfg, 0.3, 25.0);
+        assert_eq!(
+            adam,
+            Lagrange::new(0.3, cfg.lr, cfg.max, 25.0, cfg.cost_window)
+        );
+        cfg.method = LagrangeMethod::Pid;
+        let pid = Lagrange::from_config(&cfg, 0.3, 25.0);
+        assert_eq!(
+            pid,
+            Lagrange::pid(cfg.pid_gains(), 0.3, 25.0, cfg.cost_window)
+        );
+        assert_eq!((pid.lambda, pid.method()), (0.0, LagrangeMethod::Pid));
     }
 }

@@ -7,7 +7,9 @@
 //! Learners and what they share:
 //! - [`algo`]: the [`Learner`] trait, one per algorithm family behind it:
 //!   - [`algo::td3lag`]: [`Td3Learner`], TD3 / TD3-Lag (and their UCB / USPC variants);
-//!   - [`algo::cvpo`]: [`CvpoLearner`], CVPO (E-step dual, Gaussian actor, M-step).
+//!   - [`algo::cvpo`]: [`CvpoLearner`], CVPO (E-step dual, Gaussian actor, M-step);
+//!   - [`algo::onpolicy`]: [`OnPolicyLearner`], PPO / PPO-Lag / CPPO-PID / CPO, one update per
+//!     epoch of fresh experience ([`Rollout`]).
 //! - [`agent`]: [`Agent`], a learner of either family picked by the algorithm; what the trainer
 //!   and the service hold.
 //! - [`problem`]: [`ProblemSpec`] (observation size, action box, constraints, limits, the batch
@@ -19,7 +21,7 @@
 //!   surrogate certifies, by sampled candidates, Newton steps and bisection.
 //! - [`certify`]: a toy-1d agent's certified set against the closed-form truth.
 //! - [`ssn`]: anchor sampling and the safe-set-network target of Algorithm 1.
-//! - [`lagrange`]: the Lagrange multiplier and its Adam update.
+//! - [`lagrange`]: the Lagrange multiplier and its Adam or PID update.
 //! - [`snapshot`]: [`PolicySnapshot`] (with its [`PolicyHead`]) and [`InferenceSnapshot`],
 //!   gradient-free copies for acting and safety queries.
 //! - [`checkpoint`]: learner state <-> safetensors + JSON header (`uspc-learner-v1`).
@@ -72,11 +74,12 @@ pub mod trainer;
 
 pub use agent::Agent;
 pub use algo::cvpo::learner::CvpoLearner;
+pub use algo::onpolicy::{OnPolicyLearner, Rollout, RolloutBuilder};
 pub use algo::td3lag::Td3Learner;
 pub use algo::Learner;
 pub use config::{Algorithm, Config, SurrogateKind};
 pub use error::{Error, Result};
 pub use problem::{MemberValues, ProblemSpec, Scores};
 pub use replay::{Batch, ReplayBuffer, ReplayDims, Transition};
-pub use snapshot::{HeadSnapshot, InferenceSnapshot, PolicyHead, PolicySnapshot};
+pub use snapshot::{HeadSnapshot, InferenceSnapshot, ObsScale, PolicyHead, PolicySnapshot};
 pub use stats::{HeadStats, UpdateStats};

@@ -37,6 +37,39 @@ pub enum PolicyHead {
         /// Upper clamp of the raw log-std.
         log_std_max: f32,
     },
+    /// `2 * act` outputs, unsquashed means then log-stds, both in units of the half-width
+    /// (OmniSafe's on-policy `GaussianLearningActor` acting through its `ActionScale` wrapper:
+    /// the mean action is `mid + half * raw_mean`, not tanh-squashed, and clipped to the box).
+    /// Exploration samples `mean + half * exp(raw_log_std) * N(0, 1)`, clipped.
+    LinearGaussian,
+}
+
+/// Largest log-std a [`PolicyHead::LinearGaussian`] samples with (exp(20) half-widths is
+/// already far outside any box), so an exploding std cannot turn `0 * inf` into NaN.
+const LINEAR_LOG_STD_MAX: f32 = 20.0;
+
+/// A frozen observation normaliser, part of a policy: `clamp((obs - mean) / std, -clip, clip)`
+/// (OmniSafe's `Normalizer`). The learner updates its running statistics between policy
+/// versions only, so every action of one version sees the same normalisation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObsScale {
+    /// Per observation dimension.
+    pub mean: Vec<f32>,
+    /// Per observation dimension, > 0.
+    pub std: Vec<f32>,
+    /// Clip of the normalised value.
+    pub clip: f32,
+}
+
+impl ObsScale {
+    /// `[N, obs]` observations normalised.
+    pub fn apply(&self, obs: &[f32]) -> Vec<f32> {
+        let d = self.mean.len().max(1);
+        obs.iter()
+            .enumerate()
+            .map(|(i, &x)| ((x - self.mean[i % d]) / self.std[i % d]).clamp(-self.clip, self.clip))
+            .collect()
+    }
 }
 
 impl PolicyHead {
@@ -44,7 +77,7 @@ impl PolicyHead {
     pub fn outputs(self, act_dim: usize) -> usize {
         match self {
             PolicyHead::Deterministic => act_dim,
-            PolicyHead::Gaussian { .. } => 2 * act_dim,
+            PolicyHead::Gaussian { .. } | PolicyHead::LinearGaussian => 2 * act_dim,
         }
     }
 }
@@ -61,13 +94,17 @@ pub struct PolicySnapshot {
     pub low: Vec<f32>,
     /// Upper action bounds.
     pub high: Vec<f32>,
+    /// The observation normaliser in front of `net`, if the policy has one (on-policy
+    /// learners).
+    pub obs_norm: Option<ObsScale>,
 }
 
 impl PolicySnapshot {
     fn dims(&self, obs: &[f32]) -> Result<(usize, usize, usize)> {
         let (din, d) = (self.net.din(), self.low.len());
         let width = self.net.dout();
-        if din == 0 || obs.len() % din != 0 || width != self.head.outputs(d) {
+        let norm_ok = self.obs_norm.as_ref().is_none_or(|n| n.mean.len() == din);
+        if din == 0 || obs.len() % din != 0 || width != self.head.outputs(d) || !norm_ok {
             return Err(Error::Input(
                 "act: observation batch does not match the policy".into(),
             ));
@@ -77,7 +114,10 @@ impl PolicySnapshot {
 
     /// Whether the policy is a Gaussian with its own std (CVPO) rather than deterministic.
     pub fn is_stochastic(&self) -> bool {
-        matches!(self.head, PolicyHead::Gaussian { .. })
+        matches!(
+            self.head,
+            PolicyHead::Gaussian { .. } | PolicyHead::LinearGaussian
+        )
     }
 
     /// The network's outputs for `[N, obs]` observations: computed once, then turned into
@@ -86,7 +126,10 @@ impl PolicySnapshot {
     pub fn outputs(&self, obs: &[f32]) -> Result<PolicyOutputs> {
         let (n, _, width) = self.dims(obs)?;
         let mut raw = vec![0f32; n * width];
-        self.net.forward(obs, n, &mut raw)?;
+        match &self.obs_norm {
+            Some(norm) => self.net.forward(&norm.apply(obs), n, &mut raw)?,
+            None => self.net.forward(obs, n, &mut raw)?,
+        }
         Ok(PolicyOutputs { raw, n, width })
     }
 
@@ -148,6 +191,10 @@ impl PolicySnapshot {
                         let ls = raw[d + j].clamp(log_std_min, log_std_max);
                         mean + (h - l) / 2.0 * ls.exp() * z
                     }
+                    PolicyHead::LinearGaussian => {
+                        let ls = raw[d + j].min(LINEAR_LOG_STD_MAX);
+                        mean + (h - l) / 2.0 * ls.exp() * z
+                    }
                     // Same arithmetic as before Gaussian policies existed: runs stay comparable.
                     PolicyHead::Deterministic => mean + z * sigma * (h - l) / 2.0,
                 };
@@ -157,10 +204,14 @@ impl PolicySnapshot {
         Ok(())
     }
 
-    /// The mean action of dimension `j` for raw output `u`: tanh into the box.
+    /// The mean action of dimension `j` for raw output `u`: tanh into the box, or for a
+    /// [`PolicyHead::LinearGaussian`] scaled and clipped to it.
     fn squash(&self, j: usize, u: f32) -> f32 {
         let (l, h) = (self.low[j], self.high[j]);
-        (l + h) / 2.0 + (h - l) / 2.0 * u.tanh()
+        match self.head {
+            PolicyHead::LinearGaussian => ((l + h) / 2.0 + (h - l) / 2.0 * u).clamp(l, h),
+            _ => (l + h) / 2.0 + (h - l) / 2.0 * u.tanh(),
+        }
     }
 
     fn check_rows(
@@ -340,6 +391,7 @@ mod tests {
             head,
             low: vec![-1.0, 0.0],
             high: vec![1.0, 4.0],
+            obs_norm: None,
         }
     }
 

@@ -11,6 +11,7 @@ use std::time::Instant;
 use serde::{Deserialize, Serialize};
 
 use crate::agent::Agent;
+use crate::algo::onpolicy::RolloutBuilder;
 use crate::config::{Algorithm, Config};
 use crate::env::{make, Env};
 use crate::error::Result;
@@ -138,6 +139,8 @@ pub struct Trainer {
     /// Fractional update credit, so non-integer UTD ratios average out exactly.
     update_credit: f64,
     last_update: Option<UpdateStats>,
+    /// The epoch being collected, for an on-policy learner (which uses no replay).
+    rollout: Option<RolloutBuilder<u32>>,
 }
 
 impl Trainer {
@@ -156,7 +159,14 @@ impl Trainer {
             act_dim: s.act_dim(),
             num_costs: s.num_costs,
         };
-        let buffer = ReplayBuffer::new(dims, cfg.train.buffer_capacity, cfg.seed ^ STREAM_REPLAY)?;
+        let on_policy = learner.steps_per_epoch().is_some();
+        // An on-policy learner keeps its epoch in `rollout`; the buffer is a stand-in.
+        let capacity = if on_policy {
+            1
+        } else {
+            cfg.train.buffer_capacity
+        };
+        let buffer = ReplayBuffer::new(dims, capacity, cfg.seed ^ STREAM_REPLAY)?;
         let batch = Batch::new(&dims, cfg.train.batch_size);
         let policy = learner.policy_snapshot()?;
         Ok(Self {
@@ -173,6 +183,7 @@ impl Trainer {
             env_steps: 0,
             update_credit: 0.0,
             last_update: None,
+            rollout: on_policy.then(|| RolloutBuilder::new(dims)),
         })
     }
 
@@ -205,7 +216,8 @@ impl Trainer {
     fn explore(&mut self, obs: &[f32], out: &mut [f32]) -> Result<()> {
         let cfg = self.learner.config();
         let s = self.env.spec();
-        if self.env_steps < cfg.train.start_steps {
+        // Every action of an on-policy epoch comes from its policy: no uniform warm-up.
+        if self.env_steps < cfg.train.start_steps && self.rollout.is_none() {
             fill_uniform_box(&mut self.rng, &s.act_low, &s.act_high, out);
             return Ok(());
         }
@@ -279,6 +291,20 @@ impl Trainer {
         Ok(res)
     }
 
+    /// An on-policy learner's update once its epoch holds `steps` transitions.
+    fn epoch_if_full(&mut self, steps: u64) -> Result<()> {
+        let Some(r) = self.rollout.as_mut() else {
+            return Ok(());
+        };
+        if (r.len() as u64) < steps {
+            return Ok(());
+        }
+        let epoch = r.take();
+        self.last_update = Some(self.learner.update_epoch(&epoch)?);
+        self.policy = self.learner.policy_snapshot()?;
+        Ok(())
+    }
+
     /// Runs the configured number of env steps, calling `on_progress` about every
     /// `progress_every` steps and at the end.
     pub fn run(
@@ -296,7 +322,7 @@ impl Trainer {
         for _ in 0..cfg.train.steps {
             self.explore(&obs, &mut act)?;
             let step = self.env.step(&act)?;
-            self.buffer.push(&Transition {
+            let t = Transition {
                 obs: &obs,
                 act: &act,
                 reward: step.reward,
@@ -304,7 +330,11 @@ impl Trainer {
                 next_obs: &step.obs,
                 terminated: step.terminated,
                 truncated: step.truncated,
-            })?;
+            };
+            match self.rollout.as_mut() {
+                Some(r) => r.push(0, &t)?,
+                None => self.buffer.push(&t)?,
+            }
             self.env_steps += 1;
             ep_r += step.reward as f64;
             ep_len += 1;
@@ -327,7 +357,9 @@ impl Trainer {
             } else {
                 obs = step.obs;
             }
-            if self.env_steps >= cfg.train.update_after
+            if let Some(steps) = self.learner.steps_per_epoch() {
+                self.epoch_if_full(steps)?;
+            } else if self.env_steps >= cfg.train.update_after
                 && self.env_steps % cfg.train.update_every == 0
             {
                 self.update_credit += cfg.train.update_every as f64 * cfg.train.utd_ratio;

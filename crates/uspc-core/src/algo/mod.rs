@@ -1,7 +1,9 @@
 //! The learner families and what they share: [`td3lag`] (TD3 / TD3-Lag and their UCB / USPC
-//! variants) and [`cvpo`] (CVPO and its UCB / USPC variants), both behind [`Learner`].
+//! variants), [`cvpo`] (CVPO and its UCB / USPC variants) and [`onpolicy`] (PPO, PPO-Lag,
+//! CPPO-PID, CPO), all behind [`Learner`].
 
 pub mod cvpo;
+pub mod onpolicy;
 pub mod td3lag;
 
 use candle_core::Device;
@@ -16,6 +18,7 @@ use crate::rng::{rng_for, CoreRng};
 use crate::snapshot::{HeadSnapshot, InferenceSnapshot, PolicySnapshot};
 use crate::stats::UpdateStats;
 use crate::surrogate::{score_heads, CostHead, SsnScratch};
+use onpolicy::Rollout;
 
 /// What every learner holds whatever its family: the run's identity (algorithm, config,
 /// problem, device), the per-constraint cost heads, the learner's generator, the update count
@@ -152,6 +155,21 @@ pub trait Learner {
 
     /// One update on a batch drawn by [`Learner::sample`].
     fn update(&mut self, batch: &Batch) -> Result<UpdateStats>;
+
+    /// `Some(steps)` for an on-policy learner: it learns from whole epochs of `steps`
+    /// transitions, all acted by its current version, through [`Learner::update_epoch`]; `None`
+    /// for a replay learner ([`Learner::sample`] and [`Learner::update`]).
+    fn steps_per_epoch(&self) -> Option<u64> {
+        None
+    }
+
+    /// One on-policy update on an epoch acted by the current version; the version (the update
+    /// count) goes up by one. Replay learners refuse.
+    fn update_epoch(&mut self, _rollout: &Rollout) -> Result<UpdateStats> {
+        Err(Error::Input(
+            "this learner updates on replay batches, not epochs".into(),
+        ))
+    }
 
     /// A gradient-free copy of the actor, for acting.
     fn policy_snapshot(&self) -> Result<PolicySnapshot>;

@@ -8,15 +8,22 @@
 //! 3. every `policy_delay` updates: the actor on
 //!    `(-Q_1(s, pi(s)) + sum_i lambda_i C_i(s, pi(s))) / (1 + sum_i lambda_i)`, then polyak
 //!    updates of every target network;
-//! 4. for Lagrangian algorithms, each lambda_i by Adam on `-lambda_i (J_c,i - h_i)`.
+//! 4. for Lagrangian algorithms, each lambda_i by its method (`lagrange.method`: Adam on
+//!    `-lambda_i (J_c,i - h_i)`, or OmniSafe's PID), once more than `lagrange.warmup_steps`
+//!    env steps were collected. The learner counts them as the transitions ever pushed into
+//!    the replay buffer it samples from (trainer and service push one per env step, and the
+//!    service's saved buffer keeps the count across restarts), so with a warm-up, updates on
+//!    batches drawn elsewhere leave lambda frozen.
 //!
 //! Truncation is never termination: the TD mask is `terminated` only.
+
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use candle_core::{Device, Tensor};
 
 use super::{Learner, LearnerBase, RewardCritics};
 use crate::config::{Algorithm, Config, SurrogateKind};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::lagrange::Lagrange;
 use crate::nn::{layer_sizes, tensor2, Mlp};
 use crate::optim::{Adam, AdamConfig};
@@ -38,6 +45,10 @@ pub struct Td3Learner {
     /// Twin reward critics, their targets and their Adam.
     pub(crate) reward: RewardCritics,
     pub(crate) lagrange: Vec<Lagrange>,
+    /// The most transitions a sampled buffer held ever (its `total_inserted`): the env steps
+    /// the multipliers' warm-up counts. Atomic because [`Learner::sample`] takes `&self`; not
+    /// checkpointed, as the next sample before an update sets it again.
+    env_steps: AtomicU64,
     /// Cached `[1, act]` action-box tensors.
     mid: Tensor,
     half: Tensor,
@@ -54,6 +65,12 @@ pub(crate) const STREAM_LEARNER: u64 = 2;
 impl Td3Learner {
     /// Fresh networks for `algo` on `spec`, all weights drawn from `cfg.seed`.
     pub fn new(algo: Algorithm, cfg: Config, spec: ProblemSpec) -> Result<Self> {
+        if algo.is_on_policy() || algo.is_cvpo() {
+            return Err(Error::Config(format!(
+                "{} is not a TD3 algorithm",
+                algo.name()
+            )));
+        }
         cfg.validate()?;
         spec.validate()?;
         let device = Device::Cpu;
@@ -93,15 +110,7 @@ impl Td3Learner {
         let lagrange = spec
             .cost_limits
             .iter()
-            .map(|&h| {
-                Lagrange::new(
-                    if algo.constrained() { l.init } else { 0.0 },
-                    l.lr,
-                    l.max,
-                    h,
-                    l.cost_window,
-                )
-            })
+            .map(|&h| Lagrange::from_config(l, if algo.constrained() { l.init } else { 0.0 }, h))
             .collect();
         let row = |v: Vec<f32>| Tensor::from_vec(v, (1, ad), &device);
         let mid = row(spec
@@ -120,6 +129,7 @@ impl Td3Learner {
             actor_opt,
             reward,
             lagrange,
+            env_steps: AtomicU64::new(0),
             mid,
             half,
             low,
@@ -270,8 +280,10 @@ impl Learner for Td3Learner {
         Ok(())
     }
 
-    /// Uniform one-step batches.
+    /// Uniform one-step batches; notes the buffer's transition count for the warm-up.
     fn sample(&self, buffer: &mut ReplayBuffer, batch: &mut Batch) -> Result<()> {
+        self.env_steps
+            .fetch_max(buffer.total_inserted(), Ordering::Relaxed);
         buffer.sample_into(batch)
     }
 
@@ -358,8 +370,11 @@ impl Learner for Td3Learner {
             }
         }
 
-        // 4. Multipliers.
-        if self.base.algo.constrained() {
+        // 4. Multipliers, frozen for the warm-up as OmniSafe's TD3Lag (the actor loss above
+        // uses them all the same). Without a warm-up, batches need not come from `sample`.
+        let warmup = self.base.cfg.lagrange.warmup_steps;
+        let warm = warmup == 0 || self.env_steps.load(Ordering::Relaxed) > warmup;
+        if self.base.algo.constrained() && warm {
             for l in &mut self.lagrange {
                 l.update();
             }
@@ -379,6 +394,7 @@ impl Learner for Td3Learner {
             head: PolicyHead::Deterministic,
             low: self.base.spec.act_low.clone(),
             high: self.base.spec.act_high.clone(),
+            obs_norm: None,
         })
     }
 
@@ -391,6 +407,7 @@ impl Learner for Td3Learner {
 mod tests {
     use super::*;
     use crate::algo::testing::{filled_buffer, tiny_config, tiny_spec};
+    use crate::config::LagrangeMethod;
 
     /// Makes a valid batch invalid in one named way.
     type Spoil = fn(&mut Batch);
@@ -452,6 +469,66 @@ mod tests {
         }
         assert!(l.update(&good).is_ok(), "the unspoilt batch");
         assert_eq!(l.updates(), 1);
+    }
+
+    /// One update on a buffer of `n` transitions (so `n` env steps collected); the lambdas after.
+    fn lambdas_after_update_at(l: &mut Td3Learner, n: usize) -> Vec<f64> {
+        let mut buf = filled_buffer(&l.base.spec, n);
+        let b = batches(&*l, &mut buf, 1).remove(0);
+        l.update(&b).unwrap();
+        l.lambdas()
+    }
+
+    #[test]
+    fn lambda_stays_frozen_for_exactly_the_warmup_steps() {
+        for method in [LagrangeMethod::Adam, LagrangeMethod::Pid] {
+            let mut cfg = tiny_config(9);
+            cfg.lagrange.warmup_steps = 5;
+            cfg.lagrange.init = 0.25;
+            cfg.lagrange.method = method;
+            let mut l = Td3Learner::new(Algorithm::Td3Lag, cfg, tiny_spec()).unwrap();
+            // Above both limits (5 and 2): lambda rises once it may move.
+            l.record_episode_costs(&[30.0, 30.0]).unwrap();
+            let start = l.lambdas();
+            for n in 1..=5 {
+                let got = lambdas_after_update_at(&mut l, n);
+                assert_eq!(got, start, "{method:?}: moved after {n} env steps");
+            }
+            let got = lambdas_after_update_at(&mut l, 6);
+            assert!(
+                got.iter().zip(&start).all(|(g, s)| g > s),
+                "{method:?}: still frozen after 6 env steps: {got:?}"
+            );
+            assert_eq!(
+                l.updates(),
+                6,
+                "{method:?}: the networks trained throughout"
+            );
+        }
+    }
+
+    #[test]
+    fn the_learner_runs_the_configured_method() {
+        let mut cfg = tiny_config(10);
+        cfg.lagrange.method = LagrangeMethod::Pid;
+        cfg.lagrange.pid_ki = 0.01;
+        let mut l = Td3Learner::new(Algorithm::Td3Lag, cfg.clone(), tiny_spec()).unwrap();
+        let mut want: Vec<Lagrange> = [5.0, 2.0]
+            .iter()
+            .map(|&h| Lagrange::from_config(&cfg.lagrange, cfg.lagrange.init, h))
+            .collect();
+        assert_eq!(l.lambdas(), vec![0.0, 0.0], "a PID lambda starts at 0");
+        for (i, costs) in [[9.0, 1.0], [12.0, 4.0], [3.0, 0.0]].iter().enumerate() {
+            l.record_episode_costs(costs).unwrap();
+            for (w, &c) in want.iter_mut().zip(costs) {
+                w.record_episode(c);
+                w.update();
+            }
+            let got = lambdas_after_update_at(&mut l, 8);
+            let want_l: Vec<f64> = want.iter().map(|w| w.lambda).collect();
+            assert_eq!(got, want_l, "update {i}");
+        }
+        assert!(l.lagrange.iter().all(|m| m.method() == LagrangeMethod::Pid));
     }
 
     #[test]

@@ -34,14 +34,35 @@ pub struct HostLayer {
     pub b: Vec<f32>,
 }
 
-/// An MLP (ReLU between layers, linear output) as plain host arrays.
+/// The nonlinearity between hidden layers of an MLP.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Activation {
+    /// `max(0, x)`: TD3's, CVPO's and USPC's networks.
+    #[default]
+    Relu,
+    /// `tanh(x)`: OmniSafe's on-policy actors and critics.
+    Tanh,
+}
+
+impl Activation {
+    /// Applies the activation in place.
+    pub fn apply(self, xs: &mut [f32]) {
+        match self {
+            Activation::Relu => xs.iter_mut().for_each(|v| *v = v.max(0.0)),
+            Activation::Tanh => xs.iter_mut().for_each(|v| *v = v.tanh()),
+        }
+    }
+}
+
+/// An MLP (an [`Activation`] between layers, linear output) as plain host arrays.
 #[derive(Debug, Clone, PartialEq)]
 pub struct HostMlp {
     layers: Vec<HostLayer>,
+    act: Activation,
 }
 
-/// `dst[r, :] = bias + src[r, :] @ w` for `rows` rows, then ReLU in place if `relu`.
-fn dense(src: &[f32], rows: usize, layer: &HostLayer, dst: &mut [f32], relu: bool) {
+/// `dst[r, :] = bias + src[r, :] @ w` for `rows` rows, then the activation in place if any.
+fn dense(src: &[f32], rows: usize, layer: &HostLayer, dst: &mut [f32], act: Option<Activation>) {
     let (k, n) = (layer.din, layer.dout);
     debug_assert!(src.len() >= rows * k && dst.len() >= rows * n);
     for row in dst[..rows * n].chunks_exact_mut(n) {
@@ -72,10 +93,8 @@ fn dense(src: &[f32], rows: usize, layer: &HostLayer, dst: &mut [f32], relu: boo
             Parallelism::None,
         );
     }
-    if relu {
-        for v in &mut dst[..rows * n] {
-            *v = v.max(0.0);
-        }
+    if let Some(act) = act {
+        act.apply(&mut dst[..rows * n]);
     }
 }
 
@@ -96,7 +115,21 @@ impl HostMlp {
                 )));
             }
         }
-        Ok(Self { layers })
+        Ok(Self {
+            layers,
+            act: Activation::Relu,
+        })
+    }
+
+    /// The same network with `act` between its layers.
+    pub fn with_activation(mut self, act: Activation) -> Self {
+        self.act = act;
+        self
+    }
+
+    /// The activation between layers.
+    pub fn activation(&self) -> Activation {
+        self.act
     }
 
     /// Input width.
@@ -130,14 +163,12 @@ impl HostMlp {
             out[..rows * self.dout()].copy_from_slice(&a[..rows * self.dout()]);
             return;
         }
-        for v in &mut a[..rows * self.layers[0].dout] {
-            *v = v.max(0.0);
-        }
+        self.act.apply(&mut a[..rows * self.layers[0].dout]);
         for (i, layer) in self.layers.iter().enumerate().skip(1) {
             if i == last {
-                dense(a, rows, layer, out, false);
+                dense(a, rows, layer, out, None);
             } else {
-                dense(a, rows, layer, b, true);
+                dense(a, rows, layer, b, Some(self.act));
                 std::mem::swap(a, b);
             }
         }
@@ -189,7 +220,7 @@ impl HostMlp {
         }
         let first = &self.layers[0];
         self.par_rows(rows, out, |r0, r, out, a, b| {
-            dense(&x[r0 * din..(r0 + r) * din], r, first, a, false);
+            dense(&x[r0 * din..(r0 + r) * din], r, first, a, None);
             self.finish_chunk(r, a, b, out);
         });
         Ok(())
@@ -212,7 +243,7 @@ impl HostMlp {
             b: first.b.clone(),
         };
         let mut out = vec![0f32; states * first.dout];
-        dense(obs, states, &half, &mut out, false);
+        dense(obs, states, &half, &mut out, None);
         Ok(out)
     }
 

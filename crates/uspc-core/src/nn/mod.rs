@@ -13,7 +13,7 @@ use candle_core::{DType, Device, Tensor, Var};
 use crate::error::{Error, Result};
 use crate::rng::{fill_uniform, CoreRng};
 
-pub use host::{HostLayer, HostMlp};
+pub use host::{Activation, HostLayer, HostMlp};
 
 /// A parameter with its checkpoint name.
 pub type NamedVar<'a> = (String, &'a Var);
@@ -106,29 +106,51 @@ impl Linear {
     }
 }
 
-/// A multilayer perceptron with ReLU between layers and a linear output.
+/// A multilayer perceptron with an [`Activation`] (ReLU unless built with
+/// [`Mlp::with_activation`]) between layers and a linear output.
 #[derive(Debug)]
 pub struct Mlp {
     /// Layers from input to output.
     pub layers: Vec<Linear>,
+    act: Activation,
 }
 
 impl Mlp {
-    /// `sizes = [in, hidden..., out]`.
+    /// `sizes = [in, hidden..., out]`, ReLU between layers.
     pub fn new(sizes: &[usize], rng: &mut CoreRng, device: &Device) -> Result<Self> {
+        Self::with_activation(sizes, Activation::Relu, rng, device)
+    }
+
+    /// `sizes = [in, hidden..., out]` with `act` between layers.
+    pub fn with_activation(
+        sizes: &[usize],
+        act: Activation,
+        rng: &mut CoreRng,
+        device: &Device,
+    ) -> Result<Self> {
         check_sizes(sizes)?;
         let layers = sizes
             .windows(2)
             .map(|w| Linear::new(w[0], w[1], rng, device))
             .collect::<Result<_>>()?;
-        Ok(Self { layers })
+        Ok(Self { layers, act })
+    }
+
+    /// The activation between layers.
+    pub fn activation(&self) -> Activation {
+        self.act
     }
 
     /// `[N, in] -> [N, out]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut h = x.clone();
+        let last = self.layers.len() - 1;
         for (i, layer) in self.layers.iter().enumerate() {
-            h = layer.forward(&h, i + 1 < self.layers.len())?;
+            h = match (i < last, self.act) {
+                (true, Activation::Relu) => layer.forward(&h, true)?,
+                (true, Activation::Tanh) => layer.forward(&h, false)?.tanh()?,
+                (false, _) => layer.forward(&h, false)?,
+            };
         }
         Ok(h)
     }
@@ -155,7 +177,10 @@ impl Mlp {
                 })
             })
             .collect::<Result<_>>()?;
-        Ok(Self { layers })
+        Ok(Self {
+            layers,
+            act: self.act,
+        })
     }
 
     /// Polyak/EMA step of `self` (a target) towards `source`.
@@ -180,7 +205,7 @@ impl Mlp {
                 })
             })
             .collect::<Result<_>>()?;
-        HostMlp::new(layers)
+        Ok(HostMlp::new(layers)?.with_activation(self.act))
     }
 }
 

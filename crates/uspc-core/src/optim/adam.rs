@@ -66,6 +66,11 @@ impl Adam {
         })
     }
 
+    /// Sets the learning rate (a schedule's step, e.g. OmniSafe's linear decay).
+    pub fn set_lr(&mut self, lr: f64) {
+        self.cfg.lr = lr;
+    }
+
     /// Steps taken so far.
     pub fn step_count(&self) -> u64 {
         self.step

@@ -242,6 +242,26 @@ impl ReplayBuffer {
         })
     }
 
+    /// The stream of the transition in `slot` (`0..len`).
+    pub fn stream_of(&self, slot: usize) -> Option<u32> {
+        (slot < self.len).then(|| self.stream[slot])
+    }
+
+    /// The stored slots, oldest first.
+    pub fn slots_in_order(&self) -> Vec<usize> {
+        let mut slots: Vec<usize> = (0..self.len).collect();
+        slots.sort_by_key(|&i| self.serial[i]);
+        slots
+    }
+
+    /// Forgets every stored transition (an on-policy learner's epoch is used once). Serials go
+    /// on counting, so no old link can reach a new transition.
+    pub fn clear(&mut self) {
+        self.len = 0;
+        self.cursor = 0;
+        self.last_in_stream.clear();
+    }
+
     /// Transitions ever pushed, including overwritten ones (for step accounting on resume).
     pub fn total_inserted(&self) -> u64 {
         self.total_inserted

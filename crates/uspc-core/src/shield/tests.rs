@@ -32,6 +32,7 @@ fn centred_policy(obs_dim: usize, low: Vec<f32>, high: Vec<f32>) -> PolicySnapsh
         head: PolicyHead::Deterministic,
         low,
         high,
+        obs_norm: None,
     }
 }
 
@@ -229,6 +230,7 @@ fn random_snap(seed: u64, threshold_q: f32) -> InferenceSnapshot {
             head: PolicyHead::Deterministic,
             low: vec![-1.0, 0.0],
             high: vec![1.0, 2.0],
+            obs_norm: None,
         },
         heads: vec![ssn_head(ssn, threshold_q)],
     }

@@ -188,6 +188,7 @@ impl Learner for CvpoLearner {
             head: GaussianActor::HEAD,
             low: self.base.spec.act_low.clone(),
             high: self.base.spec.act_high.clone(),
+            obs_norm: None,
         })
     }
 
