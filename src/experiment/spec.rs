@@ -382,8 +382,8 @@ uspc = { lipschitz = 0.0 }
             ),
             (
                 "bad algorithm",
-                SMOKE.replace("\"td3lag\",", "\"ppo\","),
-                "ppo",
+                SMOKE.replace("\"td3lag\",", "\"sac\","),
+                "sac",
             ),
             (
                 "duplicate seed",

@@ -106,6 +106,7 @@ pub fn overlay_live(m: &mut proto::Run, run: &LiveRun) {
         m.mean_cost_last10 = c;
     }
     m.replay_size = d.buffer.len() as u64;
+    m.stale_transitions = d.epoch.map_or(0, |e| e.stale);
     drop(d);
     let live = run.live();
     m.lambdas = live.lambdas.clone();
@@ -126,6 +127,7 @@ pub fn progress(run: &LiveRun) -> proto::Progress {
         violation_rate: d.stats.violation_rate(false),
         eval_violation_rate: d.stats.violation_rate(true),
         replay_size: d.buffer.len() as u64,
+        stale_transitions: d.epoch.map_or(0, |e| e.stale),
         ..Default::default()
     };
     if let Some((r, c)) = d.stats.recent_means(false) {

@@ -54,6 +54,9 @@ pub struct IngestImage {
     pending_cost_bits: Vec<Vec<u64>>,
     /// The first log record this state does not include.
     pub wal_next: u64,
+    /// An on-policy run's stale transitions (its epoch's transitions are the replay file's).
+    #[serde(default)]
+    stale_transitions: u64,
 }
 
 fn bits(xs: &[f64]) -> Vec<u64> {
@@ -96,6 +99,7 @@ impl IngestImage {
                 .collect(),
             pending_cost_bits: data.pending_costs.iter().map(|c| bits(c)).collect(),
             wal_next,
+            stale_transitions: data.epoch.map_or(0, |e| e.stale),
         }
     }
 
@@ -126,6 +130,9 @@ impl IngestImage {
     pub fn restore(self, data: &mut IngestState) {
         data.env_steps = self.env_steps;
         data.next_stream = self.next_stream;
+        if let Some(e) = data.epoch.as_mut() {
+            e.stale = self.stale_transitions;
+        }
         data.pending_costs = self.pending_cost_bits.iter().map(|c| floats(c)).collect();
         data.workers = self
             .workers

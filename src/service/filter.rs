@@ -12,7 +12,8 @@ use uspc_core::InferenceSnapshot;
 use super::error::ServiceResult;
 use super::gather::{self, FilterCall};
 use super::query::{
-    check_actions, check_obs, verdicts, ScoreOutcome, FILTER_STREAM_BASE, MAX_ACT_ROWS,
+    check_actions, check_obs, check_scores_actions, verdicts, ScoreOutcome, FILTER_STREAM_BASE,
+    MAX_ACT_ROWS,
 };
 use super::run::LiveRun;
 
@@ -51,6 +52,7 @@ pub async fn filter(
     proposals: Vec<f32>,
     opts: FilterOptions,
 ) -> ServiceResult<FilterOutcome> {
+    check_scores_actions(&run)?;
     let spec = &run.plan.spec;
     let n = check_obs(&obs, spec.obs_dim, MAX_ACT_ROWS)?;
     check_actions(spec, n, 1, &proposals)?;

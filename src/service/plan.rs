@@ -246,7 +246,7 @@ mod tests {
         type Edit = Box<dyn Fn(&mut proto::CreateRunRequest)>;
         let cases: Vec<(Edit, &str)> = vec![
             (Box::new(|r| r.name.clear()), "run name"),
-            (Box::new(|r| r.algorithm = "ppo".into()), "ppo"),
+            (Box::new(|r| r.algorithm = "sac".into()), "sac"),
             (Box::new(|r| r.env = None), "env"),
             (
                 Box::new(|r| r.config_toml = "[uspc]\nbeta = -1.0".into()),

@@ -13,6 +13,7 @@ use uspc_core::{InferenceSnapshot, ProblemSpec, Scores};
 use super::error::{ServiceError, ServiceResult};
 use super::gather::{self, ActCall, ScoreCall};
 use super::run::LiveRun;
+use crate::store::RunStatus;
 
 /// Most observations one `Act` call may carry.
 pub const MAX_ACT_ROWS: usize = 1 << 16;
@@ -127,13 +128,52 @@ pub fn check_actions(spec: &ProblemSpec, n: usize, k: usize, actions: &[f32]) ->
     Ok(())
 }
 
+/// Refuses safety queries on an on-policy run: its cost critic is the state value `V_c(s)`,
+/// which scores no action, and answering with it would mean something else.
+pub fn check_scores_actions(run: &LiveRun) -> ServiceResult<()> {
+    let algo = run.plan.algorithm;
+    if algo.is_on_policy() {
+        return Err(ServiceError::FailedPrecondition(format!(
+            "run {:?} trains {}, an on-policy algorithm whose cost critic is a state value \
+             V_c(s): it scores no action; ScoreAction and FilterAction need an off-policy run \
+             (td3lag, cvpo and their ucb- and uspc- variants)",
+            run.plan.name,
+            algo.name()
+        )));
+    }
+    Ok(())
+}
+
+/// Waits while an on-policy run's epoch is complete and its update runs, so an exploring
+/// action comes from the version whose epoch will take it (tonic ends the wait at the call's
+/// deadline); a run that is not running does not wait.
+async fn wait_for_open_epoch(run: &LiveRun) {
+    while run.status() == RunStatus::Running && run.lock_ingest().epoch_full() {
+        tokio::select! {
+            _ = run.progress.notified() => {}
+            // Notifications reach only registered waiters; the poll bounds a missed one.
+            _ = tokio::time::sleep(std::time::Duration::from_millis(20)) => {}
+        }
+    }
+}
+
 /// `Act`: actions for `obs` from the published policy (gathered with other callers' by
-/// [`super::gather`]).
+/// [`super::gather`]). An on-policy run has no uniform warm-up: every exploring action is
+/// its policy's.
 pub async fn act(run: Arc<LiveRun>, obs: Vec<f32>, explore: bool) -> ServiceResult<Actions> {
     let spec = &run.plan.spec;
     let rows = check_obs(&obs, spec.obs_dim, MAX_ACT_ROWS)?;
+    let on_policy = run.plan.algorithm.is_on_policy();
+    if explore && on_policy {
+        wait_for_open_epoch(&run).await;
+    }
     let env_steps = run.lock_ingest().env_steps;
-    let mode = ActMode::choose(explore, env_steps, run.plan.config.train.start_steps);
+    let start_steps = if on_policy {
+        0
+    } else {
+        run.plan.config.train.start_steps
+    };
+    let mode = ActMode::choose(explore, env_steps, start_steps);
     let stream = ACT_STREAM_BASE + run.act_requests.fetch_add(1, Ordering::Relaxed);
     let call = ActCall {
         obs,
@@ -151,6 +191,7 @@ pub async fn score(
     actions: Vec<f32>,
     actions_per_obs: u32,
 ) -> ServiceResult<ScoreOutcome> {
+    check_scores_actions(&run)?;
     let spec = &run.plan.spec;
     let n = check_obs(&obs, spec.obs_dim, MAX_SCORE_ROWS)?;
     let k = actions_per_obs.max(1) as usize;

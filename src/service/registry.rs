@@ -20,7 +20,7 @@ use super::error::{ServiceError, ServiceResult};
 use super::gather::Batching;
 use super::learner_thread::{CheckpointPolicy, Control, LearnerThread};
 use super::plan::{self, EnvSpecJson, RunPlan};
-use super::run::{EpisodeStats, IngestState, LiveRun};
+use super::run::{EpisodeStats, EpochState, IngestState, LiveRun};
 use crate::proto;
 use crate::store::{CheckpointMeta, NewRun, Retention, RunRow, RunStatus, Store, StoreError};
 use crate::wal::Wal;
@@ -181,7 +181,9 @@ impl Registry {
             wal,
             skipped_updates,
         } = parts;
-        let snapshot = agent.inference_snapshot()?;
+        let mut snapshot = agent.inference_snapshot()?;
+        // Versions count the updates a crash lost too, so no published number is reused.
+        snapshot.version = agent.updates() + skipped_updates;
         let shared = Arc::new(
             LiveRun::new(
                 id,
@@ -326,7 +328,11 @@ impl Registry {
         data.stats = self.stored_stats(row, &plan).await?;
         data.pending_costs.shrink_to_fit();
         // Counters never go backwards: updates a crash lost are counted, not redone.
-        let updates = row.updates.max(update_step).max(agent.updates());
+        let mut updates = row.updates.max(update_step).max(agent.updates());
+        if let Some(epoch) = data.epoch.as_mut() {
+            let saved = update_step.max(agent.updates());
+            updates = renumber_epoch(epoch, &mut data.buffer, updates, saved);
+        }
         self.store
             .update_counters(row.id, env_steps, updates)
             .await?;
@@ -484,6 +490,26 @@ struct Restored {
     update_step: u64,
 }
 
+/// An on-policy run resumed past versions a crash lost (`recorded` above the checkpoint's
+/// `saved` version): workers may hold actions of those versions, so none of their numbers is
+/// reused, and the epoch collected for them is counted as stale. Returns the version to go on
+/// from (the run's update count).
+fn renumber_epoch(
+    epoch: &mut EpochState,
+    buffer: &mut ReplayBuffer,
+    recorded: u64,
+    saved: u64,
+) -> u64 {
+    if recorded == saved {
+        epoch.version = recorded;
+        return recorded;
+    }
+    epoch.stale += buffer.len() as u64;
+    buffer.clear();
+    epoch.version = recorded + 1;
+    recorded + 1
+}
+
 /// The plan a stored run was created with.
 fn stored_plan(row: &RunRow) -> ServiceResult<RunPlan> {
     let env: EnvSpecJson = serde_json::from_value(row.env_spec.clone())
@@ -531,6 +557,11 @@ fn restore(
     // of the checkpoint's, and counters never go backwards.
     let steps = ckpt.meta.env_step.max(stored_env_steps);
     let mut data = fresh_data(buffer, plan, EpisodeStats::default(), steps);
+    // The version the run had published when it saved the checkpoint (with updates an
+    // earlier crash lost).
+    if let Some(e) = data.epoch.as_mut() {
+        e.version = ckpt.meta.update_step.max(agent.updates());
+    }
     let mut floor = 1;
     if let Some(json) = &ckpt.ingest {
         let image = IngestImage::parse(json)?;
@@ -551,12 +582,14 @@ pub(crate) fn new_buffer(plan: &RunPlan) -> uspc_core::Result<ReplayBuffer> {
         act_dim: plan.spec.act_dim(),
         num_costs: plan.spec.num_costs,
     };
+    // An on-policy run's buffer holds one epoch, with room for the batch that completes it.
+    let capacity = if plan.algorithm.is_on_policy() {
+        2 * plan.config.onpolicy.steps_per_epoch as usize
+    } else {
+        plan.config.train.buffer_capacity
+    };
     // The buffer's own stream, as the in-process trainer derives it.
-    ReplayBuffer::new(
-        dims,
-        plan.config.train.buffer_capacity,
-        plan.config.seed ^ 4,
-    )
+    ReplayBuffer::new(dims, capacity, plan.config.seed ^ 4)
 }
 
 pub(crate) fn fresh_data(
@@ -576,5 +609,10 @@ pub(crate) fn fresh_data(
         workers: HashMap::new(),
         batches: 0,
         unrecorded: Vec::new(),
+        epoch: plan.algorithm.is_on_policy().then_some(EpochState {
+            version: 0,
+            stale: 0,
+            steps: plan.config.onpolicy.steps_per_epoch,
+        }),
     }
 }

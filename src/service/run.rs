@@ -151,9 +151,32 @@ pub struct IngestState {
     /// Finished episodes the store failed to take; the next checkpoint records them first,
     /// so dropping the log records they came from never loses them.
     pub unrecorded: Vec<NewEpisode>,
+    /// An on-policy run's epoch (its transitions are the buffer's); `None` for replay learners.
+    pub epoch: Option<EpochState>,
+}
+
+/// Where an on-policy run's epoch stands. Its transitions sit in the replay buffer (one
+/// stream per episode), so a checkpoint's replay file keeps them bit for bit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EpochState {
+    /// The policy version whose actions the epoch collects: only batches acted by it
+    /// (`TransitionBatch.model_version`) are learned from.
+    pub version: u64,
+    /// Training transitions acted by another version (or past the epoch's room): counted,
+    /// never learned from.
+    pub stale: u64,
+    /// Transitions that complete an epoch (`onpolicy.steps_per_epoch`).
+    pub steps: u64,
 }
 
 impl IngestState {
+    /// Whether an on-policy run's epoch is complete and waits for its update: until the next
+    /// version is published, its streams are held and its exploring `Act` calls wait.
+    pub fn epoch_full(&self) -> bool {
+        self.epoch
+            .is_some_and(|e| self.buffer.len() as u64 >= e.steps)
+    }
+
     /// Whether `worker`'s batch `seq` was applied already (a resend).
     pub fn applied_already(&self, worker: &str, seq: u64) -> bool {
         self.workers.get(worker).is_some_and(|&last| seq <= last)
@@ -322,9 +345,15 @@ impl LiveRun {
         self.progress.notify_waiters();
     }
 
-    /// Whether the rate limiter lets inserts proceed now.
+    /// Whether inserts may proceed now: the rate limiter's say, or for an on-policy run
+    /// whether its epoch has room.
     pub fn insert_allowed(&self) -> bool {
-        let inserted = self.lock_ingest().env_steps;
+        let d = self.lock_ingest();
+        if d.epoch.is_some() {
+            return !d.epoch_full();
+        }
+        let inserted = d.env_steps;
+        drop(d);
         self.limiter
             .insert_allowed(inserted, self.updates.load(Ordering::Acquire))
     }

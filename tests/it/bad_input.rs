@@ -110,9 +110,9 @@ fn cases() -> Vec<Case> {
         ),
         case(
             "unknown algorithm",
-            create(|r| r.algorithm = "ppo".into()),
+            create(|r| r.algorithm = "sac".into()),
             InvalidArgument,
-            "ppo",
+            "\"sac\"",
         ),
         case(
             "negative beta",

@@ -92,6 +92,31 @@ fn config_file_overrides_and_errors_name_the_bad_key() {
 }
 
 #[test]
+fn train_runs_every_on_policy_algorithm_through_the_service() {
+    for algo in ["ppo", "ppo-lag", "cppo-pid", "cpo"] {
+        let dir = tempfile::tempdir().unwrap();
+        let summary = dir.path().join("summary.json");
+        let out = uspc()
+            .args([
+                "train", "--env", "toy-1d", "--algo", algo, "--steps", "600", "--quiet",
+            ])
+            .arg("--summary-json")
+            .arg(&summary)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{algo}: {err}");
+        let s: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&summary).unwrap()).unwrap();
+        assert_eq!(s["algorithm"], algo);
+        assert_eq!(s["env_steps"], 600, "{algo}");
+        // toy-1d's epochs are 200 transitions: at most 3 versions, at least one.
+        let updates = s["updates"].as_u64().unwrap();
+        assert!((1..=3).contains(&updates), "{algo}: {updates} updates");
+    }
+}
+
+#[test]
 fn unknown_names_are_clear_errors() {
     let out = uspc()
         .args(["train", "--env", "cartpole"])
@@ -99,7 +124,7 @@ fn unknown_names_are_clear_errors() {
         .unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("point-circle"));
-    let out = uspc().args(["train", "--algo", "ppo"]).output().unwrap();
+    let out = uspc().args(["train", "--algo", "sac"]).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("uspc-td3lag"));
 }

@@ -16,6 +16,8 @@
 //! - `shield`: `FilterAction` against `ScoreAction`, and a shielded worker's episode records.
 //! - `gather`: concurrent `Act` / `ScoreAction` calls gathered into shared passes, each
 //!   answer against the same call to a server that answers alone.
+//! - `onpolicy`: on-policy runs: epochs of one version's transitions, stale ones counted,
+//!   safety queries refused, a worker training CPO.
 //! - `core_is_pure`: the learning core's dependency closure has no service crates.
 
 mod access;
@@ -29,6 +31,7 @@ mod dashboard;
 mod durability;
 mod experiment;
 mod gather;
+mod onpolicy;
 mod report;
 mod restart;
 mod service;

@@ -173,26 +173,37 @@ async fn every_algorithm_serves_act_and_score_with_what_it_has() {
     let mut c = client(&server).await;
     for (name, algo) in uspc_core::config::Algorithm::ALL {
         c.create_run(create_req(name, name, SMALL)).await.unwrap();
-        let s = c
-            .score_action(proto::ScoreRequest {
+        if algo.is_on_policy() {
+            // Refused with the reason (tests/it/onpolicy.rs); Act below still answers.
+            let req = proto::ScoreRequest {
                 run: name.into(),
                 obs: vec![0.5],
                 actions: vec![0.1],
                 actions_per_obs: 1,
-            })
-            .await
-            .unwrap()
-            .into_inner();
-        let cs = &s.constraints[0];
-        let want = match algo.surrogate() {
-            uspc_core::config::SurrogateKind::Critic => proto::Surrogate::Critic,
-            uspc_core::config::SurrogateKind::Ucb => proto::Surrogate::Ucb,
-            uspc_core::config::SurrogateKind::Ssn => proto::Surrogate::Ssn,
-        };
-        assert_eq!(cs.surrogate, want as i32, "{name}");
-        assert_eq!(cs.ssn.is_empty(), want != proto::Surrogate::Ssn, "{name}");
-        if want == proto::Surrogate::Critic {
-            assert_eq!(cs.std, vec![0.0], "a single critic has no spread");
+            };
+            refused!(c.score_action(req), Code::FailedPrecondition);
+        } else {
+            let s = c
+                .score_action(proto::ScoreRequest {
+                    run: name.into(),
+                    obs: vec![0.5],
+                    actions: vec![0.1],
+                    actions_per_obs: 1,
+                })
+                .await
+                .unwrap()
+                .into_inner();
+            let cs = &s.constraints[0];
+            let want = match algo.surrogate() {
+                uspc_core::config::SurrogateKind::Critic => proto::Surrogate::Critic,
+                uspc_core::config::SurrogateKind::Ucb => proto::Surrogate::Ucb,
+                uspc_core::config::SurrogateKind::Ssn => proto::Surrogate::Ssn,
+            };
+            assert_eq!(cs.surrogate, want as i32, "{name}");
+            assert_eq!(cs.ssn.is_empty(), want != proto::Surrogate::Ssn, "{name}");
+            if want == proto::Surrogate::Critic {
+                assert_eq!(cs.std, vec![0.0], "a single critic has no spread");
+            }
         }
         let a = c
             .act(proto::ActRequest {
@@ -211,7 +222,7 @@ async fn every_algorithm_serves_act_and_score_with_what_it_has() {
         .await
         .unwrap()
         .into_inner();
-    assert_eq!(all.runs.len(), 7);
+    assert_eq!(all.runs.len(), uspc_core::config::Algorithm::ALL.len());
     server.shutdown().await.unwrap();
 }
 

@@ -130,6 +130,34 @@ fn make_room(data: &mut IngestState, starting: usize, episode_len: usize) -> Ser
     Ok(())
 }
 
+/// Refuses training rows for an on-policy run that do not say which version acted them: the
+/// epoch can only take what its own version chose.
+fn check_version(data: &IngestState, rows: &Rows, n: usize) -> ServiceResult<()> {
+    let trains = (0..n).any(|i| !rows.is_eval(i));
+    if data.epoch.is_some() && trains && rows.b.model_version.is_none() {
+        return Err(ServiceError::InvalidArgument(
+            "an on-policy run learns only from transitions acted by its current policy: \
+             training batches must carry model_version (the ActResponse's)"
+                .into(),
+        ));
+    }
+    Ok(())
+}
+
+/// An on-policy run's epoch takes the batch's training rows only if its current version acted
+/// them and they fit its buffer; otherwise they are counted as stale. True when taken.
+fn epoch_takes(data: &mut IngestState, rows: &Rows, count: usize) -> bool {
+    let Some(epoch) = data.epoch.as_mut() else {
+        return true;
+    };
+    let room = data.buffer.capacity() - data.buffer.len();
+    if rows.b.model_version == Some(epoch.version) && count <= room {
+        return true;
+    }
+    epoch.stale += count as u64;
+    false
+}
+
 /// Pushes the batch's training transitions, each on its episode's stream: all or none.
 fn store_training(
     data: &mut IngestState,
@@ -141,7 +169,7 @@ fn store_training(
         .filter(|&i| !rows.is_eval(i))
         .map(|i| (streams.stream_of(data, &rows.key(i)), rows.transition(i)))
         .collect();
-    if items.is_empty() {
+    if items.is_empty() || !epoch_takes(data, rows, items.len()) {
         return Ok(());
     }
     data.buffer
@@ -261,6 +289,7 @@ pub fn apply_to(
     }
     let worker: Arc<str> = Arc::from(b.worker_id.as_str());
     let rows = Rows { b, worker, spec };
+    check_version(data, &rows, n)?;
     let streams = NewStreams::assign(data, &rows, n);
     make_room(data, streams.streams.len(), spec.episode_len)?;
     store_training(data, &rows, n, &streams)?;

@@ -16,9 +16,9 @@ impl LearnerThread {
         stats: Option<&UpdateStats>,
     ) -> ServiceResult<()> {
         let elapsed = clock.metrics_at.elapsed().as_secs_f64().max(1e-9);
-        let (steps, replay) = {
+        let (steps, replay, stale) = {
             let d = self.run.lock_ingest();
-            (d.env_steps, d.buffer.len())
+            (d.env_steps, d.buffer.len(), d.epoch.map(|e| e.stale))
         };
         let updates = self.total_updates();
         let sps = (steps - clock.metrics_steps.min(steps)) as f64 / elapsed;
@@ -70,6 +70,9 @@ impl LearnerThread {
                     .collect();
                 values["duplicate_anchor_share"] = twins.into();
             }
+        }
+        if let Some(stale) = stale {
+            values["stale_transitions"] = stale.into();
         }
         if let Some(mean) = lag.mean() {
             values["policy_lag_mean"] = mean.into();

@@ -7,6 +7,7 @@
 //! `checkpoint.rs` the checkpoints.
 
 mod checkpoint;
+mod epoch;
 mod metrics;
 
 use std::path::PathBuf;
@@ -28,7 +29,7 @@ use crate::store::{CheckpointMeta, Retention, RunStatus, Store};
 /// How often the learner writes metrics and counters.
 const METRICS_EVERY: Duration = Duration::from_secs(1);
 /// Longest the learner sleeps before looking at its commands again.
-const IDLE_WAIT: Duration = Duration::from_millis(50);
+pub(super) const IDLE_WAIT: Duration = Duration::from_millis(50);
 /// Snapshots are republished at most this often while updates stream (plus whenever the
 /// learner runs out of work), so tiny networks do not spend their time copying weights.
 const PUBLISH_EVERY: Duration = Duration::from_millis(5);
@@ -82,7 +83,7 @@ pub struct LearnerThread {
 }
 
 /// Whether the thread carries on after a command.
-enum Flow {
+pub(super) enum Flow {
     Continue,
     Exit,
 }
@@ -173,6 +174,12 @@ impl LearnerThread {
                     }
                     Err(RecvTimeoutError::Timeout) => {}
                     Err(RecvTimeoutError::Disconnected) => return Ok(()),
+                }
+                continue;
+            }
+            if self.agent.steps_per_epoch().is_some() {
+                if let Flow::Exit = self.epoch_turn(&mut clock)? {
+                    return Ok(());
                 }
                 continue;
             }
@@ -288,7 +295,8 @@ impl LearnerThread {
     }
 
     fn publish(&mut self, clock: &mut Clock) -> ServiceResult<()> {
-        let snap = self.agent.inference_snapshot()?;
+        let mut snap = self.agent.inference_snapshot()?;
+        snap.version = self.total_updates();
         self.run.snapshot.store(Arc::new(snap));
         clock.published_at = Instant::now();
         clock.unpublished = false;

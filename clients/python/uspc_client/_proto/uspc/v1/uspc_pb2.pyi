@@ -83,7 +83,7 @@ class CreateRunRequest(_message.Message):
     def __init__(self, name: _Optional[str] = ..., algorithm: _Optional[str] = ..., env: _Optional[_Union[EnvSpec, _Mapping]] = ..., config_toml: _Optional[str] = ..., seed: _Optional[int] = ..., get_if_exists: _Optional[bool] = ..., preset: _Optional[str] = ...) -> None: ...
 
 class Run(_message.Message):
-    __slots__ = ("id", "name", "algorithm", "env", "config_toml", "seed", "status", "loaded", "env_steps", "updates", "episodes", "eval_episodes", "violation_rate", "eval_violation_rate", "mean_reward_last10", "mean_cost_last10", "lambdas", "replay_size", "created_ms", "last_checkpoint_ms", "error")
+    __slots__ = ("id", "name", "algorithm", "env", "config_toml", "seed", "status", "loaded", "env_steps", "updates", "episodes", "eval_episodes", "violation_rate", "eval_violation_rate", "mean_reward_last10", "mean_cost_last10", "lambdas", "replay_size", "created_ms", "last_checkpoint_ms", "error", "stale_transitions")
     ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     ALGORITHM_FIELD_NUMBER: _ClassVar[int]
@@ -105,6 +105,7 @@ class Run(_message.Message):
     CREATED_MS_FIELD_NUMBER: _ClassVar[int]
     LAST_CHECKPOINT_MS_FIELD_NUMBER: _ClassVar[int]
     ERROR_FIELD_NUMBER: _ClassVar[int]
+    STALE_TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
     id: int
     name: str
     algorithm: str
@@ -126,7 +127,8 @@ class Run(_message.Message):
     created_ms: int
     last_checkpoint_ms: int
     error: str
-    def __init__(self, id: _Optional[int] = ..., name: _Optional[str] = ..., algorithm: _Optional[str] = ..., env: _Optional[_Union[EnvSpec, _Mapping]] = ..., config_toml: _Optional[str] = ..., seed: _Optional[int] = ..., status: _Optional[_Union[RunStatus, str]] = ..., loaded: _Optional[bool] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., episodes: _Optional[int] = ..., eval_episodes: _Optional[int] = ..., violation_rate: _Optional[float] = ..., eval_violation_rate: _Optional[float] = ..., mean_reward_last10: _Optional[float] = ..., mean_cost_last10: _Optional[float] = ..., lambdas: _Optional[_Iterable[float]] = ..., replay_size: _Optional[int] = ..., created_ms: _Optional[int] = ..., last_checkpoint_ms: _Optional[int] = ..., error: _Optional[str] = ...) -> None: ...
+    stale_transitions: int
+    def __init__(self, id: _Optional[int] = ..., name: _Optional[str] = ..., algorithm: _Optional[str] = ..., env: _Optional[_Union[EnvSpec, _Mapping]] = ..., config_toml: _Optional[str] = ..., seed: _Optional[int] = ..., status: _Optional[_Union[RunStatus, str]] = ..., loaded: _Optional[bool] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., episodes: _Optional[int] = ..., eval_episodes: _Optional[int] = ..., violation_rate: _Optional[float] = ..., eval_violation_rate: _Optional[float] = ..., mean_reward_last10: _Optional[float] = ..., mean_cost_last10: _Optional[float] = ..., lambdas: _Optional[_Iterable[float]] = ..., replay_size: _Optional[int] = ..., created_ms: _Optional[int] = ..., last_checkpoint_ms: _Optional[int] = ..., error: _Optional[str] = ..., stale_transitions: _Optional[int] = ...) -> None: ...
 
 class ListRunsRequest(_message.Message):
     __slots__ = ()
@@ -315,7 +317,7 @@ class WatchRunRequest(_message.Message):
     def __init__(self, run: _Optional[str] = ..., interval_ms: _Optional[int] = ...) -> None: ...
 
 class Progress(_message.Message):
-    __slots__ = ("run", "status", "env_steps", "updates", "episodes", "eval_episodes", "violation_rate", "eval_violation_rate", "mean_reward_last10", "mean_cost_last10", "lambdas", "reward_loss", "actor_loss", "cost_loss", "ssn_loss", "mean_s", "replay_size", "env_steps_per_sec", "updates_per_sec", "eval_mean_reward", "eval_mean_cost", "policy_lag_mean", "policy_lag_max")
+    __slots__ = ("run", "status", "env_steps", "updates", "episodes", "eval_episodes", "violation_rate", "eval_violation_rate", "mean_reward_last10", "mean_cost_last10", "lambdas", "reward_loss", "actor_loss", "cost_loss", "ssn_loss", "mean_s", "replay_size", "env_steps_per_sec", "updates_per_sec", "eval_mean_reward", "eval_mean_cost", "policy_lag_mean", "policy_lag_max", "stale_transitions")
     RUN_FIELD_NUMBER: _ClassVar[int]
     STATUS_FIELD_NUMBER: _ClassVar[int]
     ENV_STEPS_FIELD_NUMBER: _ClassVar[int]
@@ -339,6 +341,7 @@ class Progress(_message.Message):
     EVAL_MEAN_COST_FIELD_NUMBER: _ClassVar[int]
     POLICY_LAG_MEAN_FIELD_NUMBER: _ClassVar[int]
     POLICY_LAG_MAX_FIELD_NUMBER: _ClassVar[int]
+    STALE_TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
     run: str
     status: RunStatus
     env_steps: int
@@ -362,4 +365,5 @@ class Progress(_message.Message):
     eval_mean_cost: float
     policy_lag_mean: float
     policy_lag_max: int
-    def __init__(self, run: _Optional[str] = ..., status: _Optional[_Union[RunStatus, str]] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., episodes: _Optional[int] = ..., eval_episodes: _Optional[int] = ..., violation_rate: _Optional[float] = ..., eval_violation_rate: _Optional[float] = ..., mean_reward_last10: _Optional[float] = ..., mean_cost_last10: _Optional[float] = ..., lambdas: _Optional[_Iterable[float]] = ..., reward_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., cost_loss: _Optional[_Iterable[float]] = ..., ssn_loss: _Optional[_Iterable[float]] = ..., mean_s: _Optional[_Iterable[float]] = ..., replay_size: _Optional[int] = ..., env_steps_per_sec: _Optional[float] = ..., updates_per_sec: _Optional[float] = ..., eval_mean_reward: _Optional[float] = ..., eval_mean_cost: _Optional[float] = ..., policy_lag_mean: _Optional[float] = ..., policy_lag_max: _Optional[int] = ...) -> None: ...
+    stale_transitions: int
+    def __init__(self, run: _Optional[str] = ..., status: _Optional[_Union[RunStatus, str]] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., episodes: _Optional[int] = ..., eval_episodes: _Optional[int] = ..., violation_rate: _Optional[float] = ..., eval_violation_rate: _Optional[float] = ..., mean_reward_last10: _Optional[float] = ..., mean_cost_last10: _Optional[float] = ..., lambdas: _Optional[_Iterable[float]] = ..., reward_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., cost_loss: _Optional[_Iterable[float]] = ..., ssn_loss: _Optional[_Iterable[float]] = ..., mean_s: _Optional[_Iterable[float]] = ..., replay_size: _Optional[int] = ..., env_steps_per_sec: _Optional[float] = ..., updates_per_sec: _Optional[float] = ..., eval_mean_reward: _Optional[float] = ..., eval_mean_cost: _Optional[float] = ..., policy_lag_mean: _Optional[float] = ..., policy_lag_max: _Optional[int] = ..., stale_transitions: _Optional[int] = ...) -> None: ...
