@@ -64,6 +64,8 @@ pub struct RunSummary {
     pub updates_per_sec: Option<f64>,
     /// Mean and largest policy lag (updates) of the latest metrics window.
     pub policy_lag: Option<(f64, f64)>,
+    /// An on-policy run's training transitions not learned from (acted by another version).
+    pub stale_transitions: Option<u64>,
 }
 
 impl RunSummary {
@@ -106,6 +108,9 @@ impl RunSummary {
                     f64_key(v, "policy_lag_max")?,
                 ))
             }),
+            stale_transitions: values
+                .and_then(|v| v.get("stale_transitions"))
+                .and_then(Value::as_u64),
         })
     }
 

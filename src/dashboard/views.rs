@@ -461,6 +461,9 @@ pub fn run_page(d: &RunDetail, curves: &Curves) -> Markup {
                     None => { "—" }
                 }
             }))
+            @if let Some(stale) = s.stale_transitions {
+                (stat("Stale transitions (acted by another version, not learned from)", html!{ (format_count(stale)) }))
+            }
         }
         h2 { "Curves" }
         (run_charts(curves, &s.cost_limits))
@@ -714,7 +717,7 @@ pub fn experiment_page(
         } }
         h2 { "Against the base algorithm" }
         @if a.comparisons.is_empty() {
-            div.empty-note { "No USPC or UCB group with its base in this experiment." }
+            div.empty-note { "No group with its base in this experiment." }
         } @else {
             div.scroll { table.data id="comparisons" {
                 thead { tr {
@@ -748,6 +751,9 @@ pub fn experiment_page(
                     }
                 }
             } }
+        }
+        @if !a.uncompared.is_empty() {
+            ul id="uncompared" { @for line in &a.uncompared { li { "Not compared: " (line) } } }
         }
         h2 { "Plots" }
         div.charts {

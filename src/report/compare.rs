@@ -1,5 +1,7 @@
-//! Each USPC/UCB group against its base algorithm: ratios of means, bootstrap intervals of the
-//! differences, and the goals.
+//! Each group against its base: a USPC/UCB group against the algorithm it modifies
+//! (`uspc_core::Algorithm::base`, CPPO-PID against PPO-Lag too), a settings variant of a base
+//! algorithm against its default settings. Ratios of means, bootstrap intervals of the
+//! differences, and the acceptance targets of USPC.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -8,12 +10,13 @@ use serde::Serialize;
 use super::measures::{GroupKey, GroupSummary, Measure};
 use super::{BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED};
 
-/// The base algorithm of `ucb-X` and `uspc-X` (`X`); `None` for a base algorithm itself.
-pub fn base_of(algorithm: &str) -> Option<&str> {
-    algorithm
-        .strip_prefix("uspc-")
-        .or_else(|| algorithm.strip_prefix("ucb-"))
-        .filter(|b| !b.is_empty())
+/// The algorithm `algorithm` modifies (see `uspc_core::Algorithm::base`); `None` for a base
+/// algorithm itself or an unknown name.
+pub fn base_of(algorithm: &str) -> Option<&'static str> {
+    uspc_core::Algorithm::from_name(algorithm)
+        .ok()
+        .and_then(|a| a.base())
+        .map(|b| b.name())
 }
 
 /// A difference of means (group minus base) with its bootstrap 95% percentile interval.
@@ -110,27 +113,44 @@ fn goal_of(algorithm: &str) -> Option<(f64, f64)> {
     }
 }
 
-/// Compares every USPC/UCB group with its base group, in group order. A group whose base is
-/// missing from the experiment gets no comparison.
+/// Compares every group that has a base in the experiment with it, in group order: a modified
+/// algorithm with its base algorithm (same variant if the base has it, else its default
+/// settings), a settings variant of a base algorithm with that algorithm's default settings.
 pub fn compare_groups(groups: &[GroupSummary]) -> Vec<Comparison> {
-    let find = |env: &str, alg: &str, variant: &str| {
+    groups
+        .iter()
+        .filter_map(|g| base_group(groups, g).map(|b| compare(g, b)))
+        .collect()
+}
+
+/// The group `g` is compared with, if the experiment has it.
+fn base_group<'a>(groups: &'a [GroupSummary], g: &GroupSummary) -> Option<&'a GroupSummary> {
+    let find = |alg: &str, variant: &str| {
         groups
             .iter()
-            .find(|g| g.key.env == env && g.key.algorithm == alg && g.key.variant == variant)
+            .find(|b| b.key.env == g.key.env && b.key.algorithm == alg && b.key.variant == variant)
     };
-    let mut out = Vec::new();
-    for g in groups {
-        let Some(base_alg) = base_of(&g.key.algorithm) else {
-            continue;
-        };
-        let Some(base) =
-            find(&g.key.env, base_alg, &g.key.variant).or_else(|| find(&g.key.env, base_alg, ""))
-        else {
-            continue;
-        };
-        out.push(compare(g, base));
+    match base_of(&g.key.algorithm) {
+        Some(base) => find(base, &g.key.variant).or_else(|| find(base, "")),
+        None if !g.key.variant.is_empty() => find(&g.key.algorithm, ""),
+        None => None,
     }
-    out
+}
+
+/// The groups with a base that the experiment lacks, each with the reason it is not compared.
+pub fn uncompared(groups: &[GroupSummary]) -> Vec<String> {
+    groups
+        .iter()
+        .filter(|g| base_group(groups, g).is_none())
+        .filter_map(|g| {
+            let base = base_of(&g.key.algorithm)?;
+            Some(format!(
+                "{} on {}: its base {base} is not in the experiment",
+                g.key.label(),
+                g.key.env
+            ))
+        })
+        .collect()
 }
 
 fn compare(g: &GroupSummary, base: &GroupSummary) -> Comparison {
@@ -265,10 +285,52 @@ mod tests {
             ("cvpo", None),
             ("td3", None),
             ("uspc-", None),
+            ("cppo-pid", Some("ppo-lag")),
+            ("ppo-lag", None),
+            ("cpo", None),
+            ("ppo", None),
         ];
         for (alg, want) in cases {
             assert_eq!(base_of(alg), want, "{alg}");
         }
+    }
+
+    fn group(env: &str, algorithm: &str, variant: &str) -> GroupSummary {
+        GroupSummary {
+            key: GroupKey {
+                env: env.into(),
+                algorithm: algorithm.into(),
+                variant: variant.into(),
+            },
+            runs: Vec::new(),
+            stats: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn every_group_with_a_base_is_compared_or_said_to_lack_it() {
+        let groups = [
+            group("toy-1d", "cpo", ""),
+            group("toy-1d", "ppo-lag", ""),
+            group("toy-1d", "cppo-pid", ""),
+            group("toy-1d", "td3lag", ""),
+            group("toy-1d", "td3lag", "pid"),
+            group("toy-1d", "uspc-cvpo", ""),
+        ];
+        let pairs: Vec<(String, String)> = groups
+            .iter()
+            .filter_map(|g| base_group(&groups, g).map(|b| (g.key.label(), b.key.label())))
+            .collect();
+        let want = [("cppo-pid", "ppo-lag"), ("td3lag/pid", "td3lag")];
+        assert_eq!(
+            pairs,
+            want.map(|(a, b)| (a.to_string(), b.to_string())),
+            "compared pairs"
+        );
+        assert_eq!(
+            uncompared(&groups),
+            vec!["uspc-cvpo on toy-1d: its base cvpo is not in the experiment".to_string()]
+        );
     }
 
     #[test]

@@ -137,8 +137,10 @@ pub struct Analysis {
     pub name: String,
     /// One per (env, algorithm, variant), in grid order, with its runs' measures.
     pub groups: Vec<GroupSummary>,
-    /// Each USPC/UCB group against its base.
+    /// Each group against its base.
     pub comparisons: Vec<Comparison>,
+    /// Groups whose base the experiment lacks, and why they are not compared.
+    pub uncompared: Vec<String>,
 }
 
 /// Reads the experiment `name` and all episodes of its runs.
@@ -205,10 +207,12 @@ pub fn analyse(data: &ExperimentData) -> Analysis {
     let measures: Vec<RunMeasures> = data.runs.iter().map(run_measures).collect();
     let groups = summarise(&measures);
     let comparisons = compare_groups(&groups);
+    let uncompared = compare::uncompared(&groups);
     Analysis {
         name: data.name.clone(),
         groups,
         comparisons,
+        uncompared,
     }
 }
 

@@ -105,6 +105,7 @@ pub fn results_json(a: &Analysis) -> Value {
         "measures": Measure::ALL.iter().map(|m| m.name()).collect::<Vec<_>>(),
         "groups": a.groups.iter().map(group_json).collect::<Vec<_>>(),
         "comparisons": a.comparisons.iter().map(comparison_json).collect::<Vec<_>>(),
+        "uncompared": a.uncompared,
         "note": NOTE,
     })
 }
@@ -228,7 +229,7 @@ fn summary_rows(a: &Analysis) -> Vec<Vec<String>> {
     rows
 }
 
-/// The comparisons' rows (a header, then one per USPC/UCB group); `None` without any.
+/// The comparisons' rows (a header, then one per compared group); `None` without any.
 fn comparison_rows(a: &Analysis) -> Option<Vec<Vec<String>>> {
     if a.comparisons.is_empty() {
         return None;
@@ -278,6 +279,9 @@ pub fn summary_table(a: &Analysis) -> String {
         out.push_str("\ncomparisons (group minus base; ratios of means)\n\n");
         out.push_str(&table(&rows));
     }
+    for line in &a.uncompared {
+        out.push_str(&format!("not compared: {line}\n"));
+    }
     out
 }
 
@@ -305,6 +309,12 @@ pub fn summary_markdown(a: &Analysis) -> String {
     if let Some(rows) = comparison_rows(a) {
         out.push_str("\n## Comparisons (group minus base; ratios of means)\n\n");
         out.push_str(&markdown(&rows));
+    }
+    if !a.uncompared.is_empty() {
+        out.push_str("\nNot compared:\n\n");
+        for line in &a.uncompared {
+            out.push_str(&format!("- {line}\n"));
+        }
     }
     out.push_str(&format!("\n{NOTE}\n"));
     out

@@ -114,6 +114,18 @@ impl Algorithm {
         )
     }
 
+    /// The algorithm this one modifies, which a report compares it with: `X` for `ucb-X` and
+    /// `uspc-X`, `ppo-lag` for `cppo-pid` (the PID multiplier in place of Adam's on the same
+    /// PPO-Lagrangian); `None` for an algorithm that is a base itself.
+    pub fn base(self) -> Option<Algorithm> {
+        match self {
+            Algorithm::UcbTd3Lag | Algorithm::UspcTd3Lag => Some(Algorithm::Td3Lag),
+            Algorithm::UcbCvpo | Algorithm::UspcCvpo => Some(Algorithm::Cvpo),
+            Algorithm::CppoPid => Some(Algorithm::PpoLag),
+            _ => None,
+        }
+    }
+
     /// Whether this is an on-policy learner (epochs of fresh data, a state-value cost critic
     /// V_c(s) rather than Q_c(s, a)).
     pub fn is_on_policy(self) -> bool {

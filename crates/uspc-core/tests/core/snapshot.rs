@@ -15,6 +15,10 @@ fn close(a: &[f32], b: &[f32]) {
 #[test]
 fn snapshot_scores_and_acts_like_the_learner_for_every_algorithm() {
     for (_, algo) in Algorithm::ALL {
+        if algo.is_on_policy() {
+            // No cost heads to score with; its acting half is checked in algo::onpolicy::tests.
+            continue;
+        }
         let spec = tiny_spec(2);
         let mut agent = Agent::new(algo, tiny_config(5), spec.clone()).unwrap();
         let mut buf = filled_buffer(&spec, 400, 9);
