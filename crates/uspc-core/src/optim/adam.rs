@@ -96,11 +96,10 @@ impl Adam {
         let step_size = self.cfg.lr / bc1;
         for (i, g) in gs.into_iter().enumerate() {
             let Some(g) = g else { continue };
-            let g = if scale != 1.0 {
-                (g * scale)?
-            } else {
-                g.clone()
-            };
+            // A leaf's gradient can still carry the graph it was computed through (candle
+            // detaches only inner nodes' gradients): the moments must not chain step to step.
+            let g = g.detach();
+            let g = if scale != 1.0 { (g * scale)? } else { g };
             let m = ((&self.m[i] * self.cfg.beta1)? + (&g * (1.0 - self.cfg.beta1))?)?;
             let v = ((&self.v[i] * self.cfg.beta2)? + (g.sqr()? * (1.0 - self.cfg.beta2))?)?;
             let denom = ((v.sqrt()? / bc2.sqrt())? + self.cfg.eps)?;
