@@ -191,3 +191,84 @@ async fn a_worker_trains_cpo_to_its_budget_epoch_by_epoch() {
     );
     server.shutdown().await.unwrap();
 }
+
+/// Acts once in explore mode and returns the answering version.
+async fn version_acting(c: &mut worker::Client, run: &str) -> u64 {
+    c.act(proto::ActRequest {
+        run: run.into(),
+        obs: vec![0.5],
+        explore: true,
+    })
+    .await
+    .unwrap()
+    .into_inner()
+    .model_version
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restart_keeps_the_epoch_unless_versions_were_lost() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(dir.path()).await;
+    let mut c = client(&server).await;
+    c.create_run(create_req("ppo", "ppo-lag", EPOCHS))
+        .await
+        .unwrap();
+    send_all(&mut c, batches("ppo", 30, Some(0), 1.0))
+        .await
+        .unwrap();
+    server.shutdown().await.unwrap();
+
+    // A clean restart: the checkpoint holds the epoch, and version 0 is still the policy.
+    let server = start(dir.path()).await;
+    let mut c = client(&server).await;
+    let r = get_run(&mut c, "ppo").await;
+    assert_eq!(
+        (r.replay_size, r.updates, r.stale_transitions),
+        (30, 0, 0),
+        "{r:?}"
+    );
+    assert_eq!(version_acting(&mut c, "ppo").await, 0);
+    send_all(&mut c, batches("ppo", 20, Some(0), 1.0))
+        .await
+        .unwrap();
+    let r = wait_run(&mut c, "ppo", |r| r.updates == 1).await;
+    send_all(&mut c, batches("ppo", 10, Some(1), 1.0))
+        .await
+        .unwrap();
+    let (env_steps, stale) = (r.env_steps + 10, r.stale_transitions);
+    server.shutdown().await.unwrap();
+
+    // As if a crash had lost versions 2 and 3 after the checkpoint (the store records each
+    // version before it is published): neither number may come back, and the epoch collected
+    // for version 1 is counted as stale.
+    let store = uspc::store::Store::open(dir.path().join("uspc.db"))
+        .await
+        .unwrap();
+    let row = store.get_run_by_name("ppo").await.unwrap();
+    store.update_counters(row.id, env_steps, 3).await.unwrap();
+    store.close().await;
+    let server = start(dir.path()).await;
+    let mut c = client(&server).await;
+    let r = get_run(&mut c, "ppo").await;
+    assert_eq!(r.updates, 4, "{r:?}");
+    assert_eq!(
+        (r.replay_size, r.stale_transitions),
+        (0, stale + 10),
+        "{r:?}"
+    );
+    assert_eq!(version_acting(&mut c, "ppo").await, 4);
+    send_all(&mut c, batches("ppo", 5, Some(1), 1.0))
+        .await
+        .unwrap();
+    let r = get_run(&mut c, "ppo").await;
+    assert_eq!(
+        (r.replay_size, r.stale_transitions),
+        (0, stale + 15),
+        "{r:?}"
+    );
+    send_all(&mut c, batches("ppo", 5, Some(4), 1.0))
+        .await
+        .unwrap();
+    assert_eq!(get_run(&mut c, "ppo").await.replay_size, 5);
+    server.shutdown().await.unwrap();
+}

@@ -412,6 +412,28 @@ mod tests {
     use safetensors::tensor::SafeTensors;
 
     #[test]
+    fn a_cleared_and_refilled_buffer_round_trips_with_its_streams() {
+        for (cap, before, after) in [(16, 9, 5), (16, 40, 3), (16, 5, 0)] {
+            let mut a = filled(cap, before, 3);
+            a.clear();
+            assert!(a.is_empty());
+            let refill = filled(cap, after, 4);
+            for slot in refill.slots_in_order() {
+                let stream = refill.stream_of(slot).expect("stored");
+                a.push_stream(stream, &refill.get(slot).expect("stored"))
+                    .expect("push");
+            }
+            let bytes = a.to_safetensors().expect("serialise");
+            let b = ReplayBuffer::from_safetensors(&bytes).expect("restore after clear");
+            assert_eq!(b.len(), after, "cap {cap}, {before} then {after}");
+            for slot in 0..after {
+                assert_eq!(b.get(slot), a.get(slot), "slot {slot}");
+                assert_eq!(b.stream_of(slot), a.stream_of(slot), "slot {slot}");
+            }
+        }
+    }
+
+    #[test]
     fn safetensors_round_trip_restores_contents_and_rng() {
         for (cap, n) in [(16, 0), (16, 9), (16, 16), (16, 37)] {
             let mut a = filled(cap, n, 42);

@@ -254,11 +254,13 @@ impl ReplayBuffer {
         slots
     }
 
-    /// Forgets every stored transition (an on-policy learner's epoch is used once). Serials go
-    /// on counting, so no old link can reach a new transition.
+    /// Forgets every stored transition (an on-policy learner's epoch is used once): the ring
+    /// counters start again, as in a new buffer, so its file's counters check out. No old link
+    /// survives: a write clears its slot's link and the stream map is emptied.
     pub fn clear(&mut self) {
         self.len = 0;
         self.cursor = 0;
+        self.total_inserted = 0;
         self.last_in_stream.clear();
     }
 
