@@ -182,6 +182,44 @@ def test_gymnasium_pendulum_cost_worker(server, tmp_path):
     assert sum(json.loads(e[4])[0] for e in train) > 0, "Pendulum's speed cost never reached SQLite"
 
 
+ON_POLICY_CONFIG = """
+[onpolicy]
+steps_per_epoch = 400
+update_iters = 2
+batch_size = 64
+hidden = [16, 16]
+"""
+
+
+@pytest.mark.parametrize("algo", ["ppo-lag", "cpo"])
+def test_python_worker_trains_an_on_policy_run_epoch_by_epoch(server, tmp_path, algo):
+    # Every exploring action of an epoch comes from its version; what another version acted is
+    # counted as stale, never learned from, and each version's epoch had 400 of its own.
+    config = tmp_path / "onpolicy.toml"
+    config.write_text(ON_POLICY_CONFIG)
+    steps = 1400
+    args = [
+        "--server", server.address, "--run", algo, "--algo", algo,
+        "--env", "uspc_client.cost_envs:PendulumCost-v1", "--num-envs", "2", "--steps", str(steps),
+        "--config", str(config), "--seed", "5", "--eval-every", "0", "--log-every", "5",
+    ]
+    rc, out = finish(start_worker(*args), 400)
+    assert rc == 0, f"worker exited {rc}\n{out}\n{server.log()}"
+    client = UspcClient(server.address)
+    live = client.get_run(algo)
+    client.close()
+    assert live.algorithm == algo
+    assert live.env_steps == steps, f"{live}\n{out}"
+    assert live.updates >= 1, f"no epoch completed: {live}\n{server.log()}"
+    fresh = steps - live.stale_transitions
+    assert 400 * live.updates <= fresh, f"an epoch learned from fewer than 400 of its own: {live}"
+    scorer = UspcClient(server.address)
+    scorer.attach(algo)
+    with pytest.raises(Exception, match="V_c"):
+        scorer.score(np.zeros(3, np.float32), np.zeros((1, 1), np.float32))
+    scorer.close()
+
+
 def test_python_worker_paced_by_the_server_stops_at_exactly_steps(server, tmp_path):
     # An odd --steps over 2 environments, small batches and limit, evaluation on: the run must
     # end with exactly `steps` training transitions, and at every progress line (5 a second)
