@@ -210,7 +210,8 @@ impl PolicySnapshot {
         let (l, h) = (self.low[j], self.high[j]);
         match self.head {
             PolicyHead::LinearGaussian => ((l + h) / 2.0 + (h - l) / 2.0 * u).clamp(l, h),
-            _ => (l + h) / 2.0 + (h - l) / 2.0 * u.tanh(),
+            // The box's exact ends may lie between two values mid +- half rounds to.
+            _ => ((l + h) / 2.0 + (h - l) / 2.0 * u.tanh()).clamp(l, h),
         }
     }
 
@@ -455,6 +456,29 @@ mod tests {
                 (x - y).abs() <= 1e-5 * (1.0 + x.abs()),
                 "{what}: {a:?} vs {b:?}"
             );
+        }
+    }
+
+    #[test]
+    fn saturated_means_stay_inside_an_asymmetric_box() {
+        // mid - half rounds 1 ulp below -7.312715 in f32: the mean must be clamped onto the box.
+        let (l, h) = (-7.312715f32, 9.636112f32);
+        for (name, head, outputs) in [
+            ("deterministic", PolicyHead::Deterministic, 2),
+            ("gaussian", GAUSSIAN, 4),
+            ("linear gaussian", PolicyHead::LinearGaussian, 4),
+        ] {
+            let mut p = policy(head, outputs);
+            (p.low, p.high) = (vec![l, l], vec![h, h]);
+            let huge: Vec<f32> = (0..16 * 3)
+                .map(|i| if i % 2 == 0 { 1e6 } else { -1e6 })
+                .collect();
+            let mut a = vec![0f32; 16 * 2];
+            p.act(&huge, &mut a).unwrap();
+            assert!(in_box(&p, &a), "{name}: {a:?}");
+            let mut e = vec![0f32; 16 * 2];
+            p.explore(&huge, 0.1, &mut rng_for(2, 2), &mut e).unwrap();
+            assert!(in_box(&p, &e), "{name} explore: {e:?}");
         }
     }
 
