@@ -218,3 +218,41 @@ async fn a_grid_against_a_server_with_a_token_runs_with_it_and_fails_without() {
         assert_eq!(o, &CellOutcome::Finished, "{name} with the token");
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_grid_of_on_policy_and_off_policy_algorithms_runs_and_its_report_says_what_it_compares() {
+    let app = TestApp::spawn().await;
+    let text = format!(
+        "name = \"mixed\"\nenvs = [\"toy-1d\"]\n\
+         algorithms = [\"cpo\", \"ppo-lag\", \"cppo-pid\", \"td3lag\", \"uspc-cvpo\"]\n\
+         seeds = [0]\nsteps = 400\n[config]\n{}\n[config.onpolicy]\n\
+         steps_per_epoch = 100\nupdate_iters = 2\nhidden = [16, 16]\n",
+        "train = { start_steps = 100, update_after = 100, batch_size = 32, eval_every = 200, \
+         eval_episodes = 5 }\ntd3 = { hidden = [32, 32] }\ncvpo = { hidden = [32, 32] }\n\
+         uspc = { ssn_hidden = [32, 32], ensemble_size = 3, k_loc = 4, k_glob = 4 }"
+    );
+    let spec = ExperimentSpec::parse(&text).unwrap();
+    let store = app.server.registry().store().clone();
+    let (_tx, cancel) = tokio::sync::watch::channel(false);
+    let out = run(&spec, &store, &runner_options(&app, 2), |_| {}, cancel)
+        .await
+        .unwrap();
+    for (name, o) in &out.cells {
+        assert_eq!(o, &CellOutcome::Finished, "{name}");
+    }
+    let data = uspc::report::load(&store, "mixed").await.unwrap();
+    for r in &data.runs {
+        assert_eq!(r.env_steps, 400, "{}", r.run_name);
+    }
+    let a = uspc::report::analyse(&data);
+    assert_eq!(a.groups.len(), 5);
+    let pairs: Vec<(String, String)> = (a.comparisons.iter())
+        .map(|c| (c.group.label(), c.base.label()))
+        .collect();
+    assert_eq!(pairs, vec![("cppo-pid".to_string(), "ppo-lag".to_string())]);
+    assert_eq!(
+        a.uncompared,
+        vec!["uspc-cvpo on toy-1d: its base cvpo is not in the experiment".to_string()]
+    );
+    app.shutdown().await;
+}
