@@ -13,6 +13,8 @@
 //! train = { eval_every = 100 }
 //! [overrides.L0]                         # a named variant: config TOML on top
 //! uspc = { lipschitz = 0.0 }
+//! [variant_algorithms]                   # optional: the algorithms a variant is run for
+//! L0 = ["uspc-td3lag"]                   # (default: every algorithm of the grid)
 //! ```
 //!
 //! Every run of a cell gets, in order: the preset's defaults for its env and algorithm (by
@@ -110,6 +112,9 @@ pub struct ExperimentSpec {
     /// Named variants: config TOML applied on top of `config`.
     #[serde(default)]
     pub overrides: BTreeMap<String, toml::Table>,
+    /// The algorithms a named variant is run for; a variant not named here runs for all.
+    #[serde(default)]
+    pub variant_algorithms: BTreeMap<String, Vec<String>>,
     /// The Python worker, for environments that are not built in.
     #[serde(default)]
     pub python: PythonWorker,
@@ -233,14 +238,22 @@ impl ExperimentSpec {
                 )));
             }
         }
+        self.check_variant_algorithms()?;
         if self.workers == 0 || self.workers > 64 || self.envs_per_worker == 0 {
             return Err(invalid("workers must be 1..=64 and envs_per_worker >= 1"));
         }
         if let Some(steps) = &self.steps {
             steps.check(&self.envs)?;
         }
-        let cells =
-            self.envs.len() * self.algorithms.len() * self.variants().len() * self.seeds.len();
+        let pairs: usize = (self.algorithms.iter())
+            .map(|a| {
+                self.variants()
+                    .iter()
+                    .filter(|v| self.runs_variant(a, v))
+                    .count()
+            })
+            .sum();
+        let cells = self.envs.len() * pairs * self.seeds.len();
         if cells == 0 || cells > MAX_CELLS {
             return Err(invalid(format!(
                 "the grid has {cells} cells; it needs 1 to {MAX_CELLS} (is include_base false \
@@ -248,6 +261,32 @@ impl ExperimentSpec {
             )));
         }
         Ok(())
+    }
+
+    /// Every `variant_algorithms` entry names an override and algorithms of the grid.
+    fn check_variant_algorithms(&self) -> Result<(), ExperimentError> {
+        for (variant, algos) in &self.variant_algorithms {
+            if !self.overrides.contains_key(variant) {
+                return Err(invalid(format!(
+                    "variant_algorithms: {variant:?} is not an override"
+                )));
+            }
+            if let Some(a) = algos.iter().find(|a| !self.algorithms.contains(a)) {
+                return Err(invalid(format!(
+                    "variant_algorithms.{variant}: {a:?} is not one of the algorithms"
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// Whether the grid runs `algorithm` with `variant` ("" is the base settings).
+    pub fn runs_variant(&self, algorithm: &str, variant: &str) -> bool {
+        variant.is_empty()
+            || self
+                .variant_algorithms
+                .get(variant)
+                .is_none_or(|algos| algos.iter().any(|a| a == algorithm))
     }
 
     /// The variants in grid order: "" (the base settings, if included) then each override.
@@ -302,6 +341,9 @@ impl ExperimentSpec {
         for env in &self.envs {
             for algo in &self.algorithms {
                 for variant in self.variants() {
+                    if !self.runs_variant(algo, &variant) {
+                        continue;
+                    }
                     for &seed in &self.seeds {
                         let cell = Cell {
                             env: env.clone(),
@@ -359,6 +401,43 @@ uspc = { lipschitz = 0.0 }
             };
             assert_eq!(r.config.uspc.lipschitz, want_l, "{}", r.run_name);
             assert!(r.builtin);
+        }
+    }
+
+    #[test]
+    fn a_variant_runs_only_for_the_algorithms_it_names() {
+        let text = format!("{SMOKE}[variant_algorithms]\nL0 = [\"uspc-td3lag\"]\n");
+        let spec = ExperimentSpec::parse(&text).unwrap();
+        let names: Vec<String> = spec
+            .plan()
+            .unwrap()
+            .into_iter()
+            .map(|r| r.run_name)
+            .collect();
+        let want = [
+            "smoke/toy-1d/td3lag/base/s0",
+            "smoke/toy-1d/td3lag/base/s1",
+            "smoke/toy-1d/uspc-td3lag/base/s0",
+            "smoke/toy-1d/uspc-td3lag/base/s1",
+            "smoke/toy-1d/uspc-td3lag/L0/s0",
+            "smoke/toy-1d/uspc-td3lag/L0/s1",
+        ];
+        assert_eq!(names, want);
+        for (name, extra, needle) in [
+            (
+                "unknown variant",
+                "[variant_algorithms]\nL9 = [\"td3lag\"]\n",
+                "L9",
+            ),
+            (
+                "algorithm not in the grid",
+                "[variant_algorithms]\nL0 = [\"cvpo\"]\n",
+                "cvpo",
+            ),
+        ] {
+            let err = ExperimentSpec::parse(&format!("{SMOKE}{extra}")).err();
+            let msg = format!("{err:?}");
+            assert!(msg.contains(needle), "case {name}: {msg}");
         }
     }
 
