@@ -15,11 +15,13 @@
 //! uspc = { lipschitz = 0.0 }
 //! [variant_algorithms]                   # optional: the algorithms a variant is run for
 //! L0 = ["uspc-td3lag"]                   # (default: every algorithm of the grid)
+//! [algorithm_config.td3lag]              # optional: config TOML for one algorithm's runs
+//! lagrange = { lr = 0.01 }
 //! ```
 //!
 //! Every run of a cell gets, in order: the preset's defaults for its env and algorithm (by
-//! default a built-in task's own, otherwise the paper's), `[config]`, the variant's override,
-//! then `steps` and the cell's seed.
+//! default a built-in task's own, otherwise the paper's), `[config]`, its algorithm's
+//! `[algorithm_config.NAME]`, the variant's override, then `steps` and the cell's seed.
 
 use std::collections::{BTreeMap, BTreeSet};
 
@@ -115,6 +117,10 @@ pub struct ExperimentSpec {
     /// The algorithms a named variant is run for; a variant not named here runs for all.
     #[serde(default)]
     pub variant_algorithms: BTreeMap<String, Vec<String>>,
+    /// Config TOML for one algorithm's runs, on top of `config` (settings that concern one
+    /// family, so the others' runs keep theirs).
+    #[serde(default)]
+    pub algorithm_config: BTreeMap<String, toml::Table>,
     /// The Python worker, for environments that are not built in.
     #[serde(default)]
     pub python: PythonWorker,
@@ -263,8 +269,14 @@ impl ExperimentSpec {
         Ok(())
     }
 
-    /// Every `variant_algorithms` entry names an override and algorithms of the grid.
+    /// Every `variant_algorithms` entry names an override and algorithms of the grid, and
+    /// every `algorithm_config` entry an algorithm of the grid.
     fn check_variant_algorithms(&self) -> Result<(), ExperimentError> {
+        if let Some(a) = (self.algorithm_config.keys()).find(|a| !self.algorithms.contains(a)) {
+            return Err(invalid(format!(
+                "algorithm_config: {a:?} is not one of the algorithms"
+            )));
+        }
         for (variant, algos) in &self.variant_algorithms {
             if !self.overrides.contains_key(variant) {
                 return Err(invalid(format!(
@@ -316,6 +328,11 @@ impl ExperimentSpec {
             Algorithm::from_name(&cell.algorithm).map_err(|e| invalid(e.to_string()))?;
         let mut cfg = Config::preset(self.preset, &cell.env, algorithm)
             .with_toml(&toml_text(&self.config)?)?;
+        if let Some(own) = self.algorithm_config.get(&cell.algorithm) {
+            cfg = cfg
+                .with_toml(&toml_text(own)?)
+                .map_err(|e| invalid(format!("algorithm_config.{}: {e}", cell.algorithm)))?;
+        }
         if !cell.variant.is_empty() {
             let o = self
                 .overrides
@@ -437,6 +454,37 @@ uspc = { lipschitz = 0.0 }
         ] {
             let err = ExperimentSpec::parse(&format!("{SMOKE}{extra}")).err();
             let msg = format!("{err:?}");
+            assert!(msg.contains(needle), "case {name}: {msg}");
+        }
+    }
+
+    #[test]
+    fn an_algorithms_own_config_reaches_only_its_runs() {
+        let text = format!("{SMOKE}[algorithm_config.td3lag]\nlagrange = {{ lr = 0.5 }}\n");
+        let spec = ExperimentSpec::parse(&text).unwrap();
+        for r in spec.plan().unwrap() {
+            let want = if r.cell.algorithm == "td3lag" {
+                0.5
+            } else {
+                Config::for_env("toy-1d").lagrange.lr
+            };
+            assert_eq!(r.config.lagrange.lr, want, "{}", r.run_name);
+        }
+        for (name, extra, needle) in [
+            (
+                "not in the grid",
+                "[algorithm_config.cvpo]\nseed = 1\n",
+                "cvpo",
+            ),
+            (
+                "bad key",
+                "[algorithm_config.td3lag]\nlagrange = { lrr = 1.0 }\n",
+                "lrr",
+            ),
+        ] {
+            let err =
+                ExperimentSpec::parse(&format!("{SMOKE}{extra}")).and_then(|s| s.plan().map(drop));
+            let msg = format!("{:?}", err.err());
             assert!(msg.contains(needle), "case {name}: {msg}");
         }
     }
