@@ -180,6 +180,7 @@ impl Registry {
             status,
             wal,
             skipped_updates,
+            serve_only,
         } = parts;
         let mut snapshot = agent.inference_snapshot()?;
         // Versions count the updates a crash lost too, so no published number is reused.
@@ -207,6 +208,7 @@ impl Registry {
             checkpoints: self.cfg.checkpoints,
             retention: self.cfg.retention,
             skipped_updates,
+            serve_only,
             control: rx,
         }
         .spawn()
@@ -266,6 +268,7 @@ impl Registry {
             status: RunStatus::Running,
             wal,
             skipped_updates: 0,
+            serve_only: false,
         };
         self.start(row.id, plan, parts)?;
         tracing::info!(run = %row.name, id = row.id, "created run");
@@ -338,6 +341,7 @@ impl Registry {
             .await?;
         let parts = Parts {
             skipped_updates: updates - agent.updates(),
+            serve_only,
             agent,
             data,
             status: row.status,
@@ -478,6 +482,8 @@ struct Parts {
     status: RunStatus,
     wal: Wal,
     skipped_updates: u64,
+    /// Loaded only to answer queries, with a one-slot stand-in for its replay buffer.
+    serve_only: bool,
 }
 
 /// A run rebuilt from its checkpoint, before its log is replayed.

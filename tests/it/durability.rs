@@ -133,3 +133,54 @@ async fn remote_ingest_bench_counts_every_transition_and_stops_its_run() {
     let acked = 3000 + 1000 * r.ack_1k.calls as u64;
     assert_eq!(run.env_steps, acked, "every acknowledged transition, once");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_checkpoint_of_a_finished_run_loaded_for_queries_keeps_its_final_buffer() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = start(dir.path()).await;
+    let mut c = client(&server).await;
+    c.create_run(create_req(
+        "f",
+        "td3lag",
+        &SMALL.replace("steps = 600", "steps = 40"),
+    ))
+    .await
+    .unwrap();
+    let batches = (0..40).map(|i| toy_batch("f", "w", i, 0.5, 0.1)).collect();
+    send_all(&mut c, batches).await.unwrap();
+    wait_run(&mut c, "f", |r| {
+        r.status == proto::RunStatus::Stopped as i32
+    })
+    .await;
+    server.shutdown().await.unwrap();
+
+    // After a restart the finished run is loaded on first use, with a one-slot stand-in for
+    // its buffer; Checkpoint and StopRun must not write that over the final one.
+    let server = start(dir.path()).await;
+    let mut c = client(&server).await;
+    c.act(proto::ActRequest {
+        run: "f".into(),
+        obs: vec![0.5],
+        explore: false,
+    })
+    .await
+    .unwrap();
+    let store = uspc::store::Store::open(dir.path().join("uspc.db"))
+        .await
+        .unwrap();
+    let id = store.get_run_by_name("f").await.unwrap().id;
+    let before = store.latest_checkpoint(id).await.unwrap().unwrap().meta;
+    let ck = c
+        .checkpoint(proto::RunRef { run: "f".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(ck.id, before.id, "the final checkpoint stands");
+    c.stop_run(proto::RunRef { run: "f".into() }).await.unwrap();
+    let after = store.latest_checkpoint(id).await.unwrap().unwrap().meta;
+    assert_eq!(after.id, before.id);
+    let path = after.replay_path.expect("a replay file");
+    let buffer = uspc_core::ReplayBuffer::from_safetensors(&std::fs::read(path).unwrap()).unwrap();
+    assert_eq!(buffer.len(), 40, "the final buffer");
+    server.shutdown().await.unwrap();
+}

@@ -22,7 +22,7 @@ use uspc_core::agent::Agent;
 use uspc_core::replay::{Batch, ReplayDims};
 use uspc_core::UpdateStats;
 
-use super::error::ServiceResult;
+use super::error::{ServiceError, ServiceResult};
 use super::run::LiveRun;
 use crate::store::{CheckpointMeta, Retention, RunStatus, Store};
 
@@ -78,6 +78,9 @@ pub struct LearnerThread {
     /// Updates a crash lost (done after the last checkpoint): counted, not redone, so the
     /// update counter never goes back and a restart brings no catch-up burst.
     pub skipped_updates: u64,
+    /// Loaded only to answer queries (a finished run), its replay buffer a one-slot stand-in:
+    /// a checkpoint would write that over the run's real final buffer, so none is written.
+    pub serve_only: bool,
     /// Commands.
     pub control: Receiver<Control>,
 }
@@ -239,13 +242,18 @@ impl LearnerThread {
                 let _ = reply.send(());
             }
             Control::Checkpoint(reply) => {
-                let r = self.checkpoint(clock);
+                let r = match self.serve_only {
+                    true => self.final_checkpoint(),
+                    false => self.checkpoint(clock),
+                };
                 let _ = reply.send(r);
             }
             Control::Stop(reply) => {
-                let r = self
-                    .checkpoint(clock)
-                    .and_then(|_| self.set_status(RunStatus::Stopped));
+                let saved = match self.serve_only {
+                    true => self.final_checkpoint(),
+                    false => self.checkpoint(clock),
+                };
+                let r = saved.and_then(|_| self.set_status(RunStatus::Stopped));
                 let _ = reply.send(r.map(|_| ()));
                 return Ok(Flow::Exit);
             }
@@ -266,6 +274,17 @@ impl LearnerThread {
             }
         }
         Ok(Flow::Continue)
+    }
+
+    /// A finished run's latest checkpoint, which stands as its final one.
+    fn final_checkpoint(&self) -> ServiceResult<CheckpointMeta> {
+        let all = self.rt.block_on(self.store.list_checkpoints(self.run.id))?;
+        all.into_iter().last().ok_or_else(|| {
+            ServiceError::FailedPrecondition(format!(
+                "run {:?} is finished and has no checkpoint",
+                self.run.plan.name
+            ))
+        })
     }
 
     /// Updates done, with those a crash lost.
