@@ -292,8 +292,35 @@ fn checkpoint_of<L: Checkpointed>(
     lagrange: Vec<Lagrange>,
     cvpo: Option<CvpoState>,
 ) -> Result<Vec<u8>> {
-    let (tensors, optimizer_steps) = collect_state(learner.named_params(), learner.optimizers());
-    let b = learner.base();
+    let family = FamilyState {
+        lagrange,
+        cvpo,
+        onpolicy: None,
+    };
+    encode_learner(
+        learner.base(),
+        learner.named_params(),
+        learner.optimizers(),
+        family,
+    )
+}
+
+/// The header fields that belong to one family.
+struct FamilyState {
+    lagrange: Vec<Lagrange>,
+    cvpo: Option<CvpoState>,
+    onpolicy: Option<OnPolicyState>,
+}
+
+/// The bytes of any learner: its parameters and optimizers, and a header of the fields every
+/// learner shares plus its family's own.
+fn encode_learner(
+    b: &LearnerBase,
+    params: Vec<(String, &Var)>,
+    optimizers: Vec<(String, &Adam)>,
+    family: FamilyState,
+) -> Result<Vec<u8>> {
+    let (tensors, optimizer_steps) = collect_state(params, optimizers);
     let header = Header {
         format: FORMAT.into(),
         algorithm: b.algo,
@@ -301,10 +328,10 @@ fn checkpoint_of<L: Checkpointed>(
         spec: b.spec.clone(),
         updates: b.updates,
         optimizer_steps,
-        lagrange,
+        lagrange: family.lagrange,
         rng: RngState::capture(&b.rng),
-        cvpo,
-        onpolicy: None,
+        cvpo: family.cvpo,
+        onpolicy: family.onpolicy,
     };
     encode(tensors, &header)
 }
@@ -437,24 +464,15 @@ impl OnPolicyLearner {
     /// The bytes of [`crate::algo::Learner::to_checkpoint`]: networks, Adam moments,
     /// normaliser, multipliers, generator position, version.
     pub(crate) fn checkpoint_bytes(&self) -> Result<Vec<u8>> {
-        let (tensors, optimizer_steps) = collect_state(self.named_params(), self.optimizers());
-        let b = &self.base;
-        let header = Header {
-            format: FORMAT.into(),
-            algorithm: b.algo,
-            config: b.cfg.clone(),
-            spec: b.spec.clone(),
-            updates: b.updates,
-            optimizer_steps,
+        let family = FamilyState {
             lagrange: self.lagrange.clone(),
-            rng: RngState::capture(&b.rng),
             cvpo: None,
             onpolicy: Some(OnPolicyState {
                 normalizer: self.normalizer.clone(),
                 cpo_nu: self.cpo_nu,
             }),
         };
-        encode(tensors, &header)
+        encode_learner(&self.base, self.named_params(), self.optimizers(), family)
     }
 
     /// Rebuilds an on-policy learner from its [`crate::algo::Learner::to_checkpoint`] bytes.

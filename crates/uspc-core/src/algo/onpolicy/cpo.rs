@@ -46,14 +46,14 @@ fn actor_step(l: &mut OnPolicyLearner, d: &EpochData) -> Result<f32> {
     let cfg = settings(l);
     let c = l.cost_violation();
     let theta_old = l.actor.flat_params()?;
-    let (loss_r, _) = losses(l, d)?;
+    // One forward pass over the epoch; each loss back-propagates through it on its own.
+    let (loss_r, loss_c) = losses(l, d)?;
     let g: Vec<f64> = l
         .actor
         .flat_grad(&loss_r.backward()?)?
         .iter()
         .map(|x| -x)
         .collect();
-    let (_, loss_c) = losses(l, d)?;
     let b = l.actor.flat_grad(&loss_c.backward()?)?;
     let before = (
         loss_r.to_scalar::<f32>()? as f64,
