@@ -5,9 +5,31 @@
 //! the log holds only what the latest checkpoint lacks. On start-up the service restores the
 //! checkpoint, then replays the records after it.
 //!
-//! Files: `DIR/{first_lsn:020}.wal`, each starting with [`record::SEGMENT_MAGIC`]. Only the
-//! newest segment may end in a torn record (the process died mid-append); it is cut off on
-//! open. A bad record anywhere else is corruption and refuses to open.
+//! Files: `DIR/{first_lsn:020}.wal`, each starting with [`record::SEGMENT_MAGIC`]. LSNs run
+//! 1, 2, 3, ... without gaps: each segment's first record has the LSN in its name and each
+//! segment starts where the one before it ends. Opening with a checkpoint's floor (its first
+//! LSN not held) requires the log to hold every record from the floor on: a missing directory,
+//! a missing segment, or a log that ends before the floor refuses to open
+//! ([`WalError::Missing`]). A checkpoint rolls before it is stored, so a log at the floor
+//! always has a segment starting at or before it.
+//!
+//! Torn tails. An append is one `write_all` of one record at the end of the newest segment,
+//! so a crash can leave only its last record short (a prefix of what was written) or, on a
+//! file system that kept a file's new size but not its unflushed data, zero bytes. Only that
+//! is cut off on open: the bytes after the newest segment's last good record are a torn tail
+//! when they are all zeros, shorter than a record header, or a header for the next LSN whose
+//! declared length runs past the end of the file, with no valid later record anywhere after
+//! it (that would mean the length itself is damaged). Anything else is corruption and refuses
+//! to open ([`WalError::Corrupt`]): a whole record with a bad checksum is a flipped bit in a
+//! record that may have been acknowledged, even when it is the last one, and dropping it and
+//! what follows would lose acked data silently. The one case left ambiguous is damage to the
+//! length of the very last record that makes it run past the end: it is cut as torn.
+//!
+//! Durability. `open` flushes every segment it read (and, creating the new segment, the
+//! directory) before counting their records as synced: after a kill -9 they may have been
+//! only in the page cache. Once a write or flush fails the log is failed for good: it takes
+//! no more records and [`Wal::sync_through`] reports nothing as durable, not even records
+//! flushed before the failure, so no caller acks on a log in an unknown state.
 
 mod record;
 
@@ -50,9 +72,25 @@ pub enum WalError {
     /// A record no longer applies to the state it was logged after.
     #[error("replaying the transition log: {0}")]
     Replay(String),
+    /// Records the log must hold are gone: a segment, or the whole directory, is missing.
+    #[error("transition log {} lacks records {first} to {}: {why}", path.display(), upto(*last))]
+    Missing {
+        /// The directory or segment where they should be.
+        path: PathBuf,
+        /// The first missing LSN.
+        first: u64,
+        /// The last missing LSN; `None` when everything from `first` on is gone.
+        last: Option<u64>,
+        /// What is missing.
+        why: &'static str,
+    },
     /// An earlier write failed; nothing more is appended (the log might end mid-record).
     #[error("the transition log failed earlier and takes no more records")]
     Failed,
+}
+
+fn upto(last: Option<u64>) -> String {
+    last.map_or_else(|| "the end".to_string(), |l| l.to_string())
 }
 
 type Result<T, E = WalError> = std::result::Result<T, E>;
@@ -83,6 +121,8 @@ pub struct Wal {
     /// Every record with an LSN up to this is on disk.
     synced: AtomicU64,
     failed: AtomicBool,
+    /// The next append fails (fault injection, [`Wal::fail_next_append`]).
+    fault: AtomicBool,
 }
 
 impl std::fmt::Debug for Wal {
@@ -117,21 +157,149 @@ fn segments(dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
     Ok(out)
 }
 
+/// Flushes a segment's data to disk. Every fsync goes through here or [`sync_dir`], so tests
+/// can see which files were flushed.
+fn sync_file(file: &File, path: &Path) -> Result<()> {
+    #[cfg(test)]
+    tests::note_sync(path);
+    file.sync_data().map_err(io("syncing", path))
+}
+
+fn sync_path(path: &Path) -> Result<()> {
+    // A read-only handle is enough for fsync on Linux.
+    let file = File::open(path).map_err(io("opening", path))?;
+    sync_file(&file, path)
+}
+
 fn sync_dir(dir: &Path) -> Result<()> {
+    #[cfg(test)]
+    tests::note_sync(dir);
     File::open(dir)
         .and_then(|d| d.sync_all())
         .map_err(io("syncing", dir))
 }
 
-/// Reads one segment's records with LSN >= `floor` into `each`; the newest segment's torn
-/// tail is cut off. Returns the last LSN seen.
+/// What reading a log found.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LogCheck {
+    /// Segment files.
+    pub segments: usize,
+    /// The LSN after the last whole record (the next append's).
+    pub next: u64,
+    /// Records at or above the floor (the ones a restart replays).
+    pub replayed: u64,
+    /// A torn last write: the newest segment and the length of its whole records.
+    pub torn: Option<(PathBuf, usize)>,
+}
+
+/// Reads the segments `segs` of the log in `dir`, checking that they hold every record from
+/// `floor` on. With `repair` (opening), a torn tail is cut off and every segment flushed:
+/// replayed records count as synced from then on, and after a kill -9 they may have been only
+/// in the page cache. Without it (checking), nothing is changed.
+fn replay_log(
+    dir: &Path,
+    segs: &[(u64, PathBuf)],
+    floor: u64,
+    repair: bool,
+    each: &mut dyn FnMut(Record) -> Result<()>,
+) -> Result<LogCheck> {
+    let mut check = LogCheck {
+        segments: segs.len(),
+        next: 1,
+        replayed: 0,
+        torn: None,
+    };
+    let Some((first, _)) = segs.first() else {
+        return match floor {
+            1 => Ok(check),
+            _ => Err(missing(dir, floor, None, "the log has no segments")),
+        };
+    };
+    if *first > floor {
+        let why = "the segments holding them are gone";
+        return Err(missing(dir, floor, Some(first - 1), why));
+    }
+    let mut next = *first;
+    let mut counted = |r: Record| {
+        check.replayed += 1;
+        each(r)
+    };
+    let mut torn = None;
+    for (i, (start, path)) in segs.iter().enumerate() {
+        check_starts_at(dir, path, *start, next)?;
+        let read = replay_segment(path, i + 1 == segs.len(), floor, next, &mut counted)?;
+        next = read.0;
+        if let Some(len) = read.1 {
+            torn = Some((path.clone(), len));
+            if repair {
+                cut(path, len)?;
+            }
+        }
+        if repair {
+            sync_path(path)?;
+        }
+    }
+    if next < floor {
+        let why = "the log ends before the checkpoint's floor";
+        return Err(missing(dir, next, Some(floor - 1), why));
+    }
+    check.next = next;
+    check.torn = torn;
+    Ok(check)
+}
+
+/// Checks the log in `dir` as opening it with `floor` would, changing nothing: no torn tail
+/// cut, no flush, no new segment (`uspc fsck`).
+pub fn verify(dir: &Path, floor: u64) -> Result<LogCheck> {
+    let floor = floor.max(1);
+    if !dir.try_exists().map_err(io("opening", dir))? {
+        if floor == 1 {
+            return Ok(LogCheck {
+                segments: 0,
+                next: 1,
+                replayed: 0,
+                torn: None,
+            });
+        }
+        return Err(missing(dir, floor, None, "the log directory is gone"));
+    }
+    replay_log(dir, &segments(dir)?, floor, false, &mut |_| Ok(()))
+}
+
+fn missing(path: &Path, first: u64, last: Option<u64>, why: &'static str) -> WalError {
+    WalError::Missing {
+        path: path.to_path_buf(),
+        first,
+        last,
+        why,
+    }
+}
+
+/// Checks that the segment named `start` begins where the log so far ends, at `next`.
+fn check_starts_at(dir: &Path, path: &Path, start: u64, next: u64) -> Result<()> {
+    if start > next {
+        return Err(missing(dir, next, Some(start - 1), "a segment is missing"));
+    }
+    if start < next || start == 0 {
+        return Err(WalError::Corrupt {
+            path: path.to_path_buf(),
+            offset: 0,
+            why: "the segment's name overlaps the records before it",
+        });
+    }
+    Ok(())
+}
+
+/// Reads one segment, whose first record must be `start`, handing records with LSN >= `floor`
+/// to `each`. Returns the LSN after its last record and, for the newest segment's torn tail,
+/// the length of its whole records (the caller cuts it).
 fn replay_segment(
     path: &Path,
     newest: bool,
     floor: u64,
-    mut last: u64,
+    start: u64,
     each: &mut dyn FnMut(Record) -> Result<()>,
-) -> Result<u64> {
+) -> Result<(u64, Option<usize>)> {
     let bytes = std::fs::read(path).map_err(io("reading", path))?;
     let corrupt = |offset, why| WalError::Corrupt {
         path: path.to_path_buf(),
@@ -139,29 +307,37 @@ fn replay_segment(
         why,
     };
     if !bytes.starts_with(SEGMENT_MAGIC) {
-        if newest && bytes.len() < SEGMENT_MAGIC.len() {
+        if newest && record::is_unwritten_magic(&bytes) {
             // Created but never written: the crash came before its first record.
-            return cut(path, 0).map(|_| last);
+            return Ok((start, Some(0)));
         }
         return Err(corrupt(0, "not a transition log segment"));
     }
-    let mut at = SEGMENT_MAGIC.len();
+    let (mut at, mut next) = (SEGMENT_MAGIC.len(), start);
     loop {
         match record::decode(&bytes, at) {
-            Read::Record(r, next) => {
-                if r.lsn <= last {
-                    return Err(corrupt(at, "log sequence numbers go backwards"));
+            Read::Record(r, after) => {
+                if r.lsn != next {
+                    return Err(corrupt(at, out_of_sequence(next == start)));
                 }
-                last = r.lsn;
+                next += 1;
                 if r.lsn >= floor {
                     each(r)?;
                 }
-                at = next;
+                at = after;
             }
-            Read::End => return Ok(last),
-            Read::Bad if newest => return cut(path, at).map(|_| last),
-            Read::Bad => return Err(corrupt(at, "damaged record before the log's end")),
+            Read::End => return Ok((next, None)),
+            Read::Bad if !newest => return Err(corrupt(at, "damaged record before the log's end")),
+            Read::Bad if record::is_torn(&bytes[at..], next) => return Ok((next, Some(at))),
+            Read::Bad => return Err(corrupt(at, "damaged record, not a torn last write")),
         }
+    }
+}
+
+fn out_of_sequence(first: bool) -> &'static str {
+    match first {
+        true => "the first record's sequence number is not the segment's name",
+        false => "sequence numbers are not consecutive",
     }
 }
 
@@ -173,7 +349,7 @@ fn cut(path: &Path, len: usize) -> Result<()> {
         .open(path)
         .map_err(io("opening", path))?;
     f.set_len(len as u64).map_err(io("truncating", path))?;
-    f.sync_all().map_err(io("syncing", path))
+    sync_file(&f, path)
 }
 
 fn new_segment(dir: &Path, start: u64) -> Result<Writer> {
@@ -185,8 +361,8 @@ fn new_segment(dir: &Path, start: u64) -> Result<Writer> {
         .open(&path)
         .map_err(io("creating", &path))?;
     file.write_all(SEGMENT_MAGIC)
-        .and_then(|_| file.sync_data())
         .map_err(io("writing", &path))?;
+    sync_file(&file, &path)?;
     sync_dir(dir)?;
     Ok(Writer {
         file,
@@ -198,18 +374,20 @@ fn new_segment(dir: &Path, start: u64) -> Result<Writer> {
 }
 
 impl Wal {
-    /// Opens (creating) the log in `dir`, hands every record with LSN >= `floor` to `each` in
-    /// order, and starts a new segment after them. `floor` is the first LSN the caller's
-    /// checkpoint does not hold (1 without one).
+    /// Opens the log in `dir`, hands every record with LSN >= `floor` to `each` in order, and
+    /// starts a new segment after them. `floor` is the first LSN the caller's checkpoint does
+    /// not hold (1 without one); the directory is created only at floor 1, since past a
+    /// checkpoint the log must hold the records from the floor on.
     pub fn open(dir: &Path, floor: u64, mut each: impl FnMut(Record) -> Result<()>) -> Result<Wal> {
-        std::fs::create_dir_all(dir).map_err(io("creating", dir))?;
-        let segs = segments(dir)?;
-        let mut last = 0;
-        for (i, (_, path)) in segs.iter().enumerate() {
-            last = replay_segment(path, i + 1 == segs.len(), floor, last, &mut each)?;
+        let floor = floor.max(1);
+        if floor == 1 {
+            std::fs::create_dir_all(dir).map_err(io("creating", dir))?;
+        } else if !dir.try_exists().map_err(io("opening", dir))? {
+            return Err(missing(dir, floor, None, "the log directory is gone"));
         }
-        let newest_start = segs.last().map_or(0, |s| s.0);
-        let next = (last + 1).max(floor).max(newest_start).max(1);
+        let segs = segments(dir)?;
+        let next = replay_log(dir, &segs, floor, true, &mut each)?.next;
+        // Creating it also flushes the directory, so the replayed segments' names are durable.
         let writer = new_segment(dir, next)?;
         Ok(Wal {
             dir: dir.to_path_buf(),
@@ -217,6 +395,7 @@ impl Wal {
             flush: Mutex::new(()),
             synced: AtomicU64::new(next - 1),
             failed: AtomicBool::new(false),
+            fault: AtomicBool::new(false),
         })
     }
 
@@ -228,6 +407,13 @@ impl Wal {
     /// The LSN the next append gets.
     pub fn next_lsn(&self) -> u64 {
         relock(&self.writer).next
+    }
+
+    /// Fault injection: the next append fails as a full disk would, through the same path
+    /// (tests of what a failed log does to acks and to its run; the service never calls it).
+    #[doc(hidden)]
+    pub fn fail_next_append(&self) {
+        self.fault.store(true, Ordering::Release);
     }
 
     /// An error once a write or flush has failed: the log takes nothing more.
@@ -250,7 +436,11 @@ impl Wal {
         let Writer { buf, file, .. } = &mut *w;
         buf.clear();
         record::encode(lsn, payload, buf);
-        if let Err(e) = file.write_all(buf) {
+        let written = match self.fault.swap(false, Ordering::AcqRel) {
+            true => Err(std::io::Error::other("injected write failure")),
+            false => file.write_all(buf),
+        };
+        if let Err(e) = written {
             self.failed.store(true, Ordering::Release);
             return Err(io("appending to", &w.path)(e));
         }
@@ -260,24 +450,28 @@ impl Wal {
     }
 
     /// Returns once every record up to `lsn` is on disk; one flush serves every caller
-    /// waiting at the time (group commit).
+    /// waiting at the time (group commit). Errs on a failed log whatever `lsn` is, even for
+    /// records flushed before the failure: a caller whose append failed holds no LSN, and one
+    /// asking for everything so far must not take a failed log's word for it.
     pub fn sync_through(&self, lsn: u64) -> Result<()> {
+        self.healthy()?;
         if self.synced.load(Ordering::Acquire) >= lsn {
             return Ok(());
         }
         let _flush = relock(&self.flush);
+        // The flush before ours may have failed.
+        self.healthy()?;
         if self.synced.load(Ordering::Acquire) >= lsn {
             return Ok(());
         }
-        self.healthy()?;
         let (file, path, upto) = {
             let w = relock(&self.writer);
             let file = w.file.try_clone().map_err(io("duplicating", &w.path))?;
             (file, w.path.clone(), w.next - 1)
         };
-        if let Err(e) = file.sync_data() {
+        if let Err(e) = sync_file(&file, &path) {
             self.failed.store(true, Ordering::Release);
-            return Err(io("syncing", &path)(e));
+            return Err(e);
         }
         self.synced.fetch_max(upto, Ordering::AcqRel);
         Ok(())
@@ -292,14 +486,21 @@ impl Wal {
         Ok(w.next)
     }
 
+    /// Any error fails the log: the caller takes the old segment as closed, so nothing more
+    /// may go into it.
     fn roll_locked(&self, w: &mut Writer) -> Result<()> {
-        if let Err(e) = w.file.sync_data() {
-            self.failed.store(true, Ordering::Release);
-            return Err(io("syncing", &w.path)(e));
+        let rolled = sync_file(&w.file, &w.path).and_then(|_| new_segment(&self.dir, w.next));
+        match rolled {
+            Ok(new) => {
+                self.synced.fetch_max(w.next - 1, Ordering::AcqRel);
+                *w = new;
+                Ok(())
+            }
+            Err(e) => {
+                self.failed.store(true, Ordering::Release);
+                Err(e)
+            }
         }
-        self.synced.fetch_max(w.next - 1, Ordering::AcqRel);
-        *w = new_segment(&self.dir, w.next)?;
-        Ok(())
     }
 
     /// Deletes the segments that hold only records before `lsn` (a stored checkpoint has

@@ -1,6 +1,7 @@
 //! One log record on disk: `len u32 | crc32 u32 | lsn u64 | payload`, little-endian, the CRC
-//! over the LSN and the payload. A record that is short or fails its CRC is a torn write (the
-//! process died mid-append) when it is the last thing in the log, and corruption otherwise.
+//! over the LSN and the payload. Bytes after the last good record are a torn write (the
+//! process died mid-append) only when [`is_torn`] says so, and corruption otherwise; the
+//! rule is in the parent module's doc.
 
 /// Bytes before the payload.
 pub const HEADER: usize = 16;
@@ -84,6 +85,39 @@ pub fn decode(bytes: &[u8], at: usize) -> Read {
     Read::Record(record, start + len)
 }
 
+/// Whether `tail`, the bytes after a segment's last good record, can be what a crash left of
+/// appending record `lsn`: zeros (a size kept without its data), a short header, or a header
+/// for `lsn` whose payload runs past the end, with no later record after it.
+pub fn is_torn(tail: &[u8], lsn: u64) -> bool {
+    if tail.iter().all(|&b| b == 0) || tail.len() < HEADER {
+        return true;
+    }
+    let (Some(len), Some(got)) = (u32_at(tail, 0), u64_at(tail, 8)) else {
+        return true;
+    };
+    let len = len as usize;
+    let short = len <= MAX_PAYLOAD && HEADER + len > tail.len();
+    short && got == lsn && !holds_record_after(tail, lsn)
+}
+
+/// Whether a valid record numbered after `lsn` starts anywhere in `tail` past its first byte:
+/// then the first record's length is damaged, not torn, and acked records may follow it.
+fn holds_record_after(tail: &[u8], lsn: u64) -> bool {
+    // Each record takes at least a header, which bounds the LSNs that fit in the tail.
+    let most = (tail.len() / HEADER) as u64;
+    (1..tail.len()).any(|at| {
+        // The LSN test first: the checksum only runs where one could start.
+        u64_at(tail, at + 8).is_some_and(|n| n > lsn && n - lsn <= most)
+            && matches!(decode(tail, at), Read::Record(..))
+    })
+}
+
+/// Whether a segment too short for its magic is one whose magic was never (wholly) written.
+pub fn is_unwritten_magic(bytes: &[u8]) -> bool {
+    bytes.len() < SEGMENT_MAGIC.len()
+        && (SEGMENT_MAGIC.starts_with(bytes) || bytes.iter().all(|&b| b == 0))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -142,6 +176,34 @@ mod tests {
                 .filter(|&end| end <= cut)
                 .count();
             prop_assert_eq!(got.len(), whole);
+        }
+
+        /// A crash mid-append leaves a prefix of the last record: always a torn tail.
+        #[test]
+        fn every_cut_through_the_last_record_is_torn(
+            payload in prop::collection::vec(any::<u8>(), 0..200),
+            cut in any::<prop::sample::Index>(),
+        ) {
+            let bytes = log(&[(5, payload)]);
+            let cut = 1 + cut.index(bytes.len() - 1);
+            prop_assert!(is_torn(&bytes[..cut], 5));
+        }
+
+        /// A flipped bit in a record that others follow is never taken for a torn tail, even
+        /// one in its length field that makes it run past the end.
+        #[test]
+        fn a_flipped_bit_with_records_after_is_not_torn(
+            first in prop::collection::vec(any::<u8>(), 0..200),
+            after in prop::collection::vec(prop::collection::vec(any::<u8>(), 0..50), 1..4),
+            bit in any::<prop::sample::Index>(),
+        ) {
+            let mut records = vec![(1, first)];
+            records.extend(after.into_iter().enumerate().map(|(i, p)| (i as u64 + 2, p)));
+            let mut bytes = log(&records);
+            let i = bit.index((HEADER + records[0].1.len()) * 8);
+            bytes[i / 8] ^= 1 << (i % 8);
+            prop_assert_eq!(decode(&bytes, 0), Read::Bad);
+            prop_assert!(!is_torn(&bytes, 1));
         }
 
         /// Any flipped bit in a record is detected (CRC32 catches every single-bit error).

@@ -109,3 +109,337 @@ fn many_threads_share_flushes_and_every_record_survives() {
     assert_eq!(got.len(), 200);
     assert!(got.windows(2).all(|w| w[1].lsn == w[0].lsn + 1));
 }
+
+thread_local! {
+    /// Paths this thread's log code has fsynced, in order.
+    static SYNCED: std::cell::RefCell<Vec<PathBuf>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+pub(super) fn note_sync(path: &Path) {
+    SYNCED.with(|s| s.borrow_mut().push(path.to_path_buf()));
+}
+
+fn take_syncs() -> Vec<PathBuf> {
+    SYNCED.with(|s| std::mem::take(&mut *s.borrow_mut()))
+}
+
+/// A directory where the next segment's file must go, so creating it fails even as root.
+fn block_next_segment(wal: &Wal) {
+    std::fs::create_dir(segment_path(wal.dir(), wal.next_lsn())).unwrap();
+}
+
+/// Swaps the segment's handle for a read-only one, so the next write to it fails.
+fn break_writes(wal: &Wal) {
+    let mut w = relock(&wal.writer);
+    w.file = File::open(&w.path).unwrap();
+}
+
+fn segment_paths(dir: &Path) -> Vec<PathBuf> {
+    segments(dir).unwrap().into_iter().map(|(_, p)| p).collect()
+}
+
+fn expect_missing(r: Result<(Wal, Vec<Record>)>) -> (u64, Option<u64>, String) {
+    match r {
+        Err(e @ WalError::Missing { first, last, .. }) => (first, last, e.to_string()),
+        other => panic!("expected missing records, got {:?}", other.map(|(_, r)| r)),
+    }
+}
+
+fn expect_corrupt(r: Result<(Wal, Vec<Record>)>) -> usize {
+    match r {
+        Err(WalError::Corrupt { offset, .. }) => offset,
+        other => panic!("expected corruption, got {:?}", other.map(|(_, r)| r)),
+    }
+}
+
+/// Appends `n` records (payload: the index, as text) without flushing them.
+fn append_n(wal: &Wal, n: usize) {
+    for i in 0..n {
+        wal.append(format!("record {i}").as_bytes()).unwrap();
+    }
+}
+
+#[test]
+fn a_failed_roll_fails_the_log() {
+    let dir = tempfile::tempdir().unwrap();
+    let (wal, _) = replayed(dir.path(), 1).unwrap();
+    wal.append(b"a").unwrap();
+    block_next_segment(&wal);
+    assert!(wal.roll().is_err());
+    assert!(matches!(wal.append(b"b"), Err(WalError::Failed)));
+    assert!(wal.healthy().is_err());
+}
+
+#[test]
+fn a_failed_log_reports_nothing_as_synced() {
+    let dir = tempfile::tempdir().unwrap();
+    let (wal, _) = replayed(dir.path(), 1).unwrap();
+    let lsn = wal.append(b"a").unwrap();
+    wal.sync_through(lsn).unwrap();
+    break_writes(&wal);
+    assert!(wal.append(b"b").is_err());
+    assert!(wal.sync_through(0).is_err(), "a caller whose append failed");
+    assert!(
+        wal.sync_through(lsn).is_err(),
+        "a record flushed before the failure"
+    );
+}
+
+#[test]
+fn opening_flushes_every_replayed_segment() {
+    let dir = tempfile::tempdir().unwrap();
+    let (wal, _) = replayed(dir.path(), 1).unwrap();
+    append_n(&wal, 2);
+    wal.roll().unwrap();
+    append_n(&wal, 2);
+    // Dropped unflushed, as a kill -9 leaves records in the page cache.
+    drop(wal);
+    let segs = segment_paths(dir.path());
+    take_syncs();
+    let (wal, got) = replayed(dir.path(), 1).unwrap();
+    assert_eq!(got.len(), 4);
+    let synced = take_syncs();
+    for seg in &segs {
+        assert!(
+            synced.contains(seg),
+            "{} not flushed: {synced:?}",
+            seg.display()
+        );
+    }
+    assert!(
+        synced.contains(&dir.path().to_path_buf()),
+        "directory not flushed"
+    );
+    assert_eq!(wal.sync_through(4).ok(), Some(()));
+}
+
+#[test]
+fn a_missing_log_directory_past_a_checkpoint_refuses_to_open() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("wal");
+    let (wal, _) = replayed(&log, 1).unwrap();
+    append_n(&wal, 3);
+    let floor = wal.roll().unwrap();
+    wal.append(b"after the checkpoint").unwrap();
+    drop(wal);
+    std::fs::remove_dir_all(&log).unwrap();
+    let (first, last, _) = expect_missing(replayed(&log, floor));
+    assert_eq!((first, last), (floor, None));
+    assert!(!log.exists(), "not recreated empty");
+}
+
+#[test]
+fn a_missing_middle_segment_refuses_to_open_naming_the_gap() {
+    let dir = tempfile::tempdir().unwrap();
+    let (wal, _) = replayed(dir.path(), 1).unwrap();
+    append_n(&wal, 2);
+    wal.roll().unwrap();
+    append_n(&wal, 3);
+    wal.roll().unwrap();
+    append_n(&wal, 1);
+    drop(wal);
+    std::fs::remove_file(segment_path(dir.path(), 3)).unwrap();
+    let (first, last, msg) = expect_missing(replayed(dir.path(), 1));
+    assert_eq!((first, last), (3, Some(5)));
+    assert!(msg.contains("3 to 5"), "{msg}");
+}
+
+#[test]
+fn a_missing_oldest_segment_at_the_floor_refuses_to_open() {
+    let dir = tempfile::tempdir().unwrap();
+    let (wal, _) = replayed(dir.path(), 1).unwrap();
+    append_n(&wal, 2);
+    let floor = wal.roll().unwrap();
+    append_n(&wal, 2);
+    wal.roll().unwrap();
+    append_n(&wal, 1);
+    wal.remove_before(floor).unwrap();
+    drop(wal);
+    // Records 3 and 4, which the checkpoint lacks, are gone.
+    std::fs::remove_file(segment_path(dir.path(), floor)).unwrap();
+    let (first, last, _) = expect_missing(replayed(dir.path(), floor));
+    assert_eq!((first, last), (3, Some(4)));
+}
+
+#[test]
+fn a_log_ending_before_the_floor_refuses_to_open() {
+    let dir = tempfile::tempdir().unwrap();
+    let (wal, _) = replayed(dir.path(), 1).unwrap();
+    append_n(&wal, 2);
+    drop(wal);
+    let (first, last, _) = expect_missing(replayed(dir.path(), 5));
+    assert_eq!((first, last), (3, Some(4)));
+}
+
+#[test]
+fn skipped_sequence_numbers_inside_a_segment_are_corruption() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut bytes = SEGMENT_MAGIC.to_vec();
+    for lsn in [1, 2, 4] {
+        record::encode(lsn, b"x", &mut bytes);
+    }
+    std::fs::write(segment_path(dir.path(), 1), bytes).unwrap();
+    let offset = expect_corrupt(replayed(dir.path(), 1));
+    assert_eq!(offset, SEGMENT_MAGIC.len() + 2 * (record::HEADER + 1));
+}
+
+#[test]
+fn a_segment_named_apart_from_its_first_record_is_corruption() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut bytes = SEGMENT_MAGIC.to_vec();
+    record::encode(2, b"x", &mut bytes);
+    std::fs::write(segment_path(dir.path(), 1), bytes).unwrap();
+    assert_eq!(expect_corrupt(replayed(dir.path(), 1)), SEGMENT_MAGIC.len());
+}
+
+#[test]
+fn a_log_checkpointed_through_its_end_opens() {
+    let dir = tempfile::tempdir().unwrap();
+    let (wal, _) = replayed(dir.path(), 1).unwrap();
+    append_n(&wal, 2);
+    let floor = wal.roll().unwrap();
+    wal.remove_before(floor).unwrap();
+    assert_eq!(
+        segment_paths(dir.path()).len(),
+        1,
+        "only the empty new segment"
+    );
+    drop(wal);
+    let (wal, got) = replayed(dir.path(), floor).unwrap();
+    assert!(got.is_empty());
+    assert_eq!(wal.next_lsn(), floor);
+}
+
+#[test]
+fn a_log_whose_records_all_precede_the_floor_opens() {
+    let dir = tempfile::tempdir().unwrap();
+    let (wal, _) = replayed(dir.path(), 1).unwrap();
+    append_n(&wal, 2);
+    drop(wal);
+    let (wal, got) = replayed(dir.path(), 3).unwrap();
+    assert!(got.is_empty());
+    assert_eq!(wal.next_lsn(), 3);
+}
+
+#[test]
+fn a_fresh_log_directory_is_created_at_floor_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("new");
+    let (wal, got) = replayed(&log, 1).unwrap();
+    assert!(got.is_empty());
+    assert_eq!(wal.next_lsn(), 1);
+}
+
+/// Where record `i` (0-based) of `append_n`'s records starts in the first segment.
+fn record_offset(i: usize) -> usize {
+    SEGMENT_MAGIC.len()
+        + (0..i)
+            .map(|k| record::HEADER + format!("record {k}").len())
+            .sum::<usize>()
+}
+
+/// A one-segment log of `n` unflushed records, and that segment's path.
+fn one_segment(dir: &Path, n: usize) -> PathBuf {
+    let (wal, _) = replayed(dir, 1).unwrap();
+    append_n(&wal, n);
+    let path = relock(&wal.writer).path.clone();
+    drop(wal);
+    path
+}
+
+fn flip_bit(path: &Path, byte: usize, bit: u8) {
+    let mut bytes = std::fs::read(path).unwrap();
+    bytes[byte] ^= 1 << bit;
+    std::fs::write(path, bytes).unwrap();
+}
+
+#[test]
+fn a_flipped_bit_mid_segment_is_corruption_not_a_torn_tail() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = one_segment(dir.path(), 1000);
+    let at = record_offset(1);
+    flip_bit(&path, at + record::HEADER + 2, 3);
+    assert_eq!(expect_corrupt(replayed(dir.path(), 1)), at);
+}
+
+#[test]
+fn a_flipped_length_bit_mid_segment_is_corruption_not_a_torn_tail() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = one_segment(dir.path(), 1000);
+    let at = record_offset(1);
+    // The length now runs past the end of the file, as a torn record's would.
+    flip_bit(&path, at + 2, 7);
+    assert_eq!(expect_corrupt(replayed(dir.path(), 1)), at);
+}
+
+#[test]
+fn a_flipped_bit_in_the_last_whole_record_is_corruption() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = one_segment(dir.path(), 10);
+    let at = record_offset(9);
+    flip_bit(&path, at + record::HEADER + 1, 0);
+    assert_eq!(expect_corrupt(replayed(dir.path(), 1)), at);
+}
+
+#[test]
+fn a_last_record_cut_short_in_its_payload_is_a_torn_tail() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = one_segment(dir.path(), 10);
+    let end = std::fs::metadata(&path).unwrap().len();
+    let f = OpenOptions::new().write(true).open(&path).unwrap();
+    f.set_len(end - 2).unwrap();
+    drop(f);
+    let (wal, got) = replayed(dir.path(), 1).unwrap();
+    assert_eq!(got.len(), 9);
+    assert_eq!(wal.next_lsn(), 10);
+}
+
+#[test]
+fn a_zero_filled_tail_is_torn() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = one_segment(dir.path(), 10);
+    // What a file system that kept the new size but not the unflushed data leaves.
+    let mut f = OpenOptions::new().append(true).open(&path).unwrap();
+    f.write_all(&[0; 100]).unwrap();
+    drop(f);
+    let (_, got) = replayed(dir.path(), 1).unwrap();
+    assert_eq!(got.len(), 10);
+}
+
+#[test]
+fn garbage_after_the_last_record_is_corruption() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = one_segment(dir.path(), 3);
+    let mut f = OpenOptions::new().append(true).open(&path).unwrap();
+    f.write_all(&[0xAB; 40]).unwrap();
+    drop(f);
+    assert_eq!(expect_corrupt(replayed(dir.path(), 1)), record_offset(3));
+}
+
+#[test]
+fn verify_reports_what_opening_would_find_and_changes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let (wal, _) = replayed(dir.path(), 1).unwrap();
+    for p in [b"a", b"b", b"c"] {
+        wal.append(p).unwrap();
+    }
+    let path = relock(&wal.writer).path.clone();
+    drop(wal);
+    let mut f = OpenOptions::new().append(true).open(&path).unwrap();
+    f.write_all(&[9, 0, 0, 0, 1, 2]).unwrap();
+    drop(f);
+    let before = std::fs::read(&path).unwrap();
+    let check = verify(dir.path(), 2).unwrap();
+    assert_eq!((check.next, check.replayed), (4, 2), "{check:?}");
+    assert_eq!(check.torn.as_ref().map(|t| &t.0), Some(&path));
+    assert_eq!(std::fs::read(&path).unwrap(), before, "nothing cut");
+    assert_eq!(segments(dir.path()).unwrap().len(), 1, "no segment made");
+    assert!(matches!(
+        verify(dir.path(), 9),
+        Err(WalError::Missing { .. })
+    ));
+    assert!(matches!(
+        verify(&dir.path().join("gone"), 2),
+        Err(WalError::Missing { .. })
+    ));
+}
