@@ -1,6 +1,7 @@
 //! The `uspc` service layers around the learning core (`uspc-core`): the gRPC service with its
 //! per-run learner threads, the SQLite store, the web dashboard and the built-in environment worker.
 
+pub mod access_limit;
 pub mod bench;
 pub mod cli;
 pub mod codec;

@@ -9,7 +9,8 @@ use uspc::cli::ReportArgs;
 use uspc::cli::{bar_message, ctrl_c_watch, progress_bar, report, shutdown_signal};
 use uspc::cli::{grid_bar, print_cells, show_grid};
 use uspc::cli::{
-    BenchArgs, Cli, Command, DiagnoseArgs, ExperimentArgs, ServeArgs, TrainArgs, WorkerArgs,
+    BenchArgs, Cli, Command, DiagnoseArgs, ExperimentArgs, FsckArgs, ServeArgs, TrainArgs,
+    WorkerArgs,
 };
 use uspc::experiment::{run as run_experiment, ExperimentSpec, RayOptions, RunnerOptions};
 use uspc::server::ServeOptions;
@@ -39,6 +40,7 @@ fn main() -> Result<()> {
         Command::Experiment(args) => runtime()?.block_on(experiment(args)),
         Command::Report(args) => runtime()?.block_on(report_cmd(args)),
         Command::Diagnose(args) => runtime()?.block_on(diagnose_cmd(args)),
+        Command::Fsck(args) => runtime()?.block_on(fsck_cmd(args)),
     }
 }
 
@@ -294,6 +296,49 @@ async fn report_cmd(args: ReportArgs) -> Result<()> {
         written.files.len(),
         args.out.display()
     );
+    Ok(())
+}
+
+async fn fsck_cmd(args: FsckArgs) -> Result<()> {
+    if !args.db.exists() {
+        anyhow::bail!("no database at {}", args.db.display());
+    }
+    let store = Store::open(&args.db)
+        .await
+        .with_context(|| format!("opening {}", args.db.display()))?;
+    let recorded = store.data_dir().await?;
+    let data_dir = match (&args.data_dir, &recorded) {
+        (Some(d), _) => {
+            std::fs::canonicalize(d).with_context(|| format!("data directory {}", d.display()))?
+        }
+        (None, Some(d)) => d.clone(),
+        (None, None) => anyhow::bail!("the database records no data directory: pass --data-dir"),
+    };
+    if recorded.as_ref().is_some_and(|r| *r != data_dir) {
+        println!(
+            "note: the database keeps its files in {}; checking {} (start the server there \
+             with --move-data-dir if the files were moved)",
+            recorded
+                .as_ref()
+                .map(|r| r.display().to_string())
+                .unwrap_or_default(),
+            data_dir.display()
+        );
+    }
+    let checks = uspc::service::fsck::check_all(&store, &data_dir).await?;
+    let damaged = checks.iter().filter(|c| !c.is_whole()).count();
+    for c in &checks {
+        print!("{c}");
+    }
+    println!(
+        "{} runs checked in {}: {} whole, {damaged} damaged",
+        checks.len(),
+        data_dir.display(),
+        checks.len() - damaged
+    );
+    if damaged > 0 {
+        anyhow::bail!("{damaged} runs have missing or damaged files (above)");
+    }
     Ok(())
 }
 

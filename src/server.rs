@@ -5,14 +5,16 @@
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
+use tonic::metadata::{MetadataMap, MetadataValue};
 use tonic::service::Interceptor;
-use tonic::{Request, Status};
+use tonic::{Code, Request, Status};
 
+use crate::access_limit::{ClientKey, FailureLimiter, FailureLimits, Refused};
 use crate::proto;
 use crate::service::gather::Batching;
 use crate::service::learner_thread::CheckpointPolicy;
@@ -25,6 +27,10 @@ pub const DEFAULT_KEEP_CHECKPOINTS: usize = 5;
 
 /// How long shutdown waits for open calls to finish before going on.
 const DRAIN_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// Shortest token accepted without `--allow-short-token`: 16 bytes of random hex are 64 bits,
+/// out of reach of guessing even at the limiter's first back-offs.
+pub const MIN_TOKEN_BYTES: usize = 16;
 
 /// Everything that can stop a server from starting.
 #[derive(Debug, thiserror::Error)]
@@ -44,6 +50,16 @@ pub enum ServerError {
     /// The TLS certificate or key (`--tls-cert`, `--tls-key`) is unusable.
     #[error("tls: {0}")]
     Tls(#[from] TlsError),
+    /// `--token` is shorter than [`MIN_TOKEN_BYTES`] and `--allow-short-token` was not given.
+    #[error(
+        "the token (--token / USPC_TOKEN) is {len} bytes; at least {MIN_TOKEN_BYTES} are \
+         required, since a short token can be guessed. Use a random one (e.g. `openssl rand \
+         -hex 32`), or pass --allow-short-token to accept it anyway"
+    )]
+    ShortToken {
+        /// The token's length in bytes.
+        len: usize,
+    },
 }
 
 /// Server settings (the `uspc serve` flags).
@@ -60,6 +76,14 @@ pub struct ServeOptions {
     /// Shared secret every RPC but health must carry as `authorization: Bearer <token>`; it
     /// also guards the dashboard (bearer header or login cookie).
     pub token: Option<String>,
+    /// Accept a token shorter than [`MIN_TOKEN_BYTES`] (`--allow-short-token`).
+    pub allow_short_token: bool,
+    /// Record `data_dir` as the database's data directory even if it recorded another
+    /// (`--move-data-dir`: the files were moved).
+    pub move_data_dir: bool,
+    /// The per-address budget of wrong tokens, shared by gRPC and the dashboard (no flags:
+    /// the defaults suit a service; tests shorten them).
+    pub auth_limits: FailureLimits,
     /// `Host` names the dashboard answers besides loopback (`*`: any).
     pub http_allowed_hosts: Vec<crate::dashboard::access::HostPattern>,
     /// Checkpoint cadence.
@@ -97,6 +121,9 @@ impl ServeOptions {
             db,
             data_dir,
             token: None,
+            allow_short_token: false,
+            move_data_dir: false,
+            auth_limits: FailureLimits::default(),
             http_allowed_hosts: Vec::new(),
             checkpoints: CheckpointPolicy {
                 every_updates: 10_000,
@@ -115,10 +142,16 @@ impl ServeOptions {
     }
 }
 
-/// Checks the bearer token of every request when one is configured.
+/// Checks the bearer token of every request when one is configured, under the per-address
+/// failure budget: a backed-off address is refused before its token is compared (the right
+/// token too, else a guesser would learn which guess was right), with RESOURCE_EXHAUSTED,
+/// which gRPC specifies for quotas and clients do not retry on their own (UNAVAILABLE would
+/// send our workers' reconnect loops straight back). A missing token is not a guess and is
+/// not counted.
 #[derive(Clone)]
 struct Auth {
     expected: Option<Arc<str>>,
+    limiter: Arc<FailureLimiter>,
 }
 
 impl Interceptor for Auth {
@@ -126,18 +159,53 @@ impl Interceptor for Auth {
         let Some(expected) = &self.expected else {
             return Ok(req);
         };
+        let client = ClientKey::of(req.remote_addr());
+        let now = Instant::now();
+        self.limiter.check(client, now).map_err(backed_off)?;
         let got = req
             .metadata()
             .get("authorization")
             .and_then(|v| v.to_str().ok())
             .and_then(|v| v.strip_prefix("Bearer "));
         match got {
-            Some(t) if constant_time_eq(t.as_bytes(), expected.as_bytes()) => Ok(req),
-            Some(_) => Err(Status::unauthenticated("wrong bearer token")),
+            Some(t) if constant_time_eq(t.as_bytes(), expected.as_bytes()) => {
+                self.limiter.success(client);
+                Ok(req)
+            }
+            Some(_) => {
+                self.limiter.failure(client, now);
+                Err(Status::unauthenticated("wrong bearer token"))
+            }
             None => Err(Status::unauthenticated(
                 "this server needs `authorization: Bearer <token>`",
             )),
         }
+    }
+}
+
+/// RESOURCE_EXHAUSTED with the wait in the message and, for programs, in `retry-after`
+/// metadata (whole seconds, as HTTP's header).
+fn backed_off(r: Refused) -> Status {
+    let secs = r.retry_after_secs();
+    let mut metadata = MetadataMap::new();
+    metadata.insert("retry-after", MetadataValue::from(secs));
+    Status::with_metadata(
+        Code::ResourceExhausted,
+        format!(
+            "too many wrong bearer tokens from this address; retry in {secs} s (until then \
+             every token is refused)"
+        ),
+        metadata,
+    )
+}
+
+/// Refuses a token shorter than [`MIN_TOKEN_BYTES`] unless short ones are allowed.
+fn check_token_length(opts: &ServeOptions) -> Result<(), ServerError> {
+    match &opts.token {
+        Some(t) if t.len() < MIN_TOKEN_BYTES && !opts.allow_short_token => {
+            Err(ServerError::ShortToken { len: t.len() })
+        }
+        _ => Ok(()),
     }
 }
 
@@ -210,15 +278,23 @@ impl RunningServer {
 
 /// Opens the store, resumes stored runs and starts serving.
 pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
-    // Before anything else: a bad certificate must not leave a half-started server.
+    // Before anything else: a weak token or a bad certificate must not leave a half-started
+    // server.
+    check_token_length(&opts)?;
     let tls = opts.tls.as_ref().map(ServerTls::load).transpose()?;
     std::fs::create_dir_all(&opts.data_dir)?;
+    // Absolute, so a restart from another working directory finds the same files.
+    let data_dir = std::fs::canonicalize(&opts.data_dir)?;
     let store = Store::open(&opts.db).await?;
+    if opts.move_data_dir {
+        store.move_data_dir(&data_dir).await?;
+    }
+    store.bind_data_dir(&data_dir).await?;
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
     let registry = Arc::new(Registry::new(
         store.clone(),
         ServiceConfig {
-            data_dir: opts.data_dir.clone(),
+            data_dir,
             checkpoints: opts.checkpoints,
             max_run_bytes: opts.max_run_bytes,
             durable_acks: opts.durability == Durability::Ack,
@@ -232,8 +308,11 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
         tracing::info!(resumed, "resumed stored runs");
     }
 
+    // One budget for both ports: they guard the same secret.
+    let limiter = Arc::new(FailureLimiter::new(opts.auth_limits));
     let auth = Auth {
         expected: opts.token.as_deref().map(Arc::from),
+        limiter: limiter.clone(),
     };
     let uspc = proto::uspc_server::UspcServer::new(UspcService::new(registry.clone()))
         .max_decoding_message_size(opts.max_message_bytes)
@@ -295,6 +374,7 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
             let access = crate::dashboard::access::Access::new(
                 &opts.http_allowed_hosts,
                 opts.token.as_deref(),
+                limiter,
             )?;
             let h = tokio::spawn(crate::dashboard::serve(
                 listener,
@@ -317,4 +397,64 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
         grpc,
         http,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The minimum is in bytes (what a guesser has to find), not characters.
+    #[test]
+    fn short_tokens_are_refused_unless_allowed() {
+        let cases: [(&str, Option<&str>, bool, bool); 7] = [
+            ("no token", None, false, true),
+            ("15 bytes", Some("fifteen-bytes!!"), false, false),
+            ("16 bytes", Some("sixteen-bytes!!!"), false, true),
+            ("15 bytes allowed", Some("fifteen-bytes!!"), true, true),
+            ("empty", Some(""), false, false),
+            (
+                "7 two-byte chars are 14 bytes",
+                Some("ééééééé"),
+                false,
+                false,
+            ),
+            (
+                "8 two-byte chars are 16 bytes",
+                Some("éééééééé"),
+                false,
+                true,
+            ),
+        ];
+        let mut failures = Vec::new();
+        for (name, token, allow, ok) in cases {
+            let mut o = ServeOptions::local("db".into(), "data".into());
+            o.token = token.map(String::from);
+            o.allow_short_token = allow;
+            let got = check_token_length(&o);
+            if got.is_ok() != ok {
+                failures.push(format!("{name}: {got:?}"));
+            }
+            if let Err(e) = got {
+                let m = e.to_string();
+                if !m.contains("--allow-short-token") || !m.contains("at least 16") {
+                    failures.push(format!("{name}: unclear message {m:?}"));
+                }
+            }
+        }
+        assert!(failures.is_empty(), "{failures:#?}");
+    }
+
+    #[test]
+    fn a_backed_off_status_says_when_to_retry() {
+        let s = backed_off(Refused {
+            retry_after: Duration::from_millis(1500),
+        });
+        assert_eq!(s.code(), Code::ResourceExhausted);
+        assert!(s.message().contains("retry in 2 s"), "{}", s.message());
+        let v = s
+            .metadata()
+            .get("retry-after")
+            .and_then(|v| v.to_str().ok());
+        assert_eq!(v, Some("2"));
+    }
 }

@@ -132,7 +132,8 @@ pub async fn serve_https(
     });
     axum_server::from_tcp_rustls(listener.into_std()?, tls)?
         .handle(handle)
-        .serve(router.into_make_service())
+        // The peer address reaches the handlers for the wrong-token budget.
+        .serve(router.into_make_service_with_connect_info::<std::net::SocketAddr>())
         .await
 }
 

@@ -52,10 +52,24 @@ pub enum Command {
     /// Write an experiment's results report: results.json, results.csv, results.md and plots
     /// (SVG, PNG); prints the Table-1 summary.
     Report(ReportArgs),
+    /// Check every run's stored state offline, as start-up needs it: the latest checkpoint's
+    /// replay file is there and matches its checksum, and the transition log holds every
+    /// record after it. Exits 1 if anything is missing or damaged.
+    Fsck(FsckArgs),
     /// Measure each run's cost surrogates (critic, UCB, SSN) against the Monte Carlo
     /// cost-to-go on its built-in task, with its Lagrange multiplier: where conservatism
     /// comes from. Writes diagnosis.json and diagnosis.md.
     Diagnose(DiagnoseArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct FsckArgs {
+    /// SQLite database file.
+    #[arg(long, env = "USPC_DB", default_value = "uspc.db")]
+    pub db: PathBuf,
+    /// The data directory to check against (default: the one the database records).
+    #[arg(long)]
+    pub data_dir: Option<PathBuf>,
 }
 
 #[derive(clap::Args, Debug)]
@@ -291,14 +305,25 @@ pub struct ServeArgs {
     /// SQLite database file (created if missing).
     #[arg(long, env = "USPC_DB", default_value = "uspc.db")]
     pub db: PathBuf,
-    /// Directory for replay buffers saved with checkpoints.
+    /// Directory for replay buffers saved with checkpoints and the transition logs. The
+    /// database records it (absolute) when first opened; another one is refused.
     #[arg(long, env = "USPC_DATA_DIR", default_value = "uspc-data")]
     pub data_dir: PathBuf,
+    /// The data directory was moved to --data-dir: record the new place instead of refusing
+    /// it (run `uspc fsck` first to see that the files are all there).
+    #[arg(long)]
+    pub move_data_dir: bool,
     /// Shared secret: every RPC but health must carry `authorization: Bearer TOKEN`, and every
     /// dashboard route but /healthz needs it too (the same header, or a browser's login at
-    /// /login, which sets a session cookie).
+    /// /login, which sets a session cookie). At least 16 bytes (see --allow-short-token). An
+    /// address that sends 5 wrong tokens is refused (RESOURCE_EXHAUSTED, HTTP 429) for a
+    /// back-off that doubles per further wrong token, from 1 s up to 5 min.
     #[arg(long, env = "USPC_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// Accept a --token shorter than 16 bytes (otherwise the server refuses to start): for
+    /// throwaway local setups only, a short token can be guessed.
+    #[arg(long, env = "USPC_ALLOW_SHORT_TOKEN")]
+    pub allow_short_token: bool,
     /// Host names (or IP addresses) the dashboard answers besides localhost, 127.0.0.1 and
     /// [::1], comma-separated, any port. Requests for other `Host`s get 421, which stops DNS
     /// rebinding. `*` answers any host: unsafe, any web page can then read the dashboard.
@@ -405,6 +430,8 @@ impl ServeArgs {
         opts.grpc = self.grpc;
         opts.http = Some(self.http);
         opts.token = self.token.clone().filter(|t| !t.is_empty());
+        opts.allow_short_token = self.allow_short_token;
+        opts.move_data_dir = self.move_data_dir;
         opts.http_allowed_hosts = self.http_allowed_hosts.clone();
         opts.checkpoints = CheckpointPolicy {
             every_updates: self.checkpoint_every,

@@ -5,15 +5,25 @@
 //! The cookie never holds the token: it holds a 256-bit random session secret drawn from the
 //! OS when the server starts, so a leaked cookie is not the gRPC credential, and restarting the
 //! server logs every browser out.
+//!
+//! Wrong tokens (bearer header or login form) count against the client address's failure
+//! budget, shared with gRPC ([`crate::access_limit`]); while the address is backed off, every
+//! request presenting the token gets 429 with `Retry-After` before the token is compared.
+//! Session cookies are neither counted nor refused: a 256-bit secret is not worth guessing,
+//! and a browser with a stale cookie (after a restart) must not be locked out by sending it.
 
+use std::net::SocketAddr;
 use std::str::FromStr;
 use std::sync::Arc;
+use std::time::Instant;
 
-use axum::extract::{Request, State};
+use axum::extract::{ConnectInfo, FromRequestParts, Request, State};
+use axum::http::request::Parts;
 use axum::http::{header, HeaderMap, HeaderValue, Method, StatusCode};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Redirect, Response};
 
+use crate::access_limit::{ClientKey, FailureLimiter, Refused};
 use crate::server::constant_time_eq;
 
 /// The session cookie's name.
@@ -121,15 +131,18 @@ impl AllowedHosts {
     }
 }
 
-/// The credentials a `--token` dashboard accepts.
+/// The credentials a `--token` dashboard accepts, and the failure budget wrong tokens count
+/// against.
 pub struct Login {
     token: Arc<str>,
     session: String,
+    limiter: Arc<FailureLimiter>,
 }
 
 impl Login {
-    /// A login for `token`, with a fresh session secret from the OS's generator.
-    pub fn new(token: &str) -> std::io::Result<Self> {
+    /// A login for `token`, with a fresh session secret from the OS's generator; wrong tokens
+    /// count against `limiter`.
+    pub fn new(token: &str, limiter: Arc<FailureLimiter>) -> std::io::Result<Self> {
         use rand::TryRngCore;
         let mut secret = [0u8; 32];
         rand::rngs::OsRng
@@ -139,12 +152,30 @@ impl Login {
         Ok(Self {
             token: Arc::from(token),
             session,
+            limiter,
         })
     }
 
     /// Whether `given` is the token (constant time).
     pub fn token_matches(&self, given: &str) -> bool {
         constant_time_eq(given.as_bytes(), self.token.as_bytes())
+    }
+
+    /// Compares `given` with the token for a client, under its failure budget: refused
+    /// without comparing while the client is backed off; a wrong token is counted, the right
+    /// one forgets the client's failures.
+    pub fn attempt(&self, client: ClientKey, given: &str) -> Attempt {
+        let now = Instant::now();
+        if let Err(r) = self.limiter.check(client, now) {
+            return Attempt::BackedOff(r);
+        }
+        if self.token_matches(given) {
+            self.limiter.success(client);
+            Attempt::Valid
+        } else {
+            self.limiter.failure(client, now);
+            Attempt::Wrong
+        }
     }
 
     /// The `Set-Cookie` value that logs a browser in.
@@ -167,21 +198,77 @@ impl Login {
                 k == SESSION_COOKIE && constant_time_eq(v.as_bytes(), self.session.as_bytes())
             })
     }
+}
 
-    /// What the `Authorization` header says: none, the right bearer token, or a wrong one.
-    fn bearer(&self, headers: &HeaderMap) -> Bearer {
-        let Some(v) = headers.get(header::AUTHORIZATION) else {
-            return Bearer::Absent;
-        };
-        let given = v.to_str().ok().and_then(|v| {
-            let (scheme, rest) = v.split_once(' ')?;
-            scheme.eq_ignore_ascii_case("bearer").then_some(rest.trim())
-        });
-        match given {
-            Some(t) if self.token_matches(t) => Bearer::Valid,
-            _ => Bearer::Invalid,
-        }
+/// What the `Authorization` header says: nothing, a bearer token, or something else.
+fn bearer(headers: &HeaderMap) -> Bearer<'_> {
+    let Some(v) = headers.get(header::AUTHORIZATION) else {
+        return Bearer::Absent;
+    };
+    let given = v.to_str().ok().and_then(|v| {
+        let (scheme, rest) = v.split_once(' ')?;
+        scheme.eq_ignore_ascii_case("bearer").then_some(rest.trim())
+    });
+    given.map_or(Bearer::Malformed, Bearer::Given)
+}
+
+/// The outcome of presenting the token.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Attempt {
+    /// The right token.
+    Valid,
+    /// A wrong one (counted).
+    Wrong,
+    /// Not compared: the client is backed off for this long.
+    BackedOff(Refused),
+}
+
+/// The client's address, when the server was started with connect info (a router driven
+/// directly, as in unit tests, has none: those requests share one budget).
+#[derive(Debug, Clone, Copy)]
+pub struct ClientAddr(pub Option<SocketAddr>);
+
+impl ClientAddr {
+    /// The address of the request whose extensions these are.
+    pub fn of(extensions: &axum::http::Extensions) -> Self {
+        ClientAddr(
+            extensions
+                .get::<ConnectInfo<SocketAddr>>()
+                .map(|ConnectInfo(a)| *a),
+        )
     }
+
+    /// Whom its failures count against.
+    pub fn key(self) -> ClientKey {
+        ClientKey::of(self.0)
+    }
+}
+
+impl<S: Send + Sync> FromRequestParts<S> for ClientAddr {
+    type Rejection = std::convert::Infallible;
+
+    async fn from_request_parts(parts: &mut Parts, _: &S) -> Result<Self, Self::Rejection> {
+        Ok(Self::of(&parts.extensions))
+    }
+}
+
+/// 429 with `Retry-After` (whole seconds) for a backed-off client.
+pub fn too_many_failures(r: Refused, body: impl IntoResponse) -> Response {
+    (
+        StatusCode::TOO_MANY_REQUESTS,
+        [(header::RETRY_AFTER, HeaderValue::from(r.retry_after_secs()))],
+        body,
+    )
+        .into_response()
+}
+
+/// What a backed-off client is told.
+pub fn backed_off_message(r: Refused) -> String {
+    format!(
+        "Too many wrong tokens from this address; try again in {} s (until then every token \
+         is refused).",
+        r.retry_after_secs()
+    )
 }
 
 /// The `Set-Cookie` value that logs a browser out.
@@ -189,10 +276,12 @@ pub fn cleared_cookie() -> &'static str {
     "uspc_session=; HttpOnly; SameSite=Strict; Path=/; Max-Age=0"
 }
 
-enum Bearer {
+enum Bearer<'a> {
     Absent,
-    Valid,
-    Invalid,
+    /// `Bearer TOKEN` (any case of the scheme).
+    Given(&'a str),
+    /// Another scheme, or not text: never compared, so not counted as a guess.
+    Malformed,
 }
 
 /// The dashboard's access rules.
@@ -212,11 +301,16 @@ impl Access {
         }
     }
 
-    /// `extra` hosts besides loopback; a login when `token` is set.
-    pub fn new(extra: &[HostPattern], token: Option<&str>) -> std::io::Result<Self> {
+    /// `extra` hosts besides loopback; a login when `token` is set, its wrong tokens counted
+    /// against `limiter`.
+    pub fn new(
+        extra: &[HostPattern],
+        token: Option<&str>,
+        limiter: Arc<FailureLimiter>,
+    ) -> std::io::Result<Self> {
         Ok(Self {
             hosts: AllowedHosts::with(extra),
-            login: token.map(Login::new).transpose()?,
+            login: token.map(|t| Login::new(t, limiter)).transpose()?,
         })
     }
 }
@@ -247,7 +341,8 @@ pub async fn check_host(State(access): State<Arc<Access>>, req: Request, next: N
 
 /// Lets a request through when no token is configured, for the open routes, or with a valid
 /// bearer token or session cookie. Otherwise HTML pages redirect to `/login`; the API, CSV
-/// and `/metrics` answer 401 with `WWW-Authenticate: Bearer`.
+/// and `/metrics` answer 401 with `WWW-Authenticate: Bearer`, and 429 while the client is
+/// backed off for wrong tokens.
 pub async fn require_login(
     State(access): State<Arc<Access>>,
     req: Request,
@@ -260,9 +355,17 @@ pub async fn require_login(
     if matches!(path, HEALTH_PATH | "/login" | "/logout") {
         return next.run(req).await;
     }
-    match login.bearer(req.headers()) {
-        Bearer::Valid => return next.run(req).await,
-        Bearer::Invalid => return unauthorized("invalid_token"),
+    match bearer(req.headers()) {
+        Bearer::Given(t) => {
+            return match login.attempt(ClientAddr::of(req.extensions()).key(), t) {
+                Attempt::Valid => next.run(req).await,
+                Attempt::Wrong => unauthorized("invalid_token"),
+                Attempt::BackedOff(r) => {
+                    too_many_failures(r, format!("{}\n", backed_off_message(r)))
+                }
+            };
+        }
+        Bearer::Malformed => return unauthorized("invalid_token"),
         Bearer::Absent if login.has_session(req.headers()) => return next.run(req).await,
         Bearer::Absent => {}
     }
@@ -427,8 +530,63 @@ mod tests {
     }
 
     #[test]
+    fn authorization_headers_are_read_as_bearer_tokens_or_not() {
+        let cases = [
+            ("bearer", Some("Bearer abc"), "given abc"),
+            ("scheme in any case", Some("bEaReR abc"), "given abc"),
+            ("padded", Some("Bearer  abc "), "given abc"),
+            ("basic", Some("Basic abc"), "malformed"),
+            ("no scheme", Some("abc"), "malformed"),
+            ("absent", None, "absent"),
+        ];
+        for (name, value, want) in cases {
+            let mut h = HeaderMap::new();
+            if let Some(v) = value {
+                h.insert(header::AUTHORIZATION, v.parse().unwrap());
+            }
+            let got = match bearer(&h) {
+                Bearer::Absent => "absent".to_string(),
+                Bearer::Given(t) => format!("given {t}"),
+                Bearer::Malformed => "malformed".to_string(),
+            };
+            assert_eq!(got, want, "{name}");
+        }
+    }
+
+    /// Wrong tokens use up the budget; then even the right one is refused uncompared.
+    #[test]
+    fn attempts_count_against_the_client_budget() {
+        use crate::access_limit::FailureLimits;
+        let limiter = Arc::new(FailureLimiter::new(FailureLimits {
+            free_failures: 2,
+            first_backoff: std::time::Duration::from_secs(600),
+            max_backoff: std::time::Duration::from_secs(600),
+            ..Default::default()
+        }));
+        let login = Login::new("right-token-0123456789", limiter).unwrap();
+        let me = ClientKey::of(Some(([192, 0, 2, 1], 9).into()));
+        let other = ClientKey::of(Some(([192, 0, 2, 2], 9).into()));
+        assert_eq!(login.attempt(me, "wrong"), Attempt::Wrong);
+        assert_eq!(login.attempt(me, "right-token-0123456789"), Attempt::Valid);
+        assert_eq!(
+            login.attempt(me, "wrong"),
+            Attempt::Wrong,
+            "the count was reset"
+        );
+        assert_eq!(login.attempt(me, "wrong"), Attempt::Wrong);
+        assert!(matches!(
+            login.attempt(me, "right-token-0123456789"),
+            Attempt::BackedOff(_)
+        ));
+        assert_eq!(
+            login.attempt(other, "right-token-0123456789"),
+            Attempt::Valid
+        );
+    }
+
+    #[test]
     fn session_cookie_is_not_the_token_and_is_recognised() {
-        let login = Login::new("s3cret").unwrap();
+        let login = Login::new("s3cret", Arc::default()).unwrap();
         let cookie = login.session_cookie();
         assert!(!cookie.contains("s3cret"));
         let value = cookie.split(';').next().unwrap();
@@ -438,6 +596,9 @@ mod tests {
         h.insert(header::COOKIE, "uspc_session=s3cret".parse().unwrap());
         assert!(!login.has_session(&h));
         // Another server's secret is not this one's.
-        assert_ne!(Login::new("s3cret").unwrap().session, login.session);
+        assert_ne!(
+            Login::new("s3cret", Arc::default()).unwrap().session,
+            login.session
+        );
     }
 }

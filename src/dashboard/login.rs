@@ -4,6 +4,10 @@
 //! `SameSite=Strict` (no cross-site request carries it), every request's `Host` is on the
 //! allowlist, and a POST whose `Origin` (or `Sec-Fetch-Site`) shows another site is refused
 //! with 403, so no other page can log a browser in or out.
+//!
+//! Brute force: a wrong token counts against the client address's failure budget
+//! ([`crate::access_limit`]); once it is used up, `POST /login` answers 429 with `Retry-After`
+//! without comparing the token, even the right one, until the back-off ends.
 
 use std::sync::Arc;
 
@@ -14,7 +18,10 @@ use axum::response::{IntoResponse, Redirect, Response};
 use axum::{Form, Router};
 use serde::Deserialize;
 
-use super::access::{cleared_cookie, request_host, safe_next, same_origin, Access, Login};
+use super::access::{
+    backed_off_message, cleared_cookie, request_host, safe_next, same_origin, too_many_failures,
+    Access, Attempt, ClientAddr, Login,
+};
 use super::views;
 
 /// The login form's fields (and `GET /login`'s `next`).
@@ -77,6 +84,7 @@ fn check_origin(headers: &HeaderMap, uri: &axum::http::Uri) -> Result<(), Respon
 
 async fn submit(
     State(access): State<Arc<Access>>,
+    client: ClientAddr,
     uri: axum::http::Uri,
     headers: HeaderMap,
     form: Result<Form<LoginForm>, FormRejection>,
@@ -93,15 +101,21 @@ async fn submit(
         Err(_) => ("", None),
     };
     let next = safe_next(next);
-    if !login.token_matches(token) {
-        let page = views::login_page(next, Some("That is not this server's token."), false);
-        return (StatusCode::UNAUTHORIZED, page).into_response();
+    match login.attempt(client.key(), token) {
+        Attempt::Valid => (
+            [(header::SET_COOKIE, login.session_cookie())],
+            Redirect::to(next),
+        )
+            .into_response(),
+        Attempt::Wrong => {
+            let page = views::login_page(next, Some("That is not this server's token."), false);
+            (StatusCode::UNAUTHORIZED, page).into_response()
+        }
+        Attempt::BackedOff(r) => {
+            let message = backed_off_message(r);
+            too_many_failures(r, views::login_page(next, Some(&message), false))
+        }
     }
-    (
-        [(header::SET_COOKIE, login.session_cookie())],
-        Redirect::to(next),
-    )
-        .into_response()
 }
 
 async fn logout(uri: axum::http::Uri, headers: HeaderMap) -> Response {

@@ -18,7 +18,8 @@
 //!
 //! Access ([`access`]): every route but `/healthz` answers only loopback `Host` names and
 //! those of `--http-allowed-hosts` (others get 421), and with `--token` only requests with the
-//! bearer token or the login cookie (pages redirect to `/login`, the rest get 401).
+//! bearer token or the login cookie (pages redirect to `/login`, the rest get 401); an address
+//! that sent too many wrong tokens gets 429 for a while.
 //!
 //! Every page is read from the [`Store`] per request, so the dashboard holds no state of its
 //! own beyond a request counter, and shows whatever the service (or any other writer) stored.
@@ -223,10 +224,14 @@ pub async fn serve(
     let app = router_with(store, access);
     match tls {
         Some(tls) => crate::tls::serve_https(listener, app, tls, shutdown).await,
+        // The peer address reaches the handlers for the wrong-token budget.
         None => {
-            axum::serve(listener, app)
-                .with_graceful_shutdown(shutdown)
-                .await
+            axum::serve(
+                listener,
+                app.into_make_service_with_connect_info::<std::net::SocketAddr>(),
+            )
+            .with_graceful_shutdown(shutdown)
+            .await
         }
     }
 }

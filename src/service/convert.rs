@@ -85,6 +85,7 @@ pub fn run_from_row(row: &RunRow) -> proto::Run {
         eval_episodes: row.eval_episodes,
         created_ms: row.created_ms,
         last_checkpoint_ms: row.last_checkpoint_ms,
+        error: row.error.clone().unwrap_or_default(),
         ..Default::default()
     }
 }

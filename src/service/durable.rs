@@ -9,17 +9,50 @@ use std::sync::Arc;
 
 use prost::Message;
 use serde::{Deserialize, Serialize};
-use uspc_core::ProblemSpec;
+use uspc_core::{ProblemSpec, ReplayBuffer};
 
 use super::error::{ServiceError, ServiceResult};
 use super::ingest::{apply_to, validate};
 use super::run::{IngestState, OpenEpisode};
 use crate::proto::TransitionBatch;
-use crate::store::{NewEpisode, Shielding};
+use crate::store::{CheckpointMeta, NewEpisode, Shielding};
 use crate::wal::{Record, Wal, WalError};
 
 /// Layout version of [`IngestImage`].
 const IMAGE_VERSION: u32 = 1;
+
+/// A file a checkpoint row names: its stored path is relative to the data directory (older
+/// rows hold absolute ones, which stay as they are).
+pub fn data_file(data_dir: &Path, stored: &str) -> PathBuf {
+    data_dir.join(stored)
+}
+
+/// The replay buffer in a checkpoint's file, checked against the CRC-32 it was written with;
+/// otherwise why not (naming the file).
+pub fn read_replay_file(
+    data_dir: &Path,
+    stored: &str,
+    meta: &CheckpointMeta,
+) -> Result<ReplayBuffer, String> {
+    let path = data_file(data_dir, stored);
+    let lost = |why: String| {
+        format!(
+            "replay file {} of checkpoint {}: {why}",
+            path.display(),
+            meta.id
+        )
+    };
+    let bytes = std::fs::read(&path).map_err(|e| lost(e.to_string()))?;
+    if let Some(want) = meta.replay_crc32 {
+        let got = crc32fast::hash(&bytes);
+        if got != want {
+            return Err(lost(format!(
+                "its CRC-32 is {got:08x}, {want:08x} when written: the file is damaged"
+            )));
+        }
+    }
+    ReplayBuffer::from_safetensors(&bytes).map_err(|e| lost(format!("unreadable: {e}")))
+}
 
 /// A run's transition log directory.
 pub fn wal_dir(data_dir: &Path, run_id: i64) -> PathBuf {

@@ -30,6 +30,10 @@ pub enum ServiceError {
     /// A learner did not answer a command in time (DEADLINE_EXCEEDED).
     #[error("{0}")]
     DeadlineExceeded(String),
+    /// A file or record acknowledged data depends on is missing or damaged (DATA_LOSS): the
+    /// run is refused rather than served as if whole.
+    #[error("{0}")]
+    DataLost(String),
     /// A failure of this server, not of the request (INTERNAL; detail only in the log).
     #[error("{0}")]
     Internal(String),
@@ -77,6 +81,10 @@ impl From<ServiceError> for Status {
             E::ResourceExhausted(m) => Status::resource_exhausted(m),
             E::Unavailable(m) => Status::unavailable(m),
             E::DeadlineExceeded(m) => Status::deadline_exceeded(m),
+            E::DataLost(m) => {
+                tracing::error!(error = %m, "stored data missing or damaged");
+                Status::data_loss("the run's stored data is missing or damaged (the server log and `uspc fsck` say which)")
+            }
             E::Internal(m) => internal(&m),
             E::Store(StoreError::NotFound(m)) => Status::not_found(m),
             E::Store(StoreError::AlreadyExists(m)) => Status::already_exists(m),

@@ -5,7 +5,8 @@
 //! - [`grpc`]: the `uspc.v1.Uspc` handlers ([`UspcService`]), thin;
 //! - [`ingest`]: `StreamTransitions` (pacing, validation, all-or-nothing apply, acks);
 //! - [`durable`]: the ingest state checkpoints keep and the transition log's replay at
-//!   start-up (exactly-once across crashes);
+//!   start-up (exactly-once across crashes); [`fsck`]: the check that a run's checkpoint
+//!   files and log are whole (`uspc fsck`);
 //! - [`query`]: `Act` and `ScoreAction` on the published snapshot, checked;
 //! - [`gather`]: cross-worker batching: concurrent `Act` / `ScoreAction` calls of a run
 //!   answered by one pass on its gathering thread;
@@ -28,6 +29,7 @@ pub mod convert;
 pub mod durable;
 pub mod error;
 pub mod filter;
+pub mod fsck;
 pub mod gather;
 pub mod grpc;
 pub mod ingest;

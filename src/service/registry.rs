@@ -3,8 +3,8 @@
 //! resumes stored ones from their checkpoints at start-up, loads finished ones on first use,
 //! sends commands to learners and shuts them all down.
 
-use std::collections::{HashMap, VecDeque};
-use std::path::PathBuf;
+use std::collections::{BTreeMap, HashMap, VecDeque};
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, RwLock};
 use std::time::Duration;
 
@@ -137,11 +137,15 @@ impl Registry {
         self.runs.read().ok()?.get(name).cloned()
     }
 
-    fn loaded_or_err(&self, name: &str) -> ServiceResult<Arc<RunHandle>> {
-        self.loaded(name).ok_or_else(|| {
+    fn loaded_or_err(&self, row: &RunRow) -> ServiceResult<Arc<RunHandle>> {
+        self.loaded(&row.name).ok_or_else(|| {
+            let why = row
+                .error
+                .as_deref()
+                .unwrap_or("it failed before the server started");
             ServiceError::FailedPrecondition(format!(
-                "run {name:?} is not loaded on this server (it failed before the server \
-                 started)"
+                "run {:?} is not loaded on this server: {why}",
+                row.name
             ))
         })
     }
@@ -162,7 +166,7 @@ impl Registry {
                 self.load_inner(&row, true).await?;
             }
         }
-        self.loaded_or_err(name)
+        self.loaded_or_err(&row)
     }
 
     fn insert(&self, run: Arc<RunHandle>) -> ServiceResult<()> {
@@ -286,7 +290,8 @@ impl Registry {
                 Ok(()) => n += 1,
                 Err(e) => {
                     tracing::error!(run = %row.name, error = %e, "could not resume run");
-                    self.store.set_status(row.id, RunStatus::Failed).await?;
+                    let why = format!("could not resume: {e}");
+                    self.store.set_failed(row.id, &why).await?;
                 }
             }
         }
@@ -305,10 +310,12 @@ impl Registry {
         let ckpt = self.store.latest_checkpoint(row.id).await?;
         let stored = row.env_steps;
         let built = plan.clone();
-        let restored =
-            tokio::task::spawn_blocking(move || restore(&built, ckpt.as_ref(), serve_only, stored))
-                .await
-                .map_err(|e| ServiceError::internal("loading the learner", e))??;
+        let data_dir = self.cfg.data_dir.clone();
+        let restored = tokio::task::spawn_blocking(move || {
+            restore(&built, ckpt.as_ref(), &data_dir, serve_only, stored)
+        })
+        .await
+        .map_err(|e| ServiceError::internal("loading the learner", e))??;
         let Restored {
             agent,
             mut data,
@@ -531,6 +538,7 @@ fn stored_plan(row: &RunRow) -> ServiceResult<RunPlan> {
 fn restore(
     plan: &RunPlan,
     ckpt: Option<&crate::store::CheckpointRow>,
+    data_dir: &Path,
     serve_only: bool,
     stored_env_steps: u64,
 ) -> ServiceResult<Restored> {
@@ -550,14 +558,7 @@ fn restore(
         tiny.config.train.buffer_capacity = 1;
         new_buffer(&tiny)?
     } else {
-        match ckpt.meta.replay_path.as_deref().map(std::fs::read) {
-            Some(Ok(bytes)) => ReplayBuffer::from_safetensors(&bytes)?,
-            Some(Err(e)) => {
-                tracing::warn!(run = %plan.name, error = %e, "replay file unreadable; starting with an empty buffer");
-                new_buffer(plan)?
-            }
-            None => new_buffer(plan)?,
-        }
+        restore_buffer(plan, ckpt, data_dir)?
     };
     // Without an ingest state (a checkpoint from before the log) the stored count can be ahead
     // of the checkpoint's, and counters never go backwards.
@@ -580,6 +581,26 @@ fn restore(
         floor,
         update_step: ckpt.meta.update_step,
     })
+}
+
+/// The replay buffer a checkpoint saved. Its file missing or damaged is a refusal: the ingest
+/// state and the cut log count its transitions as kept, so an empty stand-in would lose them
+/// silently. Only a checkpoint from before the log (no ingest state) may lack one.
+fn restore_buffer(
+    plan: &RunPlan,
+    ckpt: &crate::store::CheckpointRow,
+    data_dir: &Path,
+) -> ServiceResult<ReplayBuffer> {
+    let Some(stored) = ckpt.meta.replay_path.as_deref() else {
+        if ckpt.ingest.is_some() {
+            return Err(ServiceError::DataLost(format!(
+                "checkpoint {} names no replay file",
+                ckpt.meta.id
+            )));
+        }
+        return Ok(new_buffer(plan)?);
+    };
+    durable::read_replay_file(data_dir, stored, &ckpt.meta).map_err(ServiceError::DataLost)
 }
 
 pub(crate) fn new_buffer(plan: &RunPlan) -> uspc_core::Result<ReplayBuffer> {
@@ -615,6 +636,8 @@ pub(crate) fn fresh_data(
         workers: HashMap::new(),
         batches: 0,
         unrecorded: Vec::new(),
+        recording: BTreeMap::new(),
+        next_ticket: 0,
         epoch: plan.algorithm.is_on_policy().then_some(EpochState {
             version: 0,
             stale: 0,

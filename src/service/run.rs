@@ -7,7 +7,7 @@
 //! - The learner is woken by `data_cv` when transitions arrive; blocked inserters are woken by
 //!   `progress` when the learner makes progress or the status changes.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex, MutexGuard};
 
@@ -151,6 +151,12 @@ pub struct IngestState {
     /// Finished episodes the store failed to take; the next checkpoint records them first,
     /// so dropping the log records they came from never loses them.
     pub unrecorded: Vec<NewEpisode>,
+    /// Finished episodes whose store write is under way, by ticket. A checkpoint taken before
+    /// that write commits cuts the log records they came from, so it records them as well
+    /// (recording is idempotent by episode key).
+    pub recording: BTreeMap<u64, Vec<NewEpisode>>,
+    /// The next [`IngestState::recording`] ticket.
+    pub next_ticket: u64,
     /// An on-policy run's epoch (its transitions are the buffer's); `None` for replay learners.
     pub epoch: Option<EpochState>,
 }
@@ -175,6 +181,36 @@ impl IngestState {
     pub fn epoch_full(&self) -> bool {
         self.epoch
             .is_some_and(|e| self.buffer.len() as u64 >= e.steps)
+    }
+
+    /// Notes that `episodes` are on their way to the store; the ticket to end it with.
+    pub fn begin_recording(&mut self, episodes: &[NewEpisode]) -> Option<u64> {
+        if episodes.is_empty() {
+            return None;
+        }
+        let ticket = self.next_ticket;
+        self.next_ticket += 1;
+        self.recording.insert(ticket, episodes.to_vec());
+        Some(ticket)
+    }
+
+    /// Ends a store write begun with [`IngestState::begin_recording`]; a failed one leaves its
+    /// episodes for the next checkpoint.
+    pub fn end_recording(&mut self, ticket: Option<u64>, stored: bool) {
+        let Some(episodes) = ticket.and_then(|t| self.recording.remove(&t)) else {
+            return;
+        };
+        if !stored {
+            self.unrecorded.extend(episodes);
+        }
+    }
+
+    /// What a checkpoint must record before it cuts the log: the episodes the store failed to
+    /// take (taken out: the caller puts them back if it fails too) and copies of those still
+    /// being written.
+    pub fn take_for_checkpoint(&mut self) -> (Vec<NewEpisode>, Vec<NewEpisode>) {
+        let writing = self.recording.values().flatten().cloned().collect();
+        (std::mem::take(&mut self.unrecorded), writing)
     }
 
     /// Whether `worker`'s batch `seq` was applied already (a resend).

@@ -18,6 +18,8 @@ pub struct NewCheckpoint<'a> {
     pub replay_path: Option<&'a str>,
     /// The ingest state (JSON), if the service keeps one.
     pub ingest: Option<&'a str>,
+    /// CRC-32 of the replay file's bytes.
+    pub replay_crc32: Option<u32>,
 }
 
 /// Which checkpoints a run keeps.
@@ -83,6 +85,7 @@ impl Store {
             learner,
             replay_path,
             ingest: None,
+            replay_crc32: None,
         };
         Ok(self
             .save_checkpoint_kept(run_id, c, Retention::ALL)
@@ -101,7 +104,44 @@ impl Store {
     ) -> Result<SavedCheckpoint> {
         check(&c)?;
         let now = now_ms();
-        let mut tx = self.pool.begin().await?;
+        let mut conn = self.pool.acquire().await?;
+        // The transition log this checkpoint replaces is deleted next, so its commit must
+        // survive a power loss: FULL syncs SQLite's WAL at commit (NORMAL, the store's
+        // setting, leaves the last commits to the next WAL checkpoint).
+        sqlx::query("PRAGMA synchronous = FULL")
+            .execute(&mut *conn)
+            .await?;
+        let saved = self
+            .save_checkpoint_in(&mut conn, run_id, c, keep, now)
+            .await;
+        // Back to the pool's setting, also after a failure (FULL left on is only slower).
+        sqlx::query("PRAGMA synchronous = NORMAL")
+            .execute(&mut *conn)
+            .await?;
+        let (meta, doomed, metas) = saved?;
+        if !doomed.is_empty() {
+            self.reclaim().await?;
+        }
+        let removed = metas
+            .into_iter()
+            .filter(|m| doomed.contains(&m.id))
+            .collect();
+        Ok(SavedCheckpoint { meta, removed })
+    }
+
+    /// The checkpoint's transaction, on a connection set to commit durably.
+    async fn save_checkpoint_in(
+        &self,
+        conn: &mut sqlx::SqliteConnection,
+        run_id: i64,
+        c: NewCheckpoint<'_>,
+        keep: Retention,
+        now: i64,
+    ) -> Result<(CheckpointMeta, Vec<i64>, Vec<CheckpointMeta>)> {
+        use sqlx::Connection;
+        let mut tx = conn.begin().await?;
+        #[cfg(test)]
+        tests::note_sync_level(&mut tx).await;
         // Write first (see record_episodes): takes the write lock and detects an unknown run.
         let touched = sqlx::query(
             "UPDATE runs SET last_checkpoint_ms = ?, updated_ms = ?,
@@ -120,8 +160,9 @@ impl Store {
         }
         sqlx::query(
             "INSERT INTO checkpoints
-               (run_id, update_step, env_step, created_ms, learner, replay_path, bytes, ingest)
-             VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+               (run_id, update_step, env_step, created_ms, learner, replay_path, bytes, ingest,
+                replay_crc32)
+             VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
         )
         .bind(run_id)
         .bind(to_i64(c.update_step, "update_step")?)
@@ -131,6 +172,7 @@ impl Store {
         .bind(c.replay_path)
         .bind(to_i64(c.learner.len() as u64, "learner size")?)
         .bind(c.ingest)
+        .bind(c.replay_crc32.map(i64::from))
         .execute(&mut *tx)
         .await?;
         let metas = list_in(&mut tx, run_id).await?;
@@ -142,29 +184,11 @@ impl Store {
                 .await?;
         }
         tx.commit().await?;
-        self.flush_to_disk().await?;
-        if !doomed.is_empty() {
-            self.reclaim().await?;
-        }
         let meta = metas
             .last()
             .cloned()
             .ok_or_else(|| StoreError::Invalid("checkpoint row missing after insert".into()))?;
-        let removed = metas
-            .into_iter()
-            .filter(|m| doomed.contains(&m.id))
-            .collect();
-        Ok(SavedCheckpoint { meta, removed })
-    }
-
-    /// Makes every commit so far durable. The store runs with `synchronous = NORMAL`, where a
-    /// power loss can drop the last commits; a checkpoint's row must survive one, since the
-    /// transition log it replaces is deleted next. A checkpoint of SQLite's WAL syncs it first.
-    async fn flush_to_disk(&self) -> Result<()> {
-        sqlx::query("PRAGMA wal_checkpoint(PASSIVE)")
-            .execute(&self.pool)
-            .await?;
-        Ok(())
+        Ok((meta, doomed, metas))
     }
 
     /// Returns freed pages to the file system (the database is opened with incremental
@@ -219,7 +243,65 @@ async fn list_in(conn: &mut sqlx::SqliteConnection, run_id: i64) -> Result<Vec<C
 
 #[cfg(test)]
 mod tests {
+    use std::sync::atomic::{AtomicI64, Ordering};
+
     use super::*;
+
+    /// `PRAGMA synchronous` inside the last checkpoint transaction (2 is FULL).
+    static SYNC_LEVEL: AtomicI64 = AtomicI64::new(-1);
+
+    pub(super) async fn note_sync_level(conn: &mut sqlx::SqliteConnection) {
+        let level: i64 = sqlx::query_scalar("PRAGMA synchronous")
+            .fetch_one(conn)
+            .await
+            .unwrap_or(-1);
+        SYNC_LEVEL.store(level, Ordering::SeqCst);
+    }
+
+    #[tokio::test]
+    async fn a_checkpoint_commits_with_synchronous_full_and_leaves_the_pool_at_normal() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path().join("s.db")).await.unwrap();
+        let row = crate::store::NewRun {
+            name: "r".into(),
+            algorithm: "td3".into(),
+            env_spec: serde_json::json!({}),
+            config: serde_json::json!({}),
+            seed: 0,
+        };
+        let run = store.create_run(row).await.unwrap().id;
+        // A reader holding a snapshot: what made the old WAL checkpoint skip its sync.
+        let mut reader = store.pool().begin().await.unwrap();
+        let _: i64 = sqlx::query_scalar("SELECT count(*) FROM runs")
+            .fetch_one(&mut *reader)
+            .await
+            .unwrap();
+        let c = NewCheckpoint {
+            update_step: 1,
+            env_step: 1,
+            learner: b"x",
+            replay_path: None,
+            ingest: None,
+            replay_crc32: None,
+        };
+        store
+            .save_checkpoint_kept(run, c, Retention::ALL)
+            .await
+            .unwrap();
+        assert_eq!(
+            SYNC_LEVEL.load(Ordering::SeqCst),
+            2,
+            "FULL inside the commit"
+        );
+        reader.rollback().await.unwrap();
+        for _ in 0..super::super::MAX_CONNECTIONS {
+            let level: i64 = sqlx::query_scalar("PRAGMA synchronous")
+                .fetch_one(store.pool())
+                .await
+                .unwrap();
+            assert_eq!(level, 1, "NORMAL elsewhere");
+        }
+    }
 
     fn metas(steps: &[u64]) -> Vec<CheckpointMeta> {
         steps
@@ -233,6 +315,7 @@ mod tests {
                 created_ms: 0,
                 replay_path: None,
                 bytes: 1,
+                replay_crc32: None,
             })
             .collect()
     }

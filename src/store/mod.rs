@@ -288,6 +288,67 @@ impl Store {
         Ok(())
     }
 
+    /// Marks a run failed and keeps why, for whoever looks at it later.
+    pub async fn set_failed(&self, id: i64, why: &str) -> Result<()> {
+        let done = sqlx::query(
+            "UPDATE runs SET status = 'failed', error = ?, updated_ms = ? WHERE id = ?",
+        )
+        .bind(why)
+        .bind(now_ms())
+        .bind(id)
+        .execute(&self.pool)
+        .await?;
+        if done.rows_affected() == 0 {
+            return Err(StoreError::NotFound(format!("run {id}")));
+        }
+        Ok(())
+    }
+
+    /// Ties the database to the (absolute) data directory its files live in: the first call
+    /// records it, later ones must name the same one. Checkpoint paths are relative to it, so
+    /// another directory would find none of them.
+    pub async fn bind_data_dir(&self, dir: &std::path::Path) -> Result<()> {
+        let text = dir.to_string_lossy();
+        sqlx::query(
+            "INSERT INTO settings (key, value) VALUES ('data_dir', ?) ON CONFLICT DO NOTHING",
+        )
+        .bind(text.as_ref())
+        .execute(&self.pool)
+        .await?;
+        let recorded: String =
+            sqlx::query_scalar("SELECT value FROM settings WHERE key = 'data_dir'")
+                .fetch_one(&self.pool)
+                .await?;
+        if recorded != text {
+            return Err(StoreError::Invalid(format!(
+                "this database keeps its files in {recorded}, not {text}: start with \
+                 --data-dir {recorded}, or after moving that directory, with --move-data-dir"
+            )));
+        }
+        Ok(())
+    }
+
+    /// Records a new data directory for the database (its files were moved there).
+    pub async fn move_data_dir(&self, dir: &std::path::Path) -> Result<()> {
+        sqlx::query(
+            "INSERT INTO settings (key, value) VALUES ('data_dir', ?)
+             ON CONFLICT (key) DO UPDATE SET value = excluded.value",
+        )
+        .bind(dir.to_string_lossy().as_ref())
+        .execute(&self.pool)
+        .await?;
+        Ok(())
+    }
+
+    /// The data directory the database was bound to, if any server has opened it.
+    pub async fn data_dir(&self) -> Result<Option<std::path::PathBuf>> {
+        let v: Option<String> =
+            sqlx::query_scalar("SELECT value FROM settings WHERE key = 'data_dir'")
+                .fetch_optional(&self.pool)
+                .await?;
+        Ok(v.map(std::path::PathBuf::from))
+    }
+
     /// Raises a run's step counters to these values; a smaller value leaves the stored one,
     /// so a late or replayed report can never move a counter backwards.
     pub async fn update_counters(&self, id: i64, env_steps: u64, updates: u64) -> Result<()> {
@@ -572,11 +633,11 @@ async fn convert_to_incremental_vacuum(pool: &SqlitePool) -> Result<()> {
 
 /// Columns read into a [`RunRow`].
 const RUN_COLUMNS: &str = "id, name, algorithm, env_spec, config, seed, status, created_ms, \
-     updated_ms, env_steps, updates, episodes, eval_episodes, last_checkpoint_ms";
+     updated_ms, env_steps, updates, episodes, eval_episodes, last_checkpoint_ms, error";
 
 /// Columns read into a [`CheckpointMeta`].
 pub(crate) const CHECKPOINT_META_COLUMNS: &str =
-    "id, run_id, update_step, env_step, created_ms, replay_path, bytes";
+    "id, run_id, update_step, env_step, created_ms, replay_path, bytes, replay_crc32";
 
 /// Milliseconds since the unix epoch; a clock before 1970 reads as 0 rather than failing.
 pub(crate) fn now_ms() -> i64 {

@@ -51,6 +51,8 @@ pub struct RunRow {
     pub eval_episodes: u64,
     /// Time of the last checkpoint, unix ms, if any.
     pub last_checkpoint_ms: Option<i64>,
+    /// Why the run failed, when it did and the server said why.
+    pub error: Option<String>,
 }
 
 /// A finished episode as reported by the server's episode accounting.
@@ -178,6 +180,8 @@ pub struct CheckpointMeta {
     pub replay_path: Option<String>,
     /// Size of the learner bytes.
     pub bytes: u64,
+    /// CRC-32 of the replay file as written, when it was kept.
+    pub replay_crc32: Option<u32>,
 }
 
 /// A checkpoint with its learner state.
@@ -286,6 +290,7 @@ pub(super) fn run_from_row(row: &SqliteRow) -> Result<RunRow> {
         episodes: unsigned(row, "episodes")?,
         eval_episodes: unsigned(row, "eval_episodes")?,
         last_checkpoint_ms: row.try_get("last_checkpoint_ms")?,
+        error: row.try_get("error")?,
     })
 }
 
@@ -334,6 +339,9 @@ pub(super) fn checkpoint_meta_from_row(row: &SqliteRow) -> Result<CheckpointMeta
         created_ms: row.try_get("created_ms")?,
         replay_path: row.try_get("replay_path")?,
         bytes: unsigned(row, "bytes")?,
+        replay_crc32: row
+            .try_get::<Option<i64>, _>("replay_crc32")?
+            .map(|c| c as u32),
     })
 }
 

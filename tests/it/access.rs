@@ -1,9 +1,11 @@
 //! Who the dashboard answers, over real loopback sockets: the real server (`TestApp`, gRPC and
 //! dashboard on port 0, a real SQLite file) and a real HTTP/1.1 client (hyper's connection
 //! API, which sends exactly the headers given, so a missing or hostile `Host` can be tested).
-//! Table-driven: every failing case is named, all reported at once.
+//! Table-driven: every failing case is named, all reported at once. Also the per-address
+//! budget of wrong tokens, which the dashboard shares with gRPC.
 
-use std::net::SocketAddr;
+use std::net::{IpAddr, SocketAddr};
+use std::time::Duration;
 
 use http_body_util::{BodyExt, Full};
 use hyper::body::Bytes;
@@ -13,12 +15,14 @@ use hyper_util::rt::TokioIo;
 use tokio::net::TcpStream;
 
 use crate::common::{create_req, TestApp, SMALL};
+use uspc::access_limit::FailureLimits;
 use uspc::dashboard::access::HostPattern;
 
 const TOKEN: &str = "correct-horse-battery-staple";
 const RUN: &str = "secret-run";
 
 /// One HTTP request: `host` is the `Host` header (`None`: send none).
+#[derive(Clone)]
 struct Req<'a> {
     method: Method,
     path: &'a str,
@@ -74,7 +78,16 @@ impl Resp {
 
 /// Sends `req` on a fresh connection to `addr`.
 async fn send(addr: SocketAddr, req: Req<'_>) -> Resp {
-    let stream = TcpStream::connect(addr).await.expect("connects");
+    send_from([127, 0, 0, 1].into(), addr, req).await
+}
+
+/// Sends `req` on a fresh connection to `addr` from the local address `from`.
+async fn send_from(from: IpAddr, addr: SocketAddr, req: Req<'_>) -> Resp {
+    let socket = tokio::net::TcpSocket::new_v4().expect("socket");
+    socket
+        .bind((from, 0).into())
+        .expect("binds the source address");
+    let stream: TcpStream = socket.connect(addr).await.expect("connects");
     let (mut sender, conn) = hyper::client::conn::http1::handshake(TokioIo::new(stream))
         .await
         .expect("handshake");
@@ -102,12 +115,22 @@ async fn send(addr: SocketAddr, req: Req<'_>) -> Resp {
 
 /// A server with the dashboard on a loopback port, `token` and `hosts`, holding one run.
 async fn spawn(token: Option<&str>, hosts: &[&str]) -> (TestApp, SocketAddr) {
+    spawn_limited(token, hosts, FailureLimits::default()).await
+}
+
+/// [`spawn`] with these wrong-token limits.
+async fn spawn_limited(
+    token: Option<&str>,
+    hosts: &[&str],
+    limits: FailureLimits,
+) -> (TestApp, SocketAddr) {
     let hosts: Vec<HostPattern> = hosts.iter().map(|h| h.parse().unwrap()).collect();
     let owned = token.map(String::from);
     let app = TestApp::spawn_with(|o| {
         o.http = Some(SocketAddr::from(([127, 0, 0, 1], 0)));
         o.http_allowed_hosts = hosts;
         o.token = owned;
+        o.auth_limits = limits;
     })
     .await;
     // The harness's client has no token; this one carries it when the server wants one.
@@ -438,5 +461,158 @@ async fn with_a_token_other_hosts_are_refused_before_credentials() {
     .await;
     assert_eq!(r.status, StatusCode::MISDIRECTED_REQUEST);
     assert!(!r.body.contains(RUN));
+    app.shutdown().await;
+}
+
+/// Limits whose back-off cannot end mid-test (ten minutes from the first one); expiry is
+/// tested with synthetic time in `access_limit::tests`.
+fn long_back_off() -> FailureLimits {
+    FailureLimits {
+        first_backoff: Duration::from_secs(600),
+        max_backoff: Duration::from_secs(600),
+        ..Default::default()
+    }
+}
+
+/// A 429 with a `Retry-After` of whole seconds within the back-off; the failure or `None`.
+fn backed_off(name: &str, r: &Resp) -> Option<String> {
+    let secs = r.header(header::RETRY_AFTER).parse::<u64>();
+    if r.status != StatusCode::TOO_MANY_REQUESTS {
+        Some(format!("{name}: {} ({}), expected 429", r.status, r.body))
+    } else if !secs.as_ref().is_ok_and(|s| (1..=600).contains(s)) {
+        Some(format!("{name}: Retry-After {secs:?}"))
+    } else if !r.header(header::SET_COOKIE).is_empty() {
+        Some(format!("{name}: a refused login set a cookie"))
+    } else {
+        None
+    }
+}
+
+/// `free_failures` wrong logins are answered 401; the next login is 429 with `Retry-After`,
+/// the right token included, and so is the bearer header on the API and the token on gRPC
+/// (one budget). A browser already logged in keeps its session, `/healthz` stays open, and
+/// another address is not affected.
+#[tokio::test]
+async fn wrong_logins_from_one_address_get_429_and_then_even_the_right_token_waits() {
+    let limits = long_back_off();
+    let (app, a) = spawn_limited(Some(TOKEN), &[], limits).await;
+    let origin = format!("http://{a}");
+    let login = |token: &str| {
+        Req::post(a, "/login", &format!("token={token}&next=%2Fruns")).with("origin", &origin)
+    };
+    let ok = send(a, login(TOKEN)).await;
+    assert_eq!(ok.status, StatusCode::SEE_OTHER, "{}", ok.body);
+    let cookie = ok.header(header::SET_COOKIE);
+    let cookie = cookie.split(';').next().unwrap().to_string();
+
+    let mut failures = Vec::new();
+    for i in 1..=limits.free_failures {
+        let r = send(a, login("a-wrong-guess")).await;
+        if r.status != StatusCode::UNAUTHORIZED {
+            failures.push(format!("wrong login {i}: {} ({})", r.status, r.body));
+        }
+    }
+    let r = send(a, login("a-wrong-guess")).await;
+    failures.extend(backed_off("the login after the budget", &r));
+    if !r.body.contains("try again in") {
+        failures.push(format!("the login page says why: {}", r.body));
+    }
+    let r = send(a, login(TOKEN)).await;
+    failures.extend(backed_off("the right token while backed off", &r));
+    let bearer = format!("Bearer {TOKEN}");
+    let r = send(a, Req::get(a, "/api/runs").with("authorization", &bearer)).await;
+    failures.extend(backed_off("the right bearer while backed off", &r));
+    assert!(failures.is_empty(), "{failures:#?}");
+
+    let url = format!("http://{}", app.server.grpc_addr);
+    let mut grpc = uspc::worker::connect(&url, Some(TOKEN)).await.unwrap();
+    let e = grpc
+        .list_runs(uspc::proto::ListRunsRequest::default())
+        .await
+        .expect_err("gRPC shares the budget");
+    assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{}", e.message());
+
+    use StatusCode as S;
+    check(
+        a,
+        vec![
+            case(
+                "a session cookie is not a token attempt",
+                Req::get(a, "/api/runs").with("cookie", &cookie),
+                S::OK,
+            ),
+            case("healthz is open", Req::get(a, "/healthz"), S::OK),
+            case("the login form shows", Req::get(a, "/login"), S::OK),
+        ],
+    )
+    .await;
+    // Another loopback address keeps its own budget (Linux routes all of 127/8 to lo).
+    #[cfg(target_os = "linux")]
+    {
+        let r = send_from([127, 0, 0, 2].into(), a, login(TOKEN)).await;
+        assert_eq!(
+            r.status,
+            StatusCode::SEE_OTHER,
+            "from 127.0.0.2: {}",
+            r.body
+        );
+    }
+    app.shutdown().await;
+}
+
+/// Wrong bearer tokens on the dashboard and on gRPC count against one budget; the attempt
+/// after it is 429 with `Retry-After` on the API. Requests without credentials are not
+/// attempts: they still get 401 or the login redirect.
+#[tokio::test]
+async fn wrong_bearer_tokens_on_either_port_share_one_budget() {
+    let limits = long_back_off();
+    let (app, a) = spawn_limited(Some(TOKEN), &[], limits).await;
+    let wrong = Req::get(a, "/api/runs").with("authorization", "Bearer a-wrong-guess");
+    let url = format!("http://{}", app.server.grpc_addr);
+    let mut grpc = uspc::worker::connect(&url, Some("a-wrong-guess"))
+        .await
+        .unwrap();
+    let mut failures = Vec::new();
+    for i in 0..limits.free_failures {
+        // Alternate the ports: every wrong token counts wherever it arrives.
+        if i % 2 == 0 {
+            let r = send(a, wrong.clone()).await;
+            if r.status != StatusCode::UNAUTHORIZED {
+                failures.push(format!("wrong bearer {i}: {} ({})", r.status, r.body));
+            }
+        } else {
+            let e = grpc
+                .list_runs(uspc::proto::ListRunsRequest::default())
+                .await
+                .expect_err("wrong token");
+            if e.code() != tonic::Code::Unauthenticated {
+                failures.push(format!("wrong grpc token {i}: {e:?}"));
+            }
+        }
+    }
+    let r = send(a, wrong.clone()).await;
+    failures.extend(backed_off("the bearer after the budget", &r));
+    let bearer = format!("Bearer {TOKEN}");
+    let r = send(a, Req::get(a, "/metrics").with("authorization", &bearer)).await;
+    failures.extend(backed_off("the right bearer", &r));
+    assert!(failures.is_empty(), "{failures:#?}");
+    use StatusCode as S;
+    check(
+        a,
+        vec![
+            case(
+                "no credentials is still 401",
+                Req::get(a, "/api/runs"),
+                S::UNAUTHORIZED,
+            ),
+            Case {
+                name: "a page still redirects to the login",
+                req: Req::get(a, "/runs"),
+                status: S::SEE_OTHER,
+                location: Some("/login?next="),
+            },
+        ],
+    )
+    .await;
     app.shutdown().await;
 }

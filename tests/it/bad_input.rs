@@ -378,8 +378,9 @@ fn cases() -> Vec<Case> {
         case(
             "stream switching runs",
             Call::Stream(vec![
-                toy_batch("r", "w", 200, 0.5, 0.1),
-                toy_batch("other", "w", 201, 0.5, 0.1),
+                // Its own worker: the batches the other cases refused left gaps in w's seqs.
+                toy_batch("r", "switch", 200, 0.5, 0.1),
+                toy_batch("other", "switch", 201, 0.5, 0.1),
             ]),
             InvalidArgument,
             "this stream carries run \"r\"",

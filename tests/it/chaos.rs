@@ -198,7 +198,8 @@ async fn check_buffer(url: &str, dir: &std::path::Path) {
     let row = store.get_run_by_name("chaos").await.unwrap();
     let ck = store.latest_checkpoint(row.id).await.unwrap().unwrap();
     let path = ck.meta.replay_path.expect("a replay file");
-    let buffer = ReplayBuffer::from_safetensors(&std::fs::read(path).unwrap()).unwrap();
+    let file = dir.join("data").join(path);
+    let buffer = ReplayBuffer::from_safetensors(&std::fs::read(file).unwrap()).unwrap();
     let mut rewards: Vec<u64> = (0..buffer.len())
         .map(|i| buffer.get(i).unwrap().reward as u64)
         .collect();

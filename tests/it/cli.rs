@@ -2,6 +2,8 @@
 
 use std::process::Command;
 
+use crate::restart::serve;
+
 fn uspc() -> Command {
     Command::new(env!("CARGO_BIN_EXE_uspc"))
 }
@@ -217,4 +219,64 @@ fn bench_learn_trains_each_cell_through_the_service_and_compares_uspc_with_its_b
         .unwrap();
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("point-circle"));
+}
+
+/// A token under 16 bytes stops `uspc serve` before it binds or creates anything, by flag or
+/// environment, with a message naming the way out; `--allow-short-token` lets it start, and
+/// the short token then works.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serve_refuses_a_short_token_unless_allowed() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("uspc.db");
+    let serve_cmd = || {
+        let mut c = uspc();
+        c.args(["serve", "--grpc", "127.0.0.1:0", "--http", "127.0.0.1:0"])
+            .arg("--db")
+            .arg(&db)
+            .arg("--data-dir")
+            .arg(dir.path().join("data"))
+            .env_remove("USPC_TOKEN")
+            .env_remove("USPC_ALLOW_SHORT_TOKEN");
+        c
+    };
+    let by_flag = serve_cmd().args(["--token", "short"]).output().unwrap();
+    let by_env = serve_cmd().env("USPC_TOKEN", "short").output().unwrap();
+    let fifteen = serve_cmd()
+        .args(["--token", "fifteen-bytes!!"])
+        .output()
+        .unwrap();
+    for (name, out) in [
+        ("--token", by_flag),
+        ("USPC_TOKEN", by_env),
+        ("15 bytes", fifteen),
+    ] {
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{name}: it started");
+        for needle in ["at least 16", "--allow-short-token"] {
+            assert!(err.contains(needle), "{name}: {needle} in {err}");
+        }
+    }
+    assert!(!db.exists(), "refused before the database was created");
+
+    let help = uspc().args(["serve", "--help"]).output().unwrap();
+    let help = String::from_utf8_lossy(&help.stdout);
+    for needle in ["--allow-short-token", "USPC_ALLOW_SHORT_TOKEN", "16 bytes"] {
+        assert!(help.contains(needle), "{needle} in serve --help");
+    }
+
+    let server = serve(dir.path(), &["--token", "short", "--allow-short-token"]);
+    let mut c = uspc::worker::connect(&server.url, Some("short"))
+        .await
+        .unwrap();
+    c.list_runs(uspc::proto::ListRunsRequest::default())
+        .await
+        .expect("the short token is accepted once allowed");
+    drop(server);
+    let exact = serve(dir.path(), &["--token", "sixteen-bytes!!!"]);
+    let mut c = uspc::worker::connect(&exact.url, Some("sixteen-bytes!!!"))
+        .await
+        .unwrap();
+    c.list_runs(uspc::proto::ListRunsRequest::default())
+        .await
+        .expect("16 bytes need no flag");
 }

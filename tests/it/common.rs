@@ -68,10 +68,20 @@ pub fn create_req(name: &str, algo: &str, config: &str) -> proto::CreateRunReque
     }
 }
 
-/// A fresh batch number: increasing over the test binary, so increasing per worker.
-pub fn next_seq() -> u64 {
-    static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1
+/// The next batch number of `worker` on `run`: 1, 2, 3, ... (the server refuses gaps). Counted
+/// per test thread, where each test builds its batches, so tests that share names never
+/// interleave their sequences.
+pub fn next_seq(run: &str, worker: &str) -> u64 {
+    thread_local! {
+        static SEQS: std::cell::RefCell<std::collections::HashMap<(String, String), u64>> =
+            Default::default();
+    }
+    SEQS.with(|s| {
+        let mut s = s.borrow_mut();
+        let n = s.entry((run.to_string(), worker.to_string())).or_insert(0);
+        *n += 1;
+        *n
+    })
 }
 
 /// A one-transition toy-1d batch: observation `s`, action `a`, its own episode, a fresh seq.
@@ -89,7 +99,7 @@ pub fn toy_batch(run: &str, worker: &str, episode: u64, s: f32, a: f32) -> proto
         truncated: vec![false],
         eval: vec![],
         model_version: None,
-        seq: next_seq(),
+        seq: next_seq(run, worker),
         ..Default::default()
     }
 }

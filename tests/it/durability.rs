@@ -180,7 +180,100 @@ async fn a_checkpoint_of_a_finished_run_loaded_for_queries_keeps_its_final_buffe
     let after = store.latest_checkpoint(id).await.unwrap().unwrap().meta;
     assert_eq!(after.id, before.id);
     let path = after.replay_path.expect("a replay file");
-    let buffer = uspc_core::ReplayBuffer::from_safetensors(&std::fs::read(path).unwrap()).unwrap();
+    let file = dir.path().join("data").join(path);
+    let buffer = uspc_core::ReplayBuffer::from_safetensors(&std::fs::read(file).unwrap()).unwrap();
     assert_eq!(buffer.len(), 40, "the final buffer");
+    server.shutdown().await.unwrap();
+}
+
+/// An episode's batch is applied and logged before its SQLite write starts; a checkpoint in
+/// that gap cuts the log record, so the checkpoint must store the episode itself. Here the
+/// write never comes (as after a crash): the episode is still there after a restart.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_episode_a_checkpoint_catches_before_its_store_write_survives_a_restart() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = SMALL.replace("steps = 600", "steps = 100000");
+    let server = start(dir.path()).await;
+    let mut c = client(&server).await;
+    c.create_run(create_req("g", "td3lag", &cfg)).await.unwrap();
+    send_all(&mut c, vec![toy_batch("g", "w", 0, 0.5, 0.1)])
+        .await
+        .unwrap();
+    // What ingest does up to the store write, and no further.
+    let run = server.registry().require_loaded("g").await.unwrap();
+    let caught = toy_batch("g", "w", 1, 0.5, 0.1);
+    let applied = uspc::service::ingest::apply(&run.shared, &caught).unwrap();
+    assert_eq!(applied.finished.len(), 1);
+    c.checkpoint(proto::RunRef { run: "g".into() })
+        .await
+        .unwrap();
+    drop(run);
+    server.shutdown().await.unwrap();
+
+    let server = start(dir.path()).await;
+    let mut c = client(&server).await;
+    let after = get_run(&mut c, "g").await;
+    assert_eq!((after.env_steps, after.episodes), (2, 2), "{after:?}");
+    let store = server.registry().store().clone();
+    let id = store.get_run_by_name("g").await.unwrap().id;
+    assert_eq!(store.episodes(id, 10, None).await.unwrap().len(), 2);
+    let acks = send_all(&mut c, vec![caught]).await.unwrap();
+    assert!(acks[0].duplicate, "the batch is held: {acks:?}");
+    server.shutdown().await.unwrap();
+}
+
+/// The log fails to take a batch after its state was applied (a full disk): the batch is not
+/// acked, its resend is refused rather than acked as a duplicate of data not on disk, and the
+/// run is failed in the store too, so a restart does not resume it without the batch.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_batch_the_log_could_not_take_is_never_acked_and_fails_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = SMALL.replace("steps = 600", "steps = 100000");
+    let server = start(dir.path()).await;
+    let mut c = client(&server).await;
+    c.create_run(create_req("f", "td3lag", &cfg)).await.unwrap();
+    let batches: Vec<_> = (0..6).map(|i| toy_batch("f", "w", i, 0.5, 0.1)).collect();
+    send_all(&mut c, batches[..5].to_vec()).await.unwrap();
+    let run = server.registry().require_loaded("f").await.unwrap();
+    run.shared.wal.fail_next_append();
+    let e = send_all(&mut c, vec![batches[5].clone()])
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::Internal, "{e:?}");
+    let e = send_all(&mut c, vec![batches[5].clone()])
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+    assert!(e.message().contains("has failed"), "{}", e.message());
+    let e = send_all(&mut c, vec![batches[4].clone()])
+        .await
+        .unwrap_err();
+    assert_eq!(
+        e.code(),
+        tonic::Code::FailedPrecondition,
+        "an older resend too"
+    );
+    let r = get_run(&mut c, "f").await;
+    assert_eq!(r.status, proto::RunStatus::Failed as i32);
+    let row = server
+        .registry()
+        .store()
+        .get_run_by_name("f")
+        .await
+        .unwrap();
+    assert_eq!(
+        row.status.as_str(),
+        "failed",
+        "recorded, not only in memory"
+    );
+    drop(run);
+    server.shutdown().await.unwrap();
+    let server = start(dir.path()).await;
+    let mut c = client(&server).await;
+    let r = get_run(&mut c, "f").await;
+    assert_eq!(
+        (r.status, r.loaded),
+        (proto::RunStatus::Failed as i32, false)
+    );
     server.shutdown().await.unwrap();
 }

@@ -6,7 +6,8 @@
 //! - `restart`: `uspc serve` child processes killed, restarted, shut down by SIGTERM;
 //!   `chaos`: kill -9 at random points under a streaming client, exactly-once afterwards;
 //!   `durability`: the transition log, checkpoint retention and resends over restarts.
-//! - `dashboard`: the axum router; `access`: its Host allowlist and login over real sockets;
+//! - `dashboard`: the axum router; `access`: its Host allowlist and login over real sockets,
+//!   and the per-address budget of wrong tokens it shares with gRPC;
 //!   `browser`: the dashboard in headless Chromium.
 //! - `store`: the SQLite store; `cli`: the binary as a user runs it.
 //! - `experiment`: grids of runs through the service, killed and resumed; `report`: the
@@ -18,6 +19,7 @@
 //!   answer against the same call to a server that answers alone.
 //! - `onpolicy`: on-policy runs: epochs of one version's transitions, stale ones counted,
 //!   safety queries refused, a worker training CPO.
+//! - `integrity`: start-up refuses damaged or missing replay files and another data directory.
 //! - `core_is_pure`: the learning core's dependency closure has no service crates.
 
 mod access;
@@ -31,6 +33,7 @@ mod dashboard;
 mod durability;
 mod experiment;
 mod gather;
+mod integrity;
 mod onpolicy;
 mod report;
 mod restart;

@@ -28,7 +28,13 @@ fn batches(run: &str, n: usize, version: Option<u64>, reward: f32) -> Vec<proto:
     (0..n)
         .map(|i| {
             let mut b = acted_by(
-                toy_batch(run, "w", 1_000 + next_seq(), 0.5, 0.1 * (i % 5) as f32),
+                toy_batch(
+                    run,
+                    "w",
+                    1_000 + next_seq(run, "episode ids"),
+                    0.5,
+                    0.1 * (i % 5) as f32,
+                ),
                 version,
             );
             b.reward = vec![reward];
@@ -61,9 +67,9 @@ async fn an_epoch_learns_only_from_transitions_its_version_acted() {
     );
 
     // A batch that does not say which version acted it is refused and changes nothing.
-    let e = send_all(&mut c, batches("ppo", 1, None, 0.0))
-        .await
-        .unwrap_err();
+    // (Its own worker: a refused batch leaves its seq unused.)
+    let unversioned = acted_by(toy_batch("ppo", "unversioned", 5_000, 0.5, 0.1), None);
+    let e = send_all(&mut c, vec![unversioned]).await.unwrap_err();
     assert_eq!(e.code(), Code::InvalidArgument, "{}", e.message());
     assert_eq!(get_run(&mut c, "ppo").await.env_steps, 60);
 

@@ -25,14 +25,12 @@ impl Drop for Serve {
 
 /// Starts `uspc serve` on ports the OS picks and reads the bound address it prints.
 pub fn serve(dir: &Path, extra: &[&str]) -> Serve {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_uspc"))
-        .arg("serve")
-        .args(["--grpc", "127.0.0.1:0", "--http", "127.0.0.1:0"])
-        .arg("--db")
-        .arg(dir.join("uspc.db"))
-        .arg("--data-dir")
-        .arg(dir.join("data"))
-        .args(extra)
+    serve_in(dir, &dir.join("uspc.db"), &dir.join("data"), extra)
+}
+
+/// `uspc serve` started in working directory `cwd` (`data` may be relative to it).
+pub fn serve_in(cwd: &Path, db: &Path, data: &Path, extra: &[&str]) -> Serve {
+    let mut child = serve_command(cwd, db, data, extra)
         .stdout(Stdio::piped())
         .stderr(Stdio::inherit())
         .spawn()
@@ -50,6 +48,20 @@ pub fn serve(dir: &Path, extra: &[&str]) -> Serve {
         child,
         url: format!("http://{addr}"),
     }
+}
+
+/// The `uspc serve` command line of [`serve_in`].
+pub fn serve_command(cwd: &Path, db: &Path, data: &Path, extra: &[&str]) -> Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_uspc"));
+    cmd.current_dir(cwd)
+        .arg("serve")
+        .args(["--grpc", "127.0.0.1:0", "--http", "127.0.0.1:0"])
+        .arg("--db")
+        .arg(db)
+        .arg("--data-dir")
+        .arg(data)
+        .args(extra);
+    cmd
 }
 
 fn sigterm(child: &Child) {

@@ -162,7 +162,12 @@ async fn a_worker_trains_a_run_and_everything_reaches_sqlite() {
     );
     let last = ckpts.last().unwrap();
     assert_eq!(last.update_step, 501);
-    assert!(std::path::Path::new(&last.replay_path).exists());
+    let file = dir.path().join("data").join(&last.replay_path);
+    assert!(
+        file.exists(),
+        "{last:?}: stored relative to the data directory"
+    );
+    assert!(std::path::Path::new(&last.replay_path).is_relative());
     server.shutdown().await.unwrap();
 }
 
@@ -394,7 +399,7 @@ k_glob = 32
 async fn with_a_token_every_call_but_health_needs_it() {
     let dir = tempfile::tempdir().unwrap();
     let mut opts = options(dir.path());
-    opts.token = Some("s3cret".into());
+    opts.token = Some("s3cret-service-token".into());
     let server = uspc::server::start(opts).await.unwrap();
     let url = format!("http://{}", server.grpc_addr);
     let mut anon = worker::connect(&url, None).await.unwrap();
@@ -408,7 +413,9 @@ async fn with_a_token_every_call_but_health_needs_it() {
         wrong.list_runs(proto::ListRunsRequest {}),
         Code::Unauthenticated
     );
-    let mut ok = worker::connect(&url, Some("s3cret")).await.unwrap();
+    let mut ok = worker::connect(&url, Some("s3cret-service-token"))
+        .await
+        .unwrap();
     ok.create_run(create_req("t", "td3", SMALL)).await.unwrap();
     let e = send_all(&mut anon, vec![toy_batch("t", "w", 1, 0.5, 0.1)])
         .await
@@ -432,6 +439,97 @@ async fn with_a_token_every_call_but_health_needs_it() {
         h.status,
         tonic_health::pb::health_check_response::ServingStatus::Serving as i32
     );
+    server.shutdown().await.unwrap();
+}
+
+/// The per-address budget of wrong tokens over real loopback calls: a missing token is not
+/// counted, the right one resets the count, and the attempt after the budget is used up is
+/// refused with RESOURCE_EXHAUSTED before its token is compared (the right token, and
+/// streams, too), while health stays open. The back-off is ten minutes, so the test cannot
+/// race its end; expiry is tested with synthetic time in `access_limit::tests`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn wrong_tokens_from_one_address_are_refused_with_resource_exhausted() {
+    const TOKEN: &str = "limit-test-token-0123456789";
+    let dir = tempfile::tempdir().unwrap();
+    let mut opts = options(dir.path());
+    opts.token = Some(TOKEN.into());
+    opts.auth_limits = uspc::access_limit::FailureLimits {
+        first_backoff: Duration::from_secs(600),
+        max_backoff: Duration::from_secs(600),
+        ..Default::default()
+    };
+    let free = opts.auth_limits.free_failures;
+    let server = uspc::server::start(opts).await.unwrap();
+    let url = format!("http://{}", server.grpc_addr);
+    let mut ok = worker::connect(&url, Some(TOKEN)).await.unwrap();
+    let mut wrong = worker::connect(&url, Some("a-wrong-guess-of-the-token"))
+        .await
+        .unwrap();
+    let mut anon = worker::connect(&url, None).await.unwrap();
+    let list = || proto::ListRunsRequest {};
+
+    for _ in 0..free + 2 {
+        refused!(anon.list_runs(list()), Code::Unauthenticated);
+    }
+    for _ in 1..free {
+        refused!(wrong.list_runs(list()), Code::Unauthenticated);
+    }
+    ok.list_runs(list())
+        .await
+        .expect("the right token resets the count");
+    ok.create_run(create_req("t", "td3", SMALL)).await.unwrap();
+    // `free` wrong tokens are answered as such; the one after is refused unseen.
+    for _ in 0..free {
+        refused!(wrong.list_runs(list()), Code::Unauthenticated);
+    }
+    let m = refused!(wrong.list_runs(list()), Code::ResourceExhausted);
+    assert!(m.contains("retry in"), "{m}");
+
+    let e = ok.list_runs(list()).await.expect_err("backed off");
+    assert_eq!(
+        e.code(),
+        Code::ResourceExhausted,
+        "the right token waits too"
+    );
+    let secs: u64 = e
+        .metadata()
+        .get("retry-after")
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("retry-after metadata: {:?}", e.metadata()));
+    assert!((1..=600).contains(&secs), "{secs}");
+    let e = send_all(&mut ok, vec![toy_batch("t", "w", 1, 0.5, 0.1)])
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::ResourceExhausted, "streams too");
+
+    let channel = tonic::transport::Endpoint::from_shared(url.clone())
+        .unwrap()
+        .connect()
+        .await
+        .unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    health
+        .check(tonic_health::pb::HealthCheckRequest::default())
+        .await
+        .expect("health needs no token and is not limited");
+
+    // Another address keeps its own budget (Linux routes all of 127/8 to loopback).
+    #[cfg(target_os = "linux")]
+    {
+        let channel = tonic::transport::Endpoint::from_shared(url)
+            .unwrap()
+            .local_address(Some([127, 0, 0, 2].into()))
+            .connect()
+            .await
+            .expect("connects from 127.0.0.2");
+        let bearer = worker::Bearer::new(Some(TOKEN)).unwrap();
+        let mut other = proto::uspc_client::UspcClient::with_interceptor(channel, bearer);
+        other
+            .list_runs(list())
+            .await
+            .expect("127.0.0.2 is not 127.0.0.1");
+    }
     server.shutdown().await.unwrap();
 }
 
@@ -497,7 +595,7 @@ async fn unfinished_episodes_are_bounded_and_abandoned_ones_make_room() {
         truncated: vec![false; n],
         eval: vec![],
         model_version: None,
-        seq: next_seq(),
+        seq: next_seq(run, "w"),
         ..Default::default()
     };
     // Long episodes: none of the open ones counts as abandoned, so the cap refuses the batch.

@@ -2,9 +2,11 @@
 //! real server with `--tls-cert`/`--tls-key` settings, and clients that do or do not trust it,
 //! on the gRPC port and on the dashboard's HTTPS port; the binary's flags and start-up errors.
 
+use std::net::IpAddr;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::sync::Arc;
+use std::time::Duration;
 
 use rcgen::{BasicConstraints, CertificateParams, CertifiedIssuer, IsCa, KeyPair, KeyUsagePurpose};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -125,11 +127,11 @@ async fn grpc_over_tls_answers_only_clients_that_trust_its_ca() {
 async fn the_bearer_token_is_still_checked_over_tls() {
     let pki = Pki::new();
     let dir = tempfile::tempdir().unwrap();
-    let server = start_tls(dir.path(), &pki, Some("s3cret")).await;
+    let server = start_tls(dir.path(), &pki, Some("s3cret-over-tls-token")).await;
     let url = format!("https://127.0.0.1:{}", server.grpc_addr.port());
     let ca = pki.path("ca.pem");
     let cases = [
-        ("right token", Some("s3cret"), None),
+        ("right token", Some("s3cret-over-tls-token"), None),
         (
             "wrong token",
             Some("guess"),
@@ -148,8 +150,107 @@ async fn the_bearer_token_is_still_checked_over_tls() {
     server.shutdown().await.unwrap();
 }
 
+/// One call (ListRuns) over TLS trusting `ca`, from the local address `from`: the status.
+async fn list_runs_from(url: &str, ca: &Path, from: IpAddr, token: &str) -> tonic::Code {
+    let tls = uspc::tls::ClientTls::load(Some(ca)).expect("CA").config();
+    let channel = tonic::transport::Endpoint::from_shared(url.to_string())
+        .expect("url")
+        .tls_config(tls)
+        .expect("tls config")
+        .local_address(Some(from))
+        .connect()
+        .await
+        .expect("connects");
+    let bearer = worker::Bearer::new(Some(token)).expect("token");
+    let mut c = proto::uspc_client::UspcClient::with_interceptor(channel, bearer);
+    match c.list_runs(proto::ListRunsRequest::default()).await {
+        Ok(_) => tonic::Code::Ok,
+        Err(s) => s.code(),
+    }
+}
+
+/// Over TLS both ports still see each client's address: after 127.0.0.1 uses up its budget
+/// of wrong tokens on gRPC, it is refused on both ports (one budget) while 127.0.0.2 is not
+/// (Linux routes all of 127/8 to loopback, so a test can connect from two addresses).
+#[cfg(target_os = "linux")]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn over_tls_wrong_tokens_are_limited_per_client_address() {
+    const TOKEN: &str = "s3cret-over-tls-token";
+    let pki = Pki::new();
+    let dir = tempfile::tempdir().unwrap();
+    let mut o = tls_options(dir.path(), &pki);
+    o.token = Some(TOKEN.into());
+    // Ten minutes: the back-off cannot end mid-test.
+    o.auth_limits = uspc::access_limit::FailureLimits {
+        free_failures: 2,
+        first_backoff: Duration::from_secs(600),
+        max_backoff: Duration::from_secs(600),
+        ..Default::default()
+    };
+    let server = uspc::server::start(o).await.expect("TLS server starts");
+    let url = format!("https://127.0.0.1:{}", server.grpc_addr.port());
+    let ca = pki.path("ca.pem");
+    let (one, two): (IpAddr, IpAddr) = ([127, 0, 0, 1].into(), [127, 0, 0, 2].into());
+    use tonic::Code as C;
+    let cases = [
+        ("first wrong token", one, "wrong-guess", C::Unauthenticated),
+        (
+            "second uses up the budget",
+            one,
+            "wrong-guess",
+            C::Unauthenticated,
+        ),
+        (
+            "then even the right one waits",
+            one,
+            TOKEN,
+            C::ResourceExhausted,
+        ),
+        ("another address is free", two, TOKEN, C::Ok),
+    ];
+    let mut failures = Vec::new();
+    for (name, from, token, want) in cases {
+        let got = list_runs_from(&url, &ca, from, token).await;
+        if got != want {
+            failures.push(format!("{name}: {got:?}, expected {want:?}"));
+        }
+    }
+    let port = server.http_addr.expect("dashboard bound").port();
+    let head = format!(
+        "GET /api/runs HTTP/1.1\r\nHost: localhost\r\nAuthorization: Bearer {TOKEN}\r\n\
+         Connection: close\r\n\r\n"
+    );
+    for (name, from, want) in [
+        ("dashboard shares the budget", one, "HTTP/1.1 429"),
+        ("dashboard from another address", two, "HTTP/1.1 200"),
+    ] {
+        let got = https_request(port, roots_of(&ca), from, &head)
+            .await
+            .expect("https answers");
+        if !got.starts_with(want) {
+            failures.push(format!("{name}: {got}"));
+        } else if want.ends_with("429") && !got.to_ascii_lowercase().contains("retry-after: ") {
+            failures.push(format!("{name}: no Retry-After in {got}"));
+        }
+    }
+    assert!(failures.is_empty(), "{failures:#?}");
+    server.shutdown().await.unwrap();
+}
+
 /// One HTTP/1.1 GET of `/healthz` over TLS trusting `roots`: the response text.
 async fn https_healthz(port: u16, roots: RootCertStore) -> std::io::Result<String> {
+    let head = "GET /healthz HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n";
+    https_request(port, roots, [127, 0, 0, 1].into(), head).await
+}
+
+/// One HTTP/1.1 request (`head`, with its blank line) over TLS trusting `roots`, from the
+/// local address `from`: the response text.
+async fn https_request(
+    port: u16,
+    roots: RootCertStore,
+    from: IpAddr,
+    head: &str,
+) -> std::io::Result<String> {
     // ring, as in the server (rustls deprecates it for lacking post-quantum key exchange).
     #[allow(deprecated)]
     let ring = Arc::new(tokio_rustls::rustls::crypto::ring::default_provider());
@@ -158,13 +259,14 @@ async fn https_healthz(port: u16, roots: RootCertStore) -> std::io::Result<Strin
         .map_err(std::io::Error::other)?
         .with_root_certificates(roots)
         .with_no_client_auth();
-    let tcp = TcpStream::connect(("127.0.0.1", port)).await?;
+    let socket = tokio::net::TcpSocket::new_v4()?;
+    socket.bind((from, 0).into())?;
+    let tcp = socket.connect(([127, 0, 0, 1], port).into()).await?;
     let name = ServerName::try_from("localhost").map_err(std::io::Error::other)?;
     let mut tls = tokio_rustls::TlsConnector::from(Arc::new(config))
         .connect(name, tcp)
         .await?;
-    tls.write_all(b"GET /healthz HTTP/1.1\r\nHost: localhost\r\nConnection: close\r\n\r\n")
-        .await?;
+    tls.write_all(head.as_bytes()).await?;
     let mut out = String::new();
     tls.read_to_string(&mut out).await?;
     Ok(out)
@@ -313,10 +415,10 @@ fn serve_refuses_half_a_tls_configuration_and_bad_files() {
 async fn the_worker_binary_trains_through_tls_with_its_ca_flag() {
     let pki = Pki::new();
     let dir = tempfile::tempdir().unwrap();
-    let server = start_tls(dir.path(), &pki, Some("tok")).await;
+    let server = start_tls(dir.path(), &pki, Some("tls-worker-test-token")).await;
     let url = format!("https://localhost:{}", server.grpc_addr.port());
     let ca = pki.path("ca.pem");
-    let mut c = worker::connect_with_ca(&url, Some("tok"), Some(&ca))
+    let mut c = worker::connect_with_ca(&url, Some("tls-worker-test-token"), Some(&ca))
         .await
         .unwrap();
     c.create_run(create_req("tls-run", "uspc-td3lag", SMALL))
@@ -326,7 +428,7 @@ async fn the_worker_binary_trains_through_tls_with_its_ca_flag() {
         let mut cmd = uspc();
         cmd.args(["worker", "--server", &url, "--run", "tls-run"])
             .args(["--num-envs", "2", "--steps", "40", "--no-eval"])
-            .args(["--token", "tok", "--tls-ca"])
+            .args(["--token", "tls-worker-test-token", "--tls-ca"])
             .arg(ca);
         tokio::task::spawn_blocking(move || cmd.output().unwrap())
     };

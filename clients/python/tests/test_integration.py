@@ -389,13 +389,13 @@ def test_create_run_takes_a_preset(server):
 
 
 def test_token_is_required_when_set(tmp_path):
-    s = Server(tmp_path, token="t0ken")
+    s = Server(tmp_path, token="t0ken-at-least-16-bytes")
     s.start()
     try:
         with pytest.raises(grpc.RpcError) as err:
             UspcClient(s.address).list_runs()
         assert err.value.code() == grpc.StatusCode.UNAUTHENTICATED
-        assert UspcClient(s.address, token="t0ken").list_runs() == []
+        assert UspcClient(s.address, token="t0ken-at-least-16-bytes").list_runs() == []
     finally:
         s.stop()
 

@@ -22,7 +22,8 @@ from uspc_client import UspcClient, UspcError
 USPC_BIN = os.environ.get("USPC_BIN")
 TLS = Path(__file__).resolve().parent / "fixtures" / "tls"
 CA, OTHER_CA = TLS / "ca.pem", TLS / "other-ca.pem"
-TOKEN = "tls-test-token"
+# At least 16 bytes: `uspc serve` refuses shorter tokens without --allow-short-token.
+TOKEN = "tls-test-token-0123456789"
 
 needs_server = pytest.mark.skipif(not USPC_BIN, reason="USPC_BIN is not set: the TLS tests need the uspc server binary")
 

@@ -27,8 +27,11 @@ pub struct Applied {
     pub env_steps: u64,
     /// The batch had been applied before (same worker, `seq` not above its last).
     pub duplicate: bool,
-    /// Its record in the transition log, when acks wait for the disk.
+    /// The log record its ack waits for, when acks wait for the disk: its own, or for a
+    /// duplicate the newest (the original may still be on its way there).
     pub lsn: Option<u64>,
+    /// Its finished episodes' entry in [`IngestState::recording`].
+    pub ticket: Option<u64>,
 }
 
 /// A batch with its worker, read by index.
@@ -128,6 +131,23 @@ fn make_room(data: &mut IngestState, starting: usize, episode_len: usize) -> Ser
     }
     data.open.retain(|_, e| live(e));
     Ok(())
+}
+
+/// Refuses a batch that skips seqs of its worker: the skipped batches were never applied, and
+/// once this one is, their resends would be acknowledged as duplicates.
+fn check_in_order(data: &IngestState, b: &TransitionBatch) -> ServiceResult<()> {
+    match data.workers.get(b.worker_id.as_str()) {
+        Some(&last) if b.seq > last.saturating_add(1) => {
+            Err(ServiceError::FailedPrecondition(format!(
+                "worker {:?} sent seq {} after {last}: send batches {} to {} first, in order",
+                b.worker_id,
+                b.seq,
+                last + 1,
+                b.seq - 1
+            )))
+        }
+        _ => Ok(()),
+    }
 }
 
 /// Refuses training rows for an on-policy run that do not say which version acted them: the
@@ -256,18 +276,24 @@ pub fn apply(run: &LiveRun, b: &TransitionBatch) -> ServiceResult<Applied> {
     let payload = run.durable_acks.then(|| b.encode_to_vec());
     let mut data = run.lock_ingest();
     let mut applied = apply_to(&mut data, spec, b, n)?;
-    if let (Some(p), false) = (&payload, applied.duplicate) {
-        // The state has the batch; a log that cannot take it must stop the run, or a resend
-        // would be acknowledged as a duplicate of data that is not on disk.
-        match run.wal.append(p) {
+    match &payload {
+        Some(_) if applied.duplicate => {
+            // Another stream applied it first; its record may not be on disk yet.
+            applied.lsn = Some(run.wal.next_lsn().saturating_sub(1)).filter(|&l| l > 0);
+        }
+        Some(p) => match run.wal.append(p) {
             Ok(lsn) => applied.lsn = Some(lsn),
             Err(e) => {
+                // The state has the batch; a log that cannot take it must stop the run, or a
+                // resend would be acknowledged as a duplicate of data that is not on disk.
                 drop(data);
                 run.set_status(crate::store::RunStatus::Failed, Some(e.to_string()));
                 return Err(ServiceError::internal("appending to the transition log", e));
             }
-        }
+        },
+        None => {}
     }
+    applied.ticket = data.begin_recording(&applied.finished);
     drop(data);
     run.data_cv.notify_all();
     Ok(applied)
@@ -287,6 +313,7 @@ pub fn apply_to(
             ..Applied::default()
         });
     }
+    check_in_order(data, b)?;
     let worker: Arc<str> = Arc::from(b.worker_id.as_str());
     let rows = Rows { b, worker, spec };
     check_version(data, &rows, n)?;
@@ -305,5 +332,6 @@ pub fn apply_to(
         env_steps: data.env_steps,
         duplicate: false,
         lsn: None,
+        ticket: None,
     })
 }

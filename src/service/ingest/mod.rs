@@ -102,6 +102,7 @@ async fn ingest_batch(
     run: &Arc<LiveRun>,
     batch: proto::TransitionBatch,
 ) -> ServiceResult<proto::TransitionAck> {
+    check_not_failed(run)?;
     if is_resend(run, &batch) {
         return resend_ack(run, batch).await;
     }
@@ -113,7 +114,11 @@ async fn ingest_batch(
     let started = Instant::now();
     let applied = tokio::task::spawn_blocking(move || apply(&r, &batch))
         .await
-        .map_err(|e| ServiceError::internal("ingest", e))??;
+        .map_err(|e| ServiceError::internal("ingest", e))?;
+    let applied = match applied {
+        Ok(a) => a,
+        Err(e) => return Err(record_failure(reg, run, e).await),
+    };
     let applied_in = started.elapsed();
     if let (Some(v), false) = (version, applied.duplicate) {
         let lag = run.updates.load(Ordering::Acquire).saturating_sub(v);
@@ -138,13 +143,14 @@ async fn ingest_batch(
             "slow ack"
         );
     }
-    synced?;
-    if let Err(e) = stored {
-        // Applied and logged, so a resend would be acked as a duplicate: keep the episodes
-        // for the next checkpoint to record.
-        run.lock_ingest().unrecorded.extend(applied.finished);
-        return Err(e.into());
+    // Applied and logged, so a resend would be acked as a duplicate: episodes the store did
+    // not take are kept for the next checkpoint to record.
+    run.lock_ingest()
+        .end_recording(applied.ticket, stored.is_ok());
+    if let Err(e) = synced {
+        return Err(record_failure(reg, run, e).await);
     }
+    stored?;
     Ok(proto::TransitionAck {
         accepted: applied.accepted,
         episodes_finished: applied.finished.len() as u64,
@@ -154,6 +160,35 @@ async fn ingest_batch(
         duplicate: applied.duplicate,
         seq,
     })
+}
+
+/// Refuses every batch, resends included, once the run has failed: its log may lack what its
+/// state holds, so nothing may be acknowledged as on disk.
+fn check_not_failed(run: &LiveRun) -> ServiceResult<()> {
+    if run.status() != RunStatus::Failed {
+        return Ok(());
+    }
+    let why = run.error().unwrap_or_else(|| "see the server's log".into());
+    Err(ServiceError::FailedPrecondition(format!(
+        "run {:?} has failed and takes no batches: {why}",
+        run.plan.name
+    )))
+}
+
+/// After an ingest error: a log that failed fails the run, in memory and in the store, so no
+/// later ack and no restart treats what the log lacks as kept. Returns `e` for the caller.
+async fn record_failure(reg: &Registry, run: &LiveRun, e: ServiceError) -> ServiceError {
+    let Err(log) = run.wal.healthy() else {
+        return e;
+    };
+    if run.status() != RunStatus::Failed {
+        run.set_status(RunStatus::Failed, Some(log.to_string()));
+    }
+    tracing::error!(run = %run.plan.name, error = %log, "transition log failed; the run stops");
+    if let Err(err) = reg.store().set_status(run.id, RunStatus::Failed).await {
+        tracing::error!(run = %run.plan.name, error = %err, "recording the failure");
+    }
+    e
 }
 
 /// An ack slower than this is logged (at debug) with the time of each stage.
@@ -209,6 +244,8 @@ async fn resend_ack(
     tokio::task::spawn_blocking(move || {
         validate(&batch, &r.plan.spec)?;
         if r.durable_acks {
+            // A failed log acknowledges nothing, not even what it had synced.
+            r.wal.healthy()?;
             r.wal.sync_through(r.wal.next_lsn().saturating_sub(1))?;
         }
         Ok::<_, ServiceError>(())

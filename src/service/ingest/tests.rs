@@ -11,11 +11,15 @@ fn batch(ep: u64, n: usize, end: bool) -> TransitionBatch {
     if end {
         terminated[n - 1] = true;
     }
-    static SEQ: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    // Per test thread: each test's batches are numbered 1, 2, 3, ... (gaps are refused).
+    thread_local!(static SEQ: std::cell::Cell<u64> = const { std::cell::Cell::new(0) });
     TransitionBatch {
         run: "r".into(),
         worker_id: "w".into(),
-        seq: SEQ.fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1,
+        seq: SEQ.with(|s| {
+            s.set(s.get() + 1);
+            s.get()
+        }),
         episode_id: vec![ep; n],
         obs: vec![0.5; n],
         action: vec![0.25; n],
@@ -102,6 +106,11 @@ fn every_bad_batch_is_refused_and_changes_nothing() {
             |b| b.action[2] = 1.5,
             "action[2] = 1.5",
         ),
+        (
+            "an episode ended twice",
+            |b| b.truncated[1] = true,
+            "row 2 continues episode 1 after row 1",
+        ),
     ];
     let run = live_run();
     apply(&run, &batch(1, 2, false)).unwrap();
@@ -147,6 +156,45 @@ fn a_resent_seq_is_acked_as_a_duplicate_and_changes_nothing() {
     let mut zero = batch(4, 1, true);
     zero.seq = 0;
     assert!(apply(&run, &zero).is_err(), "seq 0 is refused");
+}
+
+#[test]
+fn a_batch_that_skips_seqs_is_refused_and_changes_nothing() {
+    let run = live_run();
+    let first = batch(1, 1, true);
+    apply(&run, &first).unwrap();
+    let before = state(&run);
+    let mut ahead = batch(2, 1, true);
+    ahead.seq = first.seq + 2;
+    let e = apply(&run, &ahead).unwrap_err();
+    assert!(
+        matches!(&e, crate::service::error::ServiceError::FailedPrecondition(m)
+            if m.contains(&format!("send batches {} to {} first", first.seq + 1, first.seq + 1))),
+        "{e:?}"
+    );
+    assert_eq!(state(&run), before);
+    ahead.seq = first.seq + 1;
+    assert!(
+        !apply(&run, &ahead).unwrap().duplicate,
+        "the next seq is taken"
+    );
+}
+
+#[test]
+fn a_duplicate_another_stream_applied_waits_for_the_originals_log_record() {
+    let run = live_run();
+    let b = batch(1, 2, true);
+    let original = apply(&run, &b).unwrap();
+    // The worker's resend, on a new stream, arriving while the original is still being
+    // flushed: its ack must wait for the same record.
+    let again = apply(&run, &b).unwrap();
+    assert!(again.duplicate);
+    assert!(
+        again.lsn >= original.lsn && original.lsn.is_some(),
+        "{:?} < {:?}",
+        again.lsn,
+        original.lsn
+    );
 }
 
 #[test]
@@ -242,6 +290,18 @@ mod properties {
             && (b.eval.is_empty() || b.eval.len() == n)
             && all_finite
             && b.action.iter().all(|a| (-1.0..=1.0).contains(a))
+            && no_row_after_its_episodes_end(b)
+    }
+
+    /// Stated independently of `validate`: for every pair of rows of one episode (id and eval
+    /// flag), the earlier one does not end it.
+    fn no_row_after_its_episodes_end(b: &TransitionBatch) -> bool {
+        let n = b.episode_id.len();
+        let eval = |i: usize| b.eval.get(i).copied().unwrap_or(false);
+        (0..n).all(|i| {
+            let ends = b.terminated[i] || b.truncated[i];
+            !ends || (i + 1..n).all(|j| b.episode_id[j] != b.episode_id[i] || eval(j) != eval(i))
+        })
     }
 
     proptest! {

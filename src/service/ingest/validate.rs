@@ -118,11 +118,32 @@ fn check_shield(b: &TransitionBatch) -> ServiceResult<()> {
     }
 }
 
+/// No row continues an episode an earlier row of the batch ended: the store keeps one row per
+/// episode id, so a second end would be counted but not recorded.
+fn check_episode_ends(b: &TransitionBatch) -> ServiceResult<()> {
+    let mut ended = std::collections::HashMap::new();
+    for i in 0..b.episode_id.len() {
+        let key = (b.episode_id[i], b.eval.get(i).copied().unwrap_or(false));
+        if let Some(end) = ended.get(&key) {
+            return Err(invalid(format!(
+                "row {i} continues episode {} after row {end} ended it: a new episode needs a \
+                 new episode_id",
+                key.0
+            )));
+        }
+        if b.terminated[i] || b.truncated[i] {
+            ended.insert(key, i);
+        }
+    }
+    Ok(())
+}
+
 /// Checks a batch against the run's shapes and bounds without touching anything; returns its
 /// transition count.
 pub fn validate(b: &TransitionBatch, spec: &ProblemSpec) -> ServiceResult<usize> {
     let n = check_size(b)?;
     check_lengths(b, spec, n)?;
     check_values(b, spec)?;
+    check_episode_ends(b)?;
     Ok(n)
 }

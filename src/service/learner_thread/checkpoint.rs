@@ -8,7 +8,7 @@ use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 use super::{Clock, LearnerThread};
-use crate::service::durable::IngestImage;
+use crate::service::durable::{self, IngestImage};
 use crate::service::error::{ServiceError, ServiceResult};
 use crate::store::{CheckpointMeta, NewCheckpoint};
 
@@ -21,27 +21,31 @@ impl LearnerThread {
     /// longer keeps.
     pub(super) fn checkpoint(&mut self, clock: &mut Clock) -> ServiceResult<CheckpointMeta> {
         let learner = self.agent.to_checkpoint()?;
-        let (replay, image, unrecorded, batches) = {
+        let (replay, image, (unrecorded, writing), batches) = {
             let mut d = self.run.lock_ingest();
-            // Under the ingest lock no batch is between its apply and its log record.
+            // Under the ingest lock no batch is between its apply and its log record; one
+            // whose episodes are still on their way to the store is in `writing`.
             let wal_next = self.run.wal.roll()?;
             let image = IngestImage::capture(&d, wal_next);
             let replay = d.buffer.to_safetensors()?;
-            (replay, image, std::mem::take(&mut d.unrecorded), d.batches)
+            (replay, image, d.take_for_checkpoint(), d.batches)
         };
         let steps = image.env_steps();
         let updates = self.total_updates();
+        // Stored relative to the data directory, so the database and its files can move
+        // together (`durable::data_file` resolves it).
+        let path_text = format!("run-{}/replay-u{updates}-e{steps}.safetensors", self.run.id);
+        let path = durable::data_file(&self.data_dir, &path_text);
         let dir = self.data_dir.join(format!("run-{}", self.run.id));
-        let path = dir.join(format!("replay-u{updates}-e{steps}.safetensors"));
         write_durably(&dir, &path, &replay)
             .map_err(|e| ServiceError::internal(&format!("writing {}", path.display()), e))?;
-        let path_text = path.to_string_lossy().to_string();
         let json = image.to_json()?;
         let saved = self.rt.block_on(async {
-            if !unrecorded.is_empty() {
+            let episodes: Vec<_> = unrecorded.iter().chain(&writing).cloned().collect();
+            if !episodes.is_empty() {
                 let r = self
                     .store
-                    .record_episodes_at(self.run.id, &unrecorded, steps)
+                    .record_episodes_at(self.run.id, &episodes, steps)
                     .await;
                 if let Err(e) = r {
                     self.run.lock_ingest().unrecorded.extend(unrecorded);
@@ -54,13 +58,14 @@ impl LearnerThread {
                 learner: &learner,
                 replay_path: Some(&path_text),
                 ingest: Some(&json),
+                replay_crc32: Some(crc32fast::hash(&replay)),
             };
             self.store
                 .save_checkpoint_kept(self.run.id, c, self.retention)
                 .await
         })?;
         self.run.wal.remove_before(image.wal_next)?;
-        prune_replay_files(&dir, &path_text, &saved.removed);
+        prune_replay_files(&self.data_dir, &dir, &path, &saved.removed);
         self.run
             .updates_recorded
             .fetch_max(updates, Ordering::AcqRel);
@@ -90,7 +95,7 @@ fn write_durably(dir: &Path, path: &Path, bytes: &[u8]) -> std::io::Result<()> {
 /// Deletes the replay files of checkpoints retention removed, and those of all but the newest
 /// [`REPLAY_FILES_KEPT`] checkpoints: their rows stay (the learner, for milestones) without a
 /// usable buffer file; a resume only reads the latest.
-fn prune_replay_files(dir: &Path, newest: &str, removed: &[CheckpointMeta]) {
+fn prune_replay_files(data_dir: &Path, dir: &Path, newest: &Path, removed: &[CheckpointMeta]) {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return;
     };
@@ -106,14 +111,14 @@ fn prune_replay_files(dir: &Path, newest: &str, removed: &[CheckpointMeta]) {
         .collect();
     replays.sort();
     let keep_from = replays.len().saturating_sub(REPLAY_FILES_KEPT);
-    let removed: Vec<&str> = removed
+    let removed: Vec<std::path::PathBuf> = removed
         .iter()
         .filter_map(|m| m.replay_path.as_deref())
+        .map(|p| durable::data_file(data_dir, p))
         .collect();
     for (i, (_, p)) in replays.iter().enumerate() {
-        let text = p.to_string_lossy();
-        let old = i < keep_from || removed.contains(&text.as_ref());
-        if old && text != newest {
+        let old = i < keep_from || removed.contains(p);
+        if old && p != newest {
             if let Err(err) = std::fs::remove_file(p) {
                 tracing::warn!(path = %p.display(), %err, "could not prune replay file");
             }
