@@ -704,6 +704,8 @@ class UspcClient:
         # current stream (waiting for their first send or a resend, oldest first), and the
         # error after which nothing can be delivered (WorkerIdReused).
         self._seq = 0
+        # Numbered batches were given up on since the last one sent (see _mark_after_given_up).
+        self._gave_up = False
         self._queue: deque[_Outgoing] = deque()
         self._fatal: StreamError | None = None
         self._duplicates_base = 0
@@ -1042,6 +1044,7 @@ class UspcClient:
             self._seq += 1
             batch.seq = self._seq
             self._queue.append(_Outgoing.of(batch))
+            self._mark_after_given_up()
         self._buffer.clear()
 
     def _send_buffer(self) -> None:
@@ -1088,9 +1091,18 @@ class UspcClient:
         elif err is not None and err.code not in _RESENDABLE and unacked:
             self._record_dropped(_undelivered(unacked[:1], f"refused by the server: {err}"))
             unacked = unacked[1:]
+            self._gave_up = True
         self._queue.extendleft(reversed(unacked))
+        self._mark_after_given_up()
         if self._fatal is not None:
             self.last_dropped = self._discard(str(self._fatal))
+
+    def _mark_after_given_up(self) -> None:
+        # Under self._lock: the next batch sent after seqs this client gave up on says so, or
+        # the server refuses the gap (the seqs it skips are spent).
+        if self._gave_up and self._queue:
+            self._queue[0].batch.after_given_up = True
+            self._gave_up = False
 
     def _record_dropped(self, lost: Undelivered) -> None:
         self.dropped.add(lost)
@@ -1108,6 +1120,7 @@ class UspcClient:
     def _discard(self, reason: str) -> Undelivered:
         # Under self._lock, with no stream: gives up on the queued and buffered transitions.
         lost = self._owed(reason)
+        self._gave_up = self._gave_up or lost.batches > 0
         self._queue.clear()
         self._buffer.clear()
         if lost:

@@ -133,11 +133,12 @@ fn make_room(data: &mut IngestState, starting: usize, episode_len: usize) -> Ser
     Ok(())
 }
 
-/// Refuses a batch that skips seqs of its worker: the skipped batches were never applied, and
-/// once this one is, their resends would be acknowledged as duplicates.
+/// Refuses a batch that skips seqs of its worker (unless it says the worker gave up on them):
+/// the skipped batches were never applied, and once this one is, their resends would be
+/// acknowledged as duplicates.
 fn check_in_order(data: &IngestState, b: &TransitionBatch) -> ServiceResult<()> {
     match data.workers.get(b.worker_id.as_str()) {
-        Some(&last) if b.seq > last.saturating_add(1) => {
+        Some(&last) if b.seq > last.saturating_add(1) && !b.after_given_up => {
             Err(ServiceError::FailedPrecondition(format!(
                 "worker {:?} sent seq {} after {last}: send batches {} to {} first, in order",
                 b.worker_id,

@@ -181,6 +181,20 @@ fn a_batch_that_skips_seqs_is_refused_and_changes_nothing() {
 }
 
 #[test]
+fn a_gap_the_worker_gave_up_on_is_taken_and_its_seqs_are_spent() {
+    let run = live_run();
+    let first = batch(1, 1, true);
+    apply(&run, &first).unwrap();
+    let mut after = batch(2, 1, true);
+    after.seq = first.seq + 2;
+    after.after_given_up = true;
+    assert!(!apply(&run, &after).unwrap().duplicate);
+    let mut late = batch(3, 1, true);
+    late.seq = first.seq + 1;
+    assert!(apply(&run, &late).unwrap().duplicate, "never applied");
+}
+
+#[test]
 fn a_duplicate_another_stream_applied_waits_for_the_originals_log_record() {
     let run = live_run();
     let b = batch(1, 2, true);

@@ -163,7 +163,7 @@ class ListCheckpointsResponse(_message.Message):
     def __init__(self, checkpoints: _Optional[_Iterable[_Union[CheckpointInfo, _Mapping]]] = ...) -> None: ...
 
 class TransitionBatch(_message.Message):
-    __slots__ = ("run", "worker_id", "episode_id", "obs", "action", "reward", "costs", "next_obs", "terminated", "truncated", "eval", "model_version", "shielded", "shield_modified", "shield_distance", "seq")
+    __slots__ = ("run", "worker_id", "episode_id", "obs", "action", "reward", "costs", "next_obs", "terminated", "truncated", "eval", "model_version", "shielded", "shield_modified", "shield_distance", "seq", "after_given_up")
     RUN_FIELD_NUMBER: _ClassVar[int]
     WORKER_ID_FIELD_NUMBER: _ClassVar[int]
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
@@ -180,6 +180,7 @@ class TransitionBatch(_message.Message):
     SHIELD_MODIFIED_FIELD_NUMBER: _ClassVar[int]
     SHIELD_DISTANCE_FIELD_NUMBER: _ClassVar[int]
     SEQ_FIELD_NUMBER: _ClassVar[int]
+    AFTER_GIVEN_UP_FIELD_NUMBER: _ClassVar[int]
     run: str
     worker_id: str
     episode_id: _containers.RepeatedScalarFieldContainer[int]
@@ -196,7 +197,8 @@ class TransitionBatch(_message.Message):
     shield_modified: _containers.RepeatedScalarFieldContainer[bool]
     shield_distance: _containers.RepeatedScalarFieldContainer[float]
     seq: int
-    def __init__(self, run: _Optional[str] = ..., worker_id: _Optional[str] = ..., episode_id: _Optional[_Iterable[int]] = ..., obs: _Optional[_Iterable[float]] = ..., action: _Optional[_Iterable[float]] = ..., reward: _Optional[_Iterable[float]] = ..., costs: _Optional[_Iterable[float]] = ..., next_obs: _Optional[_Iterable[float]] = ..., terminated: _Optional[_Iterable[bool]] = ..., truncated: _Optional[_Iterable[bool]] = ..., eval: _Optional[_Iterable[bool]] = ..., model_version: _Optional[int] = ..., shielded: _Optional[_Iterable[bool]] = ..., shield_modified: _Optional[_Iterable[bool]] = ..., shield_distance: _Optional[_Iterable[float]] = ..., seq: _Optional[int] = ...) -> None: ...
+    after_given_up: bool
+    def __init__(self, run: _Optional[str] = ..., worker_id: _Optional[str] = ..., episode_id: _Optional[_Iterable[int]] = ..., obs: _Optional[_Iterable[float]] = ..., action: _Optional[_Iterable[float]] = ..., reward: _Optional[_Iterable[float]] = ..., costs: _Optional[_Iterable[float]] = ..., next_obs: _Optional[_Iterable[float]] = ..., terminated: _Optional[_Iterable[bool]] = ..., truncated: _Optional[_Iterable[bool]] = ..., eval: _Optional[_Iterable[bool]] = ..., model_version: _Optional[int] = ..., shielded: _Optional[_Iterable[bool]] = ..., shield_modified: _Optional[_Iterable[bool]] = ..., shield_distance: _Optional[_Iterable[float]] = ..., seq: _Optional[int] = ..., after_given_up: _Optional[bool] = ...) -> None: ...
 
 class TransitionAck(_message.Message):
     __slots__ = ("accepted", "episodes_finished", "env_steps", "updates", "done", "duplicate", "seq")
