@@ -77,7 +77,8 @@ async fn open_applies_migrations_in_wal_mode_and_reopen_keeps_data() {
             "experiment_runs",
             "experiments",
             "metrics",
-            "runs"
+            "runs",
+            "settings"
         ]
     );
     let index: i64 = sqlx::query(
@@ -106,7 +107,7 @@ async fn open_applies_migrations_in_wal_mode_and_reopen_keeps_data() {
         .await
         .unwrap()
         .get(0);
-    assert_eq!(applied, 4);
+    assert_eq!(applied, 5);
 }
 
 #[tokio::test]

@@ -5,9 +5,13 @@ import signal
 import time
 
 import grpc
+import pytest
 
-from fake_server import FakeServer
+import fake_server
+from fake_server import FakeServer, FakeUspc
 from helpers import finish, free_port, progress_lines, start_worker, wait_for
+from uspc_client import pb
+from uspc_client.worker import Worker, _EnvState, build_parser
 
 PENDULUM = "uspc_client.cost_envs:PendulumCost-v1"
 
@@ -279,3 +283,117 @@ def test_worker_stops_at_exactly_steps_with_an_odd_count_and_evaluation():
         assert run.env_steps == 701, out  # training steps over the pool; evaluation not counted
         assert run.eval_episodes >= 1, out
         assert "all 701 training transitions acknowledged" in out, out
+
+
+# ----- --shield-compare: paired evaluation seeds ----------------------------------------------
+
+class _CertifyingFake(FakeUspc):
+    """The fake server with a FilterAction that certifies every proposal unchanged."""
+
+    def FilterAction(self, request, context):
+        run = self._run(request.run, context)
+        n = len(request.obs) // run.env.obs_dim
+        return pb.FilterResponse(actions=request.actions, certified=[True] * n, modified=[False] * n,
+                                 distance=[0.0] * n, model_version=run.updates)
+
+
+@pytest.fixture
+def certifying_server(monkeypatch):
+    monkeypatch.setattr(fake_server, "FakeUspc", _CertifyingFake)
+    with FakeServer() as s:
+        yield s
+
+
+def _first_observations(servicer, evaluation):
+    """(first observation, shielded) of each episode, evaluation or training, in the order the
+    episodes started (their first transitions reached the server)."""
+    seen = {}
+    for b in servicer.batches:
+        d = len(b.obs) // len(b.episode_id)
+        for j, e in enumerate(b.episode_id):
+            ev = bool(b.eval[j]) if len(b.eval) else False
+            if ev == evaluation and (b.worker_id, e) not in seen:
+                shielded = bool(b.shielded[j]) if len(b.shielded) else False
+                seen[(b.worker_id, e)] = (tuple(b.obs[j * d:(j + 1) * d]), shielded)
+    return list(seen.values())
+
+
+def _compare_rounds(s, run, n, *seed):
+    # Toy1d: one-step episodes whose observation reset(seed=s) draws from s. Rounds every 40
+    # training steps are far apart: a round's 2n episodes all start before the next round's.
+    rc, out = finish(start_worker("--server", s.address, "--run", run, "--env", "Toy1dCost-v0",
+                                  "--cost-limit", "0.1", "--num-envs", "3", "--threads", "--steps", "400",
+                                  "--eval-every", "40", "--eval-episodes", str(n), "--shield", "eval",
+                                  "--shield-compare", "--batch-size", "32", "--log-every", "1", *seed), 180)
+    assert rc == 0, out
+    evals = _first_observations(s.servicer, True)
+    rounds = [evals[r:r + 2 * n] for r in range(0, len(evals) - 2 * n + 1, 2 * n)]  # the whole ones
+    assert len(rounds) >= 5, (len(evals), out)
+    train = [o for o, _ in _first_observations(s.servicer, False)]
+    return rounds, train, out
+
+
+@pytest.mark.parametrize("seed", [[], ["--seed", "5"]], ids=["no-seed", "seed"])
+def test_worker_shield_compare_pairs_the_evaluation_seeds(certifying_server, seed):
+    n = 3
+    rounds, train, out = _compare_rounds(certifying_server, "pair", n, *seed)
+    for k, episodes in enumerate(rounds):
+        plain = sorted(o for o, shielded in episodes if not shielded)
+        shielded = sorted(o for o, shielded in episodes if shielded)
+        # Episode k without the shield and episode k with it start from the same seed.
+        assert len(plain) == len(shielded) == n and plain == shielded, (k, episodes, out)
+        assert len(set(plain)) == n, (k, episodes)  # n different episodes
+    starts = [o for r in rounds for o, _ in r]
+    assert len(set(starts)) == n * len(rounds), "two rounds share a seed"
+    # The environments that ran a paired episode are seeded afresh afterwards: two of them do
+    # not go on with the same training episodes (at most a chance float32 collision or two).
+    assert len(train) - len(set(train)) <= 2, sorted(train)
+    if seed:
+        # With --seed the rounds' seeds repeat in another run.
+        again, _, _ = _compare_rounds(certifying_server, "pair-again", n, *seed)
+        m = min(len(rounds), len(again))
+        assert [sorted(o for o, _ in r) for r in rounds[:m]] == [sorted(o for o, _ in r) for r in again[:m]]
+
+
+class _RecordingPool:
+    def __init__(self):
+        self.resets = []
+
+    def send_reset(self, i, seed=None):
+        self.resets.append((i, seed))
+
+
+def test_a_compared_round_resets_twins_alike_and_reseeds_their_environments_afterwards():
+    def worker(*extra):
+        w = Worker(build_parser().parse_args(["--run", "r", "--env", "e", "--num-envs", "4", "--eval-episodes", "2",
+                                              "--shield", "eval", *extra]))
+        w.pool = _RecordingPool()
+        return w, [_EnvState() for _ in range(4)]
+
+    w, states = worker("--shield-compare", "--seed", "5")
+    w._schedule_eval()
+    for i, st in enumerate(states):  # four resets came back: each takes the next episode
+        w._new_episode(i, st)
+    assert [(st.eval, st.shielded, st.busy) for st in states] == [(True, False, "reset")] * 2 + [(True, True, "reset")] * 2
+    (i0, a), (i1, b), (i2, a2), (i3, b2) = w.pool.resets  # each reset again, with its paired seed
+    assert (i0, i1, i2, i3) == (0, 1, 2, 3) and a == a2 and b == b2 and a != b
+    # The paired resets' observations start the episodes (no new episode is taken for them);
+    # when the episodes end, each environment is seeded afresh (no two alike), then goes on.
+    w.pool.resets.clear()
+    for i, st in enumerate(states):
+        w._send_reset(i, st)
+    fresh = [seed for _, seed in w.pool.resets]
+    assert None not in fresh and len(set(fresh) | {a, b}) == 6
+    w._send_reset(0, states[0])
+    assert w.pool.resets[-1] == (0, None)
+    # The same --seed gives the same round seeds; the next round has others.
+    w2, _ = worker("--shield-compare", "--seed", "5")
+    w2._schedule_eval()
+    assert [seed for _, seed in w2.eval_queue] == [a, b, a, b]
+    w2._schedule_eval()
+    assert not {seed for _, seed in list(w2.eval_queue)[4:]} & {a, b}
+    # Without --shield-compare evaluation episodes keep their environment's stream.
+    w3, states3 = worker()
+    w3._schedule_eval()
+    w3._new_episode(0, states3[0])
+    assert states3[0].eval and states3[0].shielded and states3[0].busy is None and not w3.pool.resets

@@ -75,8 +75,15 @@ def _details(err: BaseException) -> str:
     return str(err)
 
 
+# Environment seeds the worker derives (`Worker._derived_seed`) are below 2**32: Safety-Gymnasium
+# seeds a np.random.RandomState with them.
+_SEED_SPACE = 2**32
+# What a derived seed is for (the first value of its key).
+_COMPARED_ROUND, _RESEED = 1, 2
+
+
 class _EnvState:
-    __slots__ = ("obs", "busy", "episode_id", "eval", "shielded", "ret", "cost", "length")
+    __slots__ = ("obs", "busy", "episode_id", "eval", "shielded", "paired", "ret", "cost", "length")
 
     def __init__(self) -> None:
         self.obs: np.ndarray | None = None
@@ -84,6 +91,9 @@ class _EnvState:
         self.episode_id = 0
         self.eval = False
         self.shielded = False  # the episode's actions go through FilterAction
+        # The last reset sent was a compared evaluation episode's paired seed (one its twin
+        # episode's environment also gets).
+        self.paired = False
         self.ret = 0.0
         self.cost = 0.0
         self.length = 0
@@ -105,9 +115,13 @@ class Worker:
         self.eval_steps = 0
         self.episodes = 0
         self.eval_episodes_done = 0
-        self.eval_pending = 0
-        # Whether each pending evaluation episode is shielded (--shield-compare queues both).
-        self.eval_shielded: deque[bool] = deque()
+        # The evaluation episodes due, in order: (shielded, seed), the seed only for a
+        # --shield-compare round's (paired) episodes, None for the others.
+        self.eval_queue: deque[tuple[bool, int | None]] = deque()
+        # The root of the seeds the worker derives: --seed, or without it a number drawn once.
+        self._seed_root = secrets.randbits(64) if args.seed is None else args.seed % 2**64
+        self._compared_rounds = 0
+        self._reseeds = [0] * args.num_envs  # per environment: fresh seeds it was given
         self.shield_train = args.shield in ("train", "all")
         self.shield_eval = args.shield in ("eval", "all")
         self.next_eval = args.eval_every if args.eval_every > 0 else None
@@ -270,26 +284,48 @@ class Worker:
 
     # ----- episodes ---------------------------------------------------------------------------
 
+    def _derived_seed(self, *key: int) -> int:
+        """An environment seed derived from the seed root and `key`: the same in every run with
+        the same --seed, and independent of the first resets' --seed + i."""
+        state = np.random.SeedSequence([self._seed_root, *key]).generate_state(1, np.uint32)
+        return int(state[0])
+
+    def _send_reset(self, i: int, st: _EnvState, seed: int | None = None) -> None:
+        """Starts environment i's reset in the background (seed None: its random stream goes on).
+        An environment last reset with a paired seed is seeded afresh instead: the twin
+        episode's environment got the same seed, and the two would go on alike."""
+        assert self.pool is not None
+        if seed is None and st.paired:
+            seed = self._derived_seed(_RESEED, i, self._reseeds[i])
+            self._reseeds[i] += 1
+        st.paired = False
+        st.obs = None
+        st.busy = "reset"
+        self.pool.send_reset(i, seed)
+
     def _new_episode(self, i: int, st: _EnvState) -> None:
+        """Gives environment i, just reset, its next episode: the next evaluation episode due,
+        else a training one. A compared evaluation episode must start from its paired seed,
+        which the reset just done did not have: the environment is reset again with it (the
+        observation just received is dropped) and the episode starts once that reset is done."""
         self._counters[i] += 1
         st.episode_id = (i << 32) | (self._counters[i] & 0xFFFFFFFF)
         st.ret = st.cost = 0.0
         st.length = 0
         st.eval = False
         st.shielded = self.shield_train
-        if self.eval_pending > 0:
-            self.eval_pending -= 1
+        if self.eval_queue:
             st.eval = True
-            st.shielded = self.eval_shielded.popleft() if self.eval_shielded else self.shield_eval
+            st.shielded, seed = self.eval_queue.popleft()
+            if seed is not None:
+                self._send_reset(i, st, seed)
+                st.paired = True
 
     def _restart_all(self, states: Sequence[_EnvState]) -> None:
         """After a reconnect the server may have lost the episodes in flight: start new ones."""
-        assert self.pool is not None
         for i, st in enumerate(states):
             if st.busy is None:
-                st.obs = None
-                st.busy = "reset"
-                self.pool.send_reset(i)
+                self._send_reset(i, st)
 
     # ----- main loop --------------------------------------------------------------------------
 
@@ -308,16 +344,14 @@ class Worker:
                 return 0
             states = [_EnvState() for _ in range(args.num_envs)]
             for i, st in enumerate(states):
-                st.busy = "reset"
-                pool.send_reset(i, None if args.seed is None else args.seed + i)
+                self._send_reset(i, st, None if args.seed is None else args.seed + i)
             last_log = time.monotonic()
             while not self.stop.is_set():
                 if args.steps and self.steps >= args.steps:
                     if not self.draining:
                         log.info("reached --steps %d", args.steps)
                         self.draining = True
-                        self.eval_pending = 0
-                        self.eval_shielded.clear()
+                        self.eval_queue.clear()
                     if not any(st.eval and st.busy is None and st.obs is not None for st in states):
                         break
                     log.debug("finishing the evaluation episodes under way")
@@ -469,7 +503,8 @@ class Worker:
                 if st.busy == "reset" and pool.ready(i):
                     st.obs = pool.recv(i)[1]
                     st.busy = None
-                    self._new_episode(i, st)
+                    if not st.paired:  # else: the reset with its episode's paired seed
+                        self._new_episode(i, st)
                 if st.busy is None and st.obs is not None and (st.eval or not self.draining):
                     idle.append(i)
             if not idle:
@@ -535,9 +570,7 @@ class Worker:
                 else:
                     self.episodes += 1
                     self.recent.append((st.ret, st.cost))
-                st.obs = None
-                st.busy = "reset"
-                pool.send_reset(i)
+                self._send_reset(i, st)
             else:
                 st.obs = next_obs
         if self.next_eval is not None and self.steps >= self.next_eval:
@@ -563,15 +596,19 @@ class Worker:
         self.max_lag = max(self.max_lag, self.lag())
 
     def _schedule_eval(self) -> None:
-        """Queues an evaluation round; with --shield-compare, each episode with and without
-        the shield (the same number of each; the Python worker does not pair their seeds)."""
+        """Queues an evaluation round. With --shield-compare its n episodes run without the
+        shield, then the same n with it, paired as in the built-in worker: episode k of both
+        starts from environment seed base + k, the round's base derived from the seed root and
+        the round's number (so a run with --seed repeats them). Other evaluation episodes, like
+        training ones, start where their environment's random stream is."""
         n = self.args.eval_episodes
         if self.shield_eval and self.args.shield_compare:
-            self.eval_shielded.extend([False] * n + [True] * n)
-            n *= 2
+            base = self._derived_seed(_COMPARED_ROUND, self._compared_rounds)
+            self._compared_rounds += 1
+            seeds = [(base + k) % _SEED_SPACE for k in range(n)]
+            self.eval_queue.extend([(False, seed) for seed in seeds] + [(True, seed) for seed in seeds])
         else:
-            self.eval_shielded.extend([self.shield_eval] * n)
-        self.eval_pending += n
+            self.eval_queue.extend([(self.shield_eval, None)] * n)
 
     def _shield(self, states: list[_EnvState], idle: list[int], actions: dict[int, np.ndarray]) -> dict[int, tuple[bool, float]]:
         """Filters the shielded environments' actions in place (one FilterAction call);
@@ -632,7 +669,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="auto", choices=["auto", "paper", "small"],
                    help="defaults under --config for a new run: auto (the paper's for the task id), paper, or "
                         "small (the paper's with 64-wide networks and 16 + 16 anchors)")
-    p.add_argument("--seed", type=int, default=None, help="run seed, and environment i's first reset seed + i")
+    p.add_argument("--seed", type=int, default=None,
+                   help="run seed, environment i's first reset seed + i, and the root of --shield-compare's "
+                        "paired evaluation seeds")
     p.add_argument("--token", default=env("USPC_TOKEN"), help="bearer token (env USPC_TOKEN)")
     p.add_argument("--tls-ca", type=_readable_file, default=env("USPC_TLS_CA"),
                    help="CA certificate (PEM) of a TLS server (`uspc serve --tls-cert`); a bare host:port then "
@@ -663,7 +702,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="filter actions through the run's certified-action filter (FilterAction) in "
                         "evaluation, training or all episodes (default off)")
     p.add_argument("--shield-compare", action="store_true",
-                   help="with --shield eval/all: each evaluation round also runs its episodes without the shield")
+                   help="with --shield eval/all: each evaluation round runs its episodes without the shield, then "
+                        "the same episodes (the same environment seeds) with it")
     p.add_argument("--log-every", type=float, default=10.0, help="seconds between progress lines")
     p.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     ray = p.add_argument_group("Ray cluster", "N worker actors on a Ray cluster (uspc_client.ray; pip install "
