@@ -50,6 +50,16 @@ pub struct RunPlan {
 }
 
 impl RunPlan {
+    /// Transitions the run's buffer holds: `train.buffer_capacity` for a replay learner; one
+    /// epoch, with room for the batch that completes it, for an on-policy one.
+    pub fn buffer_capacity(&self) -> usize {
+        if self.algorithm.is_on_policy() {
+            2 * self.config.onpolicy.steps_per_epoch as usize
+        } else {
+            self.config.train.buffer_capacity
+        }
+    }
+
     /// Bytes the run's replay buffer and networks will take, roughly (for refusing runs that
     /// would exhaust memory before allocating them).
     pub fn estimated_bytes(&self) -> u64 {
@@ -60,7 +70,7 @@ impl RunPlan {
         );
         // obs, next_obs, action, reward, costs as f32; flags and stream links.
         let row = 4 * (2 * od + ad + 1 + nc) + 2 + 16;
-        let buffer = row * self.config.train.buffer_capacity as u64;
+        let buffer = row * self.buffer_capacity() as u64;
         let mlp = |din: u64, hidden: &[usize], dout: u64| -> u64 {
             let mut prev = din;
             let mut n = 0;
@@ -196,11 +206,14 @@ pub fn plan_from_parts(
     if bytes > max_run_bytes {
         return Err(ServiceError::ResourceExhausted(format!(
             "the run would need about {:.1} GiB (replay buffer of {} transitions and networks), \
-             over this server's limit of {:.1} GiB per run; lower train.buffer_capacity or the \
-             network sizes",
+             over this server's limit of {:.1} GiB per run; lower {} or the network sizes",
             bytes as f64 / (1u64 << 30) as f64,
-            plan.config.train.buffer_capacity,
-            max_run_bytes as f64 / (1u64 << 30) as f64
+            plan.buffer_capacity(),
+            max_run_bytes as f64 / (1u64 << 30) as f64,
+            match plan.algorithm.is_on_policy() {
+                true => "onpolicy.steps_per_epoch",
+                false => "train.buffer_capacity",
+            }
         )));
     }
     Ok(plan)
@@ -283,5 +296,23 @@ mod tests {
         r.env.as_mut().unwrap().obs_dim = 60_000;
         let e = tonic::Status::from(plan_run(&r, 8 << 30).unwrap_err());
         assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{}", e.message());
+    }
+
+    #[test]
+    fn an_on_policy_run_is_sized_by_its_epoch_not_the_replay_capacity() {
+        let mut r = req();
+        r.algorithm = "cpo".into();
+        r.config_toml =
+            "[train]\nbuffer_capacity = 50000000\n[onpolicy]\nsteps_per_epoch = 1000".into();
+        r.env.as_mut().unwrap().obs_dim = 60_000;
+        let plan = plan_run(&r, 8 << 30).expect("one epoch of 2000 rows fits");
+        assert_eq!(plan.buffer_capacity(), 2000);
+        r.config_toml = "[onpolicy]\nsteps_per_epoch = 25000000".into();
+        let e = tonic::Status::from(plan_run(&r, 8 << 30).unwrap_err());
+        assert!(
+            e.message().contains("onpolicy.steps_per_epoch"),
+            "{}",
+            e.message()
+        );
     }
 }

@@ -609,14 +609,8 @@ pub(crate) fn new_buffer(plan: &RunPlan) -> uspc_core::Result<ReplayBuffer> {
         act_dim: plan.spec.act_dim(),
         num_costs: plan.spec.num_costs,
     };
-    // An on-policy run's buffer holds one epoch, with room for the batch that completes it.
-    let capacity = if plan.algorithm.is_on_policy() {
-        2 * plan.config.onpolicy.steps_per_epoch as usize
-    } else {
-        plan.config.train.buffer_capacity
-    };
     // The buffer's own stream, as the in-process trainer derives it.
-    ReplayBuffer::new(dims, capacity, plan.config.seed ^ 4)
+    ReplayBuffer::new(dims, plan.buffer_capacity(), plan.config.seed ^ 4)
 }
 
 pub(crate) fn fresh_data(
