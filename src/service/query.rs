@@ -148,13 +148,8 @@ pub fn check_scores_actions(run: &LiveRun) -> ServiceResult<()> {
 /// action comes from the version whose epoch will take it (tonic ends the wait at the call's
 /// deadline); a run that is not running does not wait.
 async fn wait_for_open_epoch(run: &LiveRun) {
-    while run.status() == RunStatus::Running && run.lock_ingest().epoch_full() {
-        tokio::select! {
-            _ = run.progress.notified() => {}
-            // Notifications reach only registered waiters; the poll bounds a missed one.
-            _ = tokio::time::sleep(std::time::Duration::from_millis(20)) => {}
-        }
-    }
+    run.wait_while(|r| r.status() == RunStatus::Running && r.lock_ingest().epoch_full())
+        .await;
 }
 
 /// `Act`: actions for `obs` from the published policy (gathered with other callers' by

@@ -375,6 +375,17 @@ impl LiveRun {
         self.wake_all();
     }
 
+    /// Waits while `blocked` holds, woken by [`LiveRun::progress`]; the poll bounds a missed
+    /// notification (they reach only waiters registered at the time).
+    pub async fn wait_while(&self, mut blocked: impl FnMut(&Self) -> bool) {
+        while blocked(self) {
+            tokio::select! {
+                _ = self.progress.notified() => {}
+                _ = tokio::time::sleep(std::time::Duration::from_millis(20)) => {}
+            }
+        }
+    }
+
     /// Wakes the learner and every blocked inserter.
     pub fn wake_all(&self) {
         self.data_cv.notify_all();

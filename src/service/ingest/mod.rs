@@ -38,19 +38,13 @@ fn shutting_down() -> ServiceError {
 
 /// Waits until the rate limiter admits more transitions for `run` (or its status changes).
 async fn wait_for_room(run: &LiveRun, shutdown: &mut watch::Receiver<bool>) -> ServiceResult<()> {
-    loop {
-        if *shutdown.borrow() {
-            return Err(shutting_down());
-        }
-        if run.status() != RunStatus::Running || run.insert_allowed() {
-            return Ok(());
-        }
-        tokio::select! {
-            _ = run.progress.notified() => {}
-            // Notifications only reach registered waiters; the poll bounds any missed one.
-            _ = tokio::time::sleep(Duration::from_millis(20)) => {}
-            _ = shutdown.changed() => {}
-        }
+    if *shutdown.borrow() {
+        return Err(shutting_down());
+    }
+    tokio::select! {
+        _ = run.wait_while(|r| r.status() == RunStatus::Running && !r.insert_allowed()) => Ok(()),
+        // The only change is to true; a dropped sender also means the server is going.
+        _ = shutdown.changed() => Err(shutting_down()),
     }
 }
 
