@@ -30,15 +30,22 @@
 //! only in the page cache. Once a write or flush fails the log is failed for good: it takes
 //! no more records and [`Wal::sync_through`] reports nothing as durable, not even records
 //! flushed before the failure, so no caller acks on a log in an unknown state.
+//!
+//! File system. Every file operation goes through the [`Fs`] seam (`fs.rs`): [`OsFs`], the
+//! real one, for the service ([`Wal::open`], [`verify`]); the tests also run the log on a
+//! simulated file system that crashes, loses power, tears and fails writes (`sim.rs`,
+//! `sim_tests.rs`) through [`Wal::open_with`] and [`verify_with`].
 
+mod fs;
 mod record;
+#[cfg(test)]
+mod sim;
 
-use std::fs::{File, OpenOptions};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Mutex, MutexGuard};
+use std::sync::{Arc, Mutex, MutexGuard};
 
+pub use self::fs::{Fs, FsFile, OsFs};
 pub use self::record::Record;
 use self::record::{Read, SEGMENT_MAGIC};
 
@@ -105,7 +112,7 @@ fn io<'a>(what: &'static str, path: &'a Path) -> impl FnOnce(std::io::Error) -> 
 
 /// The segment being appended to.
 struct Writer {
-    file: File,
+    file: Box<dyn FsFile>,
     path: PathBuf,
     bytes: u64,
     next: u64,
@@ -114,6 +121,7 @@ struct Writer {
 
 /// An open log, appended to by ingest and flushed before acks.
 pub struct Wal {
+    fs: Arc<dyn Fs>,
     dir: PathBuf,
     writer: Mutex<Writer>,
     /// Serialises flushes; whoever holds it flushes for everyone waiting.
@@ -139,11 +147,16 @@ fn segment_path(dir: &Path, start: u64) -> PathBuf {
     dir.join(format!("{start:020}.wal"))
 }
 
-/// The segments in `dir`, oldest first, with their first LSNs.
+/// The segments in `dir` on the real file system (tests).
+#[cfg(test)]
 fn segments(dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
+    segments_in(&OsFs, dir)
+}
+
+/// The segments in `dir`, oldest first, with their first LSNs.
+fn segments_in(fs: &dyn Fs, dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
     let mut out = Vec::new();
-    for entry in std::fs::read_dir(dir).map_err(io("listing", dir))? {
-        let path = entry.map_err(io("listing", dir))?.path();
+    for path in fs.list(dir).map_err(io("listing", dir))? {
         let start = path
             .file_name()
             .and_then(|n| n.to_str())
@@ -159,24 +172,22 @@ fn segments(dir: &Path) -> Result<Vec<(u64, PathBuf)>> {
 
 /// Flushes a segment's data to disk. Every fsync goes through here or [`sync_dir`], so tests
 /// can see which files were flushed.
-fn sync_file(file: &File, path: &Path) -> Result<()> {
+fn sync_file(file: &dyn FsFile, path: &Path) -> Result<()> {
     #[cfg(test)]
     tests::note_sync(path);
-    file.sync_data().map_err(io("syncing", path))
+    file.sync().map_err(io("syncing", path))
 }
 
-fn sync_path(path: &Path) -> Result<()> {
+fn sync_path(fs: &dyn Fs, path: &Path) -> Result<()> {
     // A read-only handle is enough for fsync on Linux.
-    let file = File::open(path).map_err(io("opening", path))?;
-    sync_file(&file, path)
+    let file = fs.open_read(path).map_err(io("opening", path))?;
+    sync_file(&*file, path)
 }
 
-fn sync_dir(dir: &Path) -> Result<()> {
+fn sync_dir(fs: &dyn Fs, dir: &Path) -> Result<()> {
     #[cfg(test)]
     tests::note_sync(dir);
-    File::open(dir)
-        .and_then(|d| d.sync_all())
-        .map_err(io("syncing", dir))
+    fs.sync_dir(dir).map_err(io("syncing", dir))
 }
 
 /// What reading a log found.
@@ -197,6 +208,7 @@ pub struct LogCheck {
 /// replayed records count as synced from then on, and after a kill -9 they may have been only
 /// in the page cache. Without it (checking), nothing is changed.
 fn replay_log(
+    fs: &dyn Fs,
     dir: &Path,
     segs: &[(u64, PathBuf)],
     floor: u64,
@@ -227,16 +239,16 @@ fn replay_log(
     let mut torn = None;
     for (i, (start, path)) in segs.iter().enumerate() {
         check_starts_at(dir, path, *start, next)?;
-        let read = replay_segment(path, i + 1 == segs.len(), floor, next, &mut counted)?;
+        let read = replay_segment(fs, path, i + 1 == segs.len(), floor, next, &mut counted)?;
         next = read.0;
         if let Some(len) = read.1 {
             torn = Some((path.clone(), len));
             if repair {
-                cut(path, len)?;
+                cut(fs, path, len)?;
             }
         }
         if repair {
-            sync_path(path)?;
+            sync_path(fs, path)?;
         }
     }
     if next < floor {
@@ -251,8 +263,13 @@ fn replay_log(
 /// Checks the log in `dir` as opening it with `floor` would, changing nothing: no torn tail
 /// cut, no flush, no new segment (`uspc fsck`).
 pub fn verify(dir: &Path, floor: u64) -> Result<LogCheck> {
+    verify_with(&OsFs, dir, floor)
+}
+
+/// [`verify`] on the file system `fs`.
+pub fn verify_with(fs: &dyn Fs, dir: &Path, floor: u64) -> Result<LogCheck> {
     let floor = floor.max(1);
-    if !dir.try_exists().map_err(io("opening", dir))? {
+    if !fs.exists(dir).map_err(io("opening", dir))? {
         if floor == 1 {
             return Ok(LogCheck {
                 segments: 0,
@@ -263,7 +280,8 @@ pub fn verify(dir: &Path, floor: u64) -> Result<LogCheck> {
         }
         return Err(missing(dir, floor, None, "the log directory is gone"));
     }
-    replay_log(dir, &segments(dir)?, floor, false, &mut |_| Ok(()))
+    let segs = segments_in(fs, dir)?;
+    replay_log(fs, dir, &segs, floor, false, &mut |_| Ok(()))
 }
 
 fn missing(path: &Path, first: u64, last: Option<u64>, why: &'static str) -> WalError {
@@ -294,13 +312,14 @@ fn check_starts_at(dir: &Path, path: &Path, start: u64, next: u64) -> Result<()>
 /// to `each`. Returns the LSN after its last record and, for the newest segment's torn tail,
 /// the length of its whole records (the caller cuts it).
 fn replay_segment(
+    fs: &dyn Fs,
     path: &Path,
     newest: bool,
     floor: u64,
     start: u64,
     each: &mut dyn FnMut(Record) -> Result<()>,
 ) -> Result<(u64, Option<usize>)> {
-    let bytes = std::fs::read(path).map_err(io("reading", path))?;
+    let bytes = fs.read(path).map_err(io("reading", path))?;
     let corrupt = |offset, why| WalError::Corrupt {
         path: path.to_path_buf(),
         offset,
@@ -342,28 +361,19 @@ fn out_of_sequence(first: bool) -> &'static str {
 }
 
 /// Truncates a torn segment to its whole records.
-fn cut(path: &Path, len: usize) -> Result<()> {
+fn cut(fs: &dyn Fs, path: &Path, len: usize) -> Result<()> {
     tracing::warn!(path = %path.display(), len, "cutting a torn record off the transition log");
-    let f = OpenOptions::new()
-        .write(true)
-        .open(path)
-        .map_err(io("opening", path))?;
+    let f = fs.open_write(path).map_err(io("opening", path))?;
     f.set_len(len as u64).map_err(io("truncating", path))?;
-    sync_file(&f, path)
+    sync_file(&*f, path)
 }
 
-fn new_segment(dir: &Path, start: u64) -> Result<Writer> {
+fn new_segment(fs: &dyn Fs, dir: &Path, start: u64) -> Result<Writer> {
     let path = segment_path(dir, start);
-    let mut file = OpenOptions::new()
-        .create(true)
-        .truncate(true)
-        .write(true)
-        .open(&path)
-        .map_err(io("creating", &path))?;
-    file.write_all(SEGMENT_MAGIC)
-        .map_err(io("writing", &path))?;
-    sync_file(&file, &path)?;
-    sync_dir(dir)?;
+    let mut file = fs.create(&path).map_err(io("creating", &path))?;
+    file.append(SEGMENT_MAGIC).map_err(io("writing", &path))?;
+    sync_file(&*file, &path)?;
+    sync_dir(fs, dir)?;
     Ok(Writer {
         file,
         path,
@@ -378,18 +388,36 @@ impl Wal {
     /// starts a new segment after them. `floor` is the first LSN the caller's checkpoint does
     /// not hold (1 without one); the directory is created only at floor 1, since past a
     /// checkpoint the log must hold the records from the floor on.
-    pub fn open(dir: &Path, floor: u64, mut each: impl FnMut(Record) -> Result<()>) -> Result<Wal> {
+    pub fn open(dir: &Path, floor: u64, each: impl FnMut(Record) -> Result<()>) -> Result<Wal> {
+        Wal::open_with(Arc::new(OsFs), dir, floor, each)
+    }
+
+    /// [`Wal::open`] on the file system `fs`.
+    pub fn open_with(
+        fs: Arc<dyn Fs>,
+        dir: &Path,
+        floor: u64,
+        mut each: impl FnMut(Record) -> Result<()>,
+    ) -> Result<Wal> {
         let floor = floor.max(1);
         if floor == 1 {
-            std::fs::create_dir_all(dir).map_err(io("creating", dir))?;
-        } else if !dir.try_exists().map_err(io("opening", dir))? {
+            fs.create_dir_all(dir).map_err(io("creating", dir))?;
+            // The directories it may have made (the log's and its run's) are names in their
+            // parents, durable only once those are flushed.
+            for parent in dir.ancestors().skip(1).take(2) {
+                if !parent.as_os_str().is_empty() {
+                    sync_dir(&*fs, parent)?;
+                }
+            }
+        } else if !fs.exists(dir).map_err(io("opening", dir))? {
             return Err(missing(dir, floor, None, "the log directory is gone"));
         }
-        let segs = segments(dir)?;
-        let next = replay_log(dir, &segs, floor, true, &mut each)?.next;
+        let segs = segments_in(&*fs, dir)?;
+        let next = replay_log(&*fs, dir, &segs, floor, true, &mut each)?.next;
         // Creating it also flushes the directory, so the replayed segments' names are durable.
-        let writer = new_segment(dir, next)?;
+        let writer = new_segment(&*fs, dir, next)?;
         Ok(Wal {
+            fs,
             dir: dir.to_path_buf(),
             writer: Mutex::new(writer),
             flush: Mutex::new(()),
@@ -438,7 +466,7 @@ impl Wal {
         record::encode(lsn, payload, buf);
         let written = match self.fault.swap(false, Ordering::AcqRel) {
             true => Err(std::io::Error::other("injected write failure")),
-            false => file.write_all(buf),
+            false => file.append(buf),
         };
         if let Err(e) = written {
             self.failed.store(true, Ordering::Release);
@@ -469,7 +497,7 @@ impl Wal {
             let file = w.file.try_clone().map_err(io("duplicating", &w.path))?;
             (file, w.path.clone(), w.next - 1)
         };
-        if let Err(e) = sync_file(&file, &path) {
+        if let Err(e) = sync_file(&*file, &path) {
             self.failed.store(true, Ordering::Release);
             return Err(e);
         }
@@ -489,7 +517,8 @@ impl Wal {
     /// Any error fails the log: the caller takes the old segment as closed, so nothing more
     /// may go into it.
     fn roll_locked(&self, w: &mut Writer) -> Result<()> {
-        let rolled = sync_file(&w.file, &w.path).and_then(|_| new_segment(&self.dir, w.next));
+        let rolled =
+            sync_file(&*w.file, &w.path).and_then(|_| new_segment(&*self.fs, &self.dir, w.next));
         match rolled {
             Ok(new) => {
                 self.synced.fetch_max(w.next - 1, Ordering::AcqRel);
@@ -507,22 +536,24 @@ impl Wal {
     /// them). Returns the bytes freed.
     pub fn remove_before(&self, lsn: u64) -> Result<u64> {
         let current = relock(&self.writer).path.clone();
-        let segs = segments(&self.dir)?;
+        let segs = segments_in(&*self.fs, &self.dir)?;
         let mut freed = 0;
         for pair in segs.windows(2) {
             let ((_, path), (next_start, _)) = (&pair[0], &pair[1]);
             if *next_start > lsn || *path == current {
                 break;
             }
-            freed += std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
-            std::fs::remove_file(path).map_err(io("removing", path))?;
+            freed += self.fs.len(path).unwrap_or(0);
+            self.fs.remove(path).map_err(io("removing", path))?;
         }
         if freed > 0 {
-            sync_dir(&self.dir)?;
+            sync_dir(&*self.fs, &self.dir)?;
         }
         Ok(freed)
     }
 }
 
+#[cfg(test)]
+mod sim_tests;
 #[cfg(test)]
 mod tests;

@@ -1,3 +1,4 @@
+use std::fs::{File, OpenOptions};
 use std::io::Write;
 
 use super::*;
@@ -131,7 +132,7 @@ fn block_next_segment(wal: &Wal) {
 /// Swaps the segment's handle for a read-only one, so the next write to it fails.
 fn break_writes(wal: &Wal) {
     let mut w = relock(&wal.writer);
-    w.file = File::open(&w.path).unwrap();
+    w.file = Box::new(File::open(&w.path).unwrap());
 }
 
 fn segment_paths(dir: &Path) -> Vec<PathBuf> {
@@ -442,4 +443,20 @@ fn verify_reports_what_opening_would_find_and_changes_nothing() {
         verify(&dir.path().join("gone"), 2),
         Err(WalError::Missing { .. })
     ));
+}
+
+#[test]
+fn a_new_log_flushes_the_directories_it_made() {
+    let root = tempfile::tempdir().unwrap();
+    let dir = root.path().join("run-1").join("wal");
+    take_syncs();
+    replayed(&dir, 1).unwrap();
+    let synced = take_syncs();
+    for made in [root.path().join("run-1"), root.path().to_path_buf()] {
+        assert!(
+            synced.contains(&made),
+            "{} not flushed: {synced:?}",
+            made.display()
+        );
+    }
 }
