@@ -279,12 +279,7 @@ async fn worker(args: WorkerArgs) -> Result<()> {
 
 /// `uspc report`: reads the experiment, writes the files, prints the summary table.
 async fn report_cmd(args: ReportArgs) -> Result<()> {
-    if !args.db.exists() {
-        anyhow::bail!("no database at {}", args.db.display());
-    }
-    let store = uspc::store::Store::open(&args.db)
-        .await
-        .with_context(|| format!("opening {}", args.db.display()))?;
+    let store = open_existing_store(&args.db).await?;
     let data = uspc::report::load(&store, &args.name)
         .await
         .with_context(|| format!("reading experiment {:?}", args.name))?;
@@ -299,13 +294,18 @@ async fn report_cmd(args: ReportArgs) -> Result<()> {
     Ok(())
 }
 
-async fn fsck_cmd(args: FsckArgs) -> Result<()> {
-    if !args.db.exists() {
-        anyhow::bail!("no database at {}", args.db.display());
+/// The store of a database that must exist already (the commands that only read results).
+async fn open_existing_store(db: &Path) -> Result<Store> {
+    if !db.exists() {
+        anyhow::bail!("no database at {}", db.display());
     }
-    let store = Store::open(&args.db)
+    Store::open(db)
         .await
-        .with_context(|| format!("opening {}", args.db.display()))?;
+        .with_context(|| format!("opening {}", db.display()))
+}
+
+async fn fsck_cmd(args: FsckArgs) -> Result<()> {
+    let store = open_existing_store(&args.db).await?;
     let recorded = store.data_dir().await?;
     let data_dir = match (&args.data_dir, &recorded) {
         (Some(d), _) => {
@@ -343,12 +343,7 @@ async fn fsck_cmd(args: FsckArgs) -> Result<()> {
 }
 
 async fn diagnose_cmd(args: DiagnoseArgs) -> Result<()> {
-    if !args.db.exists() {
-        anyhow::bail!("no database at {}", args.db.display());
-    }
-    let store = Store::open(&args.db)
-        .await
-        .with_context(|| format!("opening {}", args.db.display()))?;
+    let store = open_existing_store(&args.db).await?;
     let loaded = uspc::diagnose::load(&store, &args.name)
         .await
         .with_context(|| format!("reading experiment {:?}", args.name))?;

@@ -56,7 +56,12 @@ pub fn read_replay_file(
 
 /// A run's transition log directory.
 pub fn wal_dir(data_dir: &Path, run_id: i64) -> PathBuf {
-    data_dir.join(format!("run-{run_id}")).join("wal")
+    data_dir.join(run_dir(run_id)).join("wal")
+}
+
+/// A run's directory (its replay files and log), relative to the data directory.
+pub fn run_dir(run_id: i64) -> String {
+    format!("run-{run_id}")
 }
 
 /// An open episode as a checkpoint keeps it; floats as their bits, so a restored return is

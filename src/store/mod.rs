@@ -282,10 +282,7 @@ impl Store {
             .bind(id)
             .execute(&self.pool)
             .await?;
-        if done.rows_affected() == 0 {
-            return Err(StoreError::NotFound(format!("run {id}")));
-        }
-        Ok(())
+        run_updated(&done, id)
     }
 
     /// Marks a run failed and keeps why, for whoever looks at it later.
@@ -298,10 +295,7 @@ impl Store {
         .bind(id)
         .execute(&self.pool)
         .await?;
-        if done.rows_affected() == 0 {
-            return Err(StoreError::NotFound(format!("run {id}")));
-        }
-        Ok(())
+        run_updated(&done, id)
     }
 
     /// Ties the database to the (absolute) data directory its files live in: the first call
@@ -315,10 +309,8 @@ impl Store {
         .bind(text.as_ref())
         .execute(&self.pool)
         .await?;
-        let recorded: String =
-            sqlx::query_scalar("SELECT value FROM settings WHERE key = 'data_dir'")
-                .fetch_one(&self.pool)
-                .await?;
+        let recorded = self.data_dir().await?.unwrap_or_default();
+        let recorded = recorded.to_string_lossy();
         if recorded != text {
             return Err(StoreError::Invalid(format!(
                 "this database keeps its files in {recorded}, not {text}: start with \
@@ -364,10 +356,7 @@ impl Store {
         .bind(id)
         .execute(&self.pool)
         .await?;
-        if done.rows_affected() == 0 {
-            return Err(StoreError::NotFound(format!("run {id}")));
-        }
-        Ok(())
+        run_updated(&done, id)
     }
 
     /// Deletes a run and, by cascade, its episodes, metrics and checkpoints. Replay files
@@ -377,10 +366,7 @@ impl Store {
             .bind(id)
             .execute(&self.pool)
             .await?;
-        if done.rows_affected() == 0 {
-            return Err(StoreError::NotFound(format!("run {id}")));
-        }
-        Ok(())
+        run_updated(&done, id)
     }
 
     /// Records finished episodes in one transaction and returns how many were new.
@@ -638,6 +624,14 @@ const RUN_COLUMNS: &str = "id, name, algorithm, env_spec, config, seed, status, 
 /// Columns read into a [`CheckpointMeta`].
 pub(crate) const CHECKPOINT_META_COLUMNS: &str =
     "id, run_id, update_step, env_step, created_ms, replay_path, bytes, replay_crc32";
+
+/// NOT_FOUND when an update of run `id` changed no row (there is no such run).
+fn run_updated(done: &sqlx::sqlite::SqliteQueryResult, id: i64) -> Result<()> {
+    if done.rows_affected() == 0 {
+        return Err(StoreError::NotFound(format!("run {id}")));
+    }
+    Ok(())
+}
 
 /// Milliseconds since the unix epoch; a clock before 1970 reads as 0 rather than failing.
 pub(crate) fn now_ms() -> i64 {

@@ -34,21 +34,26 @@ impl LearnerThread {
         let updates = self.total_updates();
         // Stored relative to the data directory, so the database and its files can move
         // together (`durable::data_file` resolves it).
-        let path_text = format!("run-{}/replay-u{updates}-e{steps}.safetensors", self.run.id);
+        let run_dir = durable::run_dir(self.run.id);
+        let path_text = format!("{run_dir}/replay-u{updates}-e{steps}.safetensors");
         let path = durable::data_file(&self.data_dir, &path_text);
-        let dir = self.data_dir.join(format!("run-{}", self.run.id));
+        let dir = self.data_dir.join(run_dir);
         write_durably(&dir, &path, &replay)
             .map_err(|e| ServiceError::internal(&format!("writing {}", path.display()), e))?;
         let json = image.to_json()?;
         let saved = self.rt.block_on(async {
-            let episodes: Vec<_> = unrecorded.iter().chain(&writing).cloned().collect();
+            let failed_before = unrecorded.len();
+            let mut episodes = unrecorded;
+            episodes.extend(writing);
             if !episodes.is_empty() {
                 let r = self
                     .store
                     .record_episodes_at(self.run.id, &episodes, steps)
                     .await;
                 if let Err(e) = r {
-                    self.run.lock_ingest().unrecorded.extend(unrecorded);
+                    // Only those: the ones still being written are their writers' to keep.
+                    episodes.truncate(failed_before);
+                    self.run.lock_ingest().unrecorded.extend(episodes);
                     return Err(e);
                 }
             }
