@@ -21,8 +21,9 @@
 //! again at the returned actions by [`InferenceSnapshot::score`], the code `ScoreAction` runs.
 //! A network's output for one row differs in its last bits with the batch it is computed in
 //! (the GEMM kernels depend on the row count), so certification keeps a guard band of
-//! [`GUARD`]` * (1 + |h_q|)` below the limit: a certified action is within the threshold when
-//! `ScoreAction` scores it in any batch.
+//! [`GUARD`]` * (1 + |h_q - margin|)` below the limit: a certified action is within the
+//! threshold when `ScoreAction` scores it in any batch. The band scales with the value at the
+//! boundary, `h_q - margin`, whose magnitude sets the rounding error, not with `h_q` alone.
 
 use crate::config::SurrogateKind;
 use crate::error::{Error, Result};
@@ -43,12 +44,15 @@ const OVERSHOOT: f32 = 1.05;
 /// Central-difference step, as a share of each action dimension's width.
 const FD_STEP: f32 = 1e-3;
 /// Relative guard band of certification against float rounding across batch shapes (seen:
-/// 1e-7 relative; this leaves two orders of magnitude).
+/// 1e-7 relative; this leaves two orders of magnitude, about 80 ulps of the boundary value).
 pub const GUARD: f32 = 1e-5;
 
-/// The largest certified surrogate value for threshold `h` and `margin`.
+/// The largest certified surrogate value for threshold `h` and `margin`: the boundary value
+/// `h - margin`, less a band relative to its own magnitude (a band relative to `h` alone is
+/// below one ulp of the boundary when the margin is large, and rounds away).
 pub fn certified_limit(h: f32, margin: f32) -> f32 {
-    h - margin - GUARD * (1.0 + h.abs())
+    let edge = h - margin;
+    edge - GUARD * (1.0 + edge.abs())
 }
 
 /// Which certified candidate to return when the proposal is not certified.

@@ -263,7 +263,8 @@ proptest! {
                 prop_assert!(s <= threshold - margin, "row {} certified at S {}", r, s);
             }
             // Clear of the guard band, the two agree both ways.
-            let clear = certified_limit(threshold, margin) - GUARD * (1.0 + threshold.abs());
+            let clear = certified_limit(threshold, margin)
+                - GUARD * (1.0 + (threshold - margin).abs());
             if s <= clear {
                 prop_assert!(f.certified[r], "row {} S {} is certifiable", r, s);
             }
@@ -328,4 +329,101 @@ fn gathered_calls_get_what_each_gets_alone() {
         rng: &mut rng,
     }];
     assert!(filter_calls(&snap, &obs, &props, &opts, short).is_err());
+}
+
+/// The distance from `x` to the next f32 away from zero.
+fn ulp(x: f32) -> f32 {
+    let a = x.abs();
+    f32::from_bits(a.to_bits() + 1) - a
+}
+
+/// The band below the boundary `h - margin` is many ulps of the boundary value wide for every
+/// threshold and margin, and stays a small share of it.
+#[test]
+fn the_guard_band_is_wide_at_the_boundary_for_any_margin() {
+    let cases = [
+        ("zero threshold, no margin", 0.0f32, 0.0f32),
+        ("small threshold and margin", 0.1, 0.05),
+        ("zero threshold, margin 1000", 0.0, 1000.0),
+        ("negative threshold, margin 1e4", -50.0, 1e4),
+        ("threshold 1000, no margin", 1000.0, 0.0),
+        ("margin equal to the threshold", 250.0, 250.0),
+        ("large threshold, larger margin", 3e5, 7e5),
+    ];
+    for (name, h, margin) in cases {
+        let edge = h - margin;
+        let band = edge - certified_limit(h, margin);
+        assert!(band >= 16.0 * ulp(edge), "{name}: band {band} at {edge}");
+        assert!(
+            band <= 2.0 * GUARD * (1.0 + edge.abs()),
+            "{name}: band {band} too wide"
+        );
+    }
+}
+
+/// The random S network shifted down by `shift`, so its values sit around `-shift`.
+fn shifted_snap(seed: u64, shift: f32) -> InferenceSnapshot {
+    let mut snap = random_snap(seed, 0.0);
+    let ssn = snap.heads[0].ssn.take().unwrap();
+    let mut layers = ssn.layers().to_vec();
+    layers.last_mut().unwrap().b[0] -= shift;
+    snap.heads[0].ssn = Some(HostMlp::new(layers).unwrap());
+    snap
+}
+
+/// With a margin of 1000 the boundary value is -1000, where an ulp is 6e-5: a certified answer
+/// of a 1-row and a 257-row call still scores within `h - margin` alone and in a 257-row batch.
+#[test]
+fn certified_answers_hold_with_a_large_margin_at_batch_1_and_257() {
+    let (margin, shift) = (1000.0f32, 1000.0f32);
+    let snap = shifted_snap(21, shift);
+    let mut rng = rng_for(8, 8);
+    let n = 257;
+    let obs: Vec<f32> = (0..n).map(|i| -2.0 + 4.0 * i as f32 / n as f32).collect();
+    let mut props = vec![0f32; n * 2];
+    fill_uniform_box(&mut rng, &[-1.0, 0.0], &[1.0, 2.0], &mut props);
+    for (name, prefer) in [("closest", Prefer::Closest), ("safest", Prefer::Safest)] {
+        let opts = FilterOptions {
+            margin,
+            prefer,
+            ..FilterOptions::default()
+        };
+        let whole = filter(&snap, &obs, &props, &opts, &mut rng_for(1, 2)).unwrap();
+        let batch = snap.score(&obs, &whole.actions, 1).unwrap()[0]
+            .ssn
+            .clone()
+            .unwrap();
+        for r in 0..n {
+            let one = filter(
+                &snap,
+                &obs[r..r + 1],
+                &props[r * 2..r * 2 + 2],
+                &opts,
+                &mut rng_for(1, r as u64),
+            )
+            .unwrap();
+            for (call, f, row) in [("257 rows", &whole, r), ("1 row", &one, 0)] {
+                if !f.certified[row] {
+                    continue;
+                }
+                let a = &f.actions[row * 2..row * 2 + 2];
+                let alone = snap.score(&obs[r..r + 1], a, 1).unwrap()[0]
+                    .ssn
+                    .as_ref()
+                    .unwrap()[0];
+                assert!(alone <= -margin, "{name}, {call}, row {r}: alone {alone}");
+            }
+            if whole.certified[r] {
+                assert!(
+                    batch[r] <= -margin,
+                    "{name}, row {r}: in the batch {}",
+                    batch[r]
+                );
+            }
+        }
+        assert!(
+            whole.certified.iter().any(|&c| c),
+            "{name}: nothing certified"
+        );
+    }
 }
