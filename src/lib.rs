@@ -16,5 +16,6 @@ pub mod service;
 pub mod store;
 pub mod tls;
 pub mod train;
+pub mod vfs;
 pub mod wal;
 pub mod worker;

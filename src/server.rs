@@ -16,6 +16,7 @@ use tonic::{Code, Request, Status};
 
 use crate::access_limit::{ClientKey, FailureLimiter, FailureLimits, Refused};
 use crate::proto;
+use crate::service::durable::DataDir;
 use crate::service::gather::Batching;
 use crate::service::learner_thread::CheckpointPolicy;
 use crate::service::{Registry, ServiceConfig, UspcService};
@@ -294,7 +295,7 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
     let registry = Arc::new(Registry::new(
         store.clone(),
         ServiceConfig {
-            data_dir,
+            data_dir: DataDir::os(data_dir),
             checkpoints: opts.checkpoints,
             max_run_bytes: opts.max_run_bytes,
             durable_acks: opts.durability == Durability::Ack,

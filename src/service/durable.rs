@@ -16,10 +16,52 @@ use super::ingest::{apply_to, validate};
 use super::run::{IngestState, OpenEpisode};
 use crate::proto::TransitionBatch;
 use crate::store::{CheckpointMeta, NewEpisode, Shielding};
+use crate::vfs::{Fs, OsFs};
 use crate::wal::{Record, Wal, WalError};
 
 /// Layout version of [`IngestImage`].
 const IMAGE_VERSION: u32 = 1;
+
+/// The data directory (replay files, transition logs) and the file system it is on: the real
+/// one, or in tests a simulated one that crashes and loses power.
+#[derive(Clone)]
+pub struct DataDir {
+    /// Where the files are (absolute).
+    pub path: PathBuf,
+    /// What they are read and written through.
+    pub fs: Arc<dyn Fs>,
+}
+
+impl std::fmt::Debug for DataDir {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DataDir").field("path", &self.path).finish()
+    }
+}
+
+impl DataDir {
+    /// `path` on the real file system.
+    pub fn os(path: PathBuf) -> DataDir {
+        DataDir {
+            path,
+            fs: Arc::new(OsFs),
+        }
+    }
+
+    /// A file a checkpoint row names.
+    pub fn file(&self, stored: &str) -> PathBuf {
+        data_file(&self.path, stored)
+    }
+
+    /// A run's transition log directory.
+    pub fn wal_dir(&self, run_id: i64) -> PathBuf {
+        wal_dir(&self.path, run_id)
+    }
+
+    /// [`read_replay_file`] from this directory.
+    pub fn read_replay(&self, stored: &str, meta: &CheckpointMeta) -> Result<ReplayBuffer, String> {
+        read_replay_file(&*self.fs, &self.path, stored, meta)
+    }
+}
 
 /// A file a checkpoint row names: its stored path is relative to the data directory (older
 /// rows hold absolute ones, which stay as they are).
@@ -30,6 +72,7 @@ pub fn data_file(data_dir: &Path, stored: &str) -> PathBuf {
 /// The replay buffer in a checkpoint's file, checked against the CRC-32 it was written with;
 /// otherwise why not (naming the file).
 pub fn read_replay_file(
+    fs: &dyn Fs,
     data_dir: &Path,
     stored: &str,
     meta: &CheckpointMeta,
@@ -42,7 +85,7 @@ pub fn read_replay_file(
             meta.id
         )
     };
-    let bytes = std::fs::read(&path).map_err(|e| lost(e.to_string()))?;
+    let bytes = fs.read(&path).map_err(|e| lost(e.to_string()))?;
     if let Some(want) = meta.replay_crc32 {
         let got = crc32fast::hash(&bytes);
         if got != want {
@@ -213,13 +256,14 @@ pub struct Replayed {
 
 /// Opens a run's log and applies every record from `floor` on to `data`, in log order.
 pub fn replay(
+    fs: Arc<dyn Fs>,
     dir: &Path,
     floor: u64,
     data: &mut IngestState,
     spec: &ProblemSpec,
 ) -> ServiceResult<Replayed> {
     let (mut finished, mut batches) = (Vec::new(), 0);
-    let wal = Wal::open(dir, floor, |r: Record| {
+    let wal = Wal::open_with(fs, dir, floor, |r: Record| {
         let b = TransitionBatch::decode(r.payload.as_slice()).map_err(|e| replay_error(&r, e))?;
         let n = validate(&b, spec).map_err(|e| replay_error(&r, e))?;
         let applied = apply_to(data, spec, &b, n).map_err(|e| replay_error(&r, e))?;

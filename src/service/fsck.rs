@@ -4,6 +4,7 @@
 //! that fails it (`registry`, by loading it); `uspc fsck` runs it offline over every run and
 //! changes nothing.
 
+use crate::vfs::OsFs;
 use std::fmt;
 use std::path::Path;
 
@@ -93,7 +94,7 @@ pub fn check_run(row: &RunRow, ckpt: Option<&CheckpointRow>, data_dir: &Path) ->
 fn check_checkpoint(ckpt: &CheckpointRow, data_dir: &Path, c: &mut RunCheck) -> Option<u64> {
     let id = ckpt.meta.id;
     match ckpt.meta.replay_path.as_deref() {
-        Some(stored) => match durable::read_replay_file(data_dir, stored, &ckpt.meta) {
+        Some(stored) => match durable::read_replay_file(&OsFs, data_dir, stored, &ckpt.meta) {
             Ok(buffer) => c.whole.push(format!(
                 "checkpoint {id} at {} env steps: replay file {stored} ({} transitions{})",
                 ckpt.meta.env_step,

@@ -39,6 +39,8 @@ pub mod query;
 pub mod registry;
 pub mod run;
 #[cfg(test)]
+mod sim_tests;
+#[cfg(test)]
 pub(crate) mod testutil;
 
 pub use self::error::{ServiceError, ServiceResult};

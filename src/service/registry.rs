@@ -4,7 +4,7 @@
 //! sends commands to learners and shuts them all down.
 
 use std::collections::{BTreeMap, HashMap, VecDeque};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::{Arc, Mutex, RwLock};
 use std::time::Duration;
 
@@ -15,7 +15,7 @@ use uspc_core::config::{Algorithm, Config};
 use uspc_core::replay::{ReplayBuffer, ReplayDims};
 
 use super::convert;
-use super::durable::{self, IngestImage};
+use super::durable::{self, DataDir, IngestImage};
 use super::error::{ServiceError, ServiceResult};
 use super::gather::Batching;
 use super::learner_thread::{CheckpointPolicy, Control, LearnerThread};
@@ -23,6 +23,7 @@ use super::plan::{self, EnvSpecJson, RunPlan};
 use super::run::{EpisodeStats, EpochState, IngestState, LiveRun};
 use crate::proto;
 use crate::store::{CheckpointMeta, NewRun, Retention, RunRow, RunStatus, Store, StoreError};
+use crate::vfs::Fs;
 use crate::wal::Wal;
 
 /// How long a run command (pause, checkpoint, stop) may wait for its learner.
@@ -31,8 +32,8 @@ const COMMAND_TIMEOUT: Duration = Duration::from_secs(120);
 /// Settings of the service (the server's flags).
 #[derive(Debug, Clone)]
 pub struct ServiceConfig {
-    /// Where replay files are written.
-    pub data_dir: PathBuf,
+    /// Where replay files and transition logs are written.
+    pub data_dir: DataDir,
     /// Checkpoint cadence.
     pub checkpoints: CheckpointPolicy,
     /// Largest estimated memory of one run.
@@ -322,10 +323,10 @@ impl Registry {
             floor,
             update_step,
         } = restored;
-        let dir = durable::wal_dir(&self.cfg.data_dir, row.id);
-        let spec = plan.spec.clone();
+        let dir = self.cfg.data_dir.wal_dir(row.id);
+        let (fs, spec) = (self.cfg.data_dir.fs.clone(), plan.spec.clone());
         let (replayed, mut data) = tokio::task::spawn_blocking(move || {
-            let r = durable::replay(&dir, floor, &mut data, &spec);
+            let r = durable::replay(fs, &dir, floor, &mut data, &spec);
             r.map(|r| (r, data))
         })
         .await
@@ -361,13 +362,12 @@ impl Registry {
 
     /// A new run's transition log, empty: a deleted run's id can come back, its log must not.
     async fn fresh_wal(&self, id: i64) -> ServiceResult<Wal> {
-        let dir = durable::wal_dir(&self.cfg.data_dir, id);
+        let dir = self.cfg.data_dir.wal_dir(id);
+        let fs = self.cfg.data_dir.fs.clone();
         tokio::task::spawn_blocking(move || {
-            if dir.exists() {
-                std::fs::remove_dir_all(&dir)
-                    .map_err(|e| ServiceError::internal("clearing an old transition log", e))?;
-            }
-            Ok(Wal::open(&dir, 1, |_| Ok(()))?)
+            clear_dir(&*fs, &dir)
+                .map_err(|e| ServiceError::internal("clearing an old transition log", e))?;
+            Ok(Wal::open_with(fs, &dir, 1, |_| Ok(()))?)
         })
         .await
         .map_err(|e| ServiceError::internal("opening the transition log", e))?
@@ -538,7 +538,7 @@ fn stored_plan(row: &RunRow) -> ServiceResult<RunPlan> {
 fn restore(
     plan: &RunPlan,
     ckpt: Option<&crate::store::CheckpointRow>,
-    data_dir: &Path,
+    data_dir: &DataDir,
     serve_only: bool,
     stored_env_steps: u64,
 ) -> ServiceResult<Restored> {
@@ -589,7 +589,7 @@ fn restore(
 fn restore_buffer(
     plan: &RunPlan,
     ckpt: &crate::store::CheckpointRow,
-    data_dir: &Path,
+    data_dir: &DataDir,
 ) -> ServiceResult<ReplayBuffer> {
     let Some(stored) = ckpt.meta.replay_path.as_deref() else {
         if ckpt.ingest.is_some() {
@@ -600,7 +600,20 @@ fn restore_buffer(
         }
         return Ok(new_buffer(plan)?);
     };
-    durable::read_replay_file(data_dir, stored, &ckpt.meta).map_err(ServiceError::DataLost)
+    data_dir
+        .read_replay(stored, &ckpt.meta)
+        .map_err(ServiceError::DataLost)
+}
+
+/// Removes a directory's files (a transition log's segments) and flushes the removals.
+fn clear_dir(fs: &dyn Fs, dir: &Path) -> std::io::Result<()> {
+    if !fs.exists(dir)? {
+        return Ok(());
+    }
+    for path in fs.list(dir)? {
+        fs.remove(&path)?;
+    }
+    fs.sync_dir(dir)
 }
 
 pub(crate) fn new_buffer(plan: &RunPlan) -> uspc_core::Result<ReplayBuffer> {

@@ -31,23 +31,21 @@
 //! no more records and [`Wal::sync_through`] reports nothing as durable, not even records
 //! flushed before the failure, so no caller acks on a log in an unknown state.
 //!
-//! File system. Every file operation goes through the [`Fs`] seam (`fs.rs`): [`OsFs`], the
-//! real one, for the service ([`Wal::open`], [`verify`]); the tests also run the log on a
-//! simulated file system that crashes, loses power, tears and fails writes (`sim.rs`,
-//! `sim_tests.rs`) through [`Wal::open_with`] and [`verify_with`].
+//! File system. Every file operation goes through the [`Fs`] seam (`crate::vfs`): the service
+//! hands the log the one it was configured with ([`Wal::open_with`], [`verify_with`]; [`OsFs`],
+//! the real one, in production and behind [`Wal::open`] and [`verify`]); the tests also run it
+//! on a simulated file system that crashes, loses power, tears and fails writes
+//! (`vfs/sim.rs`; `sim_tests.rs` here, `service/sim_tests.rs` for a whole run).
 
-mod fs;
 mod record;
-#[cfg(test)]
-mod sim;
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 
-pub use self::fs::{Fs, FsFile, OsFs};
 pub use self::record::Record;
 use self::record::{Read, SEGMENT_MAGIC};
+pub use crate::vfs::{Fs, FsFile, OsFs};
 
 /// A segment is closed and a new one begun past this size, so no file grows without bound
 /// between checkpoints.

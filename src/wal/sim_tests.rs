@@ -12,8 +12,8 @@ use std::sync::Arc;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::sim::{SimFs, SimOp};
 use super::*;
+use crate::vfs::sim::{SimFs, SimOp};
 
 const DEFAULT_SEED: u64 = 0x005e_ed0f_1a57;
 

@@ -91,7 +91,7 @@ fn check_accepts(run: &LiveRun, batch: &proto::TransitionBatch) -> ServiceResult
 
 /// Applies one batch, waits for its log record to reach the disk (with `--durability ack`)
 /// and records its finished episodes with the step counter; the ack to send.
-async fn ingest_batch(
+pub(crate) async fn ingest_batch(
     reg: &Registry,
     run: &Arc<LiveRun>,
     batch: proto::TransitionBatch,
@@ -179,7 +179,7 @@ async fn record_failure(reg: &Registry, run: &LiveRun, e: ServiceError) -> Servi
         run.set_status(RunStatus::Failed, Some(log.to_string()));
     }
     tracing::error!(run = %run.plan.name, error = %log, "transition log failed; the run stops");
-    if let Err(err) = reg.store().set_status(run.id, RunStatus::Failed).await {
+    if let Err(err) = reg.store().set_failed(run.id, &log.to_string()).await {
         tracing::error!(run = %run.plan.name, error = %err, "recording the failure");
     }
     e

@@ -226,7 +226,8 @@ fn replaying_the_log_rebuilds_the_state_exactly() {
         let p = e.unwrap().path();
         std::fs::copy(&p, dir.path().join(p.file_name().unwrap())).unwrap();
     }
-    let r = crate::service::durable::replay(dir.path(), 1, &mut data, &spec).unwrap();
+    let fs = std::sync::Arc::new(crate::vfs::OsFs);
+    let r = crate::service::durable::replay(fs, dir.path(), 1, &mut data, &spec).unwrap();
     assert_eq!(r.batches, 4);
     drop(data);
     assert_eq!(state(&fresh), want);

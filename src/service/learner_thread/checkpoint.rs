@@ -2,15 +2,15 @@
 //! in the data directory (written atomically and flushed), the transition log truncated to
 //! what follows, and pruning of checkpoints and replay files retention no longer keeps.
 
-use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::Ordering;
 use std::time::Instant;
 
 use super::{Clock, LearnerThread};
-use crate::service::durable::{self, IngestImage};
+use crate::service::durable::{self, DataDir, IngestImage};
 use crate::service::error::{ServiceError, ServiceResult};
 use crate::store::{CheckpointMeta, NewCheckpoint};
+use crate::vfs::write_atomically;
 
 /// Replay files kept per run (the latest checkpoints').
 const REPLAY_FILES_KEPT: usize = 2;
@@ -34,11 +34,11 @@ impl LearnerThread {
         let updates = self.total_updates();
         // Stored relative to the data directory, so the database and its files can move
         // together (`durable::data_file` resolves it).
-        let run_dir = durable::run_dir(self.run.id);
-        let path_text = format!("{run_dir}/replay-u{updates}-e{steps}.safetensors");
-        let path = durable::data_file(&self.data_dir, &path_text);
-        let dir = self.data_dir.join(run_dir);
-        write_durably(&dir, &path, &replay)
+        let path_text = self.new_replay_name(updates, steps)?;
+        let path = self.data_dir.file(&path_text);
+        // Whole or not at all, and flushed, so the checkpoint row never names a file a crash
+        // could lose.
+        write_atomically(&*self.data_dir.fs, &path, &replay)
             .map_err(|e| ServiceError::internal(&format!("writing {}", path.display()), e))?;
         let json = image.to_json()?;
         let saved = self.rt.block_on(async {
@@ -70,7 +70,7 @@ impl LearnerThread {
                 .await
         })?;
         self.run.wal.remove_before(image.wal_next)?;
-        prune_replay_files(&self.data_dir, &dir, &path, &saved.removed);
+        prune_replay_files(&self.data_dir, &path, &saved.removed);
         self.run
             .updates_recorded
             .fetch_max(updates, Ordering::AcqRel);
@@ -85,48 +85,68 @@ impl LearnerThread {
     }
 }
 
-/// Writes `bytes` to `path` through a temporary file, flushed to disk before the rename and
-/// the rename flushed after, so the checkpoint row never names a file a crash could lose.
-fn write_durably(dir: &Path, path: &Path, bytes: &[u8]) -> std::io::Result<()> {
-    std::fs::create_dir_all(dir)?;
-    let tmp = path.with_extension("tmp");
-    let mut f = std::fs::File::create(&tmp)?;
-    f.write_all(bytes)?;
-    f.sync_all()?;
-    std::fs::rename(&tmp, path)?;
-    std::fs::File::open(dir)?.sync_all()
+impl LearnerThread {
+    /// A replay file name no file has: two checkpoints at the same counts (one after a restart
+    /// with nothing new) get two files, so writing the second never replaces the file the
+    /// first's row names before the second's row is committed.
+    fn new_replay_name(&self, updates: u64, steps: u64) -> ServiceResult<String> {
+        let run_dir = durable::run_dir(self.run.id);
+        for k in 0..u32::MAX {
+            let suffix = if k == 0 {
+                String::new()
+            } else {
+                format!("-{k}")
+            };
+            let name = format!("{run_dir}/replay-u{updates}-e{steps}{suffix}.safetensors");
+            let taken = (self.data_dir.fs.exists(&self.data_dir.file(&name)))
+                .map_err(|e| ServiceError::internal("looking for a replay file name", e))?;
+            if !taken {
+                return Ok(name);
+            }
+        }
+        Err(ServiceError::Internal("no free replay file name".into()))
+    }
 }
 
 /// Deletes the replay files of checkpoints retention removed, and those of all but the newest
 /// [`REPLAY_FILES_KEPT`] checkpoints: their rows stay (the learner, for milestones) without a
 /// usable buffer file; a resume only reads the latest.
-fn prune_replay_files(data_dir: &Path, dir: &Path, newest: &Path, removed: &[CheckpointMeta]) {
-    let Ok(entries) = std::fs::read_dir(dir) else {
+fn prune_replay_files(data_dir: &DataDir, newest: &Path, removed: &[CheckpointMeta]) {
+    let Some(dir) = newest.parent() else {
         return;
     };
-    let mut replays: Vec<(std::time::SystemTime, std::path::PathBuf)> = entries
-        .flatten()
-        .map(|e| e.path())
-        .filter(|p| {
-            p.file_name()
-                .and_then(|n| n.to_str())
-                .is_some_and(|n| n.starts_with("replay-") && n.ends_with(".safetensors"))
-        })
-        .filter_map(|p| Some((std::fs::metadata(&p).ok()?.modified().ok()?, p)))
+    let Ok(entries) = data_dir.fs.list(dir) else {
+        return;
+    };
+    let mut replays: Vec<((u64, u64, u32), PathBuf)> = entries
+        .into_iter()
+        .filter_map(|p| Some((replay_file_order(&p)?, p)))
         .collect();
     replays.sort();
     let keep_from = replays.len().saturating_sub(REPLAY_FILES_KEPT);
-    let removed: Vec<std::path::PathBuf> = removed
+    let removed: Vec<PathBuf> = removed
         .iter()
         .filter_map(|m| m.replay_path.as_deref())
-        .map(|p| durable::data_file(data_dir, p))
+        .map(|p| data_dir.file(p))
         .collect();
     for (i, (_, p)) in replays.iter().enumerate() {
         let old = i < keep_from || removed.contains(p);
         if old && p != newest {
-            if let Err(err) = std::fs::remove_file(p) {
+            if let Err(err) = data_dir.fs.remove(p) {
                 tracing::warn!(path = %p.display(), %err, "could not prune replay file");
             }
         }
     }
+}
+
+/// A replay file's (updates, env steps, repeat) from its name
+/// `replay-u{U}-e{E}[-{K}].safetensors`: the order checkpoints wrote them in.
+fn replay_file_order(path: &Path) -> Option<(u64, u64, u32)> {
+    let name = path.file_name()?.to_str()?;
+    let rest = name
+        .strip_prefix("replay-u")?
+        .strip_suffix(".safetensors")?;
+    let (u, rest) = rest.split_once("-e")?;
+    let (e, k) = rest.split_once('-').unwrap_or((rest, "0"));
+    Some((u.parse().ok()?, e.parse().ok()?, k.parse().ok()?))
 }

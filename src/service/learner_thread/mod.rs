@@ -10,7 +10,6 @@ mod checkpoint;
 mod epoch;
 mod metrics;
 
-use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::sync::mpsc::{Receiver, RecvTimeoutError, TryRecvError};
 use std::sync::Arc;
@@ -22,6 +21,7 @@ use uspc_core::agent::Agent;
 use uspc_core::replay::{Batch, ReplayDims};
 use uspc_core::UpdateStats;
 
+use super::durable::DataDir;
 use super::error::{ServiceError, ServiceResult};
 use super::run::LiveRun;
 use crate::store::{CheckpointMeta, Retention, RunStatus, Store};
@@ -70,7 +70,7 @@ pub struct LearnerThread {
     /// Runtime to drive store writes on.
     pub rt: Handle,
     /// Where replay files go.
-    pub data_dir: PathBuf,
+    pub data_dir: DataDir,
     /// Checkpoint cadence.
     pub checkpoints: CheckpointPolicy,
     /// Which checkpoints are kept.

@@ -6,7 +6,11 @@
 //! unsynced tail of a file may survive in part, torn at a random byte or as zeros), fail the
 //! next write or fsync ([`SimFs::fail_next`]) and flip bits on the disk ([`SimFs::flip_bit`]).
 //!
-//! Simplifications: directories are durable once created (the log never removes one); unsynced
+//! A running service gets [`SimFs::process`], a view that dies with the process: after a crash
+//! or power loss every call on it fails, so nothing a killed process still had in flight (a
+//! learner thread's checkpoint, a batch's log record) reaches the disk afterwards.
+//!
+//! Simplifications: directories are durable once created (nothing removes one); unsynced
 //! appends reach the disk in order (a surviving tail is a prefix of what was written, or the
 //! same length of zeros, never real bytes after a hole); a failed fsync leaves the data as it
 //! was, neither durable nor dropped; handles opened before a crash fail afterwards.
@@ -19,7 +23,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::fs::{Fs, FsFile};
+use super::{Fs, FsFile};
 
 /// An operation [`SimFs::fail_next`] makes fail.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
@@ -74,6 +78,8 @@ fn injected(what: &str) -> io::Error {
 #[derive(Debug, Clone)]
 pub struct SimFs {
     state: Arc<Mutex<State>>,
+    /// For a process's view: the epoch it lives in (calls fail once it has passed).
+    process: Option<u64>,
 }
 
 fn lock(state: &Mutex<State>) -> MutexGuard<'_, State> {
@@ -94,11 +100,30 @@ impl SimFs {
         };
         SimFs {
             state: Arc::new(Mutex::new(state)),
+            process: None,
+        }
+    }
+
+    /// The file system as a process started now sees it: every call fails after the next
+    /// crash or power loss, as the process would be dead.
+    pub fn process(&self) -> SimFs {
+        SimFs {
+            state: Arc::clone(&self.state),
+            process: Some(self.state().epoch),
         }
     }
 
     fn state(&self) -> MutexGuard<'_, State> {
         lock(&self.state)
+    }
+
+    /// The state for a file-system call: refused for a process that has died.
+    fn call(&self) -> io::Result<MutexGuard<'_, State>> {
+        let s = lock(&self.state);
+        match self.process {
+            Some(epoch) if epoch != s.epoch => Err(io::Error::other("the process has died")),
+            _ => Ok(s),
+        }
     }
 
     /// A process kill: open handles die, the page cache (everything written) survives.
@@ -169,8 +194,15 @@ impl SimFs {
         Some(s.inodes[ino].durable.clone())
     }
 
-    fn handle(&self, path: &Path, write: bool) -> io::Result<Box<dyn FsFile>> {
+    /// The files under `dir` (at any depth) that a power loss now would keep.
+    pub fn durable_files(&self, dir: &Path) -> Vec<PathBuf> {
         let s = self.state();
+        let files = s.durable_names.keys().filter(|p| p.starts_with(dir));
+        files.cloned().collect()
+    }
+
+    fn handle(&self, path: &Path, write: bool) -> io::Result<Box<dyn FsFile>> {
+        let s = self.call()?;
         let ino = *s.names.get(path).ok_or_else(|| not_found(path))?;
         Ok(Box::new(SimFile {
             state: Arc::clone(&self.state),
@@ -188,7 +220,7 @@ fn parent_of(path: &Path) -> Option<&Path> {
 impl Fs for SimFs {
     fn create(&self, path: &Path) -> io::Result<Box<dyn FsFile>> {
         {
-            let mut s = self.state();
+            let mut s = self.call()?;
             let parent = parent_of(path).ok_or_else(|| not_found(path))?;
             if !s.dirs.contains(parent) || s.dirs.contains(path) {
                 return Err(not_found(path));
@@ -215,19 +247,19 @@ impl Fs for SimFs {
     }
 
     fn read(&self, path: &Path) -> io::Result<Vec<u8>> {
-        let s = self.state();
+        let s = self.call()?;
         let ino = *s.names.get(path).ok_or_else(|| not_found(path))?;
         Ok(s.inodes[ino].data.clone())
     }
 
     fn len(&self, path: &Path) -> io::Result<u64> {
-        let s = self.state();
+        let s = self.call()?;
         let ino = *s.names.get(path).ok_or_else(|| not_found(path))?;
         Ok(s.inodes[ino].data.len() as u64)
     }
 
     fn sync_dir(&self, dir: &Path) -> io::Result<()> {
-        let mut s = self.state();
+        let mut s = self.call()?;
         let s = &mut *s;
         if !s.dirs.contains(dir) {
             return Err(not_found(dir));
@@ -245,7 +277,7 @@ impl Fs for SimFs {
     }
 
     fn list(&self, dir: &Path) -> io::Result<Vec<PathBuf>> {
-        let s = self.state();
+        let s = self.call()?;
         if !s.dirs.contains(dir) {
             return Err(not_found(dir));
         }
@@ -255,15 +287,22 @@ impl Fs for SimFs {
     }
 
     fn remove(&self, path: &Path) -> io::Result<()> {
-        let mut s = self.state();
+        let mut s = self.call()?;
         s.names
             .remove(path)
             .map(|_| ())
             .ok_or_else(|| not_found(path))
     }
 
+    fn rename(&self, from: &Path, to: &Path) -> io::Result<()> {
+        let mut s = self.call()?;
+        let ino = s.names.remove(from).ok_or_else(|| not_found(from))?;
+        s.names.insert(to.to_path_buf(), ino);
+        Ok(())
+    }
+
     fn create_dir_all(&self, dir: &Path) -> io::Result<()> {
-        let mut s = self.state();
+        let mut s = self.call()?;
         if s.names.contains_key(dir) {
             return Err(io::Error::new(io::ErrorKind::AlreadyExists, "a file"));
         }
@@ -274,7 +313,7 @@ impl Fs for SimFs {
     }
 
     fn exists(&self, path: &Path) -> io::Result<bool> {
-        let s = self.state();
+        let s = self.call()?;
         Ok(s.names.contains_key(path) || s.dirs.contains(path))
     }
 }

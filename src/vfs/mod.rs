@@ -1,7 +1,10 @@
-//! The file-system seam under the transition log: the handful of operations it performs,
-//! behind a trait, so a simulated file system (`sim.rs`, tests) can stand in for the real one
-//! and lose, tear or fail writes the way a crash, a power loss or a full disk would.
-//! [`OsFs`] does exactly what the log did before the seam: the same calls in the same order.
+//! The file-system seam under the data directory (the transition log and the replay files):
+//! the handful of operations they perform, behind a trait, so a simulated file system
+//! (`sim.rs`, tests) can stand in for the real one and lose, tear or fail writes the way a
+//! crash, a power loss or a full disk would. [`OsFs`] makes the plain `std::fs` calls.
+
+#[cfg(test)]
+pub mod sim;
 
 use std::fs::{File, OpenOptions};
 use std::io::{self, Write};
@@ -37,6 +40,8 @@ pub trait Fs: Send + Sync {
     fn list(&self, dir: &Path) -> io::Result<Vec<PathBuf>>;
     /// Removes a file.
     fn remove(&self, path: &Path) -> io::Result<()>;
+    /// Renames a file, replacing any file at `to` (durable once the directory is flushed).
+    fn rename(&self, from: &Path, to: &Path) -> io::Result<()>;
     /// Creates a directory and its parents.
     fn create_dir_all(&self, dir: &Path) -> io::Result<()>;
     /// Whether a path exists.
@@ -105,6 +110,10 @@ impl Fs for OsFs {
         std::fs::remove_file(path)
     }
 
+    fn rename(&self, from: &Path, to: &Path) -> io::Result<()> {
+        std::fs::rename(from, to)
+    }
+
     fn create_dir_all(&self, dir: &Path) -> io::Result<()> {
         std::fs::create_dir_all(dir)
     }
@@ -112,4 +121,20 @@ impl Fs for OsFs {
     fn exists(&self, path: &Path) -> io::Result<bool> {
         path.try_exists()
     }
+}
+
+/// Writes `bytes` to `path` whole or not at all: through a temporary file beside it, flushed
+/// before the rename, and the rename flushed after, so a name a crash leaves always holds the
+/// whole file.
+pub fn write_atomically(fs: &dyn Fs, path: &Path, bytes: &[u8]) -> io::Result<()> {
+    let dir = path
+        .parent()
+        .ok_or_else(|| io::Error::other(format!("{}: no directory", path.display())))?;
+    fs.create_dir_all(dir)?;
+    let tmp = path.with_extension("tmp");
+    let mut f = fs.create(&tmp)?;
+    f.append(bytes)?;
+    f.sync()?;
+    fs.rename(&tmp, path)?;
+    fs.sync_dir(dir)
 }
