@@ -37,6 +37,8 @@ use crate::vfs::sim::{SimFs, SimOp};
 
 /// Cycles per seed: a fresh simulated disk and database per seed.
 const CYCLES_PER_SEED: u64 = 100;
+/// Seeds run at once.
+const SEEDS_AT_ONCE: usize = 4;
 /// Batches each worker sends per cycle, at most.
 const MAX_BATCHES: u32 = 6;
 /// Transitions per batch, at most.
@@ -533,22 +535,49 @@ async fn fuzz_seed(seed: u64, cycles: u64) -> Tally {
     t
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn acked_data_survives_simulated_crashes_power_losses_and_faults_of_a_whole_run() {
+/// One seed's cycles, and a check that they exercised something: acked data, checkpoints,
+/// power losses, and restarts that mostly found the run whole.
+async fn fuzz_and_tally(seed: u64, n: u64) {
+    eprintln!("run fuzz: seed {seed}, {n} cycles (USPC_RUN_FUZZ_SEED={seed} to rerun)");
+    let t = fuzz_seed(seed, n).await;
+    eprintln!("run fuzz: seed {seed}: {t:?}");
+    assert!(t.whole >= n / 2, "seed {seed}: {t:?}");
+    assert!(
+        t.checkpoints > 0 && t.power_losses > 0 && t.acked > 0,
+        "seed {seed}: {t:?}"
+    );
+}
+
+/// One seed on a runtime of its own (as one server process has).
+fn fuzz_on_own_runtime(seed: u64, n: u64) {
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()
+        .expect("a runtime");
+    rt.block_on(fuzz_and_tally(seed, n));
+}
+
+#[test]
+fn acked_data_survives_simulated_crashes_power_losses_and_faults_of_a_whole_run() {
     let cycles = env_u64("USPC_RUN_FUZZ_CYCLES", 1000);
     let first = env_u64("USPC_RUN_FUZZ_SEED", 0);
-    let seeds = cycles.div_ceil(CYCLES_PER_SEED);
-    for seed in first..first + seeds {
-        let n = CYCLES_PER_SEED.min(cycles - (seed - first) * CYCLES_PER_SEED);
-        eprintln!("run fuzz: seed {seed}, {n} cycles (USPC_RUN_FUZZ_SEED={seed} to rerun)");
-        let t = fuzz_seed(seed, n).await;
-        eprintln!("run fuzz: seed {seed}: {t:?}");
-        // The restarts found something to check: acked data, checkpoints, power losses.
-        assert!(t.whole >= n / 2, "seed {seed}: {t:?}");
-        assert!(
-            t.checkpoints > 0 && t.power_losses > 0 && t.acked > 0,
-            "seed {seed}: {t:?}"
-        );
+    let seeds: Vec<u64> = (first..first + cycles.div_ceil(CYCLES_PER_SEED)).collect();
+    // Seeds are independent (a disk and a database each): a few at a time, since a cycle
+    // mostly waits on threads starting and stopping.
+    for group in seeds.chunks(SEEDS_AT_ONCE) {
+        let threads: Vec<_> = group
+            .iter()
+            .map(|&seed| {
+                let n = CYCLES_PER_SEED.min(cycles - (seed - first) * CYCLES_PER_SEED);
+                std::thread::spawn(move || fuzz_on_own_runtime(seed, n))
+            })
+            .collect();
+        for t in threads {
+            if let Err(panic) = t.join() {
+                std::panic::resume_unwind(panic);
+            }
+        }
     }
 }
 
