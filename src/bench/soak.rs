@@ -33,7 +33,7 @@ pub struct SoakSettings {
 }
 
 impl SoakSettings {
-    /// The load: 32 streaming clients on 4 runs, a ScoreAction flood.
+    /// The acceptance target's load: 32 streaming clients on 4 runs, a ScoreAction flood.
     pub fn new(seconds: f64) -> Self {
         Self {
             seconds,

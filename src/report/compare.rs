@@ -30,7 +30,7 @@ pub struct Interval {
     pub hi: f64,
 }
 
-/// A goal of the issue for this comparison and whether it is met.
+/// The acceptance target for this comparison and whether it is met.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Goal {
     /// The condition, e.g. `violation_ratio <= 0.7 && reward_ratio >= 0.9`.
@@ -62,7 +62,7 @@ pub struct Comparison {
     pub reward_diff: Option<Interval>,
     /// Group minus base mean violation rate, with a seed-bootstrap interval.
     pub violation_diff: Option<Interval>,
-    /// The issue's goal for USPC-CVPO and USPC-TD3-Lag; `None` for other algorithms.
+    /// The acceptance target for USPC-CVPO and USPC-TD3-Lag; `None` for other algorithms.
     pub goal: Option<Goal>,
     /// Why a value is missing or how to read it.
     pub notes: Vec<String>,
@@ -104,7 +104,7 @@ pub fn bootstrap_diff(a: &[f64], b: &[f64], resamples: usize, seed: u64) -> Opti
     })
 }
 
-/// The issue's goal for `algorithm`: (max violation ratio, min reward ratio).
+/// The acceptance target for `algorithm`: (max violation ratio, min reward ratio).
 fn goal_of(algorithm: &str) -> Option<(f64, f64)> {
     match algorithm {
         "uspc-cvpo" => Some((0.7, 0.9)),
