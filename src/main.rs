@@ -16,7 +16,7 @@ use uspc::experiment::{run as run_experiment, ExperimentSpec, RayOptions, Runner
 use uspc::server::ServeOptions;
 use uspc::store::Store;
 use uspc::train::{annotated_config, resolve_config, ConfigLayers, TrainJob};
-use uspc_core::config::{Algorithm, Config, Preset};
+use uspc_core::config::Config;
 use uspc_core::env::ENV_NAMES;
 use uspc_core::trainer::Trainer;
 
@@ -60,11 +60,7 @@ fn layers<'a>(args: &'a TrainArgs, file: Option<(&'a str, &'a str)>) -> Result<C
         file,
         steps: args.steps,
         seed: args.seed,
-        ..ConfigLayers::new(
-            &args.env,
-            Algorithm::from_name(&args.algo)?,
-            Preset::from_name(&args.preset)?,
-        )
+        ..ConfigLayers::new(&args.env, args.algo, args.preset)
     })
 }
 
@@ -95,7 +91,7 @@ fn print_config(args: &TrainArgs) -> Result<()> {
 
 /// The core loop without the service (`--in-process`).
 fn train_in_process(args: TrainArgs) -> Result<()> {
-    let algo = Algorithm::from_name(&args.algo)?;
+    let algo = args.algo;
     let cfg = config_of(&args)?;
     if args.print_config {
         return print_config(&args);
@@ -116,7 +112,7 @@ fn train_in_process(args: TrainArgs) -> Result<()> {
 /// The main job through the real service: an in-process server on loopback, the run created
 /// over gRPC, N workers streaming to it, progress from `WatchRun`.
 async fn train(args: TrainArgs) -> Result<()> {
-    let algorithm = Algorithm::from_name(&args.algo)?;
+    let algorithm = args.algo;
     let config = config_of(&args)?;
     if args.print_config {
         return print_config(&args);
@@ -205,12 +201,12 @@ async fn experiment(args: ExperimentArgs) -> Result<()> {
 
 async fn bench(args: BenchArgs) -> Result<()> {
     let json = if let Some(url) = &args.ingest_server {
-        let settings = args.settings().map_err(anyhow::Error::msg)?;
+        let settings = args.settings()?;
         let r = uspc::bench::ingest::remote(url, &settings).await?;
         println!("{r}");
         serde_json::to_string_pretty(&r)?
     } else if !args.concurrent.is_empty() {
-        let settings = args.settings().map_err(anyhow::Error::msg)?;
+        let settings = args.settings()?;
         let on = uspc::service::gather::Batching {
             wait: std::time::Duration::from_micros(args.gather_wait_us),
             ..Default::default()
@@ -225,7 +221,7 @@ async fn bench(args: BenchArgs) -> Result<()> {
         println!("{r}");
         serde_json::to_string_pretty(&r)?
     } else if args.learn {
-        let settings = args.learn_settings().map_err(anyhow::Error::msg)?;
+        let settings = args.learn_settings()?;
         let r = uspc::bench::learn::run(settings).await?;
         println!("{r}");
         serde_json::to_string_pretty(&r)?
@@ -237,7 +233,7 @@ async fn bench(args: BenchArgs) -> Result<()> {
         println!("{r}");
         serde_json::to_string_pretty(&r)?
     } else {
-        let settings = args.settings().map_err(anyhow::Error::msg)?;
+        let settings = args.settings()?;
         let r = uspc::bench::run(settings).await?;
         println!("{r}");
         serde_json::to_string_pretty(&r)?

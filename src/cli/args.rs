@@ -15,7 +15,7 @@ use crate::service::learner_thread::CheckpointPolicy;
 use crate::store::Retention;
 use crate::tls::TlsFiles;
 use crate::worker::{ShieldMode, ShieldOptions, WorkerOptions};
-use uspc_core::config::Algorithm;
+use uspc_core::config::{Algorithm, Preset};
 use uspc_core::env::ENV_NAMES;
 
 #[derive(Parser, Debug)]
@@ -232,7 +232,7 @@ pub struct BenchArgs {
     /// Algorithms of `--learn`, comma-separated (default: td3lag, uspc-td3lag, cvpo,
     /// uspc-cvpo).
     #[arg(long, value_delimiter = ',')]
-    pub learn_algos: Vec<String>,
+    pub learn_algos: Vec<Algorithm>,
     /// Seeds of `--learn`, comma-separated: every cell trains once per seed.
     #[arg(long, value_delimiter = ',', default_value = "0")]
     pub learn_seeds: Vec<u64>,
@@ -249,9 +249,10 @@ pub struct TrainArgs {
     /// Built-in environment: toy-1d, point-circle, velocity or point-goal.
     #[arg(long, default_value = "toy-1d")]
     pub env: String,
-    /// Algorithm: td3, td3lag, ucb-td3lag, uspc-td3lag, cvpo, ucb-cvpo or uspc-cvpo.
+    /// Algorithm: td3, td3lag, ucb-td3lag, uspc-td3lag, cvpo, ucb-cvpo, uspc-cvpo, ppo,
+    /// ppo-lag, cppo-pid or cpo.
     #[arg(long, default_value = "uspc-td3lag")]
-    pub algo: String,
+    pub algo: Algorithm,
     /// Environment steps (overrides the config's train.steps).
     #[arg(long)]
     pub steps: Option<u64>,
@@ -264,7 +265,7 @@ pub struct TrainArgs {
     /// Where the defaults come from: auto (the task's own), paper (the paper's for the task
     /// and algorithm: networks of 256, Table 2, OmniSafe's TD3Lag, FSRL's CVPO) or small.
     #[arg(long, default_value = "auto")]
-    pub preset: String,
+    pub preset: Preset,
     /// Write the end-of-run summary as JSON here.
     #[arg(long)]
     pub summary_json: Option<PathBuf>,
@@ -382,13 +383,13 @@ pub struct WorkerArgs {
     pub run: String,
     /// Algorithm, if the run is created.
     #[arg(long, default_value = "uspc-td3lag")]
-    pub algo: String,
+    pub algo: Algorithm,
     /// TOML hyperparameter overrides, if the run is created.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// The defaults under those overrides, if the run is created: auto, paper or small.
     #[arg(long, default_value = "auto")]
-    pub preset: String,
+    pub preset: Preset,
     /// Seed of the run if created, and of this worker's environments.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -468,9 +469,9 @@ impl WorkerArgs {
             server: self.server.clone(),
             run: self.run.clone(),
             env: self.env.clone(),
-            algorithm: self.algo.clone(),
+            algorithm: self.algo.to_string(),
             config_toml,
-            preset: self.preset.clone(),
+            preset: self.preset.to_string(),
             seed: self.seed,
             num_envs: self.num_envs.max(1),
             steps: self.steps,
@@ -487,34 +488,50 @@ impl WorkerArgs {
     }
 }
 
+/// A bench argument that names nothing known.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum ArgsError {
+    /// `--learn-envs` names a task that is not built in.
+    #[error("unknown environment {name:?}; known: {known}")]
+    UnknownEnv {
+        /// The name given.
+        name: String,
+        /// The built-in tasks, comma-separated.
+        known: String,
+    },
+    /// `--sizes` is neither preset.
+    #[error("unknown sizes {0:?}: paper or small")]
+    UnknownSizes(String),
+}
+
 impl BenchArgs {
-    /// `--learn`'s settings; an unknown task or algorithm is refused.
-    pub fn learn_settings(&self) -> Result<LearnSettings, String> {
+    /// `--learn`'s settings; an unknown task is refused (clap refuses unknown algorithms).
+    pub fn learn_settings(&self) -> Result<LearnSettings, ArgsError> {
         let mut s = LearnSettings::all_builtins();
         s.steps = Some(self.learn_steps.max(1));
         s.seeds = self.learn_seeds.clone();
         s.parallel = self.learn_parallel.max(1);
         if !self.learn_envs.is_empty() {
             if let Some(bad) = (self.learn_envs.iter()).find(|e| !ENV_NAMES.contains(&e.as_str())) {
-                let known = ENV_NAMES.join(", ");
-                return Err(format!("unknown environment {bad:?}; known: {known}"));
+                return Err(ArgsError::UnknownEnv {
+                    name: bad.clone(),
+                    known: ENV_NAMES.join(", "),
+                });
             }
             s.envs = self.learn_envs.clone();
         }
         if !self.learn_algos.is_empty() {
-            s.algorithms = (self.learn_algos.iter())
-                .map(|a| Algorithm::from_name(a).map_err(|e| e.to_string()))
-                .collect::<Result<_, _>>()?;
+            s.algorithms = self.learn_algos.clone();
         }
         Ok(s)
     }
 
     /// The benchmark's settings; an unknown size preset is refused.
-    pub fn settings(&self) -> Result<BenchSettings, String> {
+    pub fn settings(&self) -> Result<BenchSettings, ArgsError> {
         let mut s = match self.sizes.as_str() {
             "paper" => BenchSettings::paper(),
             "small" => BenchSettings::small(),
-            other => return Err(format!("unknown sizes {other:?}: paper or small")),
+            other => return Err(ArgsError::UnknownSizes(other.to_string())),
         };
         s.seconds = self.seconds.max(0.1);
         s.ingest_total = self.ingest.max(s.ingest_batch);

@@ -249,30 +249,49 @@ impl Default for ListQuery {
     }
 }
 
+/// A run-list query value the dashboard does not know (a 400).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum QueryError {
+    /// `status=` names no status.
+    #[error("unknown status {0:?}: use running, paused, stopped or failed")]
+    Status(String),
+    /// `sort=` names no column.
+    #[error("unknown sort column {value:?}: use one of {known}")]
+    Sort {
+        /// What was asked for.
+        value: String,
+        /// The columns, comma-separated.
+        known: String,
+    },
+    /// `dir=` is neither `asc` nor `desc`.
+    #[error("unknown sort direction {0:?}: use asc or desc")]
+    Direction(String),
+}
+
 impl ListQuery {
-    /// Parses `status`, `sort` and `dir`; other keys are ignored, bad values are an error
-    /// message for a 400.
-    pub fn parse(pairs: &[(String, String)]) -> Result<ListQuery, String> {
+    /// Parses `status`, `sort` and `dir`; other keys are ignored, bad values are refused.
+    pub fn parse(pairs: &[(String, String)]) -> Result<ListQuery, QueryError> {
         let mut q = ListQuery::default();
         for (k, v) in pairs {
             match k.as_str() {
                 "status" if v.is_empty() || v == "all" => q.status = None,
                 "status" => {
-                    q.status = Some(RunStatus::parse(v).map_err(|_| {
-                        format!("unknown status {v:?}: use running, paused, stopped or failed")
-                    })?)
+                    q.status = Some(RunStatus::parse(v).map_err(|_| QueryError::Status(v.clone()))?)
                 }
                 "sort" => {
                     q.sort = SortKey::parse(v).ok_or_else(|| {
                         let names: Vec<&str> = SortKey::ALL.iter().map(|(n, _)| *n).collect();
-                        format!("unknown sort column {v:?}: use one of {}", names.join(", "))
+                        QueryError::Sort {
+                            value: v.clone(),
+                            known: names.join(", "),
+                        }
                     })?
                 }
                 "dir" => {
                     q.desc = match v.as_str() {
                         "asc" => false,
                         "desc" => true,
-                        _ => return Err(format!("unknown sort direction {v:?}: use asc or desc")),
+                        _ => return Err(QueryError::Direction(v.clone())),
                     }
                 }
                 _ => {}

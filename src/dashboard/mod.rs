@@ -350,7 +350,7 @@ async fn list(
     q: std::result::Result<Query<Vec<(String, String)>>, QueryRejection>,
 ) -> Result<(Vec<RunSummary>, Vec<RunSummary>, ListQuery)> {
     let pairs = query_pairs(q)?;
-    let lq = ListQuery::parse(&pairs).map_err(DashboardError::BadRequest)?;
+    let lq = ListQuery::parse(&pairs).map_err(|e| DashboardError::BadRequest(e.to_string()))?;
     let all = data::load_all(store).await?;
     let mut shown = all.clone();
     lq.apply(&mut shown);

@@ -250,9 +250,9 @@ pub fn write(data: &ExperimentData, out_dir: &Path) -> Result<Written, ReportErr
     let path = out_dir.join("results.json");
     write_file(&path, json.as_bytes())?;
     files.push(path);
-    let csv = results_csv(&analysis).map_err(|message| ReportError::Encode {
+    let csv = results_csv(&analysis).map_err(|e| ReportError::Encode {
         what: "results.csv".into(),
-        message,
+        message: e.to_string(),
     })?;
     let path = out_dir.join("results.csv");
     write_file(&path, csv.as_bytes())?;
@@ -268,9 +268,9 @@ pub fn write(data: &ExperimentData, out_dir: &Path) -> Result<Written, ReportErr
         let path = out_dir.join(format!("{}.svg", plot.name));
         write_file(&path, plot.svg.as_bytes())?;
         files.push(path);
-        let png = render_png(&plot.svg).map_err(|message| ReportError::Render {
+        let png = render_png(&plot.svg).map_err(|e| ReportError::Render {
             plot: plot.name.clone(),
-            message,
+            message: e.to_string(),
         })?;
         let path = out_dir.join(format!("{}.png", plot.name));
         write_file(&path, &png)?;

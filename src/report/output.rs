@@ -115,9 +115,20 @@ fn cell(v: Option<f64>) -> String {
         .map_or(String::new(), |x| x.to_string())
 }
 
+/// Why results.csv could not be encoded.
+#[derive(Debug, thiserror::Error)]
+pub enum CsvError {
+    /// The CSV writer refused a record or could not flush.
+    #[error("writing CSV: {0}")]
+    Write(#[from] csv::Error),
+    /// The written bytes are not UTF-8 (a cell was).
+    #[error("CSV is not UTF-8: {0}")]
+    Utf8(#[from] std::string::FromUtf8Error),
+}
+
 /// results.csv: one row per group; env, algorithm, variant, n, then `{measure}_mean` and
 /// `{measure}_std` for every measure (empty when undefined).
-pub fn results_csv(a: &Analysis) -> Result<String, String> {
+pub fn results_csv(a: &Analysis) -> Result<String, CsvError> {
     let mut w = csv::Writer::from_writer(Vec::new());
     let mut header = vec![
         "env".to_string(),
@@ -129,7 +140,7 @@ pub fn results_csv(a: &Analysis) -> Result<String, String> {
         header.push(format!("{}_mean", m.name()));
         header.push(format!("{}_std", m.name()));
     }
-    w.write_record(&header).map_err(|e| e.to_string())?;
+    w.write_record(&header)?;
     for g in &a.groups {
         // Env, algorithm and variant names come from the experiment file: text cells.
         let mut row = vec![
@@ -143,10 +154,12 @@ pub fn results_csv(a: &Analysis) -> Result<String, String> {
             row.push(cell(s.mean));
             row.push(cell(s.std));
         }
-        w.write_record(&row).map_err(|e| e.to_string())?;
+        w.write_record(&row)?;
     }
-    let bytes = w.into_inner().map_err(|e| e.to_string())?;
-    String::from_utf8(bytes).map_err(|e| e.to_string())
+    let bytes = w
+        .into_inner()
+        .map_err(|e| csv::Error::from(e.into_error()))?;
+    Ok(String::from_utf8(bytes)?)
 }
 
 /// `mean ± std` with 3 significant decimals; `—` when undefined.

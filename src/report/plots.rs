@@ -792,8 +792,22 @@ pub fn plots(data: &ExperimentData) -> Vec<Plot> {
     out
 }
 
+/// Why an SVG could not be rasterised.
+#[derive(Debug, thiserror::Error)]
+pub enum PngError {
+    /// resvg could not read the SVG.
+    #[error("reading the SVG: {0}")]
+    Svg(#[from] resvg::usvg::Error),
+    /// The plot has no area to draw on.
+    #[error("empty plot")]
+    Empty,
+    /// The PNG encoder failed.
+    #[error("encoding the PNG: {0}")]
+    Encode(String),
+}
+
 /// Rasterises an SVG from [`plots`] to PNG at twice its size, with the embedded DejaVu Sans.
-pub fn render_png(svg: &str) -> Result<Vec<u8>, String> {
+pub fn render_png(svg: &str) -> Result<Vec<u8>, PngError> {
     use resvg::{tiny_skia, usvg};
     let mut opt = usvg::Options {
         font_family: "DejaVu Sans".into(),
@@ -803,20 +817,22 @@ pub fn render_png(svg: &str) -> Result<Vec<u8>, String> {
         .load_font_data(dejavu::sans::regular().to_vec());
     opt.fontdb_mut()
         .load_font_data(dejavu::sans::bold().to_vec());
-    let tree = usvg::Tree::from_str(svg, &opt).map_err(|e| e.to_string())?;
+    let tree = usvg::Tree::from_str(svg, &opt)?;
     let scale = 2.0;
     let size = tree
         .size()
         .to_int_size()
         .scale_by(scale)
-        .ok_or("empty plot")?;
-    let mut pixmap = tiny_skia::Pixmap::new(size.width(), size.height()).ok_or("empty plot")?;
+        .ok_or(PngError::Empty)?;
+    let mut pixmap = tiny_skia::Pixmap::new(size.width(), size.height()).ok_or(PngError::Empty)?;
     resvg::render(
         &tree,
         tiny_skia::Transform::from_scale(scale, scale),
         &mut pixmap.as_mut(),
     );
-    pixmap.encode_png().map_err(|e| e.to_string())
+    pixmap
+        .encode_png()
+        .map_err(|e| PngError::Encode(e.to_string()))
 }
 
 #[cfg(test)]

@@ -58,7 +58,11 @@ impl DataDir {
     }
 
     /// [`read_replay_file`] from this directory.
-    pub fn read_replay(&self, stored: &str, meta: &CheckpointMeta) -> Result<ReplayBuffer, String> {
+    pub fn read_replay(
+        &self,
+        stored: &str,
+        meta: &CheckpointMeta,
+    ) -> Result<ReplayBuffer, ReplayFileError> {
         read_replay_file(&*self.fs, &self.path, stored, meta)
     }
 }
@@ -69,32 +73,58 @@ pub fn data_file(data_dir: &Path, stored: &str) -> PathBuf {
     data_dir.join(stored)
 }
 
-/// The replay buffer in a checkpoint's file, checked against the CRC-32 it was written with;
-/// otherwise why not (naming the file).
+/// Why a checkpoint's replay file cannot be used.
+#[derive(Debug, thiserror::Error)]
+#[error("replay file {} of checkpoint {checkpoint}: {fault}", path.display())]
+pub struct ReplayFileError {
+    /// The file.
+    pub path: PathBuf,
+    /// The checkpoint that names it.
+    pub checkpoint: i64,
+    /// What is wrong with it.
+    pub fault: ReplayFault,
+}
+
+/// What is wrong with a replay file.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayFault {
+    /// It cannot be read (missing, unreadable).
+    #[error("{0}")]
+    Read(std::io::Error),
+    /// Its bytes are not the ones written.
+    #[error("its CRC-32 is {got:08x}, {want:08x} when written: the file is damaged")]
+    Checksum {
+        /// The CRC-32 of the bytes now.
+        got: u32,
+        /// The CRC-32 kept with the checkpoint.
+        want: u32,
+    },
+    /// Its bytes do not decode as a replay buffer.
+    #[error("unreadable: {0}")]
+    Decode(Box<uspc_core::Error>),
+}
+
+/// The replay buffer in a checkpoint's file, checked against the CRC-32 it was written with.
 pub fn read_replay_file(
     fs: &dyn Fs,
     data_dir: &Path,
     stored: &str,
     meta: &CheckpointMeta,
-) -> Result<ReplayBuffer, String> {
+) -> Result<ReplayBuffer, ReplayFileError> {
     let path = data_file(data_dir, stored);
-    let lost = |why: String| {
-        format!(
-            "replay file {} of checkpoint {}: {why}",
-            path.display(),
-            meta.id
-        )
+    let lost = |fault| ReplayFileError {
+        path: path.clone(),
+        checkpoint: meta.id,
+        fault,
     };
-    let bytes = fs.read(&path).map_err(|e| lost(e.to_string()))?;
+    let bytes = fs.read(&path).map_err(|e| lost(ReplayFault::Read(e)))?;
     if let Some(want) = meta.replay_crc32 {
         let got = crc32fast::hash(&bytes);
         if got != want {
-            return Err(lost(format!(
-                "its CRC-32 is {got:08x}, {want:08x} when written: the file is damaged"
-            )));
+            return Err(lost(ReplayFault::Checksum { got, want }));
         }
     }
-    ReplayBuffer::from_safetensors(&bytes).map_err(|e| lost(format!("unreadable: {e}")))
+    ReplayBuffer::from_safetensors(&bytes).map_err(|e| lost(ReplayFault::Decode(Box::new(e))))
 }
 
 /// A run's transition log directory.

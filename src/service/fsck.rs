@@ -104,7 +104,7 @@ fn check_checkpoint(ckpt: &CheckpointRow, data_dir: &Path, c: &mut RunCheck) -> 
                     None => ", no checksum kept",
                 }
             )),
-            Err(why) => c.problems.push(why),
+            Err(why) => c.problems.push(why.to_string()),
         },
         None if ckpt.ingest.is_some() => c
             .problems

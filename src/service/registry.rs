@@ -602,7 +602,7 @@ fn restore_buffer(
     };
     data_dir
         .read_replay(stored, &ckpt.meta)
-        .map_err(ServiceError::DataLost)
+        .map_err(|e| ServiceError::DataLost(e.to_string()))
 }
 
 /// Removes a directory's files (a transition log's segments) and flushes the removals.

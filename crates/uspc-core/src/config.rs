@@ -39,6 +39,21 @@ pub enum Algorithm {
     Cpo,
 }
 
+impl std::str::FromStr for Algorithm {
+    type Err = Error;
+
+    /// [`Algorithm::from_name`], so clap and `str::parse` take CLI names.
+    fn from_str(name: &str) -> Result<Self> {
+        Self::from_name(name)
+    }
+}
+
+impl std::fmt::Display for Algorithm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
 /// The cost term a Lagrangian algorithm puts in its actor loss.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -520,6 +535,21 @@ impl Preset {
             .iter()
             .find(|(_, p)| *p == self)
             .map_or("auto", |(n, _)| *n)
+    }
+}
+
+impl std::str::FromStr for Preset {
+    type Err = Error;
+
+    /// [`Preset::from_name`].
+    fn from_str(name: &str) -> Result<Self> {
+        Self::from_name(name)
+    }
+}
+
+impl std::fmt::Display for Preset {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
     }
 }
 
@@ -1372,6 +1402,8 @@ mod tests {
         for (name, p) in Preset::ALL {
             assert_eq!(Preset::from_name(name).unwrap(), p);
             assert_eq!(p.name(), name);
+            assert_eq!(name.parse::<Preset>().unwrap(), p);
+            assert_eq!(p.to_string(), name);
         }
         assert_eq!(Preset::from_name("").unwrap(), Preset::Auto);
         assert!(Preset::from_name("huge").is_err());
@@ -1617,6 +1649,8 @@ mod tests {
         for (name, a) in Algorithm::ALL {
             assert_eq!(Algorithm::from_name(name).unwrap(), a);
             assert_eq!(a.name(), name);
+            assert_eq!(name.parse::<Algorithm>().unwrap(), a);
+            assert_eq!(a.to_string(), name);
         }
         assert!(Algorithm::from_name("sac")
             .unwrap_err()
