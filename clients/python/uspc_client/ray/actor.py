@@ -12,7 +12,7 @@ import socket
 import tempfile
 from typing import Any
 
-from ..worker import Worker
+from ..runner import Worker
 
 
 # ----- the actor ----------------------------------------------------------------------------

@@ -1,5 +1,5 @@
 """The command line of `uspc-worker --ray ADDRESS --workers N`: the flags' checks, Ray's start
-(or connection) and the supervised run (`run_cli`, called by `uspc_client.worker.main`)."""
+(or connection) and the supervised run (`run_cli`, called by `uspc_client.cli.main`)."""
 
 from __future__ import annotations
 

@@ -12,7 +12,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..worker import fresh_worker_id
+from ..runner import fresh_worker_id
 from .actor import WorkerActor
 from .plan import life_args, life_worker_id, read_config, share
 
