@@ -207,8 +207,8 @@ async fn bench(args: BenchArgs) -> Result<()> {
         serde_json::to_string_pretty(&r)?
     } else if !args.concurrent.is_empty() {
         let settings = args.settings()?;
-        let on = uspc::service::gather::Batching {
-            wait: std::time::Duration::from_micros(args.gather_wait_us),
+        let on = uspc::service::batching::Batching {
+            wait: std::time::Duration::from_micros(args.infer_batch_wait_us),
             ..Default::default()
         };
         let r = match args.concurrent_servers.as_slice() {

@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use subtle::ConstantTimeEq;
 use tokio::net::TcpListener;
 use tokio::sync::watch;
 use tokio::task::JoinHandle;
@@ -16,8 +17,8 @@ use tonic::{Code, Request, Status};
 
 use crate::access_limit::{ClientKey, FailureLimiter, FailureLimits, Refused};
 use crate::proto;
+use crate::service::batching::Batching;
 use crate::service::durable::DataDir;
-use crate::service::gather::Batching;
 use crate::service::learner_thread::CheckpointPolicy;
 use crate::service::{Registry, ServiceConfig, UspcService};
 use crate::store::{Retention, Store, StoreError};
@@ -169,7 +170,7 @@ impl Interceptor for Auth {
             .and_then(|v| v.to_str().ok())
             .and_then(|v| v.strip_prefix("Bearer "));
         match got {
-            Some(t) if constant_time_eq(t.as_bytes(), expected.as_bytes()) => {
+            Some(t) if bool::from(t.as_bytes().ct_eq(expected.as_bytes())) => {
                 self.limiter.success(client);
                 Ok(req)
             }
@@ -208,11 +209,6 @@ fn check_token_length(opts: &ServeOptions) -> Result<(), ServerError> {
         }
         _ => Ok(()),
     }
-}
-
-/// Compares without an early exit, so timing does not reveal how much of a guess matched.
-pub(crate) fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
 /// tonic answers a request over the decode limit with OUT_OF_RANGE; gRPC specifies

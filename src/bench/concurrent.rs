@@ -1,7 +1,7 @@
 //! `uspc bench --concurrent 1,8,32`: N clients, each on its own connection, each sending
 //! single-observation `Act` (then single-action `ScoreAction`, then single-proposal
 //! `FilterAction` with the default search) calls back to back, against a
-//! server that gathers concurrent calls into one pass ([`crate::service::gather`]) and one
+//! server that gathers concurrent calls into one pass ([`crate::service::batching`]) and one
 //! that answers each alone. Reports calls/s over all clients and the latency percentiles.
 
 use std::fmt;
@@ -14,7 +14,7 @@ use super::{bench_config, bench_env, create_uspc_run, latency, pseudo};
 use super::{BenchError, BenchSettings, Latency};
 use crate::proto;
 use crate::server::ServeOptions;
-use crate::service::gather::Batching;
+use crate::service::batching::Batching;
 use crate::worker;
 
 /// One (call, clients, batching) measurement.

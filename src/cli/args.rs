@@ -10,7 +10,7 @@ use crate::bench::learn::LearnSettings;
 use crate::bench::BenchSettings;
 use crate::dashboard::access::HostPattern;
 use crate::server::{Durability, ServeOptions, DEFAULT_KEEP_CHECKPOINTS};
-use crate::service::gather::Batching;
+use crate::service::batching::Batching;
 use crate::service::learner_thread::CheckpointPolicy;
 use crate::store::Retention;
 use crate::tls::TlsFiles;
@@ -218,7 +218,7 @@ pub struct BenchArgs {
     /// With --concurrent: microseconds the batching server's first call waits for company
     /// (`uspc serve --infer-batch-wait-us`).
     #[arg(long, default_value_t = 0)]
-    pub gather_wait_us: u64,
+    pub infer_batch_wait_us: u64,
     /// Instead of the measurements above: train each algorithm on each built-in task through
     /// the service and report env steps/s, updates/s and each USPC run's ratio to its base.
     #[arg(long)]

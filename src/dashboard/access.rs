@@ -22,9 +22,9 @@ use axum::http::request::Parts;
 use axum::http::{header, HeaderMap, HeaderValue, Method, StatusCode};
 use axum::middleware::Next;
 use axum::response::{IntoResponse, Redirect, Response};
+use subtle::ConstantTimeEq;
 
 use crate::access_limit::{ClientKey, FailureLimiter, Refused};
-use crate::server::constant_time_eq;
 
 /// The session cookie's name.
 pub const SESSION_COOKIE: &str = "uspc_session";
@@ -158,7 +158,7 @@ impl Login {
 
     /// Whether `given` is the token (constant time).
     pub fn token_matches(&self, given: &str) -> bool {
-        constant_time_eq(given.as_bytes(), self.token.as_bytes())
+        bool::from(given.as_bytes().ct_eq(self.token.as_bytes()))
     }
 
     /// Compares `given` with the token for a client, under its failure budget: refused
@@ -195,7 +195,7 @@ impl Login {
             .flat_map(|v| v.split(';'))
             .filter_map(|c| c.trim().split_once('='))
             .any(|(k, v)| {
-                k == SESSION_COOKIE && constant_time_eq(v.as_bytes(), self.session.as_bytes())
+                k == SESSION_COOKIE && bool::from(v.as_bytes().ct_eq(self.session.as_bytes()))
             })
     }
 }

@@ -1,6 +1,6 @@
 //! `FilterAction`: the certified-action filter (`uspc_core::shield`) on a run's published
 //! snapshot. Inputs are checked as `ScoreAction` checks them, on the caller's thread; the
-//! search runs on the run's gathering thread ([`super::gather`], one search for every call
+//! search runs on the run's gathering thread ([`super::batching`], one search for every call
 //! queued with the same options) or the blocking pool, and never waits for a training step.
 
 use std::sync::atomic::Ordering;
@@ -9,8 +9,8 @@ use std::sync::Arc;
 use uspc_core::shield::{FilterOptions, Filtered};
 use uspc_core::InferenceSnapshot;
 
+use super::batching::{self, FilterCall};
 use super::error::ServiceResult;
-use super::gather::{self, FilterCall};
 use super::query::{
     check_actions, check_obs, check_scores_actions, verdicts, ScoreOutcome, FILTER_STREAM_BASE,
     MAX_ACT_ROWS,
@@ -65,5 +65,5 @@ pub async fn filter(
         n,
         stream,
     };
-    gather::filter(run, call).await
+    batching::filter(run, call).await
 }

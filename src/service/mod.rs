@@ -8,7 +8,7 @@
 //!   start-up (exactly-once across crashes); [`fsck`]: the check that a run's checkpoint
 //!   files and log are whole (`uspc fsck`);
 //! - [`query`]: `Act` and `ScoreAction` on the published snapshot, checked;
-//! - [`gather`]: cross-worker batching: concurrent `Act` / `ScoreAction` calls of a run
+//! - [`batching`]: cross-worker batching: concurrent `Act` / `ScoreAction` calls of a run
 //!   answered by one pass on its gathering thread;
 //! - [`filter`]: `FilterAction`, the certified-action filter (shield) on the same snapshot;
 //! - [`learner_thread`]: the per-run OS thread that trains, publishes and checkpoints;
@@ -25,12 +25,12 @@
 //! Candle work (building learners, inference, updates) runs on the blocking pool or the
 //! learner threads, never on a tokio worker.
 
+pub mod batching;
 pub mod convert;
 pub mod durable;
 pub mod error;
 pub mod filter;
 pub mod fsck;
-pub mod gather;
 pub mod grpc;
 pub mod ingest;
 pub mod learner_thread;

@@ -1,7 +1,7 @@
 //! Inference queries on a run's published snapshot: `Act` (warm-up, exploration or the
 //! deterministic policy) and `ScoreAction` (every constraint's surrogate against its
 //! threshold). Requests are checked here, on the caller's thread; the network passes run on
-//! the run's gathering thread ([`super::gather`]) or the blocking pool, and never wait for a
+//! the run's gathering thread ([`super::batching`]) or the blocking pool, and never wait for a
 //! training step.
 
 use std::sync::atomic::Ordering;
@@ -10,8 +10,8 @@ use std::sync::Arc;
 use uspc_core::config::SurrogateKind;
 use uspc_core::{InferenceSnapshot, ProblemSpec, Scores};
 
+use super::batching::{self, ActCall, ScoreCall};
 use super::error::{ServiceError, ServiceResult};
-use super::gather::{self, ActCall, ScoreCall};
 use super::run::LiveRun;
 use crate::store::RunStatus;
 
@@ -153,7 +153,7 @@ async fn wait_for_open_epoch(run: &LiveRun) {
 }
 
 /// `Act`: actions for `obs` from the published policy (gathered with other callers' by
-/// [`super::gather`]). An on-policy run has no uniform warm-up: every exploring action is
+/// [`super::batching`]). An on-policy run has no uniform warm-up: every exploring action is
 /// its policy's.
 pub async fn act(run: Arc<LiveRun>, obs: Vec<f32>, explore: bool) -> ServiceResult<Actions> {
     let spec = &run.plan.spec;
@@ -176,7 +176,7 @@ pub async fn act(run: Arc<LiveRun>, obs: Vec<f32>, explore: bool) -> ServiceResu
         mode,
         stream,
     };
-    gather::act(run, call).await
+    batching::act(run, call).await
 }
 
 /// `ScoreAction`: every constraint's surrogate at `k` actions per observation.
@@ -197,7 +197,7 @@ pub async fn score(
         k,
         rows: n * k,
     };
-    gather::score(run, call).await
+    batching::score(run, call).await
 }
 
 /// Each constraint's safe flags (surrogate <= threshold) from its scores at `rows` rows.

@@ -14,10 +14,10 @@ use uspc_core::agent::Agent;
 use uspc_core::config::{Algorithm, Config};
 use uspc_core::replay::{ReplayBuffer, ReplayDims};
 
+use super::batching::Batching;
 use super::convert;
 use super::durable::{self, DataDir, IngestImage};
 use super::error::{ServiceError, ServiceResult};
-use super::gather::Batching;
 use super::learner_thread::{CheckpointPolicy, Control, LearnerThread};
 use super::plan::{self, EnvSpecJson, RunPlan};
 use super::run::{EpisodeStats, EpochState, IngestState, LiveRun};

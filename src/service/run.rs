@@ -18,7 +18,7 @@ use uspc_core::replay::ReplayBuffer;
 use uspc_core::snapshot::InferenceSnapshot;
 use uspc_core::UpdateStats;
 
-use super::gather::{Batching, Gatherer};
+use super::batching::{Batching, Gatherer};
 use super::plan::RunPlan;
 use crate::store::{NewEpisode, RunStatus, Shielding};
 use crate::wal::Wal;

@@ -26,8 +26,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use tokio::sync::watch;
 
+use super::batching::Batching;
 use super::durable::DataDir;
-use super::gather::Batching;
 use super::ingest::ingest_batch;
 use super::learner_thread::{CheckpointPolicy, Control};
 use super::registry::{Registry, ServiceConfig};

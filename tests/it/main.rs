@@ -15,7 +15,7 @@
 //! - `tls`: TLS on both ports over real sockets, with and without the CA, with the token;
 //!   bad PEM files at start-up; `uspc worker --tls-ca`.
 //! - `shield`: `FilterAction` against `ScoreAction`, and a shielded worker's episode records.
-//! - `gather`: concurrent `Act` / `ScoreAction` calls gathered into shared passes, each
+//! - `batching`: concurrent `Act` / `ScoreAction` calls gathered into shared passes, each
 //!   answer against the same call to a server that answers alone.
 //! - `onpolicy`: on-policy runs: epochs of one version's transitions, stale ones counted,
 //!   safety queries refused, a worker training CPO.
@@ -24,6 +24,7 @@
 
 mod access;
 mod bad_input;
+mod batching;
 mod browser;
 mod chaos;
 mod cli;
@@ -32,7 +33,6 @@ mod core_is_pure;
 mod dashboard;
 mod durability;
 mod experiment;
-mod gather;
 mod integrity;
 mod onpolicy;
 mod report;

@@ -4,7 +4,7 @@
 
 use tokio::task::JoinSet;
 use uspc::proto;
-use uspc::service::gather::Batching;
+use uspc::service::batching::Batching;
 
 use crate::common::{client, create_req, options, SMALL};
 
@@ -103,7 +103,7 @@ fn filter(i: usize) -> proto::FilterRequest {
 /// action per proposal, the distance from that proposal), and every certified action scores
 /// within its threshold less the call's margin when scored alone. (Each call's candidate
 /// stream is numbered by arrival, so answers are not compared across servers here; the
-/// gathered search against each call alone is `gather::tests`.)
+/// gathered search against each call alone is `batching::tests`.)
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn concurrent_filter_calls_each_get_their_own_answer() {
     let dir = tempfile::tempdir().unwrap();
