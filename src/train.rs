@@ -410,7 +410,7 @@ pub fn annotated_config(layers: &ConfigLayers) -> Result<String, TrainError> {
     let mut keys: Vec<&Setting> = layers[2].0.iter().collect();
     keys.sort_by_key(|((s, _), _)| !s.is_empty());
     for (key, value) in keys {
-        let mut source = "default (config.rs names its source)".to_string();
+        let mut source = "default (uspc-core's config/ names its source)".to_string();
         let mut prev = base.get(key);
         for (layer, name) in &layers {
             let v = layer.iter().find(|(k, _)| k == key).map(|(_, v)| v);
@@ -454,7 +454,7 @@ mod tests {
             ("beta", "my.toml"),
             ("steps", "command line"),
             ("lipschitz", "preset auto for toy-1d"),
-            ("gamma", "default (config.rs"),
+            ("gamma", "default (uspc-core's config/"),
         ];
         for (key, source) in cases {
             assert!(
