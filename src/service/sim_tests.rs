@@ -31,6 +31,7 @@ use super::durable::DataDir;
 use super::ingest::ingest_batch;
 use super::learner_thread::{CheckpointPolicy, Control};
 use super::registry::{Registry, ServiceConfig};
+use super::testutil::toy_request;
 use crate::proto;
 use crate::store::{Retention, RunStatus, Store};
 use crate::vfs::sim::{SimFs, SimOp};
@@ -216,27 +217,10 @@ impl Instance {
 }
 
 async fn create(reg: &Registry, name: &str) {
-    let req = proto::CreateRunRequest {
-        name: name.into(),
-        algorithm: "td3lag".into(),
-        env: Some(proto::EnvSpec {
-            name: "toy-1d".into(),
-            obs_dim: 1,
-            act_low: vec![-1.0],
-            act_high: vec![1.0],
-            num_costs: 1,
-            cost_limits: vec![0.1],
-            episode_len: 3,
-        }),
-        // No updates: the learner's numbers are not under test, its checkpoints are.
-        config_toml: "[train]\nbuffer_capacity = 100000\nsteps = 100000000\n\
-                      start_steps = 100000000\nupdate_after = 100000000\n[td3]\nhidden = [8]"
-            .into(),
-        seed: Some(1),
-        get_if_exists: false,
-        preset: String::new(),
-    };
-    reg.create_run(req).await.expect("creating the run");
+    // No updates: the learner's numbers are not under test, its checkpoints are.
+    let config = "[train]\nbuffer_capacity = 100000\nsteps = 100000000\n\
+                  start_steps = 100000000\nupdate_after = 100000000\n[td3]\nhidden = [8]";
+    (reg.create_run(toy_request(name, config)).await).expect("creating the run");
 }
 
 /// What a restart found.

@@ -8,10 +8,11 @@ use crate::service::registry::{fresh_data, new_buffer};
 use crate::service::run::{EpisodeStats, LiveRun};
 use crate::store::RunStatus;
 
-/// A td3lag run on toy-1d's shapes with 8-unit networks, seed 1.
-pub fn live_run() -> LiveRun {
-    let req = proto::CreateRunRequest {
-        name: "r".into(),
+/// A `CreateRun` request for a td3lag run on toy-1d's shapes (episodes of 3 steps, limit
+/// 0.1), seed 1, with `config_toml` over the defaults.
+pub fn toy_request(name: &str, config_toml: &str) -> proto::CreateRunRequest {
+    proto::CreateRunRequest {
+        name: name.into(),
         algorithm: "td3lag".into(),
         env: Some(proto::EnvSpec {
             name: "toy-1d".into(),
@@ -22,11 +23,16 @@ pub fn live_run() -> LiveRun {
             cost_limits: vec![0.1],
             episode_len: 3,
         }),
-        config_toml: "[train]\nbuffer_capacity = 64\n[td3]\nhidden = [8]".into(),
+        config_toml: config_toml.into(),
         seed: Some(1),
         get_if_exists: false,
         preset: String::new(),
-    };
+    }
+}
+
+/// A td3lag run on toy-1d's shapes with 8-unit networks, seed 1.
+pub fn live_run() -> LiveRun {
+    let req = toy_request("r", "[train]\nbuffer_capacity = 64\n[td3]\nhidden = [8]");
     let plan: RunPlan = plan_run(&req, u64::MAX).unwrap();
     let agent = Agent::new(plan.algorithm, plan.config.clone(), plan.spec.clone()).unwrap();
     let data = fresh_data(
