@@ -13,17 +13,17 @@ use uspc::cli::{
     WorkerArgs,
 };
 use uspc::experiment::{run as run_experiment, ExperimentSpec, RayOptions, RunnerOptions};
-use uspc::server::ServeOptions;
-use uspc::store::Store;
 use uspc::train::{annotated_config, resolve_config, ConfigLayers, TrainJob};
-use uspc_core::config::Config;
+use uspc_core::config::{Algorithm, Config};
 use uspc_core::env::ENV_NAMES;
 use uspc_core::trainer::Trainer;
+use uspc_server::server::ServeOptions;
+use uspc_store::Store;
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
     // Before any thread exists: the pool size is read once, at the pool's first use.
-    uspc_core::runtime::init_with_threads(cli.threads);
+    uspc_runtime::init_with_threads(cli.threads);
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_env("USPC_LOG")
@@ -124,7 +124,7 @@ async fn train(args: TrainArgs) -> Result<()> {
         .unwrap_or_else(|| tmp.path().join("uspc.db"));
     let data_dir = (args.data_dir.clone())
         .unwrap_or_else(|| db.parent().unwrap_or(tmp.path()).join("uspc-data"));
-    let server = uspc::server::start(ServeOptions::local(db, data_dir)).await?;
+    let server = uspc_server::server::start(ServeOptions::local(db, data_dir)).await?;
     let job = TrainJob {
         name: (args.name.clone())
             .unwrap_or_else(|| TrainJob::default_name(algorithm, &args.env, config.seed)),
@@ -140,7 +140,7 @@ async fn train(args: TrainArgs) -> Result<()> {
     };
     let bar = progress_bar(job.config.train.steps, args.quiet)?;
     let b = bar.clone();
-    let on_progress = move |p: &uspc::proto::Progress| {
+    let on_progress = move |p: &uspc_server::proto::Progress| {
         b.set_position(p.env_steps);
         let (r, c) = (p.mean_reward_last10, p.mean_cost_last10);
         let msg = bar_message(p.episodes, r, c, p.violation_rate, &p.lambdas);
@@ -164,7 +164,7 @@ async fn experiment(args: ExperimentArgs) -> Result<()> {
     let spec = ExperimentSpec::parse(&read(&args.file)?)?;
     let server = match &args.server {
         Some(_) => None,
-        None => Some(uspc::server::start(args.server_options()).await?),
+        None => Some(uspc_server::server::start(args.server_options()).await?),
     };
     let (url, store) = match (&server, &args.server) {
         (Some(s), _) => (
@@ -207,7 +207,7 @@ async fn bench(args: BenchArgs) -> Result<()> {
         serde_json::to_string_pretty(&r)?
     } else if !args.concurrent.is_empty() {
         let settings = args.settings()?;
-        let on = uspc::service::batching::Batching {
+        let on = uspc_server::service::batching::Batching {
             wait: std::time::Duration::from_micros(args.infer_batch_wait_us),
             ..Default::default()
         };
@@ -245,7 +245,7 @@ async fn bench(args: BenchArgs) -> Result<()> {
 }
 
 async fn serve(args: ServeArgs) -> Result<()> {
-    let server = uspc::server::start(args.options()).await?;
+    let server = uspc_server::server::start(args.options()).await?;
     let http = server.http_addr.map(|a| a.to_string());
     println!(
         "uspc serving gRPC on {} and HTTP on {} (database {})",
@@ -276,12 +276,13 @@ async fn worker(args: WorkerArgs) -> Result<()> {
 /// `uspc report`: reads the experiment, writes the files, prints the summary table.
 async fn report_cmd(args: ReportArgs) -> Result<()> {
     let store = open_existing_store(&args.db).await?;
-    let data = uspc::report::load(&store, &args.name)
+    let data = uspc_web::report::load(&store, &args.name, Algorithm::base_of_name)
         .await
         .with_context(|| format!("reading experiment {:?}", args.name))?;
     let out = args.out.clone();
-    let written = tokio::task::spawn_blocking(move || uspc::report::write(&data, &out)).await??;
-    print!("{}", uspc::report::summary_table(&written.analysis));
+    let written =
+        tokio::task::spawn_blocking(move || uspc_web::report::write(&data, &out)).await??;
+    print!("{}", uspc_web::report::summary_table(&written.analysis));
     println!(
         "\nwrote {} files to {}",
         written.files.len(),
@@ -321,7 +322,7 @@ async fn fsck_cmd(args: FsckArgs) -> Result<()> {
             data_dir.display()
         );
     }
-    let checks = uspc::service::fsck::check_all(&store, &data_dir).await?;
+    let checks = uspc_server::service::fsck::check_all(&store, &data_dir).await?;
     let damaged = checks.iter().filter(|c| !c.is_whole()).count();
     for c in &checks {
         print!("{c}");

@@ -13,9 +13,9 @@ use uspc_core::config::{Algorithm, Config, Preset};
 use uspc_core::env::ENV_NAMES;
 use uspc_core::trainer::{EvalResult, Summary};
 
-use crate::proto;
-use crate::store::{Store, StoreError};
 use crate::worker::{self, ShieldOptions, WorkerError, WorkerOptions, WorkerReport};
+use uspc_server::proto;
+use uspc_store::{Store, StoreError};
 
 /// What can end a training job early.
 #[derive(Debug, thiserror::Error)]

@@ -1,7 +1,7 @@
 //! `uspc bench --concurrent 1,8,32`: N clients, each on its own connection, each sending
 //! single-observation `Act` (then single-action `ScoreAction`, then single-proposal
 //! `FilterAction` with the default search) calls back to back, against a
-//! server that gathers concurrent calls into one pass ([`crate::service::batching`]) and one
+//! server that gathers concurrent calls into one pass ([`uspc_server::service::batching`]) and one
 //! that answers each alone. Reports calls/s over all clients and the latency percentiles.
 
 use std::fmt;
@@ -12,10 +12,10 @@ use tokio::task::JoinSet;
 
 use super::{bench_config, bench_env, create_uspc_run, latency, pseudo};
 use super::{BenchError, BenchSettings, Latency};
-use crate::proto;
-use crate::server::ServeOptions;
-use crate::service::batching::Batching;
 use crate::worker;
+use uspc_server::proto;
+use uspc_server::server::ServeOptions;
+use uspc_server::service::batching::Batching;
 
 /// One (call, clients, batching) measurement.
 #[derive(Debug, Clone, Serialize)]
@@ -52,7 +52,7 @@ pub async fn run(
         let dir = tempfile::tempdir()?;
         let mut opts = ServeOptions::local(dir.path().join("b.db"), dir.path().join("d"));
         opts.batching = batching;
-        let server = crate::server::start(opts).await?;
+        let server = uspc_server::server::start(opts).await?;
         let url = format!("http://{}", server.grpc_addr);
         let mut c = worker::connect(&url, None).await?;
         let batching = batching.max_rows > 0;

@@ -9,8 +9,8 @@ use serde::Serialize;
 
 use super::{bench_config, bench_env, create_uspc_run, latency, pseudo};
 use super::{BenchError, BenchSettings, Latency};
-use crate::proto;
 use crate::worker::{self, Client};
+use uspc_server::proto;
 
 /// `uspc bench --ingest-server URL`: ingest alone, against a server in another process (as
 /// workers are), on a fresh run of its own.

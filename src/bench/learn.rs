@@ -16,9 +16,9 @@ use tokio::task::JoinSet;
 use uspc_core::config::{Algorithm, Preset};
 
 use super::BenchError;
-use crate::server::ServeOptions;
-use crate::store::Store;
 use crate::train::{resolve_config, ConfigLayers, TrainJob};
+use uspc_server::server::ServeOptions;
+use uspc_store::Store;
 
 /// What `--learn` trains.
 #[derive(Debug, Clone, Serialize)]
@@ -124,7 +124,7 @@ pub struct LearnReport {
 pub async fn run(s: LearnSettings) -> Result<LearnReport, BenchError> {
     let dir = tempfile::tempdir()?;
     let opts = ServeOptions::local(dir.path().join("learn.db"), dir.path().join("d"));
-    let server = crate::server::start(opts).await?;
+    let server = uspc_server::server::start(opts).await?;
     let url = format!("http://{}", server.grpc_addr);
     let store = server.registry().store().clone();
     let (mut rows, mut groups) = (Vec::new(), Vec::new());

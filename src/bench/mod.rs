@@ -28,9 +28,9 @@ pub mod learn;
 pub mod memory;
 pub mod soak;
 
-use crate::proto;
-use crate::server::{Durability, ServeOptions, ServerError};
 use crate::worker::{self, Client, WorkerError};
+use uspc_server::proto;
+use uspc_server::server::{Durability, ServeOptions, ServerError};
 
 /// What can go wrong in a benchmark.
 #[derive(Debug, thiserror::Error)]
@@ -52,7 +52,7 @@ pub enum BenchError {
     Train(#[from] crate::train::TrainError),
     /// Reading a run's metrics.
     #[error(transparent)]
-    Store(#[from] crate::store::StoreError),
+    Store(#[from] uspc_store::StoreError),
 }
 
 /// Sizes of one benchmark.
@@ -244,7 +244,7 @@ pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
     let dir = tempfile::tempdir()?;
     let mut opts = ServeOptions::local(dir.path().join("b.db"), dir.path().join("d"));
     opts.durability = s.durability;
-    let server = crate::server::start(opts).await?;
+    let server = uspc_server::server::start(opts).await?;
     let url = format!("http://{}", server.grpc_addr);
     let mut c = worker::connect(&url, None).await?;
     let env = bench_env("bench", s.obs_dim, s.act_dim, 1000);

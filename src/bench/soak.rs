@@ -12,10 +12,10 @@ use tokio_stream::wrappers::ReceiverStream;
 
 use super::memory::MemorySample;
 use super::{bench_env, create_uspc_run, pseudo, BenchError};
-use crate::proto;
-use crate::server::ServeOptions;
-use crate::service::learner_thread::CheckpointPolicy;
 use crate::worker::{self, Client};
+use uspc_server::proto;
+use uspc_server::server::ServeOptions;
+use uspc_server::service::learner_thread::CheckpointPolicy;
 
 /// Soak settings.
 #[derive(Debug, Clone, Serialize)]
@@ -198,7 +198,7 @@ pub async fn run(s: SoakSettings) -> Result<SoakReport, BenchError> {
         every_updates: 0,
         every: Duration::from_secs(10),
     };
-    let server = crate::server::start(opts).await?;
+    let server = uspc_server::server::start(opts).await?;
     let c = worker::connect(&format!("http://{}", server.grpc_addr), None).await?;
     for r in 0..s.runs {
         create(&mut c.clone(), run_name(r), s.buffer).await?;

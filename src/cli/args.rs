@@ -8,15 +8,15 @@ use clap::{Parser, Subcommand};
 
 use crate::bench::learn::LearnSettings;
 use crate::bench::BenchSettings;
-use crate::dashboard::access::HostPattern;
-use crate::server::{Durability, ServeOptions, DEFAULT_KEEP_CHECKPOINTS};
-use crate::service::batching::Batching;
-use crate::service::learner_thread::CheckpointPolicy;
-use crate::store::Retention;
-use crate::tls::TlsFiles;
 use crate::worker::{ShieldMode, ShieldOptions, WorkerOptions};
 use uspc_core::config::{Algorithm, Preset};
 use uspc_core::env::ENV_NAMES;
+use uspc_server::server::{Durability, ServeOptions, DEFAULT_KEEP_CHECKPOINTS};
+use uspc_server::service::batching::Batching;
+use uspc_server::service::learner_thread::CheckpointPolicy;
+use uspc_server::tls::TlsFiles;
+use uspc_store::Retention;
+use uspc_web::dashboard::access::HostPattern;
 
 #[derive(Parser, Debug)]
 #[command(

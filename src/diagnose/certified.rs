@@ -7,7 +7,7 @@ use uspc_core::rng::rng_for;
 use uspc_core::Agent;
 
 use super::{DiagnoseError, Loaded};
-use crate::report::{mean_std, pm};
+use uspc_web::report::{mean_std, pm};
 
 /// Random streams of the filter's proposals, apart from the rollouts'.
 const CERTIFY_STREAM: u64 = 77;

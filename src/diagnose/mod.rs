@@ -21,8 +21,8 @@ use uspc_core::diagnose::{surrogate_errors, DiagnoseOptions, SurrogateError};
 use uspc_core::env::{self, ENV_NAMES};
 use uspc_core::Agent;
 
-use crate::report::{mean_std, pm};
-use crate::store::{Cell, Store, StoreError};
+use uspc_store::{Cell, Store, StoreError};
+use uspc_web::report::{mean_std, pm};
 
 /// Seeds of the probed episodes are the run's seed plus this, apart from its training seeds.
 const PROBE_SEED_OFFSET: u64 = 10_000;

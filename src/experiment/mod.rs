@@ -14,9 +14,9 @@ pub use self::runner::{
 };
 pub use self::spec::{ExperimentSpec, PlannedRun, PythonWorker, BASE_VARIANT};
 
-use crate::store::StoreError;
 use crate::train::TrainError;
 use crate::worker::WorkerError;
+use uspc_store::StoreError;
 
 /// What can stop an experiment (a cell that fails only fails its cell).
 #[derive(Debug, thiserror::Error)]

@@ -11,7 +11,7 @@ use tokio::sync::watch;
 use super::runner::{CellOutcome, RunnerOptions};
 use super::spec::{ExperimentSpec, PlannedRun};
 use super::ExperimentError;
-use crate::store::{RunStatus, Store, StoreError};
+use uspc_store::{RunStatus, Store, StoreError};
 
 /// How often the run's row is polled while the worker runs.
 const POLL: Duration = Duration::from_millis(250);

@@ -14,9 +14,9 @@ use tokio::task::JoinSet;
 use super::python::run_python;
 use super::spec::{ExperimentSpec, PlannedRun};
 use super::ExperimentError;
-use crate::store::{RunStatus, Store, StoreError};
 use crate::train::TrainJob;
 use crate::worker::ShieldOptions;
+use uspc_store::{RunStatus, Store, StoreError};
 
 /// Where and how to run.
 #[derive(Debug, Clone)]

@@ -30,8 +30,8 @@ use uspc_core::config::{Algorithm, Config, Preset};
 use uspc_core::env::ENV_NAMES;
 
 use super::ExperimentError;
-use crate::store::Cell;
 use crate::worker::ShieldMode;
+use uspc_store::Cell;
 
 /// Most cells one experiment may have.
 pub const MAX_CELLS: usize = 10_000;

@@ -12,9 +12,9 @@ use tonic::{Request, Status};
 use uspc_core::env::Env;
 
 use super::WorkerError;
-use crate::proto;
-use crate::proto::uspc_client::UspcClient;
-use crate::tls::ClientTls;
+use uspc_server::proto;
+use uspc_server::proto::uspc_client::UspcClient;
+use uspc_server::tls::ClientTls;
 
 /// Adds `authorization: Bearer <token>` to every call when a token is set.
 #[derive(Clone)]

@@ -11,7 +11,7 @@ use uspc_core::env::make;
 use super::shield::maybe_filter;
 use super::stream::{Columns, EnvSlot, Sender};
 use super::{Client, WorkerError, WorkerOptions, WorkerReport};
-use crate::proto;
+use uspc_server::proto;
 
 /// A server that answers `Act` with the wrong number of actions is refused, not trusted to
 /// index by.

@@ -26,7 +26,7 @@ use uspc_core::env::make;
 pub use self::client::{connect, connect_with_ca, env_spec, Bearer, Client};
 use self::session::{session, Outcome};
 pub use self::shield::{ShieldMode, ShieldOptions};
-use crate::proto;
+use uspc_server::proto;
 
 /// Longest wait between reconnection attempts.
 const MAX_BACKOFF: Duration = Duration::from_secs(5);
@@ -46,15 +46,15 @@ pub enum WorkerError {
     /// The CA file (`--tls-ca`) is unusable; retrying cannot fix it. Boxed: the paths it
     /// names would make every `Result` of the worker (and of what wraps it) large.
     #[error("tls: {0}")]
-    Tls(Box<crate::tls::TlsError>),
+    Tls(Box<uspc_server::tls::TlsError>),
     /// The server's TLS certificate is not one this client trusts (another CA, expired, for
     /// another name): a configuration error, reported rather than retried on a first connect.
     #[error("the server's TLS certificate is not trusted: {0}")]
     Certificate(String),
 }
 
-impl From<crate::tls::TlsError> for WorkerError {
-    fn from(e: crate::tls::TlsError) -> Self {
+impl From<uspc_server::tls::TlsError> for WorkerError {
+    fn from(e: uspc_server::tls::TlsError) -> Self {
         WorkerError::Tls(Box::new(e))
     }
 }

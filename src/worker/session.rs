@@ -11,7 +11,7 @@ use super::eval::{check_actions, wait_until_finished, EvalRound};
 use super::shield::maybe_filter;
 use super::stream::{Columns, EnvSlot, Sender, SharedOutbox};
 use super::{is_connection_loss, Client, WorkerError, WorkerOptions, WorkerReport};
-use crate::proto;
+use uspc_server::proto;
 
 /// How a session ended.
 pub(super) enum Outcome {

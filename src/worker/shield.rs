@@ -8,7 +8,7 @@ use std::str::FromStr;
 use tonic::Status;
 
 use super::Client;
-use crate::proto;
+use uspc_server::proto;
 
 /// Which episodes the shield filters.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]

@@ -11,7 +11,7 @@ use tonic::{Status, Streaming};
 use uspc_core::env::Env;
 
 use super::Client;
-use crate::proto;
+use uspc_server::proto;
 
 /// The batch numbering of one worker id, and the batch sent but not yet acknowledged, kept
 /// across reconnections: a batch whose ack was lost is sent again, with its `seq`, and the

@@ -15,8 +15,8 @@ use hyper_util::rt::TokioIo;
 use tokio::net::TcpStream;
 
 use crate::common::{create_req, TestApp, SMALL};
-use uspc::access_limit::FailureLimits;
-use uspc::dashboard::access::HostPattern;
+use uspc_web::access_limit::FailureLimits;
+use uspc_web::dashboard::access::HostPattern;
 
 const TOKEN: &str = "correct-horse-battery-staple";
 const RUN: &str = "secret-run";
@@ -527,7 +527,7 @@ async fn wrong_logins_from_one_address_get_429_and_then_even_the_right_token_wai
     let url = format!("http://{}", app.server.grpc_addr);
     let mut grpc = uspc::worker::connect(&url, Some(TOKEN)).await.unwrap();
     let e = grpc
-        .list_runs(uspc::proto::ListRunsRequest::default())
+        .list_runs(uspc_server::proto::ListRunsRequest::default())
         .await
         .expect_err("gRPC shares the budget");
     assert_eq!(e.code(), tonic::Code::ResourceExhausted, "{}", e.message());
@@ -582,7 +582,7 @@ async fn wrong_bearer_tokens_on_either_port_share_one_budget() {
             }
         } else {
             let e = grpc
-                .list_runs(uspc::proto::ListRunsRequest::default())
+                .list_runs(uspc_server::proto::ListRunsRequest::default())
                 .await
                 .expect_err("wrong token");
             if e.code() != tonic::Code::Unauthenticated {

@@ -2,7 +2,7 @@
 //! case named, every failing case reported at once.
 
 use tonic::{Code, Status};
-use uspc::proto::{
+use uspc_server::proto::{
     ActRequest, CreateRunRequest, FilterRequest, RunRef, ScoreRequest, TransitionBatch,
 };
 

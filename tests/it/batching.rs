@@ -3,15 +3,15 @@
 //! alone (same run, same seed, so the same weights).
 
 use tokio::task::JoinSet;
-use uspc::proto;
-use uspc::service::batching::Batching;
+use uspc_server::proto;
+use uspc_server::service::batching::Batching;
 
 use crate::common::{client, create_req, options, SMALL};
 
-async fn server(dir: &std::path::Path, batching: Batching) -> uspc::server::RunningServer {
+async fn server(dir: &std::path::Path, batching: Batching) -> uspc_server::server::RunningServer {
     let mut o = options(dir);
     o.batching = batching;
-    let s = uspc::server::start(o).await.unwrap();
+    let s = uspc_server::server::start(o).await.unwrap();
     let mut c = client(&s).await;
     c.create_run(create_req("g", "uspc-td3lag", SMALL))
         .await
@@ -157,7 +157,10 @@ async fn concurrent_filter_calls_each_get_their_own_answer() {
 }
 
 /// The runs named `prefix-…` on `server`, with their statuses.
-async fn runs_named(server: &uspc::server::RunningServer, prefix: &str) -> Vec<(String, i32)> {
+async fn runs_named(
+    server: &uspc_server::server::RunningServer,
+    prefix: &str,
+) -> Vec<(String, i32)> {
     let mut c = client(server).await;
     let runs = c.list_runs(proto::ListRunsRequest {}).await.unwrap();
     let runs = runs.into_inner().runs.into_iter();
@@ -174,7 +177,7 @@ async fn remote_concurrent_bench_measures_both_servers_and_stops_its_runs() {
     let mut s = uspc::bench::BenchSettings::small();
     s.hidden = vec![16, 16];
     s.seconds = 0.2;
-    let url = |srv: &uspc::server::RunningServer| format!("http://{}", srv.grpc_addr);
+    let url = |srv: &uspc_server::server::RunningServer| format!("http://{}", srv.grpc_addr);
     let r = uspc::bench::concurrent::remote(s, &[1, 3], &url(&off), &url(&on))
         .await
         .unwrap();

@@ -14,10 +14,10 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use tokio::sync::watch;
-use uspc::proto;
-use uspc::server::{RunningServer, ServeOptions};
-use uspc::service::learner_thread::CheckpointPolicy;
 use uspc::worker::{self, WorkerOptions};
+use uspc_server::proto;
+use uspc_server::server::{RunningServer, ServeOptions};
+use uspc_server::service::learner_thread::CheckpointPolicy;
 
 /// Longest a single Chromium invocation may take before it is killed.
 const CHROMIUM_TIMEOUT: Duration = Duration::from_secs(60);
@@ -166,7 +166,7 @@ async fn start_server(dir: &Path) -> RunningServer {
         every_updates: 300,
         every: Duration::ZERO,
     };
-    uspc::server::start(opts).await.unwrap()
+    uspc_server::server::start(opts).await.unwrap()
 }
 
 /// Trains `algo` through the service with a loopback worker until the run's budget, as

@@ -11,10 +11,10 @@ use std::time::{Duration, Instant};
 use rand::{Rng, SeedableRng};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
-use uspc::proto;
-use uspc::store::Store;
 use uspc::worker;
 use uspc_core::replay::ReplayBuffer;
+use uspc_server::proto;
+use uspc_store::Store;
 
 use crate::common::*;
 use crate::restart::serve;

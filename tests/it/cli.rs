@@ -268,7 +268,7 @@ async fn serve_refuses_a_short_token_unless_allowed() {
     let mut c = uspc::worker::connect(&server.url, Some("short"))
         .await
         .unwrap();
-    c.list_runs(uspc::proto::ListRunsRequest::default())
+    c.list_runs(uspc_server::proto::ListRunsRequest::default())
         .await
         .expect("the short token is accepted once allowed");
     drop(server);
@@ -276,7 +276,7 @@ async fn serve_refuses_a_short_token_unless_allowed() {
     let mut c = uspc::worker::connect(&exact.url, Some("sixteen-bytes!!!"))
         .await
         .unwrap();
-    c.list_runs(uspc::proto::ListRunsRequest::default())
+    c.list_runs(uspc_server::proto::ListRunsRequest::default())
         .await
         .expect("16 bytes need no flag");
 }

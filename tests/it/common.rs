@@ -6,10 +6,10 @@
 use std::path::Path;
 use std::time::Duration;
 
-use uspc::proto;
-use uspc::server::{RunningServer, ServeOptions};
-use uspc::service::learner_thread::CheckpointPolicy;
 use uspc::worker::{self, Client};
+use uspc_server::proto;
+use uspc_server::server::{RunningServer, ServeOptions};
+use uspc_server::service::learner_thread::CheckpointPolicy;
 
 /// Small and fast: learns within a few hundred steps on toy-1d.
 pub const SMALL: &str = "[train]
@@ -40,7 +40,7 @@ pub fn options(dir: &Path) -> ServeOptions {
 }
 
 pub async fn start(dir: &Path) -> RunningServer {
-    uspc::server::start(options(dir))
+    uspc_server::server::start(options(dir))
         .await
         .expect("server starts")
 }
@@ -171,7 +171,9 @@ impl TestApp {
         let dir = tempfile::tempdir().expect("temp dir");
         let mut opts = options(dir.path());
         edit(&mut opts);
-        let server = uspc::server::start(opts).await.expect("server starts");
+        let server = uspc_server::server::start(opts)
+            .await
+            .expect("server starts");
         let client = client(&server).await;
         TestApp {
             server,
@@ -203,8 +205,8 @@ impl TestApp {
     }
 
     /// A second handle on the server's SQLite file, to check what reached it.
-    pub async fn store(&self) -> uspc::store::Store {
-        uspc::store::Store::open(self.dir.path().join("uspc.db"))
+    pub async fn store(&self) -> uspc_store::Store {
+        uspc_store::Store::open(self.dir.path().join("uspc.db"))
             .await
             .expect("store opens")
     }

@@ -10,8 +10,8 @@ use axum::Router;
 use http_body_util::BodyExt;
 use serde_json::{json, Value};
 use tower::ServiceExt;
-use uspc::dashboard::router;
-use uspc::store::{NewEpisode, NewRun, RunStatus, Shielding, Store};
+use uspc_store::{NewEpisode, NewRun, RunStatus, Shielding, Store};
+use uspc_web::dashboard::router;
 
 const XSS_NAME: &str = "<script>alert(1)</script>";
 const XSS_ESCAPED: &str = "&lt;script&gt;alert(1)&lt;/script&gt;";
@@ -115,7 +115,7 @@ async fn fixture() -> Fixture {
     store.update_counters(base, 20, 10).await.unwrap();
     store.set_status(base, RunStatus::Stopped).await.unwrap();
     store.set_status(empty, RunStatus::Paused).await.unwrap();
-    let app = router(store.clone());
+    let app = router(store.clone(), uspc_core::Algorithm::base_of_name);
     Fixture {
         _dir: dir,
         store,

@@ -2,8 +2,8 @@
 //! their space returned, the log cut at each checkpoint, no checkpoint at a shutdown that has
 //! nothing new, and a resend after a restart acknowledged without being applied again.
 
-use uspc::proto;
-use uspc::store::Retention;
+use uspc_server::proto;
+use uspc_store::Retention;
 
 use crate::common::*;
 use crate::restart::serve;
@@ -75,7 +75,7 @@ async fn a_shutdown_with_nothing_new_writes_no_checkpoint() {
     send_all(&mut c, batches).await.unwrap();
     server.shutdown().await.unwrap();
     let count = || async {
-        let store = uspc::store::Store::open(dir.path().join("uspc.db"))
+        let store = uspc_store::Store::open(dir.path().join("uspc.db"))
             .await
             .unwrap();
         let id = store.get_run_by_name("s").await.unwrap().id;
@@ -165,7 +165,7 @@ async fn a_checkpoint_of_a_finished_run_loaded_for_queries_keeps_its_final_buffe
     })
     .await
     .unwrap();
-    let store = uspc::store::Store::open(dir.path().join("uspc.db"))
+    let store = uspc_store::Store::open(dir.path().join("uspc.db"))
         .await
         .unwrap();
     let id = store.get_run_by_name("f").await.unwrap().id;
@@ -202,7 +202,7 @@ async fn an_episode_a_checkpoint_catches_before_its_store_write_survives_a_resta
     // What ingest does up to the store write, and no further.
     let run = server.registry().require_loaded("g").await.unwrap();
     let caught = toy_batch("g", "w", 1, 0.5, 0.1);
-    let applied = uspc::service::ingest::apply(&run.shared, &caught).unwrap();
+    let applied = uspc_server::service::ingest::apply(&run.shared, &caught).unwrap();
     assert_eq!(applied.finished.len(), 1);
     c.checkpoint(proto::RunRef { run: "g".into() })
         .await

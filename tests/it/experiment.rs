@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use crate::common::*;
 use uspc::experiment::{run, CellOutcome, ExperimentSpec, RunnerOptions};
-use uspc::store::{RunStatus, Store};
+use uspc_store::{RunStatus, Store};
 
 /// A grid of toy-1d runs small enough for the suite: the networks of `SMALL`.
 fn spec_text(name: &str, steps: u64, seeds: &str) -> String {
@@ -240,11 +240,13 @@ async fn a_grid_of_on_policy_and_off_policy_algorithms_runs_and_its_report_says_
     for (name, o) in &out.cells {
         assert_eq!(o, &CellOutcome::Finished, "{name}");
     }
-    let data = uspc::report::load(&store, "mixed").await.unwrap();
+    let data = uspc_web::report::load(&store, "mixed", uspc_core::Algorithm::base_of_name)
+        .await
+        .unwrap();
     for r in &data.runs {
         assert_eq!(r.env_steps, 400, "{}", r.run_name);
     }
-    let a = uspc::report::analyse(&data);
+    let a = uspc_web::report::analyse(&data);
     assert_eq!(a.groups.len(), 5);
     let pairs: Vec<(String, String)> = (a.comparisons.iter())
         .map(|c| (c.group.label(), c.base.label()))

@@ -4,8 +4,8 @@
 
 use std::path::{Path, PathBuf};
 
-use uspc::proto;
-use uspc::store::Store;
+use uspc_server::proto;
+use uspc_store::Store;
 
 use crate::common::*;
 use crate::restart::{serve_command, serve_in};

@@ -20,7 +20,7 @@
 //! - `onpolicy`: on-policy runs: epochs of one version's transitions, stale ones counted,
 //!   safety queries refused, a worker training CPO.
 //! - `integrity`: start-up refuses damaged or missing replay files and another data directory.
-//! - `core_is_pure`: the learning core's dependency closure has no service crates.
+//! - `layers_are_pure`: each library crate's dependency closure and sources stay in its layer.
 
 mod access;
 mod bad_input;
@@ -28,12 +28,15 @@ mod batching;
 mod browser;
 mod chaos;
 mod cli;
+// Linked for the binaries' allocator, as the in-process servers here train learners.
+use uspc_runtime as _;
+
 mod common;
-mod core_is_pure;
 mod dashboard;
 mod durability;
 mod experiment;
 mod integrity;
+mod layers_are_pure;
 mod onpolicy;
 mod report;
 mod restart;

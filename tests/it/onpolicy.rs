@@ -4,8 +4,8 @@
 
 use crate::common::*;
 use tonic::Code;
-use uspc::proto;
 use uspc::worker::{self, WorkerOptions};
+use uspc_server::proto;
 
 /// 50-transition epochs, tiny networks: an update takes milliseconds.
 const EPOCHS: &str = "[train]
@@ -247,7 +247,7 @@ async fn a_restart_keeps_the_epoch_unless_versions_were_lost() {
     // As if a crash had lost versions 2 and 3 after the checkpoint (the store records each
     // version before it is published): neither number may come back, and the epoch collected
     // for version 1 is counted as stale.
-    let store = uspc::store::Store::open(dir.path().join("uspc.db"))
+    let store = uspc_store::Store::open(dir.path().join("uspc.db"))
         .await
         .unwrap();
     let row = store.get_run_by_name("ppo").await.unwrap();

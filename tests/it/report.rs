@@ -13,7 +13,7 @@ use http_body_util::BodyExt;
 use serde_json::{json, Value};
 use sqlx::Row;
 use tower::ServiceExt;
-use uspc::store::{Cell, NewEpisode, NewRun, Store};
+use uspc_store::{Cell, NewEpisode, NewRun, Store};
 
 const EXP: &str = "grid-1";
 const EVAL_ROUND: usize = 4;
@@ -282,9 +282,11 @@ fn comparison<'a>(j: &'a Value, env: &str, alg: &str) -> &'a Value {
 async fn results_json_matches_the_rows_recomputed_independently() {
     let (dir, store) = fixture().await;
     let out = dir.path().join("report");
-    let data = uspc::report::load(&store, EXP).await.unwrap();
+    let data = uspc_web::report::load(&store, EXP, uspc_core::Algorithm::base_of_name)
+        .await
+        .unwrap();
     assert_eq!(data.runs.len(), SPECS.len(), "every run is loaded");
-    uspc::report::write(&data, &out).unwrap();
+    uspc_web::report::write(&data, &out).unwrap();
     let j = read_json(&out);
     assert_eq!(j["experiment"], EXP);
     assert_eq!(j["groups"].as_array().unwrap().len(), 4);
@@ -374,7 +376,7 @@ async fn results_json_matches_the_rows_recomputed_independently() {
 
     // Deterministic: the same data gives the same file.
     let again = dir.path().join("again");
-    uspc::report::write(&data, &again).unwrap();
+    uspc_web::report::write(&data, &again).unwrap();
     assert_eq!(
         std::fs::read(out.join("results.json")).unwrap(),
         std::fs::read(again.join("results.json")).unwrap()
@@ -385,7 +387,13 @@ async fn results_json_matches_the_rows_recomputed_independently() {
 async fn undefined_values_are_null_with_a_reason_never_nan() {
     let (dir, store) = fixture().await;
     let out = dir.path().join("report");
-    uspc::report::write(&uspc::report::load(&store, EXP).await.unwrap(), &out).unwrap();
+    uspc_web::report::write(
+        &uspc_web::report::load(&store, EXP, uspc_core::Algorithm::base_of_name)
+            .await
+            .unwrap(),
+        &out,
+    )
+    .unwrap();
     let text = std::fs::read_to_string(out.join("results.json")).unwrap();
     assert!(
         !text.contains("NaN") && !text.contains("inf"),
@@ -440,7 +448,13 @@ async fn undefined_values_are_null_with_a_reason_never_nan() {
 async fn csv_has_a_row_per_group_and_a_mean_and_std_column_per_measure() {
     let (dir, store) = fixture().await;
     let out = dir.path().join("report");
-    uspc::report::write(&uspc::report::load(&store, EXP).await.unwrap(), &out).unwrap();
+    uspc_web::report::write(
+        &uspc_web::report::load(&store, EXP, uspc_core::Algorithm::base_of_name)
+            .await
+            .unwrap(),
+        &out,
+    )
+    .unwrap();
     let mut r = csv::Reader::from_path(out.join("results.csv")).unwrap();
     let header: Vec<String> = r.headers().unwrap().iter().map(String::from).collect();
     for col in [
@@ -494,8 +508,13 @@ fn seed_ids(env: &str, kind: &str) -> Vec<(String, u64)> {
 async fn plots_parse_as_svg_show_every_seed_and_render_to_png() {
     let (dir, store) = fixture().await;
     let out = dir.path().join("report");
-    let written =
-        uspc::report::write(&uspc::report::load(&store, EXP).await.unwrap(), &out).unwrap();
+    let written = uspc_web::report::write(
+        &uspc_web::report::load(&store, EXP, uspc_core::Algorithm::base_of_name)
+            .await
+            .unwrap(),
+        &out,
+    )
+    .unwrap();
     assert_eq!(
         written.files.len(),
         3 + 2 * 2 * 5,
@@ -553,8 +572,10 @@ async fn plots_parse_as_svg_show_every_seed_and_render_to_png() {
 #[tokio::test]
 async fn an_unknown_experiment_is_not_found() {
     let (_dir, store) = fixture().await;
-    let err = uspc::report::load(&store, "nope").await.unwrap_err();
-    assert!(matches!(err, uspc::store::StoreError::NotFound(_)), "{err}");
+    let err = uspc_web::report::load(&store, "nope", uspc_core::Algorithm::base_of_name)
+        .await
+        .unwrap_err();
+    assert!(matches!(err, uspc_store::StoreError::NotFound(_)), "{err}");
 }
 
 #[tokio::test]
@@ -621,7 +642,7 @@ async fn get(app: &axum::Router, uri: &str) -> (StatusCode, axum::http::HeaderMa
 #[tokio::test]
 async fn dashboard_lists_experiments_and_shows_tables_and_plots() {
     let (_dir, store) = fixture().await;
-    let app = uspc::dashboard::router(store.clone());
+    let app = uspc_web::dashboard::router(store.clone(), uspc_core::Algorithm::base_of_name);
 
     let (status, _, runs) = get(&app, "/runs").await;
     assert_eq!(status, StatusCode::OK);
@@ -675,7 +696,7 @@ async fn experiment_names_are_escaped_and_encoded() {
         .upsert_experiment("<b>x y</b>", &json!({}))
         .await
         .unwrap();
-    let app = uspc::dashboard::router(store);
+    let app = uspc_web::dashboard::router(store, uspc_core::Algorithm::base_of_name);
     let (_, _, list) = get(&app, "/experiments").await;
     assert!(
         list.contains("&lt;b&gt;x y&lt;/b&gt;") && !list.contains("<b>x"),
@@ -698,7 +719,13 @@ async fn experiment_names_are_escaped_and_encoded() {
 async fn markdown_has_a_row_per_group_and_per_comparison() {
     let (dir, store) = fixture().await;
     let out = dir.path().join("report");
-    uspc::report::write(&uspc::report::load(&store, EXP).await.unwrap(), &out).unwrap();
+    uspc_web::report::write(
+        &uspc_web::report::load(&store, EXP, uspc_core::Algorithm::base_of_name)
+            .await
+            .unwrap(),
+        &out,
+    )
+    .unwrap();
     let md = std::fs::read_to_string(out.join("results.md")).unwrap();
     let j = read_json(&out);
     let tables: Vec<Vec<&str>> = md
@@ -769,7 +796,13 @@ async fn results_csv_text_cells_cannot_start_formulas_and_numbers_stay_numbers()
         .await
         .unwrap();
     let out = dir.path().join("report");
-    uspc::report::write(&uspc::report::load(&store, "hostile").await.unwrap(), &out).unwrap();
+    uspc_web::report::write(
+        &uspc_web::report::load(&store, "hostile", uspc_core::Algorithm::base_of_name)
+            .await
+            .unwrap(),
+        &out,
+    )
+    .unwrap();
     let mut r = csv::Reader::from_path(out.join("results.csv")).unwrap();
     let header: Vec<String> = r.headers().unwrap().iter().map(String::from).collect();
     let rows: Vec<csv::StringRecord> = r.records().map(Result::unwrap).collect();

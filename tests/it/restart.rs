@@ -7,9 +7,9 @@ use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use crate::common::*;
-use uspc::proto;
-use uspc::store::Store;
 use uspc::worker;
+use uspc_server::proto;
+use uspc_store::Store;
 
 pub struct Serve {
     pub child: Child,

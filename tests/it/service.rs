@@ -4,9 +4,9 @@ use std::time::Duration;
 
 use crate::common::*;
 use tonic::Code;
-use uspc::proto;
-use uspc::store::Store;
 use uspc::worker::{self, WorkerOptions};
+use uspc_server::proto;
+use uspc_store::Store;
 
 macro_rules! refused {
     ($call:expr, $code:expr) => {{
@@ -400,7 +400,7 @@ async fn with_a_token_every_call_but_health_needs_it() {
     let dir = tempfile::tempdir().unwrap();
     let mut opts = options(dir.path());
     opts.token = Some("s3cret-service-token".into());
-    let server = uspc::server::start(opts).await.unwrap();
+    let server = uspc_server::server::start(opts).await.unwrap();
     let url = format!("http://{}", server.grpc_addr);
     let mut anon = worker::connect(&url, None).await.unwrap();
     let m = refused!(
@@ -453,13 +453,13 @@ async fn wrong_tokens_from_one_address_are_refused_with_resource_exhausted() {
     let dir = tempfile::tempdir().unwrap();
     let mut opts = options(dir.path());
     opts.token = Some(TOKEN.into());
-    opts.auth_limits = uspc::access_limit::FailureLimits {
+    opts.auth_limits = uspc_web::access_limit::FailureLimits {
         first_backoff: Duration::from_secs(600),
         max_backoff: Duration::from_secs(600),
         ..Default::default()
     };
     let free = opts.auth_limits.free_failures;
-    let server = uspc::server::start(opts).await.unwrap();
+    let server = uspc_server::server::start(opts).await.unwrap();
     let url = format!("http://{}", server.grpc_addr);
     let mut ok = worker::connect(&url, Some(TOKEN)).await.unwrap();
     let mut wrong = worker::connect(&url, Some("a-wrong-guess-of-the-token"))
@@ -572,7 +572,7 @@ async fn reflection_lists_the_services_for_grpcurl() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn unfinished_episodes_are_bounded_and_abandoned_ones_make_room() {
-    const CAP: usize = uspc::service::run::MAX_OPEN_EPISODES;
+    const CAP: usize = uspc_server::service::run::MAX_OPEN_EPISODES;
     let dir = tempfile::tempdir().unwrap();
     let server = start(dir.path()).await;
     let mut c = client(&server).await;

@@ -4,14 +4,14 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::common::*;
-use uspc::proto;
-use uspc::store::Store;
 use uspc::worker::{self, Client, ShieldMode, ShieldOptions, WorkerOptions};
 use uspc_core::shield::{certified_limit, GUARD};
+use uspc_server::proto;
+use uspc_store::Store;
 
 /// Trains the toy run "toy" to its 600-step budget with a worker under `shield`.
 async fn train_toy(
-    server: &uspc::server::RunningServer,
+    server: &uspc_server::server::RunningServer,
     c: &mut Client,
     shield: ShieldOptions,
 ) -> worker::WorkerReport {
@@ -28,7 +28,7 @@ async fn train_toy(
     report
 }
 
-fn shielded_worker(server: &uspc::server::RunningServer) -> WorkerOptions {
+fn shielded_worker(server: &uspc_server::server::RunningServer) -> WorkerOptions {
     WorkerOptions {
         server: format!("http://{}", server.grpc_addr),
         run: "toy".into(),

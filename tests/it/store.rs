@@ -2,7 +2,7 @@
 
 use serde_json::json;
 use sqlx::Row;
-use uspc::store::{NewEpisode, NewRun, RunStatus, Shielding, Store, StoreError};
+use uspc_store::{NewEpisode, NewRun, RunStatus, Shielding, Store, StoreError};
 
 fn new_run(name: &str) -> NewRun {
     NewRun {
@@ -651,7 +651,7 @@ async fn concurrent_episode_recording_both_succeed() {
 
 #[tokio::test]
 async fn experiments_link_each_cell_to_one_run_and_list_in_grid_order() {
-    use uspc::store::Cell;
+    use uspc_store::Cell;
     let (_dir, store) = open_temp().await;
     let spec = serde_json::json!({"name": "grid", "seeds": [0, 1]});
     let e = store.upsert_experiment("grid", &spec).await.unwrap();

@@ -14,10 +14,10 @@ use tokio::net::TcpStream;
 use tokio_rustls::rustls::pki_types::pem::PemObject;
 use tokio_rustls::rustls::pki_types::{CertificateDer, ServerName};
 use tokio_rustls::rustls::{ClientConfig, RootCertStore};
-use uspc::proto;
-use uspc::server::{RunningServer, ServeOptions, ServerError};
-use uspc::tls::TlsFiles;
 use uspc::worker::{self, WorkerError};
+use uspc_server::proto;
+use uspc_server::server::{RunningServer, ServeOptions, ServerError};
+use uspc_server::tls::TlsFiles;
 
 use crate::common::{create_req, get_run, options, SMALL};
 
@@ -64,7 +64,9 @@ fn make_ca() -> CertifiedIssuer<'static, KeyPair> {
 async fn start_tls(dir: &Path, pki: &Pki, token: Option<&str>) -> RunningServer {
     let mut o = tls_options(dir, pki);
     o.token = token.map(str::to_string);
-    uspc::server::start(o).await.expect("TLS server starts")
+    uspc_server::server::start(o)
+        .await
+        .expect("TLS server starts")
 }
 
 fn tls_options(dir: &Path, pki: &Pki) -> ServeOptions {
@@ -152,7 +154,9 @@ async fn the_bearer_token_is_still_checked_over_tls() {
 
 /// One call (ListRuns) over TLS trusting `ca`, from the local address `from`: the status.
 async fn list_runs_from(url: &str, ca: &Path, from: IpAddr, token: &str) -> tonic::Code {
-    let tls = uspc::tls::ClientTls::load(Some(ca)).expect("CA").config();
+    let tls = uspc_server::tls::ClientTls::load(Some(ca))
+        .expect("CA")
+        .config();
     let channel = tonic::transport::Endpoint::from_shared(url.to_string())
         .expect("url")
         .tls_config(tls)
@@ -181,13 +185,15 @@ async fn over_tls_wrong_tokens_are_limited_per_client_address() {
     let mut o = tls_options(dir.path(), &pki);
     o.token = Some(TOKEN.into());
     // Ten minutes: the back-off cannot end mid-test.
-    o.auth_limits = uspc::access_limit::FailureLimits {
+    o.auth_limits = uspc_web::access_limit::FailureLimits {
         free_failures: 2,
         first_backoff: Duration::from_secs(600),
         max_backoff: Duration::from_secs(600),
         ..Default::default()
     };
-    let server = uspc::server::start(o).await.expect("TLS server starts");
+    let server = uspc_server::server::start(o)
+        .await
+        .expect("TLS server starts");
     let url = format!("https://127.0.0.1:{}", server.grpc_addr.port());
     let ca = pki.path("ca.pem");
     let (one, two): (IpAddr, IpAddr) = ([127, 0, 0, 1].into(), [127, 0, 0, 2].into());
@@ -343,7 +349,7 @@ async fn unusable_pem_files_stop_the_server_at_start_up_naming_the_file() {
         let mut o = tls_options(dir.path(), &pki);
         o.db = stranger.path().join(format!("{name}.db"));
         o.tls = Some(TlsFiles { cert, key });
-        match uspc::server::start(o).await {
+        match uspc_server::server::start(o).await {
             Err(e @ ServerError::Tls(_)) => {
                 assert!(e.to_string().contains(named), "{name}: {e}")
             }

@@ -12,7 +12,7 @@ use uspc_core::nn::Mlp;
 use uspc_core::rng::{fill_uniform, rng_for};
 
 fn main() -> uspc_core::Result<()> {
-    uspc_core::runtime::init();
+    uspc_runtime::init();
     // (name, B, anchors per state, obs, act, hidden)
     for shape in [("paper", 256, 65, 28, 2, 256), ("small", 128, 33, 7, 2, 64)] {
         measure(shape)?;

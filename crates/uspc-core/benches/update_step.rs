@@ -331,7 +331,7 @@ fn report_epochs() {
 }
 
 fn bench(c: &mut Criterion) {
-    uspc_core::runtime::init();
+    uspc_runtime::init();
     let peak = gemm_peak();
     println!(
         "GEMM peak (1024^3 f32, {} threads): {peak:.1} GFLOP/s",

@@ -9,7 +9,7 @@ use uspc_core::env::toy1d::true_cost;
 use uspc_core::trainer::Trainer;
 
 fn main() -> uspc_core::Result<()> {
-    uspc_core::runtime::init();
+    uspc_runtime::init();
     let args: Vec<String> = std::env::args().collect();
     let algo = Algorithm::from_name(args.get(1).map(String::as_str).unwrap_or("uspc-td3lag"))?;
     let mut cfg = Config::for_env("toy-1d");

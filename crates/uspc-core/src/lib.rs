@@ -1,7 +1,7 @@
 //! # uspc-core: the learning core of uspc
 //!
 //! Everything that learns, with no network, database or async code (checked by
-//! `tests/it/core_is_pure.rs` at the workspace root). The service wraps this crate.
+//! `tests/it/layers_are_pure.rs` at the workspace root). The service wraps this crate.
 //!
 //! ## Layout
 //! Learners and what they share:
@@ -43,7 +43,6 @@
 //! - [`env`]: built-in environments (`toy-1d`, `point-circle`, `velocity`).
 //! - [`trainer`]: the in-process loop env -> buffer -> learner.
 //! - [`ratelimit`]: [`ratelimit::RateLimiter`], keeping updates and data collection in step.
-//! - [`runtime`]: process settings for fast CPU candle (allocator, thread count).
 //!
 //! The types callers need are re-exported here, so `uspc_core::ProblemSpec` works as well as
 //! `uspc_core::problem::ProblemSpec`.
@@ -63,7 +62,6 @@ pub mod problem;
 pub mod ratelimit;
 pub mod replay;
 pub mod rng;
-pub mod runtime;
 pub mod shield;
 pub mod snapshot;
 pub mod ssn;

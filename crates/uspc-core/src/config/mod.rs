@@ -141,6 +141,16 @@ impl Algorithm {
         }
     }
 
+    /// [`Algorithm::base`] by name: the name of the algorithm `name` modifies; `None` for a
+    /// base algorithm or an unknown name. What the report and the dashboard, which know
+    /// algorithms only by their stored names, are given to pair each group with its base.
+    pub fn base_of_name(name: &str) -> Option<&'static str> {
+        Algorithm::from_name(name)
+            .ok()
+            .and_then(Algorithm::base)
+            .map(Algorithm::name)
+    }
+
     /// Whether this is an on-policy learner (epochs of fresh data, a state-value cost critic
     /// V_c(s) rather than Q_c(s, a)).
     pub fn is_on_policy(self) -> bool {

@@ -351,3 +351,23 @@ fn algorithm_names_round_trip() {
         .to_string()
         .contains("uspc-td3lag"));
 }
+
+#[test]
+fn base_of_name_pairs_each_variant_with_the_algorithm_it_modifies() {
+    let cases = [
+        ("uspc-cvpo", Some("cvpo")),
+        ("ucb-td3lag", Some("td3lag")),
+        ("uspc-td3lag", Some("td3lag")),
+        ("td3lag", None),
+        ("cvpo", None),
+        ("td3", None),
+        ("uspc-", None),
+        ("cppo-pid", Some("ppo-lag")),
+        ("ppo-lag", None),
+        ("cpo", None),
+        ("ppo", None),
+    ];
+    for (alg, want) in cases {
+        assert_eq!(Algorithm::base_of_name(alg), want, "{alg}");
+    }
+}
