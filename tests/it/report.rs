@@ -547,6 +547,21 @@ async fn plots_parse_as_svg_show_every_seed_and_render_to_png() {
                 );
             }
             assert!(!svg.contains("NaN"), "{name}: NaN in the SVG");
+            // Bands stay inside the plot area (x 70..550, y 36..330), however wide the
+            // seeds' spread: a violation rate's band never leaves [0, 1].
+            for band in doc
+                .descendants()
+                .filter(|n| n.attribute("class") == Some("band"))
+            {
+                for p in band.attribute("points").unwrap_or_default().split(' ') {
+                    let (x, y) = p.split_once(',').unwrap_or_else(|| panic!("{name}: {p}"));
+                    let (x, y): (f64, f64) = (x.parse().unwrap(), y.parse().unwrap());
+                    assert!(
+                        (70.0..=550.0).contains(&x) && (36.0..=330.0).contains(&y),
+                        "{name}: band point ({x}, {y}) outside the plot"
+                    );
+                }
+            }
             if kind == "cost" {
                 assert!(
                     doc.descendants()
@@ -665,6 +680,12 @@ async fn dashboard_lists_experiments_and_shows_tables_and_plots() {
         .unwrap()
         .contains("default-src 'none'"));
     assert!(!page.contains("<script"), "no JavaScript");
+    let title = "toy-1d: training violation rate (rolling mean of 20 episodes)";
+    assert_eq!(
+        page.matches(&format!(">{title}<")).count(),
+        2,
+        "one drawn title per plot (and its SVG <title>), no second caption"
+    );
     for id in [
         "summary",
         "comparisons",

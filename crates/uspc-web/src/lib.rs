@@ -10,6 +10,8 @@
 //!   exports, access control and HTTPS serving.
 //! - [`report`]: an experiment's Table-1 measures, comparisons with bootstrap intervals, the
 //!   plots, and the files `uspc report` writes (JSON, CSV, Markdown, SVG, PNG).
+//! - [`svg`]: the one chart engine both draw with: [`svg::Axis`], [`svg::Scale`],
+//!   [`svg::Frame`], [`svg::Legend`], the palette and the tick rule; bands clipped to the plot.
 //! - [`access_limit`]: the wrong-token budget per client address, which the dashboard and the
 //!   gRPC server (`uspc-server`) share.
 //! - [`csv_safe`]: spreadsheet-safe text cells for every CSV written.
@@ -18,3 +20,4 @@ pub mod access_limit;
 pub mod csv_safe;
 pub mod dashboard;
 pub mod report;
+pub mod svg;

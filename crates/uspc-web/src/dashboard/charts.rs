@@ -1,26 +1,22 @@
-//! Server-side SVG line charts: axes with "nice" ticks, a legend, optional horizontal reference
-//! lines (cost limits). Rendered through maud so every label is escaped; coordinates are plain
-//! numbers formatted here. Non-finite points are dropped, so no NaN ever reaches the SVG.
+//! The dashboard's line charts: what a chart shows ([`Chart`]: series, reference lines such as
+//! cost limits, an optional fixed y range), drawn by the shared chart engine (`crate::svg`)
+//! with the legend in wrapped rows above the plot. Non-finite points are dropped.
 
 use maud::{html, Markup};
 
+use crate::svg::{self, Axis, Frame, Legend, Mark, LIMIT_COLOUR};
+
+pub use crate::svg::tick_label;
+
 /// Most points drawn per series; longer series are averaged down to this many buckets.
 pub const MAX_POINTS: usize = 500;
-
-/// Series colours (colour-blind-friendly Okabe-Ito order, darkened for white backgrounds).
-const PALETTE: [&str; 8] = [
-    "#0072b2", "#d55e00", "#009e73", "#cc79a7", "#e69f00", "#56b4e9", "#7f7f7f", "#000000",
-];
 
 const WIDTH: f64 = 640.0;
 const HEIGHT: f64 = 260.0;
 const LEFT: f64 = 64.0;
 const RIGHT: f64 = 16.0;
-/// Plot top without legend rows; each legend row adds [`LEGEND_ROW`].
+/// Plot top without legend rows; each legend row adds one legend row's height.
 const TOP_BASE: f64 = 12.0;
-const LEGEND_ROW: f64 = 16.0;
-/// Approximate width of one legend character at 11 px (labels are measured, not rendered).
-const LEGEND_CHAR: f64 = 6.4;
 const BOTTOM: f64 = 40.0;
 
 /// One line of a chart.
@@ -68,340 +64,113 @@ pub struct Chart {
     pub y_range: Option<(f64, f64)>,
 }
 
-/// Averages consecutive buckets so at most `max` points remain (the first and last buckets
-/// keep the ends of the curve); non-finite points are dropped first.
-pub fn downsample(points: &[(f64, f64)], max: usize) -> Vec<(f64, f64)> {
-    let finite: Vec<(f64, f64)> = points
+/// The data's x and y ranges (reference lines and a fixed range included); `None` without
+/// finite data.
+fn data_ranges(chart: &Chart, series: &[Vec<(f64, f64)>]) -> (Option<(f64, f64)>, (f64, f64)) {
+    let fold = |(lo, hi): (f64, f64), v: f64| (lo.min(v), hi.max(v));
+    let none = (f64::INFINITY, f64::NEG_INFINITY);
+    let x = series.iter().flatten().map(|p| p.0).fold(none, fold);
+    let mut y = series.iter().flatten().map(|p| p.1).fold(none, fold);
+    y = chart
+        .hlines
         .iter()
-        .copied()
-        .filter(|(x, y)| x.is_finite() && y.is_finite())
-        .collect();
-    if max == 0 || finite.len() <= max {
-        return finite;
+        .map(|h| h.y)
+        .filter(|v| v.is_finite())
+        .fold(y, fold);
+    if let Some((lo, hi)) = chart.y_range {
+        y = fold(fold(y, lo), hi);
     }
-    let n = finite.len();
-    (0..max)
-        .filter_map(|b| {
-            let lo = b * n / max;
-            let hi = ((b + 1) * n / max).max(lo + 1).min(n);
-            let bucket = finite.get(lo..hi)?;
-            let k = bucket.len() as f64;
-            let (sx, sy) = bucket
-                .iter()
-                .fold((0.0, 0.0), |(sx, sy), (x, y)| (sx + x, sy + y));
-            Some((sx / k, sy / k))
-        })
-        .collect()
-}
-
-/// Rolling mean of `values` over the last `window` entries, paired with `xs`.
-pub fn rolling_mean(xs: &[f64], values: &[f64], window: usize) -> Vec<(f64, f64)> {
-    let window = window.max(1);
-    let mut out = Vec::with_capacity(values.len());
-    let mut sum = 0.0;
-    for (i, (x, v)) in xs.iter().zip(values).enumerate() {
-        sum += v;
-        if i >= window {
-            if let Some(old) = values.get(i - window) {
-                sum -= old;
-            }
-        }
-        let k = (i + 1).min(window) as f64;
-        out.push((*x, sum / k));
-    }
-    out
-}
-
-/// A "nice" step (1, 2 or 5 times a power of ten) giving about `target` ticks over `span`
-/// (the report's plots use it too).
-pub(crate) fn nice_step(span: f64, target: f64) -> f64 {
-    if !(span.is_finite() && span > 0.0) {
-        return 1.0;
-    }
-    let raw = span / target;
-    let mag = 10f64.powf(raw.log10().floor());
-    let norm = raw / mag;
-    let nice = if norm < 1.5 {
-        1.0
-    } else if norm < 3.0 {
-        2.0
-    } else if norm < 7.0 {
-        5.0
+    let x = x.0.is_finite().then_some(x);
+    let y = if y.0.is_finite() && y.1.is_finite() {
+        y
     } else {
-        10.0
+        (0.0, 1.0)
     };
-    nice * mag
+    (x, y)
 }
 
-/// Axis range widened to whole steps, and the ticks inside it.
-fn nice_axis(lo: f64, hi: f64, target: f64) -> (f64, f64, Vec<f64>) {
-    let (mut lo, mut hi) = (lo, hi);
-    if !(lo.is_finite() && hi.is_finite()) {
-        lo = 0.0;
-        hi = 1.0;
+/// The plot area under the legend, with its axes.
+fn frame(chart: &Chart, series: &[Vec<(f64, f64)>], legend_rows: usize) -> Frame {
+    let (x, (y_lo, y_hi)) = data_ranges(chart, series);
+    let (x_lo, x_hi) = x.unwrap_or((0.0, 1.0));
+    let y_axis = if chart.y_range.is_some() && y_hi > y_lo {
+        Axis::fixed(y_lo, y_hi, 5.0)
+    } else {
+        Axis::fit(y_lo, y_hi, 5.0)
+    };
+    let top = TOP_BASE + legend_rows as f64 * svg::LEGEND_ROW;
+    Frame {
+        x_axis: Axis::fit(x_lo, x_hi, 6.0),
+        y_axis,
+        left: LEFT,
+        top,
+        width: WIDTH - LEFT - RIGHT,
+        height: HEIGHT - top - BOTTOM,
     }
-    if hi - lo <= f64::EPSILON * lo.abs().max(1.0) {
-        // One value (or a single point): centre it in a small range.
-        let pad = if lo.abs() > 0.0 { lo.abs() * 0.1 } else { 1.0 };
-        lo -= pad;
-        hi += pad;
+}
+
+/// One entry per series, then one per reference line.
+fn legend(chart: &Chart) -> Legend {
+    let mut legend = Legend::default();
+    for (i, s) in chart.series.iter().enumerate() {
+        legend.push(s.label.clone(), svg::colour(i), Mark::Line);
     }
-    let step = nice_step(hi - lo, target);
-    let lo = (lo / step).floor() * step;
-    let hi = (hi / step).ceil() * step;
-    let mut ticks = Vec::new();
-    let mut i = 0.0;
-    loop {
-        let t = lo + i * step;
-        if t > hi + step * 1e-9 || ticks.len() > 20 {
-            break;
+    for h in &chart.hlines {
+        legend.push(h.label.clone(), LIMIT_COLOUR, Mark::Dashed);
+    }
+    legend
+}
+
+/// A series: a dot when it has one point, else a line.
+fn series_mark(f: &Frame, i: usize, pts: &[(f64, f64)]) -> Markup {
+    html! {
+        @if let [(x, y)] = pts {
+            circle cx=(svg::coord(f.x().px(*x))) cy=(svg::coord(f.y().px(*y))) r="3"
+                fill=(svg::colour(i)) {}
+        } @else if pts.len() > 1 {
+            polyline fill="none" stroke=(svg::colour(i)) stroke-width="1.6"
+                stroke-linejoin="round" points=(f.points(pts)) {}
         }
-        ticks.push(t);
-        i += 1.0;
     }
-    (lo, hi, ticks)
 }
 
-/// A tick label: short, without float noise (0.30000000000000004) or "-0".
-pub fn tick_label(v: f64) -> String {
-    let a = v.abs();
-    if a < 1e-12 {
-        return "0".into();
-    }
-    if a >= 1e6 {
-        return format!("{:.1}M", v / 1e6).replace(".0M", "M");
-    }
-    if a >= 1e4 {
-        return format!("{:.0}k", v / 1e3);
-    }
-    if a >= 1e3 {
-        return format!("{:.1}k", v / 1e3).replace(".0k", "k");
-    }
-    if a < 1e-3 {
-        return format!("{v:.1e}");
-    }
-    let s = format!("{v:.3}");
-    let s = s.trim_end_matches('0').trim_end_matches('.');
-    s.to_string()
-}
-
-/// Renders the chart as an inline `<svg>` (responsive width, fixed aspect ratio).
+/// Renders the chart as an inline `<svg>` in a captioned figure (responsive width, fixed
+/// aspect ratio); the caption is its one title.
 pub fn render(chart: &Chart) -> Markup {
-    // Downsampled points of each series, in series (colour) order.
     let series: Vec<Vec<(f64, f64)>> = chart
         .series
         .iter()
-        .map(|s| downsample(&s.points, MAX_POINTS))
+        .map(|s| svg::downsample(&s.points, MAX_POINTS))
         .collect();
-    let all = series.iter().flatten();
-    let (mut x_lo, mut x_hi, mut y_lo, mut y_hi) = (
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-        f64::INFINITY,
-        f64::NEG_INFINITY,
-    );
-    for (x, y) in all {
-        x_lo = x_lo.min(*x);
-        x_hi = x_hi.max(*x);
-        y_lo = y_lo.min(*y);
-        y_hi = y_hi.max(*y);
-    }
-    let has_data = x_lo.is_finite();
-    for h in chart.hlines.iter().filter(|h| h.y.is_finite()) {
-        y_lo = y_lo.min(h.y);
-        y_hi = y_hi.max(h.y);
-    }
-    if let Some((lo, hi)) = chart.y_range {
-        y_lo = lo.min(if y_lo.is_finite() { y_lo } else { lo });
-        y_hi = hi.max(if y_hi.is_finite() { y_hi } else { hi });
-    }
-    if !has_data {
-        x_lo = 0.0;
-        x_hi = 1.0;
-    }
-    if !(y_lo.is_finite() && y_hi.is_finite()) {
-        y_lo = 0.0;
-        y_hi = 1.0;
-    }
-    let (x_lo, x_hi, x_ticks) = nice_axis(x_lo, x_hi, 6.0);
-    let (y_lo, y_hi, y_ticks) = if chart.y_range.is_some() && y_hi > y_lo {
-        let step = nice_step(y_hi - y_lo, 5.0);
-        let ticks = (0..=20)
-            .map(|i| y_lo + f64::from(i) * step)
-            .take_while(|t| *t <= y_hi + step * 1e-9)
-            .collect();
-        (y_lo, y_hi, ticks)
-    } else {
-        nice_axis(y_lo, y_hi, 5.0)
-    };
-    let plot_w = WIDTH - LEFT - RIGHT;
-    let legend = legend_layout(&legend_items(chart), LEFT, LEFT + plot_w);
-    let rows = legend.iter().map(|l| l.row + 1).max().unwrap_or(0);
-    let top = TOP_BASE + rows as f64 * LEGEND_ROW;
-    let plot_h = HEIGHT - top - BOTTOM;
-    let sx = move |x: f64| LEFT + (x - x_lo) / (x_hi - x_lo) * plot_w;
-    let sy = move |y: f64| top + plot_h - (y - y_lo) / (y_hi - y_lo) * plot_h;
+    let legend = legend(chart);
+    let f = frame(chart, &series, legend.row_count(LEFT, WIDTH - RIGHT));
+    let has_data = series.iter().any(|s| !s.is_empty());
     html! {
         figure.chart {
             figcaption { (chart.title) }
             svg xmlns="http://www.w3.org/2000/svg" viewBox={"0 0 " (WIDTH) " " (HEIGHT)}
                 role="img" aria-label=(chart.title) preserveAspectRatio="xMidYMid meet" {
-                rect x=(LEFT) y=(top) width=(plot_w) height=(plot_h) fill="#fbfbfd" stroke="#d0d4dc" {}
-                @for t in &y_ticks {
-                    line x1=(LEFT) x2=(LEFT + plot_w) y1=(fmt(sy(*t))) y2=(fmt(sy(*t))) stroke="#e6e8ee" {}
-                    text x=(LEFT - 6.0) y=(fmt(sy(*t) + 4.0)) text-anchor="end" class="tick" { (tick_label(*t)) }
-                }
-                @for t in &x_ticks {
-                    line x1=(fmt(sx(*t))) x2=(fmt(sx(*t))) y1=(top) y2=(top + plot_h) stroke="#eef0f4" {}
-                    text x=(fmt(sx(*t))) y=(top + plot_h + 16.0) text-anchor="middle" class="tick" { (tick_label(*t)) }
-                }
-                text x=(LEFT + plot_w / 2.0) y=(HEIGHT - 6.0) text-anchor="middle" class="axis" { (chart.x_label) }
-                text x="14" y=(top + plot_h / 2.0) text-anchor="middle" class="axis"
-                    transform={"rotate(-90 14 " (fmt(top + plot_h / 2.0)) ")"} { (chart.y_label) }
+                rect x=(f.left) y=(f.top) width=(f.width) height=(f.height) fill="#fbfbfd" stroke="#d0d4dc" {}
+                (f.grid(true))
+                (f.axis_titles(&chart.x_label, &chart.y_label, HEIGHT - 6.0, 14.0))
                 @for h in chart.hlines.iter().filter(|h| h.y.is_finite()) {
-                    line x1=(LEFT) x2=(LEFT + plot_w) y1=(fmt(sy(h.y))) y2=(fmt(sy(h.y)))
-                        stroke="#c62828" stroke-width="1.5" stroke-dasharray="6 4" {}
+                    (f.hline(h.y, &h.label))
                 }
                 @for (i, pts) in series.iter().enumerate() {
-                    @if pts.len() == 1 {
-                        @if let Some((x, y)) = pts.first() {
-                            circle cx=(fmt(sx(*x))) cy=(fmt(sy(*y))) r="3" fill=(color(i)) {}
-                        }
-                    } @else if pts.len() > 1 {
-                        polyline fill="none" stroke=(color(i)) stroke-width="1.6" stroke-linejoin="round"
-                            points=(polyline(pts, sx, sy)) {}
-                    }
+                    (series_mark(&f, i, pts))
                 }
                 @if !has_data {
-                    text x=(LEFT + plot_w / 2.0) y=(top + plot_h / 2.0) text-anchor="middle" class="empty" { "No data yet" }
+                    (f.empty("No data yet"))
                 }
-                // Legend above the plot, wrapped into rows that fit its width.
-                @for l in &legend {
-                    @let y = 8.0 + l.row as f64 * LEGEND_ROW;
-                    @if l.dashed {
-                        line x1=(fmt(l.x)) x2=(fmt(l.x + 18.0)) y1=(fmt(y)) y2=(fmt(y)) stroke=(l.color) stroke-width="2" stroke-dasharray="5 3" {}
-                    } @else {
-                        line x1=(fmt(l.x)) x2=(fmt(l.x + 18.0)) y1=(fmt(y)) y2=(fmt(y)) stroke=(l.color) stroke-width="3" {}
-                    }
-                    text x=(fmt(l.x + 22.0)) y=(fmt(y + 4.0)) class="legend" { (l.label) }
-                }
+                (legend.rows(LEFT, WIDTH - RIGHT, 8.0))
             }
         }
-    }
-}
-
-/// One legend entry and where it goes.
-struct LegendItem {
-    label: String,
-    color: &'static str,
-    dashed: bool,
-    x: f64,
-    row: usize,
-}
-
-/// Legend entries: one per series, then one per reference line.
-fn legend_items(chart: &Chart) -> Vec<LegendItem> {
-    let item = |label: &str, color, dashed| LegendItem {
-        label: truncate(label, 40),
-        color,
-        dashed,
-        x: 0.0,
-        row: 0,
-    };
-    chart
-        .series
-        .iter()
-        .enumerate()
-        .map(|(i, s)| item(&s.label, color(i), false))
-        .chain(chart.hlines.iter().map(|h| item(&h.label, "#c62828", true)))
-        .collect()
-}
-
-/// Places entries left to right from `left`, starting a new row where one would pass `right`.
-fn legend_layout(items: &[LegendItem], left: f64, right: f64) -> Vec<LegendItem> {
-    let (mut x, mut row) = (left, 0usize);
-    items
-        .iter()
-        .map(|it| {
-            let w = 22.0 + it.label.chars().count() as f64 * LEGEND_CHAR + 16.0;
-            if x > left && x + w > right {
-                x = left;
-                row += 1;
-            }
-            let placed = LegendItem {
-                label: it.label.clone(),
-                color: it.color,
-                dashed: it.dashed,
-                x,
-                row,
-            };
-            x += w;
-            placed
-        })
-        .collect()
-}
-
-/// The colour of series `i`.
-fn color(i: usize) -> &'static str {
-    PALETTE[i % PALETTE.len()]
-}
-
-/// A coordinate with two decimals (keeps the SVG small).
-fn fmt(v: f64) -> String {
-    if v.is_finite() {
-        format!("{v:.2}")
-    } else {
-        "0".into()
-    }
-}
-
-fn polyline(pts: &[(f64, f64)], sx: impl Fn(f64) -> f64, sy: impl Fn(f64) -> f64) -> String {
-    let mut s = String::with_capacity(pts.len() * 14);
-    for (x, y) in pts {
-        if !s.is_empty() {
-            s.push(' ');
-        }
-        s.push_str(&fmt(sx(*x)));
-        s.push(',');
-        s.push_str(&fmt(sy(*y)));
-    }
-    s
-}
-
-/// At most `max` characters, with an ellipsis when cut (legend space is fixed).
-fn truncate(s: &str, max: usize) -> String {
-    if s.chars().count() <= max {
-        s.to_string()
-    } else {
-        let mut t: String = s.chars().take(max.saturating_sub(1)).collect();
-        t.push('…');
-        t
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn downsample_bounds_points_and_drops_nan() {
-        let pts: Vec<(f64, f64)> = (0..2000)
-            .map(|i| (f64::from(i), f64::from(i % 7)))
-            .collect();
-        let d = downsample(&pts, 500);
-        assert_eq!(d.len(), 500);
-        assert!(d.iter().all(|(x, y)| x.is_finite() && y.is_finite()));
-        let with_nan = vec![(0.0, f64::NAN), (1.0, 2.0)];
-        assert_eq!(downsample(&with_nan, 500), vec![(1.0, 2.0)]);
-    }
-
-    #[test]
-    fn rolling_mean_uses_the_window() {
-        let xs = [1.0, 2.0, 3.0, 4.0];
-        let vs = [1.0, 0.0, 1.0, 1.0];
-        let r = rolling_mean(&xs, &vs, 2);
-        assert_eq!(r, vec![(1.0, 1.0), (2.0, 0.5), (3.0, 0.5), (4.0, 1.0)]);
-    }
 
     #[test]
     fn charts_with_zero_or_one_point_render_without_nan() {
@@ -421,10 +190,20 @@ mod tests {
     }
 
     #[test]
-    fn tick_labels_are_short() {
-        assert_eq!(tick_label(0.30000000000000004), "0.3");
-        assert_eq!(tick_label(-0.0), "0");
-        assert_eq!(tick_label(2000.0), "2k");
-        assert_eq!(tick_label(25000.0), "25k");
+    fn a_fixed_range_is_kept_and_the_caption_is_the_one_title() {
+        let c = Chart {
+            title: "violation rate".into(),
+            series: vec![Series::new("s", vec![(0.0, 0.2), (10.0, 0.4)])],
+            y_range: Some((0.0, 1.0)),
+            ..Chart::default()
+        };
+        let f = frame(&c, &[c.series[0].points.clone()], 1);
+        assert_eq!((f.y_axis.lo, f.y_axis.hi), (0.0, 1.0));
+        let svg = render(&c).into_string();
+        assert_eq!(
+            svg.matches("violation rate").count(),
+            2,
+            "caption and aria-label: {svg}"
+        );
     }
 }

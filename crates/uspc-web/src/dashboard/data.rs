@@ -544,7 +544,7 @@ impl Curves {
                 .iter()
                 .map(|e| (step_x(e), e.costs.iter().sum::<f64>()))
                 .collect(),
-            rolling_violation: crate::dashboard::charts::rolling_mean(&xs, &viol, ROLLING_WINDOW),
+            rolling_violation: crate::svg::rolling_mean(&xs, &viol, ROLLING_WINDOW),
             lambdas: (0..nl)
                 .map(|i| {
                     ms.iter()

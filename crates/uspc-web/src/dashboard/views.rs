@@ -758,8 +758,9 @@ pub fn experiment_page(
         h2 { "Plots" }
         div.charts {
             @for p in plots {
-                // Built by report::plots from numbers and XML-escaped labels; no script.
-                figure.chart id={"plot-" (p.name)} { figcaption { (p.title) } (PreEscaped(&p.svg)) }
+                // Built by report::plots from numbers and escaped labels; no script. The
+                // document draws its own title, so the figure has no second caption.
+                figure.chart id={"plot-" (p.name)} aria-label=(p.title) { (PreEscaped(&p.svg)) }
             }
         }
     };
