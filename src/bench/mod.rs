@@ -250,6 +250,26 @@ pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
     let env = bench_env("bench", s.obs_dim, s.act_dim, 1000);
     create_uspc_run(&mut c, "bench".into(), env, bench_config(&s)).await?;
 
+    let (act_single, act_batched) = act_bench(&c, &s).await?;
+    let (score_single, scored) = score_bench(&c, &s).await?;
+    let filter = filter_bench(&c, &s).await?;
+    let ingest = ingest::throughput(&mut c, &s, "bench").await?;
+    let ingest_ack_1k = ingest::ack_latency(&mut c, &s, "bench").await?;
+    server.shutdown().await?;
+    Ok(BenchReport {
+        settings: s,
+        act_single,
+        act_batched_obs_per_sec: act_batched,
+        score_single,
+        score_batched_actions_per_sec: scored,
+        filter,
+        ingest_transitions_per_sec: ingest,
+        ingest_ack_1k,
+    })
+}
+
+/// `Act` on the bench run: the latency of one observation, then batched observations/s.
+async fn act_bench(c: &Client, s: &BenchSettings) -> Result<(Latency, f64), BenchError> {
     let obs = |n: usize| (0..n * s.obs_dim).map(pseudo).collect::<Vec<f32>>();
     let act_req = |n: usize| proto::ActRequest {
         run: "bench".into(),
@@ -278,8 +298,12 @@ pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
         }
     })
     .await?;
-    let act_batched = per_sec(s.act_batch, &t);
+    Ok((act_single, per_sec(s.act_batch, &t)))
+}
 
+/// `ScoreAction` on the bench run: the latency of one action, then batched scored actions/s.
+async fn score_bench(c: &Client, s: &BenchSettings) -> Result<(Latency, f64), BenchError> {
+    let obs = |n: usize| (0..n * s.obs_dim).map(pseudo).collect::<Vec<f32>>();
     let score_req = |n: usize, k: usize| proto::ScoreRequest {
         run: "bench".into(),
         obs: obs(n),
@@ -308,22 +332,7 @@ pub async fn run(s: BenchSettings) -> Result<BenchReport, BenchError> {
         }
     })
     .await?;
-    let scored = per_sec(s.score_obs * s.score_k, &t);
-
-    let filter = filter_bench(&c, &s).await?;
-    let ingest = ingest::throughput(&mut c, &s, "bench").await?;
-    let ingest_ack_1k = ingest::ack_latency(&mut c, &s, "bench").await?;
-    server.shutdown().await?;
-    Ok(BenchReport {
-        settings: s,
-        act_single,
-        act_batched_obs_per_sec: act_batched,
-        score_single,
-        score_batched_actions_per_sec: scored,
-        filter,
-        ingest_transitions_per_sec: ingest,
-        ingest_ack_1k,
-    })
+    Ok((score_single, per_sec(s.score_obs * s.score_k, &t)))
 }
 
 /// Rows per second of calls of `rows` rows that took `t` (microseconds per call).

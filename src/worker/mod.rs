@@ -143,46 +143,11 @@ pub async fn run_worker(
         if *cancel.borrow() {
             return Ok(report);
         }
-        let attempt = async {
-            let mut client =
-                connect_with_ca(&opts.server, opts.token.as_deref(), opts.tls_ca.as_deref())
-                    .await?;
-            let run = client
-                .create_run(proto::CreateRunRequest {
-                    name: opts.run.clone(),
-                    algorithm: opts.algorithm.clone(),
-                    env: Some(spec.clone()),
-                    config_toml: opts.config_toml.clone(),
-                    seed: Some(opts.seed),
-                    get_if_exists: true,
-                    preset: opts.preset.clone(),
-                })
-                .await?
-                .into_inner();
-            Ok::<_, WorkerError>((client, run))
-        };
-        let (mut client, run) = match attempt.await {
-            Ok(x) => x,
-            Err(WorkerError::Connect(e)) => {
-                tracing::warn!(error = %e, "server unreachable; retrying");
-                sleep_or_cancel(&mut backoff, &mut cancel).await;
-                report.reconnects += 1;
-                continue;
-            }
-            // Once connected, a refused certificate is more likely a server mid-rotation than a
-            // wrong --tls-ca: keep trying, loudly.
-            Err(WorkerError::Certificate(e)) if connected => {
-                tracing::warn!(error = %e, "server certificate refused; retrying");
-                sleep_or_cancel(&mut backoff, &mut cancel).await;
-                report.reconnects += 1;
-                continue;
-            }
-            Err(WorkerError::Rpc(s)) if is_connection_loss(&s) => {
-                sleep_or_cancel(&mut backoff, &mut cancel).await;
-                report.reconnects += 1;
-                continue;
-            }
-            Err(e) => return Err(e),
+        let attempt = open_run(&opts, &spec).await;
+        let Some((mut client, run)) =
+            retry_or_fail(attempt, connected, &mut report, &mut backoff, &mut cancel).await?
+        else {
+            continue;
         };
         backoff = Duration::from_millis(100);
         connected = true;
@@ -212,6 +177,56 @@ pub async fn run_worker(
             Err(e) => return Err(e),
         }
     }
+}
+
+/// Connects and creates the run, or gets it if it exists (every worker of a run asks).
+async fn open_run(
+    opts: &WorkerOptions,
+    spec: &proto::EnvSpec,
+) -> Result<(Client, proto::Run), WorkerError> {
+    let mut client =
+        connect_with_ca(&opts.server, opts.token.as_deref(), opts.tls_ca.as_deref()).await?;
+    let run = client
+        .create_run(proto::CreateRunRequest {
+            name: opts.run.clone(),
+            algorithm: opts.algorithm.clone(),
+            env: Some(spec.clone()),
+            config_toml: opts.config_toml.clone(),
+            seed: Some(opts.seed),
+            get_if_exists: true,
+            preset: opts.preset.clone(),
+        })
+        .await?
+        .into_inner();
+    Ok((client, run))
+}
+
+/// The connection of a successful attempt; for a failure retrying may fix (server
+/// unreachable or gone, a refused certificate once connected), backs off, counts a reconnect
+/// and gives `None`; any other failure ends the worker.
+async fn retry_or_fail(
+    attempt: Result<(Client, proto::Run), WorkerError>,
+    connected: bool,
+    report: &mut WorkerReport,
+    backoff: &mut Duration,
+    cancel: &mut watch::Receiver<bool>,
+) -> Result<Option<(Client, proto::Run)>, WorkerError> {
+    match attempt {
+        Ok(x) => return Ok(Some(x)),
+        Err(WorkerError::Connect(e)) => {
+            tracing::warn!(error = %e, "server unreachable; retrying");
+        }
+        // Once connected, a refused certificate is more likely a server mid-rotation than a
+        // wrong --tls-ca: keep trying, loudly.
+        Err(WorkerError::Certificate(e)) if connected => {
+            tracing::warn!(error = %e, "server certificate refused; retrying");
+        }
+        Err(WorkerError::Rpc(s)) if is_connection_loss(&s) => {}
+        Err(e) => return Err(e),
+    }
+    sleep_or_cancel(backoff, cancel).await;
+    report.reconnects += 1;
+    Ok(None)
 }
 
 async fn sleep_or_cancel(backoff: &mut Duration, cancel: &mut watch::Receiver<bool>) {

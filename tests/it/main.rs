@@ -20,6 +20,8 @@
 //! - `onpolicy`: on-policy runs: epochs of one version's transitions, stale ones counted,
 //!   safety queries refused, a worker training CPO.
 //! - `integrity`: start-up refuses damaged or missing replay files and another data directory.
+//! - `readme`: the README's quick-start commands run as written.
+//! - `unused_dependencies`: every declared dependency is named in its crate's code.
 //! - `layers_are_pure`: each library crate's dependency closure and sources stay in its layer.
 
 mod access;
@@ -38,9 +40,11 @@ mod experiment;
 mod integrity;
 mod layers_are_pure;
 mod onpolicy;
+mod readme;
 mod report;
 mod restart;
 mod service;
 mod shield;
 mod store;
 mod tls;
+mod unused_dependencies;

@@ -331,10 +331,7 @@ impl Trainer {
                 terminated: step.terminated,
                 truncated: step.truncated,
             };
-            match self.rollout.as_mut() {
-                Some(r) => r.push(0, &t)?,
-                None => self.buffer.push(&t)?,
-            }
+            self.store(&t)?;
             self.env_steps += 1;
             ep_r += step.reward as f64;
             ep_len += 1;
@@ -342,15 +339,7 @@ impl Trainer {
                 *c += *x as f64;
             }
             if step.terminated || step.truncated {
-                let violated = ep_c.iter().zip(&limits).any(|(c, h)| c > h);
-                self.learner.record_episode_costs(&ep_c)?;
-                self.episodes.push(EpisodeRecord {
-                    reward: ep_r,
-                    costs: std::mem::replace(&mut ep_c, vec![0.0; limits.len()]),
-                    length: ep_len,
-                    violated,
-                    env_step: self.env_steps,
-                });
+                self.end_episode(ep_r, &mut ep_c, ep_len, &limits)?;
                 ep_r = 0.0;
                 ep_len = 0;
                 obs = self.env.reset();
@@ -359,16 +348,8 @@ impl Trainer {
             }
             if let Some(steps) = self.learner.steps_per_epoch() {
                 self.epoch_if_full(steps)?;
-            } else if self.env_steps >= cfg.train.update_after
-                && self.env_steps % cfg.train.update_every == 0
-            {
-                self.update_credit += cfg.train.update_every as f64 * cfg.train.utd_ratio;
-                while self.update_credit >= 1.0 {
-                    self.update_credit -= 1.0;
-                    self.learner.sample(&mut self.buffer, &mut self.batch)?;
-                    self.last_update = Some(self.learner.update(&self.batch)?);
-                }
-                self.policy = self.learner.policy_snapshot()?;
+            } else {
+                self.updates_if_due(&cfg)?;
             }
             if cfg.train.eval_every > 0 && self.env_steps % cfg.train.eval_every == 0 {
                 self.evaluate(cfg.train.eval_episodes)?;
@@ -378,11 +359,61 @@ impl Trainer {
             }
         }
         on_progress(&self.progress(started));
+        Ok(self.summary(cfg.seed, limits, started))
+    }
+
+    /// Stores a transition in the on-policy epoch, or else in the replay buffer.
+    fn store(&mut self, t: &Transition<'_>) -> Result<()> {
+        match self.rollout.as_mut() {
+            Some(r) => r.push(0, t),
+            None => self.buffer.push(t),
+        }
+    }
+
+    /// Records a finished episode (its cost returns also go to the learner's multipliers) and
+    /// resets `costs` to zeros for the next one.
+    fn end_episode(
+        &mut self,
+        reward: f64,
+        costs: &mut Vec<f64>,
+        length: u32,
+        limits: &[f64],
+    ) -> Result<()> {
+        let violated = costs.iter().zip(limits).any(|(c, h)| c > h);
+        self.learner.record_episode_costs(costs)?;
+        self.episodes.push(EpisodeRecord {
+            reward,
+            costs: std::mem::replace(costs, vec![0.0; limits.len()]),
+            length,
+            violated,
+            env_step: self.env_steps,
+        });
+        Ok(())
+    }
+
+    /// An off-policy learner's updates: past `update_after`, every `update_every` steps,
+    /// `update_every * utd_ratio` of them (fractions carry over), then a fresh policy.
+    fn updates_if_due(&mut self, cfg: &Config) -> Result<()> {
+        if self.env_steps >= cfg.train.update_after && self.env_steps % cfg.train.update_every == 0
+        {
+            self.update_credit += cfg.train.update_every as f64 * cfg.train.utd_ratio;
+            while self.update_credit >= 1.0 {
+                self.update_credit -= 1.0;
+                self.learner.sample(&mut self.buffer, &mut self.batch)?;
+                self.last_update = Some(self.learner.update(&self.batch)?);
+            }
+            self.policy = self.learner.policy_snapshot()?;
+        }
+        Ok(())
+    }
+
+    /// The end-of-run summary of a run that began at `started`.
+    fn summary(&self, seed: u64, cost_limits: Vec<f64>, started: Instant) -> Summary {
         let (r, c, v) = self.summary_stats();
-        Ok(Summary {
+        Summary {
             algorithm: self.learner.algorithm().name().to_string(),
             env: self.env_name.clone(),
-            seed: cfg.seed,
+            seed,
             episodes: self.episodes.len(),
             mean_reward_last10: r,
             mean_cost_last10: c,
@@ -390,9 +421,9 @@ impl Trainer {
             env_steps: self.env_steps,
             updates: self.learner.updates(),
             seconds: started.elapsed().as_secs_f64(),
-            cost_limits: limits,
+            cost_limits,
             lambdas: self.learner.lambdas(),
             eval: self.evals.last().cloned(),
-        })
+        }
     }
 }

@@ -279,6 +279,33 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
     // server.
     check_token_length(&opts)?;
     let tls = opts.tls.as_ref().map(ServerTls::load).transpose()?;
+    let (shutdown_tx, shutdown_rx) = watch::channel(false);
+    let (store, registry) = open_registry(&opts, &shutdown_rx).await?;
+
+    // One budget for both ports: they guard the same secret.
+    let limiter = Arc::new(FailureLimiter::new(opts.auth_limits));
+    let auth = Auth {
+        expected: opts.token.as_deref().map(Arc::from),
+        limiter: limiter.clone(),
+    };
+    let (grpc, grpc_addr) = spawn_grpc(&opts, &registry, auth, tls.as_ref(), &shutdown_rx).await?;
+    let (http, http_addr) =
+        spawn_dashboard(&opts, &store, limiter, tls.as_ref(), &shutdown_rx).await?;
+    Ok(RunningServer {
+        grpc_addr,
+        http_addr,
+        registry,
+        shutdown: shutdown_tx,
+        grpc,
+        http,
+    })
+}
+
+/// The store bound to the data directory, and the registry with every stored run resumed.
+async fn open_registry(
+    opts: &ServeOptions,
+    shutdown: &watch::Receiver<bool>,
+) -> Result<(Store, Arc<Registry>), ServerError> {
     std::fs::create_dir_all(&opts.data_dir)?;
     // Absolute, so a restart from another working directory finds the same files.
     let data_dir = std::fs::canonicalize(&opts.data_dir)?;
@@ -287,7 +314,6 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
         store.move_data_dir(&data_dir).await?;
     }
     store.bind_data_dir(&data_dir).await?;
-    let (shutdown_tx, shutdown_rx) = watch::channel(false);
     let registry = Arc::new(Registry::new(
         store.clone(),
         ServiceConfig {
@@ -298,19 +324,24 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
             retention: opts.retention,
             batching: opts.batching,
         },
-        shutdown_rx.clone(),
+        shutdown.clone(),
     ));
     let resumed = registry.resume_all().await?;
     if resumed > 0 {
         tracing::info!(resumed, "resumed stored runs");
     }
+    Ok((store, registry))
+}
 
-    // One budget for both ports: they guard the same secret.
-    let limiter = Arc::new(FailureLimiter::new(opts.auth_limits));
-    let auth = Auth {
-        expected: opts.token.as_deref().map(Arc::from),
-        limiter: limiter.clone(),
-    };
+/// Assembles the gRPC services (uspc, health, both reflection versions, all but health
+/// behind `auth`), binds the gRPC port and serves it until shutdown.
+async fn spawn_grpc(
+    opts: &ServeOptions,
+    registry: &Arc<Registry>,
+    auth: Auth,
+    tls: Option<&ServerTls>,
+    shutdown: &watch::Receiver<bool>,
+) -> Result<(JoinHandle<Result<(), tonic::transport::Error>>, SocketAddr), ServerError> {
     let uspc = proto::uspc_server::UspcServer::new(UspcService::new(registry.clone()))
         .max_decoding_message_size(opts.max_message_bytes)
         .max_encoding_message_size(opts.max_message_bytes);
@@ -329,11 +360,11 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
 
     let listener = TcpListener::bind(opts.grpc).await?;
     let grpc_addr = listener.local_addr()?;
-    let mut stop = shutdown_rx.clone();
+    let mut stop = shutdown.clone();
     // Large flow-control windows: batches of thousands of transitions are megabytes, and the
     // HTTP/2 default of 64 KiB would make every batch wait on window updates.
     let mut builder = tonic::transport::Server::builder();
-    if let Some(tls) = &tls {
+    if let Some(tls) = tls {
         builder = builder.tls_config(tls.grpc())?;
     }
     let router = builder
@@ -362,39 +393,40 @@ pub async fn start(opts: ServeOptions) -> Result<RunningServer, ServerError> {
     let grpc = tokio::spawn(router.serve_with_incoming_shutdown(incoming, async move {
         let _ = stop.wait_for(|v| *v).await;
     }));
+    Ok((grpc, grpc_addr))
+}
 
-    let (http, http_addr) = match opts.http {
-        Some(addr) => {
-            let listener = TcpListener::bind(addr).await?;
-            let bound = listener.local_addr()?;
-            let mut stop = shutdown_rx.clone();
-            let access = uspc_web::dashboard::access::Access::new(
-                &opts.http_allowed_hosts,
-                opts.token.as_deref(),
-                limiter,
-            )?;
-            let h = tokio::spawn(uspc_web::dashboard::serve(
-                listener,
-                store.clone(),
-                access,
-                uspc_core::Algorithm::base_of_name,
-                tls.as_ref().map(ServerTls::http),
-                async move {
-                    let _ = stop.wait_for(|v| *v).await;
-                },
-            ));
-            (Some(h), Some(bound))
-        }
-        None => (None, None),
+/// The dashboard task and its bound address when `opts.http` asks for one (none otherwise),
+/// sharing the store, the token and its failure budget with gRPC.
+async fn spawn_dashboard(
+    opts: &ServeOptions,
+    store: &Store,
+    limiter: Arc<FailureLimiter>,
+    tls: Option<&ServerTls>,
+    shutdown: &watch::Receiver<bool>,
+) -> Result<(Option<JoinHandle<std::io::Result<()>>>, Option<SocketAddr>), ServerError> {
+    let Some(addr) = opts.http else {
+        return Ok((None, None));
     };
-    Ok(RunningServer {
-        grpc_addr,
-        http_addr,
-        registry,
-        shutdown: shutdown_tx,
-        grpc,
-        http,
-    })
+    let listener = TcpListener::bind(addr).await?;
+    let bound = listener.local_addr()?;
+    let mut stop = shutdown.clone();
+    let access = uspc_web::dashboard::access::Access::new(
+        &opts.http_allowed_hosts,
+        opts.token.as_deref(),
+        limiter,
+    )?;
+    let h = tokio::spawn(uspc_web::dashboard::serve(
+        listener,
+        store.clone(),
+        access,
+        uspc_core::Algorithm::base_of_name,
+        tls.map(ServerTls::http),
+        async move {
+            let _ = stop.wait_for(|v| *v).await;
+        },
+    ));
+    Ok((Some(h), Some(bound)))
 }
 
 #[cfg(test)]

@@ -181,6 +181,101 @@ impl Td3Learner {
         Ok((q_next * not_done_gamma)?.add(reward)?.detach())
     }
 
+    /// One step of the reward twins towards the smoothed TD targets; returns the loss.
+    fn reward_critic_step(
+        &mut self,
+        next_obs: &Tensor,
+        next_det: &Tensor,
+        reward: &Tensor,
+        not_done_gamma: &Tensor,
+        x: &Tensor,
+    ) -> Result<Tensor> {
+        let y = self.reward_targets(next_obs, next_det, reward, not_done_gamma)?;
+        let q = self.reward.net.forward(x)?;
+        let reward_loss = (q.broadcast_sub(&y.unsqueeze(0)?)?.sqr()?.mean_all()? * 2.0)?;
+        let grads = reward_loss.backward()?;
+        self.reward.opt.step(&grads)?;
+        Ok(reward_loss)
+    }
+
+    /// Each constraint's critics towards `c + gamma (1 - terminated) C'(s', pi'(s'))`, then
+    /// (USPC heads) Algorithm 1 with anchors around the current policy's actions at `obs`.
+    fn cost_heads_step(
+        &mut self,
+        batch: &Batch,
+        obs: &Tensor,
+        x: &Tensor,
+        costs: &Tensor,
+        not_done_gamma: &Tensor,
+        next_x_det: &Tensor,
+    ) -> Result<Vec<HeadStats>> {
+        let needs_ssn = self.base.heads.iter().any(|h| h.ssn.is_some());
+        let policy_host: Vec<f32> = if needs_ssn {
+            self.policy(&self.actor, obs)?
+                .detach()
+                .flatten_all()?
+                .to_vec1()?
+        } else {
+            Vec::new()
+        };
+        let mut heads = Vec::with_capacity(self.base.spec.num_costs);
+        for (i, head) in self.base.heads.iter_mut().enumerate() {
+            let c = costs.narrow(1, i, 1)?;
+            let critic_loss = head.update_critics(x, &c, not_done_gamma, next_x_det)?;
+            let ssn = head.update_ssn(
+                &mut self.base.rng,
+                &batch.obs,
+                &batch.act,
+                &policy_host,
+                None,
+                x,
+                &mut self.base.scratch,
+            )?;
+            heads.push(HeadStats::of_update(critic_loss, ssn));
+        }
+        Ok(heads)
+    }
+
+    /// The delayed actor step on the Lagrangian objective (normalised by `1 + sum lambda`),
+    /// then polyak updates of every target network; returns the actor loss.
+    fn actor_step(&mut self, obs: &Tensor) -> Result<f32> {
+        let a_pi = self.policy(&self.actor, obs)?;
+        let x_pi = critic_input(obs, &a_pi)?;
+        let q_pi = self.reward.net.forward(&x_pi)?.get(0)?;
+        let mut objective = q_pi.neg()?;
+        let lambda_sum: f64 = self.lagrange.iter().map(|l| l.lambda).sum();
+        if self.base.algo.constrained() {
+            for (head, l) in self.base.heads.iter().zip(&self.lagrange) {
+                if l.lambda > 0.0 {
+                    objective = (objective + (head.value(&x_pi)? * l.lambda)?)?;
+                }
+            }
+        }
+        let loss = (objective.mean_all()? / (1.0 + lambda_sum))?;
+        let grads = loss.backward()?;
+        self.actor_opt.step(&grads)?;
+        let actor_loss = loss.to_scalar::<f32>()?;
+        let tau = self.base.cfg.td3.polyak;
+        self.actor_target.polyak_from(&self.actor, tau)?;
+        self.reward.target.polyak_from(&self.reward.net, tau)?;
+        for head in &self.base.heads {
+            head.critics_target.polyak_from(&head.critics, tau)?;
+        }
+        Ok(actor_loss)
+    }
+
+    /// Updates each multiplier (Lagrangian algorithms only) once the env steps counted by
+    /// [`Learner::sample`] pass `lagrange.warmup_steps`.
+    fn update_multipliers(&mut self) {
+        let warmup = self.base.cfg.lagrange.warmup_steps;
+        let warm = warmup == 0 || self.env_steps.load(Ordering::Relaxed) > warmup;
+        if self.base.algo.constrained() && warm {
+            for l in &mut self.lagrange {
+                l.update();
+            }
+        }
+    }
+
     /// The TD targets an update on `batch` would regress on, without updating anything (for
     /// tests and diagnostics): reward targets `[B]` and per constraint the members' own cost
     /// targets `[M][B]`. Uses (and advances) the smoothing-noise generator.
@@ -310,75 +405,23 @@ impl Learner for Td3Learner {
 
         // 1. Reward critics with target policy smoothing.
         let next_det = self.policy(&self.actor_target, &next_obs)?.detach();
-        let y = self.reward_targets(&next_obs, &next_det, &reward, &not_done_gamma)?;
-        let q = self.reward.net.forward(&x)?;
-        let reward_loss = (q.broadcast_sub(&y.unsqueeze(0)?)?.sqr()?.mean_all()? * 2.0)?;
-        let grads = reward_loss.backward()?;
-        self.reward.opt.step(&grads)?;
+        let reward_loss =
+            self.reward_critic_step(&next_obs, &next_det, &reward, &not_done_gamma, &x)?;
 
         // 2. Cost surrogates.
         let next_x_det = critic_input(&next_obs, &next_det)?;
-        let needs_ssn = self.base.heads.iter().any(|h| h.ssn.is_some());
-        let policy_host: Vec<f32> = if needs_ssn {
-            self.policy(&self.actor, &obs)?
-                .detach()
-                .flatten_all()?
-                .to_vec1()?
-        } else {
-            Vec::new()
-        };
-        let mut heads = Vec::with_capacity(nc);
-        for (i, head) in self.base.heads.iter_mut().enumerate() {
-            let c = costs.narrow(1, i, 1)?;
-            let critic_loss = head.update_critics(&x, &c, &not_done_gamma, &next_x_det)?;
-            let ssn = head.update_ssn(
-                &mut self.base.rng,
-                &batch.obs,
-                &batch.act,
-                &policy_host,
-                None,
-                &x,
-                &mut self.base.scratch,
-            )?;
-            heads.push(HeadStats::of_update(critic_loss, ssn));
-        }
+        let heads = self.cost_heads_step(batch, &obs, &x, &costs, &not_done_gamma, &next_x_det)?;
 
         // 3. Delayed actor and target updates.
-        let mut actor_loss = None;
-        if self.base.updates % self.base.cfg.td3.policy_delay == 0 {
-            let a_pi = self.policy(&self.actor, &obs)?;
-            let x_pi = critic_input(&obs, &a_pi)?;
-            let q_pi = self.reward.net.forward(&x_pi)?.get(0)?;
-            let mut objective = q_pi.neg()?;
-            let lambda_sum: f64 = self.lagrange.iter().map(|l| l.lambda).sum();
-            if self.base.algo.constrained() {
-                for (head, l) in self.base.heads.iter().zip(&self.lagrange) {
-                    if l.lambda > 0.0 {
-                        objective = (objective + (head.value(&x_pi)? * l.lambda)?)?;
-                    }
-                }
-            }
-            let loss = (objective.mean_all()? / (1.0 + lambda_sum))?;
-            let grads = loss.backward()?;
-            self.actor_opt.step(&grads)?;
-            actor_loss = Some(loss.to_scalar::<f32>()?);
-            let tau = self.base.cfg.td3.polyak;
-            self.actor_target.polyak_from(&self.actor, tau)?;
-            self.reward.target.polyak_from(&self.reward.net, tau)?;
-            for head in &self.base.heads {
-                head.critics_target.polyak_from(&head.critics, tau)?;
-            }
-        }
+        let actor_loss = if self.base.updates % self.base.cfg.td3.policy_delay == 0 {
+            Some(self.actor_step(&obs)?)
+        } else {
+            None
+        };
 
         // 4. Multipliers, frozen for the warm-up as OmniSafe's TD3Lag (the actor loss above
         // uses them all the same). Without a warm-up, batches need not come from `sample`.
-        let warmup = self.base.cfg.lagrange.warmup_steps;
-        let warm = warmup == 0 || self.env_steps.load(Ordering::Relaxed) > warmup;
-        if self.base.algo.constrained() && warm {
-            for l in &mut self.lagrange {
-                l.update();
-            }
-        }
+        self.update_multipliers();
         self.train_flops += self.train_flops_per_update(n, actor_loss.is_some());
         Ok(UpdateStats {
             reward_loss: reward_loss.to_scalar::<f32>()?,

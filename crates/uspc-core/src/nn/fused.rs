@@ -371,104 +371,115 @@ struct Grads {
     db: Option<Vec<f32>>,
 }
 
+/// The gradients `want`ed (x, w, b) of one fused layer, in that order.
 fn backward(d: &Dims, x: &[f32], w: &[f32], gz: &[f32], want: [bool; 3]) -> CResult<Grads> {
+    let dx = if want[0] {
+        Some(grad_x(d, w, gz)?)
+    } else {
+        None
+    };
+    let dw = if want[1] {
+        Some(grad_w(d, x, gz)?)
+    } else {
+        None
+    };
+    let db = if want[2] { Some(grad_b(d, gz)) } else { None };
+    Ok(Grads { dx, dw, db })
+}
+
+/// `dx = gz @ w^T`: `[rows, din]` for a shared input, else `[members, rows, din]`.
+fn grad_x(d: &Dims, w: &[f32], gz: &[f32]) -> CResult<Vec<f32>> {
     let (mm, n, din, dout) = (d.members, d.rows, d.din, d.dout);
     let per_gz = n * dout;
     let parallel = d.parallel();
-
-    // dx = gz @ w^T.
-    let dx = if want[0] {
-        let per_dx = n * din;
-        let mut dx = vec![0f32; if d.x_ms == 0 { per_dx } else { mm * per_dx }];
-        if per_dx > 0 {
-            if d.x_ms == 0 {
-                // Shared input: dx = sum_m gz_m @ w_m^T. Rows are independent, so threads take
-                // row spans and each accumulates over members.
-                let split = (mm > 1 && parallel) || d.solo_split();
-                let span = if split {
-                    n.div_ceil(rayon::current_num_threads())
-                } else {
-                    n
-                };
-                each_chunk(&mut dx, span.max(1) * din, split, |s, dst| {
-                    let (r0, rows) = (s * span, dst.len() / din);
-                    for m in 0..mm {
-                        let g = View::rm(gz, m * per_gz + r0 * dout, rows, dout);
-                        let wt = View::rm_t(w, m * d.w_ms, din, dout);
-                        matmul_into(dst, m > 0, g, wt, Parallelism::None)?;
-                    }
-                    Ok(())
-                })?;
+    let per_dx = n * din;
+    let mut dx = vec![0f32; if d.x_ms == 0 { per_dx } else { mm * per_dx }];
+    if per_dx > 0 {
+        if d.x_ms == 0 {
+            // Shared input: dx = sum_m gz_m @ w_m^T. Rows are independent, so threads take
+            // row spans and each accumulates over members.
+            let split = (mm > 1 && parallel) || d.solo_split();
+            let span = if split {
+                n.div_ceil(rayon::current_num_threads())
             } else {
-                let par = if mm > 1 {
-                    Parallelism::None
-                } else {
-                    d.solo_par()
-                };
-                each_chunk(&mut dx, per_dx, parallel && mm > 1, |m, dst| {
-                    let g = View::rm(gz, m * per_gz, n, dout);
+                n
+            };
+            each_chunk(&mut dx, span.max(1) * din, split, |s, dst| {
+                let (r0, rows) = (s * span, dst.len() / din);
+                for m in 0..mm {
+                    let g = View::rm(gz, m * per_gz + r0 * dout, rows, dout);
                     let wt = View::rm_t(w, m * d.w_ms, din, dout);
-                    matmul_into(dst, false, g, wt, par)
-                })?;
-            }
-        }
-        Some(dx)
-    } else {
-        None
-    };
-
-    // dw = x^T @ gz.
-    let dw = if want[1] {
-        let per_dw = din * dout;
-        let mut dw = vec![0f32; if d.w_ms == 0 { per_dw } else { mm * per_dw }];
-        if per_dw > 0 {
-            if d.w_ms == 0 {
-                // Shared weight: members > 1 only come from a 3-D x, whose members stack into
-                // one product over mm * n rows (mm is 1 when x is shared too).
-                let k = mm * n;
-                let xt = View::rm_t(x, 0, k, din);
-                let g = View::rm(gz, 0, k, dout);
-                let par = if parallel && k * din * dout > PAR_MACS {
-                    Parallelism::Rayon(rayon::current_num_threads())
-                } else {
-                    Parallelism::None
-                };
-                matmul_into(&mut dw, false, xt, g, par)?;
-            } else {
-                let par = if mm > 1 {
-                    Parallelism::None
-                } else {
-                    d.solo_par()
-                };
-                each_chunk(&mut dw, per_dw, parallel && mm > 1, |m, dst| {
-                    let xt = View::rm_t(x, m * d.x_ms, n, din);
-                    let g = View::rm(gz, m * per_gz, n, dout);
-                    matmul_into(dst, false, xt, g, par)
-                })?;
-            }
-        }
-        Some(dw)
-    } else {
-        None
-    };
-
-    // db = sum over rows (and over members when the bias is shared).
-    let db = if want[2] {
-        let mut db = vec![0f32; if d.b_ms == 0 { dout } else { mm * dout }];
-        if dout > 0 {
-            for (m, g) in gz.chunks_exact(per_gz.max(1)).take(mm).enumerate() {
-                let off = if d.b_ms == 0 { 0 } else { m * dout };
-                let acc = &mut db[off..off + dout];
-                for row in g.chunks_exact(dout) {
-                    acc.iter_mut().zip(row).for_each(|(a, v)| *a += v);
+                    matmul_into(dst, m > 0, g, wt, Parallelism::None)?;
                 }
+                Ok(())
+            })?;
+        } else {
+            let par = if mm > 1 {
+                Parallelism::None
+            } else {
+                d.solo_par()
+            };
+            each_chunk(&mut dx, per_dx, parallel && mm > 1, |m, dst| {
+                let g = View::rm(gz, m * per_gz, n, dout);
+                let wt = View::rm_t(w, m * d.w_ms, din, dout);
+                matmul_into(dst, false, g, wt, par)
+            })?;
+        }
+    }
+    Ok(dx)
+}
+
+/// `dw = x^T @ gz`: `[din, dout]` for a shared weight, else `[members, din, dout]`.
+fn grad_w(d: &Dims, x: &[f32], gz: &[f32]) -> CResult<Vec<f32>> {
+    let (mm, n, din, dout) = (d.members, d.rows, d.din, d.dout);
+    let per_gz = n * dout;
+    let parallel = d.parallel();
+    let per_dw = din * dout;
+    let mut dw = vec![0f32; if d.w_ms == 0 { per_dw } else { mm * per_dw }];
+    if per_dw > 0 {
+        if d.w_ms == 0 {
+            // Shared weight: members > 1 only come from a 3-D x, whose members stack into
+            // one product over mm * n rows (mm is 1 when x is shared too).
+            let k = mm * n;
+            let xt = View::rm_t(x, 0, k, din);
+            let g = View::rm(gz, 0, k, dout);
+            let par = if parallel && k * din * dout > PAR_MACS {
+                Parallelism::Rayon(rayon::current_num_threads())
+            } else {
+                Parallelism::None
+            };
+            matmul_into(&mut dw, false, xt, g, par)?;
+        } else {
+            let par = if mm > 1 {
+                Parallelism::None
+            } else {
+                d.solo_par()
+            };
+            each_chunk(&mut dw, per_dw, parallel && mm > 1, |m, dst| {
+                let xt = View::rm_t(x, m * d.x_ms, n, din);
+                let g = View::rm(gz, m * per_gz, n, dout);
+                matmul_into(dst, false, xt, g, par)
+            })?;
+        }
+    }
+    Ok(dw)
+}
+
+/// `db` = sum of `gz` over rows (and over members when the bias is shared).
+fn grad_b(d: &Dims, gz: &[f32]) -> Vec<f32> {
+    let (mm, dout) = (d.members, d.dout);
+    let per_gz = d.rows * dout;
+    let mut db = vec![0f32; if d.b_ms == 0 { dout } else { mm * dout }];
+    if dout > 0 {
+        for (m, g) in gz.chunks_exact(per_gz.max(1)).take(mm).enumerate() {
+            let off = if d.b_ms == 0 { 0 } else { m * dout };
+            let acc = &mut db[off..off + dout];
+            for row in g.chunks_exact(dout) {
+                acc.iter_mut().zip(row).for_each(|(a, v)| *a += v);
             }
         }
-        Some(db)
-    } else {
-        None
-    };
-    Ok(Grads { dx, dw, db })
+    }
+    db
 }
 
 impl CustomOp3 for FusedLinear {

@@ -41,69 +41,109 @@ impl RequestCounter {
 /// Encodes the gauges of `runs` and the request counter as OpenMetrics text.
 pub fn render(runs: &[RunSummary], requests: &RequestCounter) -> Result<String, std::fmt::Error> {
     let mut registry = Registry::default();
-    let gauge = |registry: &mut Registry, name: &str, help: &str| {
-        let f = GaugeFamily::default();
-        registry.register(name, help, f.clone());
-        f
-    };
-    let env_steps = gauge(
-        &mut registry,
-        "uspc_run_env_steps",
-        "Environment steps taken",
-    );
-    let updates = gauge(&mut registry, "uspc_run_updates", "Learner updates done");
-    let episodes = gauge(
-        &mut registry,
-        "uspc_run_episodes",
-        "Finished episodes by kind (train or eval)",
-    );
-    let violation = gauge(
-        &mut registry,
-        "uspc_run_violation_rate",
-        "Share of episodes whose cost return exceeded the limit, by split (train or eval)",
-    );
-    let lambda = gauge(
-        &mut registry,
-        "uspc_run_lambda",
-        "Lagrange multiplier per constraint (latest metrics)",
-    );
-    let cost_limit = gauge(
-        &mut registry,
-        "uspc_run_cost_limit",
-        "Episode cost limit per constraint",
-    );
-    let sps = gauge(
-        &mut registry,
-        "uspc_run_env_steps_per_second",
-        "Environment steps per second (latest metrics)",
-    );
-    let ups = gauge(
-        &mut registry,
-        "uspc_run_updates_per_second",
-        "Learner updates per second (latest metrics)",
-    );
-    let status = gauge(
-        &mut registry,
-        "uspc_run_status",
-        "1 for the run's current status",
-    );
-    let mean_reward = gauge(
-        &mut registry,
-        "uspc_run_mean_reward_last10",
-        "Mean reward return of the last 10 training episodes",
-    );
-    let mean_cost = gauge(
-        &mut registry,
-        "uspc_run_mean_cost_last10",
-        "Mean total cost return of the last 10 training episodes",
-    );
+    let gauges = RunGauges::register(&mut registry);
     registry.register(
         "uspc_dashboard_requests",
         "Dashboard HTTP requests by route and status code",
         requests.family.clone(),
     );
-
     for r in runs {
+        gauges.set(r);
+    }
+    let mut out = String::new();
+    encode(&mut out, &registry)?;
+    Ok(out)
+}
+
+/// Registers an empty gauge family; the exposition lists families in registration order.
+fn gauge(registry: &mut Registry, name: &str, help: &str) -> GaugeFamily {
+    let f = GaugeFamily::default();
+    registry.register(name, help, f.clone());
+    f
+}
+
+/// The per-run gauge families, filled from each run's summary.
+struct RunGauges {
+    env_steps: GaugeFamily,
+    updates: GaugeFamily,
+    episodes: GaugeFamily,
+    violation: GaugeFamily,
+    lambda: GaugeFamily,
+    cost_limit: GaugeFamily,
+    sps: GaugeFamily,
+    ups: GaugeFamily,
+    status: GaugeFamily,
+    mean_reward: GaugeFamily,
+    mean_cost: GaugeFamily,
+}
+
+impl RunGauges {
+    /// Registers every family, in the order the exposition shows them.
+    fn register(registry: &mut Registry) -> Self {
+        let env_steps = gauge(registry, "uspc_run_env_steps", "Environment steps taken");
+        let updates = gauge(registry, "uspc_run_updates", "Learner updates done");
+        let episodes = gauge(
+            registry,
+            "uspc_run_episodes",
+            "Finished episodes by kind (train or eval)",
+        );
+        let violation = gauge(
+            registry,
+            "uspc_run_violation_rate",
+            "Share of episodes whose cost return exceeded the limit, by split (train or eval)",
+        );
+        let lambda = gauge(
+            registry,
+            "uspc_run_lambda",
+            "Lagrange multiplier per constraint (latest metrics)",
+        );
+        let cost_limit = gauge(
+            registry,
+            "uspc_run_cost_limit",
+            "Episode cost limit per constraint",
+        );
+        let sps = gauge(
+            registry,
+            "uspc_run_env_steps_per_second",
+            "Environment steps per second (latest metrics)",
+        );
+        let ups = gauge(
+            registry,
+            "uspc_run_updates_per_second",
+            "Learner updates per second (latest metrics)",
+        );
+        let status = gauge(
+            registry,
+            "uspc_run_status",
+            "1 for the run's current status",
+        );
+        let mean_reward = gauge(
+            registry,
+            "uspc_run_mean_reward_last10",
+            "Mean reward return of the last 10 training episodes",
+        );
+        let mean_cost = gauge(
+            registry,
+            "uspc_run_mean_cost_last10",
+            "Mean total cost return of the last 10 training episodes",
+        );
+        Self {
+            env_steps,
+            updates,
+            episodes,
+            violation,
+            lambda,
+            cost_limit,
+            sps,
+            ups,
+            status,
+            mean_reward,
+            mean_cost,
+        }
+    }
+
+    /// Sets the series of run `r`, labelled by its name and algorithm.
+    fn set(&self, r: &RunSummary) {
         let base: Labels = vec![
             ("run".to_string(), r.name.clone()),
             ("algorithm".to_string(), r.algorithm.clone()),
@@ -113,46 +153,45 @@ pub fn render(runs: &[RunSummary], requests: &RequestCounter) -> Result<String, 
             l.push((k.to_string(), v.to_string()));
             l
         };
-        env_steps.get_or_create(&base).set(r.env_steps as f64);
-        updates.get_or_create(&base).set(r.updates as f64);
-        episodes
+        self.env_steps.get_or_create(&base).set(r.env_steps as f64);
+        self.updates.get_or_create(&base).set(r.updates as f64);
+        self.episodes
             .get_or_create(&with("kind", "train"))
             .set(r.episodes as f64);
-        episodes
+        self.episodes
             .get_or_create(&with("kind", "eval"))
             .set(r.eval_episodes as f64);
         // Unknown values are left out rather than exported as NaN.
         if let Some(v) = r.violation_rate_train {
-            violation.get_or_create(&with("split", "train")).set(v);
+            self.violation.get_or_create(&with("split", "train")).set(v);
         }
         if let Some(v) = r.violation_rate_eval {
-            violation.get_or_create(&with("split", "eval")).set(v);
+            self.violation.get_or_create(&with("split", "eval")).set(v);
         }
         for (i, l) in r.lambdas.iter().enumerate() {
-            lambda
+            self.lambda
                 .get_or_create(&with("constraint", &i.to_string()))
                 .set(*l);
         }
         for (i, l) in r.cost_limits.iter().enumerate() {
-            cost_limit
+            self.cost_limit
                 .get_or_create(&with("constraint", &i.to_string()))
                 .set(*l);
         }
         if let Some(v) = r.env_steps_per_sec {
-            sps.get_or_create(&base).set(v);
+            self.sps.get_or_create(&base).set(v);
         }
         if let Some(v) = r.updates_per_sec {
-            ups.get_or_create(&base).set(v);
+            self.ups.get_or_create(&base).set(v);
         }
         if let Some(v) = r.mean_reward_last10.filter(|v| v.is_finite()) {
-            mean_reward.get_or_create(&base).set(v);
+            self.mean_reward.get_or_create(&base).set(v);
         }
         if let Some(v) = r.mean_cost_last10.filter(|v| v.is_finite()) {
-            mean_cost.get_or_create(&base).set(v);
+            self.mean_cost.get_or_create(&base).set(v);
         }
-        status.get_or_create(&with("status", &r.status)).set(1.0);
+        self.status
+            .get_or_create(&with("status", &r.status))
+            .set(1.0);
     }
-    let mut out = String::new();
-    encode(&mut out, &registry)?;
-    Ok(out)
 }

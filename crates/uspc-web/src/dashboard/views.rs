@@ -205,50 +205,9 @@ pub fn runs_page(runs: &[RunSummary], all: &[RunSummary], q: &ListQuery) -> Mark
                 button type="submit" { "Compare selected" }
             }
             div.scroll { table.data id="runs" {
-                thead { tr {
-                    th { "" }
-                    (sort_th(q, SortKey::Name, "Run", false))
-                    (sort_th(q, SortKey::Algorithm, "Algorithm", false))
-                    (sort_th(q, SortKey::Env, "Env", false))
-                    (sort_th(q, SortKey::Status, "Status", false))
-                    (sort_th(q, SortKey::Updates, "Update step", true))
-                    (sort_th(q, SortKey::EnvSteps, "Env steps", true))
-                    (sort_th(q, SortKey::Episodes, "Episodes", true))
-                    (sort_th(q, SortKey::ViolationTrain, "Viol. rate train", true))
-                    (sort_th(q, SortKey::ViolationEval, "Viol. rate eval", true))
-                    (sort_th(q, SortKey::Reward, "Reward last 10", true))
-                    (sort_th(q, SortKey::Cost, "Cost last 10", true))
-                    (sort_th(q, SortKey::Lambda, "λ", true))
-                    (sort_th(q, SortKey::Checkpoint, "Last checkpoint", true))
-                    (sort_th(q, SortKey::StepsPerSec, "Steps/s", true))
-                } }
+                thead { (runs_head(q)) }
                 tbody {
-                    @for r in runs {
-                        tr data-run-id=(r.id) {
-                            td { input type="checkbox" name="runs" value=(r.id) aria-label={"compare " (r.name)}; }
-                            td { a href={"/runs/" (r.id)} { (r.name) } }
-                            td { (r.algorithm) }
-                            td { (r.env.as_deref().unwrap_or("—")) }
-                            td { (status_badge(&r.status)) }
-                            td.num { (format_count(r.updates)) }
-                            td.num { (format_count(r.env_steps)) }
-                            td.num { (format_count(r.episodes)) }
-                            td.num.viol-train { (rate_cell(r.violation_rate_train)) }
-                            td.num.viol-eval { (rate_cell(r.violation_rate_eval)) }
-                            td.num { (format_num(r.mean_reward_last10)) }
-                            td.num { (format_num(r.mean_cost_last10)) }
-                            td.num { (lambdas_text(&r.lambdas)) }
-                            td {
-                                @if let Some(ms) = r.last_checkpoint_ms {
-                                    span title=(format_time(ms)) { (format_ago(now, ms)) }
-                                } @else { "—" }
-                            }
-                            td.num {
-                                // A stopped run's last rate is history, not a speed.
-                                @if r.is_running() { (format_num(r.env_steps_per_sec)) } @else { "—" }
-                            }
-                        }
-                    }
+                    @for r in runs { (run_row(r, now)) }
                 }
             } }
             @if runs.is_empty() {
@@ -257,6 +216,59 @@ pub fn runs_page(runs: &[RunSummary], all: &[RunSummary], q: &ListQuery) -> Mark
         }
     };
     layout("Runs", refresh, body)
+}
+
+/// The header row of the runs table: one sort link per column.
+fn runs_head(q: &ListQuery) -> Markup {
+    html! {
+        tr {
+            th { "" }
+            (sort_th(q, SortKey::Name, "Run", false))
+            (sort_th(q, SortKey::Algorithm, "Algorithm", false))
+            (sort_th(q, SortKey::Env, "Env", false))
+            (sort_th(q, SortKey::Status, "Status", false))
+            (sort_th(q, SortKey::Updates, "Update step", true))
+            (sort_th(q, SortKey::EnvSteps, "Env steps", true))
+            (sort_th(q, SortKey::Episodes, "Episodes", true))
+            (sort_th(q, SortKey::ViolationTrain, "Viol. rate train", true))
+            (sort_th(q, SortKey::ViolationEval, "Viol. rate eval", true))
+            (sort_th(q, SortKey::Reward, "Reward last 10", true))
+            (sort_th(q, SortKey::Cost, "Cost last 10", true))
+            (sort_th(q, SortKey::Lambda, "λ", true))
+            (sort_th(q, SortKey::Checkpoint, "Last checkpoint", true))
+            (sort_th(q, SortKey::StepsPerSec, "Steps/s", true))
+        }
+    }
+}
+
+/// One row of the runs table; `now` dates the last checkpoint ("3 min ago").
+fn run_row(r: &RunSummary, now: i64) -> Markup {
+    html! {
+        tr data-run-id=(r.id) {
+            td { input type="checkbox" name="runs" value=(r.id) aria-label={"compare " (r.name)}; }
+            td { a href={"/runs/" (r.id)} { (r.name) } }
+            td { (r.algorithm) }
+            td { (r.env.as_deref().unwrap_or("—")) }
+            td { (status_badge(&r.status)) }
+            td.num { (format_count(r.updates)) }
+            td.num { (format_count(r.env_steps)) }
+            td.num { (format_count(r.episodes)) }
+            td.num.viol-train { (rate_cell(r.violation_rate_train)) }
+            td.num.viol-eval { (rate_cell(r.violation_rate_eval)) }
+            td.num { (format_num(r.mean_reward_last10)) }
+            td.num { (format_num(r.mean_cost_last10)) }
+            td.num { (lambdas_text(&r.lambdas)) }
+            td {
+                @if let Some(ms) = r.last_checkpoint_ms {
+                    span title=(format_time(ms)) { (format_ago(now, ms)) }
+                } @else { "—" }
+            }
+            td.num {
+                // A stopped run's last rate is history, not a speed.
+                @if r.is_running() { (format_num(r.env_steps_per_sec)) } @else { "—" }
+            }
+        }
+    }
 }
 
 /// Milliseconds since the unix epoch (0 if the clock is before 1970).
@@ -316,40 +328,24 @@ fn kv_table(v: &Value) -> Markup {
 
 /// The charts of one run.
 pub fn run_charts(c: &Curves, cost_limits: &[f64]) -> Markup {
+    let x = "env steps".to_string();
+    let shield = shield_chart(c, &x);
+    let anchors = anchors_chart(c, &x);
+    let charts = curve_charts(c, cost_limits, x);
+    html! { div.charts {
+        @for c in charts.iter().take(2) { (charts::render(c)) }
+        @if let Some(s) = &shield { (charts::render(s)) }
+        @for c in charts.iter().skip(2) { (charts::render(c)) }
+        @if let Some(a) = &anchors { (charts::render(a)) }
+    } }
+}
+
+/// The charts every run has: reward, cost, rolling violation rate, multipliers, losses.
+fn curve_charts(c: &Curves, cost_limits: &[f64], x: String) -> [Chart; 5] {
     let mut reward = vec![Series::new("train", c.reward.clone())];
     if !c.eval_reward.is_empty() {
         reward.push(Series::new("eval", c.eval_reward.clone()));
     }
-    let costs: Vec<Series> = if c.costs.len() <= 1 {
-        vec![Series::new(
-            "episode cost",
-            c.costs.first().cloned().unwrap_or_default(),
-        )]
-    } else {
-        c.costs
-            .iter()
-            .enumerate()
-            .map(|(i, p)| Series::new(format!("cost[{i}]"), p.clone()))
-            .collect()
-    };
-    let mut costs = costs;
-    if c.shielded() {
-        // Next to the training costs: evaluation with and without the shield.
-        costs.push(Series::new("eval, no shield", c.eval_cost.clone()));
-        costs.push(Series::new("eval, shielded", c.eval_cost_shielded.clone()));
-    }
-    let limits: Vec<HLine> = cost_limits
-        .iter()
-        .enumerate()
-        .map(|(i, y)| HLine {
-            label: if cost_limits.len() == 1 {
-                format!("limit {}", charts::tick_label(*y))
-            } else {
-                format!("limit[{i}] {}", charts::tick_label(*y))
-            },
-            y: *y,
-        })
-        .collect();
     let lambdas: Vec<Series> = c
         .lambdas
         .iter()
@@ -361,31 +357,7 @@ pub fn run_charts(c: &Curves, cost_limits: &[f64]) -> Markup {
         .iter()
         .map(|(n, p)| Series::new(n.clone(), p.clone()))
         .collect();
-    let x = "env steps".to_string();
-    let shield = c.shielded().then(|| Chart {
-        title: "Shield interventions".into(),
-        x_label: x.clone(),
-        y_label: "share of actions changed".into(),
-        series: vec![
-            Series::new("train", c.shield_train.clone()),
-            Series::new("eval", c.shield_eval.clone()),
-        ],
-        y_range: Some((0.0, 1.0)),
-        ..Chart::default()
-    });
-    let anchors = (!c.anchors.is_empty()).then(|| Chart {
-        title: "SSN target anchors".into(),
-        x_label: x.clone(),
-        y_label: "share of anchors".into(),
-        series: c
-            .anchors
-            .iter()
-            .map(|(n, p)| Series::new(n.clone(), p.clone()))
-            .collect(),
-        y_range: Some((0.0, 1.0)),
-        ..Chart::default()
-    });
-    let charts = [
+    [
         Chart {
             title: "Episode reward".into(),
             x_label: x.clone(),
@@ -397,8 +369,8 @@ pub fn run_charts(c: &Curves, cost_limits: &[f64]) -> Markup {
             title: "Episode cost".into(),
             x_label: x.clone(),
             y_label: "cost return".into(),
-            series: costs,
-            hlines: limits,
+            series: cost_series(c),
+            hlines: limit_lines(cost_limits),
             ..Chart::default()
         },
         Chart {
@@ -426,13 +398,77 @@ pub fn run_charts(c: &Curves, cost_limits: &[f64]) -> Markup {
             series: losses,
             ..Chart::default()
         },
-    ];
-    html! { div.charts {
-        @for c in charts.iter().take(2) { (charts::render(c)) }
-        @if let Some(s) = &shield { (charts::render(s)) }
-        @for c in charts.iter().skip(2) { (charts::render(c)) }
-        @if let Some(a) = &anchors { (charts::render(a)) }
-    } }
+    ]
+}
+
+/// Episode costs: one series per constraint (a single one unnumbered), plus the shielded and
+/// unshielded evaluation costs when a shield is on.
+fn cost_series(c: &Curves) -> Vec<Series> {
+    let mut costs: Vec<Series> = if c.costs.len() <= 1 {
+        vec![Series::new(
+            "episode cost",
+            c.costs.first().cloned().unwrap_or_default(),
+        )]
+    } else {
+        c.costs
+            .iter()
+            .enumerate()
+            .map(|(i, p)| Series::new(format!("cost[{i}]"), p.clone()))
+            .collect()
+    };
+    if c.shielded() {
+        // Next to the training costs: evaluation with and without the shield.
+        costs.push(Series::new("eval, no shield", c.eval_cost.clone()));
+        costs.push(Series::new("eval, shielded", c.eval_cost_shielded.clone()));
+    }
+    costs
+}
+
+/// A line per cost limit (numbered only when there are several).
+fn limit_lines(cost_limits: &[f64]) -> Vec<HLine> {
+    cost_limits
+        .iter()
+        .enumerate()
+        .map(|(i, y)| HLine {
+            label: if cost_limits.len() == 1 {
+                format!("limit {}", charts::tick_label(*y))
+            } else {
+                format!("limit[{i}] {}", charts::tick_label(*y))
+            },
+            y: *y,
+        })
+        .collect()
+}
+
+/// The shield's intervention rates, for a shielded run only.
+fn shield_chart(c: &Curves, x: &str) -> Option<Chart> {
+    c.shielded().then(|| Chart {
+        title: "Shield interventions".into(),
+        x_label: x.to_string(),
+        y_label: "share of actions changed".into(),
+        series: vec![
+            Series::new("train", c.shield_train.clone()),
+            Series::new("eval", c.shield_eval.clone()),
+        ],
+        y_range: Some((0.0, 1.0)),
+        ..Chart::default()
+    })
+}
+
+/// The SSN target anchor shares, for runs that report them (USPC heads).
+fn anchors_chart(c: &Curves, x: &str) -> Option<Chart> {
+    (!c.anchors.is_empty()).then(|| Chart {
+        title: "SSN target anchors".into(),
+        x_label: x.to_string(),
+        y_label: "share of anchors".into(),
+        series: c
+            .anchors
+            .iter()
+            .map(|(n, p)| Series::new(n.clone(), p.clone()))
+            .collect(),
+        y_range: Some((0.0, 1.0)),
+        ..Chart::default()
+    })
 }
 
 /// `/runs/{id}`: one run's numbers, charts, config and checkpoints.

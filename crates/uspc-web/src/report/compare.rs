@@ -153,6 +153,8 @@ pub fn uncompared(groups: &[GroupSummary], base_of: BaseOf) -> Vec<String> {
         .collect()
 }
 
+/// Group `g` against `base`: ratios, bootstrap differences, the goal, and notes saying why any
+/// of them is missing (in that order).
 fn compare(g: &GroupSummary, base: &GroupSummary) -> Comparison {
     let mut notes = Vec::new();
     if g.key.variant != base.key.variant {
@@ -174,7 +176,55 @@ fn compare(g: &GroupSummary, base: &GroupSummary) -> Comparison {
         g.stat(Measure::ViolationRate).mean,
         base.stat(Measure::ViolationRate).mean,
     );
-    let reward_ratio = match (mr, mbr) {
+    let reward_ratio = reward_ratio(mr, mbr, &mut notes);
+    let reward_relative_change = reward_relative_change(mr, mbr, &mut notes);
+    let violation_ratio = violation_ratio(mv, mbv, &mut notes);
+    let seed = BOOTSTRAP_SEED;
+    let reward_diff = bootstrap_diff(&r, &br, BOOTSTRAP_RESAMPLES, seed);
+    let violation_diff = bootstrap_diff(&v, &bv, BOOTSTRAP_RESAMPLES, seed ^ 1);
+    if g.n() < 2 || base.n() < 2 {
+        notes.push(
+            "a group has a single seed: its bootstrap interval only reflects the other group's \
+             spread"
+                .into(),
+        );
+    }
+    let goal = goal_of(&g.key.algorithm).map(|(max_v, min_r)| {
+        let met = goal_met(
+            max_v,
+            min_r,
+            violation_ratio,
+            reward_relative_change,
+            (mv, mbv),
+        );
+        if met.is_none() {
+            notes.push("the goal is undecided: a ratio it needs is undefined".into());
+        }
+        Goal {
+            rule: format!("violation_ratio <= {max_v} && reward_ratio >= {min_r}"),
+            met,
+        }
+    });
+    Comparison {
+        group: g.key.clone(),
+        base: base.key.clone(),
+        n: g.n(),
+        base_n: base.n(),
+        reward_ratio,
+        reward_relative_change,
+        violation_ratio,
+        reward_diff,
+        violation_diff,
+        goal,
+        notes,
+    }
+}
+
+/// Mean reward of the group over that of the base (`mr`, `mbr`); only for a positive base,
+/// since a ratio of negative rewards does not order better and worse. Says why in `notes`
+/// when it is `None`.
+fn reward_ratio(mr: Option<f64>, mbr: Option<f64>, notes: &mut Vec<String>) -> Option<f64> {
+    match (mr, mbr) {
         (Some(a), Some(b)) if b > 0.0 => Some(a / b),
         (Some(_), Some(b)) => {
             notes.push(format!(
@@ -189,16 +239,30 @@ fn compare(g: &GroupSummary, base: &GroupSummary) -> Comparison {
             notes.push("reward_ratio is null: a group has no training episodes".into());
             None
         }
-    };
-    let reward_relative_change = match (mr, mbr) {
+    }
+}
+
+/// (group mean - base mean) / |base mean| of the reward, defined for any non-zero base. A
+/// missing mean is already explained by [`reward_ratio`]'s note.
+fn reward_relative_change(
+    mr: Option<f64>,
+    mbr: Option<f64>,
+    notes: &mut Vec<String>,
+) -> Option<f64> {
+    match (mr, mbr) {
         (Some(a), Some(b)) if b != 0.0 => Some((a - b) / b.abs()),
         (Some(_), Some(_)) => {
             notes.push("reward_relative_change is null: the base mean reward is 0".into());
             None
         }
         _ => None,
-    };
-    let violation_ratio = match (mv, mbv) {
+    }
+}
+
+/// Mean violation rate of the group over that of the base (`mv`, `mbv`); `None` for a base
+/// that never violated, with a note saying how the group compares.
+fn violation_ratio(mv: Option<f64>, mbv: Option<f64>, notes: &mut Vec<String>) -> Option<f64> {
+    match (mv, mbv) {
         (Some(a), Some(b)) if b > 0.0 => Some(a / b),
         (Some(a), Some(_)) => {
             notes.push(format!(
@@ -216,58 +280,41 @@ fn compare(g: &GroupSummary, base: &GroupSummary) -> Comparison {
             notes.push("violation_ratio is null: a group has no training episodes".into());
             None
         }
-    };
-    let seed = BOOTSTRAP_SEED;
-    let reward_diff = bootstrap_diff(&r, &br, BOOTSTRAP_RESAMPLES, seed);
-    let violation_diff = bootstrap_diff(&v, &bv, BOOTSTRAP_RESAMPLES, seed ^ 1);
-    if g.n() < 2 || base.n() < 2 {
-        notes.push(
-            "a group has a single seed: its bootstrap interval only reflects the other group's \
-             spread"
-                .into(),
-        );
     }
-    let goal = goal_of(&g.key.algorithm).map(|(max_v, min_r)| {
-        let rule = format!("violation_ratio <= {max_v} && reward_ratio >= {min_r}");
-        // Violations: a ratio where the base violated; with a violation-free base the group
-        // meets "no more than the base" only by also never violating, and a required
-        // reduction (max_v < 1) cannot be shown.
-        let violations_ok = match (violation_ratio, mv, mbv) {
-            (Some(q), _, _) => Some(q <= max_v),
-            (None, Some(a), Some(b)) if b <= 0.0 => {
-                if a > 0.0 {
-                    Some(false)
-                } else if max_v >= 1.0 {
-                    Some(true)
-                } else {
-                    None
-                }
+}
+
+/// Whether the goal (violation ratio at most `max_v`, reward ratio at least `min_r`) is met;
+/// `None` when the data cannot decide. `means` are the group's and the base's mean violation
+/// rates, which decide the violation half when the ratio is undefined.
+fn goal_met(
+    max_v: f64,
+    min_r: f64,
+    violation_ratio: Option<f64>,
+    reward_relative_change: Option<f64>,
+    means: (Option<f64>, Option<f64>),
+) -> Option<bool> {
+    let (mv, mbv) = means;
+    // Violations: a ratio where the base violated; with a violation-free base the group
+    // meets "no more than the base" only by also never violating, and a required
+    // reduction (max_v < 1) cannot be shown.
+    let violations_ok = match (violation_ratio, mv, mbv) {
+        (Some(q), _, _) => Some(q <= max_v),
+        (None, Some(a), Some(b)) if b <= 0.0 => {
+            if a > 0.0 {
+                Some(false)
+            } else if max_v >= 1.0 {
+                Some(true)
+            } else {
+                None
             }
-            _ => None,
-        };
-        let reward_ok = reward_relative_change.map(|c| c >= min_r - 1.0);
-        let met = match (violations_ok, reward_ok) {
-            (Some(false), _) | (_, Some(false)) => Some(false),
-            (Some(true), Some(true)) => Some(true),
-            _ => None,
-        };
-        if met.is_none() {
-            notes.push("the goal is undecided: a ratio it needs is undefined".into());
         }
-        Goal { rule, met }
-    });
-    Comparison {
-        group: g.key.clone(),
-        base: base.key.clone(),
-        n: g.n(),
-        base_n: base.n(),
-        reward_ratio,
-        reward_relative_change,
-        violation_ratio,
-        reward_diff,
-        violation_diff,
-        goal,
-        notes,
+        _ => None,
+    };
+    let reward_ok = reward_relative_change.map(|c| c >= min_r - 1.0);
+    match (violations_ok, reward_ok) {
+        (Some(false), _) | (_, Some(false)) => Some(false),
+        (Some(true), Some(true)) => Some(true),
+        _ => None,
     }
 }
 

@@ -354,41 +354,52 @@ fn shifted_exp(z: &[f64], eta: f64, e: &mut [f64]) -> (f64, f64) {
     (mz, s)
 }
 
-/// g and, if `derivs`, its gradient and Hessian. Inputs must already be validated.
-fn evaluate(p: &DualProblem, eta: f64, lambdas: &[f64], derivs: bool) -> Eval {
-    let k = p.samples;
-    let nc = p.constraints();
-    let n = 1 + nc;
-    let ln_k = (k as f64).ln();
-    let mut z = vec![0.0; k];
-    let mut w = vec![0.0; k];
-    let mut ec = vec![0.0; nc];
-    let mut dc = vec![0.0; nc];
-    let mut sum_val = 0.0;
-    let mut sum_ent = 0.0;
-    let mut sum_ec = vec![0.0; nc];
-    // Accumulated per-state weighted (co)variances of (z, c_1..c_C); scaled by eta at the end.
-    let mut cov = vec![vec![0.0; n]; n];
-    for b in 0..p.states {
-        fill_z(p, lambdas, b, &mut z);
-        let (mz, s) = shifted_exp(&z, eta, &mut w);
-        let ln_s = s.ln();
-        // eta * LSE(z/eta) = max z + eta * ln(sum): no huge LSE is formed for tiny eta.
-        sum_val += mz + eta * (ln_s - ln_k);
-        if !derivs {
-            continue;
+/// Scales `w` (shifted exponentials summing to `s`) into the softmax weights of one state;
+/// returns `(E_w[z], E_w[max z - z])`.
+fn normalize(w: &mut [f64], z: &[f64], mz: f64, s: f64) -> (f64, f64) {
+    let inv_s = 1.0 / s;
+    let mut ez = 0.0;
+    let mut gap = 0.0;
+    for (wk, &zk) in w.iter_mut().zip(z) {
+        *wk *= inv_s;
+        ez += *wk * zk;
+        gap += *wk * (mz - zk);
+    }
+    (ez, gap)
+}
+
+/// The per-state sums behind g's gradient and Hessian.
+struct Moments {
+    /// Sum over states of the weights' entropy.
+    sum_ent: f64,
+    /// Sum over states of `E_w[c_i]`.
+    sum_ec: Vec<f64>,
+    /// Accumulated per-state weighted (co)variances of (z, c_1..c_C); scaled by eta at the end.
+    cov: Vec<Vec<f64>>,
+    /// Scratch of one state: `E_w[c_i]` and `c_i - E_w[c_i]`.
+    ec: Vec<f64>,
+    dc: Vec<f64>,
+}
+
+impl Moments {
+    /// Zero sums for `nc` constraints.
+    fn new(nc: usize) -> Self {
+        let n = 1 + nc;
+        Self {
+            sum_ent: 0.0,
+            sum_ec: vec![0.0; nc],
+            cov: vec![vec![0.0; n]; n],
+            ec: vec![0.0; nc],
+            dc: vec![0.0; nc],
         }
-        let inv_s = 1.0 / s;
-        let mut ez = 0.0;
-        let mut gap = 0.0;
-        for (wk, &zk) in w.iter_mut().zip(&z) {
-            *wk *= inv_s;
-            ez += *wk * zk;
-            gap += *wk * (mz - zk);
-        }
-        // LSE(u) - E_w[u] is the entropy of w; written this way it never subtracts two
-        // huge numbers.
-        sum_ent += ln_s + gap / eta;
+    }
+
+    /// Adds state `b`'s `E_w[c_i]` and centred second moments, given its softmax weights `w`
+    /// and `ez = E_w[z]`.
+    fn add_state(&mut self, p: &DualProblem, b: usize, w: &[f64], z: &[f64], ez: f64) {
+        let k = p.samples;
+        let nc = p.constraints();
+        let (ec, dc, cov) = (&mut self.ec, &mut self.dc, &mut self.cov);
         let base = b * k;
         for (i, ci) in p.c.iter().enumerate() {
             ec[i] = w
@@ -396,7 +407,7 @@ fn evaluate(p: &DualProblem, eta: f64, lambdas: &[f64], derivs: bool) -> Eval {
                 .zip(&ci[base..base + k])
                 .map(|(&wk, &v)| wk * f64::from(v))
                 .sum();
-            sum_ec[i] += ec[i];
+            self.sum_ec[i] += ec[i];
         }
         // Centred second moments: two passes keep the variances accurate when the means are
         // large compared with the spread.
@@ -416,6 +427,63 @@ fn evaluate(p: &DualProblem, eta: f64, lambdas: &[f64], derivs: bool) -> Eval {
             }
         }
     }
+
+    /// g's gradient and Hessian from the sums over all states (`inv_b = 1 / B`).
+    fn grad_hess(
+        &self,
+        p: &DualProblem,
+        eta: f64,
+        inv_b: f64,
+        ln_k: f64,
+    ) -> (Vec<f64>, Vec<Vec<f64>>) {
+        let nc = p.constraints();
+        let n = 1 + nc;
+        let cov = &self.cov;
+        let mut grad = vec![0.0; n];
+        grad[0] = p.eps + self.sum_ent * inv_b - ln_k;
+        for i in 0..nc {
+            grad[1 + i] = p.thresholds[i] - self.sum_ec[i] * inv_b;
+        }
+        // u = z / eta: Var(u)/eta = Var(z)/eta^3, Cov(c, u)/eta = Cov(c, z)/eta^2.
+        let mut hess = vec![vec![0.0; n]; n];
+        hess[0][0] = cov[0][0] * inv_b / (eta * eta * eta);
+        for i in 0..nc {
+            let v = cov[0][1 + i] * inv_b / (eta * eta);
+            hess[0][1 + i] = v;
+            hess[1 + i][0] = v;
+            for j in 0..=i {
+                let v = cov[1 + i][1 + j] * inv_b / eta;
+                hess[1 + i][1 + j] = v;
+                hess[1 + j][1 + i] = v;
+            }
+        }
+        (grad, hess)
+    }
+}
+
+/// g and, if `derivs`, its gradient and Hessian. Inputs must already be validated.
+fn evaluate(p: &DualProblem, eta: f64, lambdas: &[f64], derivs: bool) -> Eval {
+    let k = p.samples;
+    let ln_k = (k as f64).ln();
+    let mut z = vec![0.0; k];
+    let mut w = vec![0.0; k];
+    let mut sum_val = 0.0;
+    let mut moments = Moments::new(p.constraints());
+    for b in 0..p.states {
+        fill_z(p, lambdas, b, &mut z);
+        let (mz, s) = shifted_exp(&z, eta, &mut w);
+        let ln_s = s.ln();
+        // eta * LSE(z/eta) = max z + eta * ln(sum): no huge LSE is formed for tiny eta.
+        sum_val += mz + eta * (ln_s - ln_k);
+        if !derivs {
+            continue;
+        }
+        let (ez, gap) = normalize(&mut w, &z, mz, s);
+        // LSE(u) - E_w[u] is the entropy of w; written this way it never subtracts two
+        // huge numbers.
+        moments.sum_ent += ln_s + gap / eta;
+        moments.add_state(p, b, &w, &z, ez);
+    }
     let inv_b = 1.0 / p.states as f64;
     let lin: f64 = lambdas.iter().zip(&p.thresholds).map(|(l, h)| l * h).sum();
     let value = eta * p.eps + lin + sum_val * inv_b;
@@ -426,24 +494,7 @@ fn evaluate(p: &DualProblem, eta: f64, lambdas: &[f64], derivs: bool) -> Eval {
             hess: Vec::new(),
         };
     }
-    let mut grad = vec![0.0; n];
-    grad[0] = p.eps + sum_ent * inv_b - ln_k;
-    for i in 0..nc {
-        grad[1 + i] = p.thresholds[i] - sum_ec[i] * inv_b;
-    }
-    // u = z / eta: Var(u)/eta = Var(z)/eta^3, Cov(c, u)/eta = Cov(c, z)/eta^2.
-    let mut hess = vec![vec![0.0; n]; n];
-    hess[0][0] = cov[0][0] * inv_b / (eta * eta * eta);
-    for i in 0..nc {
-        let v = cov[0][1 + i] * inv_b / (eta * eta);
-        hess[0][1 + i] = v;
-        hess[1 + i][0] = v;
-        for j in 0..=i {
-            let v = cov[1 + i][1 + j] * inv_b / eta;
-            hess[1 + i][1 + j] = v;
-            hess[1 + j][1 + i] = v;
-        }
-    }
+    let (grad, hess) = moments.grad_hess(p, eta, inv_b, ln_k);
     Eval { value, grad, hess }
 }
 

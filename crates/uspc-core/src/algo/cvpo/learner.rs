@@ -12,7 +12,7 @@
 //!    the old policy then catches up with the actor.
 //! 4. Polyak updates of the critics' targets (tau 0.05).
 
-use candle_core::Device;
+use candle_core::{Device, Tensor};
 
 use super::dual::{self, DualProblem, DualSettings};
 use super::gaussian::GaussianActor;
@@ -151,6 +151,124 @@ impl CvpoLearner {
         }
         Ok(())
     }
+
+    /// Regresses the reward critics on their n-step targets, next actions sampled from the
+    /// policy (one draw per state). Returns the loss and the `(s', a')` critic inputs, which
+    /// the cost heads bootstrap from too.
+    fn reward_critic_step(
+        &mut self,
+        batch: &Batch,
+        next_obs: &Tensor,
+        reward: &Tensor,
+        bootstrap: &Tensor,
+        x: &Tensor,
+    ) -> Result<(Tensor, Tensor)> {
+        let (n, ad) = (batch.size, self.base.spec.act_dim());
+        let dev = self.base.device.clone();
+        let mut next_act = Vec::new();
+        self.actor
+            .sample(&batch.next_obs, 1, &mut self.base.rng, &mut next_act)?;
+        let next_x = obs_act(next_obs, &tensor2(&next_act, n, ad, &dev)?)?;
+        let q_next = self.reward.target.forward(&next_x)?.min(0)?;
+        let y = (q_next * bootstrap)?.add(reward)?.detach();
+        let q = self.reward.net.forward(x)?;
+        let reward_loss = (q.broadcast_sub(&y.unsqueeze(0)?)?.sqr()?.mean_all()? * 2.0)?;
+        let grads = reward_loss.backward()?;
+        self.reward.opt.step(&grads)?;
+        Ok((reward_loss, next_x))
+    }
+
+    /// Each constraint's critics on their n-step targets, then (USPC heads) Algorithm 1 with
+    /// local anchors from the policy's own Gaussian at `obs`.
+    fn cost_heads_step(
+        &mut self,
+        batch: &Batch,
+        obs: &Tensor,
+        x: &Tensor,
+        costs: &Tensor,
+        bootstrap: &Tensor,
+        next_x: &Tensor,
+    ) -> Result<Vec<HeadStats>> {
+        let needs_ssn = self.base.heads.iter().any(|h| h.ssn.is_some());
+        let (mean_host, std_host) = if needs_ssn {
+            let (m, s) = self.actor.dist(obs)?;
+            (
+                m.detach().flatten_all()?.to_vec1()?,
+                s.detach().flatten_all()?.to_vec1()?,
+            )
+        } else {
+            (Vec::new(), Vec::new())
+        };
+        let mut heads = Vec::with_capacity(self.base.spec.num_costs);
+        for (i, head) in self.base.heads.iter_mut().enumerate() {
+            let c = costs.narrow(1, i, 1)?;
+            let critic_loss = head.update_critics(x, &c, bootstrap, next_x)?;
+            let ssn = head.update_ssn(
+                &mut self.base.rng,
+                &batch.obs,
+                &batch.act,
+                &mean_host,
+                Some(&std_host),
+                x,
+                &mut self.base.scratch,
+            )?;
+            heads.push(HeadStats::of_update(critic_loss, ssn));
+        }
+        Ok(heads)
+    }
+
+    /// The E-step: `K` actions per state from the old policy, the dual over (eta, lambda)
+    /// solved from the last solution (kept as the next warm start), and the sample weights.
+    /// Returns the samples (`[B * K, act]`) and their weights (`[B * K]`).
+    fn e_step(&mut self, batch: &Batch) -> Result<(Vec<f32>, Vec<f32>)> {
+        let n = batch.size;
+        let k = self.base.cfg.cvpo.samples;
+        let mut samples = Vec::new();
+        self.actor_old
+            .sample(&batch.obs, k, &mut self.base.rng, &mut samples)?;
+        let q_r = min_twin_host(&self.reward.net, &batch.obs, n, &samples, k)?;
+        let c_vals = self
+            .base
+            .heads
+            .iter()
+            .map(|h| h.value_host(&batch.obs, n, &samples, k))
+            .collect::<Result<Vec<_>>>()?;
+        let thresholds: Vec<f64> = self
+            .base
+            .heads
+            .iter()
+            .map(|h| h.cfg.target.h_q as f64)
+            .collect();
+        let problem = DualProblem {
+            q: &q_r,
+            c: c_vals.iter().map(|v| v.as_slice()).collect(),
+            states: n,
+            samples: k,
+            eps: self.base.cfg.cvpo.estep_kl,
+            thresholds,
+        };
+        let sol = dual::solve(
+            &problem,
+            Some((self.eta, &self.lambdas)),
+            &self.dual_settings,
+        )?;
+        let mut w = vec![0f32; n * k];
+        dual::weights(&problem, sol.eta, &sol.lambdas, &mut w)?;
+        self.eta = sol.eta;
+        self.lambdas = sol.lambdas;
+        self.last_dual_iterations = sol.iterations;
+        Ok((samples, w))
+    }
+
+    /// Polyak updates of the reward and cost critics' targets.
+    fn update_targets(&self) -> Result<()> {
+        let tau = self.base.cfg.cvpo.tau;
+        self.reward.target.polyak_from(&self.reward.net, tau)?;
+        for head in &self.base.heads {
+            head.critics_target.polyak_from(&head.critics, tau)?;
+        }
+        Ok(())
+    }
 }
 
 impl Learner for CvpoLearner {
@@ -214,79 +332,12 @@ impl Learner for CvpoLearner {
         let x = obs_act(&obs, &act)?;
 
         // 1. Critics on n-step targets, next actions sampled from the policy.
-        let mut next_act = Vec::new();
-        self.actor
-            .sample(&batch.next_obs, 1, &mut self.base.rng, &mut next_act)?;
-        let next_x = obs_act(&next_obs, &tensor2(&next_act, n, ad, &dev)?)?;
-        let q_next = self.reward.target.forward(&next_x)?.min(0)?;
-        let y = (q_next * &bootstrap)?.add(&reward)?.detach();
-        let q = self.reward.net.forward(&x)?;
-        let reward_loss = (q.broadcast_sub(&y.unsqueeze(0)?)?.sqr()?.mean_all()? * 2.0)?;
-        let grads = reward_loss.backward()?;
-        self.reward.opt.step(&grads)?;
-
-        let needs_ssn = self.base.heads.iter().any(|h| h.ssn.is_some());
-        let (mean_host, std_host) = if needs_ssn {
-            let (m, s) = self.actor.dist(&obs)?;
-            (
-                m.detach().flatten_all()?.to_vec1()?,
-                s.detach().flatten_all()?.to_vec1()?,
-            )
-        } else {
-            (Vec::new(), Vec::new())
-        };
-        let mut heads = Vec::with_capacity(nc);
-        for (i, head) in self.base.heads.iter_mut().enumerate() {
-            let c = costs.narrow(1, i, 1)?;
-            let critic_loss = head.update_critics(&x, &c, &bootstrap, &next_x)?;
-            let ssn = head.update_ssn(
-                &mut self.base.rng,
-                &batch.obs,
-                &batch.act,
-                &mean_host,
-                Some(&std_host),
-                &x,
-                &mut self.base.scratch,
-            )?;
-            heads.push(HeadStats::of_update(critic_loss, ssn));
-        }
+        let (reward_loss, next_x) =
+            self.reward_critic_step(batch, &next_obs, &reward, &bootstrap, &x)?;
+        let heads = self.cost_heads_step(batch, &obs, &x, &costs, &bootstrap, &next_x)?;
 
         // 2. E-step on the old policy's samples.
-        let k = self.base.cfg.cvpo.samples;
-        let mut samples = Vec::new();
-        self.actor_old
-            .sample(&batch.obs, k, &mut self.base.rng, &mut samples)?;
-        let q_r = min_twin_host(&self.reward.net, &batch.obs, n, &samples, k)?;
-        let c_vals = self
-            .base
-            .heads
-            .iter()
-            .map(|h| h.value_host(&batch.obs, n, &samples, k))
-            .collect::<Result<Vec<_>>>()?;
-        let thresholds: Vec<f64> = self
-            .base
-            .heads
-            .iter()
-            .map(|h| h.cfg.target.h_q as f64)
-            .collect();
-        let problem = DualProblem {
-            q: &q_r,
-            c: c_vals.iter().map(|v| v.as_slice()).collect(),
-            states: n,
-            samples: k,
-            eps: self.base.cfg.cvpo.estep_kl,
-            thresholds,
-        };
-        let sol = dual::solve(
-            &problem,
-            Some((self.eta, &self.lambdas)),
-            &self.dual_settings,
-        )?;
-        let mut w = vec![0f32; n * k];
-        dual::weights(&problem, sol.eta, &sol.lambdas, &mut w)?;
-        self.eta = sol.eta;
-        self.lambdas = sol.lambdas;
-        self.last_dual_iterations = sol.iterations;
+        let (samples, w) = self.e_step(batch)?;
 
         // 3. M-step, then the old policy catches up.
         let m = self.mstep.run(
@@ -296,16 +347,12 @@ impl Learner for CvpoLearner {
             &obs,
             &samples,
             &w,
-            k,
+            self.base.cfg.cvpo.samples,
         )?;
         self.actor_old.sync_from(&self.actor)?;
 
         // 4. Critic targets.
-        let tau = self.base.cfg.cvpo.tau;
-        self.reward.target.polyak_from(&self.reward.net, tau)?;
-        for head in &self.base.heads {
-            head.critics_target.polyak_from(&head.critics, tau)?;
-        }
+        self.update_targets()?;
         self.base.updates += 1;
         Ok(UpdateStats {
             reward_loss: reward_loss.to_scalar::<f32>()?,

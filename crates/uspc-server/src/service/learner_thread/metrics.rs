@@ -41,35 +41,7 @@ impl LearnerThread {
             "updates_per_sec": ups,
         });
         if let Some(s) = &last {
-            values["reward_loss"] = s.reward_loss.into();
-            values["actor_loss"] = s.actor_loss.map(f64::from).into();
-            values["cost_loss"] = s
-                .heads
-                .iter()
-                .map(|h| h.critic_loss)
-                .collect::<Vec<_>>()
-                .into();
-            values["ssn_loss"] = s
-                .heads
-                .iter()
-                .map(|h| h.ssn_loss)
-                .collect::<Vec<_>>()
-                .into();
-            values["mean_s"] = s.heads.iter().map(|h| h.mean_s).collect::<Vec<_>>().into();
-            // USPC heads only: how much of Algorithm 1's anchor work S_target let through.
-            let shares: Vec<f64> = s
-                .heads
-                .iter()
-                .filter_map(|h| h.targets.as_ref().map(|t| t.safe_share()))
-                .collect();
-            if !shares.is_empty() {
-                values["safe_anchor_share"] = shares.into();
-                // And how much of it was corner twins, computed once.
-                let twins: Vec<f64> = (s.heads.iter())
-                    .filter_map(|h| h.targets.as_ref().map(|t| t.duplicate_share()))
-                    .collect();
-                values["duplicate_anchor_share"] = twins.into();
-            }
+            add_update_stats(&mut values, s);
         }
         if let Some(stale) = stale {
             values["stale_transitions"] = stale.into();
@@ -118,5 +90,38 @@ impl LearnerThread {
             scores.iter().map(|s| mean(&s.ucb)).collect(),
             scores.iter().map(|s| mean(&s.std)).collect(),
         ))
+    }
+}
+
+/// The losses and SSN figures of the latest update, added to a metrics row's `values`.
+fn add_update_stats(values: &mut serde_json::Value, s: &UpdateStats) {
+    values["reward_loss"] = s.reward_loss.into();
+    values["actor_loss"] = s.actor_loss.map(f64::from).into();
+    values["cost_loss"] = s
+        .heads
+        .iter()
+        .map(|h| h.critic_loss)
+        .collect::<Vec<_>>()
+        .into();
+    values["ssn_loss"] = s
+        .heads
+        .iter()
+        .map(|h| h.ssn_loss)
+        .collect::<Vec<_>>()
+        .into();
+    values["mean_s"] = s.heads.iter().map(|h| h.mean_s).collect::<Vec<_>>().into();
+    // USPC heads only: how much of Algorithm 1's anchor work S_target let through.
+    let shares: Vec<f64> = s
+        .heads
+        .iter()
+        .filter_map(|h| h.targets.as_ref().map(|t| t.safe_share()))
+        .collect();
+    if !shares.is_empty() {
+        values["safe_anchor_share"] = shares.into();
+        // And how much of it was corner twins, computed once.
+        let twins: Vec<f64> = (s.heads.iter())
+            .filter_map(|h| h.targets.as_ref().map(|t| t.duplicate_share()))
+            .collect();
+        values["duplicate_anchor_share"] = twins.into();
     }
 }

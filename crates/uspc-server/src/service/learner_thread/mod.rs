@@ -139,19 +139,7 @@ impl LearnerThread {
             num_costs: spec.num_costs,
         };
         let mut batch = Batch::new(&dims, self.agent.config().train.batch_size);
-        let now = Instant::now();
-        let steps = self.run.lock_ingest().env_steps;
-        let mut clock = Clock {
-            metrics_at: now,
-            metrics_steps: steps,
-            metrics_updates: self.total_updates(),
-            checkpoint_at: now,
-            checkpoint_updates: self.total_updates(),
-            checkpoint_steps: steps,
-            checkpoint_batches: self.run.lock_ingest().batches,
-            published_at: now,
-            unpublished: false,
-        };
+        let mut clock = self.start_clock();
         self.run.live().lambdas = self.agent.lambdas();
         loop {
             match self.control.try_recv() {
@@ -168,63 +156,91 @@ impl LearnerThread {
                 }
                 Err(TryRecvError::Empty) => {}
             }
-            if self.run.status() != RunStatus::Running {
-                match self.control.recv_timeout(IDLE_WAIT) {
-                    Ok(cmd) => {
-                        if let Flow::Exit = self.command(cmd, &mut clock)? {
-                            return Ok(());
-                        }
-                    }
-                    Err(RecvTimeoutError::Timeout) => {}
-                    Err(RecvTimeoutError::Disconnected) => return Ok(()),
-                }
-                continue;
-            }
-            if self.agent.steps_per_epoch().is_some() {
-                if let Flow::Exit = self.epoch_turn(&mut clock)? {
-                    return Ok(());
-                }
-                continue;
-            }
-            let (owed, costs, env_steps) = {
-                let mut d = self.run.lock_ingest();
-                let owed = self
-                    .run
-                    .limiter
-                    .updates_owed(d.env_steps, self.total_updates());
-                (owed, std::mem::take(&mut d.pending_costs), d.env_steps)
+            let flow = if self.run.status() != RunStatus::Running {
+                self.idle_turn(&mut clock)?
+            } else if self.agent.steps_per_epoch().is_some() {
+                self.epoch_turn(&mut clock)?
+            } else {
+                self.update_turn(&mut clock, &mut batch)?
             };
-            for c in &costs {
-                self.agent.record_episode_costs(c)?;
+            if let Flow::Exit = flow {
+                return Ok(());
             }
-            if owed == 0 {
-                if clock.unpublished {
-                    self.publish(&mut clock)?;
-                }
-                if self.run.budget_reached(env_steps) {
-                    return self.finish(&mut clock);
-                }
-                self.periodic(&mut clock, None)?;
-                let guard = self.run.lock_ingest();
-                // Woken by arriving data; the timeout bounds command latency.
-                let _ = self.run.data_cv.wait_timeout(guard, IDLE_WAIT);
-                continue;
-            }
-            {
-                let mut d = self.run.lock_ingest();
-                self.agent.sample(&mut d.buffer, &mut batch)?;
-            }
-            let stats = self.agent.update(&batch)?;
-            self.run
-                .updates
-                .store(self.total_updates(), Ordering::Release);
-            clock.unpublished = true;
-            if owed == 1 || clock.published_at.elapsed() >= PUBLISH_EVERY {
-                self.publish(&mut clock)?;
-            }
-            self.run.progress.notify_waiters();
-            self.periodic(&mut clock, Some(stats))?;
         }
+    }
+
+    /// The clock at start-up: nothing written, checkpointed or published since now, against
+    /// the counters the run starts from.
+    fn start_clock(&self) -> Clock {
+        let now = Instant::now();
+        let steps = self.run.lock_ingest().env_steps;
+        Clock {
+            metrics_at: now,
+            metrics_steps: steps,
+            metrics_updates: self.total_updates(),
+            checkpoint_at: now,
+            checkpoint_updates: self.total_updates(),
+            checkpoint_steps: steps,
+            checkpoint_batches: self.run.lock_ingest().batches,
+            published_at: now,
+            unpublished: false,
+        }
+    }
+
+    /// Not running (paused or finished): wait a little for a command; exits when the server
+    /// has dropped the run.
+    fn idle_turn(&mut self, clock: &mut Clock) -> ServiceResult<Flow> {
+        match self.control.recv_timeout(IDLE_WAIT) {
+            Ok(cmd) => self.command(cmd, clock),
+            Err(RecvTimeoutError::Timeout) => Ok(Flow::Continue),
+            Err(RecvTimeoutError::Disconnected) => Ok(Flow::Exit),
+        }
+    }
+
+    /// One off-policy step: an update if one is owed (publishing the snapshot at most every
+    /// [`PUBLISH_EVERY`], or when it was the last owed), else publish what is pending, finish
+    /// a run whose budget is reached, or wait for data.
+    fn update_turn(&mut self, clock: &mut Clock, batch: &mut Batch) -> ServiceResult<Flow> {
+        let (owed, costs, env_steps) = {
+            let mut d = self.run.lock_ingest();
+            let owed = self
+                .run
+                .limiter
+                .updates_owed(d.env_steps, self.total_updates());
+            (owed, std::mem::take(&mut d.pending_costs), d.env_steps)
+        };
+        for c in &costs {
+            self.agent.record_episode_costs(c)?;
+        }
+        if owed == 0 {
+            if clock.unpublished {
+                self.publish(clock)?;
+            }
+            if self.run.budget_reached(env_steps) {
+                self.finish(clock)?;
+                return Ok(Flow::Exit);
+            }
+            self.periodic(clock, None)?;
+            let guard = self.run.lock_ingest();
+            // Woken by arriving data; the timeout bounds command latency.
+            let _ = self.run.data_cv.wait_timeout(guard, IDLE_WAIT);
+            return Ok(Flow::Continue);
+        }
+        {
+            let mut d = self.run.lock_ingest();
+            self.agent.sample(&mut d.buffer, batch)?;
+        }
+        let stats = self.agent.update(batch)?;
+        self.run
+            .updates
+            .store(self.total_updates(), Ordering::Release);
+        clock.unpublished = true;
+        if owed == 1 || clock.published_at.elapsed() >= PUBLISH_EVERY {
+            self.publish(clock)?;
+        }
+        self.run.progress.notify_waiters();
+        self.periodic(clock, Some(stats))?;
+        Ok(Flow::Continue)
     }
 
     fn command(&mut self, cmd: Control, clock: &mut Clock) -> ServiceResult<Flow> {
