@@ -67,19 +67,13 @@ pub struct Chart {
 /// The data's x and y ranges (reference lines and a fixed range included); `None` without
 /// finite data.
 fn data_ranges(chart: &Chart, series: &[Vec<(f64, f64)>]) -> (Option<(f64, f64)>, (f64, f64)) {
-    let fold = |(lo, hi): (f64, f64), v: f64| (lo.min(v), hi.max(v));
-    let none = (f64::INFINITY, f64::NEG_INFINITY);
-    let x = series.iter().flatten().map(|p| p.0).fold(none, fold);
-    let mut y = series.iter().flatten().map(|p| p.1).fold(none, fold);
-    y = chart
-        .hlines
-        .iter()
-        .map(|h| h.y)
-        .filter(|v| v.is_finite())
-        .fold(y, fold);
-    if let Some((lo, hi)) = chart.y_range {
-        y = fold(fold(y, lo), hi);
-    }
+    let x = svg::widen(svg::EMPTY, series.iter().flatten().map(|p| p.0));
+    let y = svg::widen(svg::EMPTY, series.iter().flatten().map(|p| p.1));
+    let y = svg::widen(
+        y,
+        chart.hlines.iter().map(|h| h.y).filter(|v| v.is_finite()),
+    );
+    let y = svg::widen(y, chart.y_range.into_iter().flat_map(|(lo, hi)| [lo, hi]));
     let x = x.0.is_finite().then_some(x);
     let y = if y.0.is_finite() && y.1.is_finite() {
         y

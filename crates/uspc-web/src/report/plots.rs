@@ -257,22 +257,14 @@ impl Curve {
     }
 }
 
-/// A group in a learning plot: its key, colour, per-seed curves and seed band
-/// (x, low, high: mean ± std, floored where the measure cannot be negative).
+/// A group in a learning plot: its key, colour, per-seed curves, the seeds' mean and their
+/// band (x, low, high: mean ± std, floored where the measure cannot be negative).
 struct GroupCurves<'a> {
     key: GroupKey,
     colour: &'static str,
     seeds: Vec<(&'a RunData, Vec<(f64, f64)>)>,
+    mean: Vec<(f64, f64)>,
     band: Vec<(f64, f64, f64)>,
-}
-
-impl GroupCurves<'_> {
-    fn mean(&self) -> Vec<(f64, f64)> {
-        self.band
-            .iter()
-            .map(|&(x, lo, hi)| (x, (lo + hi) / 2.0))
-            .collect()
-    }
 }
 
 fn group_curves<'a>(runs: &[&'a RunData], which: Curve) -> Vec<GroupCurves<'a>> {
@@ -285,14 +277,17 @@ fn group_curves<'a>(runs: &[&'a RunData], which: Curve) -> Vec<GroupCurves<'a>> 
                 .map(|r| (*r, which.of(r)))
                 .collect();
             let curves: Vec<Vec<(f64, f64)>> = seeds.iter().map(|(_, c)| c.clone()).collect();
-            let band = band(&curves)
-                .into_iter()
-                .map(|(x, m, s)| (x, (m - s).max(which.floor()), m + s))
+            let stats = band(&curves);
+            let mean = stats.iter().map(|&(x, m, _)| (x, m)).collect();
+            let band = stats
+                .iter()
+                .map(|&(x, m, s)| (x, (m - s).max(which.floor()), m + s))
                 .collect();
             GroupCurves {
                 key,
                 colour,
                 seeds,
+                mean,
                 band,
             }
         })
@@ -316,21 +311,18 @@ fn cost_limits(runs: &[&RunData], which: Curve) -> Vec<f64> {
 
 /// Axes fitted to every seed's curve, the bands and the limits; a rate's is `[0, 1]`.
 fn learning_frame(groups: &[GroupCurves], limits: &[f64], which: Curve) -> Frame {
-    let fold = |(lo, hi): (f64, f64), v: f64| (lo.min(v), hi.max(v));
-    let none = (f64::INFINITY, f64::NEG_INFINITY);
     let points = || {
         groups
             .iter()
             .flat_map(|g| g.seeds.iter().flat_map(|(_, c)| c.iter()))
     };
-    let x = points().map(|p| p.0).fold(none, fold);
-    let y = points().map(|p| p.1).fold(none, fold);
-    let y = groups
-        .iter()
-        .flat_map(|g| &g.band)
-        .flat_map(|b| [b.1, b.2])
-        .fold(y, fold);
-    let y = limits.iter().copied().fold(y, fold);
+    let x = svg::widen(svg::EMPTY, points().map(|p| p.0));
+    let y = svg::widen(svg::EMPTY, points().map(|p| p.1));
+    let y = svg::widen(
+        y,
+        groups.iter().flat_map(|g| &g.band).flat_map(|b| [b.1, b.2]),
+    );
+    let y = svg::widen(y, limits.iter().copied());
     let y_axis = match which {
         Curve::Violation => Axis::fixed(0.0, 1.0, 5.0),
         _ => Axis::fit(y.0.min(y.1), y.1, 5.0),
@@ -357,7 +349,7 @@ fn draw_curves(f: &Frame, plot: &str, g: &GroupCurves) -> Markup {
                 }
             }
             @if !g.band.is_empty() {
-                polyline.mean points=(f.points(&g.mean())) fill="none" stroke=(colour) stroke-width="2.2" {
+                polyline.mean points=(f.points(&g.mean)) fill="none" stroke=(colour) stroke-width="2.2" {
                     title { (label) " mean" }
                 }
             }
@@ -525,11 +517,9 @@ fn seed_points<'a>(
 
 /// Axes fitted to every seed's point and the cost limit.
 fn pareto_frame(pts: &[SeedPoint], limit: Option<f64>) -> Frame {
-    let fold = |(lo, hi): (f64, f64), v: f64| (lo.min(v), hi.max(v));
-    let none = (f64::INFINITY, f64::NEG_INFINITY);
     let xs = pts.iter().filter_map(|p| p.3).map(|p| p.0);
-    let x = xs.chain(limit).fold(none, fold);
-    let y = pts.iter().filter_map(|p| p.3).map(|p| p.1).fold(none, fold);
+    let x = svg::widen(svg::EMPTY, xs.chain(limit));
+    let y = svg::widen(svg::EMPTY, pts.iter().filter_map(|p| p.3).map(|p| p.1));
     plot_frame(
         Axis::fit(x.0.min(x.1), x.1, 5.0),
         Axis::fit(y.0.min(y.1), y.1, 5.0),

@@ -67,6 +67,16 @@ pub fn tick_label(v: f64) -> String {
     s.trim_end_matches('0').trim_end_matches('.').to_string()
 }
 
+/// A range holding nothing, for [`widen`] to start from.
+pub const EMPTY: (f64, f64) = (f64::INFINITY, f64::NEG_INFINITY);
+
+/// The smallest range holding `range` and every one of `values`.
+pub fn widen(range: (f64, f64), values: impl IntoIterator<Item = f64>) -> (f64, f64) {
+    values
+        .into_iter()
+        .fold(range, |(lo, hi), v| (lo.min(v), hi.max(v)))
+}
+
 /// A "nice" step (1, 2 or 5 times a power of ten) giving about `target` ticks over `span`.
 pub fn nice_step(span: f64, target: f64) -> f64 {
     if !(span.is_finite() && span > 0.0) {
