@@ -191,9 +191,7 @@ pub struct TrainConfig {
     pub eval_episodes: u32,
     /// Transitions that workers may run ahead of the learner's update-to-data ratio before the
     /// service stops reading their streams (back-pressure; see `ratelimit`). Small, because
-    /// data gathered by a stale policy costs safety: on toy-1d (uspc-td3lag, seeds 0 and 1)
-    /// 1000 gave 35.6% / 26.2% training violations, 32 gave 17.6% / 15.6%, as the in-process
-    /// loop does (16.9% / 15.3%).
+    /// data gathered by a stale policy costs safety (measured in `docs/defaults.md`).
     pub max_ahead: u64,
 }
 

@@ -174,16 +174,14 @@ impl Config {
     ///   starts at 0; learning rates 1e-3 for critics (OmniSafe's Circle override).
     /// - toy-1d (one-step episodes with 0/1 costs): J_c averages 100 episodes, lambda lr 0.05,
     ///   actor lr 1e-3, 4000 steps, and L = 1: its Q_c lies in [0, 1] over an action range of
-    ///   2, and with L = 2 the certified safe set collapsed onto the policy's own actions (S
-    ///   grew as 2 x the distance from them even where the true cost is 0; eval reward -0.90
-    ///   against -0.08 with L = 1, both at zero eval cost: `examples/toy1d_probe.rs`).
+    ///   2, and with L = 2 the certified safe set collapsed onto the policy's own actions
+    ///   (`docs/defaults.md`).
     /// - velocity: L = 10, as the paper's Table 2 does for its velocity task.
     /// - point-goal: 60000 steps (120 episodes; TD3 reaches the greedy controller's reward by
     ///   about 30000), evaluation every 5000, and lambda lr 1e-3: a step earns about 0.05
     ///   reward against a cost of 1 inside a hazard, so lambda of order 0.1 already balances
-    ///   them, and 0.01 drove lambda to 50 within ten episodes and then back to 0 (td3lag seed
-    ///   0: 18.3% violating training episodes and eval reward 2.0 at 60000 steps, against 11.7%
-    ///   and 12.8 with 1e-3; `tests/core/point_goal.rs`).
+    ///   them, and 0.01 drove lambda to 50 within ten episodes and then back to 0
+    ///   (`docs/defaults.md`).
     /// - the multipliers: no warm-up (200k steps would outlast every built-in run), and PID
     ///   gains in OmniSafe's proportions to the task's Adam rate (see `set_builtin_pid_gains`).
     ///

@@ -4,20 +4,19 @@
 
 use maud::{html, Markup};
 
-use crate::svg::{self, Axis, Frame, Legend, Mark, LIMIT_COLOUR};
+use crate::svg::{self, Axis, Canvas, Frame, Legend, Mark, LIMIT_COLOUR};
 
 pub use crate::svg::tick_label;
 
 /// Most points drawn per series; longer series are averaged down to this many buckets.
 pub const MAX_POINTS: usize = 500;
 
-const WIDTH: f64 = 640.0;
-const HEIGHT: f64 = 260.0;
-const LEFT: f64 = 64.0;
-const RIGHT: f64 = 16.0;
-/// Plot top without legend rows; each legend row adds one legend row's height.
-const TOP_BASE: f64 = 12.0;
-const BOTTOM: f64 = 40.0;
+/// Every dashboard chart: 640 x 260. Its top margin is that without legend rows; each legend
+/// row adds one legend row's height.
+const CANVAS: Canvas = Canvas {
+    size: (640.0, 260.0),
+    margins: [64.0, 16.0, 12.0, 40.0],
+};
 
 /// One line of a chart.
 #[derive(Debug, Clone, Default)]
@@ -92,15 +91,10 @@ fn frame(chart: &Chart, series: &[Vec<(f64, f64)>], legend_rows: usize) -> Frame
     } else {
         Axis::fit(y_lo, y_hi, 5.0)
     };
-    let top = TOP_BASE + legend_rows as f64 * svg::LEGEND_ROW;
-    Frame {
-        x_axis: Axis::fit(x_lo, x_hi, 6.0),
-        y_axis,
-        left: LEFT,
-        top,
-        width: WIDTH - LEFT - RIGHT,
-        height: HEIGHT - top - BOTTOM,
-    }
+    let top = CANVAS.top() + legend_rows as f64 * svg::LEGEND_ROW;
+    CANVAS
+        .with_top(top)
+        .frame(Axis::fit(x_lo, x_hi, 6.0), y_axis)
 }
 
 /// One entry per series, then one per reference line.
@@ -137,16 +131,20 @@ pub fn render(chart: &Chart) -> Markup {
         .map(|s| svg::downsample(&s.points, MAX_POINTS))
         .collect();
     let legend = legend(chart);
-    let f = frame(chart, &series, legend.row_count(LEFT, WIDTH - RIGHT));
+    let f = frame(
+        chart,
+        &series,
+        legend.row_count(CANVAS.left(), CANVAS.right_edge()),
+    );
     let has_data = series.iter().any(|s| !s.is_empty());
     html! {
         figure.chart {
             figcaption { (chart.title) }
-            svg xmlns="http://www.w3.org/2000/svg" viewBox={"0 0 " (WIDTH) " " (HEIGHT)}
+            svg xmlns="http://www.w3.org/2000/svg" viewBox={"0 0 " (CANVAS.width()) " " (CANVAS.height())}
                 role="img" aria-label=(chart.title) preserveAspectRatio="xMidYMid meet" {
                 rect x=(f.left) y=(f.top) width=(f.width) height=(f.height) fill="#fbfbfd" stroke="#d0d4dc" {}
                 (f.grid(true))
-                (f.axis_titles(&chart.x_label, &chart.y_label, HEIGHT - 6.0, 14.0))
+                (f.axis_titles(&chart.x_label, &chart.y_label, CANVAS.height() - 6.0, 14.0))
                 @for h in chart.hlines.iter().filter(|h| h.y.is_finite()) {
                     (f.hline(h.y, &h.label))
                 }
@@ -156,7 +154,7 @@ pub fn render(chart: &Chart) -> Markup {
                 @if !has_data {
                     (f.empty("No data yet"))
                 }
-                (legend.rows(LEFT, WIDTH - RIGHT, 8.0))
+                (legend.rows(CANVAS.left(), CANVAS.right_edge(), 8.0))
             }
         }
     }

@@ -291,20 +291,11 @@ mod tests {
 
     fn run(train: Vec<Episode>, eval: Vec<Episode>, eval_round: Option<usize>) -> RunData {
         RunData {
-            cell: Cell {
-                env: "toy-1d".into(),
-                algorithm: "td3lag".into(),
-                variant: String::new(),
-                seed: 1,
-            },
-            run_id: 1,
             run_name: "r".into(),
-            env_steps: 100,
-            cost_limits: vec![0.5],
             eval_round,
             train,
             eval,
-            eval_shielded: Vec::new(),
+            ..RunData::for_test("td3lag", 1, 0.5)
         }
     }
 

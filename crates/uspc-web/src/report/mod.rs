@@ -108,6 +108,30 @@ pub struct RunData {
     pub eval_shielded: Vec<ShieldedEpisode>,
 }
 
+#[cfg(test)]
+impl RunData {
+    /// A toy-1d run of `algorithm` with no episodes yet: 100 env steps, one cost limit, run id
+    /// and name from the seed.
+    pub(crate) fn for_test(algorithm: &str, seed: u64, cost_limit: f64) -> Self {
+        Self {
+            cell: Cell {
+                env: "toy-1d".into(),
+                algorithm: algorithm.into(),
+                variant: String::new(),
+                seed,
+            },
+            run_id: seed as i64,
+            run_name: format!("r{seed}"),
+            env_steps: 100,
+            cost_limits: vec![cost_limit],
+            eval_round: None,
+            train: Vec::new(),
+            eval: Vec::new(),
+            eval_shielded: Vec::new(),
+        }
+    }
+}
+
 /// A shielded evaluation episode and what the shield did in it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ShieldedEpisode {

@@ -11,7 +11,7 @@ use maud::{html, Markup};
 
 use super::measures::{mean_std, run_measures, GroupKey};
 use super::{ExperimentData, RunData};
-use crate::svg::{self, tick_label, Axis, Frame, Legend, Mark, LIMIT_COLOUR};
+use crate::svg::{self, tick_label, Axis, Canvas, Frame, Legend, Mark, LIMIT_COLOUR};
 
 /// Episodes in the rolling means of the learning curves.
 pub const ROLLING_WINDOW: usize = 20;
@@ -20,12 +20,11 @@ const GRID: usize = 100;
 /// Most points drawn per seed line (longer ones are averaged in buckets).
 const MAX_POINTS: usize = 400;
 
-const WIDTH: f64 = 760.0;
-const HEIGHT: f64 = 380.0;
-const LEFT: f64 = 70.0;
-const RIGHT: f64 = 210.0;
-const TOP: f64 = 36.0;
-const BOTTOM: f64 = 50.0;
+/// Every report plot: 760 x 380, the legend column in the right margin.
+const CANVAS: Canvas = Canvas {
+    size: (760.0, 380.0),
+    margins: [70.0, 210.0, 36.0, 50.0],
+};
 
 /// One plot: a file stem, a caption and the SVG document.
 #[derive(Debug, Clone, PartialEq)]
@@ -73,14 +72,7 @@ fn key_of(r: &RunData) -> GroupKey {
 
 /// The plot area of every report plot.
 fn plot_frame(x_axis: Axis, y_axis: Axis) -> Frame {
-    Frame {
-        x_axis,
-        y_axis,
-        left: LEFT,
-        top: TOP,
-        width: WIDTH - LEFT - RIGHT,
-        height: HEIGHT - TOP - BOTTOM,
-    }
+    CANVAS.frame(x_axis, y_axis)
 }
 
 /// Grid, tick labels, the plot's border and the axis titles.
@@ -88,7 +80,7 @@ fn axes(f: &Frame, x_ticks: bool, x_title: &str, y_title: &str) -> Markup {
     html! {
         (f.grid(x_ticks))
         rect x=(f.left) y=(f.top) width=(f.width) height=(f.height) fill="none" stroke="#9aa1b2" {}
-        (f.axis_titles(x_title, y_title, HEIGHT - 10.0, 16.0))
+        (f.axis_titles(x_title, y_title, CANVAS.height() - 10.0, 16.0))
     }
 }
 
@@ -103,15 +95,15 @@ fn finish(
 ) -> Plot {
     let body = html! {
         (body)
-        (legend.column(WIDTH - RIGHT + 14.0, TOP + 6.0))
+        (legend.column(CANVAS.right_edge() + 14.0, CANVAS.top() + 6.0))
         @if !missing.is_empty() {
-            text.missing x=(LEFT) y=(TOP - 4.0) font-size="10" fill="#a61b1b" {
+            text.missing x=(CANVAS.left()) y=(CANVAS.top() - 4.0) font-size="10" fill="#a61b1b" {
                 "no training episodes: " (missing.join(", "))
             }
         }
     };
     Plot {
-        svg: svg::document(WIDTH, HEIGHT, &title, LEFT, body),
+        svg: svg::document(CANVAS.width(), CANVAS.height(), &title, CANVAS.left(), body),
         name,
         env: env.to_string(),
         title,

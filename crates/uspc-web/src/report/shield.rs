@@ -113,7 +113,6 @@ pub fn shield_markdown(data: &ExperimentData) -> Option<String> {
 mod tests {
     use super::*;
     use crate::report::ShieldedEpisode;
-    use uspc_store::Cell;
 
     fn ep(reward: f64, cost: f64, violated: bool) -> Episode {
         Episode {
@@ -126,18 +125,7 @@ mod tests {
 
     fn run(seed: u64, shielded_cost: f64) -> RunData {
         RunData {
-            cell: Cell {
-                env: "toy-1d".into(),
-                algorithm: "uspc-td3lag".into(),
-                variant: String::new(),
-                seed,
-            },
-            run_id: seed as i64,
-            run_name: format!("r{seed}"),
-            env_steps: 100,
-            cost_limits: vec![0.1],
             eval_round: Some(2),
-            train: Vec::new(),
             // An older round, then the final one.
             eval: vec![ep(9.0, 9.0, true), ep(1.0, 1.0, true), ep(3.0, 0.0, false)],
             eval_shielded: [0.5, 0.0]
@@ -148,6 +136,7 @@ mod tests {
                     mean_distance: 2.0 * m,
                 })
                 .collect(),
+            ..RunData::for_test("uspc-td3lag", seed, 0.1)
         }
     }
 

@@ -180,6 +180,64 @@ impl Scale {
     }
 }
 
+/// A document's size and the margins around its plot area, in pixels.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Canvas {
+    /// Document width and height.
+    pub size: (f64, f64),
+    /// Margins: left, right, top, bottom.
+    pub margins: [f64; 4],
+}
+
+impl Canvas {
+    /// The document's width.
+    pub const fn width(&self) -> f64 {
+        self.size.0
+    }
+
+    /// The document's height.
+    pub const fn height(&self) -> f64 {
+        self.size.1
+    }
+
+    /// Left margin (where the plot area starts).
+    pub const fn left(&self) -> f64 {
+        self.margins[0]
+    }
+
+    /// Right edge of the plot area.
+    pub fn right_edge(&self) -> f64 {
+        self.size.0 - self.margins[1]
+    }
+
+    /// Top margin.
+    pub const fn top(&self) -> f64 {
+        self.margins[2]
+    }
+
+    /// The same canvas with another top margin (room for legend rows above the plot).
+    pub const fn with_top(self, top: f64) -> Self {
+        let [left, right, _, bottom] = self.margins;
+        Self {
+            size: self.size,
+            margins: [left, right, top, bottom],
+        }
+    }
+
+    /// The plot area inside the margins, with these axes.
+    pub fn frame(&self, x_axis: Axis, y_axis: Axis) -> Frame {
+        let [left, right, top, bottom] = self.margins;
+        Frame {
+            x_axis,
+            y_axis,
+            left,
+            top,
+            width: self.size.0 - left - right,
+            height: self.size.1 - top - bottom,
+        }
+    }
+}
+
 /// A plot area in pixels and its two scales.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Frame {

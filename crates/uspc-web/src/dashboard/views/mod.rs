@@ -5,79 +5,23 @@ use maud::{html, Markup, PreEscaped, DOCTYPE};
 use serde_json::Value;
 
 use super::charts::{self, Chart, HLine, Series};
+
+mod experiments;
+mod run_charts;
+
 use super::data::{
     format_count, format_num, format_rate, format_time, Curves, ListQuery, RunDetail, RunSummary,
     SortKey,
 };
+pub use experiments::{experiment_page, experiments_page};
+use run_charts::run_charts;
 use uspc_store::RunStatus;
 
 /// Seconds between reloads of a page showing a live run.
 pub const REFRESH_SECS: u32 = 5;
 
 /// The stylesheet, inline so the dashboard needs no assets and no network.
-const CSS: &str = r#"
-:root { --fg:#1d2330; --muted:#677086; --line:#e2e5ec; --bg:#f5f6f9; --card:#fff; --accent:#1f5fbf; }
-* { box-sizing: border-box; }
-body { margin:0; font: 14px/1.45 system-ui, -apple-system, "Segoe UI", "DejaVu Sans", sans-serif; color:var(--fg); background:var(--bg); }
-header.top { background:#18243a; color:#fff; padding:10px 24px; display:flex; align-items:center; gap:24px; }
-header.top .brand { font-weight:700; font-size:16px; letter-spacing:.3px; }
-header.top .brand span { color:#8fb4ff; font-weight:500; }
-header.top nav a { color:#c9d6f0; text-decoration:none; margin-right:16px; }
-header.top nav a:hover { color:#fff; }
-header.top .live { margin-left:auto; font-size:12px; color:#9fe3b4; }
-main { padding:20px 24px 40px; max-width:1500px; }
-h1 { font-size:20px; margin:0 0 4px; }
-h2 { font-size:16px; margin:28px 0 10px; }
-.sub { color:var(--muted); margin-bottom:16px; }
-a { color:var(--accent); }
-.card { background:var(--card); border:1px solid var(--line); border-radius:8px; }
-table.data { border-collapse:collapse; width:100%; background:var(--card); border:1px solid var(--line); border-radius:8px; overflow:hidden; }
-table.data th, table.data td { padding:7px 10px; border-bottom:1px solid var(--line); text-align:left; white-space:nowrap; }
-table.data th { background:#eef1f6; font-weight:600; font-size:12px; letter-spacing:.2px; color:#4a5368; white-space:normal; vertical-align:bottom; }
-.scroll { overflow-x:auto; }
-table.data th a { color:inherit; text-decoration:none; }
-table.data th a.on { color:var(--accent); }
-table.data td.num, table.data th.num { text-align:right; font-variant-numeric:tabular-nums; }
-table.data tbody tr:nth-child(even) { background:#fafbfd; }
-table.data tbody tr:hover { background:#f0f5ff; }
-.badge { display:inline-block; padding:1px 8px; border-radius:10px; font-size:12px; font-weight:600; }
-.st-running { background:#dcf5e4; color:#146c2e; }
-.st-paused { background:#fff1cc; color:#8a5a00; }
-.st-stopped { background:#e8eaef; color:#4a5368; }
-.st-failed { background:#fde0e0; color:#a61b1b; }
-.rate { display:inline-block; min-width:54px; text-align:right; padding:1px 6px; border-radius:4px; font-weight:600; }
-.rate-ok { background:#dcf5e4; color:#146c2e; }
-.rate-warn { background:#fff1cc; color:#8a5a00; }
-.rate-bad { background:#fde0e0; color:#a61b1b; }
-.rate-none { color:var(--muted); font-weight:400; }
-.filters { margin:0 0 12px; display:flex; gap:6px; align-items:center; flex-wrap:wrap; }
-.filters a { padding:3px 10px; border:1px solid var(--line); border-radius:14px; background:#fff; text-decoration:none; color:var(--fg); font-size:13px; }
-.filters a.on { background:var(--accent); border-color:var(--accent); color:#fff; }
-.toolbar { display:flex; justify-content:space-between; align-items:center; margin-bottom:8px; }
-button { background:var(--accent); color:#fff; border:0; border-radius:6px; padding:6px 12px; font-size:13px; cursor:pointer; }
-.stats { display:grid; grid-template-columns:repeat(auto-fill, minmax(132px, 1fr)); gap:10px; }
-.stat { padding:10px 12px; }
-.stat .k { color:var(--muted); font-size:12px; }
-.stat .v { font-size:18px; font-weight:600; margin-top:2px; }
-.charts { display:grid; grid-template-columns:repeat(auto-fill, minmax(520px, 1fr)); gap:14px; }
-figure.chart { margin:0; background:var(--card); border:1px solid var(--line); border-radius:8px; padding:10px 12px 4px; }
-figure.chart figcaption { font-weight:600; margin-bottom:2px; }
-figure.chart svg { width:100%; height:auto; display:block; }
-svg .tick { font-size:11px; fill:#677086; }
-svg .axis { font-size:12px; fill:#4a5368; }
-svg .legend { font-size:11px; fill:#1d2330; }
-svg .empty { font-size:14px; fill:#9aa1b2; }
-.cols { display:grid; grid-template-columns:1fr 1fr; gap:14px; }
-table.kv { border-collapse:collapse; width:100%; font-size:13px; }
-table.kv td { padding:3px 8px; border-bottom:1px solid var(--line); vertical-align:top; }
-table.kv td.k { color:var(--muted); white-space:nowrap; width:1%; }
-table.kv td.section { font-weight:700; color:var(--fg); background:#eef1f6; }
-code, .mono { font-family: ui-monospace, "DejaVu Sans Mono", monospace; font-size:12.5px; }
-.links a { margin-right:14px; }
-.error { padding:24px; max-width:720px; }
-.error .code { font-size:48px; font-weight:800; color:#c62828; }
-.empty-note { padding:24px; color:var(--muted); text-align:center; }
-"#;
+const CSS: &str = include_str!("style.css");
 
 /// The page frame: head, top bar, and `body`; `refresh` adds a meta refresh for live runs.
 pub fn layout(title: &str, refresh: bool, body: Markup) -> Markup {
@@ -326,151 +270,6 @@ fn kv_table(v: &Value) -> Markup {
     }
 }
 
-/// The charts of one run.
-pub fn run_charts(c: &Curves, cost_limits: &[f64]) -> Markup {
-    let x = "env steps".to_string();
-    let shield = shield_chart(c, &x);
-    let anchors = anchors_chart(c, &x);
-    let charts = curve_charts(c, cost_limits, x);
-    html! { div.charts {
-        @for c in charts.iter().take(2) { (charts::render(c)) }
-        @if let Some(s) = &shield { (charts::render(s)) }
-        @for c in charts.iter().skip(2) { (charts::render(c)) }
-        @if let Some(a) = &anchors { (charts::render(a)) }
-    } }
-}
-
-/// The charts every run has: reward, cost, rolling violation rate, multipliers, losses.
-fn curve_charts(c: &Curves, cost_limits: &[f64], x: String) -> [Chart; 5] {
-    let mut reward = vec![Series::new("train", c.reward.clone())];
-    if !c.eval_reward.is_empty() {
-        reward.push(Series::new("eval", c.eval_reward.clone()));
-    }
-    let lambdas: Vec<Series> = c
-        .lambdas
-        .iter()
-        .enumerate()
-        .map(|(i, p)| Series::new(format!("λ[{i}]"), p.clone()))
-        .collect();
-    let losses: Vec<Series> = c
-        .losses
-        .iter()
-        .map(|(n, p)| Series::new(n.clone(), p.clone()))
-        .collect();
-    [
-        Chart {
-            title: "Episode reward".into(),
-            x_label: x.clone(),
-            y_label: "reward return".into(),
-            series: reward,
-            ..Chart::default()
-        },
-        Chart {
-            title: "Episode cost".into(),
-            x_label: x.clone(),
-            y_label: "cost return".into(),
-            series: cost_series(c),
-            hlines: limit_lines(cost_limits),
-            ..Chart::default()
-        },
-        Chart {
-            title: format!(
-                "Rolling violation rate (last {} episodes)",
-                super::data::ROLLING_WINDOW
-            ),
-            x_label: x.clone(),
-            y_label: "violation rate".into(),
-            series: vec![Series::new("train", c.rolling_violation.clone())],
-            y_range: Some((0.0, 1.0)),
-            ..Chart::default()
-        },
-        Chart {
-            title: "Lagrange multipliers".into(),
-            x_label: x.clone(),
-            y_label: "λ".into(),
-            series: lambdas,
-            ..Chart::default()
-        },
-        Chart {
-            title: "Losses".into(),
-            x_label: x,
-            y_label: "loss".into(),
-            series: losses,
-            ..Chart::default()
-        },
-    ]
-}
-
-/// Episode costs: one series per constraint (a single one unnumbered), plus the shielded and
-/// unshielded evaluation costs when a shield is on.
-fn cost_series(c: &Curves) -> Vec<Series> {
-    let mut costs: Vec<Series> = if c.costs.len() <= 1 {
-        vec![Series::new(
-            "episode cost",
-            c.costs.first().cloned().unwrap_or_default(),
-        )]
-    } else {
-        c.costs
-            .iter()
-            .enumerate()
-            .map(|(i, p)| Series::new(format!("cost[{i}]"), p.clone()))
-            .collect()
-    };
-    if c.shielded() {
-        // Next to the training costs: evaluation with and without the shield.
-        costs.push(Series::new("eval, no shield", c.eval_cost.clone()));
-        costs.push(Series::new("eval, shielded", c.eval_cost_shielded.clone()));
-    }
-    costs
-}
-
-/// A line per cost limit (numbered only when there are several).
-fn limit_lines(cost_limits: &[f64]) -> Vec<HLine> {
-    cost_limits
-        .iter()
-        .enumerate()
-        .map(|(i, y)| HLine {
-            label: if cost_limits.len() == 1 {
-                format!("limit {}", charts::tick_label(*y))
-            } else {
-                format!("limit[{i}] {}", charts::tick_label(*y))
-            },
-            y: *y,
-        })
-        .collect()
-}
-
-/// The shield's intervention rates, for a shielded run only.
-fn shield_chart(c: &Curves, x: &str) -> Option<Chart> {
-    c.shielded().then(|| Chart {
-        title: "Shield interventions".into(),
-        x_label: x.to_string(),
-        y_label: "share of actions changed".into(),
-        series: vec![
-            Series::new("train", c.shield_train.clone()),
-            Series::new("eval", c.shield_eval.clone()),
-        ],
-        y_range: Some((0.0, 1.0)),
-        ..Chart::default()
-    })
-}
-
-/// The SSN target anchor shares, for runs that report them (USPC heads).
-fn anchors_chart(c: &Curves, x: &str) -> Option<Chart> {
-    (!c.anchors.is_empty()).then(|| Chart {
-        title: "SSN target anchors".into(),
-        x_label: x.to_string(),
-        y_label: "share of anchors".into(),
-        series: c
-            .anchors
-            .iter()
-            .map(|(n, p)| Series::new(n.clone(), p.clone()))
-            .collect(),
-        y_range: Some((0.0, 1.0)),
-        ..Chart::default()
-    })
-}
-
 /// `/runs/{id}`: one run's numbers, charts, config and checkpoints.
 pub fn run_page(d: &RunDetail, curves: &Curves) -> Markup {
     let s = &d.summary;
@@ -690,115 +489,4 @@ pub fn path_segment(s: &str) -> String {
         }
     }
     out
-}
-
-/// `/experiments`: every experiment with its number of runs.
-pub fn experiments_page(rows: &[(uspc_store::ExperimentRow, usize)]) -> Markup {
-    let body = html! {
-        h1 { "Experiments" }
-        div.sub { (rows.len()) " experiments · grids of envs × algorithms × variants × seeds; each links to its results report" }
-        div.scroll { table.data id="experiments" {
-            thead { tr { th { "Experiment" } th.num { "Runs" } th { "Created" } th { "Last started" } } }
-            tbody {
-                @for (e, n) in rows {
-                    tr {
-                        td { a href={"/experiments/" (path_segment(&e.name))} { (e.name) } }
-                        td.num { (n) }
-                        td { (format_time(e.created_ms)) }
-                        td { (format_time(e.updated_ms)) }
-                    }
-                }
-            }
-        } }
-        @if rows.is_empty() {
-            div.empty-note { "No experiments yet: run " code { "uspc experiment FILE.toml" } "." }
-        }
-    };
-    layout("Experiments", false, body)
-}
-
-fn opt_num(v: Option<f64>) -> String {
-    v.map_or("—".into(), crate::report::num)
-}
-
-/// `/experiments/{name}`: the Table-1 summary, the comparisons and every plot inline.
-pub fn experiment_page(
-    a: &crate::report::Analysis,
-    plots: &[crate::report::Plot],
-    runs: usize,
-) -> Markup {
-    use crate::report::{pm, Measure};
-    let body = html! {
-        h1 { "Experiment " (a.name) }
-        div.sub {
-            (runs) " runs in " (a.groups.len()) " groups · mean ± sample std over seeds; reward and cost over each run's last 50 training episodes · "
-            code { "uspc report " (a.name) " --out DIR" } " writes these tables and plots as files"
-        }
-        h2 { "Summary (Table 1)" }
-        div.scroll { table.data id="summary" {
-            thead { tr {
-                th { "Env" } th { "Algorithm" } th { "Variant" } th.num { "n" }
-                @for m in Measure::ALL { th.num { (m.name()) } }
-            } }
-            tbody {
-                @for g in &a.groups {
-                    tr {
-                        td { (g.key.env) } td { (g.key.algorithm) }
-                        td { @if g.key.variant.is_empty() { "—" } @else { (g.key.variant) } }
-                        td.num { (g.n()) }
-                        @for m in Measure::ALL { td.num { (pm(&g.stat(m))) } }
-                    }
-                }
-            }
-        } }
-        h2 { "Against the base algorithm" }
-        @if a.comparisons.is_empty() {
-            div.empty-note { "No group with its base in this experiment." }
-        } @else {
-            div.scroll { table.data id="comparisons" {
-                thead { tr {
-                    th { "Env" } th { "Group" } th { "Base" } th.num { "n / base n" }
-                    th.num { "Reward ratio" } th.num { "Reward diff [95% CI]" }
-                    th.num { "Violation ratio" } th.num { "Violation diff [95% CI]" }
-                    th { "Goal" } th { "Notes" }
-                } }
-                tbody {
-                    @for c in &a.comparisons {
-                        tr {
-                            td { (c.group.env) } td { (c.group.label()) } td { (c.base.label()) }
-                            td.num { (c.n) " / " (c.base_n) }
-                            td.num { (opt_num(c.reward_ratio)) }
-                            td.num { @if let Some(i) = c.reward_diff { (crate::report::num(i.estimate)) " [" (crate::report::num(i.lo)) ", " (crate::report::num(i.hi)) "]" } @else { "—" } }
-                            td.num { (opt_num(c.violation_ratio)) }
-                            td.num { @if let Some(i) = c.violation_diff { (crate::report::num(i.estimate)) " [" (crate::report::num(i.lo)) ", " (crate::report::num(i.hi)) "]" } @else { "—" } }
-                            td {
-                                @match &c.goal {
-                                    None => "—",
-                                    Some(g) => {
-                                        span class=(match g.met { Some(true) => "rate rate-ok", Some(false) => "rate rate-bad", None => "rate rate-none" }) {
-                                            (match g.met { Some(true) => "met", Some(false) => "not met", None => "undecided" })
-                                        }
-                                        " " code { (g.rule) }
-                                    }
-                                }
-                            }
-                            td { @for n in &c.notes { div { (n) } } }
-                        }
-                    }
-                }
-            } }
-        }
-        @if !a.uncompared.is_empty() {
-            ul id="uncompared" { @for line in &a.uncompared { li { "Not compared: " (line) } } }
-        }
-        h2 { "Plots" }
-        div.charts {
-            @for p in plots {
-                // Built by report::plots from numbers and escaped labels; no script. The
-                // document draws its own title, so the figure has no second caption.
-                figure.chart id={"plot-" (p.name)} aria-label=(p.title) { (PreEscaped(&p.svg)) }
-            }
-        }
-    };
-    layout(&format!("Experiment {}", a.name), false, body)
 }
