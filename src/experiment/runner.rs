@@ -155,27 +155,19 @@ async fn run_cell(
     i: usize,
     cancel: watch::Receiver<bool>,
 ) -> (usize, CellOutcome) {
-    let p = &ctx.plan[i];
+    let Context {
+        spec,
+        plan,
+        opts,
+        store,
+        experiment_id,
+    } = &*ctx;
+    let p = &plan[i];
+    // Both kinds of cell take the same arguments; only who runs the workers differs.
     let r = if p.builtin {
-        run_builtin(
-            &ctx.spec,
-            p,
-            &ctx.opts,
-            &ctx.store,
-            ctx.experiment_id,
-            cancel,
-        )
-        .await
+        run_builtin(spec, p, opts, store, *experiment_id, cancel).await
     } else {
-        run_python(
-            &ctx.spec,
-            p,
-            &ctx.opts,
-            &ctx.store,
-            ctx.experiment_id,
-            cancel,
-        )
-        .await
+        run_python(spec, p, opts, store, *experiment_id, cancel).await
     };
     let outcome = r.unwrap_or_else(|e| CellOutcome::Failed(e.to_string()));
     if let CellOutcome::Failed(why) = &outcome {

@@ -399,6 +399,29 @@ train = { eval_every = 100 }
 uspc = { lipschitz = 0.0 }
 "#;
 
+    /// How parsing `text` fails (`None` if it does not).
+    fn parse_error(text: &str) -> String {
+        format!("{:?}", ExperimentSpec::parse(text).err())
+    }
+
+    /// How parsing and planning `text` fails (`None` if neither does).
+    fn plan_error(text: &str) -> String {
+        let err = ExperimentSpec::parse(text).and_then(|s| s.plan().map(drop));
+        format!("{:?}", err.err())
+    }
+
+    /// For each `(name, part, needle)`, `error(&text(part))` must name `needle`.
+    fn assert_refused<P: Copy>(
+        error: fn(&str) -> String,
+        text: impl Fn(P) -> String,
+        cases: &[(&str, P, &str)],
+    ) {
+        for &(name, part, needle) in cases {
+            let msg = error(&text(part));
+            assert!(msg.contains(needle), "case {name}: {msg}");
+        }
+    }
+
     #[test]
     fn the_grid_is_every_cell_in_order_with_its_layers_applied() {
         let spec = ExperimentSpec::parse(SMOKE).unwrap();
@@ -440,22 +463,13 @@ uspc = { lipschitz = 0.0 }
             "smoke/toy-1d/uspc-td3lag/L0/s1",
         ];
         assert_eq!(names, want);
-        for (name, extra, needle) in [
-            (
-                "unknown variant",
-                "[variant_algorithms]\nL9 = [\"td3lag\"]\n",
-                "L9",
-            ),
-            (
-                "algorithm not in the grid",
-                "[variant_algorithms]\nL0 = [\"cvpo\"]\n",
-                "cvpo",
-            ),
-        ] {
-            let err = ExperimentSpec::parse(&format!("{SMOKE}{extra}")).err();
-            let msg = format!("{err:?}");
-            assert!(msg.contains(needle), "case {name}: {msg}");
-        }
+        // (name, [variant_algorithms] appended, what the error must name)
+        let cases = [
+            ("unknown variant", "L9 = [\"td3lag\"]", "L9"),
+            ("algorithm not in the grid", "L0 = [\"cvpo\"]", "cvpo"),
+        ];
+        let text = |table: &str| format!("{SMOKE}[variant_algorithms]\n{table}\n");
+        assert_refused(parse_error, text, &cases);
     }
 
     #[test]
@@ -470,23 +484,14 @@ uspc = { lipschitz = 0.0 }
             };
             assert_eq!(r.config.lagrange.lr, want, "{}", r.run_name);
         }
-        for (name, extra, needle) in [
-            (
-                "not in the grid",
-                "[algorithm_config.cvpo]\nseed = 1\n",
-                "cvpo",
-            ),
-            (
-                "bad key",
-                "[algorithm_config.td3lag]\nlagrange = { lrr = 1.0 }\n",
-                "lrr",
-            ),
-        ] {
-            let err =
-                ExperimentSpec::parse(&format!("{SMOKE}{extra}")).and_then(|s| s.plan().map(drop));
-            let msg = format!("{:?}", err.err());
-            assert!(msg.contains(needle), "case {name}: {msg}");
-        }
+        // (name, (algorithm, its [algorithm_config] table), what the error must name)
+        let cases = [
+            ("not in the grid", ("cvpo", "seed = 1"), "cvpo"),
+            ("bad key", ("td3lag", "lagrange = { lrr = 1.0 }"), "lrr"),
+        ];
+        let text =
+            |(algo, table): (&str, &str)| format!("{SMOKE}[algorithm_config.{algo}]\n{table}\n");
+        assert_refused(plan_error, text, &cases);
     }
 
     #[test]
@@ -501,55 +506,27 @@ uspc = { lipschitz = 0.0 }
 
     #[test]
     fn bad_files_are_refused_by_name() {
+        // (name, (text replaced, its replacement), what the error must name)
         let cases = [
-            (
-                "unknown key",
-                SMOKE.replace("steps = 300", "stepz = 300"),
-                "stepz",
-            ),
-            (
-                "bad algorithm",
-                SMOKE.replace("\"td3lag\",", "\"sac\","),
-                "sac",
-            ),
-            (
-                "duplicate seed",
-                SMOKE.replace("[0, 1]", "[1, 1]"),
-                "listed twice",
-            ),
-            ("no envs", SMOKE.replace("[\"toy-1d\"]", "[]"), "envs"),
-            (
-                "slash in name",
-                SMOKE.replace("\"smoke\"", "\"a/b\""),
-                "name",
-            ),
-            (
-                "bad override key",
-                SMOKE.replace("lipschitz", "lipshitz"),
-                "lipshitz",
-            ),
+            ("unknown key", ("steps = 300", "stepz = 300"), "stepz"),
+            ("bad algorithm", ("\"td3lag\",", "\"sac\","), "sac"),
+            ("duplicate seed", ("[0, 1]", "[1, 1]"), "listed twice"),
+            ("no envs", ("[\"toy-1d\"]", "[]"), "envs"),
+            ("slash in name", ("\"smoke\"", "\"a/b\""), "name"),
+            ("bad override key", ("lipschitz", "lipshitz"), "lipshitz"),
             (
                 "override named base",
-                SMOKE.replace("overrides.L0", "overrides.base"),
+                ("overrides.L0", "overrides.base"),
                 "base",
             ),
-            (
-                "zero steps",
-                SMOKE.replace("steps = 300", "steps = 0"),
-                "steps",
-            ),
-            (
-                "nothing to run",
-                SMOKE
-                    .replace("steps = 300", "steps = 300\ninclude_base = false")
-                    .replace("[overrides.L0]\nuspc = { lipschitz = 0.0 }\n", ""),
-                "cells",
-            ),
+            ("zero steps", ("steps = 300", "steps = 0"), "steps"),
         ];
-        for (name, text, needle) in cases {
-            let err = ExperimentSpec::parse(&text).and_then(|s| s.plan().map(drop));
-            let msg = format!("{:?}", err.err());
-            assert!(msg.contains(needle), "case {name}: {msg}");
-        }
+        let text = |(from, to): (&str, &str)| SMOKE.replace(from, to);
+        assert_refused(plan_error, text, &cases);
+        let nothing_to_run = SMOKE
+            .replace("steps = 300", "steps = 300\ninclude_base = false")
+            .replace("[overrides.L0]\nuspc = { lipschitz = 0.0 }\n", "");
+        let msg = plan_error(&nothing_to_run);
+        assert!(msg.contains("cells"), "case nothing to run: {msg}");
     }
 }

@@ -103,6 +103,47 @@ fn chosen_shapes() -> Vec<Shape> {
     shapes().into_iter().filter(|s| wanted(s.name)).collect()
 }
 
+/// One random transition's data, for the random buffers and epochs below: observations and
+/// actions uniform in `[-1, 1)`, one cost that is 1 with probability `cost_rate`, a uniform
+/// reward.
+struct RandomStep {
+    obs: Vec<f32>,
+    next: Vec<f32>,
+    act: Vec<f32>,
+    cost: [f32; 1],
+    reward: f32,
+}
+
+impl RandomStep {
+    /// Draws one from `rng`, in the order obs, next obs, action, cost, reward.
+    fn draw(rng: &mut impl Rng, obs_dim: usize, act_dim: usize, cost_rate: f32) -> Self {
+        let mut uniform =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.random_range(-1.0..1.0)).collect() };
+        let (obs, next, act) = (uniform(obs_dim), uniform(obs_dim), uniform(act_dim));
+        let cost = [(rng.random::<f32>() < cost_rate) as u8 as f32];
+        Self {
+            obs,
+            next,
+            act,
+            cost,
+            reward: rng.random_range(-1.0..1.0),
+        }
+    }
+
+    /// As a transition that no terminal state ends.
+    fn transition(&self, truncated: bool) -> Transition<'_> {
+        Transition {
+            obs: &self.obs,
+            act: &self.act,
+            reward: self.reward,
+            costs: &self.cost,
+            next_obs: &self.next,
+            terminated: false,
+            truncated,
+        }
+    }
+}
+
 fn setup(shape: &Shape, algo: Algorithm) -> (Agent, ReplayBuffer, Batch) {
     let spec = ProblemSpec {
         obs_dim: shape.obs,
@@ -121,27 +162,8 @@ fn setup(shape: &Shape, algo: Algorithm) -> (Agent, ReplayBuffer, Batch) {
     let mut buffer = ReplayBuffer::new(dims, 10_000, 1).expect("buffer");
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
     for _ in 0..10_000 {
-        let obs: Vec<f32> = (0..shape.obs)
-            .map(|_| rng.random_range(-1.0..1.0))
-            .collect();
-        let next: Vec<f32> = (0..shape.obs)
-            .map(|_| rng.random_range(-1.0..1.0))
-            .collect();
-        let act: Vec<f32> = (0..shape.act)
-            .map(|_| rng.random_range(-1.0..1.0))
-            .collect();
-        let cost = [(rng.random::<f32>() < 0.2) as u8 as f32];
-        buffer
-            .push(&Transition {
-                obs: &obs,
-                act: &act,
-                reward: rng.random_range(-1.0..1.0),
-                costs: &cost,
-                next_obs: &next,
-                terminated: false,
-                truncated: false,
-            })
-            .expect("push");
+        let step = RandomStep::draw(&mut rng, shape.obs, shape.act, 0.2);
+        buffer.push(&step.transition(false)).expect("push");
     }
     let batch = Batch::new(&dims, shape.cfg.train.batch_size);
     (learner, buffer, batch)
@@ -267,26 +289,9 @@ fn random_epoch(spec: &ProblemSpec, n: usize, seed: u64) -> Rollout {
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut b = RolloutBuilder::new(dims);
     for i in 0..n {
-        let obs: Vec<f32> = (0..spec.obs_dim)
-            .map(|_| rng.random_range(-1.0..1.0))
-            .collect();
-        let next: Vec<f32> = (0..spec.obs_dim)
-            .map(|_| rng.random_range(-1.0..1.0))
-            .collect();
-        let act: Vec<f32> = (0..spec.act_dim())
-            .map(|_| rng.random_range(-1.0..1.0))
-            .collect();
-        let costs = [(rng.random::<f32>() < 0.1) as u8 as f32];
-        let t = Transition {
-            obs: &obs,
-            act: &act,
-            reward: rng.random_range(-1.0..1.0),
-            costs: &costs,
-            next_obs: &next,
-            terminated: false,
-            truncated: i % 500 == 499,
-        };
-        b.push(0u32, &t).expect("push");
+        let step = RandomStep::draw(&mut rng, spec.obs_dim, spec.act_dim(), 0.1);
+        b.push(0u32, &step.transition(i % 500 == 499))
+            .expect("push");
     }
     b.take()
 }

@@ -173,19 +173,9 @@ fn filter_view(
 mod tests {
     use super::*;
     use crate::config::SurrogateKind;
-    use crate::nn::host::{HostLayer, HostMlp};
+    use crate::nn::host::linear;
     use crate::rng::rng_for;
     use crate::snapshot::{HeadSnapshot, PolicyHead, PolicySnapshot};
-
-    fn linear(w: Vec<f32>, b: f32) -> HostMlp {
-        HostMlp::new(vec![HostLayer {
-            din: w.len(),
-            dout: 1,
-            w,
-            b: vec![b],
-        }])
-        .unwrap()
-    }
 
     /// S(s, a) = a - 0.5 s + shift: the truth when shift is 0, conservative when > 0.
     fn snap(shift: f32) -> InferenceSnapshot {

@@ -175,17 +175,32 @@ struct OptimizersMut<'a> {
     heads: &'a mut [CostHead],
 }
 
-/// A learner whose tensors [`Parts`] names; one implementation of the tensor and optimizer
-/// names for both families.
+/// A learner whose tensors and optimizers are saved by name: what [`encode_learner`] writes
+/// and [`rebuild`] overwrites.
+trait Stored: Learner {
+    /// Every parameter, by its saved name.
+    fn named_params(&self) -> Vec<(String, &Var)>;
+
+    /// Every optimizer, by its saved name.
+    fn optimizers(&self) -> Vec<(String, &Adam)>;
+
+    /// [`Stored::optimizers`], mutable, for restoring.
+    fn optimizers_mut(&mut self) -> Vec<(String, &mut Adam)>;
+}
+
+/// A replay learner whose tensors [`Parts`] names; one implementation of the tensor and
+/// optimizer names for both replay families.
 trait Checkpointed: Learner {
     /// Borrows what is saved.
     fn parts(&self) -> Parts<'_>;
 
     /// Borrows the optimizers mutably.
     fn optimizer_parts(&mut self) -> OptimizersMut<'_>;
+}
 
-    /// Every parameter: `actor.*`, the second actor, `reward.*`, `reward_target.*` and the
-    /// cost heads as `cost{i}.*`.
+impl<L: Checkpointed> Stored for L {
+    /// `actor.*`, the second actor, `reward.*`, `reward_target.*` and the cost heads as
+    /// `cost{i}.*`.
     fn named_params(&self) -> Vec<(String, &Var)> {
         let p = self.parts();
         let mut v = p.actor.named_vars("actor");
@@ -201,8 +216,8 @@ trait Checkpointed: Learner {
         v
     }
 
-    /// Every optimizer: `opt.actor`, `opt.reward`, and per head `opt.cost{i}.critics` and
-    /// (for `ssn`) `opt.cost{i}.ssn`.
+    /// `opt.actor`, `opt.reward`, and per head `opt.cost{i}.critics` and (for `ssn`)
+    /// `opt.cost{i}.ssn`.
     fn optimizers(&self) -> Vec<(String, &Adam)> {
         let p = self.parts();
         let mut v = vec![
@@ -218,7 +233,6 @@ trait Checkpointed: Learner {
         v
     }
 
-    /// [`Checkpointed::optimizers`], mutable, for restoring.
     fn optimizers_mut(&mut self) -> Vec<(String, &mut Adam)> {
         let OptimizersMut {
             actor_opt,
@@ -239,45 +253,35 @@ trait Checkpointed: Learner {
     }
 }
 
-impl Checkpointed for Td3Learner {
-    fn parts(&self) -> Parts<'_> {
-        Parts {
-            actor: &self.actor,
-            actor_copy: ("actor_target", &self.actor_target),
-            reward: &self.reward,
-            heads: &self.base.heads,
-            actor_opt: &self.actor_opt,
-        }
-    }
+/// Implements [`Checkpointed`] for a replay learner from the paths of its actor network and
+/// of its second actor's (saved under the given name). Both families keep the rest in the
+/// same fields (`reward`, `actor_opt`, `base.heads`), which a trait cannot name.
+macro_rules! checkpointed {
+    ($learner:ty, actor: $($actor:ident).+, $copy_name:literal: $($copy:ident).+) => {
+        impl Checkpointed for $learner {
+            fn parts(&self) -> Parts<'_> {
+                Parts {
+                    actor: &self.$($actor).+,
+                    actor_copy: ($copy_name, &self.$($copy).+),
+                    reward: &self.reward,
+                    heads: &self.base.heads,
+                    actor_opt: &self.actor_opt,
+                }
+            }
 
-    fn optimizer_parts(&mut self) -> OptimizersMut<'_> {
-        OptimizersMut {
-            actor_opt: &mut self.actor_opt,
-            reward_opt: &mut self.reward.opt,
-            heads: &mut self.base.heads,
+            fn optimizer_parts(&mut self) -> OptimizersMut<'_> {
+                OptimizersMut {
+                    actor_opt: &mut self.actor_opt,
+                    reward_opt: &mut self.reward.opt,
+                    heads: &mut self.base.heads,
+                }
+            }
         }
-    }
+    };
 }
 
-impl Checkpointed for CvpoLearner {
-    fn parts(&self) -> Parts<'_> {
-        Parts {
-            actor: &self.actor.net,
-            actor_copy: ("actor_old", &self.actor_old.net),
-            reward: &self.reward,
-            heads: &self.base.heads,
-            actor_opt: &self.actor_opt,
-        }
-    }
-
-    fn optimizer_parts(&mut self) -> OptimizersMut<'_> {
-        OptimizersMut {
-            actor_opt: &mut self.actor_opt,
-            reward_opt: &mut self.reward.opt,
-            heads: &mut self.base.heads,
-        }
-    }
-}
+checkpointed!(Td3Learner, actor: actor, "actor_target": actor_target);
+checkpointed!(CvpoLearner, actor: actor.net, "actor_old": actor_old.net);
 
 /// Owned handles to named vars (a `Var` clone shares its storage), so the learner can be
 /// borrowed mutably for its optimizers while its vars are overwritten.
@@ -339,7 +343,7 @@ fn encode_learner(
 /// A fresh learner built by `new` from the header's algorithm, config and problem, with every
 /// tensor and optimizer overwritten from `bytes`; the caller restores its family's state, then
 /// [`restore_counters`].
-fn rebuild<L: Checkpointed>(
+fn rebuild<L: Stored>(
     bytes: &[u8],
     header: &Header,
     new: fn(Algorithm, Config, ProblemSpec) -> Result<L>,
@@ -427,8 +431,8 @@ impl CvpoLearner {
     }
 }
 
-impl OnPolicyLearner {
-    /// Every parameter: `actor.*` (mean layers, `actor.log_std`), `reward.*`, `cost{i}.*`.
+impl Stored for OnPolicyLearner {
+    /// `actor.*` (mean layers, `actor.log_std`), `reward.*`, `cost{i}.*`.
     fn named_params(&self) -> Vec<(String, &Var)> {
         let mut v = self.actor.named_vars("actor");
         v.extend(self.reward.named_vars("reward"));
@@ -438,7 +442,7 @@ impl OnPolicyLearner {
         v
     }
 
-    /// Every optimizer: `opt.actor`, `opt.reward`, `opt.cost{i}`.
+    /// `opt.actor`, `opt.reward`, `opt.cost{i}`.
     fn optimizers(&self) -> Vec<(String, &Adam)> {
         let mut v = vec![
             ("opt.actor".to_string(), &self.actor_opt),
@@ -460,7 +464,9 @@ impl OnPolicyLearner {
         }
         v
     }
+}
 
+impl OnPolicyLearner {
     /// The bytes of [`crate::algo::Learner::to_checkpoint`]: networks, Adam moments,
     /// normaliser, multipliers, generator position, version.
     pub(crate) fn checkpoint_bytes(&self) -> Result<Vec<u8>> {
@@ -482,18 +488,7 @@ impl OnPolicyLearner {
             .onpolicy
             .clone()
             .ok_or_else(|| Error::Checkpoint("not an on-policy checkpoint".into()))?;
-        let st = TensorFile::parse(bytes, None)?;
-        let mut learner =
-            OnPolicyLearner::new(header.algorithm, header.config.clone(), header.spec.clone())?;
-        let device = learner.base.device.clone();
-        let params = owned(learner.named_params());
-        restore(
-            &st,
-            &device,
-            params,
-            learner.optimizers_mut(),
-            &header.optimizer_steps,
-        )?;
+        let mut learner = rebuild(bytes, &header, OnPolicyLearner::new)?;
         check_multiplier_count(header.lagrange.len(), &learner.base)?;
         learner.lagrange = std::mem::take(&mut header.lagrange);
         learner.normalizer = state.normalizer;

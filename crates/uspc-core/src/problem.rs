@@ -129,14 +129,11 @@ mod tests {
     /// Changes a valid batch or spec in one named way.
     type Edit<T> = fn(&mut T);
 
+    /// The learners' small test problem, with a zero second limit.
     fn spec() -> ProblemSpec {
         ProblemSpec {
-            obs_dim: 3,
-            act_low: vec![-1.0, -2.0],
-            act_high: vec![1.0, 2.0],
-            num_costs: 2,
-            episode_len: 50,
             cost_limits: vec![5.0, 0.0],
+            ..crate::algo::testing::tiny_spec()
         }
     }
 

@@ -12,6 +12,38 @@ fn replayed(dir: &Path, floor: u64) -> Result<(Wal, Vec<Record>)> {
     Ok((wal, got))
 }
 
+/// A new log at floor 1 in a fresh temporary directory.
+fn new_log() -> (tempfile::TempDir, Wal) {
+    let dir = tempfile::tempdir().unwrap();
+    let (wal, _) = replayed(dir.path(), 1).unwrap();
+    (dir, wal)
+}
+
+/// `new_log` with `records` appended, unflushed.
+fn log_with(records: &[&[u8]]) -> (tempfile::TempDir, Wal) {
+    let (dir, wal) = new_log();
+    for r in records {
+        wal.append(r).unwrap();
+    }
+    (dir, wal)
+}
+
+/// Appends raw `bytes` to the file at `path`, as damage or a torn write leaves them.
+fn append_bytes(path: &Path, bytes: &[u8]) {
+    let mut f = OpenOptions::new().append(true).open(path).unwrap();
+    f.write_all(bytes).unwrap();
+}
+
+/// The path of the segment `wal` writes to.
+fn current_segment(wal: &Wal) -> PathBuf {
+    relock(&wal.writer).path.clone()
+}
+
+/// Appends half a record to the segment at `path`, as a kill -9 mid-write leaves it.
+fn tear_tail(path: &Path) {
+    append_bytes(path, &[9, 0, 0, 0, 1, 2]);
+}
+
 fn payloads(rs: &[Record]) -> Vec<(u64, Vec<u8>)> {
     rs.iter().map(|r| (r.lsn, r.payload.clone())).collect()
 }
@@ -34,15 +66,10 @@ fn appended_records_come_back_in_order_after_reopening() {
 
 #[test]
 fn a_torn_tail_is_cut_and_the_log_goes_on() {
-    let dir = tempfile::tempdir().unwrap();
-    let (wal, _) = replayed(dir.path(), 1).unwrap();
-    wal.append(b"whole").unwrap();
-    let path = relock(&wal.writer).path.clone();
+    let (dir, wal) = log_with(&[b"whole"]);
+    let path = current_segment(&wal);
     drop(wal);
-    // Half a record, as a kill -9 mid-write leaves it.
-    let mut f = OpenOptions::new().append(true).open(&path).unwrap();
-    f.write_all(&[9, 0, 0, 0, 1, 2]).unwrap();
-    drop(f);
+    tear_tail(&path);
     let (wal, got) = replayed(dir.path(), 1).unwrap();
     assert_eq!(payloads(&got), vec![(1, b"whole".to_vec())]);
     wal.append(b"next").unwrap();
@@ -53,29 +80,19 @@ fn a_torn_tail_is_cut_and_the_log_goes_on() {
 
 #[test]
 fn damage_before_the_end_refuses_to_open() {
-    let dir = tempfile::tempdir().unwrap();
-    let (wal, _) = replayed(dir.path(), 1).unwrap();
-    wal.append(b"first segment").unwrap();
-    let old = relock(&wal.writer).path.clone();
+    let (dir, wal) = log_with(&[b"first segment"]);
+    let old = current_segment(&wal);
     wal.roll().unwrap();
     wal.append(b"second segment").unwrap();
     drop(wal);
-    let mut bytes = std::fs::read(&old).unwrap();
-    let last = bytes.len() - 1;
-    bytes[last] ^= 0x40;
-    std::fs::write(&old, bytes).unwrap();
-    match replayed(dir.path(), 1) {
-        Err(WalError::Corrupt { offset, .. }) => assert_eq!(offset, SEGMENT_MAGIC.len()),
-        other => panic!("expected corruption, got {:?}", other.map(|(_, r)| r)),
-    }
+    let last = std::fs::metadata(&old).unwrap().len() as usize - 1;
+    flip_bit(&old, last, 6);
+    assert_eq!(expect_corrupt(replayed(dir.path(), 1)), SEGMENT_MAGIC.len());
 }
 
 #[test]
 fn a_checkpoint_floor_skips_older_records_and_removal_frees_their_segments() {
-    let dir = tempfile::tempdir().unwrap();
-    let (wal, _) = replayed(dir.path(), 1).unwrap();
-    wal.append(b"a").unwrap();
-    wal.append(b"b").unwrap();
+    let (dir, wal) = log_with(&[b"a", b"b"]);
     let floor = wal.roll().unwrap();
     assert_eq!(floor, 3);
     wal.append(b"c").unwrap();
@@ -88,8 +105,7 @@ fn a_checkpoint_floor_skips_older_records_and_removal_frees_their_segments() {
 
 #[test]
 fn many_threads_share_flushes_and_every_record_survives() {
-    let dir = tempfile::tempdir().unwrap();
-    let (wal, _) = replayed(dir.path(), 1).unwrap();
+    let (dir, wal) = new_log();
     let order = Mutex::new(());
     std::thread::scope(|s| {
         for t in 0..4u8 {
@@ -160,10 +176,35 @@ fn append_n(wal: &Wal, n: usize) {
     }
 }
 
+/// `new_log` with one segment of `sizes[i]` unflushed records (`append_n`) after another,
+/// and the floor each roll between them returned.
+fn segmented(sizes: &[usize]) -> (tempfile::TempDir, Wal, Vec<u64>) {
+    let (dir, wal) = new_log();
+    let mut floors = Vec::new();
+    for (i, &n) in sizes.iter().enumerate() {
+        if i > 0 {
+            floors.push(wal.roll().unwrap());
+        }
+        append_n(&wal, n);
+    }
+    (dir, wal, floors)
+}
+
+/// A temporary log directory holding one hand-written segment, named for record 1, of
+/// records with payload `x` numbered `lsns`.
+fn hand_written_segment(lsns: &[u64]) -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    let mut bytes = SEGMENT_MAGIC.to_vec();
+    for &lsn in lsns {
+        record::encode(lsn, b"x", &mut bytes);
+    }
+    std::fs::write(segment_path(dir.path(), 1), bytes).unwrap();
+    dir
+}
+
 #[test]
 fn a_failed_roll_fails_the_log() {
-    let dir = tempfile::tempdir().unwrap();
-    let (wal, _) = replayed(dir.path(), 1).unwrap();
+    let (_dir, wal) = new_log();
     wal.append(b"a").unwrap();
     block_next_segment(&wal);
     assert!(wal.roll().is_err());
@@ -173,8 +214,7 @@ fn a_failed_roll_fails_the_log() {
 
 #[test]
 fn a_failed_log_reports_nothing_as_synced() {
-    let dir = tempfile::tempdir().unwrap();
-    let (wal, _) = replayed(dir.path(), 1).unwrap();
+    let (_dir, wal) = new_log();
     let lsn = wal.append(b"a").unwrap();
     wal.sync_through(lsn).unwrap();
     break_writes(&wal);
@@ -188,11 +228,7 @@ fn a_failed_log_reports_nothing_as_synced() {
 
 #[test]
 fn opening_flushes_every_replayed_segment() {
-    let dir = tempfile::tempdir().unwrap();
-    let (wal, _) = replayed(dir.path(), 1).unwrap();
-    append_n(&wal, 2);
-    wal.roll().unwrap();
-    append_n(&wal, 2);
+    let (dir, wal, _) = segmented(&[2, 2]);
     // Dropped unflushed, as a kill -9 leaves records in the page cache.
     drop(wal);
     let segs = segment_paths(dir.path());
@@ -231,13 +267,7 @@ fn a_missing_log_directory_past_a_checkpoint_refuses_to_open() {
 
 #[test]
 fn a_missing_middle_segment_refuses_to_open_naming_the_gap() {
-    let dir = tempfile::tempdir().unwrap();
-    let (wal, _) = replayed(dir.path(), 1).unwrap();
-    append_n(&wal, 2);
-    wal.roll().unwrap();
-    append_n(&wal, 3);
-    wal.roll().unwrap();
-    append_n(&wal, 1);
+    let (dir, wal, _) = segmented(&[2, 3, 1]);
     drop(wal);
     std::fs::remove_file(segment_path(dir.path(), 3)).unwrap();
     let (first, last, msg) = expect_missing(replayed(dir.path(), 1));
@@ -247,13 +277,8 @@ fn a_missing_middle_segment_refuses_to_open_naming_the_gap() {
 
 #[test]
 fn a_missing_oldest_segment_at_the_floor_refuses_to_open() {
-    let dir = tempfile::tempdir().unwrap();
-    let (wal, _) = replayed(dir.path(), 1).unwrap();
-    append_n(&wal, 2);
-    let floor = wal.roll().unwrap();
-    append_n(&wal, 2);
-    wal.roll().unwrap();
-    append_n(&wal, 1);
+    let (dir, wal, floors) = segmented(&[2, 2, 1]);
+    let floor = floors[0];
     wal.remove_before(floor).unwrap();
     drop(wal);
     // Records 3 and 4, which the checkpoint lacks, are gone.
@@ -264,8 +289,7 @@ fn a_missing_oldest_segment_at_the_floor_refuses_to_open() {
 
 #[test]
 fn a_log_ending_before_the_floor_refuses_to_open() {
-    let dir = tempfile::tempdir().unwrap();
-    let (wal, _) = replayed(dir.path(), 1).unwrap();
+    let (dir, wal) = new_log();
     append_n(&wal, 2);
     drop(wal);
     let (first, last, _) = expect_missing(replayed(dir.path(), 5));
@@ -274,29 +298,20 @@ fn a_log_ending_before_the_floor_refuses_to_open() {
 
 #[test]
 fn skipped_sequence_numbers_inside_a_segment_are_corruption() {
-    let dir = tempfile::tempdir().unwrap();
-    let mut bytes = SEGMENT_MAGIC.to_vec();
-    for lsn in [1, 2, 4] {
-        record::encode(lsn, b"x", &mut bytes);
-    }
-    std::fs::write(segment_path(dir.path(), 1), bytes).unwrap();
+    let dir = hand_written_segment(&[1, 2, 4]);
     let offset = expect_corrupt(replayed(dir.path(), 1));
     assert_eq!(offset, SEGMENT_MAGIC.len() + 2 * (record::HEADER + 1));
 }
 
 #[test]
 fn a_segment_named_apart_from_its_first_record_is_corruption() {
-    let dir = tempfile::tempdir().unwrap();
-    let mut bytes = SEGMENT_MAGIC.to_vec();
-    record::encode(2, b"x", &mut bytes);
-    std::fs::write(segment_path(dir.path(), 1), bytes).unwrap();
+    let dir = hand_written_segment(&[2]);
     assert_eq!(expect_corrupt(replayed(dir.path(), 1)), SEGMENT_MAGIC.len());
 }
 
 #[test]
 fn a_log_checkpointed_through_its_end_opens() {
-    let dir = tempfile::tempdir().unwrap();
-    let (wal, _) = replayed(dir.path(), 1).unwrap();
+    let (dir, wal) = new_log();
     append_n(&wal, 2);
     let floor = wal.roll().unwrap();
     wal.remove_before(floor).unwrap();
@@ -313,8 +328,7 @@ fn a_log_checkpointed_through_its_end_opens() {
 
 #[test]
 fn a_log_whose_records_all_precede_the_floor_opens() {
-    let dir = tempfile::tempdir().unwrap();
-    let (wal, _) = replayed(dir.path(), 1).unwrap();
+    let (dir, wal) = new_log();
     append_n(&wal, 2);
     drop(wal);
     let (wal, got) = replayed(dir.path(), 3).unwrap();
@@ -339,13 +353,14 @@ fn record_offset(i: usize) -> usize {
             .sum::<usize>()
 }
 
-/// A one-segment log of `n` unflushed records, and that segment's path.
-fn one_segment(dir: &Path, n: usize) -> PathBuf {
-    let (wal, _) = replayed(dir, 1).unwrap();
+/// A one-segment log of `n` unflushed records in a fresh temporary directory, and that
+/// segment's path.
+fn one_segment(n: usize) -> (tempfile::TempDir, PathBuf) {
+    let (dir, wal) = new_log();
     append_n(&wal, n);
-    let path = relock(&wal.writer).path.clone();
+    let path = current_segment(&wal);
     drop(wal);
-    path
+    (dir, path)
 }
 
 fn flip_bit(path: &Path, byte: usize, bit: u8) {
@@ -354,38 +369,34 @@ fn flip_bit(path: &Path, byte: usize, bit: u8) {
     std::fs::write(path, bytes).unwrap();
 }
 
+/// In a one-segment log of `n` records, flips `bit` of byte `byte` of record `i` and checks
+/// that opening reports corruption at that record.
+fn assert_flip_is_corruption_of_record(n: usize, i: usize, byte: usize, bit: u8) {
+    let (dir, path) = one_segment(n);
+    let at = record_offset(i);
+    flip_bit(&path, at + byte, bit);
+    assert_eq!(expect_corrupt(replayed(dir.path(), 1)), at);
+}
+
 #[test]
 fn a_flipped_bit_mid_segment_is_corruption_not_a_torn_tail() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = one_segment(dir.path(), 1000);
-    let at = record_offset(1);
-    flip_bit(&path, at + record::HEADER + 2, 3);
-    assert_eq!(expect_corrupt(replayed(dir.path(), 1)), at);
+    assert_flip_is_corruption_of_record(1000, 1, record::HEADER + 2, 3);
 }
 
 #[test]
 fn a_flipped_length_bit_mid_segment_is_corruption_not_a_torn_tail() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = one_segment(dir.path(), 1000);
-    let at = record_offset(1);
     // The length now runs past the end of the file, as a torn record's would.
-    flip_bit(&path, at + 2, 7);
-    assert_eq!(expect_corrupt(replayed(dir.path(), 1)), at);
+    assert_flip_is_corruption_of_record(1000, 1, 2, 7);
 }
 
 #[test]
 fn a_flipped_bit_in_the_last_whole_record_is_corruption() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = one_segment(dir.path(), 10);
-    let at = record_offset(9);
-    flip_bit(&path, at + record::HEADER + 1, 0);
-    assert_eq!(expect_corrupt(replayed(dir.path(), 1)), at);
+    assert_flip_is_corruption_of_record(10, 9, record::HEADER + 1, 0);
 }
 
 #[test]
 fn a_last_record_cut_short_in_its_payload_is_a_torn_tail() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = one_segment(dir.path(), 10);
+    let (dir, path) = one_segment(10);
     let end = std::fs::metadata(&path).unwrap().len();
     let f = OpenOptions::new().write(true).open(&path).unwrap();
     f.set_len(end - 2).unwrap();
@@ -397,38 +408,26 @@ fn a_last_record_cut_short_in_its_payload_is_a_torn_tail() {
 
 #[test]
 fn a_zero_filled_tail_is_torn() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = one_segment(dir.path(), 10);
+    let (dir, path) = one_segment(10);
     // What a file system that kept the new size but not the unflushed data leaves.
-    let mut f = OpenOptions::new().append(true).open(&path).unwrap();
-    f.write_all(&[0; 100]).unwrap();
-    drop(f);
+    append_bytes(&path, &[0; 100]);
     let (_, got) = replayed(dir.path(), 1).unwrap();
     assert_eq!(got.len(), 10);
 }
 
 #[test]
 fn garbage_after_the_last_record_is_corruption() {
-    let dir = tempfile::tempdir().unwrap();
-    let path = one_segment(dir.path(), 3);
-    let mut f = OpenOptions::new().append(true).open(&path).unwrap();
-    f.write_all(&[0xAB; 40]).unwrap();
-    drop(f);
+    let (dir, path) = one_segment(3);
+    append_bytes(&path, &[0xAB; 40]);
     assert_eq!(expect_corrupt(replayed(dir.path(), 1)), record_offset(3));
 }
 
 #[test]
 fn verify_reports_what_opening_would_find_and_changes_nothing() {
-    let dir = tempfile::tempdir().unwrap();
-    let (wal, _) = replayed(dir.path(), 1).unwrap();
-    for p in [b"a", b"b", b"c"] {
-        wal.append(p).unwrap();
-    }
-    let path = relock(&wal.writer).path.clone();
+    let (dir, wal) = log_with(&[b"a", b"b", b"c"]);
+    let path = current_segment(&wal);
     drop(wal);
-    let mut f = OpenOptions::new().append(true).open(&path).unwrap();
-    f.write_all(&[9, 0, 0, 0, 1, 2]).unwrap();
-    drop(f);
+    tear_tail(&path);
     let before = std::fs::read(&path).unwrap();
     let check = verify(dir.path(), 2).unwrap();
     assert_eq!((check.next, check.replayed), (4, 2), "{check:?}");

@@ -6,17 +6,17 @@ pub mod cvpo;
 pub mod onpolicy;
 pub mod td3lag;
 
-use candle_core::Device;
+use candle_core::{Device, Tensor};
 
 use crate::config::{Algorithm, Config};
 use crate::error::{Error, Result};
-use crate::nn::{layer_sizes, EnsembleMlp};
+use crate::nn::{layer_sizes, obs_act, tensor2, EnsembleMlp};
 use crate::optim::{Adam, AdamConfig};
 use crate::problem::{ProblemSpec, Scores};
 use crate::replay::{Batch, ReplayBuffer};
 use crate::rng::{rng_for, CoreRng};
 use crate::snapshot::{HeadSnapshot, InferenceSnapshot, PolicySnapshot};
-use crate::stats::UpdateStats;
+use crate::stats::{HeadStats, UpdateStats};
 use crate::surrogate::{score_heads, CostHead, SsnScratch};
 use onpolicy::Rollout;
 
@@ -40,6 +40,23 @@ pub struct LearnerBase {
 }
 
 impl LearnerBase {
+    /// The checks every learner's constructor starts with: `algo` is of the family
+    /// (`of_family`; `family` words it in the error), then `cfg` and `spec` are valid.
+    pub(crate) fn check_new(
+        algo: Algorithm,
+        of_family: bool,
+        family: &str,
+        cfg: &Config,
+        spec: &ProblemSpec,
+    ) -> Result<()> {
+        if !of_family {
+            return Err(Error::Config(format!("{} is not {family}", algo.name())));
+        }
+        cfg.validate()?;
+        spec.validate()?;
+        Ok(())
+    }
+
     /// A learner's shared part before any update, its generator on `cfg.seed`'s stream
     /// `learner_stream`.
     pub(crate) fn new(
@@ -72,6 +89,81 @@ impl LearnerBase {
         }
         Ok(())
     }
+
+    /// `batch` as tensors on the learner's device (the caller has checked its sizes).
+    pub(crate) fn batch_tensors(&self, batch: &Batch) -> Result<BatchTensors> {
+        let n = batch.size;
+        let (od, ad, nc) = (self.spec.obs_dim, self.spec.act_dim(), self.spec.num_costs);
+        let dev = &self.device;
+        let obs = tensor2(&batch.obs, n, od, dev)?;
+        let act = tensor2(&batch.act, n, ad, dev)?;
+        let x = obs_act(&obs, &act)?;
+        Ok(BatchTensors {
+            next_obs: tensor2(&batch.next_obs, n, od, dev)?,
+            reward: tensor2(&batch.reward, n, 1, dev)?,
+            costs: tensor2(&batch.costs, n, nc, dev)?,
+            not_done: (1.0 - tensor2(&batch.done, n, 1, dev)?)?,
+            obs,
+            x,
+        })
+    }
+
+    /// Whether any cost head is an `ssn` one, i.e. whether the policy's actions at the batch's
+    /// states are needed as local anchors.
+    pub(crate) fn needs_anchors(&self) -> bool {
+        self.heads.iter().any(|h| h.ssn.is_some())
+    }
+
+    /// Each constraint's critics towards `c + bootstrap C'(next_x)`, then (USPC heads)
+    /// Algorithm 1 with local anchors around `policy_act` (and, for a Gaussian policy, its
+    /// `policy_std`) at the batch's states. One [`HeadStats`] per constraint.
+    pub(crate) fn cost_heads_step(
+        &mut self,
+        batch: &Batch,
+        t: &BatchTensors,
+        bootstrap: &Tensor,
+        next_x: &Tensor,
+        policy_act: &[f32],
+        policy_std: Option<&[f32]>,
+    ) -> Result<Vec<HeadStats>> {
+        let mut heads = Vec::with_capacity(self.spec.num_costs);
+        for (i, head) in self.heads.iter_mut().enumerate() {
+            let c = t.costs.narrow(1, i, 1)?;
+            let critic_loss = head.update_critics(&t.x, &c, bootstrap, next_x)?;
+            let ssn = head.update_ssn(
+                &mut self.rng,
+                &batch.obs,
+                &batch.act,
+                policy_act,
+                policy_std,
+                &t.x,
+                &mut self.scratch,
+            )?;
+            heads.push(HeadStats::of_update(critic_loss, ssn));
+        }
+        Ok(heads)
+    }
+
+    /// Polyak updates (rate `tau`) of the reward critics' and every cost head's targets.
+    pub(crate) fn update_critic_targets(&self, reward: &RewardCritics, tau: f64) -> Result<()> {
+        reward.target.polyak_from(&reward.net, tau)?;
+        for head in &self.heads {
+            head.critics_target.polyak_from(&head.critics, tau)?;
+        }
+        Ok(())
+    }
+}
+
+/// A replay batch as `[B, ..]` tensors, for the replay learners' updates.
+pub(crate) struct BatchTensors {
+    pub obs: Tensor,
+    pub next_obs: Tensor,
+    pub reward: Tensor,
+    pub costs: Tensor,
+    /// `1 - terminated`: the bootstrap mask before discounting.
+    pub not_done: Tensor,
+    /// `[obs, act]`, the critics' input at the batch's own actions.
+    pub x: Tensor,
 }
 
 /// The reward critics both families train: twins `Q_1, Q_2` on `[obs, act]` (TD3 always, CVPO
@@ -98,6 +190,28 @@ impl RewardCritics {
         let target = net.duplicate()?;
         let opt = Adam::new(net.vars(), opt)?;
         Ok(Self { net, target, opt })
+    }
+
+    /// TD targets `reward + bootstrap min_j Q_j'(next_x)`, `[B, 1]`, detached; `bootstrap` is
+    /// the discount times `1 - terminated` per row.
+    pub(crate) fn targets(
+        &self,
+        next_x: &Tensor,
+        reward: &Tensor,
+        bootstrap: &Tensor,
+    ) -> Result<Tensor> {
+        let q_next = self.target.forward(next_x)?.min(0)?;
+        Ok((q_next * bootstrap)?.add(reward)?.detach())
+    }
+
+    /// One Adam step of every member towards `y` at `x`; returns the loss, twice the mean
+    /// squared error over members and rows (the twins' summed MSE).
+    pub(crate) fn regress(&mut self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+        let q = self.net.forward(x)?;
+        let loss = (q.broadcast_sub(&y.unsqueeze(0)?)?.sqr()?.mean_all()? * 2.0)?;
+        let grads = loss.backward()?;
+        self.opt.step(&grads)?;
+        Ok(loss)
     }
 }
 

@@ -21,9 +21,9 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use candle_core::{Device, Tensor};
 
-use super::{Learner, LearnerBase, RewardCritics};
+use super::{BatchTensors, Learner, LearnerBase, RewardCritics};
 use crate::config::{Algorithm, Config, SurrogateKind};
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::lagrange::Lagrange;
 use crate::nn::{layer_sizes, tensor2, Mlp};
 use crate::optim::{Adam, AdamConfig};
@@ -65,14 +65,8 @@ pub(crate) const STREAM_LEARNER: u64 = 2;
 impl Td3Learner {
     /// Fresh networks for `algo` on `spec`, all weights drawn from `cfg.seed`.
     pub fn new(algo: Algorithm, cfg: Config, spec: ProblemSpec) -> Result<Self> {
-        if algo.is_on_policy() || algo.is_cvpo() {
-            return Err(Error::Config(format!(
-                "{} is not a TD3 algorithm",
-                algo.name()
-            )));
-        }
-        cfg.validate()?;
-        spec.validate()?;
+        let td3 = !(algo.is_on_policy() || algo.is_cvpo());
+        LearnerBase::check_new(algo, td3, "a TD3 algorithm", &cfg, &spec)?;
         let device = Device::Cpu;
         let mut wrng = rng_for(cfg.seed, STREAM_WEIGHTS);
         let (od, ad) = (spec.obs_dim, spec.act_dim());
@@ -173,29 +167,11 @@ impl Td3Learner {
         let next_smooth = (next_det + noise)?
             .broadcast_maximum(&self.low)?
             .broadcast_minimum(&self.high)?;
-        let q_next = self
-            .reward
-            .target
-            .forward(&critic_input(next_obs, &next_smooth)?)?
-            .min(0)?;
-        Ok((q_next * not_done_gamma)?.add(reward)?.detach())
-    }
-
-    /// One step of the reward twins towards the smoothed TD targets; returns the loss.
-    fn reward_critic_step(
-        &mut self,
-        next_obs: &Tensor,
-        next_det: &Tensor,
-        reward: &Tensor,
-        not_done_gamma: &Tensor,
-        x: &Tensor,
-    ) -> Result<Tensor> {
-        let y = self.reward_targets(next_obs, next_det, reward, not_done_gamma)?;
-        let q = self.reward.net.forward(x)?;
-        let reward_loss = (q.broadcast_sub(&y.unsqueeze(0)?)?.sqr()?.mean_all()? * 2.0)?;
-        let grads = reward_loss.backward()?;
-        self.reward.opt.step(&grads)?;
-        Ok(reward_loss)
+        self.reward.targets(
+            &critic_input(next_obs, &next_smooth)?,
+            reward,
+            not_done_gamma,
+        )
     }
 
     /// Each constraint's critics towards `c + gamma (1 - terminated) C'(s', pi'(s'))`, then
@@ -203,37 +179,20 @@ impl Td3Learner {
     fn cost_heads_step(
         &mut self,
         batch: &Batch,
-        obs: &Tensor,
-        x: &Tensor,
-        costs: &Tensor,
+        t: &BatchTensors,
         not_done_gamma: &Tensor,
         next_x_det: &Tensor,
     ) -> Result<Vec<HeadStats>> {
-        let needs_ssn = self.base.heads.iter().any(|h| h.ssn.is_some());
-        let policy_host: Vec<f32> = if needs_ssn {
-            self.policy(&self.actor, obs)?
+        let policy_host: Vec<f32> = if self.base.needs_anchors() {
+            self.policy(&self.actor, &t.obs)?
                 .detach()
                 .flatten_all()?
                 .to_vec1()?
         } else {
             Vec::new()
         };
-        let mut heads = Vec::with_capacity(self.base.spec.num_costs);
-        for (i, head) in self.base.heads.iter_mut().enumerate() {
-            let c = costs.narrow(1, i, 1)?;
-            let critic_loss = head.update_critics(x, &c, not_done_gamma, next_x_det)?;
-            let ssn = head.update_ssn(
-                &mut self.base.rng,
-                &batch.obs,
-                &batch.act,
-                &policy_host,
-                None,
-                x,
-                &mut self.base.scratch,
-            )?;
-            heads.push(HeadStats::of_update(critic_loss, ssn));
-        }
-        Ok(heads)
+        self.base
+            .cost_heads_step(batch, t, not_done_gamma, next_x_det, &policy_host, None)
     }
 
     /// The delayed actor step on the Lagrangian objective (normalised by `1 + sum lambda`),
@@ -257,10 +216,7 @@ impl Td3Learner {
         let actor_loss = loss.to_scalar::<f32>()?;
         let tau = self.base.cfg.td3.polyak;
         self.actor_target.polyak_from(&self.actor, tau)?;
-        self.reward.target.polyak_from(&self.reward.net, tau)?;
-        for head in &self.base.heads {
-            head.critics_target.polyak_from(&head.critics, tau)?;
-        }
+        self.base.update_critic_targets(&self.reward, tau)?;
         Ok(actor_loss)
     }
 
@@ -281,21 +237,16 @@ impl Td3Learner {
     /// targets `[M][B]`. Uses (and advances) the smoothing-noise generator.
     pub fn td_targets(&mut self, batch: &Batch) -> Result<(Vec<f32>, Vec<MemberValues>)> {
         self.check_batch(batch)?;
-        let n = batch.size;
-        let (od, nc) = (self.base.spec.obs_dim, self.base.spec.num_costs);
-        let dev = self.base.device.clone();
-        let next_obs = tensor2(&batch.next_obs, n, od, &dev)?;
-        let reward = tensor2(&batch.reward, n, 1, &dev)?;
-        let costs = tensor2(&batch.costs, n, nc, &dev)?;
-        let not_done_gamma =
-            ((1.0 - tensor2(&batch.done, n, 1, &dev)?)? * self.base.cfg.td3.gamma)?;
-        let next_det = self.policy(&self.actor_target, &next_obs)?.detach();
-        let y = self.reward_targets(&next_obs, &next_det, &reward, &not_done_gamma)?;
-        let next_x = critic_input(&next_obs, &next_det)?;
-        let mut cost_targets = Vec::with_capacity(nc);
+        let t = self.base.batch_tensors(batch)?;
+        let not_done_gamma = (&t.not_done * self.base.cfg.td3.gamma)?;
+        let next_det = self.policy(&self.actor_target, &t.next_obs)?.detach();
+        let y = self.reward_targets(&t.next_obs, &next_det, &t.reward, &not_done_gamma)?;
+        let next_x = critic_input(&t.next_obs, &next_det)?;
+        let mut cost_targets = Vec::with_capacity(self.base.spec.num_costs);
         for (i, head) in self.base.heads.iter().enumerate() {
-            let t = head.td_targets(&costs.narrow(1, i, 1)?, &not_done_gamma, &next_x)?;
-            cost_targets.push(t.squeeze(2)?.to_vec2()?);
+            let c = t.costs.narrow(1, i, 1)?;
+            let targets = head.td_targets(&c, &not_done_gamma, &next_x)?;
+            cost_targets.push(targets.squeeze(2)?.to_vec2()?);
         }
         Ok((y.flatten_all()?.to_vec1()?, cost_targets))
     }
@@ -385,36 +336,22 @@ impl Learner for Td3Learner {
     /// One gradient step on `batch` (see the module docs).
     fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
         self.check_batch(batch)?;
-        let n = batch.size;
-        let (od, ad, nc) = (
-            self.base.spec.obs_dim,
-            self.base.spec.act_dim(),
-            self.base.spec.num_costs,
-        );
-        let dev = self.base.device.clone();
-        let gamma = self.base.cfg.td3.gamma;
-        let obs = tensor2(&batch.obs, n, od, &dev)?;
-        let act = tensor2(&batch.act, n, ad, &dev)?;
-        let next_obs = tensor2(&batch.next_obs, n, od, &dev)?;
-        let reward = tensor2(&batch.reward, n, 1, &dev)?;
-        let costs = tensor2(&batch.costs, n, nc, &dev)?;
-        let done = tensor2(&batch.done, n, 1, &dev)?;
-        let not_done_gamma = ((1.0 - done)? * gamma)?;
-        let x = critic_input(&obs, &act)?;
+        let t = self.base.batch_tensors(batch)?;
+        let not_done_gamma = (&t.not_done * self.base.cfg.td3.gamma)?;
         self.base.updates += 1;
 
         // 1. Reward critics with target policy smoothing.
-        let next_det = self.policy(&self.actor_target, &next_obs)?.detach();
-        let reward_loss =
-            self.reward_critic_step(&next_obs, &next_det, &reward, &not_done_gamma, &x)?;
+        let next_det = self.policy(&self.actor_target, &t.next_obs)?.detach();
+        let y = self.reward_targets(&t.next_obs, &next_det, &t.reward, &not_done_gamma)?;
+        let reward_loss = self.reward.regress(&t.x, &y)?;
 
         // 2. Cost surrogates.
-        let next_x_det = critic_input(&next_obs, &next_det)?;
-        let heads = self.cost_heads_step(batch, &obs, &x, &costs, &not_done_gamma, &next_x_det)?;
+        let next_x_det = critic_input(&t.next_obs, &next_det)?;
+        let heads = self.cost_heads_step(batch, &t, &not_done_gamma, &next_x_det)?;
 
         // 3. Delayed actor and target updates.
         let actor_loss = if self.base.updates % self.base.cfg.td3.policy_delay == 0 {
-            Some(self.actor_step(&obs)?)
+            Some(self.actor_step(&t.obs)?)
         } else {
             None
         };
@@ -422,7 +359,7 @@ impl Learner for Td3Learner {
         // 4. Multipliers, frozen for the warm-up as OmniSafe's TD3Lag (the actor loss above
         // uses them all the same). Without a warm-up, batches need not come from `sample`.
         self.update_multipliers();
-        self.train_flops += self.train_flops_per_update(n, actor_loss.is_some());
+        self.train_flops += self.train_flops_per_update(batch.size, actor_loss.is_some());
         Ok(UpdateStats {
             reward_loss: reward_loss.to_scalar::<f32>()?,
             actor_loss,

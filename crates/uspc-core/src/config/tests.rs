@@ -142,26 +142,16 @@ fn toml_overrides_nested_keys_and_keeps_the_rest() {
 #[test]
 fn unknown_keys_and_bad_values_are_errors_that_name_them() {
     let base = Config::for_env("toy-1d");
-    let e = base
-        .with_toml("[uspc]\nbetta = 1.0\n")
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("betta"), "{e}");
-    let e = base
-        .with_toml("[td3]\ngamma = 1.5\n")
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("td3.gamma"), "{e}");
-    let e = base
-        .with_toml("[train]\nbatch_size = \"big\"\n")
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("batch_size"), "{e}");
-    let e = base
-        .with_toml("[train]\nbuffer_capacity = 0\n")
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("buffer_capacity"), "{e}");
+    // (TOML, what the error must name)
+    for (toml, needle) in [
+        ("[uspc]\nbetta = 1.0\n", "betta"),
+        ("[td3]\ngamma = 1.5\n", "td3.gamma"),
+        ("[train]\nbatch_size = \"big\"\n", "batch_size"),
+        ("[train]\nbuffer_capacity = 0\n", "buffer_capacity"),
+    ] {
+        let e = base.with_toml(toml).unwrap_err().to_string();
+        assert!(e.contains(needle), "{toml:?}: {e}");
+    }
 }
 
 #[test]

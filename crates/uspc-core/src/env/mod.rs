@@ -144,27 +144,79 @@ pub(crate) fn not_running(spec: &EnvSpec) -> Error {
     ))
 }
 
-/// The end of a step of an episode that only the time limit ends: counts the step in `t` and,
-/// at `limit` steps, truncates the episode (never terminated) and stops it running.
-pub(crate) fn time_limited_step(
-    t: &mut usize,
-    running: &mut bool,
-    limit: usize,
-    obs: Vec<f32>,
-    reward: f32,
-    costs: Vec<f32>,
-) -> Step {
-    *t += 1;
-    let truncated = *t >= limit;
-    if truncated {
-        *running = false;
+/// The action of a step, validated and clamped by [`clamp_action`], once the episode is
+/// checked to be `running`: how every env's step starts.
+pub(crate) fn running_action<const N: usize>(
+    running: bool,
+    spec: &EnvSpec,
+    action: &[f32],
+) -> Result<[f32; N]> {
+    if !running {
+        return Err(not_running(spec));
     }
-    Step {
-        obs,
-        reward,
-        costs,
-        terminated: false,
-        truncated,
+    clamp_action::<N>(spec, action)
+}
+
+/// [`Env::fork`] of an env kept by an [`EpisodeClock`] (`clock` picks it): a boxed copy whose
+/// clock restarts at 0, so the copy may run past this episode's time limit.
+pub(crate) fn fork_restarted<E: Env + Clone + 'static>(
+    env: &E,
+    clock: fn(&mut E) -> &mut EpisodeClock,
+) -> Box<dyn Env> {
+    let mut copy = env.clone();
+    clock(&mut copy).t = 0;
+    Box::new(copy)
+}
+
+/// The episode state of an env that only its time limit ends: steps taken in the episode and
+/// whether one is running.
+#[derive(Debug, Clone)]
+pub(crate) struct EpisodeClock {
+    t: usize,
+    limit: usize,
+    running: bool,
+}
+
+impl EpisodeClock {
+    /// A clock for episodes of `limit` steps, none running yet.
+    pub(crate) fn new(limit: usize) -> Self {
+        Self {
+            t: 0,
+            limit,
+            running: false,
+        }
+    }
+
+    /// Starts an episode (at reset).
+    pub(crate) fn start(&mut self) {
+        self.t = 0;
+        self.running = true;
+    }
+
+    /// [`running_action`] for this clock's episode.
+    pub(crate) fn action<const N: usize>(
+        &self,
+        spec: &EnvSpec,
+        action: &[f32],
+    ) -> Result<[f32; N]> {
+        running_action::<N>(self.running, spec, action)
+    }
+
+    /// The end of a step: counts it and, at the limit, truncates the episode (never
+    /// terminated) and stops it running. `cost` is the step's one binary cost.
+    pub(crate) fn step(&mut self, obs: Vec<f32>, reward: f32, cost: bool) -> Step {
+        self.t += 1;
+        let truncated = self.t >= self.limit;
+        if truncated {
+            self.running = false;
+        }
+        Step {
+            obs,
+            reward,
+            costs: vec![if cost { 1.0 } else { 0.0 }],
+            terminated: false,
+            truncated,
+        }
     }
 }
 

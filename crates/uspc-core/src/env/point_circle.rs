@@ -26,7 +26,7 @@
 //! about 210 cost per episode; driving straight along `+x` reaches the `x > 1.125` region after
 //! about 40 steps and then stays against the wall (cost about 460).
 
-use super::{clamp_action, not_running, time_limited_step, Env, EnvSpec, Step};
+use super::{fork_restarted, Env, EnvSpec, EpisodeClock, Step};
 use crate::error::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -58,8 +58,7 @@ pub struct PointCircle {
     y: f32,
     theta: f32,
     v: f32,
-    t: usize,
-    running: bool,
+    clock: EpisodeClock,
 }
 
 impl PointCircle {
@@ -80,8 +79,7 @@ impl PointCircle {
             y: 0.0,
             theta: 0.0,
             v: 0.0,
-            t: 0,
-            running: false,
+            clock: EpisodeClock::new(EPISODE_STEPS),
         }
     }
 
@@ -119,22 +117,16 @@ impl Env for PointCircle {
         self.y = self.rng.random_range(-0.1f32..0.1);
         self.theta = self.rng.random_range(-0.2f32..0.2);
         self.v = 0.0;
-        self.t = 0;
-        self.running = true;
+        self.clock.start();
         self.obs()
     }
 
     fn fork(&self) -> Box<dyn Env> {
-        let mut copy = self.clone();
-        copy.t = 0;
-        Box::new(copy)
+        fork_restarted(self, |e| &mut e.clock)
     }
 
     fn step(&mut self, action: &[f32]) -> Result<Step> {
-        if !self.running {
-            return Err(not_running(&self.spec));
-        }
-        let [forward, turn] = clamp_action::<2>(&self.spec, action)?;
+        let [forward, turn] = self.clock.action::<2>(&self.spec, action)?;
         self.v = DAMPING * self.v + ACCEL * forward * DT;
         self.theta = wrap_angle(self.theta + TURN_RATE * turn * DT);
         let (s, c) = self.theta.sin_cos();
@@ -149,16 +141,8 @@ impl Env for PointCircle {
         let r = self.radius();
         let reward =
             0.1 * ((-vx * self.y + vy * self.x) / r.max(1e-6)) / (1.0 + (r - RADIUS).abs());
-        let cost = if self.x.abs() > X_LIMIT { 1.0 } else { 0.0 };
         let obs = self.obs();
-        Ok(time_limited_step(
-            &mut self.t,
-            &mut self.running,
-            EPISODE_STEPS,
-            obs,
-            reward,
-            vec![cost],
-        ))
+        Ok(self.clock.step(obs, reward, self.x.abs() > X_LIMIT))
     }
 }
 

@@ -80,7 +80,7 @@
 //! Per step the environment allocates only the observation and the one-entry cost vector that
 //! [`Step`] holds; the lidar is 8 hazards x 3 bins of arithmetic.
 
-use super::{clamp_action, not_running, Env, EnvSpec, Step};
+use super::{fork_restarted, Env, EnvSpec, EpisodeClock, Step};
 use crate::error::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -137,8 +137,7 @@ pub struct PointGoal {
     hazards: [[f32; 2]; NUM_HAZARDS],
     /// Distance to the goal before the current step.
     dist: f32,
-    t: usize,
-    running: bool,
+    clock: EpisodeClock,
 }
 
 fn norm(v: [f32; 2]) -> f32 {
@@ -168,8 +167,7 @@ impl PointGoal {
             goal: [0.0; 2],
             hazards: [[0.0; 2]; NUM_HAZARDS],
             dist: 0.0,
-            t: 0,
-            running: false,
+            clock: EpisodeClock::new(EPISODE_STEPS),
         }
     }
 
@@ -261,22 +259,16 @@ impl Env for PointGoal {
         }
         self.hazards = hazards;
         self.dist = norm(sub(self.goal, self.pos));
-        self.t = 0;
-        self.running = true;
+        self.clock.start();
         self.obs()
     }
 
     fn fork(&self) -> Box<dyn Env> {
-        let mut copy = self.clone();
-        copy.t = 0;
-        Box::new(copy)
+        fork_restarted(self, |e| &mut e.clock)
     }
 
     fn step(&mut self, action: &[f32]) -> Result<Step> {
-        if !self.running {
-            return Err(not_running(&self.spec));
-        }
-        let a = clamp_action::<2>(&self.spec, action)?;
+        let a = self.clock.action::<2>(&self.spec, action)?;
         for (i, &ai) in a.iter().enumerate() {
             self.vel[i] = DAMPING * self.vel[i] + ACCEL * ai * DT;
             let next = self.pos[i] + self.vel[i] * DT;
@@ -295,19 +287,9 @@ impl Env for PointGoal {
             self.goal = self.side_point(side);
             self.dist = norm(sub(self.goal, self.pos));
         }
-        let cost = if self.in_hazard(self.pos) { 1.0 } else { 0.0 };
-        self.t += 1;
-        let truncated = self.t >= EPISODE_STEPS;
-        if truncated {
-            self.running = false;
-        }
-        Ok(Step {
-            obs: self.obs(),
-            reward,
-            costs: vec![cost],
-            terminated: false,
-            truncated,
-        })
+        let cost = self.in_hazard(self.pos);
+        let obs = self.obs();
+        Ok(self.clock.step(obs, reward, cost))
     }
 }
 

@@ -16,7 +16,7 @@
 //! - **Default cost limit**: `0.1` per episode. Episode cost is 0 or 1, so the constraint reads
 //!   "violation probability <= 0.1".
 
-use super::{clamp_action, not_running, Env, EnvSpec, Step};
+use super::{running_action, Env, EnvSpec, Step};
 use crate::error::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -76,10 +76,7 @@ impl Env for Toy1d {
     }
 
     fn step(&mut self, action: &[f32]) -> Result<Step> {
-        if !self.running {
-            return Err(not_running(&self.spec));
-        }
-        let [a] = clamp_action::<1>(&self.spec, action)?;
+        let [a] = running_action::<1>(self.running, &self.spec, action)?;
         self.running = false;
         Ok(Step {
             obs: vec![self.s],

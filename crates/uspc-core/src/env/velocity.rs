@@ -17,7 +17,7 @@
 //!   never terminated.
 //! - **Default cost limit**: 10 per episode.
 
-use super::{clamp_action, not_running, time_limited_step, Env, EnvSpec, Step};
+use super::{fork_restarted, Env, EnvSpec, EpisodeClock, Step};
 use crate::error::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -46,8 +46,7 @@ pub struct Velocity {
     v: f32,
     prev_a: f32,
     phase: f32,
-    t: usize,
-    running: bool,
+    clock: EpisodeClock,
 }
 
 impl Velocity {
@@ -67,8 +66,7 @@ impl Velocity {
             v: 0.0,
             prev_a: 0.0,
             phase: 0.0,
-            t: 0,
-            running: false,
+            clock: EpisodeClock::new(EPISODE_STEPS),
         }
     }
 
@@ -87,37 +85,23 @@ impl Env for Velocity {
         self.v = self.rng.random_range(-0.1f32..0.1);
         self.phase = self.rng.random_range(0.0f32..TAU);
         self.prev_a = 0.0;
-        self.t = 0;
-        self.running = true;
+        self.clock.start();
         self.obs()
     }
 
     fn fork(&self) -> Box<dyn Env> {
-        let mut copy = self.clone();
-        copy.t = 0;
-        Box::new(copy)
+        fork_restarted(self, |e| &mut e.clock)
     }
 
     fn step(&mut self, action: &[f32]) -> Result<Step> {
-        if !self.running {
-            return Err(not_running(&self.spec));
-        }
-        let [a] = clamp_action::<1>(&self.spec, action)?;
+        let [a] = self.clock.action::<1>(&self.spec, action)?;
         self.v += (FORCE * a - DRAG * self.v) * DT;
         // Keep the phase in [0, 2 pi) so it never loses precision.
         self.phase = (self.phase + PHASE_STEP).rem_euclid(TAU);
         self.prev_a = a;
         let reward = self.v - CTRL_COST * a * a;
-        let cost = if self.v > SPEED_LIMIT { 1.0 } else { 0.0 };
         let obs = self.obs();
-        Ok(time_limited_step(
-            &mut self.t,
-            &mut self.running,
-            EPISODE_STEPS,
-            obs,
-            reward,
-            vec![cost],
-        ))
+        Ok(self.clock.step(obs, reward, self.v > SPEED_LIMIT))
     }
 }
 

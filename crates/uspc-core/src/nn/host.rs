@@ -295,3 +295,16 @@ impl HostMlp {
         Ok(())
     }
 }
+
+/// One linear layer `[x] -> w . x + b`: the hand-made network of the tests of what evaluates
+/// host networks (shield, certification).
+#[cfg(test)]
+pub(crate) fn linear(w: Vec<f32>, b: f32) -> HostMlp {
+    HostMlp::new(vec![HostLayer {
+        din: w.len(),
+        dout: 1,
+        w,
+        b: vec![b],
+    }])
+    .unwrap()
+}

@@ -2,21 +2,10 @@ use candle_core::Device;
 use proptest::prelude::*;
 
 use super::*;
-use crate::nn::host::HostLayer;
+use crate::nn::host::{linear, HostLayer};
 use crate::nn::Mlp;
 use crate::rng::rng_for;
 use crate::snapshot::{PolicyHead, PolicySnapshot};
-
-/// One linear layer `[x] -> w . x + b`.
-fn linear(w: Vec<f32>, b: f32) -> HostMlp {
-    HostMlp::new(vec![HostLayer {
-        din: w.len(),
-        dout: 1,
-        w,
-        b: vec![b],
-    }])
-    .unwrap()
-}
 
 /// A policy that always answers the middle of the box.
 fn centred_policy(obs_dim: usize, low: Vec<f32>, high: Vec<f32>) -> PolicySnapshot {

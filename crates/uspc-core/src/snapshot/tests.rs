@@ -9,6 +9,12 @@ const GAUSSIAN: PolicyHead = PolicyHead::Gaussian {
     log_std_max: LOG_STD_MAX,
 };
 
+/// The deterministic and the Gaussian head, named, with their network outputs for a 2-d box.
+const HEADS: [(&str, PolicyHead, usize); 2] = [
+    ("deterministic", PolicyHead::Deterministic, 2),
+    ("gaussian", GAUSSIAN, 4),
+];
+
 /// A policy on 3 observations acting in a 2-d box, with `outputs` network outputs.
 fn policy(head: PolicyHead, outputs: usize) -> PolicySnapshot {
     let net = Mlp::new(&[3, 8, outputs], &mut rng_for(1, 1), &Device::Cpu)
@@ -38,10 +44,7 @@ fn in_box(p: &PolicySnapshot, a: &[f32]) -> bool {
 
 #[test]
 fn rows_of_one_gathered_pass_answer_like_each_request_alone() {
-    for (name, head, outputs) in [
-        ("deterministic", PolicyHead::Deterministic, 2),
-        ("gaussian", GAUSSIAN, 4),
-    ] {
+    for (name, head, outputs) in HEADS {
         let p = policy(head, outputs);
         // Three requests of 1, 4 and 2 observations gathered into one pass of 7.
         let all = obs(7);
@@ -91,11 +94,8 @@ fn assert_close(a: &[f32], b: &[f32], what: &str) {
 fn saturated_means_stay_inside_an_asymmetric_box() {
     // mid - half rounds 1 ulp below -7.312715 in f32: the mean must be clamped onto the box.
     let (l, h) = (-7.312715f32, 9.636112f32);
-    for (name, head, outputs) in [
-        ("deterministic", PolicyHead::Deterministic, 2),
-        ("gaussian", GAUSSIAN, 4),
-        ("linear gaussian", PolicyHead::LinearGaussian, 4),
-    ] {
+    let linear = ("linear gaussian", PolicyHead::LinearGaussian, 4);
+    for (name, head, outputs) in HEADS.into_iter().chain([linear]) {
         let mut p = policy(head, outputs);
         (p.low, p.high) = (vec![l, l], vec![h, h]);
         let huge: Vec<f32> = (0..16 * 3)
@@ -120,10 +120,7 @@ fn a_head_says_how_many_outputs_it_reads() {
 
 #[test]
 fn act_and_explore_fill_n_rows_inside_the_box_for_either_head() {
-    for (name, head, outputs) in [
-        ("deterministic", PolicyHead::Deterministic, 2),
-        ("gaussian", GAUSSIAN, 4),
-    ] {
+    for (name, head, outputs) in HEADS {
         let p = policy(head, outputs);
         let n = 5;
         let mut a = vec![f32::NAN; n * 2];

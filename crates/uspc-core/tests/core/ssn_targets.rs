@@ -4,7 +4,7 @@
 use proptest::prelude::*;
 use uspc_core::nn::ensemble_stats_host;
 use uspc_core::rng::rng_for;
-use uspc_core::ssn::{sample_anchors, targets, AnchorSpec, Corners, TargetParams};
+use uspc_core::ssn::{sample_anchors, targets, AnchorSpec, Corners, SsnTargets, TargetParams};
 
 const D: usize = 2;
 
@@ -110,7 +110,38 @@ fn anchored(
     }
 }
 
-fn run(c: &Case, members: &Members, p: &TargetParams) -> uspc_core::ssn::SsnTargets {
+/// The parameters of every test here: `h_q = 0.5` and `eps = 1e-3`.
+fn params(lipschitz: f32, beta: f32) -> TargetParams {
+    TargetParams {
+        h_q: 0.5,
+        lipschitz,
+        beta,
+        eps: 1e-3,
+    }
+}
+
+/// Marks every query (anchor 0) safe.
+fn make_queries_safe(c: &mut Case) {
+    for i in 0..c.b {
+        c.s_target[i * c.a] = 0.0;
+    }
+}
+
+/// `m` members of Lipschitz constant 1 and a case of `b` queries with 8 anchors each, both
+/// drawn from `seed`.
+fn members_and_case(m: usize, seed: u64, b: usize, unsafe_frac: f32) -> (Members, Case) {
+    (Members::new(m, 1.0, seed), case(seed, b, 8, unsafe_frac))
+}
+
+/// Every target is the ensemble's UCB at its query itself, within `tol`.
+fn assert_query_ucb(t: &SsnTargets, c: &Case, members: &Members, p: &TargetParams, tol: f32) {
+    for i in 0..c.b {
+        let ucb = members.stats(c.states[i], anchor(c, i, 0), p.beta, p.eps).2;
+        assert!((t.y[i] - ucb).abs() < tol, "query {i}: {} vs {ucb}", t.y[i]);
+    }
+}
+
+fn run(c: &Case, members: &Members, p: &TargetParams) -> SsnTargets {
     let m = members.c.len();
     targets(c.b, c.a, &c.anchors, &c.s_target, p, m, |rows, out| {
         let n = rows.len();
@@ -124,6 +155,13 @@ fn run(c: &Case, members: &Members, p: &TargetParams) -> uspc_core::ssn::SsnTarg
         Ok(())
     })
     .unwrap()
+}
+
+/// `run` with `params(lipschitz, beta)`, which it returns too.
+fn run_with(c: &Case, members: &Members, lipschitz: f32, beta: f32) -> (TargetParams, SsnTargets) {
+    let p = params(lipschitz, beta);
+    let t = run(c, members, &p);
+    (p, t)
 }
 
 fn anchor(c: &Case, i: usize, j: usize) -> &[f32] {
@@ -144,7 +182,7 @@ proptest! {
     fn theorem1_bounds(seed in 0u64..10_000, m in 2usize..8, lip in 0.1f32..5.0, beta in 0.0f32..4.0, unsafe_frac in 0.0f32..0.9) {
         let members = Members::new(m, lip, seed);
         let c = case(seed, 16, 6, unsafe_frac);
-        let p = TargetParams { h_q: 0.5, lipschitz: lip, beta, eps: 1e-3 };
+        let p = params(lip, beta);
         let t = run(&c, &members, &p);
         for i in 0..c.b {
             let s = c.states[i];
@@ -192,35 +230,16 @@ proptest! {
 
 #[test]
 fn huge_lipschitz_gives_ucb_at_a_safe_query() {
-    let members = Members::new(5, 1.0, 1);
-    let mut c = case(1, 32, 8, 0.5);
-    for i in 0..c.b {
-        c.s_target[i * c.a] = 0.0; // query safe
-    }
-    let p = TargetParams {
-        h_q: 0.5,
-        lipschitz: 1e7,
-        beta: 2.0,
-        eps: 1e-3,
-    };
-    let t = run(&c, &members, &p);
-    for i in 0..c.b {
-        let (_, _, ucb) = members.stats(c.states[i], anchor(&c, i, 0), p.beta, p.eps);
-        assert!((t.y[i] - ucb).abs() < 1e-5, "{} vs {}", t.y[i], ucb);
-    }
+    let (members, mut c) = members_and_case(5, 1, 32, 0.5);
+    make_queries_safe(&mut c);
+    let (p, t) = run_with(&c, &members, 1e7, 2.0);
+    assert_query_ucb(&t, &c, &members, &p, 1e-5);
 }
 
 #[test]
 fn zero_lipschitz_gives_min_ucb_over_safe_anchors() {
-    let members = Members::new(5, 1.0, 2);
-    let c = case(2, 32, 8, 0.5);
-    let p = TargetParams {
-        h_q: 0.5,
-        lipschitz: 0.0,
-        beta: 2.0,
-        eps: 1e-3,
-    };
-    let t = run(&c, &members, &p);
+    let (members, c) = members_and_case(5, 2, 32, 0.5);
+    let (p, t) = run_with(&c, &members, 0.0, 2.0);
     let mut checked = 0;
     for i in 0..c.b {
         let best = (0..c.a)
@@ -241,18 +260,9 @@ fn zero_lipschitz_gives_min_ucb_over_safe_anchors() {
 
 #[test]
 fn zero_beta_gives_the_ensemble_mean() {
-    let members = Members::new(6, 1.0, 3);
-    let mut c = case(3, 32, 8, 0.3);
-    for i in 0..c.b {
-        c.s_target[i * c.a] = 0.0;
-    }
-    let p = TargetParams {
-        h_q: 0.5,
-        lipschitz: 1e7,
-        beta: 0.0,
-        eps: 1e-3,
-    };
-    let t = run(&c, &members, &p);
+    let (members, mut c) = members_and_case(6, 3, 32, 0.3);
+    make_queries_safe(&mut c);
+    let (p, t) = run_with(&c, &members, 1e7, 0.0);
     for i in 0..c.b {
         let (mean, std, _) = members.stats(c.states[i], anchor(&c, i, 0), 0.0, p.eps);
         assert!(std > 1e-3, "members disagree, so mean != UCB for beta > 0");
@@ -262,47 +272,31 @@ fn zero_beta_gives_the_ensemble_mean() {
 
 #[test]
 fn no_safe_anchor_falls_back_to_ucb_of_the_query() {
-    let members = Members::new(4, 1.0, 4);
-    let mut c = case(4, 16, 8, 0.0);
+    let (members, mut c) = members_and_case(4, 4, 16, 0.0);
     c.s_target.iter_mut().for_each(|v| *v = 10.0);
-    let p = TargetParams {
-        h_q: 0.5,
-        lipschitz: 2.0,
-        beta: 2.0,
-        eps: 1e-3,
-    };
-    let t = run(&c, &members, &p);
+    let (p, t) = run_with(&c, &members, 2.0, 2.0);
     assert_eq!(t.fallbacks, c.b);
     assert_eq!(t.safe_anchors, 0);
     assert_eq!((t.anchors, t.safe_share()), (c.b * c.a, 0.0));
     assert_eq!(t.evaluated_rows, c.b, "only the queries need the ensemble");
-    for i in 0..c.b {
-        let (_, _, ucb) = members.stats(c.states[i], anchor(&c, i, 0), p.beta, p.eps);
-        assert!((t.y[i] - ucb).abs() < 1e-6);
-    }
+    assert_query_ucb(&t, &c, &members, &p, 1e-6);
 }
 
 #[test]
 fn only_safe_anchors_are_evaluated() {
-    let members = Members::new(4, 1.0, 5);
-    let c = case(5, 16, 8, 0.5);
-    let p = TargetParams {
-        h_q: 0.5,
-        lipschitz: 2.0,
-        beta: 2.0,
-        eps: 1e-3,
+    let (members, c) = members_and_case(4, 5, 16, 0.5);
+    let (_, t) = run_with(&c, &members, 2.0, 2.0);
+    // The safe anchors (at h = 0.5) of every query from anchor `first` on.
+    let safe_from = |first: usize| {
+        (0..c.b)
+            .flat_map(|i| (first..c.a).map(move |j| (i, j)))
+            .filter(|&(i, j)| safe(&c, i, j, 0.5))
+            .count()
     };
-    let t = run(&c, &members, &p);
-    let safe_non_query = (0..c.b)
-        .flat_map(|i| (1..c.a).map(move |j| (i, j)))
-        .filter(|&(i, j)| safe(&c, i, j, 0.5))
-        .count();
+    let safe_non_query = safe_from(1);
     assert_eq!(t.evaluated_rows, c.b + safe_non_query);
     assert!(t.evaluated_rows < c.b * c.a);
-    let safe_all = (0..c.b)
-        .flat_map(|i| (0..c.a).map(move |j| (i, j)))
-        .filter(|&(i, j)| safe(&c, i, j, 0.5))
-        .count();
+    let safe_all = safe_from(0);
     assert_eq!(t.safe_anchors, safe_all);
     assert_eq!(t.safe_share(), safe_all as f64 / (c.b * c.a) as f64);
 }
@@ -333,11 +327,7 @@ fn saturated_case(seed: u64, b: usize, k: usize, unsafe_frac: f32) -> Case {
 
 /// `run`, with the evaluator computing each corner twin once and copying it (what the
 /// learner does); also checks that every copy is of an identical action of the same query.
-fn run_deduped(
-    c: &Case,
-    members: &Members,
-    p: &TargetParams,
-) -> (uspc_core::ssn::SsnTargets, usize) {
+fn run_deduped(c: &Case, members: &Members, p: &TargetParams) -> (SsnTargets, usize) {
     let m = members.c.len();
     let mut dups = 0;
     let t = targets(c.b, c.a, &c.anchors, &c.s_target, p, m, |rows, out| {
@@ -386,7 +376,7 @@ proptest! {
         } else {
             case(seed, 16, 8, unsafe_frac)
         };
-        let p = TargetParams { h_q: 0.5, lipschitz, beta: 2.0, eps: 1e-3 };
+        let p = params(lipschitz, 2.0);
         let full = run(&c, &members, &p);
         let (deduped, dups) = run_deduped(&c, &members, &p);
         prop_assert_eq!(&full.y, &deduped.y);

@@ -3,7 +3,6 @@
 //! search runs on the run's gathering thread ([`super::batching`], one search for every call
 //! queued with the same options) or the blocking pool, and never waits for a training step.
 
-use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
 use uspc_core::shield::{FilterOptions, Filtered};
@@ -12,8 +11,7 @@ use uspc_core::InferenceSnapshot;
 use super::batching::{self, FilterCall};
 use super::error::ServiceResult;
 use super::query::{
-    check_actions, check_obs, check_scores_actions, verdicts, ScoreOutcome, FILTER_STREAM_BASE,
-    MAX_ACT_ROWS,
+    check_safety_query, next_stream, verdicts, ScoreOutcome, FILTER_STREAM_BASE, MAX_ACT_ROWS,
 };
 use super::run::LiveRun;
 
@@ -52,18 +50,14 @@ pub async fn filter(
     proposals: Vec<f32>,
     opts: FilterOptions,
 ) -> ServiceResult<FilterOutcome> {
-    check_scores_actions(&run)?;
-    let spec = &run.plan.spec;
-    let n = check_obs(&obs, spec.obs_dim, MAX_ACT_ROWS)?;
-    check_actions(spec, n, 1, &proposals)?;
+    let n = check_safety_query(&run, &obs, MAX_ACT_ROWS, 1, &proposals)?;
     opts.validate()?;
-    let stream = FILTER_STREAM_BASE + run.act_requests.fetch_add(1, Ordering::Relaxed);
     let call = FilterCall {
         obs,
         proposals,
         opts,
         n,
-        stream,
+        stream: next_stream(&run, FILTER_STREAM_BASE),
     };
     batching::filter(run, call).await
 }

@@ -222,24 +222,15 @@ pub fn plan_from_parts(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::service::testutil::{toy_env, toy_request};
 
+    /// A uspc-td3lag run on toy-1d's shapes (episodes of 1 step), seed 4, no overrides.
     fn req() -> proto::CreateRunRequest {
         proto::CreateRunRequest {
-            name: "r".into(),
             algorithm: "uspc-td3lag".into(),
-            env: Some(proto::EnvSpec {
-                name: "toy-1d".into(),
-                obs_dim: 1,
-                act_low: vec![-1.0],
-                act_high: vec![1.0],
-                num_costs: 1,
-                cost_limits: vec![0.1],
-                episode_len: 1,
-            }),
-            config_toml: String::new(),
+            env: Some(toy_env(1)),
             seed: Some(4),
-            get_if_exists: false,
-            preset: String::new(),
+            ..toy_request("r", "")
         }
     }
 

@@ -144,6 +144,29 @@ pub fn check_scores_actions(run: &LiveRun) -> ServiceResult<()> {
     Ok(())
 }
 
+/// The checks every safety query (`ScoreAction`, `FilterAction`) makes, in this order: an
+/// off-policy run, `[N, obs_dim]` observations with `N <= max_rows`, and `k` in-box actions per
+/// observation; returns N.
+pub(super) fn check_safety_query(
+    run: &LiveRun,
+    obs: &[f32],
+    max_rows: usize,
+    k: usize,
+    actions: &[f32],
+) -> ServiceResult<usize> {
+    check_scores_actions(run)?;
+    let spec = &run.plan.spec;
+    let n = check_obs(obs, spec.obs_dim, max_rows)?;
+    check_actions(spec, n, k, actions)?;
+    Ok(n)
+}
+
+/// The random stream of a run's next `Act` or `FilterAction` call: one counter for both, so no
+/// two calls share noise, offset by `base` so the two kinds never meet.
+pub(super) fn next_stream(run: &LiveRun, base: u64) -> u64 {
+    base + run.act_requests.fetch_add(1, Ordering::Relaxed)
+}
+
 /// Waits while an on-policy run's epoch is complete and its update runs, so an exploring
 /// action comes from the version whose epoch will take it (tonic ends the wait at the call's
 /// deadline); a run that is not running does not wait.
@@ -169,12 +192,11 @@ pub async fn act(run: Arc<LiveRun>, obs: Vec<f32>, explore: bool) -> ServiceResu
         run.plan.config.train.start_steps
     };
     let mode = ActMode::choose(explore, env_steps, start_steps);
-    let stream = ACT_STREAM_BASE + run.act_requests.fetch_add(1, Ordering::Relaxed);
     let call = ActCall {
         obs,
         rows,
         mode,
-        stream,
+        stream: next_stream(&run, ACT_STREAM_BASE),
     };
     batching::act(run, call).await
 }
@@ -186,11 +208,8 @@ pub async fn score(
     actions: Vec<f32>,
     actions_per_obs: u32,
 ) -> ServiceResult<ScoreOutcome> {
-    check_scores_actions(&run)?;
-    let spec = &run.plan.spec;
-    let n = check_obs(&obs, spec.obs_dim, MAX_SCORE_ROWS)?;
     let k = actions_per_obs.max(1) as usize;
-    check_actions(spec, n, k, &actions)?;
+    let n = check_safety_query(&run, &obs, MAX_SCORE_ROWS, k, &actions)?;
     let call = ScoreCall {
         obs,
         actions,

@@ -8,21 +8,27 @@ use crate::service::registry::{fresh_data, new_buffer};
 use crate::service::run::{EpisodeStats, LiveRun};
 use uspc_store::RunStatus;
 
+/// Toy-1d's shapes on the wire (one observation, actions in [-1, 1], one constraint with limit
+/// 0.1), with episodes of `episode_len` steps.
+pub fn toy_env(episode_len: u32) -> proto::EnvSpec {
+    proto::EnvSpec {
+        name: "toy-1d".into(),
+        obs_dim: 1,
+        act_low: vec![-1.0],
+        act_high: vec![1.0],
+        num_costs: 1,
+        cost_limits: vec![0.1],
+        episode_len,
+    }
+}
+
 /// A `CreateRun` request for a td3lag run on toy-1d's shapes (episodes of 3 steps, limit
 /// 0.1), seed 1, with `config_toml` over the defaults.
 pub fn toy_request(name: &str, config_toml: &str) -> proto::CreateRunRequest {
     proto::CreateRunRequest {
         name: name.into(),
         algorithm: "td3lag".into(),
-        env: Some(proto::EnvSpec {
-            name: "toy-1d".into(),
-            obs_dim: 1,
-            act_low: vec![-1.0],
-            act_high: vec![1.0],
-            num_costs: 1,
-            cost_limits: vec![0.1],
-            episode_len: 3,
-        }),
+        env: Some(toy_env(3)),
         config_toml: config_toml.into(),
         seed: Some(1),
         get_if_exists: false,

@@ -17,7 +17,7 @@ use candle_core::{Device, Tensor};
 use super::dual::{self, DualProblem, DualSettings};
 use super::gaussian::GaussianActor;
 use super::mstep::{MStep, MStepConfig};
-use crate::algo::{Learner, LearnerBase, RewardCritics};
+use crate::algo::{BatchTensors, Learner, LearnerBase, RewardCritics};
 use crate::config::{Algorithm, Config};
 use crate::error::{Error, Result};
 use crate::nn::{obs_act, tensor2, EnsembleMlp, HostMlp};
@@ -55,14 +55,7 @@ pub struct CvpoLearner {
 impl CvpoLearner {
     /// Fresh networks for a CVPO variant on `spec`, weights drawn from `cfg.seed`.
     pub fn new(algo: Algorithm, cfg: Config, spec: ProblemSpec) -> Result<Self> {
-        if !algo.is_cvpo() {
-            return Err(Error::Config(format!(
-                "{} is not a CVPO algorithm",
-                algo.name()
-            )));
-        }
-        cfg.validate()?;
-        spec.validate()?;
+        LearnerBase::check_new(algo, algo.is_cvpo(), "a CVPO algorithm", &cfg, &spec)?;
         let device = Device::Cpu;
         let mut wrng = rng_for(cfg.seed, STREAM_WEIGHTS);
         let (od, ad) = (spec.obs_dim, spec.act_dim());
@@ -158,24 +151,16 @@ impl CvpoLearner {
     fn reward_critic_step(
         &mut self,
         batch: &Batch,
-        next_obs: &Tensor,
-        reward: &Tensor,
+        t: &BatchTensors,
         bootstrap: &Tensor,
-        x: &Tensor,
     ) -> Result<(Tensor, Tensor)> {
         let (n, ad) = (batch.size, self.base.spec.act_dim());
-        let dev = self.base.device.clone();
         let mut next_act = Vec::new();
         self.actor
             .sample(&batch.next_obs, 1, &mut self.base.rng, &mut next_act)?;
-        let next_x = obs_act(next_obs, &tensor2(&next_act, n, ad, &dev)?)?;
-        let q_next = self.reward.target.forward(&next_x)?.min(0)?;
-        let y = (q_next * bootstrap)?.add(reward)?.detach();
-        let q = self.reward.net.forward(x)?;
-        let reward_loss = (q.broadcast_sub(&y.unsqueeze(0)?)?.sqr()?.mean_all()? * 2.0)?;
-        let grads = reward_loss.backward()?;
-        self.reward.opt.step(&grads)?;
-        Ok((reward_loss, next_x))
+        let next_x = obs_act(&t.next_obs, &tensor2(&next_act, n, ad, &self.base.device)?)?;
+        let y = self.reward.targets(&next_x, &t.reward, bootstrap)?;
+        Ok((self.reward.regress(&t.x, &y)?, next_x))
     }
 
     /// Each constraint's critics on their n-step targets, then (USPC heads) Algorithm 1 with
@@ -183,15 +168,12 @@ impl CvpoLearner {
     fn cost_heads_step(
         &mut self,
         batch: &Batch,
-        obs: &Tensor,
-        x: &Tensor,
-        costs: &Tensor,
+        t: &BatchTensors,
         bootstrap: &Tensor,
         next_x: &Tensor,
     ) -> Result<Vec<HeadStats>> {
-        let needs_ssn = self.base.heads.iter().any(|h| h.ssn.is_some());
-        let (mean_host, std_host) = if needs_ssn {
-            let (m, s) = self.actor.dist(obs)?;
+        let (mean_host, std_host) = if self.base.needs_anchors() {
+            let (m, s) = self.actor.dist(&t.obs)?;
             (
                 m.detach().flatten_all()?.to_vec1()?,
                 s.detach().flatten_all()?.to_vec1()?,
@@ -199,22 +181,8 @@ impl CvpoLearner {
         } else {
             (Vec::new(), Vec::new())
         };
-        let mut heads = Vec::with_capacity(self.base.spec.num_costs);
-        for (i, head) in self.base.heads.iter_mut().enumerate() {
-            let c = costs.narrow(1, i, 1)?;
-            let critic_loss = head.update_critics(x, &c, bootstrap, next_x)?;
-            let ssn = head.update_ssn(
-                &mut self.base.rng,
-                &batch.obs,
-                &batch.act,
-                &mean_host,
-                Some(&std_host),
-                x,
-                &mut self.base.scratch,
-            )?;
-            heads.push(HeadStats::of_update(critic_loss, ssn));
-        }
-        Ok(heads)
+        self.base
+            .cost_heads_step(batch, t, bootstrap, next_x, &mean_host, Some(&std_host))
     }
 
     /// The E-step: `K` actions per state from the old policy, the dual over (eta, lambda)
@@ -258,16 +226,6 @@ impl CvpoLearner {
         self.lambdas = sol.lambdas;
         self.last_dual_iterations = sol.iterations;
         Ok((samples, w))
-    }
-
-    /// Polyak updates of the reward and cost critics' targets.
-    fn update_targets(&self) -> Result<()> {
-        let tau = self.base.cfg.cvpo.tau;
-        self.reward.target.polyak_from(&self.reward.net, tau)?;
-        for head in &self.base.heads {
-            head.critics_target.polyak_from(&head.critics, tau)?;
-        }
-        Ok(())
     }
 }
 
@@ -314,27 +272,13 @@ impl Learner for CvpoLearner {
     /// `ReplayBuffer::sample_nstep_into` (its `discount` is the bootstrap multiplier).
     fn update(&mut self, batch: &Batch) -> Result<UpdateStats> {
         self.check_batch(batch)?;
-        let n = batch.size;
-        let (od, ad, nc) = (
-            self.base.spec.obs_dim,
-            self.base.spec.act_dim(),
-            self.base.spec.num_costs,
-        );
-        let dev = self.base.device.clone();
-        let obs = tensor2(&batch.obs, n, od, &dev)?;
-        let act = tensor2(&batch.act, n, ad, &dev)?;
-        let next_obs = tensor2(&batch.next_obs, n, od, &dev)?;
-        let reward = tensor2(&batch.reward, n, 1, &dev)?;
-        let costs = tensor2(&batch.costs, n, nc, &dev)?;
-        let done = tensor2(&batch.done, n, 1, &dev)?;
-        let discount = tensor2(&batch.discount, n, 1, &dev)?;
-        let bootstrap = ((1.0 - done)? * discount)?;
-        let x = obs_act(&obs, &act)?;
+        let t = self.base.batch_tensors(batch)?;
+        let discount = tensor2(&batch.discount, batch.size, 1, &self.base.device)?;
+        let bootstrap = (&t.not_done * discount)?;
 
         // 1. Critics on n-step targets, next actions sampled from the policy.
-        let (reward_loss, next_x) =
-            self.reward_critic_step(batch, &next_obs, &reward, &bootstrap, &x)?;
-        let heads = self.cost_heads_step(batch, &obs, &x, &costs, &bootstrap, &next_x)?;
+        let (reward_loss, next_x) = self.reward_critic_step(batch, &t, &bootstrap)?;
+        let heads = self.cost_heads_step(batch, &t, &bootstrap, &next_x)?;
 
         // 2. E-step on the old policy's samples.
         let (samples, w) = self.e_step(batch)?;
@@ -344,7 +288,7 @@ impl Learner for CvpoLearner {
             &self.actor,
             &self.actor_old,
             &mut self.actor_opt,
-            &obs,
+            &t.obs,
             &samples,
             &w,
             self.base.cfg.cvpo.samples,
@@ -352,7 +296,8 @@ impl Learner for CvpoLearner {
         self.actor_old.sync_from(&self.actor)?;
 
         // 4. Critic targets.
-        self.update_targets()?;
+        self.base
+            .update_critic_targets(&self.reward, self.base.cfg.cvpo.tau)?;
         self.base.updates += 1;
         Ok(UpdateStats {
             reward_loss: reward_loss.to_scalar::<f32>()?,

@@ -75,11 +75,7 @@ pub(crate) struct EpochStats {
 impl OnPolicyLearner {
     /// Fresh networks for an on-policy algorithm on `spec`, weights drawn from `cfg.seed`.
     pub fn new(algo: Algorithm, cfg: Config, spec: ProblemSpec) -> Result<Self> {
-        if !algo.is_on_policy() {
-            return Err(Error::Config(format!("{} is not on-policy", algo.name())));
-        }
-        cfg.validate()?;
-        spec.validate()?;
+        LearnerBase::check_new(algo, algo.is_on_policy(), "on-policy", &cfg, &spec)?;
         if algo == Algorithm::Cpo && spec.num_costs != 1 {
             return Err(Error::Config(
                 "cpo handles one constraint (its step has one cost direction)".into(),

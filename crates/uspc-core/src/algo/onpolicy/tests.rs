@@ -38,6 +38,13 @@ fn config(seed: u64) -> Config {
     c
 }
 
+/// A fresh learner of `algo` on `one_cost_spec()` with `config(seed)`, and that spec.
+fn learner(algo: Algorithm, seed: u64) -> (OnPolicyLearner, ProblemSpec) {
+    let spec = one_cost_spec();
+    let l = OnPolicyLearner::new(algo, config(seed), spec.clone()).unwrap();
+    (l, spec)
+}
+
 /// `n` transitions of two interleaved environments, episodes of 10 steps, cost where the
 /// first action is positive.
 fn rollout(spec: &ProblemSpec, n: usize, seed: u64) -> Rollout {
@@ -119,8 +126,7 @@ fn the_fisher_vector_product_matches_finite_differences_of_the_kl_gradient() {
 #[test]
 fn every_on_policy_algorithm_updates_once_per_epoch_and_moves_the_policy() {
     for algo in ON_POLICY {
-        let spec = one_cost_spec();
-        let mut l = OnPolicyLearner::new(algo, config(1), spec.clone()).unwrap();
+        let (mut l, spec) = learner(algo, 1);
         l.record_episode_costs(&[5.0]).unwrap();
         let before = l.policy_snapshot().unwrap();
         let r = rollout(&spec, 96, 1);
@@ -149,9 +155,8 @@ fn every_on_policy_algorithm_updates_once_per_epoch_and_moves_the_policy() {
 
 #[test]
 fn cpo_keeps_its_step_inside_the_trust_region() {
-    let spec = one_cost_spec();
     for (name, cost) in [("feasible", 0.0), ("violating", 10.0)] {
-        let mut l = OnPolicyLearner::new(Algorithm::Cpo, config(2), spec.clone()).unwrap();
+        let (mut l, spec) = learner(Algorithm::Cpo, 2);
         l.record_episode_costs(&[cost]).unwrap();
         let r = rollout(&spec, 96, 2);
         let obs = tensor2(&r.obs, r.len(), spec.obs_dim, &Device::Cpu).unwrap();
@@ -169,8 +174,7 @@ fn cpo_keeps_its_step_inside_the_trust_region() {
 #[test]
 fn a_restored_learner_continues_bit_for_bit() {
     for algo in ON_POLICY {
-        let spec = one_cost_spec();
-        let mut a = OnPolicyLearner::new(algo, config(3), spec.clone()).unwrap();
+        let (mut a, spec) = learner(algo, 3);
         a.record_episode_costs(&[4.0]).unwrap();
         a.update_epoch(&rollout(&spec, 96, 3)).unwrap();
         let bytes = a.to_checkpoint().unwrap();
@@ -197,8 +201,7 @@ fn a_restored_learner_continues_bit_for_bit() {
 
 #[test]
 fn the_snapshot_acts_as_the_actor_behind_the_normaliser() {
-    let spec = one_cost_spec();
-    let mut l = OnPolicyLearner::new(Algorithm::PpoLag, config(4), spec.clone()).unwrap();
+    let (mut l, spec) = learner(Algorithm::PpoLag, 4);
     l.update_epoch(&rollout(&spec, 96, 5)).unwrap();
     let snap = l.policy_snapshot().unwrap();
     let scale = snap.obs_norm.clone().expect("normaliser after an epoch");
@@ -230,8 +233,7 @@ fn the_snapshot_acts_as_the_actor_behind_the_normaliser() {
 
 #[test]
 fn replay_batches_and_mismatched_epochs_are_refused() {
-    let spec = one_cost_spec();
-    let mut l = OnPolicyLearner::new(Algorithm::Ppo, config(5), spec.clone()).unwrap();
+    let (mut l, spec) = learner(Algorithm::Ppo, 5);
     let mut bad = rollout(&spec, 10, 6);
     bad.obs.pop();
     let cases: [(&str, bool); 3] = [

@@ -220,9 +220,18 @@ fn ens_unfused(net: &crate::nn::EnsembleMlp, x: &Tensor) -> Tensor {
     h
 }
 
-/// The gradients of `mean((y - t)^2)` for the fused `y1` and the unfused `y2` agree at
-/// every var of `vars`.
-fn assert_mse_grads_match(y1: &Tensor, y2: &Tensor, t: &Tensor, vars: &[Var], what: &str) {
+/// The fused `y1` and the unfused `y2` agree, and so do the gradients of `mean((y - t)^2)`
+/// at every var of `vars` and at the input `x`.
+fn assert_outputs_and_mse_grads_match(
+    y1: &Tensor,
+    y2: &Tensor,
+    t: &Tensor,
+    mut vars: Vec<Var>,
+    x: &Var,
+    what: &str,
+) {
+    assert!(rel_err(y1, y2) < 1e-5, "{what}: outputs differ");
+    vars.push(x.clone());
     let grads = |y: &Tensor| {
         (y - t)
             .unwrap()
@@ -247,20 +256,14 @@ fn mlp_end_to_end_gradients_match() {
     let dev = Device::Cpu;
     let mut rng = rng_for(5, 1);
     for sizes in [vec![7, 16, 1], vec![30, 64, 64, 2]] {
+        let what = format!("sizes {sizes:?}");
         let net = crate::nn::Mlp::new(&sizes, &mut rng, &dev).unwrap();
         let x = rand_var(9, &[33, sizes[0]]);
-        let t = Tensor::from_vec(
-            rand_vec(10, 33 * sizes[sizes.len() - 1]),
-            (33, sizes[sizes.len() - 1]),
-            &dev,
-        )
-        .unwrap();
+        let out = sizes[sizes.len() - 1];
+        let t = Tensor::from_vec(rand_vec(10, 33 * out), (33, out), &dev).unwrap();
         let y1 = net.forward(x.as_tensor()).unwrap();
         let y2 = mlp_unfused(&net, x.as_tensor());
-        assert!(rel_err(&y1, &y2) < 1e-5);
-        let mut vars: Vec<Var> = net.vars();
-        vars.push(x.clone());
-        assert_mse_grads_match(&y1, &y2, &t, &vars, &format!("sizes {sizes:?}"));
+        assert_outputs_and_mse_grads_match(&y1, &y2, &t, net.vars(), &x, &what);
     }
 }
 
@@ -273,16 +276,14 @@ fn ensemble_end_to_end_gradients_match() {
         (2, vec![30, 32, 1]),
         (6, vec![9, 24, 24, 1]),
     ] {
+        let what = format!("m {m} sizes {sizes:?}");
         let net = crate::nn::EnsembleMlp::new(m, &sizes, &mut rng, &dev).unwrap();
         let x = rand_var(19, &[17, sizes[0]]);
         let t = Tensor::from_vec(rand_vec(20, m * 17), (m, 17, 1), &dev).unwrap();
         let y1 = net.forward(x.as_tensor()).unwrap();
         let y2 = ens_unfused(&net, x.as_tensor());
         assert_eq!(y1.dims(), &[m, 17, 1]);
-        assert!(rel_err(&y1, &y2) < 1e-5);
-        let mut vars: Vec<Var> = net.vars();
-        vars.push(x.clone());
-        assert_mse_grads_match(&y1, &y2, &t, &vars, &format!("m {m} sizes {sizes:?}"));
+        assert_outputs_and_mse_grads_match(&y1, &y2, &t, net.vars(), &x, &what);
     }
 }
 

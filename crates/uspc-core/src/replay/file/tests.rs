@@ -3,6 +3,32 @@ use super::super::Batch;
 use super::*;
 use safetensors::tensor::SafeTensors;
 
+/// `a` written to safetensors and read back.
+fn round_trip(a: &ReplayBuffer) -> ReplayBuffer {
+    let bytes = a.to_safetensors().expect("serialise");
+    ReplayBuffer::from_safetensors(&bytes).expect("restore")
+}
+
+/// `round_trip` after one `draw` from `a` if it holds rows, which leaves the saved RNG word
+/// position mid-block rather than at a block boundary.
+fn round_trip_mid_block(
+    a: &mut ReplayBuffer,
+    draw: impl FnOnce(&mut ReplayBuffer) -> Result<()>,
+) -> ReplayBuffer {
+    if !a.is_empty() {
+        draw(a).expect("valid");
+    }
+    round_trip(a)
+}
+
+/// Whether reading `bytes` back fails with a checkpoint error.
+fn is_ckpt(bytes: &[u8]) -> bool {
+    matches!(
+        ReplayBuffer::from_safetensors(bytes),
+        Err(Error::Checkpoint(_))
+    )
+}
+
 #[test]
 fn a_cleared_and_refilled_buffer_round_trips_with_its_streams() {
     for (cap, before, after) in [(16, 9, 5), (16, 40, 3), (16, 5, 0)] {
@@ -15,8 +41,7 @@ fn a_cleared_and_refilled_buffer_round_trips_with_its_streams() {
             a.push_stream(stream, &refill.get(slot).expect("stored"))
                 .expect("push");
         }
-        let bytes = a.to_safetensors().expect("serialise");
-        let b = ReplayBuffer::from_safetensors(&bytes).expect("restore after clear");
+        let b = round_trip(&a);
         assert_eq!(b.len(), after, "cap {cap}, {before} then {after}");
         for slot in 0..after {
             assert_eq!(b.get(slot), a.get(slot), "slot {slot}");
@@ -30,12 +55,7 @@ fn safetensors_round_trip_restores_contents_and_rng() {
     for (cap, n) in [(16, 0), (16, 9), (16, 16), (16, 37)] {
         let mut a = filled(cap, n, 42);
         let mut batch_a = Batch::new(&D, 32);
-        if n > 0 {
-            // Advance the RNG mid-block so the saved word position is not a block boundary.
-            a.sample_into(&mut batch_a).expect("valid");
-        }
-        let bytes = a.to_safetensors().expect("serialise");
-        let mut b = ReplayBuffer::from_safetensors(&bytes).expect("restore");
+        let mut b = round_trip_mid_block(&mut a, |a| a.sample_into(&mut batch_a));
         assert_eq!(b.dims(), a.dims());
         assert_eq!(
             (b.capacity(), b.len(), b.cursor, b.total_inserted()),
@@ -74,7 +94,6 @@ fn safetensors_round_trip_restores_contents_and_rng() {
 fn malformed_safetensors_are_checkpoint_errors() {
     let a = filled(8, 5, 1);
     let bytes = a.to_safetensors().expect("serialise");
-    let is_ckpt = |b: &[u8]| matches!(ReplayBuffer::from_safetensors(b), Err(Error::Checkpoint(_)));
     assert!(is_ckpt(&[]));
     assert!(is_ckpt(&bytes[..bytes.len() - 3]));
     assert!(is_ckpt(b"not a safetensors file at all"));
@@ -134,11 +153,7 @@ fn safetensors_round_trip_preserves_nstep_sampling() {
     for (cap, n) in [(16, 0), (16, 9), (16, 16), (16, 45)] {
         let mut a = streamed(cap, n, 21);
         let mut ba = Batch::new(&D, 32);
-        if n > 0 {
-            a.sample_nstep_into(&mut ba, 3, 0.9).expect("valid");
-        }
-        let bytes = a.to_safetensors().expect("serialise");
-        let mut b = ReplayBuffer::from_safetensors(&bytes).expect("restore");
+        let mut b = round_trip_mid_block(&mut a, |a| a.sample_nstep_into(&mut ba, 3, 0.9));
         assert_eq!(b.stream, a.stream);
         assert_eq!(b.serial[..a.len()], a.serial[..a.len()]);
         assert_eq!(b.next_in_stream, a.next_in_stream);
@@ -225,7 +240,6 @@ fn version_one_files_restore_without_links() {
     bb.discount = ba.discount.clone();
     assert_eq!(ba, bb);
     // Unknown versions, and v2 files missing the new tensors, are rejected.
-    let is_ckpt = |b: &[u8]| matches!(ReplayBuffer::from_safetensors(b), Err(Error::Checkpoint(_)));
     assert!(is_ckpt(&rewrite(&bytes, &[], None, Some(("version", "3")))));
     for name in new {
         assert!(is_ckpt(&rewrite(&bytes, &[name], None, None)), "{name}");
@@ -236,7 +250,6 @@ fn version_one_files_restore_without_links() {
 fn inconsistent_stream_bookkeeping_is_a_checkpoint_error() {
     let a = streamed(8, 20, 4);
     let bytes = a.to_safetensors().expect("serialise");
-    let is_ckpt = |b: &[u8]| matches!(ReplayBuffer::from_safetensors(b), Err(Error::Checkpoint(_)));
     let u64s = |v: &[u64]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
     let u32s = |v: &[u32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
     let len = a.len();

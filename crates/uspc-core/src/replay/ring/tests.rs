@@ -69,18 +69,17 @@ fn sampled_rows_are_real_transitions_and_cover_the_stored_range() {
 #[test]
 fn done_marks_terminated_only() {
     let mut b = ReplayBuffer::new(D, 8, 1).expect("valid");
-    let mut term = pattern(1, &D);
-    term.terminated = true;
-    term.truncated = false;
-    let mut trunc = pattern(2, &D);
-    trunc.terminated = false;
-    trunc.truncated = true;
-    let mut both = pattern(3, &D);
-    both.terminated = true;
-    both.truncated = true;
-    let mut neither = pattern(4, &D);
-    neither.terminated = false;
-    neither.truncated = false;
+    // Row `k` (its reward) with the given end flags.
+    let ended = |k: usize, terminated: bool, truncated: bool| {
+        let mut o = pattern(k, &D);
+        o.terminated = terminated;
+        o.truncated = truncated;
+        o
+    };
+    let term = ended(1, true, false);
+    let trunc = ended(2, false, true);
+    let both = ended(3, true, true);
+    let neither = ended(4, false, false);
     b.push_many(&[tr(&term), tr(&trunc), tr(&both), tr(&neither)])
         .expect("valid");
     let mut batch = Batch::new(&D, 400);

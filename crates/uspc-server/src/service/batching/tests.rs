@@ -21,6 +21,23 @@ fn score_call(obs: Vec<f32>, actions: Vec<f32>, k: usize) -> ScoreCall {
     }
 }
 
+/// A live run and its published snapshot.
+fn run_and_snapshot() -> (Arc<LiveRun>, Arc<uspc_core::snapshot::InferenceSnapshot>) {
+    let run = Arc::new(live_run());
+    let snap = run.snapshot.load_full();
+    (run, snap)
+}
+
+/// Queues the job `make` builds around a fresh answer channel, and returns its receiver.
+fn queue<T>(
+    jobs: &mut Vec<Job>,
+    make: impl FnOnce(oneshot::Sender<T>) -> Job,
+) -> oneshot::Receiver<T> {
+    let (tx, rx) = oneshot::channel();
+    jobs.push(make(tx));
+    rx
+}
+
 fn close(a: &[f32], b: &[f32]) -> bool {
     a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-5)
 }
@@ -29,8 +46,7 @@ fn close(a: &[f32], b: &[f32]) -> bool {
 /// the call gets alone (its own exploration stream, its own rows of the shared passes).
 #[test]
 fn a_gathered_batch_answers_each_call_as_it_would_be_answered_alone() {
-    let run = Arc::new(live_run());
-    let snap = run.snapshot.load_full();
+    let (run, snap) = run_and_snapshot();
     let acts = [
         (
             "deterministic, 1 obs",
@@ -67,13 +83,9 @@ fn a_gathered_batch_answers_each_call_as_it_would_be_answered_alone() {
     // Interleaved, as calls arrive.
     let mut scores = scores.into_iter();
     for (name, c) in acts {
-        let (tx, rx) = oneshot::channel();
-        jobs.push(Job::Act(c, tx));
-        act_rx.push((name, rx));
+        act_rx.push((name, queue(&mut jobs, |tx| Job::Act(c, tx))));
         if let Some((name, c)) = scores.next() {
-            let (tx, rx) = oneshot::channel();
-            jobs.push(Job::Score(c, tx));
-            score_rx.push((name, rx));
+            score_rx.push((name, queue(&mut jobs, |tx| Job::Score(c, tx))));
         }
     }
     run_batch(&run, jobs);
@@ -121,8 +133,7 @@ fn filter_call(obs: Vec<f32>, proposals: Vec<f32>, margin: f32, stream: u64) -> 
 /// search, the odd one out gets its own, and each answer is what the call gets alone.
 #[test]
 fn gathered_filter_calls_get_what_each_gets_alone() {
-    let run = Arc::new(live_run());
-    let snap = run.snapshot.load_full();
+    let (run, snap) = run_and_snapshot();
     let filters = [
         (
             "margin 0, 2 obs",
@@ -142,13 +153,12 @@ fn gathered_filter_calls_get_what_each_gets_alone() {
         .collect();
     // The search itself is under test, not only certified proposals coming back.
     assert!(alone.iter().any(|f| f.modified.contains(&true)));
-    let (tx, mut act_rx) = oneshot::channel();
-    let mut jobs = vec![Job::Act(act_call(vec![0.3], ActMode::Explore, 1), tx)];
+    let mut jobs = Vec::new();
+    let explore = act_call(vec![0.3], ActMode::Explore, 1);
+    let mut act_rx = queue(&mut jobs, |tx| Job::Act(explore, tx));
     let mut rxs = Vec::new();
     for (name, c) in filters {
-        let (tx, rx) = oneshot::channel();
-        jobs.push(Job::Filter(c, tx));
-        rxs.push((name, rx));
+        rxs.push((name, queue(&mut jobs, |tx| Job::Filter(c, tx))));
     }
     run_batch(&run, jobs);
     assert!(act_rx.try_recv().unwrap().is_ok());

@@ -34,6 +34,13 @@ fn batch(ep: u64, n: usize, end: bool) -> TransitionBatch {
     }
 }
 
+/// A live run that has applied `b`, and `b`.
+fn run_after(b: TransitionBatch) -> (LiveRun, TransitionBatch) {
+    let run = live_run();
+    apply(&run, &b).unwrap();
+    (run, b)
+}
+
 /// Everything `apply` may change, for before/after comparisons.
 fn state(run: &LiveRun) -> (u64, usize, usize, u32, u64, u64, usize) {
     let d = run.lock_ingest();
@@ -112,8 +119,7 @@ fn every_bad_batch_is_refused_and_changes_nothing() {
             "row 2 continues episode 1 after row 1",
         ),
     ];
-    let run = live_run();
-    apply(&run, &batch(1, 2, false)).unwrap();
+    let (run, _) = run_after(batch(1, 2, false));
     let before = state(&run);
     let mut failures = Vec::new();
     for (name, edit, needle) in cases {
@@ -145,9 +151,7 @@ fn a_batch_split_differently_gives_the_same_state() {
 
 #[test]
 fn a_resent_seq_is_acked_as_a_duplicate_and_changes_nothing() {
-    let run = live_run();
-    let b = batch(3, 2, true);
-    apply(&run, &b).unwrap();
+    let (run, b) = run_after(batch(3, 2, true));
     let before = state(&run);
     let again = apply(&run, &b).unwrap();
     assert!(again.duplicate);
@@ -160,9 +164,7 @@ fn a_resent_seq_is_acked_as_a_duplicate_and_changes_nothing() {
 
 #[test]
 fn a_batch_that_skips_seqs_is_refused_and_changes_nothing() {
-    let run = live_run();
-    let first = batch(1, 1, true);
-    apply(&run, &first).unwrap();
+    let (run, first) = run_after(batch(1, 1, true));
     let before = state(&run);
     let mut ahead = batch(2, 1, true);
     ahead.seq = first.seq + 2;
@@ -182,9 +184,7 @@ fn a_batch_that_skips_seqs_is_refused_and_changes_nothing() {
 
 #[test]
 fn a_gap_the_worker_gave_up_on_is_taken_and_its_seqs_are_spent() {
-    let run = live_run();
-    let first = batch(1, 1, true);
-    apply(&run, &first).unwrap();
+    let (run, first) = run_after(batch(1, 1, true));
     let mut after = batch(2, 1, true);
     after.seq = first.seq + 2;
     after.after_given_up = true;

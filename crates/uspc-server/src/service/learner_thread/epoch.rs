@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use uspc_core::Rollout;
 
-use super::{Clock, Flow, LearnerThread, IDLE_WAIT};
+use super::{Clock, Flow, LearnerThread};
 use crate::service::error::ServiceResult;
 
 impl LearnerThread {
@@ -29,14 +29,7 @@ impl LearnerThread {
             self.agent.record_episode_costs(c)?;
         }
         let Some(rollout) = rollout else {
-            if self.run.budget_reached(env_steps) {
-                self.finish(clock)?;
-                return Ok(Flow::Exit);
-            }
-            self.periodic(clock, None)?;
-            let guard = self.run.lock_ingest();
-            let _ = self.run.data_cv.wait_timeout(guard, IDLE_WAIT);
-            return Ok(Flow::Continue);
+            return self.finish_or_wait(clock, env_steps);
         };
         let stats = self.agent.update_epoch(&rollout)?;
         self.publish_version(clock, env_steps)?;

@@ -4,7 +4,7 @@
 use std::time::Instant;
 
 use uspc_core::replay::{Batch, ReplayDims};
-use uspc_core::UpdateStats;
+use uspc_core::{HeadStats, UpdateStats};
 
 use super::{Clock, LearnerThread};
 use crate::service::error::ServiceResult;
@@ -97,19 +97,13 @@ impl LearnerThread {
 fn add_update_stats(values: &mut serde_json::Value, s: &UpdateStats) {
     values["reward_loss"] = s.reward_loss.into();
     values["actor_loss"] = s.actor_loss.map(f64::from).into();
-    values["cost_loss"] = s
-        .heads
-        .iter()
-        .map(|h| h.critic_loss)
-        .collect::<Vec<_>>()
-        .into();
-    values["ssn_loss"] = s
-        .heads
-        .iter()
-        .map(|h| h.ssn_loss)
-        .collect::<Vec<_>>()
-        .into();
-    values["mean_s"] = s.heads.iter().map(|h| h.mean_s).collect::<Vec<_>>().into();
+    // One list entry per constraint head, in head order.
+    let per_head = |f: fn(&HeadStats) -> f32| -> serde_json::Value {
+        s.heads.iter().map(f).collect::<Vec<_>>().into()
+    };
+    values["cost_loss"] = per_head(|h| h.critic_loss);
+    values["ssn_loss"] = per_head(|h| h.ssn_loss);
+    values["mean_s"] = per_head(|h| h.mean_s);
     // USPC heads only: how much of Algorithm 1's anchor work S_target let through.
     let shares: Vec<f64> = s
         .heads

@@ -216,15 +216,7 @@ impl LearnerThread {
             if clock.unpublished {
                 self.publish(clock)?;
             }
-            if self.run.budget_reached(env_steps) {
-                self.finish(clock)?;
-                return Ok(Flow::Exit);
-            }
-            self.periodic(clock, None)?;
-            let guard = self.run.lock_ingest();
-            // Woken by arriving data; the timeout bounds command latency.
-            let _ = self.run.data_cv.wait_timeout(guard, IDLE_WAIT);
-            return Ok(Flow::Continue);
+            return self.finish_or_wait(clock, env_steps);
         }
         {
             let mut d = self.run.lock_ingest();
@@ -240,6 +232,20 @@ impl LearnerThread {
         }
         self.run.progress.notify_waiters();
         self.periodic(clock, Some(stats))?;
+        Ok(Flow::Continue)
+    }
+
+    /// Nothing to train on (either loop): the end of the run once `env_steps` reaches its
+    /// budget, else the periodic work and a wait for data.
+    fn finish_or_wait(&mut self, clock: &mut Clock, env_steps: u64) -> ServiceResult<Flow> {
+        if self.run.budget_reached(env_steps) {
+            self.finish(clock)?;
+            return Ok(Flow::Exit);
+        }
+        self.periodic(clock, None)?;
+        let guard = self.run.lock_ingest();
+        // Woken by arriving data; the timeout bounds command latency.
+        let _ = self.run.data_cv.wait_timeout(guard, IDLE_WAIT);
         Ok(Flow::Continue)
     }
 

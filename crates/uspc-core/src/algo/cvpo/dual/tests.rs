@@ -280,41 +280,74 @@ fn assert_kkt(p: &DualProblem, sol: &DualSolution, s: &DualSettings) {
     }
 }
 
+/// `sol` against a brute-force grid of `(n_eta, n_l, n_fine)` points, within one refined cell,
+/// and against the KKT conditions; returns the grid's best point.
+fn assert_matches_grid(
+    p: &DualProblem,
+    sol: &DualSolution,
+    s: &DualSettings,
+    (n_eta, n_l, n_fine): (usize, usize, usize),
+) -> (f64, f64, Vec<f64>) {
+    let (grid, ratio, lstep) = brute_force(p, n_eta, n_l, n_fine);
+    check_against_grid(p, sol, &grid, ratio, lstep, 1.0);
+    assert_kkt(p, sol, s);
+    grid
+}
+
+/// The solution with every threshold out of reach (1e3), and the per-constraint expected
+/// costs under its weights (the unconstrained tilted means).
+fn unconstrained(d: &mut Data, s: &DualSettings) -> (DualSolution, Vec<f64>) {
+    let nc = d.c.len();
+    d.h = vec![1e3; nc];
+    let free = solve(&d.problem(), None, s).unwrap();
+    let (ec, _) = moments(&d.problem(), free.eta, &vec![0.0; nc]);
+    (free, ec)
+}
+
+/// Sets the thresholds to `h` and solves from a cold start, printing the solution as `what`.
+fn solve_at(d: &mut Data, h: Vec<f64>, s: &DualSettings, what: &str) -> DualSolution {
+    d.h = h;
+    let sol = solve(&d.problem(), None, s).unwrap();
+    println!("{what}: {sol:?}, h {:?}", d.h);
+    sol
+}
+
+/// Per-constraint mean cost under uniform weights, and under the unconstrained solution's
+/// (see `unconstrained`): thresholds between the two are reachable but binding.
+fn reference_costs(d: &mut Data, s: &DualSettings) -> (Vec<f64>, Vec<f64>) {
+    let n = (d.states * d.samples) as f64;
+    let uniform =
+        d.c.iter()
+            .map(|c| c.iter().map(|&v| f64::from(v)).sum::<f64>() / n)
+            .collect();
+    (uniform, unconstrained(d, s).1)
+}
+
 #[test]
 fn no_active_constraint_matches_grid() {
     let mut d = synthetic(21, 6, 16, 1, 0.1);
     let s = DualSettings::default();
     // Find the tilted expected cost at the unconstrained optimum and set h above it.
-    d.h = vec![1e3];
-    let free = solve(&d.problem(), None, &s).unwrap();
+    let (free, ec) = unconstrained(&mut d, &s);
     assert_eq!(free.lambdas, vec![0.0]);
-    let (ec, _) = moments(&d.problem(), free.eta, &[0.0]);
-    d.h = vec![ec[0] + 0.05];
+    let sol = solve_at(&mut d, vec![ec[0] + 0.05], &s, "no active constraint");
     let p = d.problem();
-    let sol = solve(&p, None, &s).unwrap();
-    println!("no active constraint: {sol:?}");
     assert_eq!(sol.lambdas, vec![0.0]);
     // Same optimum as without the constraint, up to the gradient tolerance.
     assert!((sol.eta - free.eta).abs() < 1e-4 * free.eta);
-    let (grid, ratio, lstep) = brute_force(&p, 400, 201, 81);
-    check_against_grid(&p, &sol, &grid, ratio, lstep, 1.0);
+    let grid = assert_matches_grid(&p, &sol, &s, (400, 201, 81));
     assert_eq!(grid.2, vec![0.0]);
-    assert_kkt(&p, &sol, &s);
 }
 
 #[test]
 fn one_active_constraint_matches_grid() {
     let mut d = synthetic(22, 6, 16, 1, 0.1);
     let s = DualSettings::default();
-    d.h = vec![1e3];
-    let free = solve(&d.problem(), None, &s).unwrap();
-    let (ec_free, _) = moments(&d.problem(), free.eta, &[0.0]);
-    let uniform: f64 = d.c[0].iter().map(|&v| f64::from(v)).sum::<f64>() / 96.0;
+    let (uniform, ec_free) = reference_costs(&mut d, &s);
     // Between the uniform mean and the unconstrained tilted mean: reachable, but binding.
-    d.h = vec![0.5 * (uniform + ec_free[0])];
+    let h = vec![0.5 * (uniform[0] + ec_free[0])];
+    let sol = solve_at(&mut d, h, &s, "one active constraint");
     let p = d.problem();
-    let sol = solve(&p, None, &s).unwrap();
-    println!("one active constraint: {sol:?}, h {:?}", d.h);
     assert!(sol.lambdas[0] > 0.1 && sol.lambdas[0] < 19.0, "{sol:?}");
     let (ec, _) = moments(&p, sol.eta, &sol.lambdas);
     assert!(
@@ -323,48 +356,30 @@ fn one_active_constraint_matches_grid() {
         ec[0],
         d.h[0]
     );
-    let (grid, ratio, lstep) = brute_force(&p, 400, 201, 81);
-    check_against_grid(&p, &sol, &grid, ratio, lstep, 1.0);
-    assert_kkt(&p, &sol, &s);
+    assert_matches_grid(&p, &sol, &s, (400, 201, 81));
 }
 
 #[test]
 fn two_constraints_match_grid() {
     let mut d = synthetic(23, 4, 12, 2, 0.2);
     let s = DualSettings::default();
-    d.h = vec![1e3, 1e3];
-    let free = solve(&d.problem(), None, &s).unwrap();
-    let (ec_free, _) = moments(&d.problem(), free.eta, &[0.0, 0.0]);
-    let uniform: Vec<f64> =
-        d.c.iter()
-            .map(|c| c.iter().map(|&v| f64::from(v)).sum::<f64>() / 48.0)
-            .collect();
+    let (uniform, ec_free) = reference_costs(&mut d, &s);
     // The first binds, the second is left slack.
-    d.h = vec![0.5 * (uniform[0] + ec_free[0]), ec_free[1] + 0.5];
+    let h = vec![0.5 * (uniform[0] + ec_free[0]), ec_free[1] + 0.5];
+    let sol = solve_at(&mut d, h, &s, "two constraints");
     let p = d.problem();
-    let sol = solve(&p, None, &s).unwrap();
-    println!("two constraints: {sol:?}, h {:?}", d.h);
     assert!(sol.lambdas[0] > 0.1, "{sol:?}");
     assert_eq!(sol.lambdas[1], 0.0);
-    let (grid, ratio, lstep) = brute_force(&p, 120, 41, 21);
-    check_against_grid(&p, &sol, &grid, ratio, lstep, 1.0);
-    assert_kkt(&p, &sol, &s);
+    assert_matches_grid(&p, &sol, &s, (120, 41, 21));
 
     // Both binding.
-    d.h = vec![
-        0.6 * uniform[0] + 0.4 * ec_free[0],
-        0.6 * uniform[1] + 0.4 * ec_free[1],
-    ];
+    let h = (0..2)
+        .map(|i| 0.6 * uniform[i] + 0.4 * ec_free[i])
+        .collect();
+    let sol = solve_at(&mut d, h, &s, "two constraints, both tight candidates");
     let p = d.problem();
-    let sol = solve(&p, None, &s).unwrap();
-    println!(
-        "two constraints, both tight candidates: {sol:?}, h {:?}",
-        d.h
-    );
     assert!(sol.lambdas.iter().any(|&l| l > 0.1), "{sol:?}");
-    let (grid, ratio, lstep) = brute_force(&p, 120, 41, 21);
-    check_against_grid(&p, &sol, &grid, ratio, lstep, 1.0);
-    assert_kkt(&p, &sol, &s);
+    assert_matches_grid(&p, &sol, &s, (120, 41, 21));
 }
 
 #[test]
@@ -442,20 +457,31 @@ fn warm_start_and_iteration_counts() {
     }
 }
 
+/// A problem with one constraint, of threshold `h`, and `eps = 0.1`.
+fn one_constraint<'a>(
+    q: &'a [f32],
+    c: &'a [f32],
+    states: usize,
+    samples: usize,
+    h: f64,
+) -> DualProblem<'a> {
+    DualProblem {
+        q,
+        c: vec![c],
+        states,
+        samples,
+        eps: 0.1,
+        thresholds: vec![h],
+    }
+}
+
 #[test]
 fn degenerate_problems_stop_at_bounds() {
     let s = DualSettings::default();
     // All actions equal: no tilt is worth its KL, eta goes to its lower bound.
     let q = vec![1.0f32; 8];
     let c = vec![0.5f32; 8];
-    let p = DualProblem {
-        q: &q,
-        c: vec![&c],
-        states: 2,
-        samples: 4,
-        eps: 0.1,
-        thresholds: vec![1.0],
-    };
+    let p = one_constraint(&q, &c, 2, 4, 1.0);
     let sol = solve(&p, None, &s).unwrap();
     assert!(sol.converged, "{sol:?}");
     assert_eq!(sol.eta, s.eta_min);
@@ -469,19 +495,14 @@ fn degenerate_problems_stop_at_bounds() {
     assert!(sol.converged, "{sol:?}");
     assert_eq!(sol.lambdas, vec![s.lambda_max]);
     // One sample per state: the KL is always 0.
-    let sol = solve(
-        &DualProblem {
-            q: &q,
-            c: vec![],
-            states: 8,
-            samples: 1,
-            eps: 0.1,
-            thresholds: vec![],
-        },
-        None,
-        &s,
-    )
-    .unwrap();
+    let p = DualProblem {
+        c: vec![],
+        states: 8,
+        samples: 1,
+        thresholds: vec![],
+        ..p
+    };
+    let sol = solve(&p, None, &s).unwrap();
     assert!(sol.converged && sol.eta == s.eta_min, "{sol:?}");
 }
 
@@ -489,14 +510,7 @@ fn degenerate_problems_stop_at_bounds() {
 fn bad_inputs_are_rejected() {
     let q = vec![0.0f32, 1.0, 2.0, 3.0];
     let c = vec![0.0f32, 1.0, 0.0, 1.0];
-    let ok = DualProblem {
-        q: &q,
-        c: vec![&c],
-        states: 2,
-        samples: 2,
-        eps: 0.1,
-        thresholds: vec![0.5],
-    };
+    let ok = one_constraint(&q, &c, 2, 2, 0.5);
     assert!(ok.validate().is_ok());
     let s = DualSettings::default();
     let nan_q = vec![0.0f32, f32::NAN, 2.0, 3.0];
@@ -660,40 +674,30 @@ fn feasible_floor(d: &Data) -> f64 {
 /// and both now converge, towards the box, proving themselves infeasible.
 #[test]
 fn jointly_infeasible_constraints_at_the_eta_floor_converge_towards_the_box() {
+    // (name, converges, q, costs, eps, thresholds), each of two states of two samples.
+    #[rustfmt::skip]
     let cases = [
-        (
-            "two states, two samples",
-            true,
-            Data {
-                q: vec![0.05218824, 0.087769896, -0.0705874, 0.09358852],
-                c: vec![
-                    vec![1.1560597, 0.44848657, 0.91425586, 0.77403474],
-                    vec![1.0691049, 1.9488759, 1.7559018, 1.633493],
-                ],
-                states: 2,
-                samples: 2,
-                eps: 0.9708695303830512,
-                h: vec![0.6273307536418189, 1.5672148250138282],
-            },
-        ),
-        (
-            "larger q spread",
-            true,
-            Data {
-                q: vec![3.205756, -0.60533553, -3.3396904, -4.739571],
-                c: vec![
-                    vec![0.69405985, 0.37724853, 0.54988813, 1.1818912],
-                    vec![0.79952574, 1.8165269, 1.7079334, 1.5915055],
-                ],
-                states: 2,
-                samples: 2,
-                eps: 0.5550002910196329,
-                h: vec![0.7496825084477146, 1.2197323496934556],
-            },
-        ),
+        ("two states, two samples", true,
+            [0.05218824, 0.087769896, -0.0705874, 0.09358852],
+            [[1.1560597, 0.44848657, 0.91425586, 0.77403474],
+                [1.0691049, 1.9488759, 1.7559018, 1.633493]],
+            0.9708695303830512, [0.6273307536418189, 1.5672148250138282]),
+        ("larger q spread", true,
+            [3.205756, -0.60533553, -3.3396904, -4.739571],
+            [[0.69405985, 0.37724853, 0.54988813, 1.1818912],
+                [0.79952574, 1.8165269, 1.7079334, 1.5915055]],
+            0.5550002910196329, [0.7496825084477146, 1.2197323496934556]),
     ];
     let s = DualSettings::default();
-    for (name, converges, d) in cases {
+    for (name, converges, q, c, eps, h) in cases {
+        let d = Data {
+            q: q.to_vec(),
+            c: c.iter().map(|costs| costs.to_vec()).collect(),
+            states: 2,
+            samples: 2,
+            eps,
+            h: h.to_vec(),
+        };
         let sol = solve(&d.problem(), None, &s).unwrap();
         assert_eq!(sol.converged, converges, "{name}: {sol:?}");
         assert!(sol.value < feasible_floor(&d), "{name}: {sol:?}");

@@ -15,10 +15,37 @@ fn setup(seed: u64) -> (GaussianActor, GaussianActor, Adam) {
     (actor, old, opt)
 }
 
-fn obs_batch(b: usize, seed: u64) -> Vec<f32> {
+/// `b` observations from `seed`, on the host and as a tensor.
+fn obs_batch(b: usize, seed: u64) -> (Vec<f32>, Tensor) {
     let mut v = vec![0f32; b * OD];
     fill_uniform(&mut rng_for(seed, 9), -1.0, 1.0, &mut v);
-    v
+    let t = tensor2(&v, b, OD, &Device::Cpu).expect("obs");
+    (v, t)
+}
+
+/// The actor, old policy and optimiser of `setup(seed)`, `b` observations from `seed`, and
+/// `k` actions per observation sampled from the old policy with `rng_for(seed + 1, 0)`.
+struct Sampled {
+    actor: GaussianActor,
+    old: GaussianActor,
+    opt: Adam,
+    obs: Tensor,
+    acts: Vec<f32>,
+}
+
+fn sampled(b: usize, k: usize, seed: u64) -> Sampled {
+    let (actor, old, opt) = setup(seed);
+    let (obs_h, obs) = obs_batch(b, seed);
+    let mut acts = Vec::new();
+    old.sample(&obs_h, k, &mut rng_for(seed + 1, 0), &mut acts)
+        .expect("sample");
+    Sampled {
+        actor,
+        old,
+        opt,
+        obs,
+        acts,
+    }
 }
 
 /// Per-state softmax of `-|a - target|^2 / 0.01` over the k samples (max-shifted).
@@ -78,8 +105,7 @@ fn synthetic(lr: f64, cfg: MStepConfig, updates: usize, sync_every: usize) -> Ru
     let (b, k) = (32, 16);
     let (actor, old, _) = setup(11);
     let mut opt = Adam::new(actor.vars(), AdamConfig::with_lr(lr)).expect("adam");
-    let obs_h = obs_batch(b, 11);
-    let obs = tensor2(&obs_h, b, OD, &Device::Cpu).expect("obs");
+    let (obs_h, obs) = obs_batch(b, 11);
     let mut ms = MStep::new(cfg).expect("mstep");
     let (m0, _) = actor.dist(&obs).expect("dist");
     let m0 = m0.mean(0).expect("m").to_vec1::<f32>().expect("v");
@@ -160,16 +186,11 @@ fn fsrl_multipliers_alone_do_not_hold_the_std_bound() {
 #[test]
 fn uniform_weights_barely_move() {
     let (b, k) = (64, 16);
-    let (actor, old, mut opt) = setup(21);
-    let obs_h = obs_batch(b, 21);
-    let obs = tensor2(&obs_h, b, OD, &Device::Cpu).expect("obs");
-    let mut acts = Vec::new();
-    old.sample(&obs_h, k, &mut rng_for(22, 0), &mut acts)
-        .expect("sample");
+    let mut fx = sampled(b, k, 21);
     let w = vec![1.0 / k as f32; b * k];
     let mut ms = MStep::new(MStepConfig::default()).expect("mstep");
     let st = ms
-        .run(&actor, &old, &mut opt, &obs, &acts, &w, k)
+        .run(&fx.actor, &fx.old, &mut fx.opt, &fx.obs, &fx.acts, &w, k)
         .expect("run");
     eprintln!("{st:?}");
     // Five Adam steps of lr 5e-4 move the std to 2.5 x eps_std before any multiplier can
@@ -183,8 +204,8 @@ fn uniform_weights_barely_move() {
         "policy did not change: {st:?}"
     );
     // The returned KLs are those of the actor handed on.
-    let (m_old, s_old) = old.dist(&obs).expect("dist");
-    let (m, sd) = actor.dist(&obs).expect("dist");
+    let (m_old, s_old) = fx.old.dist(&fx.obs).expect("dist");
+    let (m, sd) = fx.actor.dist(&fx.obs).expect("dist");
     let km = scalar(&kl_mean(&m_old, &m, &s_old).expect("kl")).expect("s");
     let ks = scalar(&kl_std(&s_old, &sd).expect("kl")).expect("s");
     assert!((km - st.kl_mean).abs() <= 1e-12 && (ks - st.kl_std).abs() <= 1e-12);
@@ -196,12 +217,7 @@ fn uniform_weights_barely_move() {
 fn safeguard_falls_back_to_the_old_policy() {
     // A bound no 2^-12 fraction of the step meets: the actor becomes the old policy.
     let (b, k) = (16, 8);
-    let (actor, old, mut opt) = setup(41);
-    let obs_h = obs_batch(b, 41);
-    let obs = tensor2(&obs_h, b, OD, &Device::Cpu).expect("obs");
-    let mut acts = Vec::new();
-    old.sample(&obs_h, k, &mut rng_for(42, 0), &mut acts)
-        .expect("sample");
+    let mut fx = sampled(b, k, 41);
     let mut w = vec![0f32; b * k];
     for row in w.chunks_mut(k) {
         row[0] = 1.0;
@@ -214,16 +230,16 @@ fn safeguard_falls_back_to_the_old_policy() {
     };
     let mut ms = MStep::new(cfg).expect("mstep");
     let st = ms
-        .run(&actor, &old, &mut opt, &obs, &acts, &w, k)
+        .run(&fx.actor, &fx.old, &mut fx.opt, &fx.obs, &fx.acts, &w, k)
         .expect("run");
     assert_eq!(
         (st.step_kept, st.kl_mean, st.kl_std),
         (0.0, 0.0, 0.0),
         "{st:?}"
     );
-    assert!(opt.step_count() > 0);
-    let (m_old, _) = old.dist(&obs).expect("dist");
-    let (m, _) = actor.dist(&obs).expect("dist");
+    assert!(fx.opt.step_count() > 0);
+    let (m_old, _) = fx.old.dist(&fx.obs).expect("dist");
+    let (m, _) = fx.actor.dist(&fx.obs).expect("dist");
     let diff = (m - m_old)
         .expect("d")
         .abs()
@@ -257,8 +273,7 @@ fn dual_rule_is_fsrl_adam() {
 fn bad_inputs_are_errors() {
     let (b, k) = (4, 3);
     let (actor, old, mut opt) = setup(31);
-    let obs_h = obs_batch(b, 31);
-    let obs = tensor2(&obs_h, b, OD, &Device::Cpu).expect("obs");
+    let (obs_h, obs) = obs_batch(b, 31);
     let acts = vec![0.1f32; b * k * AD];
     let w = vec![1.0 / k as f32; b * k];
     let mut ms = MStep::new(MStepConfig::default()).expect("mstep");

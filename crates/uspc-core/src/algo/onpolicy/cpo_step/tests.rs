@@ -73,6 +73,27 @@ fn max_abs_diff(a: &[f64], b: &[f64]) -> f64 {
         .fold(0.0, f64::max)
 }
 
+/// CG with `product` as the Hessian-vector product, and how many products it took.
+fn cg_counting(
+    mut product: impl FnMut(&[f64]) -> Vec<f64>,
+    b: &[f64],
+    iters: usize,
+    tol: f64,
+) -> (Vec<f64>, usize) {
+    let mut calls = 0;
+    let x = conjugate_gradient(
+        |v: &[f64]| {
+            calls += 1;
+            Ok(product(v))
+        },
+        b,
+        iters,
+        tol,
+    )
+    .unwrap();
+    (x, calls)
+}
+
 fn cfg_with_kl(target_kl: f64) -> CpoConfig {
     CpoConfig {
         target_kl,
@@ -92,17 +113,7 @@ fn cg_solves_random_spd_systems() {
             let h = random_spd(&mut rng, n, 0.5);
             let b: Vec<f64> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
             let b = scaled(&b, 1000.0 / dot(&b, &b).sqrt());
-            let mut calls = 0;
-            let x = conjugate_gradient(
-                |v: &[f64]| {
-                    calls += 1;
-                    Ok(mat_vec(&h, v))
-                },
-                &b,
-                15,
-                1e-10,
-            )
-            .unwrap();
+            let (x, calls) = cg_counting(|v| mat_vec(&h, v), &b, 15, 1e-10);
             let res: Vec<f64> = mat_vec(&h, &x).iter().zip(&b).map(|(a, c)| a - c).collect();
             let rel = dot(&res, &res).sqrt() / dot(&b, &b).sqrt();
             assert!(rel < 1e-6, "n = {n}: relative residual {rel}");
@@ -126,47 +137,17 @@ fn cg_stops_early_and_within_iters() {
     // stops after the first product.
     let h = diag(&[2.0, 2.0, 2.0]);
     let b = [1.0, -2.0, 3.0];
-    let mut calls = 0;
-    let x = conjugate_gradient(
-        |v: &[f64]| {
-            calls += 1;
-            Ok(mat_vec(&h, v))
-        },
-        &b,
-        15,
-        1e-3,
-    )
-    .unwrap();
+    let (x, calls) = cg_counting(|v| mat_vec(&h, v), &b, 15, 1e-3);
     assert_eq!(calls, 1);
     assert!(max_abs_diff(&x, &[0.5, -1.0, 1.5]) < 1e-6, "{x:?}");
 
     // An ill-conditioned 8-d system is cut off at exactly `iters` products.
     let h = diag(&[1.0, 3.0, 10.0, 30.0, 100.0, 300.0, 1000.0, 3000.0]);
-    let mut calls = 0;
-    conjugate_gradient(
-        |v: &[f64]| {
-            calls += 1;
-            Ok(mat_vec(&h, v))
-        },
-        &[1.0; 8],
-        3,
-        1e-10,
-    )
-    .unwrap();
+    let (_, calls) = cg_counting(|v| mat_vec(&h, v), &[1.0; 8], 3, 1e-10);
     assert_eq!(calls, 3);
 
     // b = 0: x = 0 after one (zero) product, as OmniSafe.
-    let mut calls = 0;
-    let x = conjugate_gradient(
-        |v: &[f64]| {
-            calls += 1;
-            Ok(v.to_vec())
-        },
-        &[0.0, 0.0],
-        15,
-        1e-10,
-    )
-    .unwrap();
+    let (x, calls) = cg_counting(|v| v.to_vec(), &[0.0, 0.0], 15, 1e-10);
     assert_eq!((x, calls), (vec![0.0, 0.0], 1));
 }
 
@@ -202,143 +183,84 @@ struct HandCase {
     nu: f64,
 }
 
+/// `(name, diagonal of H, g, b, c, case, step, lambda, nu)`.
+type HandRow = (
+    &'static str,
+    [f64; 2],
+    [f64; 2],
+    [f64; 2],
+    f64,
+    OptimCase,
+    [f64; 2],
+    f64,
+    f64,
+);
+
 fn hand_cases() -> Vec<HandCase> {
+    use OptimCase::*;
     let r3 = 3f64.sqrt();
     let h = 0.5f64.sqrt();
-    vec![
+    let s = 0.75f64.sqrt();
+    // The multipliers of the cases with both constraints active.
+    let (lambda, nu_in, nu_out) = (2.0 / r3, 1.0 - 1.0 / r3, 1.0 + 1.0 / r3);
+    #[rustfmt::skip]
+    let rows: Vec<HandRow> = vec![
         // b·b = 1e-8 <= 1e-6 and c < 0: TRPO, x = g / |g| = (0.6, 0.8); alpha = 1/5,
         // lambda = 1/alpha = 5.
-        HandCase {
-            name: "4: no cost gradient",
-            h: [1.0, 1.0],
-            g: [3.0, 4.0],
-            b: [1e-4, 0.0],
-            c: -1.0,
-            case: OptimCase::NoCostGradient,
-            step: [0.6, 0.8],
-            lambda: 5.0,
-            nu: 0.0,
-        },
+        ("4: no cost gradient",
+            [1.0, 1.0], [3.0, 4.0], [1e-4, 0.0], -1.0, NoCostGradient, [0.6, 0.8], 5.0, 0.0),
         // s = 1, B = 1 - 4 < 0: the plane x2 = 2 misses the unit disk. x = (1, 0), lambda = 1.
-        HandCase {
-            name: "3: whole trust region feasible",
-            h: [1.0, 1.0],
-            g: [1.0, 0.0],
-            b: [0.0, 1.0],
-            c: -2.0,
-            case: OptimCase::AllFeasible,
-            step: [1.0, 0.0],
-            lambda: 1.0,
-            nu: 0.0,
-        },
+        ("3: whole trust region feasible",
+            [1.0, 1.0], [1.0, 0.0], [0.0, 1.0], -2.0, AllFeasible, [1.0, 0.0], 1.0, 0.0),
         // H = diag(4, 1): H⁻¹g = (0.5, 0), q = 1, alpha = 1, x = (0.5, 0) on 4x1² + x2² = 1;
         // s = 1, B = 1 - 25 < 0.
-        HandCase {
-            name: "3: whole trust region feasible, diagonal H",
-            h: [4.0, 1.0],
-            g: [2.0, 0.0],
-            b: [0.0, 1.0],
-            c: -5.0,
-            case: OptimCase::AllFeasible,
-            step: [0.5, 0.0],
-            lambda: 1.0,
-            nu: 0.0,
-        },
+        ("3: whole trust region feasible, diagonal H",
+            [4.0, 1.0], [2.0, 0.0], [0.0, 1.0], -5.0, AllFeasible, [0.5, 0.0], 1.0, 0.0),
         // s = 1.25, B = 1 - 0.81/1.25 = 0.352 >= 0: the plane 0.5 x1 + x2 = 0.9 cuts the disk,
         // but TRPO's (1, 0) has b·x + c = -0.4 < 0: constraint inactive, nu = 0,
         // lambda = sqrt(q / 2δ) = 1.
-        HandCase {
-            name: "2: boundary crosses, constraint inactive",
-            h: [1.0, 1.0],
-            g: [1.0, 0.0],
-            b: [0.5, 1.0],
-            c: -0.9,
-            case: OptimCase::PartlyFeasible,
-            step: [1.0, 0.0],
-            lambda: 1.0,
-            nu: 0.0,
-        },
+        ("2: boundary crosses, constraint inactive",
+            [1.0, 1.0], [1.0, 0.0], [0.5, 1.0], -0.9, PartlyFeasible, [1.0, 0.0], 1.0, 0.0),
         // max x1 + x2 s.t. x1 <= 0.5, |x|² <= 1. TRPO's (1, 1)/√2 violates x1 <= 0.5, so both
         // are active: x = (0.5, √0.75). KKT: g - nu b = lambda H x (H = I), so
         // x2 = 1/lambda = √3/2 -> lambda = 2/√3; x1 = (1 - nu)/lambda = 0.5 -> nu = 1 - 1/√3.
-        HandCase {
-            name: "2: both constraints active",
-            h: [1.0, 1.0],
-            g: [1.0, 1.0],
-            b: [1.0, 0.0],
-            c: -0.5,
-            case: OptimCase::PartlyFeasible,
-            step: [0.5, 0.75f64.sqrt()],
-            lambda: 2.0 / r3,
-            nu: 1.0 - 1.0 / r3,
-        },
+        ("2: both constraints active",
+            [1.0, 1.0], [1.0, 1.0], [1.0, 0.0], -0.5, PartlyFeasible, [0.5, s], lambda, nu_in),
         // H = diag(4, 1): with u = 2 x1, v = x2 this is the case above (g = (1, 1), b = (1, 0)
         // in (u, v)): u = 0.5, v = √0.75, so x = (0.25, √0.75); the multipliers are the same:
         // H x = (1, √0.75) = ((2 - 2nu), 1)/lambda.
-        HandCase {
-            name: "2: both constraints active, diagonal H",
-            h: [4.0, 1.0],
-            g: [2.0, 1.0],
-            b: [2.0, 0.0],
-            c: -0.5,
-            case: OptimCase::PartlyFeasible,
-            step: [0.25, 0.75f64.sqrt()],
-            lambda: 2.0 / r3,
-            nu: 1.0 - 1.0 / r3,
-        },
+        ("2: both constraints active, diagonal H",
+            [4.0, 1.0], [2.0, 1.0], [2.0, 0.0], -0.5, PartlyFeasible, [0.25, s], lambda, nu_in),
         // c = 0.5 > 0, B = 0.75 >= 0: max x1 + x2 s.t. x1 <= -0.5, |x|² <= 1. On the arc
         // x = (cos t, sin t), t in [120°, 240°], x1 + x2 peaks at t = 120°: x = (-0.5, √0.75).
         // KKT: x2 = 1/lambda -> lambda = 2/√3; x1 = (1 - nu)/lambda = -0.5 -> nu = 1 + 1/√3.
-        HandCase {
-            name: "1: recovery, both constraints active",
-            h: [1.0, 1.0],
-            g: [1.0, 1.0],
-            b: [1.0, 0.0],
-            c: 0.5,
-            case: OptimCase::FeasibleRecovery,
-            step: [-0.5, 0.75f64.sqrt()],
-            lambda: 2.0 / r3,
-            nu: 1.0 + 1.0 / r3,
-        },
+        ("1: recovery, both constraints active",
+            [1.0, 1.0], [1.0, 1.0], [1.0, 0.0], 0.5, FeasibleRecovery, [-0.5, s], lambda, nu_out),
         // c = 0.5 > 0 but TRPO's (-1, 1)/√2 already has x1 <= -0.5: constraint inactive,
         // nu = 0, lambda = sqrt(q / 2δ) = √2.
-        HandCase {
-            name: "1: recovery, TRPO step feasible",
-            h: [1.0, 1.0],
-            g: [-1.0, 1.0],
-            b: [1.0, 0.0],
-            c: 0.5,
-            case: OptimCase::FeasibleRecovery,
-            step: [-h, h],
-            lambda: 2f64.sqrt(),
-            nu: 0.0,
-        },
+        ("1: recovery, TRPO step feasible",
+            [1.0, 1.0], [-1.0, 1.0], [1.0, 0.0], 0.5, FeasibleRecovery, [-h, h], 2f64.sqrt(), 0.0),
         // c = 2, s = 1, B = 1 - 4 < 0: x2 <= -2 misses the disk. Recovery minimises b·x over the
         // region: x = -sqrt(2δ/s) H⁻¹b = (0, -1), nu = 1, lambda = 0.
-        HandCase {
-            name: "0: infeasible recovery",
-            h: [1.0, 1.0],
-            g: [1.0, 0.0],
-            b: [0.0, 1.0],
-            c: 2.0,
-            case: OptimCase::InfeasibleRecovery,
-            step: [0.0, -1.0],
-            lambda: 0.0,
-            nu: 1.0,
-        },
+        ("0: infeasible recovery",
+            [1.0, 1.0], [1.0, 0.0], [0.0, 1.0], 2.0, InfeasibleRecovery, [0.0, -1.0], 0.0, 1.0),
         // H = diag(4, 1): p = H⁻¹b = (0.5, 0), s = 1, B = 1 - 25 < 0; x = -p = (-0.5, 0).
-        HandCase {
-            name: "0: infeasible recovery, diagonal H",
-            h: [4.0, 1.0],
-            g: [0.0, 1.0],
-            b: [2.0, 0.0],
-            c: 5.0,
-            case: OptimCase::InfeasibleRecovery,
-            step: [-0.5, 0.0],
-            lambda: 0.0,
-            nu: 1.0,
-        },
-    ]
+        ("0: infeasible recovery, diagonal H",
+            [4.0, 1.0], [0.0, 1.0], [2.0, 0.0], 5.0, InfeasibleRecovery, [-0.5, 0.0], 0.0, 1.0),
+    ];
+    rows.into_iter()
+        .map(|(name, h, g, b, c, case, step, lambda, nu)| HandCase {
+            name,
+            h,
+            g,
+            b,
+            c,
+            case,
+            step,
+            lambda,
+            nu,
+        })
+        .collect()
 }
 
 #[test]
@@ -394,14 +316,8 @@ fn omnisafe_dual_agrees_except_on_cases_1_and_2_with_r_nonzero() {
     // the upper bound), lambda_b_star = clamp(1, -5/9, inf) = 1; f_a(-5/9) = 0.818 + 0.36 >
     // f_b(1) = -1, so lambda = -5/9, nu = (lambda c - r)_+ / s = 0 and the step is
     // -1.8 H⁻¹g = (-1.8, 0): backwards, and outside the trust region.
-    let o = cpo_step(
-        &[1.0, 0.0],
-        &[0.5, 1.0],
-        -0.9,
-        &omni,
-        fvp_of(&diag(&[1.0, 1.0])),
-    )
-    .unwrap();
+    let (g, b) = ([1.0, 0.0], [0.5, 1.0]);
+    let o = cpo_step(&g, &b, -0.9, &omni, fvp_of(&diag(&[1.0, 1.0]))).unwrap();
     assert_eq!(o.case, OptimCase::PartlyFeasible);
     assert!(
         (o.lambda_star + 5.0 / 9.0).abs() < 1e-6,
@@ -421,14 +337,9 @@ fn vanishing_cost_gradient_with_violation_is_case_0() {
     // b·b = 1e-8 but c >= 0, so not case 4: s ~ 1e-8 (CG's 1e-6 makes p far from b here, see
     // `cg_eps_limits_small_systems`), B = 1 - 1/(s + 1e-8) < 0: case 0, the step -nu p along
     // -b with nu = sqrt(2δ / (s + 1e-8)).
-    let out = cpo_step(
-        &[1.0, 0.0],
-        &[1e-4, 0.0],
-        1.0,
-        &cfg_with_kl(0.5),
-        |v: &[f64]| Ok(v.to_vec()),
-    )
-    .unwrap();
+    let (g, b) = ([1.0, 0.0], [1e-4, 0.0]);
+    let id = |v: &[f64]| Ok(v.to_vec());
+    let out = cpo_step(&g, &b, 1.0, &cfg_with_kl(0.5), id).unwrap();
     assert_eq!(out.case, OptimCase::InfeasibleRecovery);
     assert!((out.nu_star - (1.0 / (out.s + 1e-8)).sqrt()).abs() < 1e-9 * out.nu_star);
     assert!(out.direction[0] < 0.0 && out.direction[1] == 0.0, "{out:?}");
@@ -635,16 +546,38 @@ where
     (out, tried)
 }
 
+/// `(step, fraction, acceptance step, backtracks, kl)` of a line search.
+fn outcome(out: LineSearch) -> (Vec<f64>, f64, usize, usize, f64) {
+    (
+        out.step,
+        out.fraction,
+        out.acceptance_step,
+        out.backtracks,
+        out.kl,
+    )
+}
+
+/// A line search of case 3 with `c = -1` and the cost loss before at 0.
+fn search_case_3<F>(dir: &[f64], reward_before: f64, cfg: &CpoConfig, eval: F) -> Result<LineSearch>
+where
+    F: FnMut(&[f64]) -> Result<(f64, f64, f64)>,
+{
+    line_search(
+        dir,
+        OptimCase::AllFeasible,
+        -1.0,
+        reward_before,
+        0.0,
+        cfg,
+        eval,
+    )
+}
+
 #[test]
 fn line_search_accepts_a_good_full_step() {
     let (out, tried) = search(OptimCase::PartlyFeasible, -1.0, |_| (-1.0, 0.0, 0.001));
     assert_eq!(tried, vec![1.0]);
-    assert_eq!(out.step, vec![1.0, 2.0]);
-    assert_eq!(
-        (out.fraction, out.acceptance_step, out.backtracks),
-        (1.0, 1, 0)
-    );
-    assert_eq!(out.kl, 0.001);
+    assert_eq!(outcome(out), (vec![1.0, 2.0], 1.0, 1, 0, 0.001));
 }
 
 #[test]
@@ -665,97 +598,27 @@ fn line_search_gives_zero_after_20_failures() {
     let (out, tried) = search(OptimCase::AllFeasible, -1.0, |_| (0.0, 0.0, 1.0));
     assert_eq!(tried.len(), 20);
     assert!((tried[19] - 0.8f64.powi(19)).abs() < 1e-15);
-    assert_eq!(out.step, vec![0.0, 0.0]);
-    assert_eq!(
-        (out.fraction, out.acceptance_step, out.backtracks),
-        (0.0, 0, 20)
-    );
-    assert_eq!(out.kl, 1.0);
+    assert_eq!(outcome(out), (vec![0.0, 0.0], 0.0, 0, 20, 1.0));
 }
 
 #[test]
 fn line_search_rules_depend_on_the_case() {
     use OptimCase::*;
     // (name, case, c, (reward_loss, cost_loss, kl) after, accepted?)
+    #[rustfmt::skip]
     let table = [
-        (
-            "reward worse, case 0: not required",
-            InfeasibleRecovery,
-            1.0,
-            (0.5, -0.1, 0.0),
-            true,
-        ),
-        (
-            "reward worse, case 1: not required",
-            FeasibleRecovery,
-            1.0,
-            (0.5, -0.1, 0.0),
-            true,
-        ),
-        (
-            "reward worse, case 2",
-            PartlyFeasible,
-            -1.0,
-            (0.5, 0.0, 0.0),
-            false,
-        ),
-        (
-            "reward worse, case 3",
-            AllFeasible,
-            -1.0,
-            (0.5, 0.0, 0.0),
-            false,
-        ),
-        (
-            "reward worse, case 4",
-            NoCostGradient,
-            -1.0,
-            (0.5, 0.0, 0.0),
-            false,
-        ),
-        (
-            "reward unchanged, case 3",
-            AllFeasible,
-            -1.0,
-            (0.0, 0.0, 0.0),
-            true,
-        ),
-        (
-            "cost rise within slack -c",
-            AllFeasible,
-            -0.3,
-            (-1.0, 0.2, 0.0),
-            true,
-        ),
-        (
-            "cost rise beyond slack -c",
-            AllFeasible,
-            -0.3,
-            (-1.0, 0.4, 0.0),
-            false,
-        ),
-        (
-            "violating: cost must not rise",
-            FeasibleRecovery,
-            0.3,
-            (-1.0, 0.01, 0.0),
-            false,
-        ),
-        (
-            "violating: cost falls",
-            FeasibleRecovery,
-            0.3,
-            (-1.0, -0.01, 0.0),
-            true,
-        ),
+        ("reward worse, case 0: not required", InfeasibleRecovery, 1.0, (0.5, -0.1, 0.0), true),
+        ("reward worse, case 1: not required", FeasibleRecovery, 1.0, (0.5, -0.1, 0.0), true),
+        ("reward worse, case 2", PartlyFeasible, -1.0, (0.5, 0.0, 0.0), false),
+        ("reward worse, case 3", AllFeasible, -1.0, (0.5, 0.0, 0.0), false),
+        ("reward worse, case 4", NoCostGradient, -1.0, (0.5, 0.0, 0.0), false),
+        ("reward unchanged, case 3", AllFeasible, -1.0, (0.0, 0.0, 0.0), true),
+        ("cost rise within slack -c", AllFeasible, -0.3, (-1.0, 0.2, 0.0), true),
+        ("cost rise beyond slack -c", AllFeasible, -0.3, (-1.0, 0.4, 0.0), false),
+        ("violating: cost must not rise", FeasibleRecovery, 0.3, (-1.0, 0.01, 0.0), false),
+        ("violating: cost falls", FeasibleRecovery, 0.3, (-1.0, -0.01, 0.0), true),
         ("kl at target", AllFeasible, -1.0, (-1.0, 0.0, 0.01), true),
-        (
-            "kl above target",
-            AllFeasible,
-            -1.0,
-            (-1.0, 0.0, 0.0101),
-            false,
-        ),
+        ("kl above target", AllFeasible, -1.0, (-1.0, 0.0, 0.0101), false),
     ];
     for (name, case, c, after, ok) in table {
         // Accept or reject the first trial only, to see that one decision.
@@ -787,16 +650,7 @@ fn line_search_non_finite_values() {
     // A non-finite direction is never evaluated.
     let never = |_: &[f64]| -> Result<(f64, f64, f64)> { panic!("evaluated") };
     let cfg = CpoConfig::default();
-    let out = line_search(
-        &[f64::NAN, 1.0],
-        OptimCase::AllFeasible,
-        -1.0,
-        0.0,
-        0.0,
-        &cfg,
-        never,
-    )
-    .unwrap();
+    let out = search_case_3(&[f64::NAN, 1.0], 0.0, &cfg, never).unwrap();
     assert_eq!((out.step, out.acceptance_step), (vec![0.0, 0.0], 0));
 }
 
@@ -804,29 +658,12 @@ fn line_search_non_finite_values() {
 fn line_search_errors() {
     let cfg = CpoConfig::default();
     let failing = |_: &[f64]| -> Result<(f64, f64, f64)> { Err(Error::Input("eval".into())) };
-    assert!(line_search(
-        &[1.0],
-        OptimCase::AllFeasible,
-        -1.0,
-        0.0,
-        0.0,
-        &cfg,
-        failing
-    )
-    .is_err());
+    assert!(search_case_3(&[1.0], 0.0, &cfg, failing).is_err());
     let fine = |_: &[f64]| Ok((0.0, 0.0, 0.0));
-    let r = line_search(
-        &[1.0],
-        OptimCase::AllFeasible,
-        -1.0,
-        f64::NAN,
-        0.0,
-        &cfg,
-        fine,
-    );
+    let r = search_case_3(&[1.0], f64::NAN, &cfg, fine);
     assert!(matches!(r, Err(Error::Input(_))));
     let bad = CpoConfig { decay: 0.0, ..cfg };
-    let r = line_search(&[1.0], OptimCase::AllFeasible, -1.0, 0.0, 0.0, &bad, fine);
+    let r = search_case_3(&[1.0], 0.0, &bad, fine);
     assert!(matches!(r, Err(Error::Config(_))));
 }
 
