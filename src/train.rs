@@ -350,11 +350,15 @@ pub async fn last_eval_round(
     }
     let n = eps.len() as f64;
     Ok(Some(EvalResult {
-        env_step: eps.iter().map(|e| e.env_step).max().unwrap_or(0),
+        env_step: eps.iter().map(|e| e.episode.env_step).max().unwrap_or(0),
         episodes: eps.len(),
-        mean_reward: eps.iter().map(|e| e.reward).sum::<f64>() / n,
-        mean_cost: eps.iter().map(|e| e.costs.iter().sum::<f64>()).sum::<f64>() / n,
-        violation_rate: eps.iter().filter(|e| e.violated).count() as f64 / n,
+        mean_reward: eps.iter().map(|e| e.episode.reward).sum::<f64>() / n,
+        mean_cost: eps
+            .iter()
+            .map(|e| e.episode.costs.iter().sum::<f64>())
+            .sum::<f64>()
+            / n,
+        violation_rate: eps.iter().filter(|e| e.episode.violated).count() as f64 / n,
     }))
 }
 

@@ -223,10 +223,10 @@ async fn check_episodes(dir: &std::path::Path) {
     let eps = store.episodes(row.id, u32::MAX, Some(false)).await.unwrap();
     assert_eq!(eps.len() as u64, BATCHES * ROWS / EPISODE_LEN);
     for e in &eps {
-        let id: u64 = e.episode_id.parse().unwrap();
+        let id: u64 = e.episode.episode_id.parse().unwrap();
         let first = id * EPISODE_LEN;
         let want: u64 = (first..first + EPISODE_LEN).sum();
-        assert_eq!(e.reward, want as f64, "episode {id}'s return");
-        assert_eq!(e.length, EPISODE_LEN);
+        assert_eq!(e.episode.reward, want as f64, "episode {id}'s return");
+        assert_eq!(e.episode.length, EPISODE_LEN);
     }
 }

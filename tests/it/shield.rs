@@ -79,12 +79,19 @@ async fn a_shielded_worker_records_its_interventions_per_episode() {
     let train = store.episodes(run.id, 10_000, Some(false)).await.unwrap();
     assert_eq!(train.len(), 600);
     for e in &train {
-        assert_eq!(e.shield.steps, 1, "every training step was shielded: {e:?}");
-        assert!(e.shield.modified <= 1 && e.shield.distance >= 0.0);
-        assert_eq!(e.shield.distance > 0.0, e.shield.modified == 1, "{e:?}");
+        assert_eq!(
+            e.episode.shield.steps, 1,
+            "every training step was shielded: {e:?}"
+        );
+        assert!(e.episode.shield.modified <= 1 && e.episode.shield.distance >= 0.0);
+        assert_eq!(
+            e.episode.shield.distance > 0.0,
+            e.episode.shield.modified == 1,
+            "{e:?}"
+        );
     }
     let eval = store.episodes(run.id, 10_000, Some(true)).await.unwrap();
-    let shielded = eval.iter().filter(|e| e.shield.shielded()).count();
+    let shielded = eval.iter().filter(|e| e.episode.shield.shielded()).count();
     assert!(shielded > 0, "evaluation ran with the shield");
     assert_eq!(
         2 * shielded,

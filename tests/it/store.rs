@@ -267,19 +267,19 @@ async fn record_episodes_counts_rates_and_separates_eval() {
     let train_rows = store.episodes(run.id, 100, Some(false)).await.unwrap();
     assert_eq!(train_rows.len(), 4);
     // Newest first, values as recorded.
-    assert_eq!(train_rows[0].worker_id, "w1");
-    assert_eq!(train_rows[0].episode_id, "ep-1");
-    assert_eq!(train_rows[0].reward, 40.0);
-    assert_eq!(train_rows[0].costs, vec![5.0, 0.5]);
-    assert!(!train_rows[0].violated);
-    assert!(!train_rows[0].eval);
-    assert_eq!(train_rows[0].length, 100);
-    assert_eq!(train_rows[0].env_step, 200);
+    assert_eq!(train_rows[0].episode.worker_id, "w1");
+    assert_eq!(train_rows[0].episode.episode_id, "ep-1");
+    assert_eq!(train_rows[0].episode.reward, 40.0);
+    assert_eq!(train_rows[0].episode.costs, vec![5.0, 0.5]);
+    assert!(!train_rows[0].episode.violated);
+    assert!(!train_rows[0].episode.eval);
+    assert_eq!(train_rows[0].episode.length, 100);
+    assert_eq!(train_rows[0].episode.env_step, 200);
     assert_eq!(train_rows[0].run_id, run.id);
     let latest_two = store.episodes(run.id, 2, Some(false)).await.unwrap();
     assert_eq!(latest_two, train_rows[..2].to_vec());
     let eval_rows = store.episodes(run.id, 100, Some(true)).await.unwrap();
-    assert!(eval_rows.iter().all(|e| e.eval));
+    assert!(eval_rows.iter().all(|e| e.episode.eval));
     assert_eq!(eval_rows.len(), 2);
 
     // Last 2 training episodes: rewards 30, 40; cost totals 42, 5.5.
@@ -350,7 +350,7 @@ async fn re_recording_episodes_inserts_nothing_and_counters_do_not_double() {
     );
     // The first recording wins: the stored reward is not overwritten by the re-send.
     let first = store.episodes(run.id, 100, Some(false)).await.unwrap();
-    assert_eq!(first.last().unwrap().reward, 1.0);
+    assert_eq!(first.last().unwrap().episode.reward, 1.0);
 }
 
 #[tokio::test]
@@ -721,7 +721,7 @@ async fn shield_interventions_round_trip_and_default_to_none() {
         .await
         .unwrap();
     let rows = store.episodes(run.id, 10, Some(true)).await.unwrap();
-    let (newest, oldest) = (&rows[0].shield, &rows[1].shield);
+    let (newest, oldest) = (&rows[0].episode.shield, &rows[1].episode.shield);
     assert_eq!(*oldest, Shielding::default());
     assert!(!oldest.shielded() && oldest.modified_share().is_none());
     assert_eq!(newest.steps, 100);

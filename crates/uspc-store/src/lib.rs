@@ -531,10 +531,10 @@ impl Store {
             return Ok(None);
         }
         let count = recent.len() as f64;
-        let mean_reward = recent.iter().map(|e| e.reward).sum::<f64>() / count;
+        let mean_reward = recent.iter().map(|e| e.episode.reward).sum::<f64>() / count;
         let mean_cost_total = recent
             .iter()
-            .map(|e| e.costs.iter().sum::<f64>())
+            .map(|e| e.episode.costs.iter().sum::<f64>())
             .sum::<f64>()
             / count;
         Ok(Some(EpisodeSummary {

@@ -106,33 +106,17 @@ impl Shielding {
     }
 }
 
-/// A stored episode.
+/// A stored episode: what the server reported, with its keys and the time it was recorded.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EpisodeRow {
     /// Primary key (insertion order).
     pub id: i64,
     /// The run it belongs to.
     pub run_id: i64,
-    /// The worker that ran it.
-    pub worker_id: String,
-    /// The worker's id for the episode.
-    pub episode_id: String,
-    /// Evaluation rather than training episode.
-    pub eval: bool,
-    /// Reward return.
-    pub reward: f64,
-    /// Cost return per constraint.
-    pub costs: Vec<f64>,
-    /// Steps in the episode.
-    pub length: u64,
-    /// Some cost return exceeded its limit.
-    pub violated: bool,
-    /// The run's environment step count when it ended.
-    pub env_step: u64,
     /// When it was recorded, unix ms.
     pub ended_ms: i64,
-    /// What a shield did in it.
-    pub shield: Shielding,
+    /// The episode as it was reported.
+    pub episode: NewEpisode,
 }
 
 /// Averages over a run's most recent episodes.
@@ -300,19 +284,21 @@ pub(super) fn episode_from_row(row: &SqliteRow) -> Result<EpisodeRow> {
     Ok(EpisodeRow {
         id: row.try_get("id")?,
         run_id: row.try_get("run_id")?,
-        worker_id: row.try_get("worker_id")?,
-        episode_id: row.try_get("episode_id")?,
-        eval: row.try_get("eval")?,
-        reward: row.try_get("reward")?,
-        costs: serde_json::from_str(&costs)?,
-        length: unsigned(row, "length")?,
-        violated: row.try_get("violated")?,
-        env_step: unsigned(row, "env_step")?,
         ended_ms: row.try_get("ended_ms")?,
-        shield: Shielding {
-            steps: unsigned(row, "shield_steps")?,
-            modified: unsigned(row, "shield_modified")?,
-            distance: row.try_get("shield_distance")?,
+        episode: NewEpisode {
+            worker_id: row.try_get("worker_id")?,
+            episode_id: row.try_get("episode_id")?,
+            eval: row.try_get("eval")?,
+            reward: row.try_get("reward")?,
+            costs: serde_json::from_str(&costs)?,
+            length: unsigned(row, "length")?,
+            violated: row.try_get("violated")?,
+            env_step: unsigned(row, "env_step")?,
+            shield: Shielding {
+                steps: unsigned(row, "shield_steps")?,
+                modified: unsigned(row, "shield_modified")?,
+                distance: row.try_get("shield_distance")?,
+            },
         },
     })
 }

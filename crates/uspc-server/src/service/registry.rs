@@ -382,7 +382,7 @@ impl Registry {
         let recent = |eps: Vec<uspc_store::EpisodeRow>| -> VecDeque<(f64, f64)> {
             eps.iter()
                 .rev()
-                .map(|e| (e.reward, e.costs.iter().sum()))
+                .map(|e| (e.episode.reward, e.episode.costs.iter().sum()))
                 .collect()
         };
         Ok(EpisodeStats {

@@ -289,16 +289,19 @@ async fn check(inst: &Instance, run: &RunUnderTest, at: &str) -> Found {
     let mut keys = BTreeSet::new();
     for e in &episodes {
         let key = (
-            e.worker_id.clone(),
-            e.episode_id.parse::<u64>().expect("an id"),
+            e.episode.worker_id.clone(),
+            e.episode.episode_id.parse::<u64>().expect("an id"),
         );
         let len = l.ended.get(&key).copied();
         assert_eq!(
-            Some(e.length),
+            Some(e.episode.length),
             len,
             "{at}: episode {key:?} has the wrong length"
         );
-        assert_eq!(e.reward, e.length as f64, "{at}: episode {key:?}'s return");
+        assert_eq!(
+            e.episode.reward, e.episode.length as f64,
+            "{at}: episode {key:?}'s return"
+        );
         assert!(
             keys.insert(key.clone()),
             "{at}: episode {key:?} stored twice"

@@ -36,7 +36,7 @@ fn push_row(out: &mut String, fields: impl IntoIterator<Item = String>) {
 pub fn episodes(rows: &[EpisodeRow], num_costs: usize) -> String {
     let k = rows
         .iter()
-        .map(|r| r.costs.len())
+        .map(|r| r.episode.costs.len())
         .max()
         .unwrap_or(0)
         .max(num_costs);
@@ -69,21 +69,27 @@ pub fn episodes(rows: &[EpisodeRow], num_costs: usize) -> String {
     for r in sorted {
         let fields = [
             r.id.to_string(),
-            r.eval.to_string(),
-            text_cell(&r.worker_id).into_owned(),
-            text_cell(&r.episode_id).into_owned(),
-            r.env_step.to_string(),
-            r.length.to_string(),
-            r.reward.to_string(),
-            r.violated.to_string(),
+            r.episode.eval.to_string(),
+            text_cell(&r.episode.worker_id).into_owned(),
+            text_cell(&r.episode.episode_id).into_owned(),
+            r.episode.env_step.to_string(),
+            r.episode.length.to_string(),
+            r.episode.reward.to_string(),
+            r.episode.violated.to_string(),
         ]
         .into_iter()
-        .chain((0..k).map(|i| r.costs.get(i).map(f64::to_string).unwrap_or_default()))
+        .chain((0..k).map(|i| {
+            r.episode
+                .costs
+                .get(i)
+                .map(f64::to_string)
+                .unwrap_or_default()
+        }))
         .chain([
             r.ended_ms.to_string(),
-            r.shield.steps.to_string(),
-            r.shield.modified.to_string(),
-            r.shield.distance.to_string(),
+            r.episode.shield.steps.to_string(),
+            r.episode.shield.modified.to_string(),
+            r.episode.shield.distance.to_string(),
         ]);
         push_row(&mut out, fields);
     }
@@ -190,16 +196,18 @@ mod tests {
         let row = EpisodeRow {
             id: 1,
             run_id: 1,
-            worker_id: "=HYPERLINK(\"http://evil\",\"x\")".into(),
-            episode_id: "@ep".into(),
-            eval: false,
-            reward: -0.5,
-            costs: vec![-1.0],
-            length: 1,
-            violated: false,
-            env_step: 1,
             ended_ms: 0,
-            shield: Default::default(),
+            episode: uspc_store::NewEpisode {
+                worker_id: "=HYPERLINK(\"http://evil\",\"x\")".into(),
+                episode_id: "@ep".into(),
+                eval: false,
+                reward: -0.5,
+                costs: vec![-1.0],
+                length: 1,
+                violated: false,
+                env_step: 1,
+                shield: Default::default(),
+            },
         };
         let out = episodes(&[row], 0);
         let line = out.lines().nth(1).unwrap();

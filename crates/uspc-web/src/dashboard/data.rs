@@ -497,12 +497,16 @@ impl Curves {
     pub fn build(episodes: &[EpisodeRow], metrics: &[MetricRow]) -> Curves {
         let mut eps: Vec<&EpisodeRow> = episodes.iter().collect();
         eps.sort_by_key(|e| e.id);
-        let train: Vec<&EpisodeRow> = eps.iter().copied().filter(|e| !e.eval).collect();
-        let k = train.iter().map(|e| e.costs.len()).max().unwrap_or(0);
+        let train: Vec<&EpisodeRow> = eps.iter().copied().filter(|e| !e.episode.eval).collect();
+        let k = train
+            .iter()
+            .map(|e| e.episode.costs.len())
+            .max()
+            .unwrap_or(0);
         let xs: Vec<f64> = train.iter().map(|e| step_x(e)).collect();
         let viol: Vec<f64> = train
             .iter()
-            .map(|e| if e.violated { 1.0 } else { 0.0 })
+            .map(|e| if e.episode.violated { 1.0 } else { 0.0 })
             .collect();
         let mut ms: Vec<&MetricRow> = metrics.iter().collect();
         ms.sort_by_key(|m| (m.update_step, m.id));
@@ -526,23 +530,26 @@ impl Curves {
         let mut anchors = per_constraint(&ms, "safe_anchor_share");
         anchors.extend(per_constraint(&ms, "duplicate_anchor_share"));
         Curves {
-            reward: train.iter().map(|e| (step_x(e), e.reward)).collect(),
+            reward: train
+                .iter()
+                .map(|e| (step_x(e), e.episode.reward))
+                .collect(),
             eval_reward: eps
                 .iter()
-                .filter(|e| e.eval)
-                .map(|e| (step_x(e), e.reward))
+                .filter(|e| e.episode.eval)
+                .map(|e| (step_x(e), e.episode.reward))
                 .collect(),
             costs: (0..k)
                 .map(|i| {
                     train
                         .iter()
-                        .filter_map(|e| e.costs.get(i).map(|c| (step_x(e), *c)))
+                        .filter_map(|e| e.episode.costs.get(i).map(|c| (step_x(e), *c)))
                         .collect()
                 })
                 .collect(),
             cost_total: train
                 .iter()
-                .map(|e| (step_x(e), e.costs.iter().sum::<f64>()))
+                .map(|e| (step_x(e), e.episode.costs.iter().sum::<f64>()))
                 .collect(),
             rolling_violation: crate::svg::rolling_mean(&xs, &viol, ROLLING_WINDOW),
             lambdas: (0..nl)
@@ -580,21 +587,21 @@ impl Curves {
 
 fn eval_costs(eps: &[&EpisodeRow], shielded: bool) -> Vec<(f64, f64)> {
     eps.iter()
-        .filter(|e| e.eval && e.shield.shielded() == shielded)
-        .map(|e| (step_x(e), e.costs.iter().sum::<f64>()))
+        .filter(|e| e.episode.eval && e.episode.shield.shielded() == shielded)
+        .map(|e| (step_x(e), e.episode.costs.iter().sum::<f64>()))
         .collect()
 }
 
 fn shield_shares(eps: &[&EpisodeRow], eval: bool) -> Vec<(f64, f64)> {
     eps.iter()
-        .filter(|e| e.eval == eval)
-        .filter_map(|e| e.shield.modified_share().map(|s| (step_x(e), s)))
+        .filter(|e| e.episode.eval == eval)
+        .filter_map(|e| e.episode.shield.modified_share().map(|s| (step_x(e), s)))
         .collect()
 }
 
 /// The x coordinate of an episode: the env step it ended at.
 fn step_x(e: &EpisodeRow) -> f64 {
-    e.env_step as f64
+    e.episode.env_step as f64
 }
 
 /// Formats a rate as a percentage with one decimal ("12.5%"), "—" when unknown.

@@ -185,16 +185,16 @@ pub async fn load(
         let (mut train, mut eval, mut eval_shielded) = (Vec::new(), Vec::new(), Vec::new());
         for e in rows {
             let ep = Episode {
-                reward: e.reward,
-                cost: e.costs.iter().sum(),
-                violated: e.violated,
-                env_step: e.env_step,
+                reward: e.episode.reward,
+                cost: e.episode.costs.iter().sum(),
+                violated: e.episode.violated,
+                env_step: e.episode.env_step,
             };
-            match (e.eval, e.shield.modified_share()) {
+            match (e.episode.eval, e.episode.shield.modified_share()) {
                 (true, Some(share)) => eval_shielded.push(ShieldedEpisode {
                     episode: ep,
                     modified_share: share,
-                    mean_distance: e.shield.mean_distance().unwrap_or(0.0),
+                    mean_distance: e.episode.shield.mean_distance().unwrap_or(0.0),
                 }),
                 (true, None) => eval.push(ep),
                 (false, _) => train.push(ep),
