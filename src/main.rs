@@ -5,13 +5,13 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use clap::Parser;
-use uspc::cli::ReportArgs;
 use uspc::cli::{bar_message, ctrl_c_watch, progress_bar, report, shutdown_signal};
 use uspc::cli::{grid_bar, print_cells, show_grid};
 use uspc::cli::{
     BenchArgs, Cli, Command, DiagnoseArgs, ExperimentArgs, FsckArgs, ServeArgs, TrainArgs,
     WorkerArgs,
 };
+use uspc::cli::{ExportArgs, ReportArgs};
 use uspc::experiment::{run as run_experiment, ExperimentSpec, RayOptions, RunnerOptions};
 use uspc::train::{annotated_config, resolve_config, ConfigLayers, TrainJob};
 use uspc_core::config::{Algorithm, Config};
@@ -41,6 +41,7 @@ fn main() -> Result<()> {
         Command::Report(args) => runtime()?.block_on(report_cmd(args)),
         Command::Diagnose(args) => runtime()?.block_on(diagnose_cmd(args)),
         Command::Fsck(args) => runtime()?.block_on(fsck_cmd(args)),
+        Command::Export(args) => runtime()?.block_on(export_cmd(args)),
     }
 }
 
@@ -287,6 +288,31 @@ async fn report_cmd(args: ReportArgs) -> Result<()> {
         "\nwrote {} files to {}",
         written.files.len(),
         args.out.display()
+    );
+    Ok(())
+}
+
+async fn export_cmd(args: ExportArgs) -> Result<()> {
+    let store = open_existing_store(&args.db).await?;
+    let target = uspc_export::Target::resolve(&store, &args.name).await?;
+    let opts = uspc_export::ExportOptions {
+        dir: args.tensorboard.clone(),
+        follow: args.follow,
+        poll: std::time::Duration::from_secs(2),
+    };
+    let summary = tokio::select! {
+        r = uspc_export::export_tensorboard(&store, &target, &opts) => r?,
+        () = shutdown_signal() => {
+            println!("stopped; every event written so far is in {}", args.tensorboard.display());
+            return Ok(());
+        }
+    };
+    println!(
+        "wrote {} events of {} runs to {} (tensorboard --logdir {})",
+        summary.events,
+        summary.runs,
+        args.tensorboard.display(),
+        args.tensorboard.display()
     );
     Ok(())
 }

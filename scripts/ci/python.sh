@@ -30,8 +30,9 @@ fi
 
 GRPC_TOOLS="grpcio-tools==1.85.1"
 # Ray (the package's `ray` extra, pinned in pyproject.toml) on 3.11 only: tests/test_ray.py
-# skips, saying so, where it is not installed.
-REQ_311=("gymnasium" "pytest" "pyyaml" "$GRPC_TOOLS" "$PKG[ray]")
+# skips, saying so, where it is not installed. tensorboard: its event reader reads back what
+# `uspc export --tensorboard` writes (tests/test_tensorboard_export.py).
+REQ_311=("gymnasium" "pytest" "pyyaml" "tensorboard==2.22.0" "$GRPC_TOOLS" "$PKG[ray]")
 REQ_310=("safety-gymnasium==1.0.0" "pytest" "$GRPC_TOOLS")
 
 PYENV_DIR="$( (command -v pyenv >/dev/null 2>&1 && pyenv root) || echo "${PYENV_ROOT:-$HOME/.pyenv}")"

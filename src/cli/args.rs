@@ -60,6 +60,24 @@ pub enum Command {
     /// cost-to-go on its built-in task, with its Lagrange multiplier: where conservatism
     /// comes from. Writes diagnosis.json and diagnosis.md.
     Diagnose(DiagnoseArgs),
+    /// Write a run's or a whole experiment's metrics, episodes and evaluation rounds as
+    /// TensorBoard event files, one directory per run (`tensorboard --logdir DIR`).
+    Export(ExportArgs),
+}
+
+#[derive(clap::Args, Debug)]
+pub struct ExportArgs {
+    /// An experiment's name, or a run's name or id.
+    pub name: String,
+    /// TensorBoard log directory to write into (created if missing).
+    #[arg(long)]
+    pub tensorboard: PathBuf,
+    /// Keep exporting while the runs train, until every one has stopped or failed (or Ctrl-C).
+    #[arg(long)]
+    pub follow: bool,
+    /// SQLite database file holding the runs.
+    #[arg(long, env = "USPC_DB", default_value = "uspc.db")]
+    pub db: PathBuf,
 }
 
 #[derive(clap::Args, Debug)]

@@ -119,6 +119,30 @@ const LAYERS: &[Layer] = &[
         ],
     },
     Layer {
+        // Event files from stored rows: no candle, network or learning core.
+        krate: "uspc-export",
+        reaches: "crc",
+        forbidden_crates: &[
+            "candle-core",
+            "tonic",
+            "axum",
+            "hyper",
+            "uspc-core",
+            "uspc-wal",
+            "uspc-web",
+            "uspc-server",
+        ],
+        forbidden_text: &[
+            "candle_core",
+            "tonic::",
+            "axum::",
+            "tokio::net",
+            "uspc_core",
+            "uspc_server",
+            "uspc_web",
+        ],
+    },
+    Layer {
         // The service: everything below it, but not the binary's jobs (anyhow, which some
         // dependencies use, only by name in its sources).
         krate: "uspc-server",

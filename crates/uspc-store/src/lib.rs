@@ -596,6 +596,50 @@ impl Store {
         rows.iter().map(rows::metric_from_row).collect()
     }
 
+    /// Up to `limit` of a run's episodes with an id above `after_id`, oldest first: the page
+    /// an exporter that has read up to `after_id` reads next.
+    pub async fn episodes_after(
+        &self,
+        run_id: i64,
+        after_id: i64,
+        limit: u32,
+    ) -> Result<Vec<EpisodeRow>> {
+        self.ensure_run(run_id).await?;
+        let rows = sqlx::query(
+            "SELECT id, run_id, worker_id, episode_id, eval, reward, costs, length, violated,
+                    env_step, ended_ms, shield_steps, shield_modified, shield_distance
+             FROM episodes WHERE run_id = ? AND id > ?
+             ORDER BY id LIMIT ?",
+        )
+        .bind(run_id)
+        .bind(after_id)
+        .bind(i64::from(limit))
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(rows::episode_from_row).collect()
+    }
+
+    /// Up to `limit` of a run's metric records with an id above `after_id`, oldest first.
+    pub async fn metrics_after(
+        &self,
+        run_id: i64,
+        after_id: i64,
+        limit: u32,
+    ) -> Result<Vec<MetricRow>> {
+        self.ensure_run(run_id).await?;
+        let rows = sqlx::query(
+            "SELECT id, run_id, update_step, env_step, ts_ms, \"values\"
+             FROM metrics WHERE run_id = ? AND id > ?
+             ORDER BY id LIMIT ?",
+        )
+        .bind(run_id)
+        .bind(after_id)
+        .bind(i64::from(limit))
+        .fetch_all(&self.pool)
+        .await?;
+        rows.iter().map(rows::metric_from_row).collect()
+    }
+
     /// [`StoreError::NotFound`] unless the run exists, so per-run reads of an unknown run are
     /// not mistaken for an empty history.
     pub(crate) async fn ensure_run(&self, run_id: i64) -> Result<()> {
