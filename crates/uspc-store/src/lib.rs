@@ -152,6 +152,13 @@ pub struct Store {
     pool: SqlitePool,
 }
 
+/// Every column of an episode row, as [`rows::episode_from_row`] reads it.
+const EPISODES: &str = "SELECT id, run_id, worker_id, episode_id, eval, reward, costs, length, \
+     violated, env_step, ended_ms, shield_steps, shield_modified, shield_distance FROM episodes";
+
+/// Every column of a metrics row, as [`rows::metric_from_row`] reads it.
+const METRICS: &str = "SELECT id, run_id, update_step, env_step, ts_ms, \"values\" FROM metrics";
+
 impl Store {
     /// Opens (creating if missing) the database file at `path` in WAL mode and applies any
     /// migrations it lacks.
@@ -480,20 +487,16 @@ impl Store {
         eval: Option<bool>,
     ) -> Result<Vec<EpisodeRow>> {
         self.ensure_run(run_id).await?;
-        let rows = sqlx::query(
-            "SELECT id, run_id, worker_id, episode_id, eval, reward, costs, length, violated,
-                    env_step, ended_ms, shield_steps, shield_modified, shield_distance
-             FROM episodes
-             WHERE run_id = ? AND (? IS NULL OR eval = ?)
-             ORDER BY id DESC
-             LIMIT ?",
-        )
-        .bind(run_id)
-        .bind(eval)
-        .bind(eval)
-        .bind(i64::from(limit))
-        .fetch_all(&self.pool)
-        .await?;
+        let sql = format!(
+            "{EPISODES} WHERE run_id = ? AND (? IS NULL OR eval = ?) ORDER BY id DESC LIMIT ?"
+        );
+        let rows = sqlx::query(&sql)
+            .bind(run_id)
+            .bind(eval)
+            .bind(eval)
+            .bind(i64::from(limit))
+            .fetch_all(&self.pool)
+            .await?;
         rows.iter().map(rows::episode_from_row).collect()
     }
 
@@ -583,16 +586,12 @@ impl Store {
     /// The latest `limit` metric records of a run, newest first.
     pub async fn metrics(&self, run_id: i64, limit: u32) -> Result<Vec<MetricRow>> {
         self.ensure_run(run_id).await?;
-        let rows = sqlx::query(
-            "SELECT id, run_id, update_step, env_step, ts_ms, \"values\"
-             FROM metrics WHERE run_id = ?
-             ORDER BY update_step DESC, id DESC
-             LIMIT ?",
-        )
-        .bind(run_id)
-        .bind(i64::from(limit))
-        .fetch_all(&self.pool)
-        .await?;
+        let sql = format!("{METRICS} WHERE run_id = ? ORDER BY update_step DESC, id DESC LIMIT ?");
+        let rows = sqlx::query(&sql)
+            .bind(run_id)
+            .bind(i64::from(limit))
+            .fetch_all(&self.pool)
+            .await?;
         rows.iter().map(rows::metric_from_row).collect()
     }
 
@@ -604,19 +603,8 @@ impl Store {
         after_id: i64,
         limit: u32,
     ) -> Result<Vec<EpisodeRow>> {
-        self.ensure_run(run_id).await?;
-        let rows = sqlx::query(
-            "SELECT id, run_id, worker_id, episode_id, eval, reward, costs, length, violated,
-                    env_step, ended_ms, shield_steps, shield_modified, shield_distance
-             FROM episodes WHERE run_id = ? AND id > ?
-             ORDER BY id LIMIT ?",
-        )
-        .bind(run_id)
-        .bind(after_id)
-        .bind(i64::from(limit))
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(rows::episode_from_row).collect()
+        self.page_after(EPISODES, run_id, after_id, limit, rows::episode_from_row)
+            .await
     }
 
     /// Up to `limit` of a run's metric records with an id above `after_id`, oldest first.
@@ -626,18 +614,29 @@ impl Store {
         after_id: i64,
         limit: u32,
     ) -> Result<Vec<MetricRow>> {
+        self.page_after(METRICS, run_id, after_id, limit, rows::metric_from_row)
+            .await
+    }
+
+    /// Rows of `select` (one of the `SELECT ... FROM table` constants) of a run with an id
+    /// above `after_id`, in id order.
+    async fn page_after<T>(
+        &self,
+        select: &str,
+        run_id: i64,
+        after_id: i64,
+        limit: u32,
+        row: fn(&sqlx::sqlite::SqliteRow) -> Result<T>,
+    ) -> Result<Vec<T>> {
         self.ensure_run(run_id).await?;
-        let rows = sqlx::query(
-            "SELECT id, run_id, update_step, env_step, ts_ms, \"values\"
-             FROM metrics WHERE run_id = ? AND id > ?
-             ORDER BY id LIMIT ?",
-        )
-        .bind(run_id)
-        .bind(after_id)
-        .bind(i64::from(limit))
-        .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(rows::metric_from_row).collect()
+        let sql = format!("{select} WHERE run_id = ? AND id > ? ORDER BY id LIMIT ?");
+        let rows = sqlx::query(&sql)
+            .bind(run_id)
+            .bind(after_id)
+            .bind(i64::from(limit))
+            .fetch_all(&self.pool)
+            .await?;
+        rows.iter().map(row).collect()
     }
 
     /// [`StoreError::NotFound`] unless the run exists, so per-run reads of an unknown run are
