@@ -6,7 +6,8 @@
 //! multiplier is summarised from its metrics (final, largest, share of the run above zero).
 //! Rows are per run (every seed) and are summarised as mean ± std over seeds per env,
 //! algorithm, variant, surrogate and probe. Runs on other environments (the Python worker's)
-//! cannot be rolled out here and are listed as skipped. For toy-1d runs, `certified.rs` also
+//! cannot be rolled out here, and on-policy runs (a V_c(s) critic) have no action to probe; both
+//! are listed as skipped. For toy-1d runs, `certified.rs` also
 //! compares the certified set (what `FilterAction` certifies) with the closed-form truth.
 
 mod certified;
@@ -128,6 +129,10 @@ pub async fn load(store: &Store, name: &str) -> Result<Loaded, DiagnoseError> {
                 .push((er.run.name, "not a built-in task".to_string()));
             continue;
         }
+        if let Some(why) = not_diagnosable(&er.cell.algorithm) {
+            out.skipped.push((er.run.name, why.to_string()));
+            continue;
+        }
         let Some(ck) = store.latest_checkpoint(er.run.id).await? else {
             out.skipped.push((er.run.name, "no checkpoint".to_string()));
             continue;
@@ -146,6 +151,15 @@ pub async fn load(store: &Store, name: &str) -> Result<Loaded, DiagnoseError> {
         });
     }
     Ok(out)
+}
+
+/// Why runs of `algorithm` have nothing to measure here, if they have not: the on-policy
+/// family's cost critic is V_c(s), with no action to probe.
+fn not_diagnosable(algorithm: &str) -> Option<&'static str> {
+    let on_policy = algorithm
+        .parse::<uspc_core::config::Algorithm>()
+        .is_ok_and(|a| a.is_on_policy());
+    on_policy.then_some("an on-policy run: its cost critic is V_c(s), with no action to probe")
 }
 
 /// Measures every loaded run (candle work: call it off the async runtime).
@@ -266,6 +280,24 @@ pub fn write(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn on_policy_runs_are_skipped_with_the_reason() {
+        for (algo, skipped) in [
+            ("ppo", true),
+            ("ppo-lag", true),
+            ("cppo-pid", true),
+            ("cpo", true),
+            ("td3", false),
+            ("td3lag", false),
+            ("uspc-td3lag", false),
+            ("cvpo", false),
+            ("uspc-cvpo", false),
+            ("not-an-algorithm", false),
+        ] {
+            assert_eq!(not_diagnosable(algo).is_some(), skipped, "{algo}");
+        }
+    }
 
     #[test]
     fn lambda_summary_reads_the_history() {
