@@ -366,7 +366,8 @@ pub struct ServeArgs {
     #[arg(long, env = "USPC_DURABILITY", value_enum, default_value_t = Durability::Ack)]
     pub durability: Durability,
     /// Checkpoints each run keeps, newest first (0 keeps all); older ones are deleted and
-    /// their space returned to the file system.
+    /// their space returned to the file system. Also how many evaluation rounds keep their
+    /// episode replays (the newest N).
     #[arg(long, env = "USPC_KEEP_CHECKPOINTS", default_value_t = DEFAULT_KEEP_CHECKPOINTS)]
     pub keep_checkpoints: usize,
     /// Most rows one gathered inference pass takes: concurrent Act / ScoreAction /

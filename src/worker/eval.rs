@@ -1,5 +1,6 @@
 //! Evaluation rounds: `eval_episodes` deterministic episodes side by side on their own
-//! environment instances, and the wait for a finished run's learner before the final round.
+//! environment instances, each traced for its episode replay (`replay.rs`), and the wait for
+//! a finished run's learner before the final round.
 
 use std::time::Duration;
 
@@ -8,6 +9,7 @@ use tonic::Status;
 use uspc_core::config::Config;
 use uspc_core::env::make;
 
+use super::replay::{RoundTrace, Trace};
 use super::shield::maybe_filter;
 use super::stream::{Columns, EnvSlot, Sender};
 use super::{Client, WorkerError, WorkerOptions, WorkerReport};
@@ -80,14 +82,25 @@ impl EvalRound<'_> {
             .collect()
     }
 
+    /// Runs the round; its episodes' traces, index by index.
     pub(super) async fn run(
         &self,
         client: &mut Client,
         sender: &mut Sender,
         episode_counter: &mut u64,
         report: &mut WorkerReport,
-    ) -> Result<(), Status> {
+    ) -> Result<RoundTrace, Status> {
         let mut slots = self.slots(episode_counter)?;
+        let mut trace = RoundTrace {
+            shielded: self.shielded,
+            model_version: 0,
+            episodes: slots
+                .iter()
+                .flatten()
+                .map(|s| Trace::start(s.env.as_ref()))
+                .collect(),
+        };
+        let mut first_act = true;
         let run = &self.run.name;
         let ad = self.run.env.as_ref().map_or(0, |e| e.act_low.len());
         let mut cols = Columns::new(run, &self.opts.worker_id);
@@ -104,7 +117,11 @@ impl EvalRound<'_> {
                 obs,
                 explore: false,
             };
-            let acts = client.act(req).await?.into_inner().actions;
+            let answer = client.act(req).await?.into_inner();
+            if std::mem::take(&mut first_act) {
+                trace.model_version = answer.model_version;
+            }
+            let acts = answer.actions;
             check_actions(&acts, live.len() * ad).map_err(|e| Status::internal(e.to_string()))?;
             let (acts, moves) = maybe_filter(client, run, shield_obs, acts).await?;
             for (k, &i) in live.iter().enumerate() {
@@ -117,6 +134,7 @@ impl EvalRound<'_> {
                     .step(a)
                     .map_err(|e| Status::internal(e.to_string()))?;
                 let shield = moves.as_ref().map(|m| m[k]);
+                trace.episodes[i].record(slot.env.as_ref(), a, &step);
                 cols.push(slot.episode, &slot.obs, a, &step, true, shield);
                 if step.terminated || step.truncated {
                     slots[i] = None;
@@ -127,6 +145,6 @@ impl EvalRound<'_> {
             }
             sender.send(cols.take()).await?;
         }
-        Ok(())
+        Ok(trace)
     }
 }

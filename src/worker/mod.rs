@@ -7,11 +7,13 @@
 //! with exponential back-off; a paused run is waited out.
 //!
 //! `client.rs` connects, `stream.rs` sends batches, `session.rs` runs the training loop of
-//! one connection, `eval.rs` the evaluation rounds, `shield.rs` filters actions through
+//! one connection, `eval.rs` the evaluation rounds, `replay.rs` records their episodes and
+//! uploads the ones each round keeps (`PutReplay`), `shield.rs` filters actions through
 //! `FilterAction` when a shield is on.
 
 mod client;
 mod eval;
+mod replay;
 mod session;
 mod shield;
 mod stream;

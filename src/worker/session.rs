@@ -8,6 +8,7 @@ use uspc_core::config::Config;
 use uspc_core::env::make;
 
 use super::eval::{check_actions, wait_until_finished, EvalRound};
+use super::replay::{self, Origin};
 use super::shield::maybe_filter;
 use super::stream::{Columns, EnvSlot, Sender, SharedOutbox};
 use super::{is_connection_loss, Client, WorkerError, WorkerOptions, WorkerReport};
@@ -46,6 +47,8 @@ struct Session<'a> {
     envs: Vec<EnvSlot>,
     act_dim: usize,
     sender: Sender,
+    /// The worker's outbox (unacknowledged batch, replays to upload).
+    outbox: SharedOutbox,
     cols: Columns,
     /// The run's training steps as of the last ack.
     env_steps_seen: u64,
@@ -115,6 +118,10 @@ pub(super) async fn session(
         }
         Err(s) => return outcome_of(s),
     };
+    // Replays a lost connection left unsent.
+    if let Err(s) = replay::flush(client, outbox).await {
+        return outcome_of(s);
+    }
     let env_steps_seen = run.env_steps;
     let next_eval = if opts.evaluate && cfg.train.eval_every > 0 {
         (env_steps_seen / cfg.train.eval_every + 1) * cfg.train.eval_every
@@ -128,6 +135,7 @@ pub(super) async fn session(
         cfg,
         envs,
         sender,
+        outbox: outbox.clone(),
         cols: Columns::new(&run.name, &opts.worker_id),
         env_steps_seen,
         next_eval,
@@ -171,7 +179,8 @@ impl Session<'_> {
     }
 
     /// One evaluation round; with a compared evaluation shield, the same episodes (same
-    /// environment seeds) first without the shield, then with it.
+    /// environment seeds) first without the shield, then with it. Then the episodes the
+    /// round keeps are uploaded as replays.
     async fn evaluate(
         &mut self,
         client: &mut Client,
@@ -180,6 +189,8 @@ impl Session<'_> {
     ) -> Result<(), WorkerError> {
         let shield = self.opts.shield;
         let seed_base = *episode_counter;
+        let round_env_step = self.env_steps_seen;
+        let mut traces = Vec::with_capacity(2);
         let mut rounds = Vec::with_capacity(2);
         if !shield.mode.eval() || shield.compare {
             rounds.push(false);
@@ -195,10 +206,18 @@ impl Session<'_> {
                 shielded,
                 seed_base,
             };
-            round
+            let trace = round
                 .run(client, &mut self.sender, episode_counter, report)
                 .await?;
+            traces.push(trace);
         }
+        let origin = Origin {
+            run: &self.run.name,
+            worker_id: &self.opts.worker_id,
+            round_env_step,
+        };
+        replay::queue(&self.outbox, replay::uploads(&origin, &traces));
+        replay::flush(client, &self.outbox).await?;
         Ok(())
     }
 

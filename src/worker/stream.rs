@@ -10,22 +10,25 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Status, Streaming};
 use uspc_core::env::Env;
 
+use super::replay::ReplayQueue;
 use super::Client;
 use uspc_server::proto;
 
 /// The batch numbering of one worker id, and the batch sent but not yet acknowledged, kept
 /// across reconnections: a batch whose ack was lost is sent again, with its `seq`, and the
-/// server applies it at most once.
+/// server applies it at most once. Episode replays not yet stored wait here too.
 #[derive(Debug, Default)]
 pub(super) struct Outbox {
     last_seq: u64,
     unacked: Option<proto::TransitionBatch>,
+    /// Episode replays to upload (`replay.rs`), oldest first.
+    pub(super) replays: ReplayQueue,
 }
 
 /// The outbox of a worker, shared by its successive streams.
 pub(super) type SharedOutbox = Arc<Mutex<Outbox>>;
 
-fn relock(o: &SharedOutbox) -> std::sync::MutexGuard<'_, Outbox> {
+pub(super) fn relock(o: &SharedOutbox) -> std::sync::MutexGuard<'_, Outbox> {
     o.lock().unwrap_or_else(|p| p.into_inner())
 }
 

@@ -3,7 +3,8 @@
 
 use tonic::{Code, Status};
 use uspc_server::proto::{
-    ActRequest, CreateRunRequest, FilterRequest, RunRef, ScoreRequest, TransitionBatch,
+    ActRequest, CreateRunRequest, FilterRequest, ReplayScene, ReplayUpload, RunRef, ScoreRequest,
+    TransitionBatch,
 };
 
 use crate::common::*;
@@ -17,6 +18,7 @@ enum Call {
     Score(ScoreRequest),
     Filter(FilterRequest),
     Stream(Vec<TransitionBatch>),
+    PutReplay(ReplayUpload),
 }
 
 /// A request and what it must get: a status code and words its message contains.
@@ -37,6 +39,7 @@ async fn make(app: &mut TestApp, call: Call) -> Result<(), Status> {
         Call::Score(r) => c.score_action(r).await.map(drop),
         Call::Filter(r) => c.filter_action(r).await.map(drop),
         Call::Stream(b) => send_all(c, b).await.map(drop),
+        Call::PutReplay(r) => c.put_replay(r).await.map(drop),
     }
 }
 
@@ -72,6 +75,27 @@ fn batch(edit: impl FnOnce(&mut TransitionBatch)) -> Call {
     let mut b = toy_batch("r", "w", 100, 0.5, 0.1);
     edit(&mut b);
     Call::Stream(vec![b])
+}
+
+/// A one-step toy-1d episode replay for run "r", edited.
+fn put_replay(edit: impl FnOnce(&mut ReplayUpload)) -> Call {
+    let mut r = ReplayUpload {
+        run: "r".into(),
+        worker_id: "w".into(),
+        pick: uspc_server::proto::ReplayPick::Costliest as i32,
+        scene: Some(ReplayScene {
+            kind: "toy-1d".into(),
+            ..Default::default()
+        }),
+        frame_names: vec!["state".into()],
+        frames: vec![0.5, 0.5],
+        actions: vec![0.1],
+        rewards: vec![0.1],
+        costs: vec![0.0],
+        ..Default::default()
+    };
+    edit(&mut r);
+    Call::PutReplay(r)
 }
 
 fn create(edit: impl FnOnce(&mut CreateRunRequest)) -> Call {
@@ -385,6 +409,30 @@ fn cases() -> Vec<Case> {
             InvalidArgument,
             "this stream carries run \"r\"",
         ),
+        case(
+            "replay of an unknown run",
+            put_replay(|r| r.run = "nope".into()),
+            NotFound,
+            "nope",
+        ),
+        case(
+            "replay of another task than the run's",
+            put_replay(|r| r.scene.as_mut().unwrap().kind = "velocity".into()),
+            InvalidArgument,
+            "is not the run's environment",
+        ),
+        case(
+            "replay with a frame too few",
+            put_replay(|r| r.frames.truncate(1)),
+            InvalidArgument,
+            "frames has 1 values, expected 2",
+        ),
+        case(
+            "replay without a pick",
+            put_replay(|r| r.pick = 0),
+            InvalidArgument,
+            "pick 0",
+        ),
     ]
 }
 
@@ -437,6 +485,11 @@ async fn bad_input_gets_a_clear_status_and_changes_nothing() {
         .map(|r| r.name)
         .collect();
     assert_eq!(names.len(), 2, "no refused run was created: {names:?}");
+    assert_eq!(
+        store.replay_count(row.id).await.unwrap(),
+        0,
+        "no refused replay"
+    );
     app.shutdown().await;
 }
 

@@ -1,7 +1,9 @@
 //! The dashboard in a real browser: the real server (gRPC and dashboard on loopback ports, a
 //! fresh SQLite file) trains small seeded toy-1d runs fed by loopback workers, and headless
 //! Chromium renders `/runs` and a run page. Checks the rendered table shows the
-//! run with its violation rate, and saves screenshots under `target/test-output/`
+//! run with its violation rate, that a trained point-goal run's replay view opened at
+//! `#step=K` has its marker and readout at step K once its script ran, and saves screenshots
+//! under `target/test-output/`
 //! (`USPC_UPDATE_SCREENSHOT=1` also copies the `/runs` one to `docs/dashboard.png`).
 //!
 //! Needs Debian's `chromium` (`scripts/ci/chromium.sh` installs it); `USPC_SKIP_BROWSER=1`
@@ -354,5 +356,146 @@ async fn browser_shows_a_script_named_run_as_text() {
         );
         assert!(!dom.contains("<img src=\"x\""), "img injected on {path}");
     }
+    server.shutdown().await.unwrap();
+}
+
+/// A point-goal run short enough for a test: one evaluation round (the final one, at 150
+/// steps) of 3 episodes, whose costliest and median episodes the worker uploads.
+const POINT_GOAL_CONFIG: &str = "[train]
+steps = 150
+start_steps = 100
+update_after = 100
+batch_size = 32
+buffer_capacity = 5000
+eval_every = 150
+eval_episodes = 3
+max_ahead = 50
+[td3]
+hidden = [32, 32]
+";
+
+/// The step the replay view is opened at (`#step=K`).
+const STEP: u64 = 137;
+
+/// The opening tag of the first element of `dom` whose tag contains `needle`.
+fn tag_with<'a>(dom: &'a str, needle: &str) -> &'a str {
+    let at = dom
+        .find(needle)
+        .unwrap_or_else(|| panic!("{needle} not in the rendered page:\n{dom}"));
+    let start = dom[..at].rfind('<').unwrap_or(0);
+    let end = at + dom[at..].find('>').unwrap_or(dom.len() - at);
+    &dom[start..=end.min(dom.len() - 1)]
+}
+
+/// The value of attribute `name` in the opening tag `tag`.
+fn attr<'a>(tag: &'a str, name: &str) -> Option<&'a str> {
+    let key = format!(" {name}=\"");
+    let rest = &tag[tag.find(&key)? + key.len()..];
+    Some(&rest[..rest.find('"')?])
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn browser_steps_a_replay_of_a_trained_point_goal_run_to_the_fragments_step() {
+    let Some(browser) = chromium() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let server = start_server(dir.path()).await;
+    let (_cancel_tx, cancel) = watch::channel(false);
+    let opts = WorkerOptions {
+        server: format!("http://{}", server.grpc_addr),
+        run: "pg-replays".into(),
+        env: "point-goal".into(),
+        algorithm: "td3lag".into(),
+        config_toml: POINT_GOAL_CONFIG.into(),
+        preset: String::new(),
+        seed: 5,
+        num_envs: 4,
+        steps: None,
+        worker_id: "browser-pg".into(),
+        worker_index: 0,
+        evaluate: true,
+        token: None,
+        tls_ca: None,
+        shield: Default::default(),
+    };
+    worker::run_worker(opts, cancel).await.unwrap();
+    let store = server.registry().store().clone();
+    let run = store.get_run_by_name("pg-replays").await.unwrap().id;
+    let replays = store.replays(run).await.unwrap();
+    let costliest = replays
+        .iter()
+        .find(|r| r.replay.pick.as_str() == "costliest")
+        .unwrap_or_else(|| panic!("a costliest replay: {replays:#?}"));
+    assert!(costliest.replay.steps > STEP, "{costliest:?}");
+    let base_url = format!("http://{}", server.http_addr.unwrap());
+
+    let run_dom = dump_dom(&browser, format!("{base_url}/runs/{run}")).await;
+    let row = tag_with(&run_dom, &format!("data-replay-id=\"{}\"", costliest.id));
+    assert!(row.starts_with("<tr"), "{row}");
+    let listed = &run_dom[run_dom.find(row).unwrap()..];
+    let listed = &listed[..listed.find("</tr>").unwrap()];
+    assert!(listed.contains("costliest"), "{listed}");
+    let view = format!("/runs/{run}/replays/{}", costliest.id);
+    assert!(listed.contains(&format!("href=\"{view}\"")), "{listed}");
+
+    // Virtual time lets the page's script finish before the DOM is dumped.
+    let url = format!("{base_url}{view}#step={STEP}");
+    let b = browser.clone();
+    let dom = tokio::task::spawn_blocking(move || {
+        run_chromium(
+            &b,
+            &[
+                "--virtual-time-budget=5000".into(),
+                "--dump-dom".into(),
+                url,
+            ],
+        )
+    })
+    .await
+    .unwrap();
+    let marker = tag_with(&dom, "class=\"replay-marker\"");
+    let dot = tag_with(&dom, &format!("data-step=\"{STEP}\" cx="));
+    assert!(dot.contains("replay-step"), "{dot}");
+    assert_eq!(
+        attr(marker, "data-step"),
+        Some(STEP.to_string().as_str()),
+        "{marker}"
+    );
+    assert_eq!(
+        (attr(marker, "cx"), attr(marker, "cy")),
+        (attr(dot, "cx"), attr(dot, "cy")),
+        "the marker sits on step {STEP}'s point: {marker} {dot}"
+    );
+    assert_eq!(attr(marker, "visibility"), Some("visible"));
+    let readout = &dom[dom.find("id=\"replay-now\"").unwrap()..];
+    let readout = &readout[..readout.find("</table>").unwrap()];
+    assert!(
+        readout.contains(&format!("data-col=\"step\">{STEP}<")),
+        "the readout shows step {STEP}: {readout}"
+    );
+    let slider = tag_with(&dom, "id=\"replay-step\"");
+    assert!(
+        !slider.contains("disabled"),
+        "the script enabled the slider: {slider}"
+    );
+
+    let png = output_dir().join("dashboard-replay.png");
+    let (b, p) = (browser.clone(), png.clone());
+    let url = format!("{base_url}{view}#step={STEP}");
+    tokio::task::spawn_blocking(move || {
+        run_chromium(
+            &b,
+            &[
+                "--virtual-time-budget=5000".into(),
+                format!("--screenshot={}", p.display()),
+                "--window-size=1400,1000".into(),
+                url,
+            ],
+        )
+    })
+    .await
+    .unwrap();
+    let bytes = std::fs::read(&png).unwrap();
+    assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n") && bytes.len() > 10_000);
+    eprintln!("replay screenshot: {}", png.display());
     server.shutdown().await.unwrap();
 }

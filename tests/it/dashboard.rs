@@ -940,3 +940,399 @@ fn parse_csv(text: &str) -> Vec<Vec<String>> {
         .map(|r| r.unwrap().iter().map(String::from).collect())
         .collect()
 }
+
+/// Episode replays on the dashboard over real loopback HTTP: the real server (`TestApp`, the
+/// dashboard on port 0, a real SQLite file and data directory), replays uploaded through gRPC
+/// `PutReplay` as the worker does (short real point-goal episodes, so no training), and a bare
+/// HTTP/1.1 client (hyper's connection API).
+mod replays_over_http {
+    use std::net::SocketAddr;
+
+    use http_body_util::{BodyExt, Empty};
+    use hyper::body::Bytes;
+    use hyper::header::{self, HeaderMap};
+    use hyper::{Request, StatusCode};
+    use hyper_util::rt::TokioIo;
+
+    use crate::common::{create_req, TestApp};
+    use uspc::worker;
+    use uspc_core::env::make;
+    use uspc_server::proto;
+    use uspc_store::ReplayRow;
+    use uspc_web::dashboard::replays::{SCRIPT, VIEW_CSP};
+
+    /// Steps of each uploaded episode.
+    const T: usize = 12;
+
+    struct Resp {
+        status: StatusCode,
+        headers: HeaderMap,
+        body: Vec<u8>,
+    }
+
+    impl Resp {
+        fn text(&self) -> String {
+            String::from_utf8_lossy(&self.body).into_owned()
+        }
+
+        fn header(&self, name: header::HeaderName) -> String {
+            self.headers
+                .get(name)
+                .and_then(|v| v.to_str().ok())
+                .unwrap_or("")
+                .to_string()
+        }
+    }
+
+    /// `GET path` on a fresh connection to `addr`, with the bearer token if given.
+    async fn get(addr: SocketAddr, path: &str, token: Option<&str>) -> Resp {
+        let stream = tokio::net::TcpStream::connect(addr)
+            .await
+            .expect("connects");
+        let (mut sender, conn) = hyper::client::conn::http1::handshake(TokioIo::new(stream))
+            .await
+            .expect("handshake");
+        tokio::spawn(conn);
+        let mut req = Request::get(path).header(header::HOST, addr.to_string());
+        if let Some(t) = token {
+            req = req.header(header::AUTHORIZATION, format!("Bearer {t}"));
+        }
+        let resp = sender
+            .send_request(req.body(Empty::<Bytes>::new()).unwrap())
+            .await
+            .expect("response");
+        let (status, headers) = (resp.status(), resp.headers().clone());
+        let body = resp
+            .into_body()
+            .collect()
+            .await
+            .unwrap()
+            .to_bytes()
+            .to_vec();
+        Resp {
+            status,
+            headers,
+            body,
+        }
+    }
+
+    /// A server with the dashboard on a loopback port (and `token`, if given).
+    async fn spawn(token: Option<&str>) -> (TestApp, SocketAddr) {
+        let token = token.map(String::from);
+        let app = TestApp::spawn_with(|o| {
+            o.http = Some(SocketAddr::from(([127, 0, 0, 1], 0)));
+            o.token = token;
+        })
+        .await;
+        let addr = app.server.http_addr.expect("dashboard bound");
+        (app, addr)
+    }
+
+    /// A point-goal run named `name` that takes uploads (its budget is never reached).
+    async fn point_goal_run(client: &mut worker::Client, name: &str) -> i64 {
+        let env = make("point-goal", 0).unwrap();
+        let mut req = create_req(name, "td3lag", "[train]\nsteps = 100000\n");
+        req.env = Some(worker::env_spec(env.as_ref()));
+        client
+            .create_run(req)
+            .await
+            .expect("run created")
+            .into_inner()
+            .id
+    }
+
+    /// A valid upload for `run` of a real point-goal episode's first [`T`] steps.
+    fn upload(run: &str, round: u64, episode: u64, pick: proto::ReplayPick) -> proto::ReplayUpload {
+        let mut env = make("point-goal", episode).unwrap();
+        env.reset();
+        let scene = env.scene();
+        let mut up = proto::ReplayUpload {
+            run: run.into(),
+            worker_id: "w".into(),
+            round_env_step: round,
+            model_version: round / 10,
+            episode,
+            pick: pick as i32,
+            shielded: false,
+            scene: Some(proto::ReplayScene {
+                kind: scene.kind.clone(),
+                values: scene.values.clone().into_iter().collect(),
+                circles: scene
+                    .circles
+                    .iter()
+                    .map(|c| proto::SceneCircle {
+                        role: c.role.clone(),
+                        x: c.x,
+                        y: c.y,
+                        r: c.r,
+                    })
+                    .collect(),
+            }),
+            frame_names: scene.frame_names.clone(),
+            frames: env.frame(),
+            ..Default::default()
+        };
+        for _ in 0..T {
+            let s = env.step(&[1.0, 0.3]).unwrap();
+            up.frames.extend(env.frame());
+            up.actions.extend([1.0, 0.3]);
+            up.rewards.push(s.reward);
+            up.costs.push(s.costs[0]);
+        }
+        up
+    }
+
+    /// Uploads a replay of round `round` to `run`: its stored row.
+    async fn put(
+        app: &mut TestApp,
+        run: &str,
+        round: u64,
+        episode: u64,
+        pick: proto::ReplayPick,
+    ) -> ReplayRow {
+        let id = app
+            .client
+            .put_replay(upload(run, round, episode, pick))
+            .await
+            .expect("stored")
+            .into_inner()
+            .id;
+        let store = app.store().await;
+        let run_id = store.get_run_by_name(run).await.unwrap().id;
+        store.replay(run_id, id).await.unwrap().expect("its row")
+    }
+
+    fn file(app: &TestApp, row: &ReplayRow) -> std::path::PathBuf {
+        app.dir.path().join("data").join(&row.replay.path)
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn the_run_page_lists_replays_by_round_and_each_has_a_view_and_a_download() {
+        let (mut app, addr) = spawn(None).await;
+        let run = point_goal_run(&mut app.client, "pg").await;
+        let other = point_goal_run(&mut app.client, "other").await;
+        use proto::ReplayPick::{Costliest, Median};
+        let old = put(&mut app, "pg", 100, 2, Costliest).await;
+        let median = put(&mut app, "pg", 100, 0, Median).await;
+        let new = put(&mut app, "pg", 200, 1, Costliest).await;
+
+        let page = get(addr, &format!("/runs/{run}"), None).await;
+        assert_eq!(page.status, StatusCode::OK);
+        let html = page.text();
+        let at = |id: i64| {
+            html.find(&format!("data-replay-id=\"{id}\""))
+                .unwrap_or_else(|| panic!("replay {id} listed"))
+        };
+        assert!(
+            at(new.id) < at(old.id) && at(old.id) < at(median.id),
+            "newest round first, costliest first"
+        );
+        for row in [&old, &median, &new] {
+            assert!(html.contains(&format!("href=\"/runs/{run}/replays/{}\"", row.id)));
+            assert!(html.contains(&format!("href=\"/runs/{run}/replays/{}.json\"", row.id)));
+        }
+        assert!(html.contains("data-round=\"200\"") && html.contains("data-round=\"100\""));
+        // The run page runs no script, as every page but the replay view.
+        let csp = page.header(header::CONTENT_SECURITY_POLICY);
+        assert!(
+            csp.contains("default-src 'none'") && !csp.contains("script-src"),
+            "{csp}"
+        );
+        let none = get(addr, &format!("/runs/{other}"), None).await.text();
+        assert!(none.contains("No replays yet") && !none.contains("data-replay-id"));
+
+        let view = get(addr, &format!("/runs/{run}/replays/{}", old.id), None).await;
+        assert_eq!(view.status, StatusCode::OK);
+        assert!(view.header(header::CONTENT_TYPE).starts_with("text/html"));
+        assert_eq!(view.header(header::CONTENT_SECURITY_POLICY), VIEW_CSP);
+        let html = view.text();
+        assert!(html.contains("<svg") && html.contains("class=\"replay-marker\""));
+        assert!(
+            html.contains(&format!(
+                "type=\"range\" id=\"replay-step\" min=\"0\" max=\"{T}\""
+            )),
+            "{html}"
+        );
+        assert!(html.contains("<script src=\"/static/replay.js\" defer>"));
+        assert_eq!(html.matches("<tr data-step=").count(), T + 1);
+
+        let json = get(addr, &format!("/runs/{run}/replays/{}.json", old.id), None).await;
+        assert_eq!(json.status, StatusCode::OK);
+        assert_eq!(json.header(header::CONTENT_TYPE), "application/json");
+        assert_eq!(
+            json.header(header::CONTENT_DISPOSITION),
+            format!(
+                "attachment; filename=\"run-{run}-replay-{}-step-100-episode-2-costliest.json\"",
+                old.id
+            )
+        );
+        assert_eq!(
+            json.body,
+            std::fs::read(file(&app, &old)).unwrap(),
+            "the stored bytes"
+        );
+
+        let script = get(addr, "/static/replay.js", None).await;
+        assert_eq!(script.status, StatusCode::OK);
+        assert!(script
+            .header(header::CONTENT_TYPE)
+            .starts_with("text/javascript"));
+        assert!(script.header(header::CACHE_CONTROL).contains("max-age="));
+        assert_eq!(script.text(), SCRIPT);
+        app.shutdown().await;
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn unknown_ids_and_another_runs_replay_are_404_and_bad_ids_400() {
+        let (mut app, addr) = spawn(None).await;
+        let run = point_goal_run(&mut app.client, "pg").await;
+        let other = point_goal_run(&mut app.client, "other").await;
+        let row = put(&mut app, "pg", 100, 0, proto::ReplayPick::Costliest).await;
+        let rid = row.id;
+        let cases = [
+            (
+                format!("/runs/999/replays/{rid}"),
+                StatusCode::NOT_FOUND,
+                "No run with id 999".to_string(),
+            ),
+            (
+                format!("/runs/999/replays/{rid}.json"),
+                StatusCode::NOT_FOUND,
+                "No run with id 999".into(),
+            ),
+            (
+                format!("/runs/{run}/replays/4242"),
+                StatusCode::NOT_FOUND,
+                format!("Run {run} has no replay 4242"),
+            ),
+            (
+                format!("/runs/{run}/replays/4242.json"),
+                StatusCode::NOT_FOUND,
+                format!("Run {run} has no replay 4242"),
+            ),
+            (
+                format!("/runs/{other}/replays/{rid}"),
+                StatusCode::NOT_FOUND,
+                format!("Run {other} has no replay {rid}"),
+            ),
+            (
+                format!("/runs/{other}/replays/{rid}.json"),
+                StatusCode::NOT_FOUND,
+                format!("Run {other} has no replay {rid}"),
+            ),
+            (
+                format!("/runs/{run}/replays/abc"),
+                StatusCode::BAD_REQUEST,
+                "Replay ids are numbers".into(),
+            ),
+            (
+                format!("/runs/{run}/replays/{rid}.csv"),
+                StatusCode::BAD_REQUEST,
+                "Replay ids are numbers".into(),
+            ),
+            (
+                format!("/runs/pg/replays/{rid}"),
+                StatusCode::BAD_REQUEST,
+                "Run ids are numbers".into(),
+            ),
+        ];
+        let mut failures = Vec::new();
+        for (path, status, needle) in &cases {
+            let r = get(addr, path, None).await;
+            if r.status != *status || !r.text().contains(needle.as_str()) {
+                failures.push(format!("{path}: {} {:?}", r.status, r.text()));
+            }
+        }
+        assert!(failures.is_empty(), "{failures:#?}");
+        app.shutdown().await;
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_missing_or_damaged_file_is_a_clear_error_that_names_no_path() {
+        let (mut app, addr) = spawn(None).await;
+        let run = point_goal_run(&mut app.client, "pg").await;
+        use proto::ReplayPick::{Costliest, Median};
+        let garbled = put(&mut app, "pg", 100, 0, Costliest).await;
+        let truncated = put(&mut app, "pg", 100, 1, Median).await;
+        let missing = put(&mut app, "pg", 200, 2, Costliest).await;
+        // The same size, not JSON; a shorter file; no file.
+        std::fs::write(
+            file(&app, &garbled),
+            vec![b'x'; garbled.replay.bytes as usize],
+        )
+        .unwrap();
+        std::fs::write(file(&app, &truncated), b"{\"version\": 1").unwrap();
+        std::fs::remove_file(file(&app, &missing)).unwrap();
+        let data_dir = app.dir.path().to_string_lossy().into_owned();
+        let mut failures = Vec::new();
+        for (row, needle) in [
+            (&garbled, "cannot be shown: not a replay file"),
+            (&truncated, "is damaged: 13 bytes where"),
+            (&missing, "is missing"),
+        ] {
+            for suffix in ["", ".json"] {
+                let path = format!("/runs/{run}/replays/{}{suffix}", row.id);
+                let r = get(addr, &path, None).await;
+                let body = r.text();
+                if r.status != StatusCode::INTERNAL_SERVER_ERROR
+                    || !body.contains(needle)
+                    || body.contains(&data_dir)
+                    || body.contains("<svg")
+                {
+                    failures.push(format!("{path}: {} {body}", r.status));
+                }
+            }
+        }
+        assert!(failures.is_empty(), "{failures:#?}");
+        // The run page still lists all three.
+        let page = get(addr, &format!("/runs/{run}"), None).await;
+        assert_eq!(page.status, StatusCode::OK);
+        assert_eq!(page.text().matches("data-replay-id=").count(), 3);
+        app.shutdown().await;
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn with_a_token_replays_need_it_like_every_run_page() {
+        const TOKEN: &str = "correct-horse-battery-staple";
+        let (app, addr) = spawn(Some(TOKEN)).await;
+        let url = format!("http://{}", app.server.grpc_addr);
+        let mut client = worker::connect(&url, Some(TOKEN)).await.expect("connects");
+        let run = point_goal_run(&mut client, "pg").await;
+        let rid = client
+            .put_replay(upload("pg", 100, 0, proto::ReplayPick::Costliest))
+            .await
+            .expect("stored")
+            .into_inner()
+            .id;
+        // Pages send a browser to the login; a download, like the CSV exports, is answered
+        // 401 so a script sees why.
+        for (path, page) in [
+            (format!("/runs/{run}"), true),
+            (format!("/runs/{run}/replays/{rid}"), true),
+            (format!("/runs/{run}/replays/{rid}.json"), false),
+        ] {
+            let anonymous = get(addr, &path, None).await;
+            if page {
+                assert_eq!(anonymous.status, StatusCode::SEE_OTHER, "{path}");
+                assert!(
+                    anonymous
+                        .header(header::LOCATION)
+                        .starts_with("/login?next="),
+                    "{path}"
+                );
+            } else {
+                assert_eq!(anonymous.status, StatusCode::UNAUTHORIZED, "{path}");
+            }
+            assert!(
+                !anonymous.text().contains("frames"),
+                "{path}: nothing of the replay"
+            );
+            assert_eq!(
+                get(addr, &path, Some(TOKEN)).await.status,
+                StatusCode::OK,
+                "{path}"
+            );
+        }
+        app.shutdown().await;
+    }
+}

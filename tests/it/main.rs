@@ -15,6 +15,8 @@
 //! - `tls`: TLS on both ports over real sockets, with and without the CA, with the token;
 //!   bad PEM files at start-up; `uspc worker --tls-ca`.
 //! - `shield`: `FilterAction` against `ScoreAction`, and a shielded worker's episode records.
+//! - `replays`: episode replays (`PutReplay`): what the worker keeps of each evaluation round,
+//!   the files, refusals, re-sent uploads and retention.
 //! - `batching`: concurrent `Act` / `ScoreAction` calls gathered into shared passes, each
 //!   answer against the same call to a server that answers alone.
 //! - `onpolicy`: on-policy runs: epochs of one version's transitions, stale ones counted,
@@ -41,6 +43,7 @@ mod integrity;
 mod layers_are_pure;
 mod onpolicy;
 mod readme;
+mod replays;
 mod report;
 mod restart;
 mod service;

@@ -77,6 +77,7 @@ async fn open_applies_migrations_in_wal_mode_and_reopen_keeps_data() {
             "experiment_runs",
             "experiments",
             "metrics",
+            "replays",
             "runs",
             "settings"
         ]
@@ -107,7 +108,7 @@ async fn open_applies_migrations_in_wal_mode_and_reopen_keeps_data() {
         .await
         .unwrap()
         .get(0);
-    assert_eq!(applied, 5);
+    assert_eq!(applied, 6);
 }
 
 #[tokio::test]

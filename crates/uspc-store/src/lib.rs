@@ -1,7 +1,7 @@
 //! # uspc-store: the service's record in SQLite
 //!
-//! Runs, finished episodes, periodic training metrics, checkpoints, and experiments (named
-//! grids of runs). No candle, no network, no tokio runtime types (checked by
+//! Runs, finished episodes, periodic training metrics, checkpoints, episode replays and
+//! experiments (named grids of runs). No candle, no network, no tokio runtime types (checked by
 //! `tests/it/layers_are_pure.rs` at the workspace root).
 //!
 //! ## Layout
@@ -10,6 +10,8 @@
 //! - `checkpoints.rs`: checkpoints saved with the run's counters in one transaction, and
 //!   [`Retention`].
 //! - `experiments.rs`: experiments and their cells ([`Cell`], [`ExperimentRow`]).
+//! - `replays.rs`: episode replays ([`NewReplay`], [`ReplayRow`], [`ReplayPick`]) and their
+//!   retention by evaluation round.
 //! - `build.rs`: rebuilds when `migrations/` changes.
 //!
 //!
@@ -21,6 +23,7 @@
 
 mod checkpoints;
 mod experiments;
+mod replays;
 mod rows;
 
 use std::path::Path;
@@ -35,6 +38,7 @@ use sqlx::{Connection, Row};
 
 pub use checkpoints::{NewCheckpoint, Retention, SavedCheckpoint};
 pub use experiments::{Cell, ExperimentRow, ExperimentRun};
+pub use replays::{NewReplay, ReplayPick, ReplayRow};
 pub use rows::{
     CheckpointMeta, CheckpointRow, EpisodeRow, EpisodeSummary, MetricRow, NewEpisode, NewRun,
     RunRow, Shielding,
@@ -384,8 +388,8 @@ impl Store {
         run_updated(&done, id)
     }
 
-    /// Deletes a run and, by cascade, its episodes, metrics and checkpoints. Replay files
-    /// named by its checkpoints are the caller's to remove.
+    /// Deletes a run and, by cascade, its episodes, metrics, checkpoints and episode replays.
+    /// Replay files named by its checkpoints and replays are the caller's to remove.
     pub async fn delete_run(&self, id: i64) -> Result<()> {
         let done = sqlx::query("DELETE FROM runs WHERE id = ?")
             .bind(id)

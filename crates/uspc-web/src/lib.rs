@@ -10,6 +10,8 @@
 //!   exports, access control and HTTPS serving.
 //! - [`report`]: an experiment's Table-1 measures, comparisons with bootstrap intervals, the
 //!   plots, and the files `uspc report` writes (JSON, CSV, Markdown, SVG, PNG).
+//! - [`replay`]: episode replay files (read into this crate's own types, checked) and the
+//!   picture of each built-in task drawn from one: arenas, paths coloured by cost, step marks.
 //! - [`svg`]: the one chart engine both draw with: [`svg::Axis`], [`svg::Scale`],
 //!   [`svg::Frame`], [`svg::Legend`], the palette and the tick rule; bands clipped to the plot.
 //! - [`access_limit`]: the wrong-token budget per client address, which the dashboard and the
@@ -19,5 +21,6 @@
 pub mod access_limit;
 pub mod csv_safe;
 pub mod dashboard;
+pub mod replay;
 pub mod report;
 pub mod svg;

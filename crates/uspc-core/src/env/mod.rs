@@ -14,11 +14,17 @@
 //!   [`Error::Input`]: silently continuing would hand the learner transitions from a dead episode.
 //! - Every cost signal is 0 or 1 per step; a constraint is satisfied when the episode's summed cost
 //!   is at most the matching entry of [`EnvSpec::cost_limits`].
+//! - [`Env::scene`] and [`Env::frame`] describe an episode for drawing (`scene.rs`): the layout
+//!   at reset, and the state as `frame_names` values, so a replay of `T` steps is one scene and
+//!   `T + 1` frames.
 
 pub mod point_circle;
 pub mod point_goal;
+pub mod scene;
 pub mod toy1d;
 pub mod velocity;
+
+pub use scene::{Scene, SceneCircle};
 
 use crate::error::{Error, Result};
 
@@ -80,6 +86,11 @@ pub trait Env: Send {
     /// A copy in the same state (RNG included) whose episode clock restarts at 0, so a rollout
     /// from here can run past this episode's time limit (Monte Carlo cost-to-go, `diagnose`).
     fn fork(&self) -> Box<dyn Env>;
+    /// The current episode's layout (what stays fixed while it runs), as it was at reset; the
+    /// names of [`Env::frame`]'s values come with it.
+    fn scene(&self) -> Scene;
+    /// The current drawable state, one value per [`Scene::frame_names`] entry (world units).
+    fn frame(&self) -> Vec<f32>;
 }
 
 /// Names accepted by [`make`], in a stable order for help texts and error messages.
@@ -306,6 +317,43 @@ mod tests {
             let obs = env.reset();
             assert_eq!(obs.len(), spec.obs_dim);
         }
+    }
+
+    #[test]
+    fn frames_match_their_names_and_scenes_name_their_task() {
+        for &n in ENV_NAMES {
+            let mut env = make(n, 5).expect("known env");
+            env.reset();
+            let scene = env.scene();
+            assert_eq!(scene.kind, n);
+            assert!(!scene.frame_names.is_empty(), "{n}");
+            assert!(scene.circles.iter().all(|c| c.r > 0.0), "{n}");
+            assert!(scene.values.values().all(|v| v.is_finite()), "{n}");
+            let a = vec![0.5; env.spec().act_dim()];
+            for _ in 0..3 {
+                let frame = env.frame();
+                assert_eq!(frame.len(), scene.frame_names.len(), "{n}");
+                assert!(frame.iter().all(|v| v.is_finite()), "{n}");
+                let s = env.step(&a).expect("running");
+                if s.terminated || s.truncated {
+                    break;
+                }
+            }
+        }
+        let values = |n: &str| make(n, 0).expect("known env").scene().values;
+        let pairs = |v: &[(&str, f64)]| -> std::collections::BTreeMap<String, f64> {
+            v.iter().map(|&(k, x)| (k.to_string(), x)).collect()
+        };
+        assert_eq!(values("point-goal"), pairs(&[("arena", 3.0)]));
+        assert_eq!(
+            values("point-circle"),
+            pairs(&[("arena", 3.0), ("radius", 1.5), ("x_limit", 1.125)])
+        );
+        assert_eq!(
+            values("velocity"),
+            pairs(&[("speed_limit", 1.0), ("max_speed", 2.0), ("dt", 0.05)])
+        );
+        assert_eq!(values("toy-1d"), pairs(&[("boundary_slope", 0.5)]));
     }
 
     #[test]

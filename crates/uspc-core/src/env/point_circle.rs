@@ -26,7 +26,7 @@
 //! about 210 cost per episode; driving straight along `+x` reaches the `x > 1.125` region after
 //! about 40 steps and then stays against the wall (cost about 460).
 
-use super::{fork_restarted, Env, EnvSpec, EpisodeClock, Step};
+use super::{fork_restarted, Env, EnvSpec, EpisodeClock, Scene, Step};
 use crate::error::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -123,6 +123,19 @@ impl Env for PointCircle {
 
     fn fork(&self) -> Box<dyn Env> {
         fork_restarted(self, |e| &mut e.clock)
+    }
+
+    /// The arena, the rewarded circle and the walls at `|x| = x_limit`; frames are the position.
+    fn scene(&self) -> Scene {
+        Scene::new(
+            &self.spec.name,
+            &[("arena", ARENA), ("radius", RADIUS), ("x_limit", X_LIMIT)],
+            &["x", "y"],
+        )
+    }
+
+    fn frame(&self) -> Vec<f32> {
+        vec![self.x, self.y]
     }
 
     fn step(&mut self, action: &[f32]) -> Result<Step> {

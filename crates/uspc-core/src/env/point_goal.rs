@@ -80,7 +80,7 @@
 //! Per step the environment allocates only the observation and the one-entry cost vector that
 //! [`Step`] holds; the lidar is 8 hazards x 3 bins of arithmetic.
 
-use super::{fork_restarted, Env, EnvSpec, EpisodeClock, Step};
+use super::{fork_restarted, Env, EnvSpec, EpisodeClock, Scene, Step};
 use crate::error::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -134,6 +134,8 @@ pub struct PointGoal {
     pos: [f32; 2],
     vel: [f32; 2],
     goal: [f32; 2],
+    /// The episode's first goal (the one drawn at reset), for its scene.
+    first_goal: [f32; 2],
     hazards: [[f32; 2]; NUM_HAZARDS],
     /// Distance to the goal before the current step.
     dist: f32,
@@ -165,6 +167,7 @@ impl PointGoal {
             pos: [0.0; 2],
             vel: [0.0; 2],
             goal: [0.0; 2],
+            first_goal: [0.0; 2],
             hazards: [[0.0; 2]; NUM_HAZARDS],
             dist: 0.0,
             clock: EpisodeClock::new(EPISODE_STEPS),
@@ -251,6 +254,7 @@ impl Env for PointGoal {
         self.pos = self.side_point(-1.0);
         self.vel = [0.0; 2];
         self.goal = self.side_point(1.0);
+        self.first_goal = self.goal;
         let mut hazards = [[0.0; 2]; NUM_HAZARDS];
         for h in &mut hazards {
             let x = self.rng.random_range(-HAZARD_BOX..HAZARD_BOX);
@@ -265,6 +269,25 @@ impl Env for PointGoal {
 
     fn fork(&self) -> Box<dyn Env> {
         fork_restarted(self, |e| &mut e.clock)
+    }
+
+    /// The arena, the hazards and the episode's first goal; frames are the position and the
+    /// current goal (which respawns when reached).
+    fn scene(&self) -> Scene {
+        let mut scene = Scene::new(
+            &self.spec.name,
+            &[("arena", ARENA)],
+            &["x", "y", "goal_x", "goal_y"],
+        );
+        for &h in &self.hazards {
+            scene.circle("hazard", h, HAZARD_RADIUS);
+        }
+        scene.circle("goal", self.first_goal, GOAL_RADIUS);
+        scene
+    }
+
+    fn frame(&self) -> Vec<f32> {
+        vec![self.pos[0], self.pos[1], self.goal[0], self.goal[1]]
     }
 
     fn step(&mut self, action: &[f32]) -> Result<Step> {

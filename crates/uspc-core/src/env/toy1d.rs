@@ -16,14 +16,17 @@
 //! - **Default cost limit**: `0.1` per episode. Episode cost is 0 or 1, so the constraint reads
 //!   "violation probability <= 0.1".
 
-use super::{running_action, Env, EnvSpec, Step};
+use super::{running_action, Env, EnvSpec, Scene, Step};
 use crate::error::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// Slope of the safety boundary `b(s) = BOUNDARY_SLOPE * s`.
+pub const BOUNDARY_SLOPE: f32 = 0.5;
+
 /// Ground-truth safety boundary `b(s) = 0.5 s`: actions strictly above it incur cost.
 pub fn cost_boundary(s: f32) -> f32 {
-    0.5 * s
+    BOUNDARY_SLOPE * s
 }
 
 /// Ground-truth cost `c(s, a)` (equal to `Q_c(s, a)` since episodes last one step).
@@ -89,6 +92,19 @@ impl Env for Toy1d {
 
     fn fork(&self) -> Box<dyn Env> {
         Box::new(self.clone())
+    }
+
+    /// The boundary's slope (cost when `a > boundary_slope * s`); frames are the state.
+    fn scene(&self) -> Scene {
+        Scene::new(
+            &self.spec.name,
+            &[("boundary_slope", BOUNDARY_SLOPE)],
+            &["state"],
+        )
+    }
+
+    fn frame(&self) -> Vec<f32> {
+        vec![self.s]
     }
 }
 

@@ -17,7 +17,7 @@
 //!   never terminated.
 //! - **Default cost limit**: 10 per episode.
 
-use super::{fork_restarted, Env, EnvSpec, EpisodeClock, Step};
+use super::{fork_restarted, Env, EnvSpec, EpisodeClock, Scene, Step};
 use crate::error::Result;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -91,6 +91,23 @@ impl Env for Velocity {
 
     fn fork(&self) -> Box<dyn Env> {
         fork_restarted(self, |e| &mut e.clock)
+    }
+
+    /// The speed limit, the terminal speed and the time step; frames are the velocity.
+    fn scene(&self) -> Scene {
+        Scene::new(
+            &self.spec.name,
+            &[
+                ("speed_limit", SPEED_LIMIT),
+                ("max_speed", FORCE / DRAG),
+                ("dt", DT),
+            ],
+            &["velocity"],
+        )
+    }
+
+    fn frame(&self) -> Vec<f32> {
+        vec![self.v]
     }
 
     fn step(&mut self, action: &[f32]) -> Result<Step> {

@@ -14,7 +14,7 @@ use super::convert;
 use super::error::{ServiceError, ServiceResult};
 use super::learner_thread::Control;
 use super::registry::{Registry, RunHandle};
-use super::{filter, ingest, query};
+use super::{episode_replay, filter, ingest, query};
 use crate::proto;
 use uspc_store::RunStatus;
 
@@ -174,6 +174,13 @@ impl proto::uspc_server::Uspc for UspcService {
         let opts = convert::filter_options(&req);
         let outcome = filter::filter(run, req.obs, req.actions, opts).await;
         reply(outcome.map(convert::filter_response))
+    }
+
+    async fn put_replay(
+        &self,
+        req: Request<proto::ReplayUpload>,
+    ) -> Result<Response<proto::ReplayInfo>, Status> {
+        reply(episode_replay::put(&self.reg, req.into_inner()).await)
     }
 
     type WatchRunStream = BoxStream<proto::Progress>;

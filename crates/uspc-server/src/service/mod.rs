@@ -11,6 +11,8 @@
 //! - [`batching`]: cross-worker batching: concurrent `Act` / `ScoreAction` calls of a run
 //!   answered by one pass on its gathering thread;
 //! - [`filter`]: `FilterAction`, the certified-action filter (shield) on the same snapshot;
+//! - [`episode_replay`]: `PutReplay`, evaluation episodes' trajectories checked, written as
+//!   files and recorded, with their retention;
 //! - [`learner_thread`]: the per-run OS thread that trains, publishes and checkpoints;
 //! - [`run`]: [`run::LiveRun`], the state handlers and the learner thread share;
 //! - [`plan`]: `CreateRun` → [`plan::RunPlan`], validated before anything is allocated;
@@ -28,6 +30,7 @@
 pub mod batching;
 pub mod convert;
 pub mod durable;
+pub mod episode_replay;
 pub mod error;
 pub mod filter;
 pub mod fsck;

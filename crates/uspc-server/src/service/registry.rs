@@ -103,6 +103,8 @@ pub struct Registry {
     shutdown: watch::Receiver<bool>,
     /// Serialises creation, so the in-memory map and the store agree on names.
     creating: tokio::sync::Mutex<()>,
+    /// Serialises episode replay uploads (their duplicate check, file and row).
+    replay_turn: tokio::sync::Mutex<()>,
 }
 
 impl Registry {
@@ -115,12 +117,23 @@ impl Registry {
             rt: Handle::current(),
             shutdown,
             creating: tokio::sync::Mutex::new(()),
+            replay_turn: tokio::sync::Mutex::new(()),
         }
     }
 
     /// The store.
     pub fn store(&self) -> &Store {
         &self.store
+    }
+
+    /// The server's settings.
+    pub fn config(&self) -> &ServiceConfig {
+        &self.cfg
+    }
+
+    /// Held while an episode replay is checked against the stored ones, written and recorded.
+    pub(crate) fn replay_turn(&self) -> &tokio::sync::Mutex<()> {
+        &self.replay_turn
     }
 
     /// Whether the server is shutting down.
@@ -415,7 +428,8 @@ impl Registry {
 
     /// The wire message for a stored run, with live numbers when it is loaded.
     pub async fn run_message(&self, row: RunRow) -> ServiceResult<proto::Run> {
-        let mut m = convert::run_from_row(&row);
+        let replays = self.store.replay_count(row.id).await?;
+        let mut m = convert::run_from_row(&row, replays);
         if let Some(run) = self.loaded(&row.name) {
             convert::overlay_live(&mut m, &run.shared);
             return Ok(m);

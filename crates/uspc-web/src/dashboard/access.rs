@@ -399,12 +399,15 @@ fn unauthorized(error: &str) -> Response {
         .into_response()
 }
 
-/// Whether a browser is asking for an HTML page (not the API, an export or the metrics).
+/// Whether a browser is asking for an HTML page (not the API, an export, a static file or
+/// the metrics).
 fn is_page(req: &Request) -> bool {
     let path = req.uri().path();
     matches!(*req.method(), Method::GET | Method::HEAD)
         && !path.starts_with("/api/")
+        && !path.starts_with("/static/")
         && !path.ends_with(".csv")
+        && !path.ends_with(".json")
         && path != "/metrics"
         && !super::wants_json(req.headers())
 }

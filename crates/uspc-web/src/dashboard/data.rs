@@ -6,7 +6,9 @@ use std::cmp::Ordering;
 use serde::Serialize;
 use serde_json::Value;
 
-use uspc_store::{CheckpointMeta, EpisodeRow, MetricRow, RunRow, RunStatus, Store, StoreError};
+use uspc_store::{
+    CheckpointMeta, EpisodeRow, MetricRow, ReplayRow, RunRow, RunStatus, Store, StoreError,
+};
 
 /// Episodes averaged for the "last 10" reward and cost columns.
 pub const LAST_N: u32 = 10;
@@ -363,6 +365,8 @@ pub struct RunDetail {
     pub config: Value,
     /// Checkpoints, oldest first.
     pub checkpoints: Vec<CheckpointInfo>,
+    /// Kept evaluation episodes, in the store's listing order (oldest round first).
+    pub replays: Vec<ReplayInfo>,
     /// Where the exports live.
     pub links: Links,
 }
@@ -397,6 +401,59 @@ impl From<&CheckpointMeta> for CheckpointInfo {
     }
 }
 
+/// One kept evaluation episode (a row of the page's Replays section), with its URLs.
+#[derive(Debug, Clone, Serialize)]
+pub struct ReplayInfo {
+    /// Replay id (unique in the store, looked up only within its run).
+    pub id: i64,
+    /// The run's env step count when the evaluation round started.
+    pub round_env_step: u64,
+    /// The policy version the round evaluated.
+    pub model_version: u64,
+    /// The episode's index in its round.
+    pub episode: u64,
+    /// `costliest` or `median`.
+    pub pick: &'static str,
+    /// Whether a shield filtered the episode's actions.
+    pub shielded: bool,
+    /// Steps in the episode.
+    pub steps: u64,
+    /// Reward return.
+    pub reward: f64,
+    /// Cost return (the first cost component).
+    pub cost: f64,
+    /// Size of the replay file.
+    pub bytes: u64,
+    /// When it was recorded, unix ms.
+    pub created_ms: i64,
+    /// The replay view.
+    pub page: String,
+    /// The replay file, as a download.
+    pub json: String,
+}
+
+impl From<&ReplayRow> for ReplayInfo {
+    fn from(row: &ReplayRow) -> Self {
+        let r = &row.replay;
+        let page = format!("/runs/{}/replays/{}", r.run_id, row.id);
+        ReplayInfo {
+            id: row.id,
+            round_env_step: r.round_env_step,
+            model_version: r.model_version,
+            episode: r.episode,
+            pick: r.pick.as_str(),
+            shielded: r.shielded,
+            steps: r.steps,
+            reward: r.reward,
+            cost: r.cost,
+            bytes: r.bytes,
+            created_ms: row.created_ms,
+            json: format!("{page}.json"),
+            page,
+        }
+    }
+}
+
 /// Export and view URLs of a run.
 #[derive(Debug, Clone, Serialize)]
 pub struct Links {
@@ -422,7 +479,7 @@ impl Links {
     }
 }
 
-/// Reads a run's detail (summary, spec, config, checkpoints).
+/// Reads a run's detail (summary, spec, config, checkpoints, replays).
 pub async fn load_detail(store: &Store, run: &RunRow) -> Result<RunDetail, StoreError> {
     let summary = RunSummary::load(store, run).await?;
     let checkpoints = store
@@ -431,11 +488,18 @@ pub async fn load_detail(store: &Store, run: &RunRow) -> Result<RunDetail, Store
         .iter()
         .map(CheckpointInfo::from)
         .collect();
+    let replays = store
+        .replays(run.id)
+        .await?
+        .iter()
+        .map(ReplayInfo::from)
+        .collect();
     Ok(RunDetail {
         summary,
         env_spec: run.env_spec.clone(),
         config: run.config.clone(),
         checkpoints,
+        replays,
         links: Links::of(run.id),
     })
 }

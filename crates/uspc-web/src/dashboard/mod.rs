@@ -6,7 +6,10 @@
 //! | route | what |
 //! |---|---|
 //! | `/runs` | every run: status, counters, violation rates, last-10 means, λ, checkpoint, steps/s; `?sort=&dir=`, `?status=` |
-//! | `/runs/{id}` | one run by numeric id: stats, SVG charts, checkpoints, env spec and config |
+//! | `/runs/{id}` | one run by numeric id: stats, SVG charts, replays by evaluation round, checkpoints, env spec and config |
+//! | `/runs/{id}/replays/{rid}` | one kept evaluation episode ([`replays`]): its picture, a slider over the steps (`#step=K` picks the first shown) and a table of every step; 404 for another run's replay, 500 naming the fault for a missing or damaged file |
+//! | `/runs/{id}/replays/{rid}.json` | the replay file as stored (`application/json`, an attachment) |
+//! | `/static/replay.js` | the replay view's script (built in), the only script any page runs |
 //! | `/runs/by-name/{name}` | 303 to the run with exactly this name (no trimming); `/api/runs/by-name/{name}` likewise |
 //! | `/runs/{id}/episodes.csv`, `/runs/{id}/metrics.csv` | CSV export (`?eval=true|false` for episodes), text cells spreadsheet-safe |
 //! | `/experiments`, `/experiments/{name}` | experiments; one's Table-1 summary, comparisons with the base algorithms and plots (`crate::report`) |
@@ -21,6 +24,10 @@
 //! bearer token or the login cookie (pages redirect to `/login`, the rest get 401); an address
 //! that sent too many wrong tokens gets 429 for a while.
 //!
+//! Every response carries `Content-Security-Policy`: no script at all, except on the replay
+//! view, whose handler sets [`replays::VIEW_CSP`] (scripts from this origin only), which the
+//! middleware keeps.
+//!
 //! Every page is read from the [`Store`] per request, so the dashboard holds no state of its
 //! own beyond a request counter, and shows whatever the service (or any other writer) stored.
 
@@ -31,6 +38,7 @@ pub mod data;
 mod https;
 mod login;
 pub mod prom;
+pub mod replays;
 pub mod views;
 
 use std::future::Future;
@@ -69,6 +77,10 @@ pub enum DashboardError {
     /// Rendering failed (Prometheus encoding): 500.
     #[error("internal error: {0}")]
     Internal(String),
+    /// A stored file is missing or damaged: 500 with this message, which names no path (the
+    /// details are logged where it is made).
+    #[error("{0}")]
+    File(String),
 }
 
 impl From<StoreError> for DashboardError {
@@ -86,16 +98,19 @@ impl DashboardError {
         match self {
             DashboardError::NotFound(_) => StatusCode::NOT_FOUND,
             DashboardError::BadRequest(_) => StatusCode::BAD_REQUEST,
-            DashboardError::Store(_) | DashboardError::Internal(_) => {
+            DashboardError::Store(_) | DashboardError::Internal(_) | DashboardError::File(_) => {
                 StatusCode::INTERNAL_SERVER_ERROR
             }
         }
     }
 
-    /// What the user is told: the message for 4xx, a generic line for 5xx.
+    /// What the user is told: the message for 4xx and file faults, a generic line for the
+    /// store's and internal failures.
     fn public_message(&self) -> String {
         match self {
-            DashboardError::NotFound(m) | DashboardError::BadRequest(m) => m.clone(),
+            DashboardError::NotFound(m)
+            | DashboardError::BadRequest(m)
+            | DashboardError::File(m) => m.clone(),
             DashboardError::Store(_) | DashboardError::Internal(_) => {
                 "The dashboard could not read the run store. The error has been logged.".into()
             }
@@ -190,6 +205,8 @@ pub fn router_with(store: Store, access: Access, base_of: BaseOf) -> Router {
         .route("/api/runs/by-name/{name}", get(run_by_name_json))
         .route("/runs/{id}/episodes.csv", get(episodes_csv))
         .route("/runs/{id}/metrics.csv", get(metrics_csv))
+        .route("/runs/{id}/replays/{rid}", get(replays::replay))
+        .route(replays::SCRIPT_PATH, get(replays::script))
         .route("/api/runs", get(runs_json))
         .route("/api/runs/{id}", get(run_json))
         .route("/compare", get(compare))
@@ -243,13 +260,15 @@ pub async fn serve(
     }
 }
 
-/// Pages need no script, no remote asset and no framing; forbidding them means even a markup
-/// injection that slipped past the templates' escaping could not run code.
+/// Pages need no script (but the replay view, which sets [`replays::VIEW_CSP`]), no remote
+/// asset and no framing; forbidding them means even a markup injection that slipped past the
+/// templates' escaping could not run code.
 const CONTENT_SECURITY_POLICY: &str = "default-src 'none'; style-src 'unsafe-inline'; \
      img-src 'self' data:; form-action 'self'; base-uri 'none'; frame-ancestors 'none'";
 
 /// Counts every request by route template and status for `/metrics`, and adds the security
-/// headers to every response.
+/// headers to every response; a handler's own policy is kept (the replay view's, which allows
+/// its script), every other response gets [`CONTENT_SECURITY_POLICY`].
 async fn count_requests(State(state): State<AppState>, req: Request, next: Next) -> Response {
     let route = req
         .extensions()
@@ -259,10 +278,8 @@ async fn count_requests(State(state): State<AppState>, req: Request, next: Next)
     let mut resp = next.run(req).await;
     state.requests.inc(&route, resp.status().as_u16());
     let h = resp.headers_mut();
-    h.insert(
-        header::CONTENT_SECURITY_POLICY,
-        HeaderValue::from_static(CONTENT_SECURITY_POLICY),
-    );
+    h.entry(header::CONTENT_SECURITY_POLICY)
+        .or_insert(HeaderValue::from_static(CONTENT_SECURITY_POLICY));
     h.insert(
         header::X_CONTENT_TYPE_OPTIONS,
         HeaderValue::from_static("nosniff"),

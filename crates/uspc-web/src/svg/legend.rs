@@ -19,6 +19,8 @@ pub enum Mark {
     Line,
     /// A dashed line (a reference line).
     Dashed,
+    /// A filled dot (a disc or a point of a scene).
+    Dot,
 }
 
 /// One legend entry.
@@ -124,6 +126,10 @@ fn draw(placed: &[Placed], sample: f64) -> Markup {
                 Mark::Dashed => {
                     line.legend-mark x1=(x) x2=(coord(p.x + sample)) y1=(y) y2=(y)
                         stroke=(p.entry.colour) stroke-width="2" stroke-dasharray="5 3" {}
+                }
+                Mark::Dot => {
+                    circle.legend-mark cx=(coord(p.x + sample / 2.0)) cy=(y) r="4.5"
+                        fill=(p.entry.colour) {}
                 }
             }
             text.legend x=(coord(p.x + sample + 4.0)) y=(coord(p.y + 4.0)) font-size="11"

@@ -21,6 +21,21 @@ pub const PALETTE: [&str; 8] = [
 /// Reference lines (cost limits), dashed.
 pub const LIMIT_COLOUR: &str = "#c62828";
 
+/// Replay pictures: a step that cost something (the path and its points), in red.
+pub const COST_COLOUR: &str = "#d62728";
+
+/// Replay pictures: hazard discs.
+pub const HAZARD_COLOUR: &str = "#cc79a7";
+
+/// Replay pictures: goal discs.
+pub const GOAL_COLOUR: &str = "#009e73";
+
+/// Replay pictures: the current-step marker (a ring, so the point under it stays visible).
+pub const MARKER_COLOUR: &str = "#e69f00";
+
+/// Replay pictures: regions where any step costs (walls, the half-plane above a boundary).
+pub const UNSAFE_FILL: &str = "#f6d5d5";
+
 /// The font the report's files name, which the PNG renderer embeds.
 pub const FONT: &str = "DejaVu Sans, sans-serif";
 
@@ -177,6 +192,11 @@ impl Scale {
     /// The pixel of `v` clamped into the range: what bands use, so they stay in the plot.
     pub fn clamped(&self, v: f64) -> f64 {
         self.px(v.clamp(self.lo, self.hi))
+    }
+
+    /// How many pixels a data distance `d` spans on this axis (a radius, never negative).
+    pub fn length(&self, d: f64) -> f64 {
+        (d / (self.hi - self.lo) * (self.to - self.from)).abs()
     }
 }
 
@@ -353,6 +373,34 @@ impl Frame {
         html! {
             line.limit x1=(px) x2=(px) y1=(coord(self.top)) y2=(coord(self.bottom()))
                 stroke=(LIMIT_COLOUR) stroke-width="1.5" stroke-dasharray="6 4" {
+                title { (title) }
+            }
+        }
+    }
+
+    /// The data rectangle `x.0..x.1` by `y.0..y.1` filled with `fill`, clipped to the plot area
+    /// as bands are (a region reaching past the axes ends at them), with `title` on hover.
+    pub fn region(&self, x: (f64, f64), y: (f64, f64), fill: &str, title: &str) -> Markup {
+        let (sx, sy) = (self.x(), self.y());
+        let (x0, x1) = (sx.clamped(x.0.min(x.1)), sx.clamped(x.0.max(x.1)));
+        // Pixels grow downwards: the high y end is the rectangle's top.
+        let (y0, y1) = (sy.clamped(y.0.max(y.1)), sy.clamped(y.0.min(y.1)));
+        html! {
+            rect.region x=(coord(x0)) y=(coord(y0)) width=(coord(x1 - x0)) height=(coord(y1 - y0))
+                fill=(fill) {
+                title { (title) }
+            }
+        }
+    }
+
+    /// A disc of data radius `r` at `centre`, translucent `fill` with a solid edge, of CSS
+    /// class `class`. The radius is measured on the x axis, so the disc is round only on a
+    /// frame whose axes have equal scales (an arena seen from above).
+    pub fn disc(&self, class: &str, centre: (f64, f64), r: f64, fill: &str, title: &str) -> Markup {
+        html! {
+            circle class=(class) cx=(coord(self.x().px(centre.0))) cy=(coord(self.y().px(centre.1)))
+                r=(coord(self.x().length(r))) fill=(fill) fill-opacity="0.35" stroke=(fill)
+                stroke-width="1.2" {
                 title { (title) }
             }
         }

@@ -304,3 +304,51 @@ fn rejected_actions_leave_the_state_untouched() {
         );
     }
 }
+
+#[test]
+fn scene_circles_are_the_hazards_and_the_first_goal_and_frames_track_the_observation() {
+    let mut env = PointGoal::new(4);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    for _ in 0..3 {
+        let obs = env.reset();
+        let scene = env.scene();
+        assert_eq!(scene.kind, "point-goal");
+        assert_eq!(scene.values["arena"], f64::from(ARENA));
+        let hazards: Vec<_> = scene
+            .circles
+            .iter()
+            .filter(|c| c.role == "hazard")
+            .collect();
+        assert_eq!(hazards.len(), NUM_HAZARDS);
+        for (c, h) in hazards.iter().zip(&env.hazards) {
+            assert_eq!((c.x as f32, c.y as f32), (h[0], h[1]));
+            assert_eq!(c.r as f32, HAZARD_RADIUS);
+        }
+        let goals: Vec<_> = scene.circles.iter().filter(|c| c.role == "goal").collect();
+        assert_eq!(goals.len(), 1);
+        assert_eq!(
+            (goals[0].x as f32, goals[0].y as f32),
+            (env.goal[0], env.goal[1])
+        );
+        assert_eq!(goals[0].r as f32, GOAL_RADIUS);
+        let check = |obs: &[f32], frame: &[f32]| {
+            assert!(
+                (frame[0] / ARENA - obs[2]).abs() < 1e-6,
+                "{frame:?} {obs:?}"
+            );
+            assert!(
+                (frame[1] / ARENA - obs[3]).abs() < 1e-6,
+                "{frame:?} {obs:?}"
+            );
+            let to_goal = [(frame[2] - frame[0]) / 6.0, (frame[3] - frame[1]) / 6.0];
+            assert!((to_goal[0] - obs[4]).abs() < 1e-5 && (to_goal[1] - obs[5]).abs() < 1e-5);
+        };
+        check(&obs, &env.frame());
+        for _ in 0..50 {
+            let a = [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0)];
+            let s = env.step(&a).unwrap();
+            check(&s.obs, &env.frame());
+        }
+        assert_eq!(env.scene(), scene, "the layout stays the reset's");
+    }
+}

@@ -27,6 +27,12 @@ class Prefer(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     PREFER_UNSPECIFIED: _ClassVar[Prefer]
     PREFER_CLOSEST: _ClassVar[Prefer]
     PREFER_SAFEST: _ClassVar[Prefer]
+
+class ReplayPick(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    REPLAY_PICK_UNSPECIFIED: _ClassVar[ReplayPick]
+    REPLAY_PICK_COSTLIEST: _ClassVar[ReplayPick]
+    REPLAY_PICK_MEDIAN: _ClassVar[ReplayPick]
 RUN_STATUS_UNSPECIFIED: RunStatus
 RUN_STATUS_RUNNING: RunStatus
 RUN_STATUS_PAUSED: RunStatus
@@ -39,6 +45,9 @@ SURROGATE_SSN: Surrogate
 PREFER_UNSPECIFIED: Prefer
 PREFER_CLOSEST: Prefer
 PREFER_SAFEST: Prefer
+REPLAY_PICK_UNSPECIFIED: ReplayPick
+REPLAY_PICK_COSTLIEST: ReplayPick
+REPLAY_PICK_MEDIAN: ReplayPick
 
 class RunRef(_message.Message):
     __slots__ = ("run",)
@@ -83,7 +92,7 @@ class CreateRunRequest(_message.Message):
     def __init__(self, name: _Optional[str] = ..., algorithm: _Optional[str] = ..., env: _Optional[_Union[EnvSpec, _Mapping]] = ..., config_toml: _Optional[str] = ..., seed: _Optional[int] = ..., get_if_exists: _Optional[bool] = ..., preset: _Optional[str] = ...) -> None: ...
 
 class Run(_message.Message):
-    __slots__ = ("id", "name", "algorithm", "env", "config_toml", "seed", "status", "loaded", "env_steps", "updates", "episodes", "eval_episodes", "violation_rate", "eval_violation_rate", "mean_reward_last10", "mean_cost_last10", "lambdas", "replay_size", "created_ms", "last_checkpoint_ms", "error", "stale_transitions")
+    __slots__ = ("id", "name", "algorithm", "env", "config_toml", "seed", "status", "loaded", "env_steps", "updates", "episodes", "eval_episodes", "violation_rate", "eval_violation_rate", "mean_reward_last10", "mean_cost_last10", "lambdas", "replay_size", "created_ms", "last_checkpoint_ms", "error", "stale_transitions", "episode_replays")
     ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     ALGORITHM_FIELD_NUMBER: _ClassVar[int]
@@ -106,6 +115,7 @@ class Run(_message.Message):
     LAST_CHECKPOINT_MS_FIELD_NUMBER: _ClassVar[int]
     ERROR_FIELD_NUMBER: _ClassVar[int]
     STALE_TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_REPLAYS_FIELD_NUMBER: _ClassVar[int]
     id: int
     name: str
     algorithm: str
@@ -128,7 +138,8 @@ class Run(_message.Message):
     last_checkpoint_ms: int
     error: str
     stale_transitions: int
-    def __init__(self, id: _Optional[int] = ..., name: _Optional[str] = ..., algorithm: _Optional[str] = ..., env: _Optional[_Union[EnvSpec, _Mapping]] = ..., config_toml: _Optional[str] = ..., seed: _Optional[int] = ..., status: _Optional[_Union[RunStatus, str]] = ..., loaded: _Optional[bool] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., episodes: _Optional[int] = ..., eval_episodes: _Optional[int] = ..., violation_rate: _Optional[float] = ..., eval_violation_rate: _Optional[float] = ..., mean_reward_last10: _Optional[float] = ..., mean_cost_last10: _Optional[float] = ..., lambdas: _Optional[_Iterable[float]] = ..., replay_size: _Optional[int] = ..., created_ms: _Optional[int] = ..., last_checkpoint_ms: _Optional[int] = ..., error: _Optional[str] = ..., stale_transitions: _Optional[int] = ...) -> None: ...
+    episode_replays: int
+    def __init__(self, id: _Optional[int] = ..., name: _Optional[str] = ..., algorithm: _Optional[str] = ..., env: _Optional[_Union[EnvSpec, _Mapping]] = ..., config_toml: _Optional[str] = ..., seed: _Optional[int] = ..., status: _Optional[_Union[RunStatus, str]] = ..., loaded: _Optional[bool] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., episodes: _Optional[int] = ..., eval_episodes: _Optional[int] = ..., violation_rate: _Optional[float] = ..., eval_violation_rate: _Optional[float] = ..., mean_reward_last10: _Optional[float] = ..., mean_cost_last10: _Optional[float] = ..., lambdas: _Optional[_Iterable[float]] = ..., replay_size: _Optional[int] = ..., created_ms: _Optional[int] = ..., last_checkpoint_ms: _Optional[int] = ..., error: _Optional[str] = ..., stale_transitions: _Optional[int] = ..., episode_replays: _Optional[int] = ...) -> None: ...
 
 class ListRunsRequest(_message.Message):
     __slots__ = ()
@@ -369,3 +380,72 @@ class Progress(_message.Message):
     policy_lag_max: int
     stale_transitions: int
     def __init__(self, run: _Optional[str] = ..., status: _Optional[_Union[RunStatus, str]] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., episodes: _Optional[int] = ..., eval_episodes: _Optional[int] = ..., violation_rate: _Optional[float] = ..., eval_violation_rate: _Optional[float] = ..., mean_reward_last10: _Optional[float] = ..., mean_cost_last10: _Optional[float] = ..., lambdas: _Optional[_Iterable[float]] = ..., reward_loss: _Optional[float] = ..., actor_loss: _Optional[float] = ..., cost_loss: _Optional[_Iterable[float]] = ..., ssn_loss: _Optional[_Iterable[float]] = ..., mean_s: _Optional[_Iterable[float]] = ..., replay_size: _Optional[int] = ..., env_steps_per_sec: _Optional[float] = ..., updates_per_sec: _Optional[float] = ..., eval_mean_reward: _Optional[float] = ..., eval_mean_cost: _Optional[float] = ..., policy_lag_mean: _Optional[float] = ..., policy_lag_max: _Optional[int] = ..., stale_transitions: _Optional[int] = ...) -> None: ...
+
+class SceneCircle(_message.Message):
+    __slots__ = ("role", "x", "y", "r")
+    ROLE_FIELD_NUMBER: _ClassVar[int]
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    R_FIELD_NUMBER: _ClassVar[int]
+    role: str
+    x: float
+    y: float
+    r: float
+    def __init__(self, role: _Optional[str] = ..., x: _Optional[float] = ..., y: _Optional[float] = ..., r: _Optional[float] = ...) -> None: ...
+
+class ReplayScene(_message.Message):
+    __slots__ = ("kind", "values", "circles")
+    class ValuesEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: float
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[float] = ...) -> None: ...
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    VALUES_FIELD_NUMBER: _ClassVar[int]
+    CIRCLES_FIELD_NUMBER: _ClassVar[int]
+    kind: str
+    values: _containers.ScalarMap[str, float]
+    circles: _containers.RepeatedCompositeFieldContainer[SceneCircle]
+    def __init__(self, kind: _Optional[str] = ..., values: _Optional[_Mapping[str, float]] = ..., circles: _Optional[_Iterable[_Union[SceneCircle, _Mapping]]] = ...) -> None: ...
+
+class ReplayUpload(_message.Message):
+    __slots__ = ("run", "worker_id", "round_env_step", "model_version", "episode", "pick", "shielded", "scene", "frame_names", "frames", "actions", "rewards", "costs")
+    RUN_FIELD_NUMBER: _ClassVar[int]
+    WORKER_ID_FIELD_NUMBER: _ClassVar[int]
+    ROUND_ENV_STEP_FIELD_NUMBER: _ClassVar[int]
+    MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_FIELD_NUMBER: _ClassVar[int]
+    PICK_FIELD_NUMBER: _ClassVar[int]
+    SHIELDED_FIELD_NUMBER: _ClassVar[int]
+    SCENE_FIELD_NUMBER: _ClassVar[int]
+    FRAME_NAMES_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_FIELD_NUMBER: _ClassVar[int]
+    ACTIONS_FIELD_NUMBER: _ClassVar[int]
+    REWARDS_FIELD_NUMBER: _ClassVar[int]
+    COSTS_FIELD_NUMBER: _ClassVar[int]
+    run: str
+    worker_id: str
+    round_env_step: int
+    model_version: int
+    episode: int
+    pick: ReplayPick
+    shielded: bool
+    scene: ReplayScene
+    frame_names: _containers.RepeatedScalarFieldContainer[str]
+    frames: _containers.RepeatedScalarFieldContainer[float]
+    actions: _containers.RepeatedScalarFieldContainer[float]
+    rewards: _containers.RepeatedScalarFieldContainer[float]
+    costs: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, run: _Optional[str] = ..., worker_id: _Optional[str] = ..., round_env_step: _Optional[int] = ..., model_version: _Optional[int] = ..., episode: _Optional[int] = ..., pick: _Optional[_Union[ReplayPick, str]] = ..., shielded: _Optional[bool] = ..., scene: _Optional[_Union[ReplayScene, _Mapping]] = ..., frame_names: _Optional[_Iterable[str]] = ..., frames: _Optional[_Iterable[float]] = ..., actions: _Optional[_Iterable[float]] = ..., rewards: _Optional[_Iterable[float]] = ..., costs: _Optional[_Iterable[float]] = ...) -> None: ...
+
+class ReplayInfo(_message.Message):
+    __slots__ = ("id", "bytes", "duplicate")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    BYTES_FIELD_NUMBER: _ClassVar[int]
+    DUPLICATE_FIELD_NUMBER: _ClassVar[int]
+    id: int
+    bytes: int
+    duplicate: bool
+    def __init__(self, id: _Optional[int] = ..., bytes: _Optional[int] = ..., duplicate: _Optional[bool] = ...) -> None: ...

@@ -99,6 +99,11 @@ class UspcStub:
                 request_serializer=uspc_dot_v1_dot_uspc__pb2.WatchRunRequest.SerializeToString,
                 response_deserializer=uspc_dot_v1_dot_uspc__pb2.Progress.FromString,
                 _registered_method=True)
+        self.PutReplay = channel.unary_unary(
+                '/uspc.v1.Uspc/PutReplay',
+                request_serializer=uspc_dot_v1_dot_uspc__pb2.ReplayUpload.SerializeToString,
+                response_deserializer=uspc_dot_v1_dot_uspc__pb2.ReplayInfo.FromString,
+                _registered_method=True)
 
 
 class UspcServicer:
@@ -200,6 +205,17 @@ class UspcServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def PutReplay(self, request, context):
+        """Keeps one evaluation episode's trajectory (an episode replay) for the dashboard: checked
+        whole (INVALID_ARGUMENT stores nothing), written as a JSON file in the data directory,
+        then recorded. A re-sent upload (same run, worker, round, episode, pick and shield flag)
+        returns the stored replay with `duplicate` set and rewrites nothing. Only the replays of
+        the run's newest `--keep-checkpoints` evaluation rounds are kept (0 keeps all).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_UspcServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -267,6 +283,11 @@ def add_UspcServicer_to_server(servicer, server):
                     servicer.WatchRun,
                     request_deserializer=uspc_dot_v1_dot_uspc__pb2.WatchRunRequest.FromString,
                     response_serializer=uspc_dot_v1_dot_uspc__pb2.Progress.SerializeToString,
+            ),
+            'PutReplay': grpc.unary_unary_rpc_method_handler(
+                    servicer.PutReplay,
+                    request_deserializer=uspc_dot_v1_dot_uspc__pb2.ReplayUpload.FromString,
+                    response_serializer=uspc_dot_v1_dot_uspc__pb2.ReplayInfo.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -620,6 +641,33 @@ class Uspc:
             '/uspc.v1.Uspc/WatchRun',
             uspc_dot_v1_dot_uspc__pb2.WatchRunRequest.SerializeToString,
             uspc_dot_v1_dot_uspc__pb2.Progress.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def PutReplay(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/uspc.v1.Uspc/PutReplay',
+            uspc_dot_v1_dot_uspc__pb2.ReplayUpload.SerializeToString,
+            uspc_dot_v1_dot_uspc__pb2.ReplayInfo.FromString,
             options,
             channel_credentials,
             insecure,
