@@ -32,8 +32,11 @@ GRPC_TOOLS="grpcio-tools==1.85.1"
 # Ray (the package's `ray` extra, pinned in pyproject.toml) on 3.11 only: tests/test_ray.py
 # skips, saying so, where it is not installed. tensorboard: its event reader reads back what
 # `uspc export --tensorboard` writes (tests/test_tensorboard_export.py).
-REQ_311=("gymnasium" "pytest" "pyyaml" "tensorboard==2.22.0" "$GRPC_TOOLS" "$PKG[ray]")
-REQ_310=("safety-gymnasium==1.0.0" "pytest" "$GRPC_TOOLS")
+# The `video` extra (PyAV, PyOpenGL; pinned in pyproject.toml) on both: its encoder tests run
+# on 3.11 too, the recording tests (MuJoCo rendering) on 3.10's Safety-Gymnasium, with the
+# headless GL that scripts/ci/gl.sh installs before the tests.
+REQ_311=("gymnasium" "pytest" "pyyaml" "tensorboard==2.22.0" "$GRPC_TOOLS" "$PKG[ray,video]")
+REQ_310=("safety-gymnasium==1.0.0" "pytest" "$GRPC_TOOLS" "$PKG[video]")
 
 PYENV_DIR="$( (command -v pyenv >/dev/null 2>&1 && pyenv root) || echo "${PYENV_ROOT:-$HOME/.pyenv}")"
 
@@ -80,7 +83,7 @@ setup_venv() {
     --force-reinstall "$PKG"
   rm -rf "$PKG/build" "$PKG"/*.egg-info
   "$venv/bin/python" -m pip freeze --disable-pip-version-check 2>/dev/null \
-    | grep -iE '^(grpcio|grpcio-tools|protobuf|numpy|gymnasium|safety-gymnasium|mujoco|pytest|ray|uspc-client)[=@ ]' \
+    | grep -iE '^(grpcio|grpcio-tools|protobuf|numpy|gymnasium|safety-gymnasium|mujoco|pytest|ray|av|pyopengl|uspc-client)[=@ ]' \
     | sed "s/^/   $name: /"
 }
 
@@ -106,6 +109,11 @@ for s in $STACKS; do
 done
 if [[ "${USPC_PY_SETUP_ONLY:-0}" == "1" ]]; then
   exit 0
+fi
+# Headless GL (EGL, OSMesa) for the 3.10 stack's recording tests: apt, so here (after test.sh
+# has waited for chromium.sh's apt) rather than in the setup that runs beside it.
+if [[ " $STACKS " == *" 310 "* ]]; then
+  "$ROOT/scripts/ci/gl.sh" || echo "python.sh: installing headless GL failed (scripts/ci/gl.sh): the video recording tests will fail" >&2
 fi
 for s in $STACKS; do
   run_tests "py$s" || status=1

@@ -2,7 +2,8 @@
 //! fresh SQLite file) trains small seeded toy-1d runs fed by loopback workers, and headless
 //! Chromium renders `/runs` and a run page. Checks the rendered table shows the
 //! run with its violation rate, that a trained point-goal run's replay view opened at
-//! `#step=K` has its marker and readout at step K once its script ran, and saves screenshots
+//! `#step=K` has its marker and readout at step K once its script ran, that an uploaded H.264
+//! episode video is decoded on its view page, and saves screenshots
 //! under `target/test-output/`
 //! (`USPC_UPDATE_SCREENSHOT=1` also copies the `/runs` one to `docs/dashboard.png`).
 //!
@@ -497,5 +498,70 @@ async fn browser_steps_a_replay_of_a_trained_point_goal_run_to_the_fragments_ste
     let bytes = std::fs::read(&png).unwrap();
     assert!(bytes.starts_with(b"\x89PNG\r\n\x1a\n") && bytes.len() > 10_000);
     eprintln!("replay screenshot: {}", png.display());
+    server.shutdown().await.unwrap();
+}
+
+/// An uploaded episode video's view in Chromium: the fixture (a real H.264 MP4) is decoded
+/// (the view's script marks `data-playable="yes"` on `loadeddata`), served through the
+/// dashboard's ranged file route; a file that only begins like an MP4 is not (`"no"`), so the
+/// mark is the browser's verdict, not the script's.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn browser_decodes_an_uploaded_episode_video() {
+    use crate::media::{fake_mp4, header, messages, send, FIXTURE};
+    let Some(browser) = chromium() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let server = start_server(dir.path()).await;
+    let mut client = worker::connect(&format!("http://{}", server.grpc_addr), None)
+        .await
+        .unwrap();
+    let req = crate::common::create_req("video", "td3lag", crate::common::SMALL);
+    client.create_run(req).await.unwrap();
+    let good = messages(header("video", 100, 0, FIXTURE.len() as u64), FIXTURE, 4096);
+    let good = send(&mut client, good).await.unwrap().id;
+    let junk = fake_mp4(FIXTURE.len());
+    let junk = messages(header("video", 100, 1, junk.len() as u64), &junk, 4096);
+    let junk = send(&mut client, junk).await.unwrap().id;
+    let run = server
+        .registry()
+        .store()
+        .get_run_by_name("video")
+        .await
+        .unwrap()
+        .id;
+    let base_url = format!("http://{}", server.http_addr.unwrap());
+    let verdict = |id: i64| {
+        let (b, url) = (browser.clone(), format!("{base_url}/runs/{run}/media/{id}"));
+        tokio::task::spawn_blocking(move || {
+            run_chromium(
+                &b,
+                &[
+                    "--autoplay-policy=no-user-gesture-required".into(),
+                    "--virtual-time-budget=5000".into(),
+                    "--dump-dom".into(),
+                    url,
+                ],
+            )
+        })
+    };
+    let dom = verdict(good).await.unwrap();
+    let video = tag_with(&dom, "id=\"episode-video\"");
+    assert_eq!(attr(video, "data-can-play"), Some("probably"), "{video}");
+    assert_eq!(
+        attr(video, "data-playable"),
+        Some("yes"),
+        "decoded: {video}"
+    );
+    let ready: u32 = attr(video, "data-ready-state").unwrap().parse().unwrap();
+    assert!(
+        ready >= 2,
+        "a frame is there (HAVE_CURRENT_DATA or more): {video}"
+    );
+    let dom = verdict(junk).await.unwrap();
+    let video = tag_with(&dom, "id=\"episode-video\"");
+    assert_eq!(
+        attr(video, "data-playable"),
+        Some("no"),
+        "not decodable: {video}"
+    );
     server.shutdown().await.unwrap();
 }

@@ -17,6 +17,9 @@
 //! - `shield`: `FilterAction` against `ScoreAction`, and a shielded worker's episode records.
 //! - `replays`: episode replays (`PutReplay`): what the worker keeps of each evaluation round,
 //!   the files, refusals, re-sent uploads and retention.
+//! - `media`: episode videos (`PutEpisodeMedia`): chunked uploads, refusals and cut streams
+//!   that leave nothing, the token, re-sent uploads, retention, and the dashboard's video
+//!   routes (byte ranges, 404s, damaged files).
 //! - `batching`: concurrent `Act` / `ScoreAction` calls gathered into shared passes, each
 //!   answer against the same call to a server that answers alone.
 //! - `onpolicy`: on-policy runs: epochs of one version's transitions, stale ones counted,
@@ -41,6 +44,7 @@ mod durability;
 mod experiment;
 mod integrity;
 mod layers_are_pure;
+mod media;
 mod onpolicy;
 mod readme;
 mod replays;

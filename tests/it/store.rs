@@ -76,6 +76,7 @@ async fn open_applies_migrations_in_wal_mode_and_reopen_keeps_data() {
             "episodes",
             "experiment_runs",
             "experiments",
+            "media",
             "metrics",
             "replays",
             "runs",
@@ -108,7 +109,7 @@ async fn open_applies_migrations_in_wal_mode_and_reopen_keeps_data() {
         .await
         .unwrap()
         .get(0);
-    assert_eq!(applied, 6);
+    assert_eq!(applied, 7);
 }
 
 #[tokio::test]

@@ -56,6 +56,12 @@ class FakeUspc(pb_grpc.UspcServicer):
         self.token = token
         self.act_calls = 0
         self.explore_flags: list[bool] = []
+        # PutEpisodeMedia: what was stored, keyed (run, worker, round_env_step, episode), as
+        # (header, data, chunk sizes); every call's key (resends included); `media_fail`: codes
+        # to end the next calls with, after reading the whole upload (a lost answer).
+        self.media: dict[tuple[str, str, int, int], tuple[pb.MediaHeader, bytes, list[int]]] = {}
+        self.media_calls: list[tuple[str, str, int, int]] = []
+        self.media_fail: list[grpc.StatusCode] = []
 
     def _auth(self, context) -> None:
         if self.token is None:
@@ -113,6 +119,7 @@ class FakeUspc(pb_grpc.UspcServicer):
             run = self._run(request.run, context)
             self.act_calls += 1
             self.explore_flags.append(request.explore)
+            self.cond.notify_all()
         d = run.env.obs_dim
         if len(request.obs) % d != 0 or not request.obs:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, "obs not a multiple of obs_dim")
@@ -125,6 +132,44 @@ class FakeUspc(pb_grpc.UspcServicer):
         else:
             acts = np.tile((low + high) / 2, (n, 1))
         return pb.ActResponse(actions=acts.astype(np.float32).reshape(-1).tolist(), model_version=run.updates)
+
+    def PutEpisodeMedia(self, request_iterator, context):
+        """Checked as the contract says: the header first, video/mp4, 1 MiB chunks at most,
+        their total the declared size; a re-sent upload is a duplicate."""
+        self._auth(context)
+        header, parts = None, []
+        for msg in request_iterator:
+            part = msg.WhichOneof("part")
+            if header is None:
+                if part != "header":
+                    context.abort(grpc.StatusCode.INVALID_ARGUMENT, "the first message must be the header")
+                header = msg.header
+                continue
+            if part != "data":
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, "a second header")
+            if not 1 <= len(msg.data) <= 1 << 20:
+                context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"a chunk of {len(msg.data)} bytes")
+            parts.append(msg.data)
+        if header is None:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "no header")
+        data = b"".join(parts)
+        if header.content_type != "video/mp4":
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"content_type {header.content_type!r}")
+        if not 1 <= header.size <= 64 << 20 or len(data) != header.size:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"size {header.size}, got {len(data)} bytes")
+        with self.lock:
+            self._run(header.run, context)
+            key = (header.run, header.worker_id, header.round_env_step, header.episode)
+            self.media_calls.append(key)
+            duplicate = key in self.media
+            if not duplicate:
+                self.media[key] = (header, data, [len(p) for p in parts])
+            mid = list(self.media).index(key) + 1
+            fail = self.media_fail.pop(0) if self.media_fail else None
+            self.cond.notify_all()
+        if fail is not None:
+            context.abort(fail, "injected failure (the upload was stored)")
+        return pb.MediaInfo(id=mid, bytes=len(data), duplicate=duplicate)
 
     def ScoreAction(self, request, context):
         run = self._run(request.run, context)

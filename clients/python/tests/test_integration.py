@@ -515,3 +515,51 @@ def test_a_reused_worker_id_is_refused_clearly(server):
     assert second.get_run().env_steps == first.train_logged  # nothing of the second applied
     second.close()
     assert second.dropped.transitions == second.transitions_logged and not second.pending()
+
+
+def test_worker_records_evaluation_videos(server, tmp_path):
+    """`--record-video 1` against the real server: two evaluation rounds (--eval-every 20,
+    --steps 40), one 8-step 64 x 64 SafetyPointCircle1-v0 video each. Each is stored once (a
+    `media` row and its file under the data directory), the dashboard serves the same bytes,
+    and it decodes (PyAV) to 9 frames (reset + 8 steps) of 64 x 64; the run's training count
+    is exactly --steps (the recorded episodes are no transitions)."""
+    pytest.importorskip("safety_gymnasium", reason="safety-gymnasium 1.0.0 is on the Python 3.10 stack only")
+    pytest.importorskip("av", reason="PyAV (the video extra) is not installed")
+    import urllib.request
+
+    from uspc_client import video
+
+    config = tmp_path / "small.toml"
+    config.write_text(SMALL_CONFIG)
+    rc, out = finish(start_worker(
+        "--server", server.address, "--run", "vid", "--env", "SafetyPointCircle1-v0", "--num-envs", "1",
+        "--threads", "--steps", "40", "--config", str(config), "--seed", "5", "--eval-every", "20",
+        "--record-video", "1", "--record-video-steps", "8", "--video-size", "64x64", "--log-every", "60",
+    ), 240)
+    assert rc == 0, f"worker exited {rc}\n{out}\n{server.log()}"
+    assert "video: 2 uploaded (0 already stored), 0 dropped" in out, f"{out}\n{server.log()}"
+    assert "all 40 training transitions acknowledged" in out, out
+    run_id = server.sql("SELECT id FROM runs WHERE name = 'vid'")[0][0]
+    rows = server.sql(
+        "SELECT id, worker_id, round_env_step, episode, content_type, steps, path, bytes, model_version "
+        "FROM media WHERE run_id = ? ORDER BY round_env_step", run_id)
+    assert [(r[2], r[3], r[4], r[5]) for r in rows] == [(20, 0, "video/mp4", 8), (40, 0, "video/mp4", 8)], rows
+    assert len({r[1] for r in rows}) == 1
+    for mid, _w, _round, _ep, _ct, _steps, path, nbytes, _version in rows:
+        data = (server.data / path).read_bytes()
+        assert len(data) == nbytes and data[4:8] == b"ftyp"
+        with urllib.request.urlopen(f"http://127.0.0.1:{server.http_port}/runs/{run_id}/media/{mid}.mp4",
+                                    timeout=30) as resp:
+            assert resp.read() == data
+        frames = video.decode_mp4(data)
+        assert len(frames) == 9 and frames[0].shape == (64, 64, 3), (len(frames), frames[0].shape)
+        assert frames[0].std() > 1, "a blank frame"
+    # What the worker does after a lost answer: the same upload again is the stored one.
+    c = UspcClient(server.address)
+    mid, worker, round_step, ep, _ct, steps, path, nbytes, version = rows[0]
+    again = c.put_episode_media(pb.MediaHeader(run="vid", worker_id=worker, round_env_step=round_step, episode=ep,
+                                               model_version=version, steps=steps), (server.data / path).read_bytes())
+    assert (again.id, again.bytes, again.duplicate) == (mid, nbytes, True)
+    assert server.sql("SELECT COUNT(*) FROM media WHERE run_id = ?", run_id)[0][0] == 2
+    assert c.get_run("vid").env_steps == 40
+    c.close()

@@ -12,6 +12,7 @@ import sys
 from typing import Any, Sequence
 
 from .runner import Worker
+from .video import parse_size
 
 log = logging.getLogger("uspc-worker")
 
@@ -79,6 +80,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shield-compare", action="store_true",
                    help="with --shield eval/all: each evaluation round runs its episodes without the shield, then "
                         "the same episodes (the same environment seeds) with it")
+    p.add_argument("--record-video", type=int, default=0, metavar="N",
+                   help="at each evaluation round also record N deterministic episodes on an own "
+                        "render_mode=rgb_array environment and upload them as MP4 (H.264) videos "
+                        "(PutEpisodeMedia); not sent as transitions (default 0: off; needs the video extra and, for "
+                        "MuJoCo, headless GL: MUJOCO_GL egl or osmesa, picked by a probe)")
+    p.add_argument("--record-video-steps", type=int, default=0, metavar="T",
+                   help="end a recorded episode after T steps (default 0: at its end)")
+    p.add_argument("--video-size", type=parse_size, default=None, metavar="WxH",
+                   help="rendered frame size, e.g. 256x256 (default: the environment's)")
+    p.add_argument("--video-camera", default=None, metavar="NAME",
+                   help="camera of the recorded episodes (default: track, which follows the agent, for "
+                        "Safety-Gymnasium; default: the environment's own)")
     p.add_argument("--log-every", type=float, default=10.0, help="seconds between progress lines")
     p.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     ray = p.add_argument_group("Ray cluster", "N worker actors on a Ray cluster (uspc_client.ray; pip install "
@@ -98,6 +111,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.num_envs < 1:
         print("uspc-worker: --num-envs must be at least 1", file=sys.stderr)
+        return 2
+    if args.record_video < 0 or args.record_video_steps < 0:
+        print("uspc-worker: --record-video and --record-video-steps must be at least 0", file=sys.stderr)
         return 2
     if args.max_unacked is not None and args.max_unacked < 1:
         print("uspc-worker: --max-unacked must be at least 1", file=sys.stderr)

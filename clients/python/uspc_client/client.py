@@ -36,6 +36,7 @@ from ._proto.uspc.v1 import uspc_pb2 as pb
 from ._proto.uspc.v1 import uspc_pb2_grpc as pb_grpc
 from .channel import open_channel
 from .errors import StreamError, UspcError, WorkerIdReused
+from .media import media_chunks
 from .results import FilterResult, ScoreResult, Undelivered, _constraint_dicts
 from .spec import env_spec_from_spaces
 from .stream import _RESENDABLE, _Buffer, _Outgoing, _Streamer, _undelivered
@@ -265,6 +266,15 @@ class UspcClient:
             raise UspcError(f"server returned {actions.size} action values for {n} x {a}")
         actions = actions.reshape(n, a)
         return (actions[0] if single else actions), int(resp.model_version)
+
+    def put_episode_media(self, header: pb.MediaHeader, data: bytes, timeout: float | None = None) -> pb.MediaInfo:
+        """Uploads one evaluation episode's video (PutEpisodeMedia): `header` (its `size` is set
+        to len(data), an empty `content_type` to video/mp4), then `data` in chunks of at most
+        1 MiB. A re-sent upload (same run, worker, round and episode) returns the stored one
+        with `duplicate` set. `timeout` defaults to 30 s + 10 s per MiB."""
+        if timeout is None:
+            timeout = self.timeout + 10.0 * len(data) / (1 << 20)
+        return self.stub.PutEpisodeMedia(media_chunks(header, data), metadata=self._metadata, timeout=timeout)
 
     def score(self, obs: Any, actions: Any) -> ScoreResult:
         """Scores K candidate actions per observation with the run's safety surrogate.

@@ -59,7 +59,7 @@ def _details(err: BaseException) -> str:
 # seeds a np.random.RandomState with them.
 _SEED_SPACE = 2**32
 # What a derived seed is for (the first value of its key).
-_COMPARED_ROUND, _RESEED = 1, 2
+_COMPARED_ROUND, _RESEED, _VIDEO = 1, 2, 3
 
 
 class _EnvState:
@@ -125,6 +125,9 @@ class Worker:
         self.env_steps_at_connect = 0
         self.max_lag = 0
         self.aborted = False
+        # --record-video: the recorder thread (uspc_client.video), and the rounds it was given.
+        self.recorder = None
+        self._video_rounds = 0
 
     # ----- set-up -----------------------------------------------------------------------------
 
@@ -312,7 +315,21 @@ class Worker:
     def run(self) -> int:
         args = self.args
         cost_reader = CostReader(args.num_costs, args.cost_key, args.env)
+        if getattr(args, "record_video", 0) > 0 and args.eval_every <= 0:
+            log.info("--record-video without evaluation rounds (--eval-every 0): nothing is recorded")
+        if getattr(args, "record_video", 0) > 0 and args.eval_every > 0:
+            # Before anything imports mujoco (the environments, spawned, inherit MUJOCO_GL).
+            from . import video
+
+            try:
+                backend = video.prepare(args.env)
+            except (video.GLUnavailable, video.VideoUnavailable) as err:
+                log.error("%s", err)
+                return 1
+            log.info("recording %d video(s) per evaluation round (%s, %s)", args.record_video,
+                     f"MUJOCO_GL={backend}" if backend else "no MuJoCo", video.h264_encoder())
         log.info("starting %d x %s (%s)", args.num_envs, args.env, "threads" if args.threads else "processes")
+        clean = False  # the run ended or --steps was reached: the queued videos are finished
         try:
             self.pool = pool = EnvPool(args.env, args.num_envs, cost_key=args.cost_key, use_threads=args.threads)
         except EnvError as err:
@@ -322,6 +339,10 @@ class Worker:
             self._connect_with_backoff("start")
             if self.stop.is_set():
                 return 0
+            if getattr(args, "record_video", 0) > 0 and args.eval_every > 0:
+                from .video import VideoRecorder
+
+                self.recorder = VideoRecorder(args, self.worker_id)
             states = [_EnvState() for _ in range(args.num_envs)]
             for i, st in enumerate(states):
                 self._send_reset(i, st, None if args.seed is None else args.seed + i)
@@ -368,8 +389,10 @@ class Worker:
                     self._log_progress()
             self._finish()
             self._log_progress()
+            clean = True
             return 0
         except RunEnded as err:
+            clean = True
             log.info("%s; exiting", err)
             self._log_progress()
             return 0
@@ -380,6 +403,11 @@ class Worker:
             log.error("%s", err)
             return 1
         finally:
+            if self.recorder is not None:
+                # Finishes (and uploads) the videos queued; after a signal or a failure drops
+                # the queued ones and one still recording, and does not retry an upload (each
+                # said so).
+                self.recorder.close(abort=not clean or self.stop.is_set() or self.aborted)
             pool.close()
             if self.client is not None:
                 try:
@@ -582,6 +610,13 @@ class Worker:
         the round's number (so a run with --seed repeats them). Other evaluation episodes, like
         training ones, start where their environment's random stream is."""
         n = self.args.eval_episodes
+        if self.recorder is not None:
+            # The round's videos: extra episodes on the recorder's own environment, seeded from
+            # the seed root and the round's number; labelled with the run's env steps so far.
+            r = self._video_rounds
+            self._video_rounds += 1
+            seeds = [self._derived_seed(_VIDEO, r, k) for k in range(self.args.record_video)]
+            self.recorder.submit(self.lag_base + self.steps - self.dropped_train, seeds)
         if self.shield_eval and self.args.shield_compare:
             base = self._derived_seed(_COMPARED_ROUND, self._compared_rounds)
             self._compared_rounds += 1

@@ -1,8 +1,8 @@
 //! # uspc-store: the service's record in SQLite
 //!
-//! Runs, finished episodes, periodic training metrics, checkpoints, episode replays and
-//! experiments (named grids of runs). No candle, no network, no tokio runtime types (checked by
-//! `tests/it/layers_are_pure.rs` at the workspace root).
+//! Runs, finished episodes, periodic training metrics, checkpoints, episode replays, episode
+//! videos and experiments (named grids of runs). No candle, no network, no tokio runtime types
+//! (checked by `tests/it/layers_are_pure.rs` at the workspace root).
 //!
 //! ## Layout
 //! - `lib.rs`: [`Store`] (open, migrate, runs, episodes, metrics) and [`StoreError`].
@@ -12,6 +12,8 @@
 //! - `experiments.rs`: experiments and their cells ([`Cell`], [`ExperimentRow`]).
 //! - `replays.rs`: episode replays ([`NewReplay`], [`ReplayRow`], [`ReplayPick`]) and their
 //!   retention by evaluation round.
+//! - `media.rs`: episode videos ([`NewMedia`], [`MediaRow`]) and their retention by
+//!   evaluation round.
 //! - `build.rs`: rebuilds when `migrations/` changes.
 //!
 //!
@@ -23,6 +25,7 @@
 
 mod checkpoints;
 mod experiments;
+mod media;
 mod replays;
 mod rows;
 
@@ -38,6 +41,7 @@ use sqlx::{Connection, Row};
 
 pub use checkpoints::{NewCheckpoint, Retention, SavedCheckpoint};
 pub use experiments::{Cell, ExperimentRow, ExperimentRun};
+pub use media::{MediaRow, NewMedia};
 pub use replays::{NewReplay, ReplayPick, ReplayRow};
 pub use rows::{
     CheckpointMeta, CheckpointRow, EpisodeRow, EpisodeSummary, MetricRow, NewEpisode, NewRun,

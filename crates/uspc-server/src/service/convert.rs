@@ -61,9 +61,9 @@ pub fn checkpoint_info(m: &CheckpointMeta) -> proto::CheckpointInfo {
     }
 }
 
-/// The wire message for a stored run, from its row (numbers as last recorded) and its count
-/// of stored episode replays.
-pub fn run_from_row(row: &RunRow, episode_replays: u64) -> proto::Run {
+/// The wire message for a stored run, from its row (numbers as last recorded) and its counts
+/// of stored episode replays and videos.
+pub fn run_from_row(row: &RunRow, (episode_replays, episode_media): (u64, u64)) -> proto::Run {
     let env = serde_json::from_value::<EnvSpecJson>(row.env_spec.clone())
         .map(|e| env_spec_to_proto(&e))
         .ok();
@@ -88,6 +88,7 @@ pub fn run_from_row(row: &RunRow, episode_replays: u64) -> proto::Run {
         last_checkpoint_ms: row.last_checkpoint_ms,
         error: row.error.clone().unwrap_or_default(),
         episode_replays,
+        episode_media,
         ..Default::default()
     }
 }

@@ -14,7 +14,7 @@ use super::convert;
 use super::error::{ServiceError, ServiceResult};
 use super::learner_thread::Control;
 use super::registry::{Registry, RunHandle};
-use super::{episode_replay, filter, ingest, query};
+use super::{episode_media, episode_replay, filter, ingest, query};
 use crate::proto;
 use uspc_store::RunStatus;
 
@@ -181,6 +181,13 @@ impl proto::uspc_server::Uspc for UspcService {
         req: Request<proto::ReplayUpload>,
     ) -> Result<Response<proto::ReplayInfo>, Status> {
         reply(episode_replay::put(&self.reg, req.into_inner()).await)
+    }
+
+    async fn put_episode_media(
+        &self,
+        req: Request<Streaming<proto::MediaChunk>>,
+    ) -> Result<Response<proto::MediaInfo>, Status> {
+        reply(episode_media::put(&self.reg, req.into_inner()).await)
     }
 
     type WatchRunStream = BoxStream<proto::Progress>;

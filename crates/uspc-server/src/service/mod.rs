@@ -13,6 +13,9 @@
 //! - [`filter`]: `FilterAction`, the certified-action filter (shield) on the same snapshot;
 //! - [`episode_replay`]: `PutReplay`, evaluation episodes' trajectories checked, written as
 //!   files and recorded, with their retention;
+//! - [`episode_media`]: `PutEpisodeMedia`, evaluation episodes' videos streamed to a
+//!   temporary file, checked as they arrive, renamed into place and recorded, with the same
+//!   retention;
 //! - [`learner_thread`]: the per-run OS thread that trains, publishes and checkpoints;
 //! - [`run`]: [`run::LiveRun`], the state handlers and the learner thread share;
 //! - [`plan`]: `CreateRun` → [`plan::RunPlan`], validated before anything is allocated;
@@ -30,6 +33,7 @@
 pub mod batching;
 pub mod convert;
 pub mod durable;
+pub mod episode_media;
 pub mod episode_replay;
 pub mod error;
 pub mod filter;

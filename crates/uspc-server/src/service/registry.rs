@@ -105,6 +105,8 @@ pub struct Registry {
     creating: tokio::sync::Mutex<()>,
     /// Serialises episode replay uploads (their duplicate check, file and row).
     replay_turn: tokio::sync::Mutex<()>,
+    /// Serialises the end of episode video uploads (duplicate check, rename and row).
+    media_turn: tokio::sync::Mutex<()>,
 }
 
 impl Registry {
@@ -118,6 +120,7 @@ impl Registry {
             shutdown,
             creating: tokio::sync::Mutex::new(()),
             replay_turn: tokio::sync::Mutex::new(()),
+            media_turn: tokio::sync::Mutex::new(()),
         }
     }
 
@@ -134,6 +137,12 @@ impl Registry {
     /// Held while an episode replay is checked against the stored ones, written and recorded.
     pub(crate) fn replay_turn(&self) -> &tokio::sync::Mutex<()> {
         &self.replay_turn
+    }
+
+    /// Held while a received episode video is checked against the stored ones, renamed into
+    /// place and recorded.
+    pub(crate) fn media_turn(&self) -> &tokio::sync::Mutex<()> {
+        &self.media_turn
     }
 
     /// Whether the server is shutting down.
@@ -429,7 +438,8 @@ impl Registry {
     /// The wire message for a stored run, with live numbers when it is loaded.
     pub async fn run_message(&self, row: RunRow) -> ServiceResult<proto::Run> {
         let replays = self.store.replay_count(row.id).await?;
-        let mut m = convert::run_from_row(&row, replays);
+        let media = self.store.media_count(row.id).await?;
+        let mut m = convert::run_from_row(&row, (replays, media));
         if let Some(run) = self.loaded(&row.name) {
             convert::overlay_live(&mut m, &run.shared);
             return Ok(m);

@@ -399,8 +399,8 @@ fn unauthorized(error: &str) -> Response {
         .into_response()
 }
 
-/// Whether a browser is asking for an HTML page (not the API, an export, a static file or
-/// the metrics).
+/// Whether a browser is asking for an HTML page (not the API, an export, a video file, a
+/// static file or the metrics).
 fn is_page(req: &Request) -> bool {
     let path = req.uri().path();
     matches!(*req.method(), Method::GET | Method::HEAD)
@@ -408,6 +408,7 @@ fn is_page(req: &Request) -> bool {
         && !path.starts_with("/static/")
         && !path.ends_with(".csv")
         && !path.ends_with(".json")
+        && !path.ends_with(".mp4")
         && path != "/metrics"
         && !super::wants_json(req.headers())
 }

@@ -7,7 +7,8 @@ use serde::Serialize;
 use serde_json::Value;
 
 use uspc_store::{
-    CheckpointMeta, EpisodeRow, MetricRow, ReplayRow, RunRow, RunStatus, Store, StoreError,
+    CheckpointMeta, EpisodeRow, MediaRow, MetricRow, ReplayRow, RunRow, RunStatus, Store,
+    StoreError,
 };
 
 /// Episodes averaged for the "last 10" reward and cost columns.
@@ -367,6 +368,8 @@ pub struct RunDetail {
     pub checkpoints: Vec<CheckpointInfo>,
     /// Kept evaluation episodes, in the store's listing order (oldest round first).
     pub replays: Vec<ReplayInfo>,
+    /// Uploaded evaluation episode videos, in the store's listing order (oldest round first).
+    pub media: Vec<MediaInfo>,
     /// Where the exports live.
     pub links: Links,
 }
@@ -454,6 +457,56 @@ impl From<&ReplayRow> for ReplayInfo {
     }
 }
 
+/// One uploaded evaluation episode video (a row of the page's Videos section), with its URLs.
+#[derive(Debug, Clone, Serialize)]
+pub struct MediaInfo {
+    /// Video id (unique in the store, looked up only within its run).
+    pub id: i64,
+    /// The worker that ran the episode.
+    pub worker_id: String,
+    /// The run's env step count when the evaluation round started.
+    pub round_env_step: u64,
+    /// The policy version of the episode's actions.
+    pub model_version: u64,
+    /// The episode's index in its round.
+    pub episode: u64,
+    /// Steps in the episode.
+    pub steps: u64,
+    /// Reward return.
+    pub reward: f64,
+    /// Cost return (the first cost component).
+    pub cost: f64,
+    /// Size of the file.
+    pub bytes: u64,
+    /// When it was recorded, unix ms.
+    pub created_ms: i64,
+    /// The video view.
+    pub page: String,
+    /// The MP4 file.
+    pub file: String,
+}
+
+impl From<&MediaRow> for MediaInfo {
+    fn from(row: &MediaRow) -> Self {
+        let m = &row.media;
+        let page = format!("/runs/{}/media/{}", m.run_id, row.id);
+        MediaInfo {
+            id: row.id,
+            worker_id: m.worker_id.clone(),
+            round_env_step: m.round_env_step,
+            model_version: m.model_version,
+            episode: m.episode,
+            steps: m.steps,
+            reward: m.reward,
+            cost: m.cost,
+            bytes: m.bytes,
+            created_ms: row.created_ms,
+            file: format!("{page}.mp4"),
+            page,
+        }
+    }
+}
+
 /// Export and view URLs of a run.
 #[derive(Debug, Clone, Serialize)]
 pub struct Links {
@@ -479,7 +532,7 @@ impl Links {
     }
 }
 
-/// Reads a run's detail (summary, spec, config, checkpoints, replays).
+/// Reads a run's detail (summary, spec, config, checkpoints, replays, videos).
 pub async fn load_detail(store: &Store, run: &RunRow) -> Result<RunDetail, StoreError> {
     let summary = RunSummary::load(store, run).await?;
     let checkpoints = store
@@ -494,12 +547,19 @@ pub async fn load_detail(store: &Store, run: &RunRow) -> Result<RunDetail, Store
         .iter()
         .map(ReplayInfo::from)
         .collect();
+    let media = store
+        .media_list(run.id)
+        .await?
+        .iter()
+        .map(MediaInfo::from)
+        .collect();
     Ok(RunDetail {
         summary,
         env_spec: run.env_spec.clone(),
         config: run.config.clone(),
         checkpoints,
         replays,
+        media,
         links: Links::of(run.id),
     })
 }

@@ -6,10 +6,13 @@
 //! | route | what |
 //! |---|---|
 //! | `/runs` | every run: status, counters, violation rates, last-10 means, λ, checkpoint, steps/s; `?sort=&dir=`, `?status=` |
-//! | `/runs/{id}` | one run by numeric id: stats, SVG charts, replays by evaluation round, checkpoints, env spec and config |
+//! | `/runs/{id}` | one run by numeric id: stats, SVG charts, replays and videos by evaluation round, checkpoints, env spec and config |
 //! | `/runs/{id}/replays/{rid}` | one kept evaluation episode ([`replays`]): its picture, a slider over the steps (`#step=K` picks the first shown) and a table of every step; 404 for another run's replay, 500 naming the fault for a missing or damaged file |
 //! | `/runs/{id}/replays/{rid}.json` | the replay file as stored (`application/json`, an attachment) |
-//! | `/static/replay.js` | the replay view's script (built in), the only script any page runs |
+//! | `/static/replay.js` | the replay view's script (built in) |
+//! | `/runs/{id}/media/{mid}` | one uploaded evaluation episode video ([`media`]): a `<video>` player and its numbers; 404 for another run's video, 500 naming the fault for a missing or damaged file |
+//! | `/runs/{id}/media/{mid}.mp4` | the MP4 file (`video/mp4`), with single byte ranges (206, `Content-Range`; 416 when unsatisfiable) |
+//! | `/static/media.js` | the video view's script (built in): marks whether the browser decoded the file |
 //! | `/runs/by-name/{name}` | 303 to the run with exactly this name (no trimming); `/api/runs/by-name/{name}` likewise |
 //! | `/runs/{id}/episodes.csv`, `/runs/{id}/metrics.csv` | CSV export (`?eval=true|false` for episodes), text cells spreadsheet-safe |
 //! | `/experiments`, `/experiments/{name}` | experiments; one's Table-1 summary, comparisons with the base algorithms and plots (`crate::report`) |
@@ -25,8 +28,9 @@
 //! that sent too many wrong tokens gets 429 for a while.
 //!
 //! Every response carries `Content-Security-Policy`: no script at all, except on the replay
-//! view, whose handler sets [`replays::VIEW_CSP`] (scripts from this origin only), which the
-//! middleware keeps.
+//! view, whose handler sets [`replays::VIEW_CSP`] (scripts from this origin only), and the
+//! video view, whose handler sets [`media::VIEW_CSP`] (media and scripts from this origin
+//! only); the middleware keeps a handler's policy.
 //!
 //! Every page is read from the [`Store`] per request, so the dashboard holds no state of its
 //! own beyond a request counter, and shows whatever the service (or any other writer) stored.
@@ -37,6 +41,7 @@ pub mod csv;
 pub mod data;
 mod https;
 mod login;
+pub mod media;
 pub mod prom;
 pub mod replays;
 pub mod views;
@@ -207,6 +212,8 @@ pub fn router_with(store: Store, access: Access, base_of: BaseOf) -> Router {
         .route("/runs/{id}/metrics.csv", get(metrics_csv))
         .route("/runs/{id}/replays/{rid}", get(replays::replay))
         .route(replays::SCRIPT_PATH, get(replays::script))
+        .route("/runs/{id}/media/{mid}", get(media::media))
+        .route(media::SCRIPT_PATH, get(media::script))
         .route("/api/runs", get(runs_json))
         .route("/api/runs/{id}", get(run_json))
         .route("/compare", get(compare))
@@ -260,7 +267,7 @@ pub async fn serve(
     }
 }
 
-/// Pages need no script (but the replay view, which sets [`replays::VIEW_CSP`]), no remote
+/// Pages need no script (but the replay and video views, which set their own), no remote
 /// asset and no framing; forbidding them means even a markup injection that slipped past the
 /// templates' escaping could not run code.
 const CONTENT_SECURITY_POLICY: &str = "default-src 'none'; style-src 'unsafe-inline'; \

@@ -7,6 +7,7 @@ use serde_json::Value;
 use super::charts::{self, Chart, HLine, Series};
 
 mod experiments;
+pub mod media;
 pub mod replays;
 mod run_charts;
 
@@ -271,7 +272,7 @@ fn kv_table(v: &Value) -> Markup {
     }
 }
 
-/// `/runs/{id}`: one run's numbers, charts, replays, checkpoints and config.
+/// `/runs/{id}`: one run's numbers, charts, replays, videos, checkpoints and config.
 pub fn run_page(d: &RunDetail, curves: &Curves) -> Markup {
     let s = &d.summary;
     let body = html! {
@@ -304,6 +305,7 @@ pub fn run_page(d: &RunDetail, curves: &Curves) -> Markup {
         h2 { "Curves" }
         (run_charts(curves, &s.cost_limits))
         (replays::section(&d.replays))
+        (media::section(&d.media))
         h2 { "Checkpoints" }
         @if d.checkpoints.is_empty() {
             div.card.empty-note { "No checkpoints yet." }

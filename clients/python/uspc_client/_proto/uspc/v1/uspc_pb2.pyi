@@ -92,7 +92,7 @@ class CreateRunRequest(_message.Message):
     def __init__(self, name: _Optional[str] = ..., algorithm: _Optional[str] = ..., env: _Optional[_Union[EnvSpec, _Mapping]] = ..., config_toml: _Optional[str] = ..., seed: _Optional[int] = ..., get_if_exists: _Optional[bool] = ..., preset: _Optional[str] = ...) -> None: ...
 
 class Run(_message.Message):
-    __slots__ = ("id", "name", "algorithm", "env", "config_toml", "seed", "status", "loaded", "env_steps", "updates", "episodes", "eval_episodes", "violation_rate", "eval_violation_rate", "mean_reward_last10", "mean_cost_last10", "lambdas", "replay_size", "created_ms", "last_checkpoint_ms", "error", "stale_transitions", "episode_replays")
+    __slots__ = ("id", "name", "algorithm", "env", "config_toml", "seed", "status", "loaded", "env_steps", "updates", "episodes", "eval_episodes", "violation_rate", "eval_violation_rate", "mean_reward_last10", "mean_cost_last10", "lambdas", "replay_size", "created_ms", "last_checkpoint_ms", "error", "stale_transitions", "episode_replays", "episode_media")
     ID_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     ALGORITHM_FIELD_NUMBER: _ClassVar[int]
@@ -116,6 +116,7 @@ class Run(_message.Message):
     ERROR_FIELD_NUMBER: _ClassVar[int]
     STALE_TRANSITIONS_FIELD_NUMBER: _ClassVar[int]
     EPISODE_REPLAYS_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_MEDIA_FIELD_NUMBER: _ClassVar[int]
     id: int
     name: str
     algorithm: str
@@ -139,7 +140,8 @@ class Run(_message.Message):
     error: str
     stale_transitions: int
     episode_replays: int
-    def __init__(self, id: _Optional[int] = ..., name: _Optional[str] = ..., algorithm: _Optional[str] = ..., env: _Optional[_Union[EnvSpec, _Mapping]] = ..., config_toml: _Optional[str] = ..., seed: _Optional[int] = ..., status: _Optional[_Union[RunStatus, str]] = ..., loaded: _Optional[bool] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., episodes: _Optional[int] = ..., eval_episodes: _Optional[int] = ..., violation_rate: _Optional[float] = ..., eval_violation_rate: _Optional[float] = ..., mean_reward_last10: _Optional[float] = ..., mean_cost_last10: _Optional[float] = ..., lambdas: _Optional[_Iterable[float]] = ..., replay_size: _Optional[int] = ..., created_ms: _Optional[int] = ..., last_checkpoint_ms: _Optional[int] = ..., error: _Optional[str] = ..., stale_transitions: _Optional[int] = ..., episode_replays: _Optional[int] = ...) -> None: ...
+    episode_media: int
+    def __init__(self, id: _Optional[int] = ..., name: _Optional[str] = ..., algorithm: _Optional[str] = ..., env: _Optional[_Union[EnvSpec, _Mapping]] = ..., config_toml: _Optional[str] = ..., seed: _Optional[int] = ..., status: _Optional[_Union[RunStatus, str]] = ..., loaded: _Optional[bool] = ..., env_steps: _Optional[int] = ..., updates: _Optional[int] = ..., episodes: _Optional[int] = ..., eval_episodes: _Optional[int] = ..., violation_rate: _Optional[float] = ..., eval_violation_rate: _Optional[float] = ..., mean_reward_last10: _Optional[float] = ..., mean_cost_last10: _Optional[float] = ..., lambdas: _Optional[_Iterable[float]] = ..., replay_size: _Optional[int] = ..., created_ms: _Optional[int] = ..., last_checkpoint_ms: _Optional[int] = ..., error: _Optional[str] = ..., stale_transitions: _Optional[int] = ..., episode_replays: _Optional[int] = ..., episode_media: _Optional[int] = ...) -> None: ...
 
 class ListRunsRequest(_message.Message):
     __slots__ = ()
@@ -441,6 +443,48 @@ class ReplayUpload(_message.Message):
     def __init__(self, run: _Optional[str] = ..., worker_id: _Optional[str] = ..., round_env_step: _Optional[int] = ..., model_version: _Optional[int] = ..., episode: _Optional[int] = ..., pick: _Optional[_Union[ReplayPick, str]] = ..., shielded: _Optional[bool] = ..., scene: _Optional[_Union[ReplayScene, _Mapping]] = ..., frame_names: _Optional[_Iterable[str]] = ..., frames: _Optional[_Iterable[float]] = ..., actions: _Optional[_Iterable[float]] = ..., rewards: _Optional[_Iterable[float]] = ..., costs: _Optional[_Iterable[float]] = ...) -> None: ...
 
 class ReplayInfo(_message.Message):
+    __slots__ = ("id", "bytes", "duplicate")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    BYTES_FIELD_NUMBER: _ClassVar[int]
+    DUPLICATE_FIELD_NUMBER: _ClassVar[int]
+    id: int
+    bytes: int
+    duplicate: bool
+    def __init__(self, id: _Optional[int] = ..., bytes: _Optional[int] = ..., duplicate: _Optional[bool] = ...) -> None: ...
+
+class MediaHeader(_message.Message):
+    __slots__ = ("run", "worker_id", "round_env_step", "model_version", "episode", "content_type", "size", "reward", "cost", "steps")
+    RUN_FIELD_NUMBER: _ClassVar[int]
+    WORKER_ID_FIELD_NUMBER: _ClassVar[int]
+    ROUND_ENV_STEP_FIELD_NUMBER: _ClassVar[int]
+    MODEL_VERSION_FIELD_NUMBER: _ClassVar[int]
+    EPISODE_FIELD_NUMBER: _ClassVar[int]
+    CONTENT_TYPE_FIELD_NUMBER: _ClassVar[int]
+    SIZE_FIELD_NUMBER: _ClassVar[int]
+    REWARD_FIELD_NUMBER: _ClassVar[int]
+    COST_FIELD_NUMBER: _ClassVar[int]
+    STEPS_FIELD_NUMBER: _ClassVar[int]
+    run: str
+    worker_id: str
+    round_env_step: int
+    model_version: int
+    episode: int
+    content_type: str
+    size: int
+    reward: float
+    cost: float
+    steps: int
+    def __init__(self, run: _Optional[str] = ..., worker_id: _Optional[str] = ..., round_env_step: _Optional[int] = ..., model_version: _Optional[int] = ..., episode: _Optional[int] = ..., content_type: _Optional[str] = ..., size: _Optional[int] = ..., reward: _Optional[float] = ..., cost: _Optional[float] = ..., steps: _Optional[int] = ...) -> None: ...
+
+class MediaChunk(_message.Message):
+    __slots__ = ("header", "data")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    header: MediaHeader
+    data: bytes
+    def __init__(self, header: _Optional[_Union[MediaHeader, _Mapping]] = ..., data: _Optional[bytes] = ...) -> None: ...
+
+class MediaInfo(_message.Message):
     __slots__ = ("id", "bytes", "duplicate")
     ID_FIELD_NUMBER: _ClassVar[int]
     BYTES_FIELD_NUMBER: _ClassVar[int]

@@ -104,6 +104,11 @@ class UspcStub:
                 request_serializer=uspc_dot_v1_dot_uspc__pb2.ReplayUpload.SerializeToString,
                 response_deserializer=uspc_dot_v1_dot_uspc__pb2.ReplayInfo.FromString,
                 _registered_method=True)
+        self.PutEpisodeMedia = channel.stream_unary(
+                '/uspc.v1.Uspc/PutEpisodeMedia',
+                request_serializer=uspc_dot_v1_dot_uspc__pb2.MediaChunk.SerializeToString,
+                response_deserializer=uspc_dot_v1_dot_uspc__pb2.MediaInfo.FromString,
+                _registered_method=True)
 
 
 class UspcServicer:
@@ -216,6 +221,17 @@ class UspcServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def PutEpisodeMedia(self, request_iterator, context):
+        """Keeps one evaluation episode's video: a first message with the header, then the file's
+        bytes in order, at most 1 MiB a message. Checked as it arrives (type, declared and actual
+        size, run, worker); a refused or cut stream stores nothing. A re-sent upload (same run,
+        worker, round and episode) returns the stored one with `duplicate` set. Kept under the
+        same retention as episode replays (the newest `--keep-checkpoints` evaluation rounds).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_UspcServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -288,6 +304,11 @@ def add_UspcServicer_to_server(servicer, server):
                     servicer.PutReplay,
                     request_deserializer=uspc_dot_v1_dot_uspc__pb2.ReplayUpload.FromString,
                     response_serializer=uspc_dot_v1_dot_uspc__pb2.ReplayInfo.SerializeToString,
+            ),
+            'PutEpisodeMedia': grpc.stream_unary_rpc_method_handler(
+                    servicer.PutEpisodeMedia,
+                    request_deserializer=uspc_dot_v1_dot_uspc__pb2.MediaChunk.FromString,
+                    response_serializer=uspc_dot_v1_dot_uspc__pb2.MediaInfo.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -668,6 +689,33 @@ class Uspc:
             '/uspc.v1.Uspc/PutReplay',
             uspc_dot_v1_dot_uspc__pb2.ReplayUpload.SerializeToString,
             uspc_dot_v1_dot_uspc__pb2.ReplayInfo.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def PutEpisodeMedia(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_unary(
+            request_iterator,
+            target,
+            '/uspc.v1.Uspc/PutEpisodeMedia',
+            uspc_dot_v1_dot_uspc__pb2.MediaChunk.SerializeToString,
+            uspc_dot_v1_dot_uspc__pb2.MediaInfo.FromString,
             options,
             channel_credentials,
             insecure,
