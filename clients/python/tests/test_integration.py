@@ -517,12 +517,40 @@ def test_a_reused_worker_id_is_refused_clearly(server):
     assert second.dropped.transitions == second.transitions_logged and not second.pending()
 
 
+def _chromium_plays(url: str, tmp_path: Path) -> bool:
+    """Whether headless Chromium decodes the video on the dashboard page `url`: the page's
+    script marks `data-playable="yes"` on the `<video>` once a frame is decoded ("no" on an
+    error). Like the Rust browser tests, a missing Chromium fails unless USPC_SKIP_BROWSER=1
+    (then this check is skipped, saying so)."""
+    import re
+    import shutil
+
+    browser = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").is_file() else None)
+    if browser is None:
+        if os.environ.get("USPC_SKIP_BROWSER") == "1":
+            print("USPC_SKIP_BROWSER=1: not checking playback in Chromium")
+            return True
+        pytest.fail("chromium not found: run scripts/ci/chromium.sh, or set USPC_SKIP_BROWSER=1 to skip")
+    profile = tmp_path / f"chromium-{abs(hash(url))}"
+    dom = subprocess.run(
+        [browser, "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-dev-shm-usage",
+         f"--user-data-dir={profile}", "--autoplay-policy=no-user-gesture-required",
+         "--virtual-time-budget=5000", "--dump-dom", url],
+        capture_output=True, text=True, timeout=60,
+    ).stdout
+    tag = re.search(r'<video[^>]*id="episode-video"[^>]*>', dom)
+    assert tag, f"no video element on {url}: {dom[:2000]}"
+    return 'data-playable="yes"' in tag.group(0)
+
+
 def test_worker_records_evaluation_videos(server, tmp_path):
     """`--record-video 1` against the real server: two evaluation rounds (--eval-every 20,
     --steps 40), one 8-step 64 x 64 SafetyPointCircle1-v0 video each. Each is stored once (a
     `media` row and its file under the data directory), the dashboard serves the same bytes,
-    and it decodes (PyAV) to 9 frames (reset + 8 steps) of 64 x 64; the run's training count
-    is exactly --steps (the recorded episodes are no transitions)."""
+    and it decodes (PyAV) to 9 frames (reset + 8 steps) of 64 x 64 and in headless Chromium on
+    its dashboard page; the run's training count is exactly --steps (the recorded episodes are
+    no transitions)."""
     pytest.importorskip("safety_gymnasium", reason="safety-gymnasium 1.0.0 is on the Python 3.10 stack only")
     pytest.importorskip("av", reason="PyAV (the video extra) is not installed")
     import urllib.request
@@ -554,6 +582,8 @@ def test_worker_records_evaluation_videos(server, tmp_path):
         frames = video.decode_mp4(data)
         assert len(frames) == 9 and frames[0].shape == (64, 64, 3), (len(frames), frames[0].shape)
         assert frames[0].std() > 1, "a blank frame"
+        assert _chromium_plays(f"http://127.0.0.1:{server.http_port}/runs/{run_id}/media/{mid}", tmp_path), \
+            "Chromium did not decode the recorded video on its page"
     # What the worker does after a lost answer: the same upload again is the stored one.
     c = UspcClient(server.address)
     mid, worker, round_step, ep, _ct, steps, path, nbytes, version = rows[0]
