@@ -27,6 +27,7 @@ mod checkpoints;
 mod experiments;
 mod media;
 mod replays;
+mod rounds;
 mod rows;
 
 use std::path::Path;

@@ -7,6 +7,7 @@ use std::str::FromStr;
 use sqlx::sqlite::SqliteRow;
 use sqlx::Row;
 
+use super::rounds::RoundTable;
 use super::{now_ms, to_i64, to_u64, Result, Store, StoreError};
 
 /// Which episode of an evaluation round a replay keeps.
@@ -96,6 +97,15 @@ const REPLAYS: &str = "SELECT id, run_id, worker_id, round_env_step, model_versi
 const ORDER: &str = "ORDER BY round_env_step, shielded, \
      CASE pick WHEN 'costliest' THEN 0 ELSE 1 END, id";
 
+/// How the shared per-round queries (`rounds.rs`) read this table.
+const TABLE: RoundTable<ReplayRow> = RoundTable {
+    table: "replays",
+    select: REPLAYS,
+    order: ORDER,
+    what: "replay",
+    parse: replay_from_row,
+};
+
 impl Store {
     /// Inserts unless (run_id, worker_id, round_env_step, episode, pick, shielded) exists;
     /// returns the row and whether it is new. A re-sent replay returns the stored row as it
@@ -152,70 +162,24 @@ impl Store {
     /// A run's replays, ordered by round_env_step, then shielded (false first), then pick
     /// (costliest first), then id. An unknown run is [`StoreError::NotFound`].
     pub async fn replays(&self, run_id: i64) -> Result<Vec<ReplayRow>> {
-        self.ensure_run(run_id).await?;
-        let rows = sqlx::query(&format!("{REPLAYS} WHERE run_id = ? {ORDER}"))
-            .bind(run_id)
-            .fetch_all(&self.pool)
-            .await?;
-        rows.iter().map(replay_from_row).collect()
+        self.round_rows(&TABLE, run_id).await
     }
 
     /// The run's replay with this id; `None` if the run has no such replay (or there is no
     /// such run).
     pub async fn replay(&self, run_id: i64, id: i64) -> Result<Option<ReplayRow>> {
-        let row = sqlx::query(&format!("{REPLAYS} WHERE run_id = ? AND id = ?"))
-            .bind(run_id)
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?;
-        row.as_ref().map(replay_from_row).transpose()
+        self.round_row(&TABLE, run_id, id).await
     }
 
     /// Deletes the rows of all but the newest `keep` distinct round_env_steps (0 keeps all);
     /// returns the deleted rows in listing order (their files are the caller's to remove).
     pub async fn prune_replays(&self, run_id: i64, keep: usize) -> Result<Vec<ReplayRow>> {
-        self.ensure_run(run_id).await?;
-        if keep == 0 {
-            return Ok(Vec::new());
-        }
-        let offset = to_i64(keep as u64 - 1, "replay rounds kept")?;
-        let mut tx = self.pool.begin().await?;
-        // The oldest round kept: the keep-th newest; none means fewer rounds than that.
-        let oldest_kept: Option<i64> = sqlx::query_scalar(
-            "SELECT DISTINCT round_env_step FROM replays WHERE run_id = ?
-             ORDER BY round_env_step DESC LIMIT 1 OFFSET ?",
-        )
-        .bind(run_id)
-        .bind(offset)
-        .fetch_optional(&mut *tx)
-        .await?;
-        let Some(oldest_kept) = oldest_kept else {
-            return Ok(Vec::new());
-        };
-        let doomed = sqlx::query(&format!(
-            "{REPLAYS} WHERE run_id = ? AND round_env_step < ? {ORDER}"
-        ))
-        .bind(run_id)
-        .bind(oldest_kept)
-        .fetch_all(&mut *tx)
-        .await?;
-        sqlx::query("DELETE FROM replays WHERE run_id = ? AND round_env_step < ?")
-            .bind(run_id)
-            .bind(oldest_kept)
-            .execute(&mut *tx)
-            .await?;
-        tx.commit().await?;
-        doomed.iter().map(replay_from_row).collect()
+        self.prune_rounds(&TABLE, run_id, keep).await
     }
 
     /// How many replays the run has. An unknown run is [`StoreError::NotFound`].
     pub async fn replay_count(&self, run_id: i64) -> Result<u64> {
-        self.ensure_run(run_id).await?;
-        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM replays WHERE run_id = ?")
-            .bind(run_id)
-            .fetch_one(&self.pool)
-            .await?;
-        to_u64(n, "replay count")
+        self.round_count(&TABLE, run_id).await
     }
 }
 
