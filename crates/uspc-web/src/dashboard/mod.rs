@@ -294,6 +294,27 @@ async fn count_requests(State(state): State<AppState>, req: Request, next: Next)
     resp
 }
 
+/// The page scripts' cache lifetime: an upgraded dashboard's script reaches browsers within it.
+const SCRIPT_CACHE: &str = "public, max-age=3600";
+
+/// A page script built into the binary, as `/static/...` serves it.
+fn script_response(body: &'static str) -> Response {
+    (
+        [
+            (
+                header::CONTENT_TYPE,
+                HeaderValue::from_static("text/javascript; charset=utf-8"),
+            ),
+            (
+                header::CACHE_CONTROL,
+                HeaderValue::from_static(SCRIPT_CACHE),
+            ),
+        ],
+        body,
+    )
+        .into_response()
+}
+
 async fn not_found() -> DashboardError {
     DashboardError::NotFound("No such page.".into())
 }

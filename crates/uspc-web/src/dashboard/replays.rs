@@ -35,9 +35,6 @@ pub const SCRIPT: &str = include_str!("../../static/replay.js");
 pub const VIEW_CSP: &str = "default-src 'none'; script-src 'self'; style-src 'unsafe-inline'; \
      img-src 'self' data:; form-action 'self'; base-uri 'none'; frame-ancestors 'none'";
 
-/// The script's cache lifetime: an upgraded dashboard's script reaches browsers within it.
-const SCRIPT_CACHE: &str = "public, max-age=3600";
-
 /// Largest file read: the service writes at most 8 MiB; anything far larger is not its file.
 const MAX_FILE_BYTES: u64 = 64 << 20;
 
@@ -249,20 +246,7 @@ pub fn file_name(row: &ReplayRow) -> String {
 
 /// `/static/replay.js`.
 pub(super) async fn script() -> Response {
-    (
-        [
-            (
-                header::CONTENT_TYPE,
-                HeaderValue::from_static("text/javascript; charset=utf-8"),
-            ),
-            (
-                header::CACHE_CONTROL,
-                HeaderValue::from_static(SCRIPT_CACHE),
-            ),
-        ],
-        SCRIPT,
-    )
-        .into_response()
+    super::script_response(SCRIPT)
 }
 
 #[cfg(test)]

@@ -40,9 +40,6 @@ pub const VIEW_CSP: &str = "default-src 'none'; media-src 'self'; script-src 'se
      style-src 'unsafe-inline'; img-src 'self' data:; form-action 'self'; base-uri 'none'; \
      frame-ancestors 'none'";
 
-/// The script's cache lifetime: an upgraded dashboard's script reaches browsers within it.
-const SCRIPT_CACHE: &str = "public, max-age=3600";
-
 /// What a video URL asks for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Wanted {
@@ -176,20 +173,7 @@ fn content_range(s: &str) -> HeaderValue {
 
 /// `/static/media.js`.
 pub(super) async fn script() -> Response {
-    (
-        [
-            (
-                header::CONTENT_TYPE,
-                HeaderValue::from_static("text/javascript; charset=utf-8"),
-            ),
-            (
-                header::CACHE_CONTROL,
-                HeaderValue::from_static(SCRIPT_CACHE),
-            ),
-        ],
-        SCRIPT,
-    )
-        .into_response()
+    super::script_response(SCRIPT)
 }
 
 #[cfg(test)]
