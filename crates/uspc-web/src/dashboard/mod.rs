@@ -44,6 +44,7 @@ mod login;
 pub mod media;
 pub mod prom;
 pub mod replays;
+pub mod stored_file;
 pub mod views;
 
 use std::future::Future;

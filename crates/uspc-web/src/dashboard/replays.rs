@@ -10,7 +10,8 @@
 //! read from the data directory the store records; a missing or damaged one is a 500 whose
 //! message says which and names no path (the details go to the log).
 
-use std::path::{Component, Path, PathBuf};
+use std::io::Read;
+use std::path::{Path, PathBuf};
 
 use axum::extract::rejection::PathRejection;
 use axum::extract::{Path as UrlPath, State};
@@ -19,6 +20,7 @@ use axum::response::{IntoResponse, Response};
 use serde::de::IgnoredAny;
 
 use super::data::ReplayInfo;
+use super::stored_file::{self, io_fault, FileFault};
 use super::views::replays::{replay_page, ReplayPage};
 use super::{parse_id, run_by_id, AppState, DashboardError, Result};
 use crate::replay::{Replay, ReplayError};
@@ -67,89 +69,33 @@ fn parse_wanted(s: &str) -> Result<Wanted> {
     })
 }
 
-/// Why a replay's file cannot be served. The `Display` is for the log (it names paths);
-/// [`FileFault::public`] is what the user is told.
-#[derive(Debug, thiserror::Error)]
-pub enum FileFault {
-    /// No server has bound the database to a data directory.
-    #[error("the store records no data directory")]
-    NoDataDir,
-    /// A stored path that is absolute or climbs out of the data directory.
-    #[error("stored path {0:?} is not inside the data directory")]
-    BadPath(String),
-    /// No file there.
-    #[error("{0}: no such file")]
-    Missing(PathBuf),
-    /// The file system refused.
-    #[error("{0}: {1}")]
-    Unreadable(PathBuf, std::io::Error),
-    /// Not the size its row recorded (rewritten, truncated or too large).
-    #[error("{path}: {found} bytes, {recorded} recorded")]
-    Size {
-        path: PathBuf,
-        found: u64,
-        recorded: u64,
-    },
-    /// Not a replay file this dashboard reads.
-    #[error(transparent)]
-    Damaged(#[from] ReplayError),
-}
-
 impl FileFault {
-    /// The user's message: which fault, no path or OS error.
-    pub fn public(&self, id: i64) -> String {
-        match self {
-            FileFault::NoDataDir => {
-                "The store records no data directory, so replay files cannot be found.".into()
-            }
-            FileFault::BadPath(_) => {
-                format!("Replay {id} names a file outside the data directory.")
-            }
-            FileFault::Missing(_) => format!(
-                "The file of replay {id} is missing (removed, or the data directory was moved)."
-            ),
-            FileFault::Unreadable(..) => {
-                format!("The file of replay {id} could not be read. The error has been logged.")
-            }
-            FileFault::Size {
-                found, recorded, ..
-            } => format!(
-                "The file of replay {id} is damaged: {found} bytes where {recorded} were written."
-            ),
-            FileFault::Damaged(e) => format!("The file of replay {id} cannot be shown: {e}."),
-        }
-    }
-
     /// Logs the details and gives the user's error.
     fn report(self, id: i64) -> DashboardError {
         tracing::error!(replay = id, error = %self, "replay file unavailable");
-        DashboardError::File(self.public(id))
+        DashboardError::File(self.public("replay", id))
     }
 }
 
 /// The row's file under `dir`, checked against the row's size.
 pub fn read_file(dir: Option<&Path>, row: &ReplayRow) -> std::result::Result<Vec<u8>, FileFault> {
-    let dir = dir.ok_or(FileFault::NoDataDir)?;
-    let rel = Path::new(&row.replay.path);
-    // The service writes relative paths; a row from elsewhere must not read other files.
-    if !rel.components().all(|c| matches!(c, Component::Normal(_))) {
-        return Err(FileFault::BadPath(row.replay.path.clone()));
-    }
-    let path = dir.join(rel);
-    let io = |e: std::io::Error| match e.kind() {
-        std::io::ErrorKind::NotFound => FileFault::Missing(path.clone()),
-        _ => FileFault::Unreadable(path.clone(), e),
-    };
-    let found = std::fs::metadata(&path).map_err(io)?.len();
-    let recorded = row.replay.bytes;
-    if found != recorded || found > MAX_FILE_BYTES {
+    let (mut file, path) = stored_file::open(dir, &row.replay.path, row.replay.bytes)?;
+    if row.replay.bytes > MAX_FILE_BYTES {
         return Err(FileFault::Size {
             path,
-            found,
-            recorded,
+            found: row.replay.bytes,
+            recorded: row.replay.bytes,
         });
     }
-    std::fs::read(&path).map_err(io)
+    let mut bytes = Vec::new();
+    file.read_to_end(&mut bytes)
+        .map_err(|e| io_fault(&path, e))?;
+    Ok(bytes)
+}
+
+/// A file that is whole but not a replay this dashboard can show.
+fn damaged(row: &ReplayRow, e: ReplayError) -> FileFault {
+    FileFault::Damaged(PathBuf::from(&row.replay.path), e.to_string())
 }
 
 /// `/runs/{id}/replays/{rid}` and `/runs/{id}/replays/{rid}.json`.
@@ -181,12 +127,15 @@ pub(super) async fn replay(
 
 /// The view: 200 with the picture, or 500 with the fault's message in its place.
 fn view(run: &RunRow, row: &ReplayRow, dir: Option<&Path>) -> Result<Response> {
-    let loaded = read_file(dir, row).and_then(|b| Ok(Replay::parse(&b)?));
+    let loaded = read_file(dir, row).and_then(|b| Replay::parse(&b).map_err(|e| damaged(row, e)));
     let (file, status) = match &loaded {
         Ok(r) => (Ok(r), StatusCode::OK),
         Err(e) => {
             tracing::error!(replay = row.id, error = %e, "replay file unavailable");
-            (Err(e.public(row.id)), StatusCode::INTERNAL_SERVER_ERROR)
+            (
+                Err(e.public("replay", row.id)),
+                StatusCode::INTERNAL_SERVER_ERROR,
+            )
         }
     };
     let info = ReplayInfo::from(row);
@@ -210,7 +159,7 @@ fn download(row: &ReplayRow, dir: Option<&Path>) -> Result<Response> {
     let bytes = read_file(dir, row)
         .and_then(|b| match serde_json::from_slice::<IgnoredAny>(&b) {
             Ok(_) => Ok(b),
-            Err(e) => Err(FileFault::Damaged(ReplayError::Json(e))),
+            Err(e) => Err(damaged(row, ReplayError::Json(e))),
         })
         .map_err(|f| f.report(row.id))?;
     let disposition = format!("attachment; filename=\"{}\"", file_name(row));

@@ -27,7 +27,7 @@ use super::{parse_id, run_by_id, AppState, DashboardError, Result};
 use range::Answer;
 use uspc_store::MediaRow;
 
-pub use file::MediaFault;
+pub use super::stored_file::FileFault;
 
 /// Where the view's script is served.
 pub const SCRIPT_PATH: &str = "/static/media.js";
@@ -105,7 +105,10 @@ fn view(run_name: &str, row: &MediaRow, dir: Option<PathBuf>) -> Response {
         Ok(_) => (Ok(()), StatusCode::OK),
         Err(e) => {
             tracing::error!(video = row.id, error = %e, "video file unavailable");
-            (Err(e.public(row.id)), StatusCode::INTERNAL_SERVER_ERROR)
+            (
+                Err(e.public("video", row.id)),
+                StatusCode::INTERNAL_SERVER_ERROR,
+            )
         }
     };
     let info = MediaInfo::from(row);
@@ -125,9 +128,9 @@ fn view(run_name: &str, row: &MediaRow, dir: Option<PathBuf>) -> Response {
 
 /// The file's bytes, whole or the one range asked for (blocking).
 fn bytes(row: &MediaRow, dir: Option<PathBuf>, range: Option<&str>) -> Result<Response> {
-    let report = |f: MediaFault| {
+    let report = |f: FileFault| {
         tracing::error!(video = row.id, error = %f, "video file unavailable");
-        DashboardError::File(f.public(row.id))
+        DashboardError::File(f.public("video", row.id))
     };
     let opened = file::open(dir.as_deref(), row).map_err(report)?;
     let len = opened.len;

@@ -96,7 +96,7 @@ fn a_file_is_served_only_when_it_matches_its_row() {
     ];
     for (d, r, says) in faults {
         let fault = file::open(d, &r).err().expect("refused");
-        let public = fault.public(3);
+        let public = fault.public("video", 3);
         assert!(public.contains(says), "{public}");
         assert!(
             !public.contains(&*dir.path().to_string_lossy()),

@@ -117,15 +117,15 @@ fn the_users_message_names_the_fault_but_no_path() {
         (row("../x", 8), "outside the data directory"),
     ] {
         let fault = read_file(d, &r).unwrap_err();
-        let public = fault.public(r.id);
+        let public = fault.public("replay", r.id);
         assert!(
             public.contains(needle) && public.to_lowercase().contains("replay 9"),
             "{public}"
         );
         assert!(!public.contains(&*dir.0.to_string_lossy()), "{public}");
     }
-    let damaged = FileFault::Damaged(ReplayError::Version(2));
-    assert!(damaged.public(9).contains("version 2"));
+    let damaged = FileFault::Damaged("x.json".into(), ReplayError::Version(2).to_string());
+    assert!(damaged.public("replay", 9).contains("version 2"));
     assert_eq!(
         damaged.report(9).status(),
         StatusCode::INTERNAL_SERVER_ERROR
