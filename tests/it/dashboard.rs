@@ -1043,43 +1043,7 @@ mod replays_over_http {
 
     /// A valid upload for `run` of a real point-goal episode's first [`T`] steps.
     fn upload(run: &str, round: u64, episode: u64, pick: proto::ReplayPick) -> proto::ReplayUpload {
-        let mut env = make("point-goal", episode).unwrap();
-        env.reset();
-        let scene = env.scene();
-        let mut up = proto::ReplayUpload {
-            run: run.into(),
-            worker_id: "w".into(),
-            round_env_step: round,
-            model_version: round / 10,
-            episode,
-            pick: pick as i32,
-            shielded: false,
-            scene: Some(proto::ReplayScene {
-                kind: scene.kind.clone(),
-                values: scene.values.clone().into_iter().collect(),
-                circles: scene
-                    .circles
-                    .iter()
-                    .map(|c| proto::SceneCircle {
-                        role: c.role.clone(),
-                        x: c.x,
-                        y: c.y,
-                        r: c.r,
-                    })
-                    .collect(),
-            }),
-            frame_names: scene.frame_names.clone(),
-            frames: env.frame(),
-            ..Default::default()
-        };
-        for _ in 0..T {
-            let s = env.step(&[1.0, 0.3]).unwrap();
-            up.frames.extend(env.frame());
-            up.actions.extend([1.0, 0.3]);
-            up.rewards.push(s.reward);
-            up.costs.push(s.costs[0]);
-        }
-        up
+        crate::replays::point_goal_upload(run, (round, episode, pick), T, [1.0, 0.3])
     }
 
     /// Uploads a replay of round `round` to `run`: its stored row.

@@ -230,11 +230,22 @@ async fn upload_run(app: &mut TestApp) -> i64 {
 
 /// A valid upload of a real point-goal episode's first `t` steps.
 fn upload(round: u64, episode: u64, pick: proto::ReplayPick, t: usize) -> proto::ReplayUpload {
+    point_goal_upload("pg", (round, episode, pick), t, [1.0, 0.0])
+}
+
+/// A valid upload to `run` of a real point-goal episode's first `t` steps, each acting
+/// `action`; `(round, episode, pick)` say which episode it is.
+pub(crate) fn point_goal_upload(
+    run: &str,
+    (round, episode, pick): (u64, u64, proto::ReplayPick),
+    t: usize,
+    action: [f32; 2],
+) -> proto::ReplayUpload {
     let mut env = make("point-goal", episode).unwrap();
     env.reset();
     let scene = env.scene();
     let mut up = proto::ReplayUpload {
-        run: "pg".into(),
+        run: run.into(),
         worker_id: "w".into(),
         round_env_step: round,
         model_version: round / 10,
@@ -260,9 +271,9 @@ fn upload(round: u64, episode: u64, pick: proto::ReplayPick, t: usize) -> proto:
         ..Default::default()
     };
     for _ in 0..t {
-        let s = env.step(&[1.0, 0.0]).unwrap();
+        let s = env.step(&action).unwrap();
         up.frames.extend(env.frame());
-        up.actions.extend([1.0, 0.0]);
+        up.actions.extend(action);
         up.rewards.push(s.reward);
         up.costs.push(s.costs[0]);
     }
