@@ -105,3 +105,24 @@ impl Store {
         doomed.iter().map(t.parse).collect()
     }
 }
+
+/// What the replay and media tables' tests share.
+#[cfg(test)]
+pub(crate) mod test_support {
+    use crate::{NewRun, Store};
+
+    /// A fresh store file holding one run: the directory (kept alive), the store, the run's id.
+    pub(crate) async fn store_with_run() -> (tempfile::TempDir, Store, i64) {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path().join("s.db")).await.unwrap();
+        let run = NewRun {
+            name: "r".into(),
+            algorithm: "td3lag".into(),
+            env_spec: serde_json::json!({}),
+            config: serde_json::json!({}),
+            seed: 0,
+        };
+        let id = store.create_run(run).await.unwrap().id;
+        (dir, store, id)
+    }
+}

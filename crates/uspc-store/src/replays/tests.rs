@@ -1,19 +1,5 @@
 use super::*;
-use crate::NewRun;
-
-async fn store_with_run() -> (tempfile::TempDir, Store, i64) {
-    let dir = tempfile::tempdir().unwrap();
-    let store = Store::open(dir.path().join("s.db")).await.unwrap();
-    let run = NewRun {
-        name: "r".into(),
-        algorithm: "td3lag".into(),
-        env_spec: serde_json::json!({}),
-        config: serde_json::json!({}),
-        seed: 0,
-    };
-    let id = store.create_run(run).await.unwrap().id;
-    (dir, store, id)
-}
+use crate::rounds::test_support::store_with_run;
 
 fn replay(run_id: i64, round: u64, episode: u64, pick: ReplayPick, shielded: bool) -> NewReplay {
     let tail = if shielded { "-shielded" } else { "" };
